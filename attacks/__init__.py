@@ -1,0 +1,1 @@
+"""Adversarial perturbations of the target agent's past (control-action attack, whitened-L2 PGD)."""

@@ -1,0 +1,1 @@
+"""Certificates, statistics helpers, uncertainty, empirical checks, reports and the CLI."""

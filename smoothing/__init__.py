@@ -1,0 +1,1 @@
+"""Randomized smoothing: noise models (position, control) and the smoothed predictor."""
