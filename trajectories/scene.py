@@ -57,6 +57,9 @@ class Scenes:
         The group used for held-out splits (L-GAP: subject id; ETH/UCY: scene file index).
     agent_names : tuple of str or None
         Names of the A agent slots, e.g. ``("ego", "tar")``.
+    info : dict of str -> Tensor [B, ...] or None
+        Per-scene labels that travel with indexing, ``repeat`` and ``cat`` (L-GAP: ``accepted``,
+        ``path_id``, ``t0``).
     meta : dict
         Free, map-free metadata that is not batched (source, units, ...).
     """
@@ -69,6 +72,7 @@ class Scenes:
     scene_id: Tensor | None = None
     group_id: Tensor | None = None
     agent_names: tuple[str, ...] | None = None
+    info: dict[str, Tensor] | None = None
     meta: dict = field(default_factory=dict)
 
     # ------------------------------------------------------------------ validation
@@ -112,6 +116,11 @@ class Scenes:
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, _as_long(value, B, name))
+        if self.info is not None:
+            self.info = {k: torch.as_tensor(v) for k, v in self.info.items()}
+            for k, v in self.info.items():
+                if v.dim() == 0 or v.shape[0] != B:
+                    raise _bad("info", f"label {k!r}: expected shape [B={B}, ...], got {tuple(v.shape)}")
         if self.agent_names is not None:
             self.agent_names = tuple(self.agent_names)
             if len(self.agent_names) != A:
@@ -191,11 +200,17 @@ class Scenes:
             value = getattr(self, name)
             if value is not None:
                 changes[name] = value[index] if isinstance(index, slice) else value[index.to(value.device)]
+        if self.info is not None:
+            changes["info"] = {
+                k: v[index] if isinstance(index, slice) else v[index.to(v.device)] for k, v in self.info.items()
+            }
         return dataclasses.replace(self, **changes)
 
     def to(self, device: torch.device | str) -> "Scenes":
         """Move every tensor field to ``device``."""
         changes = {n: getattr(self, n).to(device) for n in self._batched_fields() if getattr(self, n) is not None}
+        if self.info is not None:
+            changes["info"] = {k: v.to(device) for k, v in self.info.items()}
         return dataclasses.replace(self, **changes)
 
     def repeat(self, n: int) -> "Scenes":
@@ -210,6 +225,8 @@ class Scenes:
             for name in self._batched_fields()
             if getattr(self, name) is not None
         }
+        if self.info is not None:
+            changes["info"] = {k: v.repeat_interleave(n, dim=0) for k, v in self.info.items()}
         return dataclasses.replace(self, **changes)
 
     def with_target_past(self, target_past: Tensor) -> "Scenes":
@@ -252,4 +269,9 @@ class Scenes:
                 changes[name] = torch.cat(values, dim=0)
             else:
                 changes[name] = None
+        infos = [b.info for b in batches]
+        if all(i is not None for i in infos) and all(set(i) == set(infos[0]) for i in infos):
+            changes["info"] = {k: torch.cat([i[k] for i in infos], dim=0) for k in infos[0]}
+        else:
+            changes["info"] = None
         return dataclasses.replace(first, **changes)
