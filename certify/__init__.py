@@ -1,1 +1,58 @@
-"""Certificates, statistics helpers, uncertainty, empirical checks, reports and the CLI."""
+"""Certificates, statistics helpers, uncertainty, empirical checks, reports and the CLI.
+
+The public names below are imported lazily (PEP 562), so ``import certify.cli`` (and
+``trajcert --help``) does not pull in scipy, torch or the smoothing package.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: public name -> defining module
+_EXPORTS: dict[str, str] = {
+    # statistics helpers (DESIGN 6.5)
+    "ConfidenceInterval": "certify.bounds",
+    "clopper_pearson": "certify.bounds",
+    "hoeffding_halfwidth": "certify.bounds",
+    "empirical_bernstein_halfwidth": "certify.bounds",
+    "dkw_epsilon": "certify.bounds",
+    "binomial_upper_index": "certify.bounds",
+    "binomial_lower_index": "certify.bounds",
+    # the certificate value object
+    "Certificate": "certify.certificate",
+    "CertificateWarning": "certify.certificate",
+    "read_jsonl": "certify.certificate",
+    "sample_summaries": "certify.certificate",
+    # percentile smoothing (6.1)
+    "order_statistic_indices": "certify.percentile",
+    "minimum_draws": "certify.percentile",
+    "percentile_certificate": "certify.percentile",
+    # bounded mean (6.2)
+    "DEFAULT_V_MAX": "certify.bounded_mean",
+    "default_output_box": "certify.bounded_mean",
+    "bounded_mean_certificate": "certify.bounded_mean",
+    # alpha-trimming (6.3)
+    "required_base_probability": "certify.alpha_trimming",
+    "deployment_output": "certify.alpha_trimming",
+    "alpha_trimming_certificate": "certify.alpha_trimming",
+    # uncertainty proxy (7)
+    "variance_proxy": "certify.uncertainty",
+    "spearman_with_error": "certify.uncertainty",
+    "auroc_attacked_vs_clean": "certify.uncertainty",
+    "gaussian_interval_coverage": "certify.uncertainty",
+}
+
+__all__ = sorted(_EXPORTS)  # noqa: PLE0605 (lazy exports)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'certify' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

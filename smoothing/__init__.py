@@ -1,1 +1,35 @@
 """Randomized smoothing: noise models (position, control) and the smoothed predictor."""
+
+from smoothing.noise import (
+    DEFAULT_REFERENCE_SPEED,
+    ControlNoise,
+    Noise,
+    PositionNoise,
+    noise_from_config,
+    unicycle_last_position_std,
+)
+from smoothing.smoothed import (
+    AGGREGATES,
+    DEFAULT_CHUNK_SIZE,
+    DEFAULT_CPU_CHUNK_SIZE,
+    SmoothedPredictor,
+    median,
+    trim_count,
+    trimmed_mean,
+)
+
+__all__ = [
+    "AGGREGATES",
+    "DEFAULT_CHUNK_SIZE",
+    "DEFAULT_CPU_CHUNK_SIZE",
+    "DEFAULT_REFERENCE_SPEED",
+    "ControlNoise",
+    "Noise",
+    "PositionNoise",
+    "SmoothedPredictor",
+    "median",
+    "noise_from_config",
+    "trim_count",
+    "trimmed_mean",
+    "unicycle_last_position_std",
+]

@@ -1,0 +1,573 @@
+"""The deployment audit: attacks, certificates, the variance proxy and a gate, in one report.
+
+:func:`run_audit` works through the audited scenes in chunks of ``report.chunk_scenes``; each
+chunk's results (attacked pasts, ADEs, whitened norms, certificate records, inside-the-certificate
+flags, variance proxies) are appended as one JSON line to ``OUT/work/chunks.jsonl`` as soon as
+the chunk is done. Every chunk is seeded from ``(seed, its first scene id)`` alone, so an
+interrupted audit rerun with ``resume=True`` computes only the missing chunks and writes the same
+report, byte for byte, as an uninterrupted one.
+
+Per chunk and per smoothing setting ``<noise>-<sigma>`` (``pos``: position noise; ``ctrl``:
+double-integrator control noise with a noisy initial state, full rank):
+
+* clean: ADE of the base model and of the smoothed model (``index_mean`` of ``n_eval`` draws);
+* transfer: the control-action attack computed on the base model at each ``d_max``, evaluated
+  on the smoothed model (the seed study's protocol);
+* adaptive: the control-action attack on the smoothed model itself (EOT over its draws);
+* PGD: the whitened-L2 PGD on the smoothed model at the certificate radius ``pgd_radius``;
+* a percentile (or bounded-mean / alpha-trimming) certificate per scene over the radius grid, and
+  for every attack whether the re-estimated smoothed output lies inside it (certify.empirical);
+* the variance proxy u(x) (DESIGN 7) on clean and attacked inputs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from certify.audit_config import setting_name, to_toml
+from certify.certificate import Certificate
+from certify.empirical import compare_attack
+from certify.runner import make_certificate, scene_seed
+from trajectories.metrics import ade as ade_metric
+from trajectories.predictors.base import Predictor
+from trajectories.scene import Scenes
+
+__all__ = ["run_audit", "AuditOutcome", "evaluate_gate", "prepare_model", "make_noise"]
+
+
+# ------------------------------------------------------------------------------------ set-up
+def make_noise(kind: str, sigma: float) -> Any:
+    """``pos`` -> PositionNoise(sigma); ``ctrl`` -> ControlNoise(sigma, order=2), full rank."""
+    from smoothing import ControlNoise, PositionNoise
+
+    if kind == "pos":
+        return PositionNoise(sigma)
+    if kind == "ctrl":
+        return ControlNoise(sigma, order=2, noise_initial_state=True)
+    raise ValueError(f"make_noise: expected 'pos' or 'ctrl', got {kind!r}")
+
+
+def _data(cfg: dict[str, Any]) -> tuple[Scenes, Scenes]:
+    from trajectories.datasets import default_data
+
+    d = cfg["data"]
+    return default_data(d["name"], seed=cfg["seed"], n_synthetic=d["n_synthetic"], split=d["split"])
+
+
+def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | None,
+                  progress: bool = True, log: Callable[[str], None] = print) -> tuple[Predictor, str]:
+    """Load ``model_dir``, or train ``model.name`` on ``train`` and cache it; (model, description)."""
+    from trajectories.training import build_model, load_checkpoint, save_checkpoint
+    from trajectories.training import train as train_model
+
+    if model_dir is not None:
+        model, _ = load_checkpoint(model_dir)
+        return model.eval(), f"loaded from {model_dir}"
+    m = cfg["model"]
+    if m["name"] == "cv":
+        from trajectories.predictors import ConstantVelocity
+
+        return ConstantVelocity().eval(), "constant velocity (no training)"
+    key = json.dumps({"data": cfg["data"], "model": {k: v for k, v in m.items() if k != "cache_dir"},
+                      "seed": cfg["seed"]}, sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    cache = Path(m["cache_dir"]) / "models" / f"{m['name']}-{digest}"
+    if (cache / "model.pt").exists():
+        model, _ = load_checkpoint(cache)
+        return model.eval(), f"{m['name']} cached at {cache}"
+    log(f"training {m['name']} on {train.B} scenes for {m['epochs']} epochs (cached at {cache})")
+    model = build_model(m["name"], seed=cfg["seed"])
+    train_model(model, train, epochs=m["epochs"], batch_size=m["batch_size"], lr=m["lr"], seed=cfg["seed"],
+                progress=progress)
+    save_checkpoint(model, cache, extra={"audit_key": json.loads(key)})
+    return model.eval(), f"{m['name']} trained on the fly ({m['epochs']} epochs), cached at {cache}"
+
+
+# ------------------------------------------------------------------------------------ chunk work
+def _smoothed(model: Predictor, noise: Any, n: int) -> Any:
+    from smoothing import SmoothedPredictor
+
+    return SmoothedPredictor(model, noise, n=n, aggregate="index_mean")
+
+
+@torch.no_grad()
+def _predict(predictor: Any, scenes: Scenes, k: int, seed: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """(ADE [B], variance proxy [B] or None) of a (smoothed) predictor on scenes."""
+    from certify.uncertainty import variance_proxy
+    from smoothing import SmoothedPredictor
+
+    g = torch.Generator().manual_seed(seed)
+    if isinstance(predictor, SmoothedPredictor):
+        draws = predictor.draws(scenes, n=predictor.n, k=k, generator=g)  # [B, n, k, T, 2]
+        pred = predictor.aggregate_draws(draws, k, generator=g)
+        u = variance_proxy(draws)
+    else:
+        pred = predictor.sample(scenes, k, generator=g)
+        u = None
+    err = ade_metric(pred, scenes.target_future).double().numpy()
+    return err, (None if u is None else np.asarray(u, dtype=np.float64))
+
+
+def _f(x: Any) -> list:
+    """JSON-ready nested list (NaN -> None, inf -> 'inf')."""
+    a = np.asarray(x, dtype=np.float64)
+
+    def enc(v: float) -> Any:
+        if math.isnan(v):
+            return None
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return float(v)
+
+    return np.vectorize(enc, otypes=[object])(a).tolist() if a.ndim else enc(float(a))
+
+
+def _unf(x: Any) -> np.ndarray:
+    def dec(v: Any) -> float:
+        if v is None:
+            return math.nan
+        if v == "inf":
+            return math.inf
+        if v == "-inf":
+            return -math.inf
+        return float(v)
+
+    if isinstance(x, list):
+        return np.asarray([_unf(v) for v in x], dtype=np.float64)
+    return np.float64(dec(x))
+
+
+def _attack(predictor: Any, d_max: float, cfg: dict[str, Any], seed: int, chunk: Scenes) -> Any:
+    from attacks import ControlActionAttack
+
+    a = cfg["attack"]
+    return ControlActionAttack(predictor, d_max, iterations=a["iterations"], k=a["k"], eot_draws=a["eot_draws"],
+                               seed=seed).run(chunk)
+
+
+def _check_record(check: Any) -> dict[str, Any]:
+    return {"rho_adv": _f(check.rho_adv), "radius_index": check.radius_index.tolist(),
+            "covered": check.covered.tolist(), "inside": check.inside.tolist(),
+            "empirical_ade": _f(check.empirical_ade), "certified_ade": _f(check.certified_ade)}
+
+
+def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: int) -> dict[str, Any]:
+    from attacks import WhitenedL2PGD
+
+    ids = chunk.scene_id.tolist()
+    seed = scene_seed(cfg["seed"], ids[0])
+    torch.manual_seed(seed)
+    sm, at, ce = cfg["smoothing"], cfg["attack"], cfg["certificate"]
+    k = sm["k"]
+    rec: dict[str, Any] = {"chunk": index, "scene_ids": ids, "settings": {}}
+    base_clean, _ = _predict(model, chunk, k, seed)
+    rec["base"] = {"clean_ade": _f(base_clean), "transfer": {}}
+    transfer: dict[float, Any] = {}
+    for d in at["d_max"]:
+        res = _attack(model, d, cfg, seed + 1, chunk)
+        transfer[d] = res
+        err, _ = _predict(model, res.scenes, k, seed + 2)
+        rec["base"]["transfer"][str(d)] = {
+            "ade": _f(err), "max_displacement": _f(res.max_displacement),
+            "feasible_violations": int(res.feasibility.n_final_violations)}
+    for noise_kind in sm["noises"]:
+        for sigma in sm["sigmas"]:
+            name = setting_name(noise_kind, sigma)
+            noise = make_noise(noise_kind, sigma)
+            smoothed = _smoothed(model, noise, sm["n_eval"])
+            s_rec: dict[str, Any] = {}
+            clean_err, clean_u = _predict(smoothed, chunk, k, seed + 3)
+            s_rec["clean"] = {"ade": _f(clean_err), "u": _f(clean_u)}
+            certs = []
+            for b in range(chunk.B):
+                opts: dict[str, Any] = {"k": ce["k"]}
+                if ce["method"] == "percentile":
+                    opts["band"] = ce["band"]
+                cert = make_certificate(ce["method"], model, chunk[b], noise, radii=ce["radii"], n=ce["n"],
+                                        alpha=ce["alpha"], seed=scene_seed(cfg["seed"], ids[b]), options=opts)
+                cert.seed = cfg["seed"]
+                certs.append(cert)
+            cert = Certificate.cat(certs)
+            s_rec["certificate"] = cert.records()
+            s_rec["certified_ade"] = _f(cert.certified_ade(chunk.target_future.double().numpy()))
+            attacks: dict[str, Any] = {}
+            for d in at["d_max"]:
+                for kind in ("transfer", "adaptive"):
+                    res = transfer[d] if kind == "transfer" else _attack(smoothed, d, cfg, seed + 4, chunk)
+                    err, u = _predict(smoothed, res.scenes, k, seed + 5)
+                    check = compare_attack(cert, model, noise, chunk, res.scenes.target_past,
+                                           label=f"{kind} d_max={d:g}", seed=seed + 6)
+                    attacks[f"{kind}:{d:g}"] = {
+                        "kind": kind, "d_max": d, "ade": _f(err), "u": _f(u), "check": _check_record(check),
+                        "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None}
+            pgd = WhitenedL2PGD(smoothed, noise, at["pgd_radius"], steps=at["pgd_steps"], eot_draws=at["eot_draws"],
+                                seed=seed + 7, k=k).run(chunk)
+            err, u = _predict(smoothed, pgd.scenes, k, seed + 5)
+            check = compare_attack(cert, model, noise, chunk, pgd.scenes.target_past,
+                                   label=f"pgd rho={at['pgd_radius']:g}", seed=seed + 6)
+            attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
+                              "check": _check_record(check), "past": None}
+            s_rec["attacks"] = attacks
+            rec["settings"][name] = s_rec
+    return rec
+
+
+# ------------------------------------------------------------------------------------ aggregation
+def _collect(chunks: list[dict[str, Any]]) -> dict[str, Any]:
+    """Concatenate per-chunk records into arrays per setting."""
+    out: dict[str, Any] = {"scene_ids": [i for c in chunks for i in c["scene_ids"]]}
+    out["base_clean"] = np.concatenate([_unf(c["base"]["clean_ade"]) for c in chunks])
+    out["base_transfer"] = {
+        d: np.concatenate([_unf(c["base"]["transfer"][d]["ade"]) for c in chunks]) for d in chunks[0]["base"]["transfer"]
+    }
+    out["violations"] = sum(c["base"]["transfer"][d]["feasible_violations"] for c in chunks
+                            for d in c["base"]["transfer"])
+    settings = {}
+    for name in chunks[0]["settings"]:
+        recs = [c["settings"][name] for c in chunks]
+        s: dict[str, Any] = {
+            "clean_ade": np.concatenate([_unf(r["clean"]["ade"]) for r in recs]),
+            "clean_u": np.concatenate([_unf(r["clean"]["u"]) for r in recs]),
+            "certificate": Certificate.from_records([x for r in recs for x in r["certificate"]]),
+            "certified_ade": np.concatenate([_unf(r["certified_ade"]) for r in recs]),
+            "attacks": {},
+        }
+        for key in recs[0]["attacks"]:
+            parts = [r["attacks"][key] for r in recs]
+            a = {"kind": parts[0]["kind"], "d_max": parts[0]["d_max"],
+                 "ade": np.concatenate([_unf(p["ade"]) for p in parts]),
+                 "u": np.concatenate([_unf(p["u"]) for p in parts])}
+            for field in ("rho_adv", "empirical_ade", "certified_ade"):
+                a[field] = np.concatenate([_unf(p["check"][field]) for p in parts])
+            for field in ("covered", "inside", "radius_index"):
+                a[field] = np.concatenate([np.asarray(p["check"][field]) for p in parts])
+            if parts[0]["past"] is not None:
+                a["past"] = np.concatenate([_unf(p["past"]) for p in parts])
+            s["attacks"][key] = a
+        settings[name] = s
+    out["settings"] = settings
+    return out
+
+
+def _inside_rate(a: dict[str, Any]) -> tuple[float, int]:
+    n = int(a["covered"].sum())
+    return ((float((a["inside"] & a["covered"]).sum()) / n) if n else math.nan), n
+
+
+def _metric(data: dict[str, Any], cfg: dict[str, Any], g: dict[str, Any]) -> float:
+    metric = g["metric"]
+    radii = cfg["certificate"]["radii"]
+    if g["setting"] == "base":
+        values = data["base_transfer"][str(g["d_max"])]
+        return float(np.nanmax(values) if metric == "attacked_ade_max" else np.nanmean(values))
+    s = data["settings"][g["setting"]]
+    if metric == "certified_ade_median":
+        return float(np.median(s["certified_ade"][:, radii.index(g["radius"])]))
+    if metric == "abstention_rate":
+        return float(s["certificate"].abstain[:, radii.index(g["radius"])].mean())
+    if metric in ("attacked_ade_max", "attacked_ade_mean"):
+        values = s["attacks"][f"{g['attack']}:{g['d_max']:g}"]["ade"]
+        return float(np.nanmax(values) if metric == "attacked_ade_max" else np.nanmean(values))
+    if metric == "inside_rate":
+        which = g.get("attack", "all")
+        rates = [_inside_rate(a) for a in s["attacks"].values() if which == "all" or a["kind"] == which]
+        rates = [r for r, n in rates if n > 0]
+        return float(min(rates)) if rates else math.nan
+    if metric == "auroc":
+        from certify.uncertainty import auroc_attacked_vs_clean
+
+        return float(auroc_attacked_vs_clean(s["clean_u"], s["attacks"][f"adaptive:{g['d_max']:g}"]["u"]).auroc)
+    raise ValueError(f"gate: unknown metric {metric!r}")
+
+
+def evaluate_gate(data: dict[str, Any], cfg: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per gate entry: name, comparison, threshold, measured value, passed (NaN never passes)."""
+    results = []
+    for g in cfg.get("gate", []):
+        value = _metric(data, cfg, g)
+        if "max" in g:
+            comparison, threshold, passed = "<=", float(g["max"]), value <= g["max"]
+        else:
+            comparison, threshold, passed = ">=", float(g["min"]), value >= g["min"]
+        desc = ", ".join(f"{k}={g[k]}" for k in ("setting", "radius", "attack", "d_max") if k in g)
+        results.append({"name": g["name"], "metric": g["metric"], "comparison": comparison, "threshold": threshold,
+                        "value": value, "passed": bool(passed and not math.isnan(value)),
+                        "description": f"{g['metric']} ({desc})" + (" — not measurable" if math.isnan(value) else "")})
+    return results
+
+
+# ------------------------------------------------------------------------------------ outcome
+@dataclass
+class AuditOutcome:
+    """What an audit produced: the summary, the gate verdicts and where the report is."""
+
+    summary: dict[str, Any]
+    gate: list[dict[str, Any]]
+    out_dir: Path
+    computed_chunks: int
+    resumed_chunks: int
+
+    @property
+    def passed(self) -> bool:
+        return all(g["passed"] for g in self.gate)
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.passed else 1
+
+
+def _mean(x: np.ndarray) -> float:
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else math.nan
+
+
+def _summaries(data: dict[str, Any], cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, list]]:
+    from certify.uncertainty import auroc_attacked_vs_clean, spearman_with_error
+
+    radii = cfg["certificate"]["radii"]
+    summary: dict[str, Any] = {"audited scenes": len(data["scene_ids"]),
+                               "base clean ADE (m)": _mean(data["base_clean"]),
+                               "attack feasibility violations": data["violations"]}
+    study_rows, cert_rows, check_rows, var_rows = [], [], [], []
+    study_rows.append({"setting": "none", "d_max": 0.0, "transfer ADE": _mean(data["base_clean"]),
+                       "adaptive ADE": _mean(data["base_clean"])})
+    for d, v in data["base_transfer"].items():
+        study_rows.append({"setting": "none", "d_max": float(d), "transfer ADE": _mean(v), "adaptive ADE": _mean(v)})
+    for name, s in data["settings"].items():
+        study_rows.append({"setting": name, "d_max": 0.0, "transfer ADE": _mean(s["clean_ade"]),
+                           "adaptive ADE": _mean(s["clean_ade"])})
+        for d in cfg["attack"]["d_max"]:
+            study_rows.append({"setting": name, "d_max": float(d),
+                               "transfer ADE": _mean(s["attacks"][f"transfer:{d:g}"]["ade"]),
+                               "adaptive ADE": _mean(s["attacks"][f"adaptive:{d:g}"]["ade"])})
+        row = {"setting": name}
+        for j, r in enumerate(radii):
+            ca = s["certified_ade"][:, j]
+            row[f"rho={r:g}: median bound (m)"] = float(np.median(ca))
+            row[f"rho={r:g}: abstain"] = float(s["certificate"].abstain[:, j].mean())
+        cert_rows.append(row)
+        for key, a in s["attacks"].items():
+            rate, n_cov = _inside_rate(a)
+            check_rows.append({"setting": name, "attack": key, "median ||delta||_w": float(np.median(a["rho_adv"])),
+                               "covered scenes": n_cov, "inside rate": rate,
+                               "violations": int((a["covered"] & ~a["inside"]).sum()),
+                               "mean empirical ADE (m)": _mean(a["empirical_ade"]),
+                               "median certified ADE (m)": float(np.median(a["certified_ade"][a["covered"]]))
+                               if n_cov else math.nan})
+        d_top = max(cfg["attack"]["d_max"])
+        adv = s["attacks"][f"adaptive:{d_top:g}"]
+        rho_s = spearman_with_error(s["clean_u"], s["clean_ade"])
+        var_rows.append({"setting": name, "Spearman(u, ADE) clean": float(rho_s.statistic),
+                         f"AUROC adaptive d_max={d_top:g}": auroc_attacked_vs_clean(s["clean_u"], adv["u"]).auroc,
+                         "mean u clean": _mean(s["clean_u"]), "mean u attacked": _mean(adv["u"])})
+    tables = {"ADE (mean over samples) versus d_max": study_rows, "Certified ADE bound over the radius grid": cert_rows,
+              "Certified versus empirical (inside-the-certificate rate)": check_rows,
+              "Variance proxy": var_rows}
+    return summary, tables
+
+
+def _figures(data: dict[str, Any], cfg: dict[str, Any], test: Scenes, model: Predictor) -> tuple[dict, dict, list]:
+    from certify import plots
+
+    radii = np.asarray(cfg["certificate"]["radii"], dtype=np.float64)
+    first = next(iter(data["settings"]))
+    s = data["settings"][first]
+    cert: Certificate = s["certificate"]
+    figs: dict[str, Any] = {}
+    caps: dict[str, str] = {}
+    points = [{"whitened_norm": a["rho_adv"], "ade": a["empirical_ade"], "label": key}
+              for key, a in s["attacks"].items() if key.startswith("adaptive") or key == "pgd"]
+    points += [{"whitened_norm": s["attacks"][f"transfer:{max(cfg['attack']['d_max']):g}"]["rho_adv"],
+                "ade": s["attacks"][f"transfer:{max(cfg['attack']['d_max']):g}"]["empirical_ade"],
+                "label": f"transfer:{max(cfg['attack']['d_max']):g}"}]
+    figs["certified_ade"] = plots.plot_certified_ade_curve(radii, s["certified_ade"], attack_points=points,
+                                                           radii_m=cert.radii_m, title=f"Certified ADE bound ({first})")
+    caps["certified_ade"] = (f"Certified ADE bound over the whitened radius ({first}; median and interquartile band "
+                             "over scenes) with the empirical ADE of each attack at its whitened norm. Points right "
+                             "of the grid are beyond any certified radius.")
+    figs["certified_accuracy"] = plots.plot_certified_accuracy(radii, s["certified_ade"], abstain=cert.abstain,
+                                                               radii_m=cert.radii_m)
+    caps["certified_accuracy"] = "Share of scenes whose certified ADE bound is below each tolerance."
+    rows = []
+    for d, v in [("0", data["base_clean"])] + list(data["base_transfer"].items()):
+        rows.append({"model": "transfer", "smoothing": "none", "sigma": None, "applied": "eval", "d_max": float(d),
+                     "ade": _mean(v)})
+        rows.append({"model": "adaptive", "smoothing": "none", "sigma": None, "applied": "eval", "d_max": float(d),
+                     "ade": _mean(v)})
+    for name, st in data["settings"].items():
+        kind, sigma = name.split("-")
+        for model_kind in ("transfer", "adaptive"):
+            rows.append({"model": model_kind, "smoothing": kind, "sigma": float(sigma), "applied": "eval",
+                         "d_max": 0.0, "ade": _mean(st["clean_ade"])})
+            for d in cfg["attack"]["d_max"]:
+                rows.append({"model": model_kind, "smoothing": kind, "sigma": float(sigma), "applied": "eval",
+                             "d_max": float(d), "ade": _mean(st["attacks"][f"{model_kind}:{d:g}"]["ade"])})
+    figs["ade_vs_dmax"] = plots.plot_ade_vs_dmax(rows)
+    caps["ade_vs_dmax"] = "ADE under the control-action attack, transferred from the base model and adaptive."
+    d_top = max(cfg["attack"]["d_max"])
+    adv = s["attacks"][f"adaptive:{d_top:g}"]
+    figs["variance_vs_error"] = plots.plot_variance_vs_error(s["clean_u"], s["clean_ade"], attacked_u=adv["u"],
+                                                             attacked_err=adv["ade"])
+    caps["variance_vs_error"] = f"Variance proxy u(x) against the smoothed ADE ({first}), clean and adaptive d_max={d_top:g}."
+    figs["variance_roc"] = plots.plot_variance_roc(s["clean_u"], adv["u"])
+    caps["variance_roc"] = "ROC of the variance proxy for telling attacked from clean inputs."
+    # worst scenes: highest adaptive attacked ADE at the largest budget
+    order = np.argsort(-np.nan_to_num(adv["ade"], nan=-np.inf), kind="stable")[: cfg["report"]["worst_scenes"]]
+    worst = []
+    ids = data["scene_ids"]
+    pos = {int(i): j for j, i in enumerate(test.scene_id.tolist())}
+    for j in order:
+        sid = int(ids[j])
+        one = test[pos[sid]]
+        with torch.no_grad():
+            g = torch.Generator().manual_seed(scene_seed(cfg["seed"], sid))
+            base_pred = model.sample(one, cfg["smoothing"]["k"], generator=g)[0]
+            sm = _smoothed(model, make_noise(*first.split("-")[:1], float(first.split("-")[1])),
+                           cfg["smoothing"]["n_eval"])
+            sm_pred = sm.sample(one, cfg["smoothing"]["k"], generator=g)[0]
+        r_idx = int(np.searchsorted(radii, cfg["attack"]["pgd_radius"]))
+        r_idx = min(r_idx, len(radii) - 1)
+        fig = plots.plot_scene(one, 0, base_pred=base_pred, smoothed_pred=sm_pred,
+                               attacked_past=torch.as_tensor(adv["past"][j]), certificate=cert_one(cert, j),
+                               radius_index=r_idx, title=f"scene {sid}")
+        worst.append({"title": f"scene {sid}", "figure": fig, "details": {
+            "adaptive attacked ADE (m)": float(adv["ade"][j]), "clean smoothed ADE (m)": float(s["clean_ade"][j]),
+            "||delta||_w": float(adv["rho_adv"][j]), f"certified ADE at rho={radii[r_idx]:g}":
+            float(s["certified_ade"][j, r_idx])}})
+        figs[f"scene_{sid}"] = fig
+    return figs, caps, worst
+
+
+def cert_one(cert: Certificate, j: int) -> Certificate:
+    recs = cert.records()
+    return Certificate.from_records([recs[j]])
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return None if math.isnan(v) else ("inf" if v == math.inf else "-inf" if v == -math.inf else v)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+# ------------------------------------------------------------------------------------ driver
+def run_audit(
+    cfg: dict[str, Any],
+    out_dir: str | Path = "audit-report",
+    *,
+    model_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    stop_after: int | None = None,
+) -> AuditOutcome:
+    """Run the audit described by a validated config (see :mod:`certify.audit_config`).
+
+    Writes ``OUT/report.html``, ``summary.json``, ``certificates.jsonl`` (one line per scene and
+    setting), the figures as PNG, ``config.toml`` (the exact configuration) and ``work/`` (the
+    resumable per-chunk results). ``stop_after`` (tests): raise KeyboardInterrupt after that many
+    newly computed chunks, as a Ctrl-C would.
+    """
+    from certify.report import save_figures, write_report
+
+    out = Path(out_dir)
+    work = out / "work"
+    if not resume and work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    config_text = to_toml(cfg)
+    (out / "config.toml").write_text(config_text, encoding="utf-8")
+    stamp = work / "config.toml"
+    if resume and stamp.exists() and stamp.read_text(encoding="utf-8") != config_text:
+        raise ValueError(f"audit --resume: {out} was started with a different configuration ({stamp}); "
+                         "rerun without --resume or choose another --out")
+    stamp.write_text(config_text, encoding="utf-8")
+    train, test = _data(cfg)
+    model, model_desc = prepare_model(cfg, train, model_dir, progress=progress, log=log)
+    model.eval()
+    test = test[: cfg["data"]["max_scenes"]]
+    if test.scene_id is None:
+        import dataclasses
+
+        test = dataclasses.replace(test, scene_id=torch.arange(test.B))
+    size = cfg["report"]["chunk_scenes"]
+    starts = list(range(0, test.B, size))
+    path = work / "chunks.jsonl"
+    done: dict[int, dict[str, Any]] = {}
+    if resume and path.exists():
+        good = []
+        for line in path.read_text(encoding="utf-8").splitlines(keepends=True):
+            if not line.endswith("\n"):
+                break
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                break
+            done[int(rec["chunk"])] = rec
+            good.append(line)
+        path.write_text("".join(good), encoding="utf-8")
+    resumed = len(done)
+    computed = 0
+    with open(path, "a", encoding="utf-8") as f:
+        bar = tqdm(total=len(starts), initial=resumed, desc="audit: attacks + certificates", unit="chunk",
+                   disable=not progress)
+        for index, start in enumerate(starts):
+            if index in done:
+                continue
+            rec = _process_chunk(model, test[start:start + size], cfg, index)
+            f.write(json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n")
+            f.flush()
+            done[index] = rec
+            computed += 1
+            bar.update(1)
+            if stop_after is not None and computed >= stop_after:
+                bar.close()
+                raise KeyboardInterrupt(f"stop_after={stop_after} chunks (test hook)")
+        bar.close()
+    chunks = [done[i] for i in range(len(starts))]
+    data = _collect(chunks)
+    gate = evaluate_gate(data, cfg)
+    summary, tables = _summaries(data, cfg)
+    summary["model"] = model_desc if model_dir is not None or cfg["model"]["name"] == "cv" else \
+        f"{cfg['model']['name']} trained on the fly ({cfg['model']['epochs']} epochs)"
+    summary["data"] = f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes)"
+    summary["certificate"] = (f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "
+                              f"alpha={cfg['certificate']['alpha']}, band={cfg['certificate']['band']}")
+    summary["gate verdict"] = "PASS" if all(g["passed"] for g in gate) else "FAIL"
+    with tqdm(total=3, desc="audit: report", disable=not progress) as bar:
+        figs, caps, worst = _figures(data, cfg, test, model)
+        bar.update(1)
+        save_figures(figs, out)
+        bar.update(1)
+        with open(out / "certificates.jsonl", "w", encoding="utf-8") as cf:
+            for name, s in data["settings"].items():
+                s["certificate"].to_jsonl(cf)
+        (out / "summary.json").write_text(json.dumps(_jsonable({"summary": summary, "gate": gate, "tables": tables}),
+                                                     indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        write_report(out / "report.html", summary, {k: v for k, v in figs.items() if not k.startswith("scene_")},
+                     title="trajcert audit report", config_text=config_text, gate_results=gate, tables=tables,
+                     worst_scenes=worst, captions=caps, seed=cfg["seed"], date="not recorded (reproducible report)")
+        bar.update(1)
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
+    return AuditOutcome(summary=summary, gate=gate, out_dir=out, computed_chunks=computed, resumed_chunks=resumed)

@@ -1,0 +1,188 @@
+"""Bounded-mean certificates for the mean-smoothed predictor (Salman et al. 2019; DESIGN.md 6.2).
+
+This certifies the seed study's own defense, the mean of noisy predictions. Each output
+coordinate j of ``z = S(f(x + eps))`` is clipped to a range ``[a_j, b_j]`` fixed before sampling,
+and ``g_j(x) = E_eps clip(z_j, a_j, b_j)``. For any function with values in ``[a_j, b_j]``,
+``x -> Phi^-1((g_j(x) - a_j) / (b_j - a_j))`` is 1-Lipschitz in the whitened norm, so for every
+``||delta||_w <= rho``:
+
+    a_j + (b_j - a_j) Phi(Phi^-1(G_j(x)) - rho) <= g_j(x + delta) <= a_j + (b_j - a_j) Phi(Phi^-1(G_j(x)) + rho),
+
+``G_j = (g_j - a_j) / (b_j - a_j)``. ``G_j(x)`` is replaced by a confidence interval from the n
+draws (Hoeffding or empirical Bernstein), union-bounded over the q = 2T coordinates; being a
+monotone transform of one interval, the boxes hold for all radii at once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import torch
+from scipy import stats
+
+from certify.bounds import check_count, check_probability, empirical_bernstein_halfwidth, hoeffding_halfwidth
+from certify.certificate import Certificate, check_radii, noise_description, sample_summaries
+from trajectories.predictors.base import Predictor
+from trajectories.scene import Scenes
+
+__all__ = ["DEFAULT_V_MAX", "bounded_mean_certificate", "default_output_box", "lipschitz_interval"]
+
+#: Default speed bound (m/s) of the output range: 20 m/s = 72 km/h covers the urban driving of
+#: L-GAP (left turns at an intersection) and, with a wide margin, pedestrians (ETH/UCY).
+DEFAULT_V_MAX = 20.0
+
+
+def default_output_box(
+    scenes: Scenes, T: int, v_max: float = DEFAULT_V_MAX, margin: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Output range fixed before sampling: ``p_0 -+ (v_max * t * dt + margin)``, t = 1..T.
+
+    ``p_0`` is the target's last observed (clean) position, so the range depends on the clean
+    input only. Returns ``(a, b)``, each [B, T, 2] float64 (metres).
+    """
+    if not v_max > 0 or not np.isfinite(v_max):
+        raise ValueError(f"default_output_box: expected v_max > 0 (m/s), got {v_max!r}")
+    if not margin >= 0 or not np.isfinite(margin):
+        raise ValueError(f"default_output_box: expected margin >= 0 (metres), got {margin!r}")
+    p0 = scenes.target_past[:, -1].detach().double().cpu().numpy()  # [B, 2]
+    half = v_max * np.arange(1, T + 1) * scenes.dt + margin  # [T]
+    return p0[:, None, :] - half[None, :, None], p0[:, None, :] + half[None, :, None]
+
+
+def lipschitz_interval(
+    g_low: np.ndarray, g_high: np.ndarray, a: np.ndarray, b: np.ndarray, rho: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The interval of ``g(x + delta)`` over ``||delta||_w <= rho`` given ``g(x) in [g_low, g_high]``.
+
+    ``a + (b - a) Phi(Phi^-1(G_low) - rho)`` and ``a + (b - a) Phi(Phi^-1(G_high) + rho)`` with
+    ``G = (g - a) / (b - a)`` clipped to [0, 1]. Inputs broadcast; ``rho`` is put on a new axis 1:
+    ``g_*``, ``a``, ``b`` [B, ...] and ``rho`` [R] give [B, R, ...].
+    """
+    width = b - a
+    G_lo = np.clip((g_low - a) / width, 0.0, 1.0)[:, None]
+    G_hi = np.clip((g_high - a) / width, 0.0, 1.0)[:, None]
+    r = np.asarray(rho, dtype=np.float64).reshape((1, -1) + (1,) * (G_lo.ndim - 2))
+    lo = a[:, None] + width[:, None] * stats.norm.cdf(stats.norm.ppf(G_lo) - r)
+    hi = a[:, None] + width[:, None] * stats.norm.cdf(stats.norm.ppf(G_hi) + r)
+    return lo, hi
+
+
+def _box_arrays(box: tuple, B: int, T: int) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        a = np.broadcast_to(np.asarray(box[0], dtype=np.float64), (B, T, 2)).copy()
+        b = np.broadcast_to(np.asarray(box[1], dtype=np.float64), (B, T, 2)).copy()
+    except (ValueError, TypeError, IndexError):
+        raise ValueError(
+            f"bounded_mean_certificate: box must be (a, b), each broadcastable to [B={B}, T={T}, 2] (metres)"
+        ) from None
+    bad = ~(np.isfinite(a) & np.isfinite(b) & (b > a))
+    if bad.any():
+        i = int(np.argwhere(bad)[0, 0])
+        raise ValueError(f"bounded_mean_certificate: box of scene {i} must be finite with b > a everywhere")
+    return a, b
+
+
+def bounded_mean_certificate(
+    predictor: Predictor,
+    scenes: Scenes,
+    noise: object,
+    radii: Sequence[float] | np.ndarray,
+    n: int,
+    alpha: float,
+    box: tuple | None = None,
+    v_max: float = DEFAULT_V_MAX,
+    margin: float = 0.0,
+    confidence: Literal["hoeffding", "bernstein"] = "hoeffding",
+    summary: Literal["mean", "sample"] = "mean",
+    seed: int = 0,
+    chunk_size: int | None = None,
+    k: int | None = None,
+) -> Certificate:
+    """Bounded-mean boxes for the clipped mean-smoothed prediction at every radius in ``radii``.
+
+    Draws ``z_i = S(f(x + eps_i))`` (i = 1..n, the base model's own sampling included; ``S`` as in
+    :func:`certify.certificate.sample_summaries`, default k = 20 for ``summary="mean"``), clips
+    each coordinate to ``[a_j, b_j]`` (``box=(a, b)`` broadcastable to [B, T, 2], or
+    :func:`default_output_box` with ``v_max`` and ``margin``), and bounds ``g_j(x) = E clip(z_j)``
+    by the clipped sample mean +- the Hoeffding (``(b_j - a_j) sqrt(ln(2q/alpha) / (2n))``) or
+    empirical-Bernstein (``sqrt(2 V_j ln(4q/alpha) / n) + 7 (b_j - a_j) ln(4q/alpha) / (3(n-1))``)
+    half-width, q = 2T.
+
+    Guarantee, per scene: with probability >= 1 - alpha over the n draws, for every radius rho in
+    ``radii`` and every perturbation delta of the target's past with ``||delta||_w <= rho`` (the
+    whitened norm of ``noise``), the clipped smoothed mean ``g(x + delta) = E_eps clip(S(f(x +
+    delta + eps)), a, b)`` lies in ``[lower, upper]`` at every step and coordinate (jointly over
+    all coordinates and radii). ``g`` equals the plain smoothed mean when the draws stay inside
+    ``[a, b]``; ``per_scene["clip_fraction"]`` reports the share of clipped coordinate values.
+
+    The boxes are always finite (at worst ``[a, b]``), so this method never abstains.
+    ``center`` is the clipped sample mean.
+    """
+    where = "bounded_mean_certificate"
+    n = check_count(n, "n", minimum=2 if confidence == "bernstein" else 1, where=f"{where}: ")
+    alpha = check_probability(alpha, "alpha", where=f"{where}: ")
+    if confidence not in ("hoeffding", "bernstein"):
+        raise ValueError(f"{where}: confidence must be 'hoeffding' or 'bernstein', got {confidence!r}")
+    radii_arr = check_radii(radii, where)
+    K = (20 if summary == "mean" else 1) if k is None else check_count(k, "k", where=f"{where}: ")
+    # the output range is fixed before any draw
+    T_pred = predictor.horizon_for(scenes)
+    if box is None:
+        a, b = default_output_box(scenes, T_pred, v_max, margin)
+    else:
+        a, b = _box_arrays(box, scenes.B, T_pred)
+    generator = torch.Generator().manual_seed(int(seed))
+    z = sample_summaries(
+        predictor, scenes, noise, n, k=K, summary=summary, generator=generator, chunk_size=chunk_size, where=where
+    ).double().cpu().numpy()  # [B, n, T, 2]
+    B, _, T, _ = z.shape
+    if (B, T) != a.shape[:2]:
+        raise ValueError(f"{where}: predictor returned T={T} steps, expected T={a.shape[1]}")
+    q, R = 2 * T, radii_arr.shape[0]
+    zc = np.clip(z, a[:, None], b[:, None])
+    mean = zc.mean(axis=1)  # [B, T, 2]
+    if confidence == "hoeffding":
+        h = hoeffding_halfwidth(n, b - a, alpha / q)
+    else:
+        h = empirical_bernstein_halfwidth(n, zc.var(axis=1, ddof=1), b - a, alpha / q)
+    g_low, g_high = np.maximum(mean - h, a), np.minimum(mean + h, b)
+    lower, upper = lipschitz_interval(g_low, g_high, a, b, radii_arr)  # [B, R, T, 2]
+    clip_fraction = ((z < a[:, None]) | (z > b[:, None])).mean(axis=(1, 2, 3))
+
+    noise_name, sigma, is_position = noise_description(noise)
+    statement = (
+        f"With probability >= {1 - alpha:g} over the n={n} noisy draws, for every radius rho in the grid and every "
+        f"perturbation delta of the target's past with ||delta||_w <= rho under {noise_name}(sigma={sigma:g}), "
+        f"the clipped smoothed mean E_eps clip(S(f(x + delta + eps)), a, b) (S = {summary} of {K} base samples; "
+        f"{confidence} confidence) lies in [lower, upper], jointly over all T={T} steps, both coordinates and "
+        f"all radii."
+    )
+    return Certificate(
+        method="bounded-mean",
+        noise=noise_name,
+        sigma=sigma,
+        n=n,
+        alpha=alpha,
+        seed=int(seed),
+        radii=radii_arr,
+        radii_m=radii_arr * sigma if is_position else None,
+        lower=lower,
+        upper=upper,
+        abstain=np.zeros((B, R), dtype=bool),
+        reasons=[[""] * R for _ in range(B)],
+        n_needed=np.full((B, R), np.nan),
+        center=mean,
+        scene_id=None if scenes.scene_id is None else scenes.scene_id.cpu().numpy(),
+        statement=statement,
+        params={
+            "confidence": confidence,
+            "summary": summary,
+            "k": K,
+            "v_max": None if box is not None else float(v_max),
+            "margin": None if box is not None else float(margin),
+            "box": "given" if box is not None else "default",
+        },
+        per_scene={"box_lower": a, "box_upper": b, "g_low": g_low, "g_high": g_high, "clip_fraction": clip_fraction},
+    )

@@ -1,0 +1,451 @@
+"""The :class:`Certificate` value object (DESIGN.md sections 6 and 6.4) and the draws it rests on.
+
+Every certificate method (percentile, bounded mean, alpha-trimming) returns one
+:class:`Certificate`: per scene and per whitened radius rho a box ``[lower, upper]`` for every future
+step, or an abstention (the box is infinite) with its reason and, where more draws would help, the
+number of draws that would have been needed. The certified statement itself (what lies in the box,
+with which probability) is method specific and recorded verbatim in :attr:`Certificate.statement`.
+
+:func:`sample_summaries` draws the n summaries ``z_i = S(f(x + eps_i))`` that all methods use:
+the base model's own sampling is part of the randomness, and the draws for a scene never depend
+on other scenes' values (only on the shared generator stream).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from trajectories.predictors.base import Predictor
+from trajectories.scene import Scenes
+
+__all__ = [
+    "Certificate",
+    "CertificateWarning",
+    "check_radii",
+    "noise_description",
+    "read_jsonl",
+    "sample_summaries",
+]
+
+Summary = Literal["mean", "sample"]
+
+
+class CertificateWarning(UserWarning):
+    """Raised (as a warning) when a certificate abstains because n cannot reach alpha and radius."""
+
+
+# ---------------------------------------------------------------------------------------------
+# input helpers shared by the certificate methods
+
+
+def check_radii(radii: Sequence[float] | np.ndarray | float, where: str) -> np.ndarray:
+    """Whitened radii as a float64 array [R] (R >= 1, finite, >= 0), or a ValueError."""
+    arr = np.atleast_1d(np.asarray(radii, dtype=np.float64))
+    if arr.ndim != 1 or arr.size == 0:
+        raise ValueError(f"{where}: expected radii as a non-empty 1-d sequence, got shape {arr.shape}")
+    if np.any(~np.isfinite(arr)) or np.any(arr < 0):
+        raise ValueError(f"{where}: expected finite whitened radii >= 0, got {arr.tolist()}")
+    return arr
+
+
+def noise_description(noise: Any) -> tuple[str, float, bool]:
+    """(name, sigma, is position noise) of a smoothing noise model."""
+    name = type(noise).__name__
+    sigma = float(noise.sigma)
+    try:
+        from smoothing import PositionNoise
+
+        is_position = isinstance(noise, PositionNoise)
+    except ImportError:  # pragma: no cover
+        is_position = name == "PositionNoise"
+    return name, sigma, is_position
+
+
+def _smoothed(predictor: Predictor, noise: Any, n: int, chunk_size: int | None) -> Any:
+    from smoothing import SmoothedPredictor
+
+    return SmoothedPredictor(predictor, noise, n=n, chunk_size=chunk_size)
+
+
+@torch.no_grad()
+def sample_summaries(
+    predictor: Predictor,
+    scenes: Scenes,
+    noise: Any,
+    n: int,
+    *,
+    k: int = 1,
+    summary: Summary = "mean",
+    generator: torch.Generator | None = None,
+    chunk_size: int | None = None,
+    where: str = "sample_summaries",
+) -> Tensor:
+    """The n summaries ``z_i = S(f(x + eps_i))`` per scene, ``[B, n, T, 2]`` (detached).
+
+    ``eps_i`` are i.i.d. draws of ``noise`` on the target's past (``noise.draw``, via
+    ``smoothing.SmoothedPredictor.draws``), ``f`` is ``predictor`` with its own sampling (``k``
+    samples per noisy input) and ``S`` is the mean over the k samples (``summary="mean"``) or the
+    single sample (``summary="sample"``, k must be 1). ``chunk_size`` bounds the number of noisy
+    scenes per base-model call (default ``smoothing.smoothed.DEFAULT_CHUNK_SIZE``); the draws are
+    made ``max(1, chunk_size // B)`` copies per scene at a time and reduced to summaries at once,
+    so memory stays at about ``chunk_size * k * T * 2`` raw values plus the ``B * n * T * 2``
+    summaries, for any n. The draws depend on the seed, B and ``chunk_size`` (not on anything else).
+
+    Raises ValueError naming the scene index when the predictor returns a non-finite value.
+    """
+    if summary not in ("mean", "sample"):
+        raise ValueError(f"{where}: summary must be 'mean' or 'sample', got {summary!r}")
+    if summary == "sample" and k != 1:
+        raise ValueError(f"{where}: summary='sample' uses one base sample per draw (k=1), got k={k}")
+    from smoothing.smoothed import DEFAULT_CHUNK_SIZE
+
+    chunk = DEFAULT_CHUNK_SIZE if chunk_size is None else int(chunk_size)
+    if chunk < 1:
+        raise ValueError(f"{where}: expected chunk_size >= 1 scenes per base-model call, got {chunk_size!r}")
+    block = max(1, min(chunk // scenes.B, n))
+    smoother = _smoothed(predictor, noise, block, chunk)
+    was_training = bool(getattr(predictor, "training", False))
+    predictor.eval()  # certify the deployed (evaluation-mode) model
+    try:
+        return _draw_blocks(smoother, scenes, n, block, k, summary, generator, where)
+    finally:
+        if was_training:
+            predictor.train()
+
+
+def _draw_blocks(smoother: Any, scenes: Scenes, n: int, block: int, k: int, summary: str,
+                 generator: torch.Generator | None, where: str) -> Tensor:
+    out: list[Tensor] = []
+    done = 0
+    while done < n:
+        m = min(block, n - done)
+        draws = smoother.draws(scenes, n=m, k=k, generator=generator)  # [B, m, k, T, 2]
+        z = draws.mean(dim=2) if summary == "mean" else draws[:, :, 0]
+        bad = ~torch.isfinite(z).flatten(1).all(dim=1)
+        if bool(bad.any()):
+            i = int(bad.nonzero()[0, 0])
+            sid = "" if scenes.scene_id is None else f" (scene_id {int(scenes.scene_id[i])})"
+            raise ValueError(
+                f"{where}: the predictor returned non-finite predictions [n, k, T, 2] for scene {i}{sid} "
+                f"on its noisy inputs; expected finite positions in metres"
+            )
+        out.append(z.detach())
+        done += m
+    return torch.cat(out, dim=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# JSON encoding: finite floats stay numbers, +-inf become the strings "inf" / "-inf", NaN null
+
+
+def _encode(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return _encode(value.tolist())
+    if isinstance(value, (list, tuple)):
+        return [_encode(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _encode(v) for k, v in value.items()}
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        if math.isnan(v):
+            return None
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return v
+    return value
+
+
+def _decode_number(value: Any) -> Any:
+    if isinstance(value, list):
+        return [_decode_number(v) for v in value]
+    if value is None:
+        return float("nan")
+    if value == "inf":
+        return float("inf")
+    if value == "-inf":
+        return float("-inf")
+    return value
+
+
+def _decode_params(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _decode_params(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_decode_params(v) for v in value]
+    if value in ("inf", "-inf"):
+        return float(value)
+    return value
+
+
+_HEADER = ("method", "noise", "sigma", "n", "alpha", "seed", "statement", "radii", "radii_m", "params")
+
+
+@dataclass
+class Certificate:
+    """Per-scene certified boxes over a grid of whitened radii (DESIGN.md 6).
+
+    Fields
+    ------
+    method : str
+        ``"percentile"``, ``"bounded-mean"`` or ``"alpha-trimming"``.
+    noise, sigma : str, float
+        The smoothing noise model's class name and its sigma (metres for position noise).
+    n : int
+        Number of noisy draws the bounds were estimated from (estimation draws only).
+    alpha : float
+        The certificate's failure probability: the statement holds with probability >= 1 - alpha
+        over the draws (for alpha-trimming: beta, the Clopper-Pearson level).
+    seed : int or None
+        Seed of the ``torch.Generator`` the draws came from.
+    radii : ndarray [R]
+        Whitened radii rho (DESIGN.md 5). ``radii_m`` [R]: rho * sigma in metres for position noise,
+        None for other noise models (their whitened norm is not a distance).
+    lower, upper : ndarray [B, R, T, 2]
+        The boxes; -inf / +inf where the certificate abstains.
+    abstain : ndarray [B, R] bool
+        True where no (finite) box is certified; ``reasons[b][r]`` says why ("" otherwise).
+    n_needed : ndarray [B, R] float
+        Where an abstention could be lifted by more draws, the number of draws that would be
+        needed (see each method); +inf where no number of draws would do, NaN where not applicable.
+    center : ndarray [B, T, 2]
+        The point estimate of the smoothed prediction at the clean input (method specific).
+    scene_id : ndarray [B] int or None
+        ``scenes.scene_id`` of the certified scenes.
+    statement : str
+        The certified statement in words, with the noise model, radius and failure probability.
+    params : dict
+        Method parameters (JSON-serialisable scalars and lists), e.g. ``p``, ``band``, ``trim``.
+    per_scene : dict of str -> ndarray [B, ...]
+        Method-specific per-scene results, e.g. alpha-trimming's certified ``radius``.
+
+    For alpha-trimming, which certifies one radius per scene rather than a box per radius, the box
+    at a query radius rho is the accepted box A when ``rho <= per_scene["radius"]`` and an
+    abstention otherwise (also when the certified radius is <= 0).
+
+    An abstained box is infinite, so :meth:`contains` is True and :meth:`certified_ade` is inf
+    there: mask with :attr:`abstain` when computing rates.
+    """
+
+    method: str
+    noise: str
+    sigma: float
+    n: int
+    alpha: float
+    seed: int | None
+    radii: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    abstain: np.ndarray
+    reasons: list[list[str]]
+    n_needed: np.ndarray
+    center: np.ndarray
+    scene_id: np.ndarray | None = None
+    radii_m: np.ndarray | None = None
+    statement: str = ""
+    params: dict[str, Any] = field(default_factory=dict)
+    per_scene: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.radii = np.asarray(self.radii, dtype=np.float64).reshape(-1)
+        self.lower = np.asarray(self.lower, dtype=np.float64)
+        self.upper = np.asarray(self.upper, dtype=np.float64)
+        R = self.radii.shape[0]
+        if self.lower.ndim != 4 or self.lower.shape[1] != R or self.lower.shape[-1] != 2:
+            raise ValueError(f"Certificate.lower: expected shape [B, R={R}, T, 2], got {self.lower.shape}")
+        if self.upper.shape != self.lower.shape:
+            raise ValueError(f"Certificate.upper: expected shape {self.lower.shape} like lower, got {self.upper.shape}")
+        B, _, T, _ = self.lower.shape
+        self.abstain = np.asarray(self.abstain, dtype=bool).reshape(B, R)
+        self.n_needed = np.asarray(self.n_needed, dtype=np.float64).reshape(B, R)
+        self.center = np.asarray(self.center, dtype=np.float64)
+        if self.center.shape != (B, T, 2):
+            raise ValueError(f"Certificate.center: expected shape [B={B}, T={T}, 2], got {self.center.shape}")
+        if len(self.reasons) != B or any(len(r) != R for r in self.reasons):
+            raise ValueError(f"Certificate.reasons: expected B={B} lists of R={R} strings")
+        self.reasons = [[str(s) for s in r] for r in self.reasons]
+        if self.scene_id is not None:
+            self.scene_id = np.asarray(self.scene_id, dtype=np.int64).reshape(B)
+        if self.radii_m is not None:
+            self.radii_m = np.asarray(self.radii_m, dtype=np.float64).reshape(R)
+        bad = np.isnan(self.lower) | np.isnan(self.upper) | (self.lower > self.upper)
+        if bad.any():
+            b = int(np.argwhere(bad)[0, 0])
+            raise ValueError(f"Certificate: scene {b} has NaN or empty boxes (lower > upper)")
+        self.per_scene = {k: np.asarray(v) for k, v in self.per_scene.items()}
+        for k, v in self.per_scene.items():
+            if v.ndim == 0 or v.shape[0] != B:
+                raise ValueError(f"Certificate.per_scene[{k!r}]: expected shape [B={B}, ...], got {v.shape}")
+        self.n = int(self.n)
+        self.alpha = float(self.alpha)
+        self.sigma = float(self.sigma)
+
+    # ------------------------------------------------------------------ shapes
+    @property
+    def B(self) -> int:
+        return self.lower.shape[0]
+
+    @property
+    def R(self) -> int:
+        return self.lower.shape[1]
+
+    @property
+    def T(self) -> int:
+        return self.lower.shape[2]
+
+    def __len__(self) -> int:
+        return self.B
+
+    def box(self, radius_index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper), each [B, T, 2], at ``radii[radius_index]``."""
+        if not -self.R <= radius_index < self.R:
+            raise IndexError(f"Certificate.box: radius index {radius_index} out of range for R={self.R}")
+        return self.lower[:, radius_index], self.upper[:, radius_index]
+
+    # ------------------------------------------------------------------ planner quantities (6.4)
+    def _worst_distance(self, points: np.ndarray | Tensor, name: str) -> np.ndarray:
+        y = np.asarray(points.detach().cpu() if isinstance(points, Tensor) else points, dtype=np.float64)
+        if y.shape != (self.B, self.T, 2):
+            raise ValueError(f"Certificate.{name}: expected shape [B={self.B}, T={self.T}, 2], got {y.shape}")
+        mask = np.isfinite(y).all(axis=-1)  # [B, T]
+        ys = np.where(mask[..., None], y, 0.0)[:, None]  # [B, 1, T, 2]
+        with np.errstate(invalid="ignore"):
+            worst = np.maximum(np.abs(self.lower - ys), np.abs(self.upper - ys))  # [B, R, T, 2]
+            dist = np.sqrt((worst**2).sum(axis=-1))  # [B, R, T]
+        dist = np.where(mask[:, None], dist, 0.0)
+        count = mask.sum(axis=-1)[:, None]  # [B, 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = dist.sum(axis=-1) / count
+        return np.where(count > 0, out, np.nan)
+
+    def certified_ade(self, future: np.ndarray | Tensor) -> np.ndarray:
+        """Certified ADE bound [B, R] against the ground truth ``future`` [B, T, 2] (NaN = missing).
+
+        ``(1/T_obs) sum_t ||max(|lo_t - y_t|, |hi_t - y_t|)||_2`` over the observed steps: the
+        largest ADE of any trajectory inside the box. inf where abstaining, NaN without observed steps.
+        """
+        return self._worst_distance(future, "certified_ade")
+
+    def certified_deviation(self, reference: np.ndarray | Tensor | None = None) -> np.ndarray:
+        """Largest mean deviation [B, R] of any point of the box from ``reference`` [B, T, 2].
+
+        ``reference`` defaults to :attr:`center`, the clean smoothed prediction; same formula as
+        :meth:`certified_ade`.
+        """
+        return self._worst_distance(self.center if reference is None else reference, "certified_deviation")
+
+    def contains(self, points: np.ndarray | Tensor, radius_index: int) -> np.ndarray:
+        """[B] bool: ``points`` [B, T, 2] lie in the box at ``radii[radius_index]`` at every finite step."""
+        y = np.asarray(points.detach().cpu() if isinstance(points, Tensor) else points, dtype=np.float64)
+        if y.shape != (self.B, self.T, 2):
+            raise ValueError(f"Certificate.contains: expected points [B={self.B}, T={self.T}, 2], got {y.shape}")
+        lo, hi = self.box(radius_index)
+        finite = np.isfinite(y)
+        inside = (lo <= y) & (y <= hi)
+        return np.where(finite, inside, True).all(axis=(1, 2))
+
+    # ------------------------------------------------------------------ serialisation
+    def records(self) -> list[dict[str, Any]]:
+        """One JSON-ready dict per scene (finite floats; +-inf as "inf"/"-inf"; NaN as null)."""
+        header = {
+            "method": self.method,
+            "noise": self.noise,
+            "sigma": self.sigma,
+            "n": self.n,
+            "alpha": self.alpha,
+            "seed": self.seed,
+            "statement": self.statement,
+            "radii": _encode(self.radii),
+            "radii_m": None if self.radii_m is None else _encode(self.radii_m),
+            "params": _encode(self.params),
+        }
+        out = []
+        for b in range(self.B):
+            rec = {
+                "scene_index": b,
+                "scene_id": None if self.scene_id is None else int(self.scene_id[b]),
+                **header,
+                "center": _encode(self.center[b]),
+                "lower": _encode(self.lower[b]),
+                "upper": _encode(self.upper[b]),
+                "abstain": _encode(self.abstain[b]),
+                "reasons": list(self.reasons[b]),
+                "n_needed": _encode(self.n_needed[b]),
+                "per_scene": {k: _encode(v[b]) for k, v in self.per_scene.items()},
+            }
+            out.append(rec)
+        return out
+
+    def to_jsonl(self, path_or_file: str | Path | IO[str], *, append: bool = False) -> None:
+        """Write one JSON line per scene to a path (``append`` to add to it) or an open text file."""
+        lines = [json.dumps(r, allow_nan=False, separators=(",", ":")) + "\n" for r in self.records()]
+        if hasattr(path_or_file, "write"):
+            path_or_file.writelines(lines)  # type: ignore[union-attr]
+            path_or_file.flush()  # type: ignore[union-attr]
+            return
+        with open(path_or_file, "a" if append else "w", encoding="utf-8") as f:
+            f.writelines(lines)
+
+    @classmethod
+    def from_records(cls, records: Iterable[dict[str, Any]]) -> Certificate:
+        """Stack per-scene records (from :meth:`records` or JSON lines) sharing one header."""
+        recs = list(records)
+        if not recs:
+            raise ValueError("Certificate.from_records: expected at least one record")
+        first = recs[0]
+        for i, r in enumerate(recs):
+            for key in _HEADER:
+                if r.get(key) != first.get(key):
+                    raise ValueError(
+                        f"Certificate.from_records: record {i} has {key}={r.get(key)!r}, "
+                        f"expected {first.get(key)!r} like record 0"
+                    )
+        ids = [r.get("scene_id") for r in recs]
+        per_keys = list(first.get("per_scene", {}))
+        return cls(
+            method=first["method"],
+            noise=first["noise"],
+            sigma=first["sigma"],
+            n=first["n"],
+            alpha=first["alpha"],
+            seed=first["seed"],
+            statement=first.get("statement", ""),
+            radii=np.asarray(_decode_number(first["radii"]), dtype=np.float64),
+            radii_m=None if first.get("radii_m") is None else np.asarray(_decode_number(first["radii_m"])),
+            params=_decode_params(first.get("params", {})),
+            center=np.asarray([_decode_number(r["center"]) for r in recs], dtype=np.float64),
+            lower=np.asarray([_decode_number(r["lower"]) for r in recs], dtype=np.float64),
+            upper=np.asarray([_decode_number(r["upper"]) for r in recs], dtype=np.float64),
+            abstain=np.asarray([r["abstain"] for r in recs], dtype=bool),
+            reasons=[list(r["reasons"]) for r in recs],
+            n_needed=np.asarray([_decode_number(r["n_needed"]) for r in recs], dtype=np.float64),
+            scene_id=None if any(i is None for i in ids) else np.asarray(ids, dtype=np.int64),
+            per_scene={k: np.asarray([_decode_number(r["per_scene"][k]) for r in recs]) for k in per_keys},
+        )
+
+    @classmethod
+    def cat(cls, certificates: Sequence[Certificate]) -> Certificate:
+        """Concatenate certificates of different scenes computed with the same settings."""
+        return cls.from_records([rec for c in certificates for rec in c.records()])
+
+
+def read_jsonl(path_or_file: str | Path | IO[str]) -> Certificate:
+    """Read a file written by :meth:`Certificate.to_jsonl` (blank lines ignored)."""
+    if hasattr(path_or_file, "read"):
+        text = path_or_file.read()  # type: ignore[union-attr]
+    else:
+        text = Path(path_or_file).read_text(encoding="utf-8")
+    records = [json.loads(line) for line in text.splitlines() if line.strip()]
+    return Certificate.from_records(records)

@@ -1,0 +1,51 @@
+"""``trajcert audit``: the deployment audit with a gate (non-zero exit code when a threshold fails)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+HELP = "audit a model before deployment: attacks, certificates, gate verdicts, HTML report"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=None,
+                        help="TOML file merged onto the built-in default (certify/configs/audit.toml)")
+    parser.add_argument("--data", default=None, help="synthetic | lgap | eth:<scene> (overrides the config)")
+    parser.add_argument("--model", default=None, help="checkpoint directory; default: train and cache a CVAE")
+    parser.add_argument("--out", default="audit-report", help="output folder (default audit-report/)")
+    parser.add_argument("--max-scenes", type=int, default=None, help="audit the first N held-out scenes")
+    parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted audit in --out")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from certify.audit import run_audit
+    from certify.audit_config import load_audit_config
+
+    overrides: dict = {}
+    if args.data is not None:
+        overrides.setdefault("data", {})["name"] = args.data
+    if args.max_scenes is not None:
+        overrides.setdefault("data", {})["max_scenes"] = args.max_scenes
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    try:
+        cfg = load_audit_config(args.config, overrides)
+    except ValueError as err:
+        print(f"trajcert audit: {err}", file=sys.stderr)
+        return 2
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    try:
+        outcome = run_audit(cfg, args.out, model_dir=args.model, resume=args.resume, progress=not args.quiet, log=log)
+    except KeyboardInterrupt:
+        print(f"\ntrajcert audit: interrupted; finished chunks are kept in {args.out}/work — "
+              "rerun with --resume to continue", file=sys.stderr)
+        return 130
+    for g in outcome.gate:
+        verdict = "PASS" if g["passed"] else "FAIL"
+        print(f"[{verdict}] {g['name']}: {g['value']:.4g} {g['comparison']} {g['threshold']:g}")
+    print(f"report: {outcome.out_dir / 'report.html'} (gate {'PASS' if outcome.passed else 'FAIL'}; "
+          f"{outcome.computed_chunks} chunk(s) computed, {outcome.resumed_chunks} resumed)")
+    return outcome.exit_code

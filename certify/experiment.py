@@ -1,0 +1,958 @@
+"""The seed study's experiment grid as one reproducible, resumable run (issue 4, item 5).
+
+Grid: smoothing {none, pos, ctrl} x sigma x applied {eval, train & eval} x d_max, for each base
+model (CVAE, MultiModal), under two attack protocols:
+
+* ``transfer`` (the study's protocol): the control-action attack
+  (:class:`attacks.ControlActionAttack`) is computed on the *unsmoothed* base model (trained
+  without noise) and the perturbed pasts are fed to every smoothed model;
+* ``adaptive``: the attack is computed on each smoothed model itself,
+  ``ControlActionAttack(SmoothedPredictor(model, noise, n=...), d_max, eot_draws=...)``.
+
+``d_max = 0`` is the clean input (no attack is run). Each cell reports, on the (attacked) test
+scenes, the ADE of the evaluated predictor (mean over the K = ``eval.k`` samples and the observed
+future steps, then over scenes — the seed paper's metric), minADE_6 (best of the first 6 samples)
+and FDE (mean over samples), plus the attack's own achieved ADE on the model it attacked, the
+per-step displacement of the perturbation and the number of infeasible perturbations.
+
+Protocol per base model: the base model is trained once ("eval" rows and the transfer attacks
+use it), and one noisy-trained model per (smoothing, sigma) for the "train & eval" rows
+(one fresh noise draw per batch). Everything expensive is cached under ``OUT``:
+
+* ``OUT/models/<model>-<tag>/``: checkpoints (``save_checkpoint``/``load_checkpoint``);
+* ``OUT/attacks/<model>/<attacked>/d<d_max>/<start>.npz``: perturbed target pasts per chunk of
+  scenes (``allow_pickle=False``);
+* ``OUT/results.csv``: one row per cell, appended and flushed as computed; a resumed run skips
+  cells already there;
+* ``OUT/table_{transfer,adaptive}.{md,tex}``: the two tables, rewritten after every cell;
+* ``OUT/config.toml``: the exact resolved config (a resumed run must match it);
+* ``OUT/log.txt``: one timestamped line per stage (training, attacks, cells).
+
+Every random stream is a ``torch.Generator`` seeded from the config seed and the cell's identity
+(not from the order of computation), so an interrupted and resumed run gives the same numbers as
+an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import importlib.resources
+import io
+import math
+import os
+import shutil
+import sys
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = [
+    "SCHEMA",
+    "Setting",
+    "Cell",
+    "ExperimentError",
+    "load_config",
+    "resolve_config",
+    "dump_toml",
+    "settings",
+    "cells",
+    "Experiment",
+    "run_experiment",
+    "read_results",
+    "render_table",
+    "RESULT_FIELDS",
+]
+
+
+class ExperimentError(ValueError):
+    """A bad config, a config that does not match the one in OUT, or an unusable OUT folder."""
+
+
+# ---------------------------------------------------------------------------- config schema
+@dataclass(frozen=True)
+class _Spec:
+    """One config key: its default, a predicate on the (type-checked) value and its description."""
+
+    default: Any
+    kind: str  # "int", "float", "bool", "str", "list", "table"
+    expect: str
+    check: Callable[[Any], bool] = lambda v: True
+    item: "_Spec | None" = None  # for lists: the spec of each element
+
+    def validate(self, value: Any, key: str) -> Any:
+        value = _typed(value, self.kind, key, self.expect)
+        if self.kind == "list":
+            if not value:
+                raise ExperimentError(f"config key {key!r}: expected a non-empty list of {self.expect}, got []")
+            value = [self.item.validate(v, f"{key}[{i}]") for i, v in enumerate(value)]
+            if len(set(map(repr, value))) != len(value):
+                raise ExperimentError(f"config key {key!r}: expected distinct values, got {value!r}")
+        if not self.check(value):
+            raise ExperimentError(f"config key {key!r}: expected {self.expect}, got {value!r}")
+        return value
+
+
+def _typed(value: Any, kind: str, key: str, expect: str) -> Any:
+    ok = {
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+        "bool": isinstance(value, bool),
+        "str": isinstance(value, str),
+        "list": isinstance(value, list),
+        "table": isinstance(value, dict),
+        "int|str": (isinstance(value, int) and not isinstance(value, bool)) or isinstance(value, str),
+    }[kind]
+    if not ok:
+        raise ExperimentError(
+            f"config key {key!r}: expected {expect} ({kind}), got {value!r} ({type(value).__name__})"
+        )
+    return float(value) if kind == "float" else value
+
+
+def _int(default: int, lo: int = 0) -> _Spec:
+    return _Spec(default, "int", f"an integer >= {lo}", lambda v: v >= lo)
+
+
+def _float(default: float, lo: float = 0.0, strict: bool = True) -> _Spec:
+    op = ">" if strict else ">="
+    return _Spec(default, "float", f"a finite number {op} {lo}",
+                 lambda v: math.isfinite(v) and (v > lo if strict else v >= lo))
+
+
+def _choice(default: str, choices: Iterable[str]) -> _Spec:
+    choices = tuple(choices)
+    return _Spec(default, "str", f"one of {list(choices)}", lambda v: v in choices)
+
+
+def _list(default: list, item: _Spec, what: str) -> _Spec:
+    return _Spec(default, "list", what, item=item)
+
+
+SMOOTHINGS = ("none", "pos", "ctrl")
+APPLIED = ("eval", "train_eval")
+PROTOCOLS = ("transfer", "adaptive")
+AGGREGATES = ("index_mean", "pool", "mean", "median", "trimmed")
+
+#: section -> key -> spec; ``None`` as the section name holds top-level keys. Tables of free
+#: keyword arguments (``models.<name>``, ``attack.options``) are validated by the constructors.
+SCHEMA: dict[str | None, dict[str, _Spec]] = {
+    None: {
+        "name": _Spec("experiment", "str", "a non-empty string", lambda v: bool(v.strip())),
+        "seed": _int(0),
+        "device": _Spec("cpu", "str", "a torch device string such as 'cpu' or 'cuda'",
+                        lambda v: bool(v.strip())),
+    },
+    "data": {
+        "name": _Spec("synthetic", "str", "'synthetic', 'lgap' or 'eth:<scene>'",
+                      lambda v: v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4)),
+        "split": _choice("group", ("group", "none")),
+        "split_seed": _int(0),  # default_data's seed: which 4 of the 16 subjects are held out
+        "n_synthetic": _int(1024, 1),
+        "max_train_scenes": _int(0),
+        "max_test_scenes": _int(0),
+        "subset_seed": _int(0),
+    },
+    "models": {
+        "names": _list(["cvae", "multimodal"], _Spec("", "str", "a registered predictor name"),
+                       "registered predictor names"),
+    },
+    "training": {
+        "epochs": _int(20, 0),
+        "epochs_by_model": _Spec({}, "table", "a table model name -> epochs (an integer >= 0) overriding 'epochs'"),
+        "batch_size": _int(64, 1),
+        "lr": _float(1e-3),
+        "seed": _int(0),
+    },
+    "grid": {
+        "protocols": _list(list(PROTOCOLS), _choice("transfer", PROTOCOLS), f"values in {list(PROTOCOLS)}"),
+        "smoothing": _list(list(SMOOTHINGS), _choice("none", SMOOTHINGS), f"values in {list(SMOOTHINGS)}"),
+        "sigma": _list([0.25, 0.5, 1.0], _float(0.5), "numbers > 0 (metres)"),
+        "applied": _list(list(APPLIED), _choice("eval", APPLIED), f"values in {list(APPLIED)}"),
+        "d_max": _list([0.0, 0.25, 0.5, 1.0], _float(0.0, strict=False), "numbers >= 0 (metres)"),
+    },
+    "smoothing": {
+        "n": _int(20, 1),
+        "aggregate": _choice("index_mean", AGGREGATES),
+        "trim": _Spec(0.1, "float", "a number in [0, 0.5)", lambda v: 0 <= v < 0.5),
+        "ctrl_order": _Spec(2, "int|str", "1, 2 or 'unicycle'", lambda v: v in (1, 2, "unicycle")),
+        "noise_initial_state": _Spec(True, "bool", "true or false"),
+        "chunk_size": _int(0),
+    },
+    "attack": {
+        "iterations": _int(100, 0),
+        "k": _int(20, 1),
+        "batch_size": _int(64, 1),
+        "options": _Spec({}, "table", "a table of extra ControlActionAttack keyword arguments"),
+    },
+    "adaptive": {
+        "n": _int(20, 1),
+        "eot_draws": _int(1, 1),
+    },
+    "eval": {
+        "k": _int(20, 6),
+        "batch_size": _int(128, 1),
+        "seed": _int(0),
+    },
+}
+
+
+def _builtin_config_names() -> list[str]:
+    root = importlib.resources.files("certify") / "configs"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_config(source: str | os.PathLike | dict, overrides: dict[str, Any] | None = None) -> dict:
+    """Read, validate and complete a config.
+
+    ``source``: a built-in config name (``"paper-lgap"``, ``"smoke"``; shipped in
+    ``certify/configs/``), a path to a ``.toml`` file, or an already parsed dict. ``overrides``
+    maps dotted keys (``"data.split"``) to values applied before validation. Returns the resolved
+    config (every key present) as nested dicts; raises :class:`ExperimentError` naming the key.
+    """
+    if isinstance(source, dict):
+        raw = _deepcopy(source)
+    else:
+        text = _config_text(str(source))
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ExperimentError(f"config {source}: not valid TOML: {exc}") from None
+    for dotted, value in (overrides or {}).items():
+        *sections, key = dotted.split(".")
+        table = raw
+        for s in sections:
+            table = table.setdefault(s, {})
+        table[key] = value
+    return resolve_config(raw)
+
+
+def _config_text(source: str) -> str:
+    path = Path(source)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ExperimentError(f"config file {source!r} not found")
+        return path.read_text()
+    names = _builtin_config_names()
+    if source not in names:
+        raise ExperimentError(f"unknown config {source!r}: expected a .toml file or one of {names}")
+    return (importlib.resources.files("certify") / "configs" / f"{source}.toml").read_text()
+
+
+def _deepcopy(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _deepcopy(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return [_deepcopy(v) for v in d]
+    return d
+
+
+def resolve_config(raw: dict) -> dict:
+    """Validate ``raw`` against :data:`SCHEMA` and fill in defaults; unknown keys are errors."""
+    from trajectories.predictors import REGISTRY
+
+    raw = _deepcopy(raw)
+    out: dict[str, Any] = {}
+    sections = [s for s in SCHEMA if s is not None]
+    for key, value in raw.items():
+        if key in SCHEMA[None] or key in sections:
+            continue
+        raise ExperimentError(
+            f"unknown config key {key!r}; expected one of {sorted(SCHEMA[None]) + sections}"
+        )
+    for key, spec in SCHEMA[None].items():
+        out[key] = spec.validate(raw.get(key, _deepcopy(spec.default)), key)
+    for section in sections:
+        given = raw.get(section, {})
+        if not isinstance(given, dict):
+            raise ExperimentError(f"config key {section!r}: expected a table [{section}], got {given!r}")
+        table: dict[str, Any] = {}
+        extra = set(given) - set(SCHEMA[section])
+        if section == "models":
+            extra -= set(given.get("names", SCHEMA["models"]["names"].default))
+        if extra:
+            raise ExperimentError(
+                f"unknown config key '{section}.{sorted(extra)[0]}'; expected one of {sorted(SCHEMA[section])}"
+                + (" or a [models.<name>] table of constructor arguments" if section == "models" else "")
+            )
+        for key, spec in SCHEMA[section].items():
+            table[key] = spec.validate(given.get(key, _deepcopy(spec.default)), f"{section}.{key}")
+        out[section] = table
+    for name in out["models"]["names"]:
+        if name not in REGISTRY:
+            raise ExperimentError(f"config key 'models.names': unknown predictor {name!r}; "
+                                  f"expected one of {sorted(REGISTRY)}")
+        kwargs = raw.get("models", {}).get(name, {})
+        if not isinstance(kwargs, dict):
+            raise ExperimentError(f"config key 'models.{name}': expected a table of constructor arguments")
+        out["models"][name] = kwargs
+    for name, epochs in out["training"]["epochs_by_model"].items():
+        key = f"training.epochs_by_model.{name}"
+        if name not in out["models"]["names"]:
+            raise ExperimentError(f"config key {key!r}: {name!r} is not in models.names {out['models']['names']}")
+        _int(0).validate(epochs, key)
+    return out
+
+
+def dump_toml(config: dict) -> str:
+    """Serialise a resolved config (nested tables of str/int/float/bool and lists) as TOML."""
+
+    def value(v: Any, key: str) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int):
+            return str(v)
+        if isinstance(v, float):
+            if not math.isfinite(v):
+                raise ExperimentError(f"config key {key!r}: cannot write non-finite {v!r}")
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x, key) for x in v) + "]"
+        raise ExperimentError(f"config key {key!r}: cannot write {type(v).__name__} to TOML")
+
+    lines: list[str] = []
+
+    def table(d: dict, prefix: str) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+        if prefix and (scalars or not tables):
+            lines.append(f"\n[{prefix}]")
+        for k, v in scalars.items():
+            lines.append(f"{_toml_key(k)} = {value(v, prefix + '.' + k if prefix else k)}")
+        for k, v in tables.items():
+            table(v, f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k))
+
+    table(config, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _toml_key(k: str) -> str:
+    return k if k.replace("_", "").replace("-", "").isalnum() else '"' + k + '"'
+
+
+# ---------------------------------------------------------------------------- the grid
+@dataclass(frozen=True)
+class Setting:
+    """One table row: a smoothing (``none``/``pos``/``ctrl``), its sigma and where it is applied."""
+
+    smoothing: str
+    sigma: float | None = None
+    applied: str | None = None
+
+    @property
+    def tag(self) -> str:
+        """Short identifier used in cache paths: ``none``, ``pos-0.5-eval``, ..."""
+        if self.smoothing == "none":
+            return "none"
+        return f"{self.smoothing}-{self.sigma:g}-{self.applied}"
+
+    @property
+    def train_tag(self) -> str:
+        """Which trained model the row uses: ``base`` or ``<smoothing>-<sigma>`` (noisy-trained)."""
+        if self.smoothing == "none" or self.applied == "eval":
+            return "base"
+        return f"{self.smoothing}-{self.sigma:g}"
+
+    def labels(self) -> tuple[str, str, str]:
+        """(smoothing, sigma, applied) as printed in the tables."""
+        if self.smoothing == "none":
+            return ("none", "–", "–")
+        name = {"pos": "position", "ctrl": "control"}[self.smoothing]
+        return (name, f"{self.sigma:g}", {"eval": "eval", "train_eval": "train & eval"}[self.applied])
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One result: a protocol, a base model, a row setting and an attack budget d_max (m)."""
+
+    protocol: str
+    model: str
+    setting: Setting
+    d_max: float
+
+    @property
+    def key(self) -> tuple[str, str, str, str, str, str]:
+        s = self.setting
+        return (self.protocol, self.model, s.smoothing, _fmt_opt(s.sigma), s.applied or "", repr(float(self.d_max)))
+
+    @property
+    def attacked_tag(self) -> str:
+        """The predictor the attack is computed on: ``base`` (transfer, or no smoothing) or the row's."""
+        if self.protocol == "transfer" or self.setting.smoothing == "none":
+            return "base"
+        return self.setting.tag
+
+
+def _fmt_opt(x: float | None) -> str:
+    return "" if x is None else repr(float(x))
+
+
+def settings(config: dict) -> list[Setting]:
+    """The table rows in the study's order: none, then pos/ctrl x sigma x applied."""
+    grid = config["grid"]
+    rows: list[Setting] = []
+    for smoothing in grid["smoothing"]:
+        if smoothing == "none":
+            rows.append(Setting("none"))
+            continue
+        for sigma in grid["sigma"]:
+            for applied in grid["applied"]:
+                rows.append(Setting(smoothing, float(sigma), applied))
+    return rows
+
+
+def cells(config: dict) -> list[Cell]:
+    """Every cell, in computation order: model, protocol, row, d_max."""
+    return [
+        Cell(protocol, model, setting, float(d))
+        for model in config["models"]["names"]
+        for protocol in config["grid"]["protocols"]
+        for setting in settings(config)
+        for d in config["grid"]["d_max"]
+    ]
+
+
+def _seed(base: int, *parts: Any) -> int:
+    """A stable 63-bit seed from the config seed and a cell/stage identity (order independent)."""
+    return (int(base) * 1_000_003 + zlib.crc32(repr(parts).encode())) % (2**63 - 1)
+
+
+def _generator(seed: int) -> torch.Generator:
+    g = torch.Generator()
+    g.manual_seed(seed)
+    return g
+
+
+# ---------------------------------------------------------------------------- results file
+RESULT_FIELDS = [
+    "protocol", "model", "smoothing", "sigma", "applied", "d_max",
+    "ade", "min_ade_6", "fde", "attack_ade", "max_displacement_mean", "max_displacement_max",
+    "n_violated", "n_reset", "n_infeasible", "n_scenes", "eval_k", "seconds",
+]
+_FLOAT_FIELDS = {"sigma", "d_max", "ade", "min_ade_6", "fde", "attack_ade", "max_displacement_mean",
+                 "max_displacement_max", "seconds"}
+_INT_FIELDS = {"n_violated", "n_reset", "n_infeasible", "n_scenes", "eval_k"}
+
+
+def _row_key(row: dict) -> tuple[str, ...]:
+    sigma = "" if row["sigma"] in ("", None) else repr(float(row["sigma"]))
+    return (row["protocol"], row["model"], row["smoothing"], sigma, row["applied"] or "",
+            repr(float(row["d_max"])))
+
+
+def read_results(path: str | os.PathLike, repair: bool = False) -> list[dict]:
+    """Rows of ``results.csv`` with numbers parsed (``sigma`` None for no smoothing).
+
+    A run killed while writing may leave a partial last line; it is dropped (and, with
+    ``repair=True``, the file is rewritten without it).
+    """
+    path = Path(path)
+    if not path.exists():
+        return []
+    text = path.read_text()
+    rows, good_lines = [], []
+    lines = text.splitlines(keepends=True)
+    if not lines or lines[0].strip() != ",".join(RESULT_FIELDS):
+        if repair and text.strip():
+            raise ExperimentError(f"{path}: unexpected header; expected {','.join(RESULT_FIELDS)}")
+        return []
+    for line in lines[1:]:
+        if not line.endswith("\n"):
+            continue  # partial write
+        values = next(csv.reader([line]), [])
+        if len(values) != len(RESULT_FIELDS):
+            continue
+        row = dict(zip(RESULT_FIELDS, values))
+        try:
+            for k in _FLOAT_FIELDS:
+                row[k] = None if row[k] == "" else float(row[k])
+            for k in _INT_FIELDS:
+                row[k] = int(row[k])
+        except ValueError:
+            continue
+        rows.append(row)
+        good_lines.append(line)
+    if repair and len(good_lines) != len(lines) - 1:
+        path.write_text(lines[0] + "".join(good_lines))
+    return rows
+
+
+def _format_csv_row(row: dict) -> str:
+    buf = io.StringIO()
+    values = []
+    for k in RESULT_FIELDS:
+        v = row[k]
+        values.append("" if v is None else (repr(float(v)) if k in _FLOAT_FIELDS else str(v)))
+    csv.writer(buf, lineterminator="\n").writerow(values)
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------------------- tables
+def _model_label(name: str) -> str:
+    from trajectories.predictors import REGISTRY
+
+    cls = REGISTRY.get(name)
+    return cls.__name__ if cls is not None else name
+
+
+def render_table(rows: list[dict], config: dict, protocol: str, fmt: str = "md",
+                 n_scenes: int | None = None) -> str:
+    """The study-shaped table of ``protocol`` from result rows, as Markdown (``md``) or LaTeX (``tex``).
+
+    Rows: smoothing / sigma / applied; columns: d_max per model; entries: ADE in metres (mean
+    over samples); the lowest value of each column in bold (ties: all of them). Missing cells: "–".
+    """
+    if fmt not in ("md", "tex"):
+        raise ValueError(f"render_table: fmt must be 'md' or 'tex', got {fmt!r}")
+    models = config["models"]["names"]
+    d_maxes = [float(d) for d in config["grid"]["d_max"]]
+    rows_by_key = {_row_key(r): r for r in rows if r["protocol"] == protocol}
+    table_rows = settings(config)
+    values: dict[tuple[int, int], float] = {}
+    columns = [(m, d) for m in models for d in d_maxes]
+    for i, s in enumerate(table_rows):
+        for j, (m, d) in enumerate(columns):
+            r = rows_by_key.get(Cell(protocol, m, s, d).key)
+            if r is not None and r["ade"] is not None and math.isfinite(r["ade"]):
+                values[i, j] = r["ade"]
+    best = {}
+    for j in range(len(columns)):
+        col = [values[i, j] for i in range(len(table_rows)) if (i, j) in values]
+        if col:
+            best[j] = min(col)
+
+    def cell(i: int, j: int) -> str:
+        if (i, j) not in values:
+            return "–" if fmt == "md" else "--"
+        text = f"{values[i, j]:.3f}"
+        if values[i, j] == best[j]:
+            return f"**{text}**" if fmt == "md" else f"\\textbf{{{text}}}"
+        return text
+
+    k = config["eval"]["k"]
+    what = ("attacks computed on the unsmoothed base model and transferred to every model (the study's protocol)"
+            if protocol == "transfer" else
+            "attacks computed on each evaluated (smoothed) model itself: adaptive, EOT")
+    data = config["data"]
+    split = ("held-out groups (subjects)" if data["split"] == "group" else "the training data (no split)")
+    scenes = f"{n_scenes} scenes" if n_scenes is not None else "scenes"
+    caption = (f"{config['name']}: ADE in m (mean over K={k} samples and future steps, then over {scenes} "
+               f"of {data['name']} {split}) under the control-action attack with budget d_max (m); "
+               f"{what}. d_max = 0 is the clean ADE. Smoothing with n={config['smoothing']['n']} draws "
+               f"({config['smoothing']['aggregate']}). Bold: lowest per column.")
+    if fmt == "md":
+        head = ["smoothing", "σ (m)", "applied"] + [f"{_model_label(m)} d={d:g}" for m, d in columns]
+        lines = [f"_{caption}_", "", "| " + " | ".join(head) + " |",
+                 "|" + "|".join([":--"] * 3 + ["--:"] * len(columns)) + "|"]
+        for i, s in enumerate(table_rows):
+            lines.append("| " + " | ".join(list(s.labels()) + [cell(i, j) for j in range(len(columns))]) + " |")
+        return "\n".join(lines) + "\n"
+    spec = "lll" + "|" + "|".join("r" * len(d_maxes) for _ in models)
+    lines = ["% generated by trajcert experiment", "\\begin{table}[t]", "\\centering",
+             f"\\caption{{{_tex_escape(caption)}}}", f"\\label{{tab:{protocol}}}",
+             f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
+             " & & & " + " & ".join(f"\\multicolumn{{{len(d_maxes)}}}{{c}}{{{_model_label(m)}}}"
+                                    for m in models) + " \\\\",
+             "smoothing & $\\sigma$ (m) & applied & " + " & ".join(f"{d:g}" for _, d in columns) + " \\\\",
+             "\\midrule"]
+    for i, s in enumerate(table_rows):
+        labels = [_tex_escape(x.replace("–", "--")) for x in s.labels()]
+        lines.append(" & ".join(labels + [cell(i, j) for j in range(len(columns))]) + " \\\\")
+    lines += ["\\bottomrule", "\\end{tabular}", "\\end{table}"]
+    return "\n".join(lines) + "\n"
+
+
+def _tex_escape(s: str) -> str:
+    for a, b in (("&", "\\&"), ("%", "\\%"), ("_", "\\_"), ("#", "\\#"), ("σ", "$\\sigma$")):
+        s = s.replace(a, b)
+    return s
+
+
+# ---------------------------------------------------------------------------- the runner
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class Experiment:
+    """The grid runner. ``Experiment(config, out).run()`` computes every missing cell.
+
+    ``config``: a resolved config (:func:`load_config`). ``out``: the output folder (created).
+    ``resume=False`` deletes this runner's own artefacts in ``out`` (results, tables, config,
+    model and attack caches, log) before starting. ``progress``: tqdm bars per stage.
+    """
+
+    def __init__(self, config: dict, out: str | os.PathLike, *, resume: bool = True,
+                 progress: bool = True) -> None:
+        self.config = resolve_config(config)
+        self.out = Path(out)
+        self.progress = progress
+        self.device = torch.device(self.config["device"])
+        self.stats = {"trained": 0, "models_loaded": 0, "attack_chunks_computed": 0,
+                      "attack_chunks_loaded": 0, "cells_computed": 0, "cells_skipped": 0}
+        self._models: dict[tuple[str, str], Any] = {}
+        self._attacks: dict[tuple[str, str, float], dict[str, np.ndarray]] = {}
+        self._data: tuple[Any, Any] | None = None
+        self._a_max: float | None = None
+        self._prepare(resume)
+
+    # ------------------------------------------------------------------ output folder
+    def _prepare(self, resume: bool) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        cfg_path = self.out / "config.toml"
+        if not resume:
+            for name in ("results.csv", "config.toml", "log.txt", "table_transfer.md", "table_adaptive.md",
+                         "table_transfer.tex", "table_adaptive.tex"):
+                (self.out / name).unlink(missing_ok=True)
+            for name in ("models", "attacks"):
+                shutil.rmtree(self.out / name, ignore_errors=True)
+        if cfg_path.exists():
+            try:
+                previous = resolve_config(tomllib.loads(cfg_path.read_text()))
+            except (tomllib.TOMLDecodeError, ExperimentError) as exc:
+                raise ExperimentError(f"{cfg_path} is not a valid experiment config ({exc}); "
+                                      "use --no-resume or another --out") from None
+            diff = _diff(previous, self.config)
+            if diff:
+                raise ExperimentError(
+                    f"{self.out} holds a run with a different config (first differences: "
+                    f"{'; '.join(diff[:5])}); use --no-resume to start over or another --out"
+                )
+        else:
+            _atomic_write(cfg_path, dump_toml(self.config))
+        self.results_path = self.out / "results.csv"
+        self.rows = read_results(self.results_path, repair=True)
+        if not self.results_path.exists() or not self.results_path.read_text().strip():
+            self.results_path.write_text(",".join(RESULT_FIELDS) + "\n")
+
+    def log(self, message: str) -> None:
+        with open(self.out / "log.txt", "a") as fh:
+            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
+
+    def _bar(self, iterable: Iterable, **kwargs: Any) -> Iterable:
+        from tqdm.auto import tqdm
+
+        return tqdm(iterable, disable=not self.progress, leave=False, **kwargs)
+
+    # ------------------------------------------------------------------ data
+    @property
+    def data(self) -> tuple[Any, Any]:
+        """(train, test) Scenes: the test scenes are the (subset of) scenes every cell evaluates."""
+        if self._data is None:
+            train, test, self._all = _load_data(self.config)
+            self._data = (train, test)
+            self.log(f"data {self.config['data']['name']} split={self.config['data']['split']}: "
+                     f"{train.B} training scenes, {test.B} evaluation scenes")
+        return self._data
+
+    @property
+    def a_max(self) -> float:
+        """The attack's acceleration limit (m/s^2) unless ``attack.options.a_max`` sets one: from the
+        whole data set before splitting and subsetting (:func:`attacks.control_action.a_max_from_data`),
+        so that it does not depend on the chunking or on the subset of evaluated scenes."""
+        if self._a_max is None:
+            from attacks.control_action import a_max_from_data
+
+            self.data
+            self._a_max = a_max_from_data(self._all)
+            self.log(f"attack a_max from the data: {self._a_max:.4f} m/s^2")
+        return self._a_max
+
+    # ------------------------------------------------------------------ models
+    def _noise(self, smoothing: str, sigma: float) -> Any:
+        import smoothing as sm
+
+        if smoothing == "pos":
+            return sm.PositionNoise(sigma)
+        if smoothing == "ctrl":
+            return sm.ControlNoise(sigma, order=self.config["smoothing"]["ctrl_order"],
+                                   noise_initial_state=self.config["smoothing"]["noise_initial_state"])
+        raise ValueError(f"no noise for smoothing {smoothing!r}")
+
+    def model(self, name: str, train_tag: str) -> Any:
+        """The trained base model ``name``: ``train_tag`` ``base`` or ``<pos|ctrl>-<sigma>`` (noisy)."""
+        key = (name, train_tag)
+        if key in self._models:
+            return self._models[key]
+        from trajectories import training
+
+        directory = self.out / "models" / f"{name}-{train_tag}"
+        if (directory / "DONE").exists():
+            model, _ = training.load_checkpoint(directory)
+            self.stats["models_loaded"] += 1
+        else:
+            tcfg = self.config["training"]
+            noise = None
+            if train_tag != "base":
+                smoothing, sigma = train_tag.split("-", 1)
+                noise = self._noise(smoothing, float(sigma))
+            seed = _seed(tcfg["seed"], "train", name)  # same init and batches for every noise
+            model = training.build_model(name, seed=seed, **self.config["models"][name])
+            train, _ = self.data
+            start = time.perf_counter()
+            epochs = tcfg["epochs_by_model"].get(name, tcfg["epochs"])
+            history = training.train(model, train.to(self.device) if self.device.type != "cpu" else train,
+                                     None, epochs=epochs, batch_size=tcfg["batch_size"], lr=tcfg["lr"],
+                                     noise=noise, seed=seed, progress=self.progress)
+            seconds = time.perf_counter() - start
+            shutil.rmtree(directory, ignore_errors=True)
+            training.save_checkpoint(model, directory, extra={"train_tag": train_tag, "seconds": seconds,
+                                                              "history": _jsonable(history)})
+            (directory / "DONE").write_text(f"{seconds:.3f}\n")
+            self.stats["trained"] += 1
+            self.log(f"trained {name}-{train_tag} in {seconds:.1f} s")
+        model = model.to(self.device).eval()
+        for p in model.parameters():
+            p.requires_grad_(False)
+        self._models[key] = model
+        return model
+
+    def predictor(self, name: str, setting: Setting, n: int | None = None) -> Any:
+        """The evaluated predictor of a row: the base model, or it smoothed with ``n`` draws."""
+        model = self.model(name, setting.train_tag)
+        if setting.smoothing == "none":
+            return model
+        from smoothing import SmoothedPredictor
+
+        scfg = self.config["smoothing"]
+        return SmoothedPredictor(model, self._noise(setting.smoothing, setting.sigma),
+                                 n=n or scfg["n"], aggregate=scfg["aggregate"], trim=scfg["trim"],
+                                 chunk_size=scfg["chunk_size"] or None)
+
+    # ------------------------------------------------------------------ attacks
+    def attack(self, name: str, attacked: Setting, d_max: float) -> dict[str, np.ndarray]:
+        """Perturbed target pasts [B, H, 2] and per-scene attack diagnostics, cached per chunk.
+
+        ``attacked``: the row whose predictor is attacked (``Setting("none")`` = the base model).
+        """
+        key = (name, attacked.tag, float(d_max))
+        if key in self._attacks:
+            return self._attacks[key]
+        from attacks import ControlActionAttack
+
+        _, test = self.data
+        acfg = self.config["attack"]
+        directory = self.out / "attacks" / name / ("base" if attacked.smoothing == "none" else attacked.tag) \
+            / f"d{d_max:g}"
+        directory.mkdir(parents=True, exist_ok=True)
+        bs = acfg["batch_size"]
+        starts = list(range(0, test.B, bs))
+        chunks: list[dict[str, np.ndarray]] = []
+        computed = 0
+        start_time = time.perf_counter()
+        predictor = None
+        for start in self._bar(starts, desc=f"attack {name} on {attacked.tag} d={d_max:g}", unit="chunk"):
+            path = directory / f"{start:06d}.npz"
+            stop = min(start + bs, test.B)
+            if path.exists():
+                with np.load(path, allow_pickle=False) as z:
+                    chunk = {k: z[k] for k in z.files}
+                if chunk["target_past"].shape[0] == stop - start:
+                    chunks.append(chunk)
+                    self.stats["attack_chunks_loaded"] += 1
+                    continue
+            if predictor is None:
+                if attacked.smoothing == "none":
+                    predictor = self.model(name, "base")
+                else:
+                    predictor = self.predictor(name, attacked, n=self.config["adaptive"]["n"])
+            options = dict(acfg["options"])
+            options.update(iterations=acfg["iterations"], k=acfg["k"])
+            if attacked.smoothing != "none":
+                options["eot_draws"] = self.config["adaptive"]["eot_draws"]
+            options.setdefault("a_max", self.a_max)
+            seed = _seed(self.config["seed"], "attack", name, attacked.tag, float(d_max), start)
+            attack = ControlActionAttack(predictor, d_max, seed=seed, **options)
+            scenes = test[start:stop].to(self.device)
+            result = attack.run(scenes)
+            chunk = {
+                "target_past": result.scenes.target_past.detach().cpu().numpy(),
+                "attack_ade": result.ade.detach().cpu().numpy(),
+                "max_displacement": result.max_displacement.detach().cpu().numpy(),
+                **_feasibility_flags(result.feasibility, stop - start),
+            }
+            tmp = path.with_name(path.stem + ".tmp.npz")
+            np.savez(tmp, **chunk)
+            os.replace(tmp, path)
+            chunks.append(chunk)
+            computed += 1
+            self.stats["attack_chunks_computed"] += 1
+        merged = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+        if computed:
+            self.log(f"attack {name} on {attacked.tag} d_max={d_max:g}: {computed} chunk(s) of <= {bs} scenes "
+                     f"in {time.perf_counter() - start_time:.1f} s")
+        self._attacks[key] = merged
+        return merged
+
+    # ------------------------------------------------------------------ one cell
+    def evaluate(self, cell: Cell) -> dict:
+        """Compute one result row (see :data:`RESULT_FIELDS`)."""
+        from trajectories import metrics
+
+        start = time.perf_counter()
+        _, test = self.data
+        ecfg = self.config["eval"]
+        row: dict[str, Any] = {"protocol": cell.protocol, "model": cell.model, "smoothing": cell.setting.smoothing,
+                               "sigma": cell.setting.sigma, "applied": cell.setting.applied or "",
+                               "d_max": cell.d_max}
+        if cell.d_max > 0:
+            attacked = cell.setting if cell.attacked_tag != "base" else Setting("none")
+            att = self.attack(cell.model, attacked, cell.d_max)
+            scenes = test.with_target_past(torch.as_tensor(att["target_past"], dtype=test.past.dtype))
+            row.update(attack_ade=float(np.nanmean(att["attack_ade"])),
+                       max_displacement_mean=float(np.mean(att["max_displacement"])),
+                       max_displacement_max=float(np.max(att["max_displacement"])),
+                       n_violated=int(np.sum(att["violated"])), n_reset=int(np.sum(att["reset"])),
+                       n_infeasible=int(np.sum(att["infeasible"])))
+        else:
+            scenes = test
+            row.update(attack_ade=None, max_displacement_mean=0.0, max_displacement_max=0.0,
+                       n_violated=0, n_reset=0, n_infeasible=0)
+        predictor = self.predictor(cell.model, cell.setting)
+        # the protocol is not part of the seed: clean cells of both tables coincide
+        gen = _generator(_seed(ecfg["seed"], "eval", cell.model, cell.setting.tag, float(cell.d_max)))
+        ades, mins, fdes = [], [], []
+        with torch.no_grad():
+            for s in range(0, scenes.B, ecfg["batch_size"]):
+                batch = scenes[s:s + ecfg["batch_size"]].to(self.device)
+                pred = predictor.sample(batch, ecfg["k"], generator=gen)
+                truth = batch.target_future
+                ades.append(metrics.ade(pred, truth).cpu())
+                mins.append(metrics.min_ade(pred[:, :6], truth).cpu())
+                fdes.append(metrics.fde(pred, truth).cpu())
+        row.update(ade=_nanmean(ades), min_ade_6=_nanmean(mins), fde=_nanmean(fdes), n_scenes=scenes.B,
+                   eval_k=ecfg["k"], seconds=time.perf_counter() - start)
+        return row
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, max_cells: int | None = None) -> dict[str, int]:
+        """Compute every cell not yet in ``results.csv``; returns counters of what was done.
+
+        ``max_cells``: stop after computing that many new cells (a deliberate interruption,
+        used by the tests; the run is resumable like a killed one).
+        """
+        done = {_row_key(r) for r in self.rows}
+        todo = [c for c in cells(self.config) if c.key not in done]
+        self.stats["cells_skipped"] = len(cells(self.config)) - len(todo)
+        self.write_tables()
+        bar = self._bar(todo, desc="cells", unit="cell")
+        for cell in bar:
+            if max_cells is not None and self.stats["cells_computed"] >= max_cells:
+                break
+            row = self.evaluate(cell)
+            with open(self.results_path, "a") as fh:
+                fh.write(_format_csv_row(row))
+                fh.flush()
+                os.fsync(fh.fileno())
+            self.rows.append(row)
+            self.stats["cells_computed"] += 1
+            self.log(f"cell {cell.protocol} {cell.model} {cell.setting.tag} d_max={cell.d_max:g}: "
+                     f"ADE {row['ade']:.4f} ({row['seconds']:.1f} s)")
+            self.write_tables()
+        self.log("stats " + " ".join(f"{k}={v}" for k, v in self.stats.items()))
+        return dict(self.stats)
+
+    def write_tables(self) -> None:
+        """(Re)write ``table_{protocol}.{md,tex}`` from the rows computed so far."""
+        n = self._data[1].B if self._data is not None else (self.rows[0]["n_scenes"] if self.rows else None)
+        for protocol in self.config["grid"]["protocols"]:
+            for fmt in ("md", "tex"):
+                _atomic_write(self.out / f"table_{protocol}.{fmt}",
+                              render_table(self.rows, self.config, protocol, fmt, n_scenes=n))
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+        return out
+    return [] if a == b else [f"{prefix}: {a!r} -> {b!r}"]
+
+
+def _nanmean(parts: list[Tensor]) -> float:
+    x = torch.cat(parts).double()
+    return float(x[torch.isfinite(x)].mean()) if torch.isfinite(x).any() else float("nan")
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Tensor):
+        return x.tolist()
+    if isinstance(x, (np.ndarray, np.generic)):
+        return x.tolist()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, (int, float, str, bool)) or x is None:
+        return x
+    if dataclasses.is_dataclass(x):
+        return _jsonable(dataclasses.asdict(x))
+    return repr(x)
+
+
+def _feasibility_flags(feasibility: Any, b: int) -> dict[str, np.ndarray]:
+    """Per-scene flags [b] from an attack's :class:`attacks.result.Feasibility` report.
+
+    ``violated``: the optimised perturbation broke a constraint and was repaired; ``reset``: it was
+    reset to zero; ``infeasible``: the *returned* perturbation breaks a constraint.
+    """
+    out = {}
+    for name, attr in (("violated", "violated"), ("reset", "resets"), ("infeasible", "final_violations")):
+        flags = torch.as_tensor(getattr(feasibility, attr)).bool().cpu().numpy().reshape(-1)
+        if flags.shape[0] != b:
+            raise ValueError(f"attack feasibility.{attr}: expected {b} per-scene flags, got {flags.shape[0]}")
+        out[name] = flags
+    return out
+
+
+def _load_data(config: dict) -> tuple[Any, Any, Any]:
+    """(train, test, all) Scenes per ``config['data']``.
+
+    ``split = "group"``: :func:`trajectories.datasets.default_data`'s held-out groups (L-GAP:
+    subjects); ``"none"``: train and evaluate on all scenes (the seed study's choice). Then the
+    seeded subsets of ``max_train_scenes`` / ``max_test_scenes`` (0 = all). ``all``: every scene
+    before splitting and subsetting (for data-derived attack limits).
+    """
+    from trajectories import datasets
+    from trajectories.scene import Scenes
+
+    d = config["data"]
+    train, test = datasets.default_data(d["name"], seed=d["split_seed"], n_synthetic=d["n_synthetic"],
+                                        split=d["split"])
+    everything = train if d["split"] == "none" else Scenes.cat([train, test])
+    train = _subset(train, d["max_train_scenes"], _seed(d["subset_seed"], "train"))
+    test = _subset(test, d["max_test_scenes"], _seed(d["subset_seed"], "test"))
+    return train, test, everything
+
+
+def _subset(scenes: Any, m: int, seed: int) -> Any:
+    """A seeded random subset of ``m`` scenes in their original order (all if m = 0 or m >= B)."""
+    if m == 0 or m >= scenes.B:
+        return scenes
+    idx = torch.randperm(scenes.B, generator=_generator(seed))[:m].sort().values
+    return scenes[idx]
+
+
+def run_experiment(config: str | os.PathLike | dict, out: str | os.PathLike, *, resume: bool = True,
+                   progress: bool = True, overrides: dict[str, Any] | None = None,
+                   max_cells: int | None = None) -> dict[str, int]:
+    """Load ``config`` (name, file or dict; dotted ``overrides``) and run the grid into ``out``."""
+    cfg = load_config(config, overrides)
+    return Experiment(cfg, out, resume=resume, progress=progress).run(max_cells=max_cells)

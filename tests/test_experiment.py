@@ -1,0 +1,212 @@
+"""The experiment grid (``trajcert experiment``): the smoke config end to end, resume, config errors."""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from certify import cli, experiment
+from certify.experiment import (
+    Cell,
+    ExperimentError,
+    Setting,
+    cells,
+    dump_toml,
+    load_config,
+    read_results,
+    render_table,
+    run_experiment,
+    settings,
+)
+
+TABLES = ("table_transfer.md", "table_adaptive.md", "table_transfer.tex", "table_adaptive.tex")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One complete smoke run through the CLI: its folder, config, wall time."""
+    out = tmp_path_factory.mktemp("smoke")
+    start = time.perf_counter()
+    rc = cli.main(["experiment", "--config", "smoke", "--out", str(out), "--no-progress"])
+    seconds = time.perf_counter() - start
+    assert rc == 0
+    return {"out": out, "config": load_config("smoke"), "seconds": seconds}
+
+
+def _md_cells(text: str) -> list[list[str]]:
+    """Body rows of the markdown table (cells stripped), header and separator dropped."""
+    lines = [ln for ln in text.splitlines() if ln.startswith("|")]
+    return [[c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]]
+
+
+def _tables(out: Path) -> dict[str, str]:
+    return {name: (out / name).read_text() for name in TABLES}
+
+
+def test_smoke_writes_every_cell_and_four_tables(smoke: dict) -> None:
+    out, cfg = smoke["out"], smoke["config"]
+    assert smoke["seconds"] < 120, f"smoke run took {smoke['seconds']:.0f} s (budget 120 s on 2 cores)"
+    rows = read_results(out / "results.csv")
+    # 2 models x 2 protocols x (none + 2 smoothings x 1 sigma x 2 applied) x 2 d_max
+    assert len(cells(cfg)) == 2 * 2 * 5 * 2
+    assert len(rows) == len(cells(cfg))
+    assert {experiment._row_key(r) for r in rows} == {c.key for c in cells(cfg)}
+    for name in TABLES + ("config.toml", "log.txt"):
+        assert (out / name).is_file(), name
+    for r in rows:
+        assert math.isfinite(r["ade"]) and r["ade"] > 0
+        assert r["min_ade_6"] <= r["ade"] + 1e-9  # the best of 6 samples beats their mean
+        assert r["n_infeasible"] == 0
+        assert r["n_scenes"] == cfg["data"]["max_test_scenes"]
+    # the clean (d_max = 0) cells use the same seed in both protocols, so the tables agree there
+    by_key = {experiment._row_key(r): r for r in rows}
+    for c in cells(cfg):
+        if c.protocol == "adaptive" and c.d_max == 0:
+            twin = Cell("transfer", c.model, c.setting, c.d_max)
+            assert by_key[c.key]["ade"] == by_key[twin.key]["ade"]
+        # without smoothing both protocols attack the same base model
+        if c.protocol == "adaptive" and c.setting.smoothing == "none":
+            twin = Cell("transfer", c.model, c.setting, c.d_max)
+            assert by_key[c.key]["ade"] == by_key[twin.key]["ade"]
+    # the resolved config is written and reads back to the same config
+    assert load_config(out / "config.toml") == cfg
+
+
+@pytest.mark.parametrize("protocol", ["transfer", "adaptive"])
+def test_tables_bold_the_lowest_csv_value_per_column(smoke: dict, protocol: str) -> None:
+    out, cfg = smoke["out"], smoke["config"]
+    rows = [r for r in read_results(out / "results.csv") if r["protocol"] == protocol]
+    body = _md_cells((out / f"table_{protocol}.md").read_text())
+    rows_cfg = settings(cfg)
+    assert len(body) == len(rows_cfg)
+    columns = [(m, d) for m in cfg["models"]["names"] for d in cfg["grid"]["d_max"]]
+    tex_body = [ln for ln in (out / f"table_{protocol}.tex").read_text().splitlines()
+                if ln.endswith("\\\\") and not ln.startswith((" &", "smoothing"))]
+    assert len(tex_body) == len(rows_cfg)
+    by_key = {experiment._row_key(r): r for r in rows}
+    for j, (model, d) in enumerate(columns):
+        values = [by_key[Cell(protocol, model, s, float(d)).key]["ade"] for s in rows_cfg]
+        best = min(values)
+        for i, v in enumerate(values):
+            md = body[i][3 + j]
+            tex = tex_body[i].rstrip("\\ ").split(" & ")[3 + j]
+            assert md.strip("*") == f"{v:.3f}"
+            assert (md.startswith("**") and md.endswith("**")) == (v == best), (protocol, model, d, i)
+            assert tex.startswith("\\textbf{") == (v == best)
+        assert sum(c[3 + j].startswith("**") for c in body) >= 1
+
+
+def test_second_run_recomputes_nothing_and_keeps_tables(smoke: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = smoke["out"]
+    before = _tables(out)
+    csv_before = (out / "results.csv").read_text()
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a resumed complete run must not train or attack")
+
+    import attacks
+    from trajectories import training
+
+    monkeypatch.setattr(training, "train", forbidden)
+    monkeypatch.setattr(attacks.ControlActionAttack, "run", forbidden)
+    stats = run_experiment("smoke", out, progress=False)
+    assert stats["cells_computed"] == 0 and stats["trained"] == 0 and stats["attack_chunks_computed"] == 0
+    assert stats["cells_skipped"] == len(cells(smoke["config"]))
+    assert _tables(out) == before
+    assert (out / "results.csv").read_text() == csv_before
+
+
+def test_interrupted_run_resumes_to_the_same_results(smoke: dict, tmp_path: Path) -> None:
+    full = smoke["out"]
+    n_cells = len(cells(smoke["config"]))
+    out = tmp_path / "interrupted"
+    out.mkdir()
+    shutil.copytree(full / "models", out / "models")  # reuse trained models (tests load_checkpoint too)
+    first = run_experiment("smoke", out, progress=False, max_cells=7)  # stop after 7 cells
+    assert first["cells_computed"] == 7 and first["trained"] == 0
+    assert len(read_results(out / "results.csv")) == 7
+    # a kill in the middle of writing a row, and a lost attack chunk
+    with open(out / "results.csv", "a") as fh:
+        fh.write("adaptive,cvae,pos,0.5,ev")
+    chunks = sorted((out / "attacks").rglob("*.npz"))
+    assert chunks
+    chunks[-1].unlink()
+    second = run_experiment("smoke", out, progress=False)
+    assert second["cells_skipped"] == 7 and second["cells_computed"] == n_cells - 7
+    got = {experiment._row_key(r): r for r in read_results(out / "results.csv")}
+    want = {experiment._row_key(r): r for r in read_results(full / "results.csv")}
+    assert set(got) == set(want)
+    for key in want:
+        for field in ("ade", "min_ade_6", "fde", "attack_ade", "max_displacement_max"):
+            assert got[key][field] == want[key][field], (key, field)
+    assert _tables(out) == _tables(full)
+
+
+def test_bad_config_keys_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[attack]\niteratons = 3\n')
+    assert cli.main(["experiment", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "attack.iteratons" in capsys.readouterr().err
+    cases = {
+        "grid.sigma[1]": {"grid": {"sigma": [0.5, -1.0]}},
+        "eval.k": {"eval": {"k": "twenty"}},
+        "smoothing.ctrl_order": {"smoothing": {"ctrl_order": 3}},
+        "grid.smoothing[0]": {"grid": {"smoothing": ["gauss"]}},
+        "models.names": {"models": {"names": ["no-such-model"]}},
+        "'seeed'": {"seeed": 1},
+        "smoothing.noise_initial_state": {"smoothing": {"noise_initial_state": "no"}},
+        "grid.d_max": {"grid": {"d_max": []}},
+    }
+    for key, raw in cases.items():
+        with pytest.raises(ExperimentError, match=re.escape(key)):
+            load_config(raw)
+    with pytest.raises(ExperimentError, match="unknown config 'nope'"):
+        load_config("nope")
+
+
+def test_resume_refuses_a_different_config(smoke: dict, tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "config.toml").write_text((smoke["out"] / "config.toml").read_text())
+    with pytest.raises(ExperimentError, match="eval.k"):
+        experiment.Experiment(load_config("smoke", {"eval.k": 8}), out, progress=False)
+
+
+@pytest.mark.parametrize("name", ["smoke", "paper-lgap"])
+def test_builtin_configs_round_trip_through_toml(name: str, tmp_path: Path) -> None:
+    cfg = load_config(name)
+    path = tmp_path / "c.toml"
+    path.write_text(dump_toml(cfg))
+    assert load_config(path) == cfg
+
+
+def test_paper_config_is_the_study_grid() -> None:
+    cfg = load_config("paper-lgap")
+    assert cfg["data"]["name"] == "lgap" and cfg["models"]["names"] == ["cvae", "multimodal"]
+    assert cfg["grid"]["smoothing"] == ["none", "pos", "ctrl"]
+    assert cfg["grid"]["sigma"] == [0.25, 0.5, 1.0] and cfg["grid"]["d_max"] == [0.0, 0.25, 0.5, 1.0]
+    assert cfg["grid"]["applied"] == ["eval", "train_eval"]
+    assert cfg["smoothing"]["n"] == 20 and cfg["smoothing"]["noise_initial_state"] is False
+    assert cfg["attack"]["iterations"] == 100 and cfg["attack"]["k"] == 20
+    assert len(settings(cfg)) == 13
+
+
+def test_render_table_marks_ties_and_missing_cells() -> None:
+    cfg = load_config({"models": {"names": ["cv"]}, "grid": {"smoothing": ["none", "pos"], "sigma": [0.5],
+                                                             "applied": ["eval"], "d_max": [0.0, 1.0]}})
+    rows = []
+    for s, d, v in [(Setting("none"), 0.0, 1.0), (Setting("pos", 0.5, "eval"), 0.0, 1.0),
+                    (Setting("none"), 1.0, 2.5)]:
+        rows.append({"protocol": "transfer", "model": "cv", "smoothing": s.smoothing, "sigma": s.sigma,
+                     "applied": s.applied or "", "d_max": d, "ade": v})
+    body = _md_cells(render_table(rows, cfg, "transfer", "md"))
+    assert body[0][3:] == ["**1.000**", "**2.500**"]
+    assert body[1][3:] == ["**1.000**", "–"]
+    assert body[1][:3] == ["position", "0.5", "eval"]
+    tex = render_table(rows, cfg, "transfer", "tex")
+    assert tex.count("\\textbf{1.000}") == 2 and "--" in tex
