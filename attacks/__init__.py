@@ -9,12 +9,13 @@
 """
 
 from attacks.control_action import ControlActionAttack, a_max_from_data, polyline_distance
-from attacks.eot import expected_loss, is_smoothed, predict_draws
+from attacks.eot import EOT_MODES, expected_loss, is_smoothed, predict_draws
 from attacks.losses import AdeToClean, AdeToTruth, AttackLoss, OutputCoordinate, make_loss
 from attacks.pgd import WhitenedL2PGD, perturb_iterative, pgd, project_l2_ball, random_in_ball
 from attacks.result import AttackResult, Feasibility
 
 __all__ = [
+    "EOT_MODES",
     "AdeToClean",
     "AdeToTruth",
     "AttackLoss",

@@ -58,7 +58,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from attacks.eot import expected_loss, is_smoothed
+from attacks.eot import check_mode, expected_loss, is_smoothed
 from attacks.losses import AttackLoss, make_loss
 from attacks.result import AttackResult, Feasibility
 from trajectories.dynamics import Unicycle
@@ -277,6 +277,9 @@ class ControlActionAttack:
         against the perturbed future; the barrier then covers the future points too.
     eot_draws : int
         Smoothing draws per step when ``predictor`` is smoothed (ignored otherwise).
+    eot_mode : "aggregate" | "per_draw"
+        Objective over the draws (:mod:`attacks.eot`): the loss of their aggregate (default) or
+        the average per-draw loss.
     seed : int
         Seeds the generator of the predictor's sampling (and of the smoothing noise).
     max_retries : int
@@ -315,6 +318,7 @@ class ControlActionAttack:
         progress: bool = False,
         region: str = "polyline",
         loss: AttackLoss | str | None = None,
+        eot_mode: str = "aggregate",
     ) -> None:
         checks = {
             "d_max": (d_max, d_max >= 0),
@@ -356,6 +360,7 @@ class ControlActionAttack:
         self.progress = bool(progress)
         self.region = region
         self.loss = make_loss(loss)
+        self.eot_mode = check_mode(eot_mode)
 
     def config(self) -> dict[str, Any]:
         return {
@@ -364,7 +369,8 @@ class ControlActionAttack:
             "grad_clip_a": self.grad_clip_a, "grad_clip_kappa": self.grad_clip_kappa,
             "delta_a_max": self.delta_a_max, "delta_kappa_max": self.delta_kappa_max, "a_max": self.a_max,
             "kappa_max": self.kappa_max, "perturb_future": self.perturb_future, "eot_draws": self.eot_draws,
-            "seed": self.seed, "max_retries": self.max_retries, "region": self.region,
+            "eot_mode": self.eot_mode, "seed": self.seed, "max_retries": self.max_retries,
+            "region": self.region,
             "loss": self.loss.config(), "adaptive": is_smoothed(self.predictor),
         }
 
@@ -402,7 +408,8 @@ class ControlActionAttack:
         def objective(delta: Tensor) -> Tensor:
             """Per-scene loss ``-objective + barrier`` [B] at ``delta``."""
             pos = geo.positions(delta)
-            obj = expected_loss(self.predictor, geo.scenes(pos), loss_fn, self.k, self.eot_draws, gen)
+            obj = expected_loss(self.predictor, geo.scenes(pos), loss_fn, self.k, self.eot_draws, gen,
+                                mode=self.eot_mode)
             return -obj.double() + geo.barrier(pos)
 
         delta = torch.zeros_like(ctrl)

@@ -1,10 +1,21 @@
-"""Expectation over transformation (EOT): attack objectives averaged over smoothing draws.
+"""Expectation over transformation (EOT): attack objectives over smoothing draws.
 
 For a smoothed predictor (anything with ``draws(scenes, n, k, generator) -> [B, n, K, T, 2]``,
-i.e. :class:`smoothing.SmoothedPredictor`) the objective of one attack step is the average of the
-per-draw objective over ``n`` fresh noise draws, so its gradient is the average of the per-draw
-gradients — an attack on the defense itself (Athalye et al. 2018). For a plain base predictor
-it is the objective of one ``sample`` call (n = 1), the usual attack.
+i.e. :class:`smoothing.SmoothedPredictor`) every attack step draws ``n = eot_draws`` fresh noisy
+copies and differentiates one of two objectives:
+
+* ``mode="aggregate"`` (default): the loss of the smoothed predictor's own aggregate of those n
+  draws, ``loss(predictor.aggregate_draws(draws, k))`` — the smoothed prediction estimated from n
+  draws, i.e. the quantity that is evaluated (the SmoothAdv-style objective of Salman et al. 2019,
+  who attack the averaged prediction rather than the averaged loss).
+* ``mode="per_draw"``: the average over the n draws of the per-draw loss,
+  ``mean_i loss(draws[:, i])``, whose gradient is the average of the per-draw gradients (the EOT of
+  Athalye et al. 2018). For a loss that is linear in the prediction (e.g.
+  :class:`attacks.losses.OutputCoordinate`) and ``index_mean`` aggregation both coincide; for ADE
+  under noise that moves every draw's prediction in a different direction the per-draw gradients
+  largely cancel, and this objective is the weaker attack (see the issue 4 report).
+
+For a plain base predictor both are the objective of one ``sample`` call, the usual attack.
 """
 
 from __future__ import annotations
@@ -17,12 +28,20 @@ from torch import Tensor
 
 from trajectories.scene import Scenes
 
-__all__ = ["expected_loss", "is_smoothed", "predict_draws"]
+__all__ = ["EOT_MODES", "check_mode", "expected_loss", "is_smoothed", "predict_draws"]
+
+EOT_MODES = ("aggregate", "per_draw")
 
 
 def is_smoothed(predictor: Any) -> bool:
     """True for predictors that expose smoothing draws (``draws(scenes, n, k, generator)``)."""
     return callable(getattr(predictor, "draws", None))
+
+
+def check_mode(mode: str) -> str:
+    if mode not in EOT_MODES:
+        raise ValueError(f"EOT: expected eot_mode in {EOT_MODES}, got {mode!r}")
+    return mode
 
 
 def predict_draws(
@@ -43,8 +62,16 @@ def expected_loss(
     k: int,
     n: int,
     generator: torch.Generator | None = None,
+    mode: str = "aggregate",
 ) -> Tensor:
-    """Mean over draws of ``loss(pred_i [B, K, T, 2], scenes)``, [B] (differentiable)."""
-    preds = predict_draws(predictor, scenes, k, n, generator)
+    """The attack objective [B] over n smoothing draws (see the module docstring); differentiable."""
+    check_mode(mode)
+    preds = predict_draws(predictor, scenes, k, n, generator)  # [B, n, K, T, 2]
+    if not is_smoothed(predictor):
+        return loss(preds[:, 0], scenes)
+    if mode == "aggregate":
+        aggregate = getattr(predictor, "aggregate_draws", None)
+        agg = aggregate(preds, k, generator) if callable(aggregate) else preds.mean(dim=1)
+        return loss(agg, scenes)
     per_draw = torch.stack([loss(preds[:, i], scenes) for i in range(preds.shape[1])], dim=1)  # [B, n]
     return per_draw.mean(dim=1)

@@ -31,7 +31,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from attacks.eot import expected_loss, is_smoothed
+from attacks.eot import check_mode, expected_loss, is_smoothed
 from attacks.losses import AttackLoss, make_loss
 from attacks.result import AttackResult, Feasibility
 from trajectories.metrics import ade
@@ -192,6 +192,8 @@ class WhitenedL2PGD:
         ``OutputCoordinate(t, d, sign)`` for certificate checks).
     k : int
         Prediction samples per evaluation.
+    eot_mode : "aggregate" | "per_draw"
+        Objective over the smoothing draws of a smoothed predictor (:mod:`attacks.eot`).
     seed : int
         Seeds the random start and the predictor's (and smoothing's) sampling.
     """
@@ -211,6 +213,7 @@ class WhitenedL2PGD:
         eot_draws: int = 8,
         seed: int = 0,
         k: int = 20,
+        eot_mode: str = "aggregate",
     ) -> None:
         r = torch.as_tensor(rho, dtype=torch.float64)
         if bool((r < 0).any()) or not bool(torch.isfinite(r).all()):
@@ -227,12 +230,14 @@ class WhitenedL2PGD:
         self.random_start, self.eot_draws = bool(random_start), int(eot_draws)
         self.seed, self.k = int(seed), int(k)
         self.loss = make_loss(loss)
+        self.eot_mode = check_mode(eot_mode)
 
     def config(self) -> dict[str, Any]:
         rho = self.rho.tolist() if isinstance(self.rho, Tensor) else float(self.rho)
         return {
             "rho": rho, "steps": self.steps, "step_size": self.step_size, "restarts": self.restarts,
-            "random_start": self.random_start, "eot_draws": self.eot_draws, "seed": self.seed, "k": self.k,
+            "random_start": self.random_start, "eot_draws": self.eot_draws,
+            "eot_mode": self.eot_mode, "seed": self.seed, "k": self.k,
             "loss": self.loss.config(), "noise": repr(self.noise), "adaptive": is_smoothed(self.predictor),
         }
 
@@ -274,7 +279,8 @@ class WhitenedL2PGD:
 
         def objective(u: Tensor) -> Tensor:
             sc = clean.with_target_past(past_of(u).to(dtype))
-            return expected_loss(self.predictor, sc, loss_fn, self.k, self.eot_draws, gen)
+            return expected_loss(self.predictor, sc, loss_fn, self.k, self.eot_draws, gen,
+                                 mode=self.eot_mode)
 
         u, _, history = pgd(
             objective, (B, H, 2), rho, steps=self.steps, step_size=self.step_size, restarts=self.restarts,

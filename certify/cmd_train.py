@@ -52,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--weight-decay", type=float, default=0.0)
+    parser.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine",
+                        help="learning-rate schedule (default cosine: decays to lr/20 over the run)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the split, the initialisation and the training")
     parser.add_argument("--split", choices=("group", "none"), default="group",
                         help="group: hold out test groups (L-GAP subjects, ETH/UCY scene); none: train and "
@@ -119,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         lr=args.lr,
         weight_decay=args.weight_decay,
+        lr_schedule=args.lr_schedule,
         noise=noise,
         seed=args.seed,
         progress=not args.no_progress,

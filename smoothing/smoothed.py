@@ -97,9 +97,10 @@ class SmoothedPredictor(Predictor):
         alpha of ``"trimmed"``, in [0, 0.5).
     chunk_size : int or None
         Maximum scenes per base-model call (default: :data:`DEFAULT_CPU_CHUNK_SIZE` for scenes
-        on the CPU, :data:`DEFAULT_CHUNK_SIZE` on an accelerator). Chunking bounds
-        the base model's working memory; the result ``[B, n, K, T, 2]`` itself is always
-        materialised. A deterministic base gives the same output for every chunk size; a
+        on the CPU, :data:`DEFAULT_CHUNK_SIZE` on an accelerator). Chunking bounds the base
+        model's working memory: a call holds the result ``[B, n, K, T, 2]`` (chunks are written
+        into it in place), the noise ``[B * n, H, 2]`` and one chunk's activations (CVAE, B = 256,
+        n = 1000, K = 6: 242 MiB with chunks of 512 scenes). A deterministic base gives the same output for every chunk size; a
         stochastic base consumes its random stream per chunk, so its samples are equal in
         distribution only.
     k : int
@@ -189,7 +190,7 @@ class SmoothedPredictor(Predictor):
         total = scenes.B * n
         eps = self.noise.eps(scenes, n, generator)  # [B*n, H, 2], scene-major
         chunk = self.chunk_size_for(scenes.device)
-        outs = []
+        y = None
         for start in range(0, total, chunk):
             stop = min(total, start + chunk)
             if start == 0 and stop == total:
@@ -197,8 +198,13 @@ class SmoothedPredictor(Predictor):
             else:
                 sub = scenes[torch.arange(start, stop, device=scenes.device) // n]
             noisy = sub.with_target_past(self.noise.apply(sub, sub.target_past, eps[start:stop]))
-            outs.append(self.base.sample(noisy, k, generator=generator))
-        y = outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)
+            part = self.base.sample(noisy, k, generator=generator)  # [stop - start, k, T, 2]
+            if stop - start == total:
+                y = part
+            else:  # written in place (autograd-safe): no second copy of all the draws
+                if y is None:
+                    y = part.new_empty((total, *part.shape[1:]))
+                y[start:stop] = part
         return y.reshape(scenes.B, n, k, *y.shape[2:])
 
     # ------------------------------------------------------------------ aggregation
@@ -234,5 +240,6 @@ class SmoothedPredictor(Predictor):
         return self.aggregate_draws(self.draws(scenes, self.n, k, generator), k, generator)
 
     def loss(self, scenes: Scenes) -> Tensor:
-        """The base model's loss on one noisy copy of the batch (noisy training)."""
+        """The base model's loss on one noisy copy of the batch (noisy training; the noise comes
+        from torch's global generator, which ``trajectories.training.train`` seeds)."""
         return self.base.loss(self.noise(scenes))

@@ -322,19 +322,30 @@ def test_eot_gradient_is_the_average_of_per_draw_gradients() -> None:
     sc = make_scenes(6, seed=10, standing=0.0, missing=False, dtype=torch.float64)
     smoothed = SmoothedPredictor(LinearPredictor(spread=0.2).double(), PositionNoise(0.4), n=20)
     loss = AdeToTruth()
-    past = sc.target_past.clone().requires_grad_(True)
     n = 5
-    eot = expected_loss(smoothed, sc.with_target_past(past), loss, k=3, n=n,
-                        generator=torch.Generator().manual_seed(123))
-    (g_eot,) = torch.autograd.grad(eot.sum(), past)
+    grads = {}
+    for mode in ("per_draw", "aggregate"):
+        past = sc.target_past.clone().requires_grad_(True)
+        eot = expected_loss(smoothed, sc.with_target_past(past), loss, k=3, n=n,
+                            generator=torch.Generator().manual_seed(123), mode=mode)
+        (grads[mode],) = torch.autograd.grad(eot.sum(), past)
+    # the same draws (same generator seed), differentiated one at a time
     past2 = sc.target_past.clone().requires_grad_(True)
     draws = smoothed.draws(sc.with_target_past(past2), n=n, k=3, generator=torch.Generator().manual_seed(123))
     per_draw = []
     for i in range(n):
         (g,) = torch.autograd.grad(loss(draws[:, i], sc).sum(), past2, retain_graph=True)
         per_draw.append(g)
-    assert torch.allclose(g_eot, torch.stack(per_draw).mean(0), atol=1e-10)
+    assert torch.allclose(grads["per_draw"], torch.stack(per_draw).mean(0), atol=1e-10)
     assert not torch.allclose(per_draw[0], per_draw[1])  # the draws differ (a real average)
+    # aggregate mode: the gradient of the loss of the smoothed (index_mean) aggregate of the draws
+    (g_agg,) = torch.autograd.grad(loss(draws.mean(dim=1), sc).sum(), past2)
+    assert torch.allclose(grads["aggregate"], g_agg, atol=1e-10)
+    # for a loss linear in the prediction both modes coincide
+    lin = OutputCoordinate(-1, 0, +1)
+    vals = [expected_loss(smoothed, sc, lin, k=3, n=n, generator=torch.Generator().manual_seed(7), mode=m)
+            for m in ("per_draw", "aggregate")]
+    assert torch.allclose(vals[0], vals[1], atol=1e-10)
 
 
 def test_attacks_on_a_smoothed_predictor_use_eot_draws() -> None:
@@ -347,8 +358,10 @@ def test_attacks_on_a_smoothed_predictor_use_eot_draws() -> None:
 
     sc = make_scenes(8, seed=11, standing=0.0)
     spy = Spy(ConstantVelocity(spread=0.1), PositionNoise(0.2), n=4)
-    res = ControlActionAttack(spy, 0.5, iterations=3, k=2, eot_draws=6).run(sc)
-    assert calls[:3] == [6, 6, 6] and res.params["adaptive"]
+    for mode in ("aggregate", "per_draw"):
+        calls.clear()
+        res = ControlActionAttack(spy, 0.5, iterations=3, k=2, eot_draws=6, eot_mode=mode).run(sc)
+        assert calls[:3] == [6, 6, 6] and res.params["adaptive"] and res.params["eot_mode"] == mode
     calls.clear()
     WhitenedL2PGD(spy, PositionNoise(0.2), 0.5, steps=2, k=2, eot_draws=5).run(sc)
     assert calls[:2] == [5, 5]

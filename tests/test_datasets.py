@@ -79,18 +79,28 @@ def test_eth_windows_on_a_hand_made_file(tmp_path: Path) -> None:
     _write(tmp_path, "biwi_eth", rows)
     s = load_eth_ucy("biwi_eth", root=tmp_path, H=2, T=1, max_agents=3)
     # windows of 3 frames: ped 1 starts at frames 0, 10, 20; ped 2 at 10; ordered by time
-    assert list(zip(s.info["frame"].tolist(), s.info["ped_id"].tolist())) == [(10, 1), (20, 1), (20, 2), (30, 1)]
+    assert list(zip(s.info["frame"].tolist(), s.info["ped_id"].tolist())) == [
+        (10, 1),
+        (20, 1),
+        (20, 2),
+        (30, 1),
+    ]
     assert s.dt == 0.4 and s.A == 3 and s.H == 2 and s.T == 1 and set(s.group_id.tolist()) == {0}
     first = s[0]
     # target ped 1, frames 0, 10 | 20; neighbours at frame 10: ped 3 (1 m away), then ped 2 (5 m)
-    assert first.past[0, 0].tolist() == [[0.0, 0.0], [1.0, 0.0]] and first.future[0, 0].tolist() == [[2.0, 0.0]]
+    assert first.past[0, 0].tolist() == [[0.0, 0.0], [1.0, 0.0]] and first.future[0, 0].tolist() == [
+        [2.0, 0.0]
+    ]
     assert first.past[0, 1].tolist() == [[0.0, 1.0], [1.0, 1.0]]
     assert math.isnan(first.future[0, 1, 0, 0])  # ped 3 gone at frame 20
     assert math.isnan(first.past[0, 2, 0, 0]) and first.past[0, 2, 1].tolist() == [1.0, 5.0]
     assert first.info["n_agents"].tolist() == [3]
     # ped 2's window (frames 10, 20 | 30): its neighbour is ped 1; the third slot is padding
     w = s[2]
-    assert w.past[0, 0].tolist() == [[1.0, 5.0], [2.0, 5.0]] and w.past[0, 1].tolist() == [[1.0, 0.0], [2.0, 0.0]]
+    assert w.past[0, 0].tolist() == [[1.0, 5.0], [2.0, 5.0]] and w.past[0, 1].tolist() == [
+        [1.0, 0.0],
+        [2.0, 0.0],
+    ]
     assert torch.isnan(w.past[0, 2]).all() and torch.isnan(w.future[0, 2]).all()
     assert load_eth_ucy("biwi_eth", root=tmp_path, H=2, T=1, stride=2).info["frame"].tolist() == [10, 30]
     assert load_eth_ucy("biwi_eth", root=tmp_path, H=2, T=1, max_agents=1).A == 1
@@ -169,14 +179,20 @@ def test_gap_acceptance_is_deterministic_and_uses_no_global_state() -> None:
     torch.manual_seed(123)
     b = gap_acceptance(128, seed=5)
     c = gap_acceptance(128, seed=6)
-    assert torch.equal(a.past, b.past) and torch.equal(a.future, b.future) and torch.equal(a.group_id, b.group_id)
+    assert (
+        torch.equal(a.past, b.past)
+        and torch.equal(a.future, b.future)
+        and torch.equal(a.group_id, b.group_id)
+    )
     assert torch.equal(a.info["accepted"], b.info["accepted"])
     assert not torch.equal(a.past, c.past) and not torch.equal(a.group_id, c.group_id)
     np.random.seed(0)
     torch.manual_seed(0)
     np_before, torch_before = np.random.get_state()[1].copy(), torch.get_rng_state().clone()
     gap_acceptance(64, seed=1)
-    assert np.array_equal(np.random.get_state()[1], np_before) and torch.equal(torch.get_rng_state(), torch_before)
+    assert np.array_equal(np.random.get_state()[1], np_before) and torch.equal(
+        torch.get_rng_state(), torch_before
+    )
     assert gap_acceptance(7, seed=5).B == 7
     with pytest.raises(ValueError, match="n >= 1"):
         gap_acceptance(0)
@@ -200,7 +216,12 @@ def test_gap_acceptance_kinematics_in_human_ranges() -> None:
 
 #: Tolerances for "resembles L-GAP" (gap_acceptance(1024, seed=0) against L-GAP's 1024 samples;
 #: the docstring of gap_acceptance lists both): absolute for shares, relative for percentiles.
-SHARE_TOL = {"slow_step_share": 0.03, "standing_scene_share": 0.03, "accepted_share": 0.015, "crossing_share": 0.015}
+SHARE_TOL = {
+    "slow_step_share": 0.03,
+    "standing_scene_share": 0.03,
+    "accepted_share": 0.015,
+    "crossing_share": 0.015,
+}
 RATIO_TOL = {"speed_p90": 1.3, "speed_p95": 1.5, "disp_p75": 1.5, "disp_p90": 1.5, "ego_speed_p50": 1.05}
 
 
@@ -239,7 +260,9 @@ def test_split_by_group_lgap(lgap_path: Path) -> None:
     assert test.meta["holdout"] == {"test_groups": sorted(g_test), "seed": 0}
     again = split_by_group(s, n_test=4, seed=0)[1]
     assert torch.equal(again.scene_id, test.scene_id)
-    others = {tuple(split_by_group(s, n_test=4, seed=k)[1].meta["holdout"]["test_groups"]) for k in range(1, 6)}
+    others = {
+        tuple(split_by_group(s, n_test=4, seed=k)[1].meta["holdout"]["test_groups"]) for k in range(1, 6)
+    }
     assert len(others | {tuple(sorted(g_test))}) > 1  # the seed matters
     # explicit groups; default n_test is a quarter
     a, b = split_by_group(s, test_groups=[129, 280])
@@ -265,7 +288,14 @@ def test_train_val_split_by_group_and_fallback() -> None:
     assert not set(train.group_id.tolist()) & set(val.group_id.tolist())
     assert train.B + val.B == s.B and 0.05 * s.B <= val.B <= 0.2 * s.B
     assert torch.equal(train_val_split(s, 0.2, seed=0)[1].scene_id, val.scene_id)
-    single = Scenes(past=s.past, future=s.future, dt=0.1, target=1, scene_id=s.scene_id, group_id=torch.zeros(s.B, dtype=torch.long))
+    single = Scenes(
+        past=s.past,
+        future=s.future,
+        dt=0.1,
+        target=1,
+        scene_id=s.scene_id,
+        group_id=torch.zeros(s.B, dtype=torch.long),
+    )
     t2, v2 = train_val_split(single, 0.25, seed=1)
     assert v2.B == 128 and t2.B == 384 and not set(t2.scene_id.tolist()) & set(v2.scene_id.tolist())
     assert v2.meta["holdout"]["val_groups"] is None

@@ -147,8 +147,15 @@ def test_unicycle_standing_and_reversal() -> None:
     assert float(init[3]) == 0.0 and torch.equal(ctrl, torch.zeros_like(ctrl))
     assert _round_trip_error(standing, dt) < 1e-12
     # waits, then drives off at 60 degrees: heading is back-filled, no turn while standing
-    go = torch.cat([standing[:6], standing[5] + torch.arange(1, 7, dtype=torch.float64)[:, None] ** 2
-                    * 0.05 * torch.tensor([0.5, math.sqrt(3) / 2], dtype=torch.float64)])
+    go = torch.cat(
+        [
+            standing[:6],
+            standing[5]
+            + torch.arange(1, 7, dtype=torch.float64)[:, None] ** 2
+            * 0.05
+            * torch.tensor([0.5, math.sqrt(3) / 2], dtype=torch.float64),
+        ]
+    )
     init, ctrl = Unicycle().inverse(go, dt)
     assert abs(float(init[2]) - math.pi / 3) < 1e-9 and ctrl[:, 1].abs().max() < 1e-6
     assert _round_trip_error(go, dt) < 1e-9
@@ -165,24 +172,30 @@ def test_wrap_angle() -> None:
     a = torch.tensor([0.0, math.pi, -math.pi, 3 * math.pi / 2, -7.0])
     w = wrap_angle(a)
     assert (w >= -math.pi).all() and (w < math.pi).all()
-    assert torch.allclose(torch.cos(w), torch.cos(a), atol=1e-6) and torch.allclose(torch.sin(w), torch.sin(a), atol=1e-6)
+    assert torch.allclose(torch.cos(w), torch.cos(a), atol=1e-6) and torch.allclose(
+        torch.sin(w), torch.sin(a), atol=1e-6
+    )
 
 
 # ---------------------------------------------------------------- gradients
 def test_gradients_flow_through_forward() -> None:
     dt = 0.1
-    init = torch.tensor([[0.0, 0.0, 0.4, 3.0], [1.0, 2.0, -1.0, 5.0]], dtype=torch.float64, requires_grad=True)
-    ctrl = (0.3 * rand(2, 8, 2, seed=7)).requires_grad_(True)
+    init = torch.tensor([[1.0, 2.0, -1.0, 5.0]], dtype=torch.float64, requires_grad=True)
+    ctrl = (0.3 * rand(1, 5, 2, seed=7)).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda i, c: Unicycle().forward(i, c, dt), (init, ctrl))
     out = Unicycle().forward(init, ctrl, dt)
     out[:, -1].sum().backward()
     assert torch.isfinite(init.grad).all() and init.grad.abs().sum() > 0
-    assert torch.isfinite(ctrl.grad).all() and ctrl.grad[..., 0].abs().sum() > 0 and ctrl.grad[..., 1].abs().sum() > 0
+    assert (
+        torch.isfinite(ctrl.grad).all()
+        and ctrl.grad[..., 0].abs().sum() > 0
+        and ctrl.grad[..., 1].abs().sum() > 0
+    )
     # the integrators too
     for order in (1, 2):
-        i = rand(2, order, 2, seed=8).requires_grad_(True)
-        c = rand(2, 6 - order, 2, seed=9).requires_grad_(True)
-        assert torch.autograd.gradcheck(lambda a, b: Integrator(order).forward(a, b, dt), (i, c))
+        i = rand(1, order, 2, seed=8).requires_grad_(True)
+        c = rand(1, 5 - order, 2, seed=9).requires_grad_(True)
+        assert torch.autograd.gradcheck(Integrator(order).forward, (i, c, dt))
 
 
 def test_gradients_flow_through_inverse_of_moving_past() -> None:

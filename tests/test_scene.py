@@ -13,17 +13,17 @@ from trajectories import Scenes
 
 def make(B: int = 3, A: int = 2, H: int = 5, T: int = 4, **kw) -> Scenes:
     g = torch.Generator().manual_seed(0)
-    fields = dict(
-        past=torch.randn(B, A, H, 2, generator=g),
-        future=torch.randn(B, A, T, 2, generator=g),
-        dt=0.1,
-        target=1,
-        ego=0,
-        scene_id=torch.arange(B),
-        group_id=torch.arange(B) % 2,
-        agent_names=("ego", "tar")[:A] if A <= 2 else None,
-        info={"accepted": torch.arange(B) % 2 == 0, "t0": torch.arange(B, dtype=torch.float32)},
-    )
+    fields = {
+        "past": torch.randn(B, A, H, 2, generator=g),
+        "future": torch.randn(B, A, T, 2, generator=g),
+        "dt": 0.1,
+        "target": 1,
+        "ego": 0,
+        "scene_id": torch.arange(B),
+        "group_id": torch.arange(B) % 2,
+        "agent_names": ("ego", "tar")[:A] if A <= 2 else None,
+        "info": {"accepted": torch.arange(B) % 2 == 0, "t0": torch.arange(B, dtype=torch.float32)},
+    }
     fields.update(kw)
     return Scenes(**fields)
 
@@ -175,7 +175,7 @@ def test_with_target_past_is_differentiable_and_leaves_others() -> None:
     assert torch.equal(s2.target_past, x.detach())
     assert torch.equal(s2.past[:, 0], s.past[:, 0])  # ego untouched
     assert torch.equal(s.past[:, 1], make(B=3).past[:, 1])  # original untouched
-    (s2.target_past ** 2).sum().backward()
+    (s2.target_past**2).sum().backward()
     assert torch.allclose(x.grad, 2 * x.detach())
     # per-scene targets
     s3 = dataclasses.replace(s, target=torch.tensor([0, 1, 0]))

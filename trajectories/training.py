@@ -123,6 +123,7 @@ def train(
     progress: bool = True,
     log: Callable[[dict], Any] | str | Path | None = None,
     val_k: int = 6,
+    lr_schedule: str = "constant",
 ) -> dict[str, list]:
     """Train ``model`` in place by minimising ``model.loss(batch)`` with Adam.
 
@@ -130,7 +131,9 @@ def train(
     other randomness inside the model use the global RNG seeded by ``seed`` for the duration of
     the call (the caller's RNG state is restored). If ``noise`` is given, each training batch is
     replaced by ``noise(batch, generator)`` (one fresh draw per batch, its own seeded generator).
-    Gradients are clipped to the L2 norm ``grad_clip`` (None: no clipping). After every epoch the
+    Gradients are clipped to the L2 norm ``grad_clip`` (None: no clipping). ``lr_schedule``:
+    ``"constant"``, or ``"cosine"`` (cosine decay per batch from ``lr`` to ``lr / 20`` over the
+    run, which steadies the final model). After every epoch the
     validation metrics of :func:`evaluate` (k = ``val_k``, fixed seed) are recorded when
     ``val_scenes`` is given; they are reported, never used to pick a model.
 
@@ -146,6 +149,8 @@ def train(
         return history
     if epochs < 0 or batch_size < 1:
         raise ValueError(f"train: expected epochs >= 0 and batch_size >= 1, got {epochs}, {batch_size}")
+    if lr_schedule not in ("constant", "cosine"):
+        raise ValueError(f"train: lr_schedule must be 'constant' or 'cosine', got {lr_schedule!r}")
     write = _logger(log)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
@@ -153,6 +158,9 @@ def train(
     noise_gen = torch.Generator().manual_seed(seed + 1)
     eval_seed = seed + 2
     n_batches = math.ceil(train_scenes.B / batch_size)
+    scheduler = None
+    if lr_schedule == "cosine":
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs * n_batches, 1), eta_min=lr / 20)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -177,6 +185,8 @@ def train(
                     if grad_clip is not None:
                         torch.nn.utils.clip_grad_norm_(params, grad_clip)
                     opt.step()
+                    if scheduler is not None:
+                        scheduler.step()
                     total += float(loss.detach()) * batch.B
                     seen += batch.B
                     if bar is not None:

@@ -40,7 +40,7 @@ import torch
 from trajectories.datasets.lgap import default_data_root
 from trajectories.scene import Scenes
 
-__all__ = ["load_eth_ucy", "scene_files", "ETH_UCY_FILES", "ETH_UCY_SCENES", "ETH_UCY_EXTRA", "ETH_UCY_DT"]
+__all__ = ["ETH_UCY_DT", "ETH_UCY_EXTRA", "ETH_UCY_FILES", "ETH_UCY_SCENES", "load_eth_ucy", "scene_files"]
 
 #: All files, in the order that defines ``group_id``.
 ETH_UCY_FILES: tuple[str, ...] = (
@@ -96,7 +96,8 @@ def _find_dir(root: str | os.PathLike | None) -> Path:
         if c.is_dir() and any((c / f"{f}.txt").is_file() for f in ETH_UCY_FILES):
             return c
     raise FileNotFoundError(
-        "ETH/UCY files not found; looked in: " + ", ".join(str(c) for c in candidates)
+        "ETH/UCY files not found; looked in: "
+        + ", ".join(str(c) for c in candidates)
         + ". Pass root= (a folder holding the .txt files or an eth_ucy/ folder) or set TRAJCERT_DATA."
     )
 
@@ -154,7 +155,9 @@ def _windows(
     dist = np.sqrt((diff * diff).sum(axis=-1))
     dist[~np.isfinite(dist) | (cand == ped[:, None])] = np.inf
     order = np.argsort(dist, axis=1, kind="stable")[:, : max_agents - 1]
-    nb = np.where(np.isfinite(np.take_along_axis(dist, order, axis=1)), np.take_along_axis(cand, order, axis=1), P)
+    nb = np.where(
+        np.isfinite(np.take_along_axis(dist, order, axis=1)), np.take_along_axis(cand, order, axis=1), P
+    )
     agents = np.full((len(start), max_agents), P)
     agents[:, 0] = ped
     agents[:, 1 : 1 + nb.shape[1]] = nb
@@ -199,7 +202,9 @@ def load_eth_ucy(
     if H < 2 or T < 1:
         raise ValueError(f"load_eth_ucy: expected H >= 2 and T >= 1, got H={H}, T={T}")
     if stride < 1 or max_agents < 1:
-        raise ValueError(f"load_eth_ucy: expected stride >= 1 and max_agents >= 1, got {stride}, {max_agents}")
+        raise ValueError(
+            f"load_eth_ucy: expected stride >= 1 and max_agents >= 1, got {stride}, {max_agents}"
+        )
     files = scene_files(scene, split)
     folder = _find_dir(root)
     pasts, futures, infos, groups = [], [], [], []

@@ -21,7 +21,7 @@ import torch
 
 from trajectories.scene import Scenes
 
-__all__ = ["load_lgap", "find_data_file", "LGAP_RELATIVE", "default_data_root"]
+__all__ = ["LGAP_RELATIVE", "default_data_root", "find_data_file", "load_lgap"]
 
 #: Location of the L-GAP file inside a data folder.
 LGAP_RELATIVE = Path("lgap") / "lgap_left_turns.npz"

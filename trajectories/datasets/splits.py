@@ -8,7 +8,8 @@ which ``split="none"`` reproduces.
 from __future__ import annotations
 
 import os
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -18,7 +19,7 @@ from trajectories.datasets.lgap import load_lgap
 from trajectories.datasets.synthetic import gap_acceptance
 from trajectories.scene import Scenes
 
-__all__ = ["split_by_group", "train_val_split", "default_data", "DATA_NAMES"]
+__all__ = ["DATA_NAMES", "default_data", "split_by_group", "train_val_split"]
 
 #: Names accepted by :func:`default_data` (``eth:<scene>`` takes an ETH/UCY scene name).
 DATA_NAMES = ("synthetic", "lgap", "eth:<scene>")
@@ -55,7 +56,9 @@ def split_by_group(
         chosen = np.unique(np.asarray(list(test_groups), dtype=np.int64))
         missing = np.setdiff1d(chosen, groups)
         if len(missing):
-            raise ValueError(f"split_by_group: test_groups {missing.tolist()} not in the group ids {groups.tolist()}")
+            raise ValueError(
+                f"split_by_group: test_groups {missing.tolist()} not in the group ids {groups.tolist()}"
+            )
         if len(chosen) == 0 or len(chosen) == len(groups):
             raise ValueError(f"split_by_group: expected 1..{len(groups) - 1} test groups, got {len(chosen)}")
     else:
@@ -67,7 +70,9 @@ def split_by_group(
         chosen = np.sort(np.random.default_rng(seed).choice(groups, size=k, replace=False))
     is_test = np.isin(g, chosen)
     info = {"test_groups": chosen.tolist(), "seed": seed}
-    return _with_split(scenes, np.nonzero(~is_test)[0], info), _with_split(scenes, np.nonzero(is_test)[0], info)
+    return _with_split(scenes, np.nonzero(~is_test)[0], info), _with_split(
+        scenes, np.nonzero(is_test)[0], info
+    )
 
 
 def train_val_split(scenes: Scenes, val_fraction: float = 0.1, seed: int = 0) -> tuple[Scenes, Scenes]:

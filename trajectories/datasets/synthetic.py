@@ -12,7 +12,7 @@ import torch
 from trajectories.dynamics import Unicycle
 from trajectories.scene import Scenes
 
-__all__ = ["gap_acceptance", "GapAcceptanceParams", "gap_acceptance_statistics"]
+__all__ = ["GapAcceptanceParams", "gap_acceptance", "gap_acceptance_statistics"]
 
 
 @dataclass(frozen=True)
@@ -164,7 +164,9 @@ def gap_acceptance(
     forward while waiting, which this model leaves out), its accepting targets leave the
     conflict zone faster (median 9.7 against 7.0 m/s at t = 1.2 s), and its closest ego-target
     distance is 5.0 m, against 4.0 m here (2.6 m in 4096 scenes: an accepting target 2 m past
-    the ego's lane).
+    the ego's lane). ``tests/test_datasets.py`` checks seed 0 against L-GAP: shares within 0.03
+    (accepted and crossing shares within 0.015), target speed p90 within a factor 1.3 and p95
+    within 1.5, displacement p75 and p90 within 1.5, ego median speed within 1.05.
     """
     p = params or GapAcceptanceParams()
     if overrides:
@@ -180,13 +182,15 @@ def gap_acceptance(
     # ---- subjects
     S = p.n_subjects
     subj_gap50 = p.gap50 + p.subject_gap50 * rng.standard_normal(S)
-    subj_stop = np.stack([p.subject_stop[0] * rng.standard_normal(S), p.subject_stop[1] * rng.standard_normal(S)], 1)
+    subj_stop = np.stack(
+        [p.subject_stop[0] * rng.standard_normal(S), p.subject_stop[1] * rng.standard_normal(S)], 1
+    )
     subj_accel = np.exp(p.subject_accel * rng.standard_normal(S))
     subject = rng.integers(0, S, n)
 
     # ---- time grid: positions at t_k, k = 0..N-1, the last H + T form the window
-    n_hist = int(round(p.history / dt))
-    N = n_hist + p.H + p.T + int(round(p.tail / dt))
+    n_hist = round(p.history / dt)
+    N = n_hist + p.H + p.T + round(p.tail / dt)
     t_pos = (np.arange(N) - (n_hist + p.H - 1)) * dt  # t = 0 at the last observed position
     t_mid = (t_pos[1:] + t_pos[:-1]) / 2  # speed v_k moves p_{k-1} -> p_k
 
@@ -268,7 +272,7 @@ def gap_acceptance(
 
     tar = integrate(theta_app, v, kappa)
     ego = integrate(ego_theta, ego_v, np.zeros((n, N - 2)))
-    # place them: the target stands at its stop point, the ego is at x = -v_e tau_0 at t = 0
+    # place them: the target stands at its stop point from t_arr on
     k_stop = np.clip(np.ceil((t_arr - t_pos[0]) / dt - 1e-9).astype(int), 0, N - 1)
     tar = tar + (stop - tar[np.arange(n), k_stop])[:, None]
     k0 = n_hist + p.H - 1

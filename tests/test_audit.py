@@ -1,0 +1,148 @@
+"""The deployment audit: gate exit codes, report contents, Ctrl-C and --resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import html5lib
+import pytest
+
+from certify.audit_config import load_audit_config
+from certify.cli import main
+
+TINY = """
+[data]
+n_synthetic = 120
+max_scenes = 6
+[model]
+name = "cv"
+[smoothing]
+noises = ["pos"]
+sigmas = [0.25]
+n_eval = 4
+[attack]
+d_max = [0.5, 1.0]
+iterations = 2
+k = 4
+eot_draws = 2
+pgd_radius = 0.25
+pgd_steps = 2
+[certificate]
+n = 120
+radii = [0.0, 0.25, 0.5]
+[report]
+chunk_scenes = 2
+worst_scenes = 1
+"""
+
+PASSING_GATE = """
+[[gate]]
+name = "abstention at rho 0.25"
+metric = "abstention_rate"
+setting = "pos-0.25"
+radius = 0.25
+max = 0.5
+[[gate]]
+name = "inside rate, PGD"
+metric = "inside_rate"
+setting = "pos-0.25"
+attack = "pgd"
+min = 0.5
+"""
+
+FAILING_GATE = PASSING_GATE + """
+[[gate]]
+name = "impossible certified ADE"
+metric = "certified_ade_median"
+setting = "pos-0.25"
+radius = 0.25
+max = 0.001
+"""
+
+
+def _config(tmp_path: Path, gate: str, name: str = "audit.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(TINY + gate)
+    return path
+
+
+def test_gate_passes_and_report_is_complete(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "report"
+    code = main(["audit", "--config", str(_config(tmp_path, PASSING_GATE)), "--out", str(out), "--quiet"])
+    assert code == 0
+    assert "[PASS] abstention at rho 0.25" in capsys.readouterr().out
+    for name in ("report.html", "summary.json", "certificates.jsonl", "config.toml", "certified_ade.png",
+                 "certified_accuracy.png", "ade_vs_dmax.png", "variance_vs_error.png", "variance_roc.png"):
+        assert (out / name).exists(), name
+    text = (out / "report.html").read_text()
+    html5lib.HTMLParser(strict=True).parse(text)
+    for section in ("configuration", "gate", "summary", "figures", "worst-scenes", "versions"):
+        assert f'id="{section}"' in text
+    assert "http://" not in text and "https://" not in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["summary"]["gate verdict"] == "PASS"
+    assert len(summary["gate"]) == 2 and all(g["passed"] for g in summary["gate"])
+    # one certificate line per audited scene and setting
+    assert len((out / "certificates.jsonl").read_text().splitlines()) == 6
+    # the saved config reproduces the run's configuration
+    again = load_audit_config(out / "config.toml")
+    assert again["certificate"]["radii"] == [0.0, 0.25, 0.5]
+
+
+def test_gate_failure_gives_nonzero_exit(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "report"
+    code = main(["audit", "--config", str(_config(tmp_path, FAILING_GATE)), "--out", str(out), "--quiet"])
+    assert code == 1
+    printed = capsys.readouterr().out
+    assert "[FAIL] impossible certified ADE" in printed and "[PASS] abstention at rho 0.25" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["summary"]["gate verdict"] == "FAIL"
+    assert "FAIL" in (out / "report.html").read_text()
+
+
+def test_bad_gate_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    bad = PASSING_GATE.replace('radius = 0.25\nmax = 0.5', 'radius = 0.3\nmax = 0.5')
+    code = main(["audit", "--config", str(_config(tmp_path, bad)), "--out", str(tmp_path / "r"), "--quiet"])
+    assert code == 2
+    assert "gate[0].radius" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown key 'attack.itrations'"):
+        load_audit_config(overrides={"attack": {"itrations": 3}})
+
+
+def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path) -> None:
+    config = _config(tmp_path, PASSING_GATE)
+    interrupted = tmp_path / "interrupted"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "certify.cli", "audit", "--config", str(config), "--out", str(interrupted), "--quiet"],
+        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    chunks = interrupted / "work" / "chunks.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if chunks.exists() and chunks.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the audit finished before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "--resume" in err
+    n_done = chunks.read_text().count("\n")
+    assert 1 <= n_done < 3
+    assert not (interrupted / "report.html").exists()
+
+    os.chdir(tmp_path)
+    assert main(["audit", "--config", str(config), "--out", str(interrupted), "--quiet", "--resume"]) == 0
+    fresh = tmp_path / "fresh"
+    assert main(["audit", "--config", str(config), "--out", str(fresh), "--quiet"]) == 0
+    log = (interrupted / "work" / "chunks.jsonl").read_text().splitlines()
+    assert len(log) == 3 and log[:n_done] == (fresh / "work" / "chunks.jsonl").read_text().splitlines()[:n_done]
+    assert (interrupted / "report.html").read_bytes() == (fresh / "report.html").read_bytes()
+    assert (interrupted / "certificates.jsonl").read_bytes() == (fresh / "certificates.jsonl").read_bytes()
