@@ -19,7 +19,10 @@ number of perturbed points (the H past points, plus the observed future points w
 step's own displacement ``||delta_t||`` can exceed ``d_max`` there (up to the path length the
 controls allow); :attr:`AttackResult.max_displacement` always reports it. ``region=
 "displacement"`` is the stricter set (it implies the polyline one) that DESIGN 5's bound
-``||delta_X||_2 <= sqrt(H) d_max`` assumes.
+``||delta_X||_2 <= sqrt(H) d_max`` assumes. It is the default: every returned perturbation then
+satisfies both the study's polyline constraint and the per-step bound ``||delta_t|| <= d_max``
+that the certificates and the feasibility report are stated in; ``region="polyline"`` gives
+the study's looser set.
 
 Optimisation (study defaults): iteration m takes the step
 ``delta <- delta - lr * 0.99^m * clamp(grad)`` with ``lr = 0.4`` for ``a`` and ``0.01`` for
@@ -316,7 +319,7 @@ class ControlActionAttack:
         seed: int = 0,
         max_retries: int = 20,
         progress: bool = False,
-        region: str = "polyline",
+        region: str = "displacement",
         loss: AttackLoss | str | None = None,
         eot_mode: str = "aggregate",
     ) -> None:

@@ -147,12 +147,15 @@ def _unf(x: Any) -> np.ndarray:
     return np.float64(dec(x))
 
 
-def _attack(predictor: Any, d_max: float, cfg: dict[str, Any], seed: int, chunk: Scenes) -> Any:
+def _attack(predictor: Any, d_max: float, cfg: dict[str, Any], seed: int, chunk: Scenes,
+            adaptive: bool = False) -> Any:
+    """The control-action attack; adaptive attacks (on a smoothed model) use scaled step sizes."""
     from attacks import ControlActionAttack
 
     a = cfg["attack"]
+    scale = a["adaptive_step_scale"] if adaptive else 1.0
     return ControlActionAttack(predictor, d_max, iterations=a["iterations"], k=a["k"], eot_draws=a["eot_draws"],
-                               seed=seed).run(chunk)
+                               lr_a=0.4 * scale, lr_kappa=0.01 * scale, seed=seed).run(chunk)
 
 
 def _check_record(check: Any) -> dict[str, Any]:
@@ -203,10 +206,10 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
             attacks: dict[str, Any] = {}
             for d in at["d_max"]:
                 for kind in ("transfer", "adaptive"):
-                    res = transfer[d] if kind == "transfer" else _attack(smoothed, d, cfg, seed + 4, chunk)
+                    res = transfer[d] if kind == "transfer" else _attack(smoothed, d, cfg, seed + 4, chunk, adaptive=True)
                     err, u = _predict(smoothed, res.scenes, k, seed + 5)
                     check = compare_attack(cert, model, noise, chunk, res.scenes.target_past,
-                                           label=f"{kind} d_max={d:g}", seed=seed + 6)
+                                           label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"], seed=seed + 6)
                     attacks[f"{kind}:{d:g}"] = {
                         "kind": kind, "d_max": d, "ade": _f(err), "u": _f(u), "check": _check_record(check),
                         "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None}
@@ -214,7 +217,7 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
                                 seed=seed + 7, k=k).run(chunk)
             err, u = _predict(smoothed, pgd.scenes, k, seed + 5)
             check = compare_attack(cert, model, noise, chunk, pgd.scenes.target_past,
-                                   label=f"pgd rho={at['pgd_radius']:g}", seed=seed + 6)
+                                   label=f"pgd rho={at['pgd_radius']:g}", n_reestimate=ce["n_check"], seed=seed + 6)
             attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
                               "check": _check_record(check), "past": None}
             s_rec["attacks"] = attacks
@@ -401,19 +404,19 @@ def _figures(data: dict[str, Any], cfg: dict[str, Any], test: Scenes, model: Pre
     caps["certified_accuracy"] = "Share of scenes whose certified ADE bound is below each tolerance."
     rows = []
     for d, v in [("0", data["base_clean"])] + list(data["base_transfer"].items()):
-        rows.append({"model": "transfer", "smoothing": "none", "sigma": None, "applied": "eval", "d_max": float(d),
-                     "ade": _mean(v)})
-        rows.append({"model": "adaptive", "smoothing": "none", "sigma": None, "applied": "eval", "d_max": float(d),
-                     "ade": _mean(v)})
+        for protocol in ("transfer", "adaptive"):
+            rows.append({"model": "base", "protocol": protocol, "smoothing": "none", "sigma": None, "applied": "eval",
+                         "d_max": float(d), "ade": _mean(v)})
     for name, st in data["settings"].items():
         kind, sigma = name.split("-")
-        for model_kind in ("transfer", "adaptive"):
-            rows.append({"model": model_kind, "smoothing": kind, "sigma": float(sigma), "applied": "eval",
-                         "d_max": 0.0, "ade": _mean(st["clean_ade"])})
+        for protocol in ("transfer", "adaptive"):
+            rows.append({"model": "base", "protocol": protocol, "smoothing": kind, "sigma": float(sigma),
+                         "applied": "eval", "d_max": 0.0, "ade": _mean(st["clean_ade"])})
             for d in cfg["attack"]["d_max"]:
-                rows.append({"model": model_kind, "smoothing": kind, "sigma": float(sigma), "applied": "eval",
-                             "d_max": float(d), "ade": _mean(st["attacks"][f"{model_kind}:{d:g}"]["ade"])})
-    figs["ade_vs_dmax"] = plots.plot_ade_vs_dmax(rows)
+                rows.append({"model": "base", "protocol": protocol, "smoothing": kind, "sigma": float(sigma),
+                             "applied": "eval", "d_max": float(d),
+                             "ade": _mean(st["attacks"][f"{protocol}:{d:g}"]["ade"])})
+    figs["ade_vs_dmax"] = plots.plot_ade_vs_dmax(rows, split_by="protocol")
     caps["ade_vs_dmax"] = "ADE under the control-action attack, transferred from the base model and adaptive."
     d_top = max(cfg["attack"]["d_max"])
     adv = s["attacks"][f"adaptive:{d_top:g}"]

@@ -94,11 +94,13 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
     _expect(cfg, "attack.iterations", int, lambda v: v >= 0, "an integer >= 0")
     _expect(cfg, "attack.k", int, lambda v: v >= 1, "an integer >= 1")
     _expect(cfg, "attack.eot_draws", int, lambda v: v >= 1, "an integer >= 1")
+    _expect(cfg, "attack.adaptive_step_scale", (int, float), lambda v: v > 0, "a number > 0")
     _expect(cfg, "attack.pgd_radius", num, lambda v: v >= 0, "a whitened radius >= 0")
     _expect(cfg, "attack.pgd_steps", int, lambda v: v >= 0, "an integer >= 0")
     _expect(cfg, "certificate.method", str, lambda v: v in ("percentile", "bounded-mean", "alpha-trim"),
             "'percentile', 'bounded-mean' or 'alpha-trim'")
     _expect(cfg, "certificate.n", int, lambda v: v >= 1, "an integer >= 1")
+    _expect(cfg, "certificate.n_check", int, lambda v: v >= 1, "an integer >= 1")
     _expect(cfg, "certificate.alpha", num, lambda v: 0 < v < 1, "a probability in (0, 1)")
     _expect(cfg, "certificate.band", str, lambda v: v in ("binomial", "dkw"), "'binomial' or 'dkw'")
     _expect(cfg, "certificate.radii", list,

@@ -31,6 +31,7 @@ __all__ = [
     "Certificate",
     "CertificateWarning",
     "check_radii",
+    "draw_plan",
     "noise_description",
     "read_jsonl",
     "sample_summaries",
@@ -95,8 +96,8 @@ def sample_summaries(
     ``smoothing.SmoothedPredictor.draws``), ``f`` is ``predictor`` with its own sampling (``k``
     samples per noisy input) and ``S`` is the mean over the k samples (``summary="mean"``) or the
     single sample (``summary="sample"``, k must be 1). ``chunk_size`` bounds the number of noisy
-    scenes per base-model call (default ``smoothing.smoothed.DEFAULT_CHUNK_SIZE``); the draws are
-    made ``max(1, chunk_size // B)`` copies per scene at a time and reduced to summaries at once,
+    scenes per base-model call (default: the smoother's per-device default, :func:`draw_plan`);
+    the draws are made ``max(1, chunk_size // B)`` copies per scene at a time and reduced to summaries at once,
     so memory stays at about ``chunk_size * k * T * 2`` raw values plus the ``B * n * T * 2``
     summaries, for any n. The draws depend on the seed, B and ``chunk_size`` (not on anything else).
 
@@ -106,12 +107,9 @@ def sample_summaries(
         raise ValueError(f"{where}: summary must be 'mean' or 'sample', got {summary!r}")
     if summary == "sample" and k != 1:
         raise ValueError(f"{where}: summary='sample' uses one base sample per draw (k=1), got k={k}")
-    from smoothing.smoothed import DEFAULT_CHUNK_SIZE
-
-    chunk = DEFAULT_CHUNK_SIZE if chunk_size is None else int(chunk_size)
-    if chunk < 1:
+    if chunk_size is not None and int(chunk_size) < 1:
         raise ValueError(f"{where}: expected chunk_size >= 1 scenes per base-model call, got {chunk_size!r}")
-    block = max(1, min(chunk // scenes.B, n))
+    block, chunk = draw_plan(n, scenes.B, chunk_size, scenes.device)
     smoother = _smoothed(predictor, noise, block, chunk)
     was_training = bool(getattr(predictor, "training", False))
     predictor.eval()  # certify the deployed (evaluation-mode) model
@@ -120,6 +118,22 @@ def sample_summaries(
     finally:
         if was_training:
             predictor.train()
+
+
+def draw_plan(
+    n: int, B: int, chunk_size: int | None = None, device: torch.device | str = "cpu"
+) -> tuple[int, int]:
+    """``(block, chunk)`` of :func:`sample_summaries`: draws per scene made at a time, and the most
+    noisy scenes per base-model call (``chunk_size``, default the smoother's per-device default:
+    ``smoothing.DEFAULT_CPU_CHUNK_SIZE`` on the CPU, ``smoothing.DEFAULT_CHUNK_SIZE`` on an
+    accelerator). ``block = max(1, min(chunk // B, n))``."""
+    from smoothing.smoothed import DEFAULT_CHUNK_SIZE, DEFAULT_CPU_CHUNK_SIZE
+
+    if chunk_size is None:
+        chunk = DEFAULT_CPU_CHUNK_SIZE if torch.device(device).type == "cpu" else DEFAULT_CHUNK_SIZE
+    else:
+        chunk = int(chunk_size)
+    return max(1, min(chunk // B, n)), chunk
 
 
 def _draw_blocks(smoother: Any, scenes: Scenes, n: int, block: int, k: int, summary: str,

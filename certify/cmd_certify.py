@@ -1,62 +1,340 @@
-"""``trajcert certify``: per-scene certificates as JSON lines (resumable, byte-reproducible)."""
+"""``trajcert certify``: per-scene certificates as JSON lines (resumable, byte-reproducible).
+
+Example (L-GAP held-out subjects, the trained CVAE, position noise of 0.25 m)::
+
+    trajcert certify --model runs/lgap-cvae --data lgap --noise pos --sigma 0.25 --n 1000 \\
+        --alpha 0.05 --method percentile --radii 0 0.5 1 2 --out certificates.jsonl
+
+Each scene's line (:meth:`certify.Certificate.records`) is written and flushed as soon as the
+scene is done; ``--resume`` skips the scenes already in ``--out`` (a torn last line is redone);
+``--seed`` fixes every draw (the same seed gives a byte-identical file). The held-out split is the
+one the model was trained with: by default the data set, split and seed recorded in the
+checkpoint (``trajcert train``), overridable with ``--data``, ``--split-seed``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
+from typing import Any
 
 HELP = "compute per-scene certificates and write them as JSON lines"
 
 
+def _probability(name: str):
+    def parse(value: str) -> float:
+        try:
+            v = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{name}: expected a probability in (0, 1), got {value!r}"
+            ) from None
+        if not 0.0 < v < 1.0:
+            raise argparse.ArgumentTypeError(f"{name}: expected a probability in (0, 1), got {value!r}")
+        return v
+
+    return parse
+
+
+def _trim(value: str) -> float:
+    try:
+        v = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--trim: expected a number in [0, 0.5), got {value!r}") from None
+    if not 0.0 <= v < 0.5:
+        raise argparse.ArgumentTypeError(
+            f"--trim: expected the share trimmed from each tail in [0, 0.5), got {value!r}"
+        )
+    return v
+
+
+def _positive_int(name: str):
+    def parse(value: str) -> int:
+        try:
+            v = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {value!r}") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {value!r}")
+        return v
+
+    return parse
+
+
+def _nonnegative(name: str, strict: bool = False):
+    def parse(value: str) -> float:
+        try:
+            v = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a number, got {value!r}") from None
+        if not math.isfinite(v) or v < 0 or (strict and v == 0):
+            raise argparse.ArgumentTypeError(
+                f"{name}: expected a finite number {'>' if strict else '>='} 0, got {value!r}"
+            )
+        return v
+
+    return parse
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True,
-                        help="checkpoint directory (trajcert train --out DIR), or 'cv' for constant velocity")
-    parser.add_argument("--data", default="synthetic", help="synthetic | lgap | eth:<scene> (default synthetic)")
-    parser.add_argument("--split", default="test", choices=["test", "train"],
-                        help="which side of the held-out split to certify (default test)")
-    parser.add_argument("--noise", choices=["pos", "ctrl"], default="pos")
-    parser.add_argument("--sigma", type=float, default=0.25, help="noise sigma in metres (position-matched)")
-    parser.add_argument("--n", type=int, default=1000, help="noise draws per scene (default 1000)")
-    parser.add_argument("--alpha", type=float, default=0.05, help="failure probability (default 0.05)")
-    parser.add_argument("--method", choices=["percentile", "bounded-mean", "alpha-trim"], default="percentile")
-    parser.add_argument("--radii", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0],
-                        help="whitened radii rho (metres / sigma for position noise)")
-    parser.add_argument("--band", choices=["binomial", "dkw"], default="dkw", help="percentile: joint band")
-    parser.add_argument("--max-scenes", type=int, default=None, help="certify only the first N scenes")
-    parser.add_argument("--seed", type=int, default=0, help="seed; same seed gives a byte-identical file")
-    parser.add_argument("--out", default="certificates.jsonl")
-    parser.add_argument("--resume", action="store_true", help="skip scenes already in --out")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = parser.add_argument_group("model and data")
+    g.add_argument(
+        "--model",
+        required=True,
+        help="checkpoint directory (trajcert train --out DIR), or 'cv' for constant velocity",
+    )
+    g.add_argument(
+        "--data",
+        default=None,
+        help="synthetic | lgap | eth:<scene> (default: the checkpoint's, else synthetic)",
+    )
+    g.add_argument(
+        "--split-seed",
+        type=int,
+        default=None,
+        help="seed of the held-out split (and of the synthetic data); default: the checkpoint's "
+        "training seed, else 0",
+    )
+    g.add_argument(
+        "--split",
+        default="test",
+        choices=["test", "train"],
+        help="which side of the held-out split to certify (default %(default)s)",
+    )
+    g.add_argument(
+        "--max-scenes",
+        type=_positive_int("--max-scenes"),
+        default=None,
+        help="certify only the first N scenes of the split",
+    )
+    g = parser.add_argument_group("certificate")
+    g.add_argument(
+        "--method",
+        choices=["percentile", "bounded-mean", "alpha-trim"],
+        default="percentile",
+        help="percentile (Chiang et al.), bounded-mean (Salman et al.) or alpha-trim (Rekavandi et al.) "
+        "(default %(default)s)",
+    )
+    g.add_argument(
+        "--noise",
+        choices=["pos", "ctrl"],
+        default="pos",
+        help="pos: PositionNoise(sigma); ctrl: ControlNoise(sigma, order=2) (default %(default)s)",
+    )
+    g.add_argument(
+        "--sigma",
+        type=_nonnegative("--sigma", strict=True),
+        default=0.25,
+        help="noise sigma in metres (position-matched) (default %(default)s)",
+    )
+    g.add_argument(
+        "--n",
+        type=_positive_int("--n"),
+        default=1000,
+        help="noise draws per scene (alpha-trim: the estimation draws n_tr) (default %(default)s)",
+    )
+    g.add_argument(
+        "--alpha",
+        type=_probability("--alpha"),
+        default=0.05,
+        help="failure probability of the certificate (alpha-trim: beta) (default %(default)s)",
+    )
+    g.add_argument(
+        "--radii",
+        type=_nonnegative("--radii"),
+        nargs="+",
+        default=[0.0, 0.25, 0.5, 0.75, 1.0],
+        help="whitened radii rho (metres / sigma for position noise) (default %(default)s)",
+    )
+    g.add_argument(
+        "--k",
+        type=_positive_int("--k"),
+        default=None,
+        help="base samples per draw averaged into one summary (default: 20 for percentile and "
+        "bounded-mean, 1 for alpha-trim)",
+    )
+    g.add_argument(
+        "--band",
+        choices=["binomial", "dkw"],
+        default="dkw",
+        help="percentile: joint band over radii (default %(default)s)",
+    )
+    g.add_argument(
+        "--p",
+        type=_probability("--p"),
+        default=0.5,
+        help="percentile: the percentile certified (default %(default)s)",
+    )
+    g.add_argument(
+        "--confidence",
+        choices=["hoeffding", "bernstein"],
+        default="hoeffding",
+        help="bounded-mean: confidence bound (default %(default)s)",
+    )
+    g.add_argument(
+        "--v-max",
+        type=_nonnegative("--v-max", strict=True),
+        default=20.0,
+        help="bounded-mean: speed (m/s) of the output range fixed before sampling (default %(default)s)",
+    )
+    g.add_argument(
+        "--trim",
+        type=_trim,
+        default=0.1,
+        help="alpha-trim: share trimmed from each tail (default %(default)s)",
+    )
+    g.add_argument(
+        "--P",
+        type=_probability("--P"),
+        default=0.9,
+        help="alpha-trim: probability that the deployment smoother stays in the accepted box "
+        "(default %(default)s)",
+    )
+    g.add_argument(
+        "--eps-y",
+        type=_nonnegative("--eps-y", strict=True),
+        default=1.0,
+        help="alpha-trim: half-width (m) of the accepted box (default %(default)s)",
+    )
+    g.add_argument(
+        "--n0",
+        type=_positive_int("--n0"),
+        default=None,
+        help="alpha-trim: selection draws fixing the box centre (default max(10, n // 10))",
+    )
+    g.add_argument(
+        "--n-deploy",
+        type=_positive_int("--n-deploy"),
+        default=100,
+        help="alpha-trim: draws of the deployment smoother (default %(default)s)",
+    )
+    g = parser.add_argument_group("run")
+    g.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of every draw; the same seed gives a byte-identical file (default %(default)s)",
+    )
+    g.add_argument(
+        "--out",
+        default="certificates.jsonl",
+        help="output JSON-lines file (one line per scene) (default %(default)s)",
+    )
+    g.add_argument("--resume", action="store_true", help="skip the scenes already in --out (same settings)")
+    g.add_argument(
+        "--chunk-size",
+        type=_positive_int("--chunk-size"),
+        default=None,
+        help="noisy scenes per base-model call (default: the smoother's per-device default)",
+    )
+    g.add_argument("--threads", type=_positive_int("--threads"), default=None, help="torch CPU threads")
+    g.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
 
 
-def run(args: argparse.Namespace) -> int:
-    import torch
+def _options(args: argparse.Namespace) -> dict[str, Any]:
+    opts: dict[str, Any] = {"chunk_size": args.chunk_size}
+    if args.k is not None:
+        opts["k"] = args.k
+    if args.method == "percentile":
+        opts.update(band=args.band, p=args.p)
+    elif args.method == "bounded-mean":
+        opts.update(confidence=args.confidence, v_max=args.v_max)
+    else:
+        opts.update(trim=args.trim, P=args.P, eps_y=args.eps_y, n_deploy=args.n_deploy)
+        if args.n0 is not None:
+            opts["n0"] = args.n0
+    return opts
 
-    from certify.runner import certify_to_jsonl
-    from smoothing import ControlNoise, PositionNoise
-    from trajectories.datasets import default_data
+
+def _model_and_split(args: argparse.Namespace) -> tuple[Any, str, int, str]:
+    """(model in eval mode, data name, split seed, split kind) — the checkpoint's unless overridden."""
     from trajectories.predictors import ConstantVelocity
     from trajectories.training import load_checkpoint
 
-    torch.manual_seed(args.seed)
+    extra: dict[str, Any] = {}
     if args.model == "cv":
         model = ConstantVelocity()
     else:
-        model, _ = load_checkpoint(args.model)
+        try:
+            model, spec = load_checkpoint(args.model)
+        except ValueError as err:
+            raise SystemExit(f"trajcert certify: {err}") from None
+        extra = spec.get("extra", {}) or {}
+    data = args.data or extra.get("data") or "synthetic"
+    if args.data and extra.get("data") and args.data != extra["data"]:
+        print(
+            f"trajcert certify: note: the model was trained on {extra['data']!r}, "
+            f"certifying on {args.data!r}",
+            file=sys.stderr,
+        )
+    split_seed = args.split_seed if args.split_seed is not None else int(extra.get("seed", 0))
+    split = extra.get("split", "group") if data == extra.get("data") else "group"
     model.eval()
-    train, test = default_data(args.data, seed=args.seed)
+    return model, data, split_seed, split
+
+
+def run(args: argparse.Namespace) -> int:
+    import warnings
+
+    import torch
+
+    from certify.certificate import CertificateWarning
+    from certify.runner import certify_to_jsonl
+    from smoothing import ControlNoise, PositionNoise
+    from trajectories.datasets import default_data
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    options = _options(args)
+    model, data, split_seed, split = _model_and_split(args)
+    try:
+        train, test = default_data(data, seed=split_seed, split=split)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"trajcert certify: --data {data}: {err}") from None
     scenes = test if args.split == "test" else train
     if args.max_scenes is not None:
         scenes = scenes[: args.max_scenes]
     noise = PositionNoise(args.sigma) if args.noise == "pos" else ControlNoise(args.sigma, order=2)
-    options = {"band": args.band} if args.method == "percentile" else {}
-    n_abstain = 0
-    count = 0
-    for cert in certify_to_jsonl(args.method, model, scenes, noise, Path(args.out), radii=list(args.radii),
-                                 n=args.n, alpha=args.alpha, seed=args.seed, options=options,
-                                 resume=args.resume, progress=not args.quiet):
-        count += 1
-        n_abstain += int(cert.abstain.all())
-    print(f"certified {count} scene(s) into {args.out} ({n_abstain} abstained at every radius)", file=sys.stderr)
+    n_abstain_all = n_abstain_any = count = 0
+    needed: list[float] = []
+    runs = certify_to_jsonl(
+        args.method,
+        model,
+        scenes,
+        noise,
+        Path(args.out),
+        radii=list(args.radii),
+        n=args.n,
+        alpha=args.alpha,
+        seed=args.seed,
+        options=options,
+        resume=args.resume,
+        progress=not args.quiet,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", CertificateWarning)
+        try:
+            for cert in runs:
+                count += 1
+                n_abstain_all += int(cert.abstain.all())
+                n_abstain_any += int(cert.abstain.any())
+                wanted = cert.n_needed[cert.abstain]
+                needed.extend(float(v) for v in wanted if math.isfinite(v))
+        except ValueError as err:  # bad input or a model returning NaN: a clear message, no traceback
+            raise SystemExit(f"trajcert certify: {err}") from None
+    print(
+        f"trajcert certify: certified {count} new scene(s) of {scenes.B} ({data}, {args.split} split, "
+        f"split seed {split_seed}) into {args.out}; {n_abstain_any} abstained at some radius, "
+        f"{n_abstain_all} at every radius",
+        file=sys.stderr,
+    )
+    if needed:
+        print(
+            f"trajcert certify: warning: n={args.n} is too small for some radii at alpha={args.alpha}; "
+            f"up to n={max(needed):g} draws would be needed (see n_needed in the lines)",
+            file=sys.stderr,
+        )
     return 0

@@ -30,7 +30,9 @@ use it), and one noisy-trained model per (smoothing, sigma) for the "train & eva
 
 Every random stream is a ``torch.Generator`` seeded from the config seed and the cell's identity
 (not from the order of computation), so an interrupted and resumed run gives the same numbers as
-an uninterrupted one.
+an uninterrupted one. Evaluation uses common random numbers: all cells of one table row (one
+model and setting; every d_max, both protocols) share one evaluation seed, so for each scene the
+same smoothing noise and base-model samples are drawn on the clean and on the attacked past.
 """
 
 from __future__ import annotations
@@ -199,7 +201,8 @@ SCHEMA: dict[str | None, dict[str, _Spec]] = {
     },
     "adaptive": {
         "n": _int(20, 1),
-        "eot_draws": _int(1, 1),
+        "eot_draws": _int(20, 1),
+        "k": _int(4, 1),
     },
     "eval": {
         "k": _int(20, 6),
@@ -790,7 +793,7 @@ class Experiment:
             options = dict(acfg["options"])
             options.update(iterations=acfg["iterations"], k=acfg["k"])
             if attacked.smoothing != "none":
-                options["eot_draws"] = self.config["adaptive"]["eot_draws"]
+                options.update(eot_draws=self.config["adaptive"]["eot_draws"], k=self.config["adaptive"]["k"])
             if "a_max" not in options:
                 options["a_max"] = self.a_max
             seed = _seed(self.config["seed"], "attack", name, attacked.tag, float(d_max), start)
@@ -841,8 +844,10 @@ class Experiment:
             row.update(attack_ade=None, max_displacement_mean=0.0, max_displacement_max=0.0,
                        n_violated=0, n_reset=0, n_infeasible=0)
         predictor = self.predictor(cell.model, cell.setting)
-        # the protocol is not part of the seed: clean cells of both tables coincide
-        gen = _generator(_seed(ecfg["seed"], "eval", cell.model, cell.setting.tag, float(cell.d_max)))
+        # common random numbers: every cell of a row (both protocols, every d_max) draws the same
+        # smoothing noise and base samples for the same scene, so that differences between cells
+        # reflect the attack rather than Monte Carlo noise (and clean cells of both tables coincide)
+        gen = _generator(_seed(ecfg["seed"], "eval", cell.model, cell.setting.tag))
         ades, mins, fdes = [], [], []
         with torch.no_grad():
             for s in range(0, scenes.B, ecfg["batch_size"]):

@@ -6,7 +6,9 @@ import os
 from pathlib import Path
 
 import pytest
-import torch
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its OpenMP threads
+import torch  # noqa: E402
 
 torch.set_num_threads(int(os.environ.get("TRAJCERT_TEST_THREADS", "2")))
 

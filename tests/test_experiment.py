@@ -27,6 +27,18 @@ from certify.experiment import (
 TABLES = ("table_transfer.md", "table_adaptive.md", "table_transfer.tex", "table_adaptive.tex")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """The smoke models are tiny: one torch thread is as fast and does not thrash a shared CPU
+    (with 2 threads on a loaded 2-core machine a smoke run took 10x longer). Restored afterwards."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """One complete smoke run through the CLI: its folder, config, wall time."""
@@ -193,6 +205,7 @@ def test_paper_config_is_the_study_grid() -> None:
     assert cfg["grid"]["applied"] == ["eval", "train_eval"]
     assert cfg["smoothing"]["n"] == 20 and cfg["smoothing"]["noise_initial_state"] is False
     assert cfg["attack"]["iterations"] == 100 and cfg["attack"]["k"] == 20
+    assert cfg["attack"]["options"]["region"] == "polyline"  # the study's constraint
     assert len(settings(cfg)) == 13
 
 
@@ -210,3 +223,62 @@ def test_render_table_marks_ties_and_missing_cells() -> None:
     assert body[1][:3] == ["position", "0.5", "eval"]
     tex = render_table(rows, cfg, "transfer", "tex")
     assert tex.count("\\textbf{1.000}") == 2 and "--" in tex
+
+
+def _tiny_cv_config(**data: object) -> dict:
+    """Constant velocity (nothing to train) on synthetic scenes: a fast check of the protocols."""
+    return {
+        "name": "tiny", "data": {"name": "synthetic", "n_synthetic": 48, "max_test_scenes": 4, **data},
+        "models": {"names": ["cv"], "cv": {"spread": 0.5}},
+        "grid": {"smoothing": ["none", "pos"], "sigma": [0.5], "applied": ["eval"], "d_max": [0.0, 0.5]},
+        "smoothing": {"n": 3}, "attack": {"iterations": 2, "k": 3}, "adaptive": {"n": 2, "eot_draws": 5, "k": 2},
+        "eval": {"k": 6},
+    }
+
+
+def test_transfer_attacks_the_base_model_and_adaptive_the_smoothed_one(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    import attacks
+    from smoothing import PositionNoise, SmoothedPredictor
+    from trajectories.predictors import ConstantVelocity
+
+    built = []
+    original = attacks.ControlActionAttack.__init__
+
+    def recording(self, predictor, d_max, **kwargs):
+        built.append((predictor, d_max, kwargs))
+        original(self, predictor, d_max, **kwargs)
+
+    monkeypatch.setattr(attacks.ControlActionAttack, "__init__", recording)
+    stats = run_experiment(_tiny_cv_config(), tmp_path, progress=False)
+    assert stats["cells_computed"] == 2 * 2 * 2  # protocols x rows x d_max
+    # one attack on the base model (shared by the transfer rows and the unsmoothed adaptive row),
+    # one on the smoothed model; none at d_max = 0
+    assert len(built) == 2
+    (base, d0, kw0), (smoothed, d1, kw1) = built
+    assert isinstance(base, ConstantVelocity) and d0 == 0.5 and kw0["k"] == 3 and "eot_draws" not in kw0
+    assert isinstance(smoothed, SmoothedPredictor) and d1 == 0.5
+    assert isinstance(smoothed.noise, PositionNoise) and smoothed.noise.sigma == 0.5 and smoothed.n == 2
+    assert kw1["eot_draws"] == 5 and kw1["k"] == 2 and kw1["iterations"] == 2
+    assert kw0["seed"] != kw1["seed"]
+    rows = {experiment._row_key(r): r for r in read_results(tmp_path / "results.csv")}
+    transfer = rows[Cell("transfer", "cv", Setting("pos", 0.5, "eval"), 0.5).key]
+    adaptive = rows[Cell("adaptive", "cv", Setting("pos", 0.5, "eval"), 0.5).key]
+    base_row = rows[Cell("transfer", "cv", Setting("none"), 0.5).key]
+    assert transfer["attack_ade"] == base_row["attack_ade"]  # the transferred attack's own score
+    assert adaptive["attack_ade"] != transfer["attack_ade"]
+
+
+def test_split_none_evaluates_on_the_training_data(tmp_path: Path) -> None:
+    from trajectories.datasets import default_data
+
+    cfg = load_config(_tiny_cv_config(max_test_scenes=0, split="none"))
+    ex = experiment.Experiment(cfg, tmp_path, progress=False)
+    train, test = ex.data
+    full, _ = default_data("synthetic", seed=0, n_synthetic=48, split="none")
+    assert train.B == test.B == full.B == 48
+    grouped = experiment.Experiment(load_config(_tiny_cv_config(max_test_scenes=0)), tmp_path / "g",
+                                    progress=False)
+    g_train, g_test = grouped.data
+    assert g_train.B + g_test.B == 48
+    assert not set(g_train.group_id.tolist()) & set(g_test.group_id.tolist())

@@ -212,3 +212,14 @@ def test_cli_train_with_smoothing_records_the_noise(tmp_path):
     assert info["extra"]["noise"] == {"kind": "position", "sigma": 0.1}
     with pytest.raises(SystemExit, match="--sigma"):
         main(["train", "--data", "synthetic", "--model", "cv", "--smoothing", "ctrl", "--out", str(tmp_path / "x")])
+
+
+def test_cosine_schedule_and_bad_arguments():
+    scenes = tiny_scenes(B=8)
+    model = build_model("multimodal", seed=0, hidden=8, heads=2, layers=1)
+    history = train(model, scenes, epochs=2, batch_size=4, lr_schedule="cosine", progress=False)
+    assert len(history["epoch"]) == 2
+    with pytest.raises(ValueError, match="lr_schedule"):
+        train(model, scenes, epochs=1, lr_schedule="warp", progress=False)
+    with pytest.raises(ValueError, match="batch_size"):
+        train(model, scenes, epochs=1, batch_size=0, progress=False)

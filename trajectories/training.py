@@ -16,8 +16,9 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -26,7 +27,7 @@ from trajectories import metrics
 from trajectories.predictors.base import Predictor, build
 from trajectories.scene import Scenes
 
-__all__ = ["train", "evaluate", "save_checkpoint", "load_checkpoint", "build_model", "Noise"]
+__all__ = ["Noise", "build_model", "evaluate", "load_checkpoint", "save_checkpoint", "train"]
 
 #: ``noise(scenes, generator) -> Scenes``: same B, a noisy target past (e.g. ``smoothing.PositionNoise``)
 Noise = Callable[[Scenes, torch.Generator], Scenes]
@@ -134,7 +135,7 @@ def train(
     Gradients are clipped to the L2 norm ``grad_clip`` (None: no clipping). ``lr_schedule``:
     ``"constant"``, or ``"cosine"`` (cosine decay per batch from ``lr`` to ``lr / 20`` over the
     run, which steadies the final model). After every epoch the
-    validation metrics of :func:`evaluate` (k = ``val_k``, fixed seed) are recorded when
+    validation metrics of :func:`evaluate` (k = ``val_k``, a generator seeded by ``seed``) are recorded when
     ``val_scenes`` is given; they are reported, never used to pick a model.
 
     ``log``: a callable receiving each epoch's record, or a path of a JSON-lines file written
@@ -156,7 +157,6 @@ def train(
     opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
     shuffle = torch.Generator().manual_seed(seed)
     noise_gen = torch.Generator().manual_seed(seed + 1)
-    eval_seed = seed + 2
     n_batches = math.ceil(train_scenes.B / batch_size)
     scheduler = None
     if lr_schedule == "cosine":
@@ -194,7 +194,7 @@ def train(
                         bar.set_postfix(epoch=epoch, loss=f"{total / seen:.4f}")
                 record: dict[str, Any] = {"epoch": epoch, "train_loss": total / max(seen, 1)}
                 if val_scenes is not None:
-                    val = evaluate(model, val_scenes, k=val_k, generator=torch.Generator().manual_seed(eval_seed))
+                    val = evaluate(model, val_scenes, k=val_k, generator=torch.Generator().manual_seed(seed))
                     record.update(val_ade=val["ade"], val_min_ade=val["min_ade"], val_fde=val["fde"])
                     if bar is not None:
                         bar.set_postfix(epoch=epoch, loss=f"{record['train_loss']:.4f}",

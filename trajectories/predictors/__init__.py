@@ -5,4 +5,4 @@ from trajectories.predictors.constant_velocity import ConstantVelocity
 from trajectories.predictors.cvae import CVAE
 from trajectories.predictors.multimodal import MultiModal
 
-__all__ = ["Predictor", "ConstantVelocity", "CVAE", "MultiModal", "REGISTRY", "build", "register"]
+__all__ = ["CVAE", "REGISTRY", "ConstantVelocity", "MultiModal", "Predictor", "build", "register"]

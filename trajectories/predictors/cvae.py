@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from trajectories.predictors import features as feat
@@ -211,7 +210,7 @@ class CVAE(Predictor):
         enc = self.encode(scenes)
         c = enc["c"]
         y, mask = feat.future_local(scenes, enc["frame"], self.horizon)
-        y, mask = y.to(c.dtype), mask
+        y = y.to(c.dtype)
         T = y.shape[1]
         B = c.shape[0]
         log_p = torch.log_softmax(self.prior(c), dim=-1)

@@ -12,7 +12,7 @@ velocities, ``u = sum_t w_t v_t / sum_t w_t`` with ``w_t = exp(-(t_0 - t) / tau)
 ``|u| < v_min`` (a standing or crawling target, most L-GAP targets while they wait) the heading
 is ill-defined; the frame then keeps the world orientation (rotation 0) and
 :attr:`TargetFrame.valid` is False, which the models receive as an input flag. Gradients of the
-heading are therefore bounded by ``1 / (v_min dt sum w)`` instead of exploding on jitter.
+heading are therefore of order at most ``1 / (v_min dt)`` instead of exploding on jitter.
 
 Scaled features use ``asinh(x / scale)``: linear for small values, logarithmic for the huge
 velocities and accelerations that position noise of a few decimetres produces at dt = 0.1 s.
@@ -28,19 +28,19 @@ from torch import Tensor
 from trajectories.scene import Scenes
 
 __all__ = [
-    "TargetFrame",
-    "target_frame",
-    "initial_state",
-    "target_features",
-    "agent_features",
-    "other_agents",
-    "scaled",
-    "context_features",
-    "unicycle_rollout",
-    "future_local",
-    "TARGET_FEATURES",
     "AGENT_FEATURES",
     "CONTEXT_FEATURES",
+    "TARGET_FEATURES",
+    "TargetFrame",
+    "agent_features",
+    "context_features",
+    "future_local",
+    "initial_state",
+    "other_agents",
+    "scaled",
+    "target_features",
+    "target_frame",
+    "unicycle_rollout",
 ]
 
 #: number of per-step target features from :func:`target_features`

@@ -1,0 +1,322 @@
+"""Certified versus empirical (certify/empirical.py) on the analytic ConstantVelocity model.
+
+ConstantVelocity is linear in the past: output coordinate j (step t, axis d) is
+``z_j = (1 + t) p_{H-1,d} - t p_{H-2,d}`` (dt cancels), a linear map with row norm
+``||W_j|| = sqrt((1 + t)^2 + t^2)``). Under position noise z_j is exactly Gaussian, so the worst
+perturbation of whitened norm rho for coordinate j moves its smoothed median (and mean) by
+``rho * sigma * ||W_j||`` along ``W_j`` — the attack below sits exactly on the certificate's edge
+for that coordinate, the hardest case for the inside-the-certificate rate.
+
+Each statistical test certifies B independent copies of one scene in one batch (every copy gets
+its own noise) and compares the share of copies whose re-estimated output leaves the certified box
+with alpha (or 1 - (1 - beta) P) plus three standard errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from statsmodels.stats.proportion import proportion_confint
+
+from certify import alpha_trimming_certificate, bounded_mean_certificate, percentile_certificate
+from certify.empirical import EmpiricalCheck, compare_attack, radius_indices, reestimate_seed, summarise
+from smoothing import ControlNoise, PositionNoise
+from trajectories.predictors import ConstantVelocity
+from trajectories.scene import Scenes
+
+SIGMA = 0.25
+H, T = 6, 3
+
+
+def _scenes(B: int) -> Scenes:
+    """B copies of one straight-line scene (target at (3, 1) m/s); future = the CV prediction + 0.3 m."""
+    dt = 0.1
+    t = torch.arange(H, dtype=torch.float32) * dt
+    past = torch.stack([1.0 + 3.0 * t, -2.0 + 1.0 * t], dim=-1).expand(B, 1, H, 2).clone()
+    steps = torch.arange(1, T + 1, dtype=torch.float32) * dt
+    fut = past[:, :, -1:, :] + steps[None, None, :, None] * torch.tensor([3.0, 1.0]) + 0.3
+    return Scenes(past=past, future=fut, dt=dt, target=0, scene_id=torch.arange(B))
+
+
+def _worst_attack(scenes: Scenes, rho: float, step: int = T, axis: int = 0) -> torch.Tensor:
+    """Perturbed target past [B, H, 2] of whitened norm rho moving output (step, axis) the most."""
+    w = torch.tensor([1.0 + step, -float(step)], dtype=torch.float64)
+    w = w / w.norm()
+    past = scenes.target_past.double().clone()
+    past[:, -1, axis] += rho * SIGMA * w[0]
+    past[:, -2, axis] += rho * SIGMA * w[1]
+    return past
+
+
+def _limit(rate: float, reps: int) -> float:
+    """Smallest acceptable inside rate: rate - 3 standard errors."""
+    return rate - 3 * math.sqrt(rate * (1 - rate) / reps)
+
+
+CV = ConstantVelocity()
+NOISE = PositionNoise(SIGMA)
+CHUNK = 8192  # noisy scenes per call: ConstantVelocity is cheap, large calls are fastest
+
+
+def _certificate(method: str, scenes: Scenes, radii, seed: int = 0):
+    if method == "percentile":
+        return percentile_certificate(
+            CV, scenes, NOISE, radii, n=400, alpha=0.1, k=1, band="dkw", seed=seed, chunk_size=CHUNK
+        )
+    if method == "bounded-mean":
+        return bounded_mean_certificate(
+            CV, scenes, NOISE, radii, n=400, alpha=0.1, k=1, v_max=20.0, seed=seed, chunk_size=CHUNK
+        )
+    return alpha_trimming_certificate(
+        CV,
+        scenes,
+        NOISE,
+        n0=100,
+        n_tr=400,
+        beta=0.1,
+        eps_y=4.0,
+        trim=0.1,
+        n_deploy=100,
+        P=0.9,
+        radii=radii,
+        seed=seed,
+        chunk_size=CHUNK,
+    )
+
+
+# ---------------------------------------------------------------------------- statistical checks
+
+
+@pytest.mark.parametrize("method", ["percentile", "bounded-mean", "alpha-trimming"])
+def test_worst_case_attack_within_the_radius_is_covered_and_inside_at_the_expected_rate(method: str) -> None:
+    B = 300
+    scenes = _scenes(B)
+    radii = [0.0, 0.25, 0.5, 1.0]
+    cert = _certificate(method, scenes, radii)
+    rho = 0.5 * (1 - 1e-4)  # just inside the grid radius 0.5 (exactly 0.5 could round above it)
+    if method == "alpha-trimming":
+        radius = cert.per_scene["radius"]
+        assert np.median(radius) > 0.3, "the accepted box should certify a useful radius here"
+        rho = 0.25 * (1 - 1e-4)
+    attacked = _worst_attack(scenes, rho)
+    check = compare_attack(
+        cert, CV, NOISE, scenes, attacked.float(), label="worst", n_reestimate=3000, chunk_size=CHUNK
+    )
+    np.testing.assert_allclose(check.rho_adv, rho, rtol=1e-5)
+    if method != "alpha-trimming":
+        assert check.covered.all() and (check.radius_index == radii.index(0.5)).all()
+        assert check.expected_inside_rate == pytest.approx(0.9)
+    else:
+        np.testing.assert_array_equal(check.covered, cert.per_scene["radius"] >= check.rho_adv)
+        assert check.covered.mean() > 0.9
+        assert check.expected_inside_rate == pytest.approx(0.9 * 0.9)
+    rate, _, _, n_cov = check.inside_rate()
+    assert n_cov == int(check.covered.sum())
+    assert rate >= _limit(check.expected_inside_rate, n_cov), check.summary()
+    # the bound holds wherever the output is inside the box
+    both = check.covered & check.inside
+    assert (check.empirical_ade[both] <= check.certified_ade[both] + 1e-9).all()
+    assert np.isnan(check.certified_ade[~check.covered]).all()
+
+
+def test_the_check_detects_a_certificate_that_claims_too_large_a_radius() -> None:
+    """Negative control: relabel the radius-0 boxes as radius 0.5; the worst attack at 0.5 leaves them."""
+    B = 100
+    scenes = _scenes(B)
+    cert = _certificate("percentile", scenes, [0.0, 1.0])
+    wrong = dataclasses.replace(cert, radii=np.array([0.5, 1.5]), radii_m=None)
+    check = compare_attack(
+        wrong,
+        CV,
+        NOISE,
+        scenes,
+        _worst_attack(scenes, 0.5 * (1 - 1e-4)).float(),
+        n_reestimate=1000,
+        chunk_size=CHUNK,
+    )
+    assert check.covered.all()
+    assert check.inside_rate()[0] < 0.2  # far below 1 - alpha: the check has power
+    honest = compare_attack(
+        cert,
+        CV,
+        NOISE,
+        scenes,
+        _worst_attack(scenes, 0.5 * (1 - 1e-4)).float(),
+        n_reestimate=1000,
+        chunk_size=CHUNK,
+    )
+    assert (honest.radius_index == 1).all() and honest.inside.mean() > 0.9
+
+
+# ---------------------------------------------------------------------------- coverage, abstention, radii
+
+
+@pytest.mark.parametrize("method", ["percentile", "bounded-mean", "alpha-trimming"])
+def test_an_attack_beyond_the_grid_is_not_covered(method: str) -> None:
+    scenes = _scenes(8)
+    cert = _certificate(method, scenes, [0.0, 0.25, 0.5])
+    check = compare_attack(cert, CV, NOISE, scenes, _worst_attack(scenes, 3.0).float(), n_reestimate=200)
+    assert not check.covered.any() and not check.inside.any()
+    assert np.isnan(check.certified_ade).all() and np.isfinite(check.empirical_ade).all()
+    s = check.summary()
+    assert s["n_covered"] == 0 and s["covered_rate"] == 0.0 and math.isnan(s["inside_rate"])
+    if method != "alpha-trimming":
+        assert (check.radius_index == -1).all()
+
+
+def test_alpha_trimming_covers_up_to_each_scenes_certified_radius_between_grid_points() -> None:
+    scenes = _scenes(40)
+    cert = _certificate("alpha-trimming", scenes, [0.0, 2.0])
+    radius = cert.per_scene["radius"]
+    assert (radius > 0.2).all() and (radius < 2.0).all()
+    check = compare_attack(cert, CV, NOISE, scenes, _worst_attack(scenes, 0.2).float())
+    assert (
+        check.covered.all() and (check.radius_index == 1).all()
+    )  # the grid radius 2 abstains, A still covers
+    eps = 4.0
+    box_ade = np.sqrt(2) * eps  # a box of half-width eps per axis centred on the truth would give this
+    assert np.isfinite(check.certified_ade).all() and (check.certified_ade >= eps).all()
+    assert (check.certified_ade < box_ade + 3.0).all()
+
+
+def test_abstained_radius_is_not_covered() -> None:
+    scenes = _scenes(4)
+    with pytest.warns(UserWarning, match="abstaining"):
+        cert = percentile_certificate(CV, scenes, NOISE, [0.0, 4.0], n=30, alpha=0.1, k=1, band="dkw")
+    assert cert.abstain[:, 1].all() and not cert.abstain[:, 0].any()
+    check = compare_attack(cert, CV, NOISE, scenes, _worst_attack(scenes, 1.0).float(), n_reestimate=50)
+    assert (check.radius_index == 1).all() and not check.covered.any()
+    none = compare_attack(cert, CV, NOISE, scenes, scenes.target_past, n_reestimate=50)
+    assert none.covered.all() and (none.rho_adv == 0).all() and (none.radius_index == 0).all()
+
+
+def test_radius_indices_edge_cases() -> None:
+    radii = np.array([0.5, 0.0, 1.0, 0.5])  # unsorted, with a duplicate
+    rho = np.array([0.0, 0.3, 0.5, np.nextafter(0.5, 1.0), 1.0, 1.0 + 1e-12, np.inf, np.nan])
+    np.testing.assert_array_equal(radius_indices(radii, rho), [1, 0, 0, 2, 2, -1, -1, -1])
+    assert radius_indices([0.25], [0.1]).tolist() == [0]  # below the smallest radius: the smallest
+    assert radius_indices([0.25], np.zeros(0)).shape == (0,)
+    with pytest.raises(ValueError, match="rho >= 0"):
+        radius_indices([0.0, 1.0], [-0.1])
+    with pytest.raises(ValueError, match="non-empty grid"):
+        radius_indices([], [0.1])
+    with pytest.raises(ValueError, match="finite radii"):
+        radius_indices([0.0, np.inf], [0.1])
+
+
+# ---------------------------------------------------------------------------- summaries and error bars
+
+
+def test_summary_rates_and_clopper_pearson_error_bars() -> None:
+    B = 50
+    covered = np.arange(B) < 40
+    inside = covered & (np.arange(B) % 10 != 3)  # 4 of the 40 covered scenes leave the box
+    emp = np.linspace(0.1, 1.0, B)
+    cert = np.where(covered, emp * 2, np.nan)
+    check = EmpiricalCheck(
+        label="t",
+        rho_adv=np.linspace(0, 2, B),
+        radius_index=np.zeros(B, int),
+        covered=covered,
+        inside=inside,
+        empirical_ade=emp,
+        certified_ade=cert,
+        alpha=0.05,
+    )
+    rate, lo, hi, n = check.inside_rate()
+    assert (rate, n) == (36 / 40, 40)
+    np.testing.assert_allclose([lo, hi], proportion_confint(36, 40, alpha=0.05, method="beta"))
+    s = check.summary(confidence=0.9)
+    np.testing.assert_allclose(s["inside_rate_ci"], proportion_confint(36, 40, alpha=0.1, method="beta"))
+    np.testing.assert_allclose(s["covered_rate_ci"], proportion_confint(40, 50, alpha=0.1, method="beta"))
+    assert s["covered_rate"] == 0.8 and s["violations"] == 4 and s["expected_inside_rate"] == 0.95
+    assert s["tightness_median"] == pytest.approx(0.5)
+    assert s["rho_adv_median"] == pytest.approx(1.0)
+    # exact at the edges: all inside gives an upper bound of exactly 1
+    full = dataclasses.replace(check, inside=covered.copy())
+    assert full.inside_rate()[2] == 1.0 and full.inside_rate()[0] == 1.0
+    assert summarise([check, full])[1]["violations"] == 0
+    recs = check.records()
+    assert (
+        len(recs) == B
+        and recs[4]["inside"] is True
+        and recs[3]["inside"] is False
+        and recs[45]["covered"] is False
+    )
+
+
+# ---------------------------------------------------------------------------- input checks, seeds
+
+
+def test_bad_inputs_raise_clear_errors() -> None:
+    scenes = _scenes(3)
+    cert = _certificate("percentile", scenes, [0.0, 0.5])
+    with pytest.raises(ValueError, match=r"\[B=3, H=6, 2\]"):
+        compare_attack(cert, CV, NOISE, scenes, scenes.target_past[:, :-1])
+    with pytest.raises(ValueError, match="B=3"):
+        compare_attack(cert, CV, NOISE, scenes[:2], scenes.target_past[:2])
+    with pytest.raises(ValueError, match="same noise"):
+        compare_attack(cert, CV, PositionNoise(0.5), scenes, scenes.target_past)
+    with pytest.raises(ValueError, match="same noise"):
+        compare_attack(cert, CV, ControlNoise(SIGMA, order=2), scenes, scenes.target_past)
+    shuffled = scenes[[1, 0, 2]]
+    with pytest.raises(ValueError, match="scene 0 has scene_id 1"):
+        compare_attack(cert, CV, NOISE, shuffled, shuffled.target_past)
+    bad = scenes.target_past.clone()
+    bad[2, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="scene 2"):
+        compare_attack(cert, CV, NOISE, scenes, bad)
+
+
+def test_reestimate_uses_fresh_draws_and_is_reproducible() -> None:
+    scenes = _scenes(5)
+    cert = _certificate("percentile", scenes, [0.0, 0.5], seed=7)
+    assert reestimate_seed(cert) != cert.seed
+    a = compare_attack(cert, CV, NOISE, scenes, scenes.target_past, n_reestimate=400, chunk_size=CHUNK)
+    b = compare_attack(cert, CV, NOISE, scenes, scenes.target_past, n_reestimate=400, chunk_size=CHUNK)
+    np.testing.assert_array_equal(a.empirical_ade, b.empirical_ade)
+    # reusing the certificate's own stream would return its centre exactly (a deterministic model)
+    same = compare_attack(
+        cert, CV, NOISE, scenes, scenes.target_past, n_reestimate=400, seed=7, chunk_size=CHUNK
+    )
+    truth = scenes.target_future.double().numpy()
+    centre_ade = np.linalg.norm(cert.center - truth, axis=-1).mean(-1)
+    np.testing.assert_allclose(same.empirical_ade, centre_ade, rtol=1e-6)
+    assert not np.allclose(a.empirical_ade, centre_ade, rtol=1e-6)
+
+
+def test_shared_summaries_give_the_same_check_as_drawing_them() -> None:
+    """One set of fresh draws can serve several certificates with the same summary."""
+    from certify.certificate import sample_summaries
+
+    scenes = _scenes(6)
+    attacked = _worst_attack(scenes, 0.3).float()
+    pc = _certificate("percentile", scenes, [0.0, 0.5])
+    bm = _certificate("bounded-mean", scenes, [0.0, 0.5])
+    z = sample_summaries(
+        CV,
+        scenes.with_target_past(attacked),
+        NOISE,
+        300,
+        k=1,
+        generator=torch.Generator().manual_seed(reestimate_seed(pc)),
+        chunk_size=CHUNK,
+    )
+    for cert in (pc, bm):
+        drawn = compare_attack(
+            cert, CV, NOISE, scenes, attacked, n_reestimate=300, chunk_size=CHUNK, seed=reestimate_seed(pc)
+        )
+        shared = compare_attack(cert, CV, NOISE, scenes, attacked, summaries=z)
+        np.testing.assert_array_equal(shared.empirical_ade, drawn.empirical_ade)
+        np.testing.assert_array_equal(shared.inside, drawn.inside)
+        assert shared.n_reestimate == 300
+    with pytest.raises(ValueError, match=r"summaries \[B=6, n, T=3, 2\]"):
+        compare_attack(pc, CV, NOISE, scenes, attacked, summaries=z[:, :, :2])
+    bad = z.clone()
+    bad[4, 0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match="scene 4"):
+        compare_attack(pc, CV, NOISE, scenes, attacked, summaries=bad)
