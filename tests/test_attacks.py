@@ -381,8 +381,10 @@ def tiny_cvae():
 def test_cvae_attacked_ade_grows_with_d_max(tiny_cvae) -> None:
     model, test = tiny_cvae
     means = []
+    # Ten iterations at the study's step sizes (0.4 * 0.99^m for a) do not reach the boundary of
+    # the per-step d_max region, so the budget would not bind; 5x larger steps make it bind.
     for d_max in (0.0, 0.25, 0.5, 1.0):
-        res = ControlActionAttack(model, d_max, iterations=10, k=5).run(test)
+        res = ControlActionAttack(model, d_max, iterations=10, k=5, lr_a=2.0, lr_kappa=0.05).run(test)
         assert res.feasibility.ok
         means.append(float(res.ade.mean()))
     assert means[0] < means[1] < means[2] < means[3], means

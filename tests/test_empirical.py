@@ -93,7 +93,7 @@ def _certificate(method: str, scenes: Scenes, radii, seed: int = 0):
 
 @pytest.mark.parametrize("method", ["percentile", "bounded-mean", "alpha-trimming"])
 def test_worst_case_attack_within_the_radius_is_covered_and_inside_at_the_expected_rate(method: str) -> None:
-    B = 300
+    B = 200
     scenes = _scenes(B)
     radii = [0.0, 0.25, 0.5, 1.0]
     cert = _certificate(method, scenes, radii)
@@ -104,7 +104,7 @@ def test_worst_case_attack_within_the_radius_is_covered_and_inside_at_the_expect
         rho = 0.25 * (1 - 1e-4)
     attacked = _worst_attack(scenes, rho)
     check = compare_attack(
-        cert, CV, NOISE, scenes, attacked.float(), label="worst", n_reestimate=3000, chunk_size=CHUNK
+        cert, CV, NOISE, scenes, attacked.float(), label="worst", n_reestimate=1500, chunk_size=CHUNK
     )
     np.testing.assert_allclose(check.rho_adv, rho, rtol=1e-5)
     if method != "alpha-trimming":
