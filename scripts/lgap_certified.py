@@ -435,7 +435,7 @@ def figure(certs, cert_ade, checks, args, path: Path) -> None:
         ax.set_title(
             f"{LABELS[m]} ({beyond} of {total} attack points lie beyond rho = {xmax:g})", fontsize=10
         )
-        ax.legend(fontsize=7, loc="center right")
+        ax.legend(fontsize=7, loc="center right" if m == "alpha-trim" else "upper left")
     ax = axes.flat[3]
     y = np.arange(len(attack_labels))
     for i, m in enumerate(METHODS):

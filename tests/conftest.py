@@ -10,7 +10,7 @@ import pytest
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its OpenMP threads
 import torch  # noqa: E402
 
-torch.set_num_threads(int(os.environ.get("TRAJCERT_TEST_THREADS", "2")))
+torch.set_num_threads(int(os.environ.get("TRAJCERT_TEST_THREADS", "1")))
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("TRAJCERT_DATA", ROOT.parent / "shared" / "data"))
