@@ -66,6 +66,7 @@ from attacks.losses import AttackLoss, make_loss
 from attacks.result import AttackResult, Feasibility
 from trajectories.dynamics import Unicycle
 from trajectories.metrics import ade
+from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
 __all__ = ["REGIONS", "ControlActionAttack", "Polyline", "a_max_from_data", "polyline_distance"]
@@ -386,14 +387,8 @@ class ControlActionAttack:
             raise ValueError(
                 f"ControlActionAttack.run: the unicycle needs H >= 3 observed steps, got H={scenes.H}"
             )
-        was_training = getattr(self.predictor, "training", False)
-        if hasattr(self.predictor, "eval"):
-            self.predictor.eval()
-        try:
+        with evaluation_mode(self.predictor):
             return self._run(scenes.detach())
-        finally:
-            if was_training:
-                self.predictor.train()
 
     def _run(self, clean: Scenes) -> AttackResult:
         B, dev = clean.B, clean.device

@@ -35,6 +35,7 @@ from attacks.eot import check_mode, expected_loss, is_smoothed
 from attacks.losses import AttackLoss, make_loss
 from attacks.result import AttackResult, Feasibility
 from trajectories.metrics import ade
+from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
 __all__ = ["WhitenedL2PGD", "perturb_iterative", "pgd", "project_l2_ball", "random_in_ball"]
@@ -244,14 +245,8 @@ class WhitenedL2PGD:
     def run(self, scenes: Scenes) -> AttackResult:
         if not isinstance(scenes, Scenes):
             raise ValueError(f"WhitenedL2PGD.run: expected Scenes, got {type(scenes).__name__}")
-        was_training = getattr(self.predictor, "training", False)
-        if hasattr(self.predictor, "eval"):
-            self.predictor.eval()
-        try:
+        with evaluation_mode(self.predictor):
             return self._run(scenes.detach())
-        finally:
-            if was_training:
-                self.predictor.train()
 
     def _run(self, clean: Scenes) -> AttackResult:
         B, H = clean.B, clean.H

@@ -37,6 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # `certify` package: put the repository root there instead.
 if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(ROOT)
+sys.path.append(str(Path(__file__).resolve().parent))  # after the packages: the shared set-up
+from _common import load_model, test_scenes  # noqa: E402
 
 RATIO_TARGET = 1.3
 MEMORY_TARGET_MIB = 1024.0
@@ -84,31 +86,8 @@ def setup(args: argparse.Namespace):
     """(torch, model in eval mode, its description, one test scene, the data's description)."""
     import torch
 
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    from trajectories import datasets
-    from trajectories.predictors import CVAE
-
-    ckpt = Path(args.checkpoint)
-    if (ckpt / "model.pt").is_file():
-        from trajectories.training import load_checkpoint
-
-        model, _ = load_checkpoint(ckpt)
-        model_name = f"trained CVAE ({ckpt})"
-    else:
-        model = CVAE()
-        model_name = "untrained CVAE()"
-    model.eval()
-    name = args.data
-    if name == "auto":
-        from trajectories.datasets.lgap import LGAP_RELATIVE, find_data_file
-
-        try:
-            find_data_file(LGAP_RELATIVE)
-            name = "lgap"
-        except (FileNotFoundError, ValueError, OSError):
-            name = "synthetic"
-    test = datasets.default_data(name)[1]
+    model, model_name = load_model(args.checkpoint, args.threads, args.seed)
+    test, name = test_scenes(args.data)
     return torch, model, model_name, test[0], f"{name} test split, scene_id {int(test.scene_id[0])}"
 
 

@@ -44,6 +44,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # `smoothing` package: put the repository root there instead.
 if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(ROOT)
+sys.path.append(str(Path(__file__).resolve().parent))  # after the packages: the shared set-up
+from _common import load_model, test_scenes  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -74,34 +76,11 @@ def setup(args: argparse.Namespace, B: int):
     """Seeded model (eval mode) and B test scenes."""
     import torch
 
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    from trajectories import datasets
-    from trajectories.predictors import CVAE
     from trajectories.scene import Scenes
 
-    ckpt = Path(args.checkpoint)
-    if (ckpt / "model.pt").is_file():
-        from trajectories.training import load_checkpoint
+    model, model_name = load_model(args.checkpoint, args.threads, args.seed)
+    test, name = test_scenes(args.data)
 
-        model, _ = load_checkpoint(ckpt)
-        model_name = f"trained CVAE ({ckpt})"
-    else:
-        model = CVAE()
-        model_name = "untrained CVAE()"
-    model.eval()
-
-    name = args.data
-    if name == "auto":
-        from trajectories.datasets.lgap import LGAP_RELATIVE, find_data_file
-
-        try:
-            find_data_file(LGAP_RELATIVE)
-            name = "lgap"
-        except (FileNotFoundError, ValueError, OSError):
-            name = "synthetic"
-    data = datasets.default_data(name)
-    test = data[1] if isinstance(data, tuple) else data
     reps = -(-B // test.B)
     scenes = Scenes.cat([test] * reps)[:B] if reps > 1 else test[:B]
     tiled = " tiled" if reps > 1 else ""

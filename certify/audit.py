@@ -26,9 +26,10 @@ import hashlib
 import json
 import math
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,7 +43,7 @@ from trajectories.metrics import ade as ade_metric
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["run_audit", "AuditOutcome", "evaluate_gate", "prepare_model", "make_noise"]
+__all__ = ["AuditOutcome", "evaluate_gate", "make_noise", "prepare_model", "run_audit"]
 
 
 # ------------------------------------------------------------------------------------ set-up

@@ -18,7 +18,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["load_audit_config", "default_audit_config", "to_toml", "GATE_METRICS", "setting_name"]
+__all__ = ["GATE_METRICS", "default_audit_config", "load_audit_config", "setting_name", "to_toml"]
 
 GATE_METRICS = (
     "certified_ade_median",

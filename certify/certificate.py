@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from trajectories.predictors.base import Predictor
+from trajectories.predictors.base import Predictor, evaluation_mode
 from trajectories.scene import Scenes
 
 __all__ = [
@@ -111,13 +111,8 @@ def sample_summaries(
         raise ValueError(f"{where}: expected chunk_size >= 1 scenes per base-model call, got {chunk_size!r}")
     block, chunk = draw_plan(n, scenes.B, chunk_size, scenes.device)
     smoother = _smoothed(predictor, noise, block, chunk)
-    was_training = bool(getattr(predictor, "training", False))
-    predictor.eval()  # certify the deployed (evaluation-mode) model
-    try:
+    with evaluation_mode(predictor):  # certify the deployed (evaluation-mode) model
         return _draw_blocks(smoother, scenes, n, block, k, summary, generator, where)
-    finally:
-        if was_training:
-            predictor.train()
 
 
 def draw_plan(

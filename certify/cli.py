@@ -12,7 +12,7 @@ import importlib
 import os
 import sys
 
-__all__ = ["main", "COMMANDS"]
+__all__ = ["COMMANDS", "main"]
 
 #: sub-command -> one-line help
 COMMANDS: dict[str, str] = {

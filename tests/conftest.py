@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its OpenMP threads
-import torch  # noqa: E402
+import torch
 
 torch.set_num_threads(int(os.environ.get("TRAJCERT_TEST_THREADS", "1")))
 

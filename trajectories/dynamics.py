@@ -17,7 +17,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["Integrator", "Unicycle", "wrap_angle", "STANDING_SPEED"]
+__all__ = ["STANDING_SPEED", "Integrator", "Unicycle", "wrap_angle"]
 
 #: Below this speed (m/s) a step counts as standing: its heading is filled in, its curvature is 0.
 #: DESIGN.md suggests 0.01 m/s; that leaves up to 1 mm of sideways jitter per standing step that

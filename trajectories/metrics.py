@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["ade", "min_ade", "fde", "min_fde", "displacement"]
+__all__ = ["ade", "displacement", "fde", "min_ade", "min_fde"]
 
 
 def _check(pred: Tensor, truth: Tensor) -> None:

@@ -7,8 +7,9 @@ agent's past is ever smoothed or attacked; models receive positions only.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -184,7 +185,7 @@ class Scenes:
     def _batched_fields(self) -> list[str]:
         return ["past", "future", "target", "ego", "scene_id", "group_id"]
 
-    def __getitem__(self, index: int | slice | Sequence[int] | Tensor) -> "Scenes":
+    def __getitem__(self, index: int | slice | Sequence[int] | Tensor) -> Scenes:
         """Select scenes; an int keeps the batch dimension (B = 1)."""
         if isinstance(index, int):
             if not -self.B <= index < self.B:
@@ -206,14 +207,14 @@ class Scenes:
             }
         return dataclasses.replace(self, **changes)
 
-    def to(self, device: torch.device | str) -> "Scenes":
+    def to(self, device: torch.device | str) -> Scenes:
         """Move every tensor field to ``device``."""
         changes = {n: getattr(self, n).to(device) for n in self._batched_fields() if getattr(self, n) is not None}
         if self.info is not None:
             changes["info"] = {k: v.to(device) for k, v in self.info.items()}
         return dataclasses.replace(self, **changes)
 
-    def repeat(self, n: int) -> "Scenes":
+    def repeat(self, n: int) -> Scenes:
         """Each scene repeated n times, scene-major: [s0, s0, ..., s1, s1, ...] (B * n scenes).
 
         Differentiable with respect to ``past``.
@@ -229,7 +230,7 @@ class Scenes:
             changes["info"] = {k: v.repeat_interleave(n, dim=0) for k, v in self.info.items()}
         return dataclasses.replace(self, **changes)
 
-    def with_target_past(self, target_past: Tensor) -> "Scenes":
+    def with_target_past(self, target_past: Tensor) -> Scenes:
         """A copy whose target past is ``target_past`` [B, H, 2]; differentiable w.r.t. it."""
         if target_past.shape != (self.B, self.H, 2):
             raise _bad("past", f"replacement target past: expected shape [B={self.B}, H={self.H}, 2], "
@@ -238,7 +239,7 @@ class Scenes:
         past = past.index_put((self._rows, self.target), target_past)
         return dataclasses.replace(self, past=past)
 
-    def with_target_future(self, target_future: Tensor) -> "Scenes":
+    def with_target_future(self, target_future: Tensor) -> Scenes:
         """A copy whose target future is ``target_future`` [B, T, 2]."""
         if target_future.shape != (self.B, self.T, 2):
             raise _bad("future", f"replacement target future: expected shape [B={self.B}, T={self.T}, 2], "
@@ -247,11 +248,11 @@ class Scenes:
         future = future.index_put((self._rows, self.target), target_future)
         return dataclasses.replace(self, future=future)
 
-    def detach(self) -> "Scenes":
+    def detach(self) -> Scenes:
         return dataclasses.replace(self, past=self.past.detach(), future=self.future.detach())
 
     @staticmethod
-    def cat(batches: Sequence["Scenes"]) -> "Scenes":
+    def cat(batches: Sequence[Scenes]) -> Scenes:
         """Concatenate batches with equal A, H, T and dt."""
         if not batches:
             raise ValueError("Scenes.cat: expected at least one batch")

@@ -8,25 +8,26 @@ positions only (``scenes.past``) and derive velocities, headings, ... themselves
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+import contextlib
+from typing import Any, ClassVar, Iterator
 
 import torch
 from torch import Tensor, nn
 
 from trajectories.scene import Scenes
 
-__all__ = ["Predictor", "register", "REGISTRY", "build"]
+__all__ = ["REGISTRY", "Predictor", "build", "register"]
 
-REGISTRY: dict[str, type["Predictor"]] = {}
+REGISTRY: dict[str, type[Predictor]] = {}
 
 
-def register(cls: type["Predictor"]) -> type["Predictor"]:
+def register(cls: type[Predictor]) -> type[Predictor]:
     """Class decorator: make a predictor constructible by its ``name`` (checkpoints, CLI)."""
     REGISTRY[cls.name] = cls
     return cls
 
 
-def build(name: str, **config: Any) -> "Predictor":
+def build(name: str, **config: Any) -> Predictor:
     """Construct a registered predictor from its name and JSON config."""
     if name not in REGISTRY:
         raise ValueError(f"unknown predictor {name!r}; expected one of {sorted(REGISTRY)}")
@@ -64,3 +65,17 @@ class Predictor(nn.Module):
 
     def horizon_for(self, scenes: Scenes) -> int:
         return self.horizon if self.horizon is not None else scenes.T
+
+
+@contextlib.contextmanager
+def evaluation_mode(model: Any) -> Iterator[Any]:
+    """Put ``model`` in eval mode for the block (the deployed model is what is attacked and
+    certified) and restore its training flag afterwards; objects without ``eval`` pass through."""
+    was_training = bool(getattr(model, "training", False))
+    if hasattr(model, "eval"):
+        model.eval()
+    try:
+        yield model
+    finally:
+        if was_training:
+            model.train()
