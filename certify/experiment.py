@@ -48,9 +48,10 @@ import shutil
 import sys
 import time
 import zlib
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 import torch
@@ -62,20 +63,20 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 __all__ = [
+    "RESULT_FIELDS",
     "SCHEMA",
-    "Setting",
     "Cell",
-    "ExperimentError",
-    "load_config",
-    "resolve_config",
-    "dump_toml",
-    "settings",
-    "cells",
     "Experiment",
-    "run_experiment",
+    "ExperimentError",
+    "Setting",
+    "cells",
+    "dump_toml",
+    "load_config",
     "read_results",
     "render_table",
-    "RESULT_FIELDS",
+    "resolve_config",
+    "run_experiment",
+    "settings",
 ]
 
 
@@ -92,7 +93,7 @@ class _Spec:
     kind: str  # "int", "float", "bool", "str", "list", "table"
     expect: str
     check: Callable[[Any], bool] = lambda v: True
-    item: "_Spec | None" = None  # for lists: the spec of each element
+    item: _Spec | None = None  # for lists: the spec of each element
 
     def validate(self, value: Any, key: str) -> Any:
         value = _typed(value, self.kind, key, self.expect)
@@ -269,7 +270,7 @@ def resolve_config(raw: dict) -> dict:
     raw = _deepcopy(raw)
     out: dict[str, Any] = {}
     sections = [s for s in SCHEMA if s is not None]
-    for key, value in raw.items():
+    for key in raw:
         if key in SCHEMA[None] or key in sections:
             continue
         raise ExperimentError(
@@ -287,7 +288,7 @@ def resolve_config(raw: dict) -> dict:
             extra -= set(given.get("names", SCHEMA["models"]["names"].default))
         if extra:
             raise ExperimentError(
-                f"unknown config key '{section}.{sorted(extra)[0]}'; expected one of {sorted(SCHEMA[section])}"
+                f"unknown config key '{section}.{min(extra)}'; expected one of {sorted(SCHEMA[section])}"
                 + (" or a [models.<name>] table of constructor arguments" if section == "models" else "")
             )
         for key, spec in SCHEMA[section].items():
@@ -687,7 +688,7 @@ class Experiment:
         if self._a_max is None:
             from attacks.control_action import a_max_from_data
 
-            self.data
+            _ = self.data  # loads self._all
             self._a_max = a_max_from_data(self._all)
             self.log(f"attack a_max from the data: {self._a_max:.4f} m/s^2")
         return self._a_max
@@ -820,45 +821,61 @@ class Experiment:
         return merged
 
     # ------------------------------------------------------------------ one cell
-    def evaluate(self, cell: Cell) -> dict:
-        """Compute one result row (see :data:`RESULT_FIELDS`)."""
+    def attacked_scenes(self, cell: Cell) -> tuple[Any, dict[str, np.ndarray] | None]:
+        """The evaluation scenes of a cell (attacked for d_max > 0) and the attack's cached arrays."""
+        _, test = self.data
+        if cell.d_max == 0:
+            return test, None
+        attacked = cell.setting if cell.attacked_tag != "base" else Setting("none")
+        att = self.attack(cell.model, attacked, cell.d_max)
+        return test.with_target_past(torch.as_tensor(att["target_past"], dtype=test.past.dtype)), att
+
+    def scene_metrics(self, cell: Cell) -> dict[str, Tensor]:
+        """Per-scene metrics of one cell, each [B]: ``ade`` (mean over the eval.k samples), ``min_ade_6``
+        (best of the first 6 samples) and ``fde`` (mean over samples), against the clean future.
+
+        Common random numbers: every cell of a row (both protocols, every d_max) uses the same
+        evaluation seed, so each scene gets the same smoothing noise and base samples on the clean
+        and on the attacked past; differences between cells reflect the attack, not Monte Carlo noise
+        (and the clean cells of both tables coincide).
+        """
         from trajectories import metrics
 
-        start = time.perf_counter()
-        _, test = self.data
+        scenes, _ = self.attacked_scenes(cell)
         ecfg = self.config["eval"]
+        predictor = self.predictor(cell.model, cell.setting)
+        gen = _generator(_seed(ecfg["seed"], "eval", cell.model, cell.setting.tag))
+        out: dict[str, list[Tensor]] = {"ade": [], "min_ade_6": [], "fde": []}
+        with torch.no_grad():
+            for s in range(0, scenes.B, ecfg["batch_size"]):
+                batch = scenes[s:s + ecfg["batch_size"]].to(self.device)
+                pred = predictor.sample(batch, ecfg["k"], generator=gen)
+                truth = batch.target_future
+                out["ade"].append(metrics.ade(pred, truth).cpu())
+                out["min_ade_6"].append(metrics.min_ade(pred[:, :6], truth).cpu())
+                out["fde"].append(metrics.fde(pred, truth).cpu())
+        return {k: torch.cat(v) for k, v in out.items()}
+
+    def evaluate(self, cell: Cell) -> dict:
+        """Compute one result row (see :data:`RESULT_FIELDS`): means over scenes of
+        :meth:`scene_metrics` plus the attack's diagnostics."""
+        start = time.perf_counter()
         row: dict[str, Any] = {"protocol": cell.protocol, "model": cell.model, "smoothing": cell.setting.smoothing,
                                "sigma": cell.setting.sigma, "applied": cell.setting.applied or "",
                                "d_max": cell.d_max}
-        if cell.d_max > 0:
-            attacked = cell.setting if cell.attacked_tag != "base" else Setting("none")
-            att = self.attack(cell.model, attacked, cell.d_max)
-            scenes = test.with_target_past(torch.as_tensor(att["target_past"], dtype=test.past.dtype))
+        scenes, att = self.attacked_scenes(cell)
+        if att is not None:
             row.update(attack_ade=float(np.nanmean(att["attack_ade"])),
                        max_displacement_mean=float(np.mean(att["max_displacement"])),
                        max_displacement_max=float(np.max(att["max_displacement"])),
                        n_violated=int(np.sum(att["violated"])), n_reset=int(np.sum(att["reset"])),
                        n_infeasible=int(np.sum(att["infeasible"])))
         else:
-            scenes = test
             row.update(attack_ade=None, max_displacement_mean=0.0, max_displacement_max=0.0,
                        n_violated=0, n_reset=0, n_infeasible=0)
-        predictor = self.predictor(cell.model, cell.setting)
-        # common random numbers: every cell of a row (both protocols, every d_max) draws the same
-        # smoothing noise and base samples for the same scene, so that differences between cells
-        # reflect the attack rather than Monte Carlo noise (and clean cells of both tables coincide)
-        gen = _generator(_seed(ecfg["seed"], "eval", cell.model, cell.setting.tag))
-        ades, mins, fdes = [], [], []
-        with torch.no_grad():
-            for s in range(0, scenes.B, ecfg["batch_size"]):
-                batch = scenes[s:s + ecfg["batch_size"]].to(self.device)
-                pred = predictor.sample(batch, ecfg["k"], generator=gen)
-                truth = batch.target_future
-                ades.append(metrics.ade(pred, truth).cpu())
-                mins.append(metrics.min_ade(pred[:, :6], truth).cpu())
-                fdes.append(metrics.fde(pred, truth).cpu())
-        row.update(ade=_nanmean(ades), min_ade_6=_nanmean(mins), fde=_nanmean(fdes), n_scenes=scenes.B,
-                   eval_k=ecfg["k"], seconds=time.perf_counter() - start)
+        m = self.scene_metrics(cell)
+        row.update(ade=_nanmean([m["ade"]]), min_ade_6=_nanmean([m["min_ade_6"]]), fde=_nanmean([m["fde"]]),
+                   n_scenes=scenes.B, eval_k=self.config["eval"]["k"], seconds=time.perf_counter() - start)
         return row
 
     # ------------------------------------------------------------------ the loop
