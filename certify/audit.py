@@ -85,7 +85,7 @@ def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | No
     cache = Path(m["cache_dir"]) / "models" / f"{m['name']}-{digest}"
     if (cache / "model.pt").exists():
         model, _ = load_checkpoint(cache)
-        return model.eval(), f"{m['name']} cached at {cache}"
+        return model.eval(), f"{m['name']} trained on the fly ({m['epochs']} epochs), cached at {cache}"
     log(f"training {m['name']} on {train.B} scenes for {m['epochs']} epochs (cached at {cache})")
     model = build_model(m["name"], seed=cfg["seed"])
     train_model(model, train, epochs=m["epochs"], batch_size=m["batch_size"], lr=m["lr"], seed=cfg["seed"],
@@ -431,19 +431,19 @@ def _figures(data: dict[str, Any], cfg: dict[str, Any], test: Scenes, model: Pre
     worst = []
     ids = data["scene_ids"]
     pos = {int(i): j for j, i in enumerate(test.scene_id.tolist())}
+    kind, sigma = first.split("-")
+    smoothed = _smoothed(model, make_noise(kind, float(sigma)), cfg["smoothing"]["n_eval"])
     for j in order:
         sid = int(ids[j])
         one = test[pos[sid]]
         with torch.no_grad():
             g = torch.Generator().manual_seed(scene_seed(cfg["seed"], sid))
             base_pred = model.sample(one, cfg["smoothing"]["k"], generator=g)[0]
-            sm = _smoothed(model, make_noise(*first.split("-")[:1], float(first.split("-")[1])),
-                           cfg["smoothing"]["n_eval"])
-            sm_pred = sm.sample(one, cfg["smoothing"]["k"], generator=g)[0]
+            sm_pred = smoothed.sample(one, cfg["smoothing"]["k"], generator=g)[0]
         r_idx = int(np.searchsorted(radii, cfg["attack"]["pgd_radius"]))
         r_idx = min(r_idx, len(radii) - 1)
         fig = plots.plot_scene(one, 0, base_pred=base_pred, smoothed_pred=sm_pred,
-                               attacked_past=torch.as_tensor(adv["past"][j]), certificate=cert_one(cert, j),
+                               attacked_past=torch.as_tensor(adv["past"][j]), certificate=Certificate.from_records([cert.records()[j]]),
                                radius_index=r_idx, title=f"scene {sid}")
         worst.append({"title": f"scene {sid}", "figure": fig, "details": {
             "adaptive attacked ADE (m)": float(adv["ade"][j]), "clean smoothed ADE (m)": float(s["clean_ade"][j]),
@@ -451,11 +451,6 @@ def _figures(data: dict[str, Any], cfg: dict[str, Any], test: Scenes, model: Pre
             float(s["certified_ade"][j, r_idx])}})
         figs[f"scene_{sid}"] = fig
     return figs, caps, worst
-
-
-def cert_one(cert: Certificate, j: int) -> Certificate:
-    recs = cert.records()
-    return Certificate.from_records([recs[j]])
 
 
 def _jsonable(x: Any) -> Any:
@@ -551,8 +546,8 @@ def run_audit(
     data = _collect(chunks)
     gate = evaluate_gate(data, cfg)
     summary, tables = _summaries(data, cfg)
-    summary["model"] = model_desc if model_dir is not None or cfg["model"]["name"] == "cv" else \
-        f"{cfg['model']['name']} trained on the fly ({cfg['model']['epochs']} epochs)"
+    # the cache path is left out of the report so that reruns and resumed runs match byte for byte
+    summary["model"] = model_desc.split(", cached at")[0]
     summary["data"] = f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes)"
     summary["certificate"] = (f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "
                               f"alpha={cfg['certificate']['alpha']}, band={cfg['certificate']['band']}")
