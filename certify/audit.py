@@ -49,13 +49,9 @@ __all__ = ["AuditOutcome", "evaluate_gate", "make_noise", "prepare_model", "run_
 # ------------------------------------------------------------------------------------ set-up
 def make_noise(kind: str, sigma: float) -> Any:
     """``pos`` -> PositionNoise(sigma); ``ctrl`` -> ControlNoise(sigma, order=2), full rank."""
-    from smoothing import ControlNoise, PositionNoise
+    from smoothing import noise_from_name
 
-    if kind == "pos":
-        return PositionNoise(sigma)
-    if kind == "ctrl":
-        return ControlNoise(sigma, order=2, noise_initial_state=True)
-    raise ValueError(f"make_noise: expected 'pos' or 'ctrl', got {kind!r}")
+    return noise_from_name(kind, sigma)
 
 
 def _data(cfg: dict[str, Any]) -> tuple[Scenes, Scenes]:
@@ -558,7 +554,7 @@ def run_audit(
         save_figures(figs, out)
         bar.update(1)
         with open(out / "certificates.jsonl", "w", encoding="utf-8") as cf:
-            for name, s in data["settings"].items():
+            for s in data["settings"].values():
                 s["certificate"].to_jsonl(cf)
         (out / "summary.json").write_text(json.dumps(_jsonable({"summary": summary, "gate": gate, "tables": tables}),
                                                      indent=2, allow_nan=False) + "\n", encoding="utf-8")

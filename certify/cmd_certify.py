@@ -282,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
 
     from certify.certificate import CertificateWarning
     from certify.runner import certify_to_jsonl
-    from smoothing import ControlNoise, PositionNoise
+    from smoothing import noise_from_name
     from trajectories.datasets import default_data
 
     if args.threads is not None:
@@ -297,7 +297,7 @@ def run(args: argparse.Namespace) -> int:
     scenes = test if args.split == "test" else train
     if args.max_scenes is not None:
         scenes = scenes[: args.max_scenes]
-    noise = PositionNoise(args.sigma) if args.noise == "pos" else ControlNoise(args.sigma, order=2)
+    noise = noise_from_name(args.noise, args.sigma)
     n_abstain_all = n_abstain_any = count = 0
     needed: list[float] = []
     runs = certify_to_jsonl(

@@ -79,9 +79,9 @@ def make_noise(kind: str, sigma: float | None) -> Any:
         return None
     if sigma is None or not (sigma > 0) or not math.isfinite(sigma):
         raise ValueError(f"--smoothing {kind} needs --sigma > 0 (metres), got {sigma}")
-    import smoothing  # the layer above trajectories; imported only when noise is asked for
+    from smoothing import noise_from_name  # imported only when noise is asked for
 
-    return smoothing.PositionNoise(sigma) if kind == "pos" else smoothing.ControlNoise(sigma, order=2)
+    return noise_from_name(kind, sigma)
 
 
 def load_data(name: str, split: str, seed: int) -> tuple[Any, Any]:

@@ -6,6 +6,7 @@ from smoothing.noise import (
     Noise,
     PositionNoise,
     noise_from_config,
+    noise_from_name,
     unicycle_last_position_std,
 )
 from smoothing.smoothed import (
@@ -29,6 +30,7 @@ __all__ = [
     "SmoothedPredictor",
     "median",
     "noise_from_config",
+    "noise_from_name",
     "trim_count",
     "trimmed_mean",
     "unicycle_last_position_std",

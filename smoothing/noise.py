@@ -38,6 +38,7 @@ __all__ = [
     "Noise",
     "PositionNoise",
     "noise_from_config",
+    "noise_from_name",
     "unicycle_last_position_std",
 ]
 
@@ -433,3 +434,13 @@ def noise_from_config(config: dict[str, Any]) -> Noise:
     if kind == "control":
         return ControlNoise(**cfg)
     raise ValueError(f"noise_from_config: expected kind 'position' or 'control', got {kind!r}")
+
+
+def noise_from_name(kind: str, sigma: float) -> Noise:
+    """The command-line noise names: ``"pos"`` -> ``PositionNoise(sigma)``; ``"ctrl"`` ->
+    ``ControlNoise(sigma, order=2)`` (double integrator with a noisy initial state: full rank)."""
+    if kind == "pos":
+        return PositionNoise(sigma)
+    if kind == "ctrl":
+        return ControlNoise(sigma, order=2)
+    raise ValueError(f"noise_from_name: expected 'pos' or 'ctrl', got {kind!r}")
