@@ -6,11 +6,13 @@ from pathlib import Path
 from typing import Any
 
 
-def load_model(checkpoint: str | Path, threads: int, seed: int) -> tuple[Any, str]:
-    """(CVAE in eval mode, description): the trained checkpoint where present, else ``CVAE()``."""
+def load_model(checkpoint: str | Path, threads: int | None, seed: int) -> tuple[Any, str]:
+    """(CVAE in eval mode, description): the trained checkpoint where present, else ``CVAE()``.
+    ``threads``: torch's CPU threads (None: torch's default, one per core)."""
     import torch
 
-    torch.set_num_threads(threads)
+    if threads is not None:
+        torch.set_num_threads(threads)
     torch.manual_seed(seed)
     from trajectories.predictors import CVAE
 

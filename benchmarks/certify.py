@@ -25,11 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,7 +77,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--memory-n", type=int, default=100_000, help="draws of the memory measurement")
     p.add_argument("--skip-memory", action="store_true", help="only the timings")
     p.add_argument("--skip-timing", action="store_true", help="only the memory")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's, one per core)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.add_argument("--memory-child", choices=["certificate", "floor"], default=None, help=argparse.SUPPRESS)
@@ -91,18 +93,24 @@ def setup(args: argparse.Namespace):
     return torch, model, model_name, test[0], f"{name} test split, scene_id {int(test.scene_id[0])}"
 
 
-def _chunks(n: int, B: int, chunk_size: int | None, device) -> list[tuple[int, int]]:
-    """The (start, stop) base-call slices of ``certify.certificate.sample_summaries`` for B * n copies."""
+def _blocks(n: int, B: int, chunk_size: int | None, device, k: int) -> list[list[tuple[int, int]]]:
+    """The (start, stop) base-call slices of ``certify.certificate.sample_summaries`` for B * n
+    copies, per block (one ``SmoothedPredictor.draws`` call, whose chunks run concurrently)."""
     from certify.certificate import draw_plan
 
-    block, chunk = draw_plan(n, B, chunk_size, device)
+    block, chunk = draw_plan(n, B, chunk_size, device, k)
     out = []
     done = 0
     while done < n:  # blocks of `block` draws per scene, each split into calls of `chunk` scenes
         m = min(block, n - done)
-        out += [(done * B + s, done * B + min(B * m, s + chunk)) for s in range(0, B * m, chunk)]
+        out.append([(done * B + s, done * B + min(B * m, s + chunk)) for s in range(0, B * m, chunk)])
         done += m
     return out
+
+
+def _chunks(n: int, B: int, chunk_size: int | None, device, k: int) -> list[tuple[int, int]]:
+    """All base-call slices of :func:`_blocks`, in order."""
+    return [ab for block in _blocks(n, B, chunk_size, device, k) for ab in block]
 
 
 def timings(args: argparse.Namespace) -> dict:
@@ -110,13 +118,16 @@ def timings(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
     from certify.percentile import percentile_certificate
-    from smoothing import PositionNoise
+    from smoothing import PositionNoise, default_workers
+    from smoothing.smoothed import ordered_map
 
     noise = PositionNoise(args.sigma)
     n, K = args.n, args.k
     g = torch.Generator().manual_seed(args.seed)
     expanded = noise.draw(scene, n, g)  # the n noisy copies, already expanded
-    pieces = [expanded[a:b] for a, b in _chunks(n, scene.B, args.chunk_size, scene.device)]
+    blocks = [[expanded[a:b] for a, b in block] for block in _blocks(n, scene.B, args.chunk_size, scene.device, K)]
+    pieces = [p for block in blocks for p in block]
+    workers = default_workers(scene.device)
 
     def certificate():
         return percentile_certificate(
@@ -132,8 +143,11 @@ def timings(args: argparse.Namespace) -> dict:
             chunk_size=args.chunk_size,
         )
 
-    def floor():
-        return [model.sample(p, K, generator=g) for p in pieces]
+    def floor():  # the certificate's base calls, block by block, `workers` chunks at a time
+        def call(block, i):  # a generator per chunk, as the smoother gives each chunk
+            return model.sample(block[i], K, generator=torch.Generator().manual_seed(i))
+
+        return [list(ordered_map(partial(call, block), len(block), workers)) for block in blocks]
 
     fns = {"certificate": certificate, "floor": floor}
     runs: dict[str, list[float]] = {key: [] for key in fns}
@@ -158,8 +172,9 @@ def timings(args: argparse.Namespace) -> dict:
         "band": args.band,
         "alpha": args.alpha,
         "base_calls": len(pieces),
-        "chunk_scenes": max(b - a for a, b in _chunks(n, scene.B, args.chunk_size, scene.device)),
-        "threads": args.threads,
+        "chunk_scenes": max(b - a for a, b in _chunks(n, scene.B, args.chunk_size, scene.device, args.k)),
+        "threads": torch.get_num_threads(),
+        "workers": workers,
         "repeats": args.repeats,
         "seconds": med,
         "all_seconds": runs,
@@ -211,7 +226,7 @@ def memory_child(args: argparse.Namespace) -> None:
                 chunk_size=args.chunk_size,
             )
         else:  # the largest single base call of the certificate, for comparison
-            a, b = max(_chunks(n, scene.B, args.chunk_size, scene.device), key=lambda ab: ab[1] - ab[0])
+            a, b = max(_chunks(n, scene.B, args.chunk_size, scene.device, args.k), key=lambda ab: ab[1] - ab[0])
             model.sample(noise.draw(scene, b - a, torch.Generator().manual_seed(0)), args.k)
         seconds = time.perf_counter() - t0
         peak = (
@@ -256,8 +271,6 @@ def memory(args: argparse.Namespace) -> list[dict]:
             str(args.alpha),
             "--band",
             args.band,
-            "--threads",
-            str(args.threads),
             "--seed",
             str(args.seed),
             "--radii",
@@ -265,6 +278,8 @@ def memory(args: argparse.Namespace) -> list[dict]:
         ]
         if args.chunk_size is not None:
             cmd += ["--chunk-size", str(args.chunk_size)]
+        if args.threads is not None:
+            cmd += ["--threads", str(args.threads)]
         res = subprocess.run(cmd, capture_output=True, text=True, check=True)
         out.append(json.loads(res.stdout.strip().splitlines()[-1]))
     return out
@@ -272,6 +287,7 @@ def memory(args: argparse.Namespace) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its OpenMP threads
     if args.memory_child:
         memory_child(args)
         return 0
@@ -282,7 +298,8 @@ def main(argv: list[str] | None = None) -> int:
         report["timing"] = t
         print(
             f"{t['model']} on {t['data']}: percentile certificate, n={t['n']} draws x K={t['K']} samples, "
-            f"{t['base_calls']} base calls of <= {t['chunk_scenes']} scenes, {t['threads']} thread(s)"
+            f"{t['base_calls']} base calls of <= {t['chunk_scenes']} scenes, {t['workers']} at a time, "
+            f"{t['threads']} torch thread(s)"
         )
         print(
             f"  certificate {t['seconds']['certificate']:.2f} s, base forward passes alone "

@@ -5,12 +5,23 @@ For the CVAE (the trained L-GAP model of ``runs/lgap-cvae`` if present, else an 
 draws and K samples per draw, three wall times (median over ``--repeats`` interleaved rounds,
 under ``torch.no_grad()``):
 
-* batched: ``SmoothedPredictor(cvae, noise, n).sample(scenes, K)`` — noise, one chunked base call
-  on all B * n copies, aggregation;
-* loop: the seed's way, n separate base calls, one per noise draw, then the mean;
+* batched: ``SmoothedPredictor(cvae, noise, n).sample(scenes, K)`` — noise, chunked base calls
+  on all B * n copies (``workers`` chunks at a time, in threads), aggregation;
+* batched, one chunk at a time: the same with ``workers=1`` (so batched-sequential / batched is
+  the gain of running chunks concurrently);
+* loop: the seed's way, n separate base calls, one per noise draw, then the mean; where torch
+  has more than one thread, also on a single thread (the wrapper's chunks run single-threaded,
+  and one thread can be the faster setting of a sequential loop), and ``loop / batched`` uses
+  the faster of the two;
 * floor: one plain base call on the already-expanded B * n noisy batch;
-* chunked floor: plain base calls on the expanded batch, split into the wrapper's chunks (so
-  batched / chunked floor is the wrapper's own overhead: noise, copies, aggregation).
+* chunked floor: plain base calls on the expanded batch, split into the wrapper's chunks and run
+  ``workers`` at a time as the wrapper runs them (so batched / chunked floor is the wrapper's own
+  overhead: noise, copies, aggregation).
+
+All of them get the same torch threads (``--threads``, default torch's: one per core): the loop
+and the floor use them inside each call, the wrapper additionally runs chunks concurrently.
+``OMP_WAIT_POLICY=PASSIVE`` is set (unless already set) before torch starts, as the ``trajcert``
+command does: busy-waiting OpenMP threads would slow concurrent chunks down.
 
 Peak memory of ``draws`` for ``--memory-n`` draws (default 1000) with chunking (default chunk
 size) and without (one base call on all B * n scenes), for ``--memory-scenes`` scenes (default 32:
@@ -31,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import statistics
@@ -62,10 +74,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--repeats", type=int, default=7, help="timed rounds (median reported)")
     p.add_argument("--chunk-size", type=int, default=None,
                    help="scenes per base call (default: the wrapper's)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="chunks at once (default: the wrapper's, smoothing.default_workers)")
     p.add_argument("--memory-n", type=int, default=1000, help="draws per scene of the memory comparison")
     p.add_argument("--memory-scenes", type=int, default=32, help="B of the memory comparison")
     p.add_argument("--skip-memory", action="store_true", help="only the timings")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's, one per core)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.add_argument("--memory-child", type=str, default=None, help=argparse.SUPPRESS)
@@ -101,30 +116,48 @@ def timings(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
     from smoothing import PositionNoise, SmoothedPredictor
+    from smoothing.smoothed import ordered_map
 
     n, K = args.n, args.k
     noise = PositionNoise(args.sigma)
-    sp = SmoothedPredictor(model, noise, n=n, chunk_size=args.chunk_size)
+    sp = SmoothedPredictor(model, noise, n=n, chunk_size=args.chunk_size, workers=args.workers)
+    sequential = SmoothedPredictor(model, noise, n=n, chunk_size=args.chunk_size, workers=1)
     g = torch.Generator().manual_seed(args.seed)
 
     def batched():
         return sp.sample(scenes, K, generator=g)
+
+    def batched_sequential():
+        return sequential.sample(scenes, K, generator=g)
 
     def loop():  # the seed's way: one base call per noise draw
         outs = [model.sample(noise(scenes, g), K, generator=g) for _ in range(n)]
         return torch.stack(outs, dim=1).mean(dim=1)
 
     expanded = noise.draw(scenes, n, g)
-    chunk = sp.chunk_size_for(scenes.device)
+    chunk, workers = sp.chunk_size_for(scenes.device, K), sp.workers_for(scenes.device)
     pieces = [expanded[start:start + chunk] for start in range(0, expanded.B, chunk)]
 
     def floor():
         return model.sample(expanded, K, generator=g)
 
-    def chunked_floor():
-        return torch.cat([model.sample(p, K, generator=g) for p in pieces])
+    def chunked_floor():  # the wrapper's chunks, run as the wrapper runs them
+        return torch.cat(list(ordered_map(lambda i: model.sample(pieces[i], K, generator=torch.Generator()
+                                                                 .manual_seed(i)), len(pieces), workers)))
 
-    fns = {"batched": batched, "loop": loop, "floor": floor, "chunked_floor": chunked_floor}
+    threads = torch.get_num_threads()
+
+    def loop_one_thread():
+        torch.set_num_threads(1)
+        try:
+            return loop()
+        finally:
+            torch.set_num_threads(threads)
+
+    fns = {"batched": batched, "batched_sequential": batched_sequential, "loop": loop, "floor": floor,
+           "chunked_floor": chunked_floor}
+    if threads > 1:
+        fns["loop_1_thread"] = loop_one_thread
     runs: dict[str, list[float]] = {key: [] for key in fns}
     with torch.no_grad():
         for fn in fns.values():  # warm-up
@@ -134,16 +167,20 @@ def timings(args: argparse.Namespace) -> dict:
                 runs[key] += wall_times(fn, 1)
     med = {k: statistics.median(v) for k, v in runs.items()}
     best = {k: min(v) for k, v in runs.items()}
+    loop_med = min(med["loop"], med.get("loop_1_thread", math.inf))
+    loop_best = min(best["loop"], best.get("loop_1_thread", math.inf))
     return {
         "model": model_name, "data": data_name, "B": scenes.B, "n": n, "K": K, "sigma": args.sigma,
-        "chunk_size": chunk, "threads": args.threads, "repeats": args.repeats,
+        "chunk_size": chunk, "workers": workers, "threads": threads, "repeats": args.repeats,
         "seconds": med, "best_seconds": best, "all_seconds": runs,
         "best_batched_over_floor": best["batched"] / best["floor"],
         "best_batched_over_chunked_floor": best["batched"] / best["chunked_floor"],
-        "best_loop_over_batched": best["loop"] / best["batched"],
+        "best_loop_over_batched": loop_best / best["batched"],
+        "best_sequential_over_batched": best["batched_sequential"] / best["batched"],
         "batched_over_floor": med["batched"] / med["floor"],
         "batched_over_chunked_floor": med["batched"] / med["chunked_floor"],
-        "loop_over_batched": med["loop"] / med["batched"],
+        "loop_over_batched": loop_med / med["batched"],
+        "sequential_over_batched": med["batched_sequential"] / med["batched"],
     }
 
 
@@ -154,7 +191,8 @@ def memory_child(args: argparse.Namespace) -> None:
     from smoothing import PositionNoise, SmoothedPredictor
 
     chunk = None if args.memory_child == "default" else int(args.memory_child)
-    sp = SmoothedPredictor(model, PositionNoise(args.sigma), n=args.memory_n, chunk_size=chunk)
+    sp = SmoothedPredictor(model, PositionNoise(args.sigma), n=args.memory_n, chunk_size=chunk,
+                           workers=args.workers)
     g = torch.Generator().manual_seed(args.seed)
     with torch.no_grad():
         sp.draws(scenes[:2], n=2, k=args.k, generator=g)  # warm-up: libraries, allocator
@@ -167,7 +205,8 @@ def memory_child(args: argparse.Namespace) -> None:
         out = sp.draws(scenes, k=args.k, generator=g)
         seconds = time.perf_counter() - t0
         peak = _hwm_kib() if method.startswith("VmHWM") else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"chunk_size": sp.chunk_size_for(scenes.device), "B": B, "n": args.memory_n,
+    print(json.dumps({"chunk_size": sp.chunk_size_for(scenes.device, args.k), "B": B, "n": args.memory_n,
+                      "workers": sp.workers_for(scenes.device),
                       "peak_growth_mib": (peak - before) / 1024, "method": method,
                       "output_mib": out.numel() * out.element_size() / 2**20, "seconds": seconds}))
 
@@ -199,10 +238,11 @@ def memory(args: argparse.Namespace) -> list[dict]:
     for B, chunk in configs:
         cmd = [sys.executable, __file__, "--memory-child", chunk, "--checkpoint", args.checkpoint,
                "--data", args.data, "--scenes", str(args.scenes), "--k", str(args.k),
-               "--sigma", str(args.sigma), "--memory-n", str(args.memory_n), "--threads", str(args.threads),
+               "--sigma", str(args.sigma), "--memory-n", str(args.memory_n),
                "--seed", str(args.seed), "--memory-scenes", str(B)]
-        env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
-        proc = subprocess.run(cmd, check=False, capture_output=True, text=True, env=env)
+        cmd += [] if args.threads is None else ["--threads", str(args.threads)]
+        cmd += [] if args.workers is None else ["--workers", str(args.workers)]
+        proc = subprocess.run(cmd, check=False, capture_output=True, text=True, env=os.environ)
         if proc.returncode != 0:
             raise RuntimeError(f"memory run (chunk {chunk}) failed:\n{proc.stderr[-2000:]}")
         results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
@@ -211,7 +251,9 @@ def memory(args: argparse.Namespace) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its OpenMP threads
+    if args.threads is not None:
+        os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     if args.memory_child is not None:
         memory_child(args)
         return 0
@@ -219,23 +261,27 @@ def main(argv: list[str] | None = None) -> int:
     s, b = t["seconds"], t["best_seconds"]
     print(f"smoothing benchmark: {t['model']}, {t['data']}")
     print(f"B = {t['B']} scenes, n = {t['n']} draws, K = {t['K']} samples, "
-          f"position noise sigma = {t['sigma']} m, chunk_size = {t['chunk_size']}, "
-          f"{t['threads']} thread(s), median of {t['repeats']} rounds, no_grad")
+          f"position noise sigma = {t['sigma']} m, chunk_size = {t['chunk_size']}, workers = {t['workers']}, "
+          f"{t['threads']} torch thread(s), median of {t['repeats']} rounds, no_grad")
+    calls = f"calls of <= {t['chunk_size']}"
     rows = [
-        (f"batched wrapper (B*n = {t['B'] * t['n']} scenes, calls of <= {t['chunk_size']})", s["batched"]),
-        (f"per-draw loop (n = {t['n']} base calls of B = {t['B']} scenes)", s["loop"]),
-        ("floor (one base call on the expanded batch)", s["floor"]),
-        (f"chunked floor (base calls of <= {t['chunk_size']} on the expanded batch)", s["chunked_floor"]),
+        ("batched", f"batched wrapper (B*n = {t['B'] * t['n']} scenes, {calls}, {t['workers']} at a time)"),
+        ("batched_sequential", "batched wrapper, one call at a time (workers = 1)"),
+        ("loop", f"per-draw loop (n = {t['n']} base calls of B = {t['B']} scenes)"),
+        ("loop_1_thread", "per-draw loop on 1 torch thread"),
+        ("floor", "floor (one base call on the expanded batch)"),
+        ("chunked_floor", f"chunked floor (the wrapper's {calls} on the expanded batch)"),
     ]
-    print(f"  {'':<66} {'median':>9}    {'min':>9}")
-    for (label, sec), fastest in zip(rows, (b["batched"], b["loop"], b["floor"], b["chunked_floor"])):
-        print(f"  {label:<66} {sec * 1e3:9.1f} ms {fastest * 1e3:9.1f} ms")
-    print(f"  batched / floor = {t['batched_over_floor']:.3f} (target <= 1.25)   "
-          f"batched / chunked floor = {t['batched_over_chunked_floor']:.3f}   "
-          f"loop / batched = {t['loop_over_batched']:.3f} (target > 1)   [medians]")
-    print(f"  batched / floor = {t['best_batched_over_floor']:.3f}   "
-          f"batched / chunked floor = {t['best_batched_over_chunked_floor']:.3f}   "
-          f"loop / batched = {t['best_loop_over_batched']:.3f}   [minima: least disturbed by other load]")
+    print(f"  {'':<72} {'median':>9}    {'min':>9}")
+    for key, label in rows:
+        if key not in s:
+            continue
+        print(f"  {label:<72} {s[key] * 1e3:9.1f} ms {b[key] * 1e3:9.1f} ms")
+    for kind, prefix in (("medians", ""), ("minima: least disturbed by other load", "best_")):
+        print(f"  batched / floor = {t[prefix + 'batched_over_floor']:.3f} (target <= 1.25)   "
+              f"batched / chunked floor = {t[prefix + 'batched_over_chunked_floor']:.3f}   "
+              f"loop (faster setting) / batched = {t[prefix + 'loop_over_batched']:.3f} (target > 1)   "
+              f"one at a time / batched = {t[prefix + 'sequential_over_batched']:.3f}   [{kind}]")
     result = {"timing": t}
     if not args.skip_memory:
         mem = memory(args)
@@ -244,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
               f"(fresh subprocess each, {mem[0]['method']}):")
         for m in mem:
             label = "unchunked" if m["chunk_size"] >= m["B"] * m["n"] else "chunked"
-            print(f"  B = {m['B']:>4}, {label:<9} (chunk_size = {m['chunk_size']:>7}): "
+            print(f"  B = {m['B']:>4}, {label:<9} (chunk_size = {m['chunk_size']:>7}, "
+                  f"workers = {m['workers']}): "
                   f"{m['peak_growth_mib']:8.0f} MiB, of which output {m['output_mib']:6.0f} MiB "
                   f"({m['seconds']:.1f} s)")
         ratio = mem[1]["peak_growth_mib"] / max(mem[0]["peak_growth_mib"], 1e-9)

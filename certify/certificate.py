@@ -97,9 +97,12 @@ def sample_summaries(
     samples per noisy input) and ``S`` is the mean over the k samples (``summary="mean"``) or the
     single sample (``summary="sample"``, k must be 1). ``chunk_size`` bounds the number of noisy
     scenes per base-model call (default: the smoother's per-device default, :func:`draw_plan`);
-    the draws are made ``max(1, chunk_size // B)`` copies per scene at a time and reduced to summaries at once,
-    so memory stays at about ``chunk_size * k * T * 2`` raw values plus the ``B * n * T * 2``
-    summaries, for any n. The draws depend on the seed, B and ``chunk_size`` (not on anything else).
+    the draws are made in blocks of ``max(1, BLOCK_CHUNKS * chunk_size // B)`` copies per scene,
+    each block one :meth:`smoothing.SmoothedPredictor.draws` call whose chunks run
+    ``smoothing.default_workers`` at a time, and reduced to summaries at once, so memory stays at
+    about ``BLOCK_CHUNKS * chunk_size * k * T * 2`` raw values plus the ``B * n * T * 2`` summaries,
+    for any n. The draws depend on the seed, B and ``chunk_size`` (not on the number of workers,
+    threads or anything else).
 
     Raises ValueError naming the scene index when the predictor returns a non-finite value.
     """
@@ -109,26 +112,29 @@ def sample_summaries(
         raise ValueError(f"{where}: summary='sample' uses one base sample per draw (k=1), got k={k}")
     if chunk_size is not None and int(chunk_size) < 1:
         raise ValueError(f"{where}: expected chunk_size >= 1 scenes per base-model call, got {chunk_size!r}")
-    block, chunk = draw_plan(n, scenes.B, chunk_size, scenes.device)
+    block, chunk = draw_plan(n, scenes.B, chunk_size, scenes.device, k)
     smoother = _smoothed(predictor, noise, block, chunk)
     with evaluation_mode(predictor):  # certify the deployed (evaluation-mode) model
         return _draw_blocks(smoother, scenes, n, block, k, summary, generator, where)
 
 
+#: Chunks per :func:`sample_summaries` block (at least the number of workers worth running).
+BLOCK_CHUNKS = 8
+
+
 def draw_plan(
-    n: int, B: int, chunk_size: int | None = None, device: torch.device | str = "cpu"
+    n: int, B: int, chunk_size: int | None = None, device: torch.device | str = "cpu", k: int = 1
 ) -> tuple[int, int]:
     """``(block, chunk)`` of :func:`sample_summaries`: draws per scene made at a time, and the most
-    noisy scenes per base-model call (``chunk_size``, default the smoother's per-device default:
-    ``smoothing.DEFAULT_CPU_CHUNK_SIZE`` on the CPU, ``smoothing.DEFAULT_CHUNK_SIZE`` on an
-    accelerator). ``block = max(1, min(chunk // B, n))``."""
-    from smoothing.smoothed import DEFAULT_CHUNK_SIZE, DEFAULT_CPU_CHUNK_SIZE
+    noisy scenes per base-model call (``chunk_size``, default the smoother's
+    ``smoothing.default_chunk_size(device, k)``, k base samples per draw).
+    ``block = max(1, min(BLOCK_CHUNKS * chunk // B, n))``: a block of several chunks, so that the
+    smoother can run them concurrently (``smoothing.default_workers``); a constant, so that the
+    draws do not depend on the machine's thread count."""
+    from smoothing.smoothed import default_chunk_size
 
-    if chunk_size is None:
-        chunk = DEFAULT_CPU_CHUNK_SIZE if torch.device(device).type == "cpu" else DEFAULT_CHUNK_SIZE
-    else:
-        chunk = int(chunk_size)
-    return max(1, min(chunk // B, n)), chunk
+    chunk = default_chunk_size(device, k) if chunk_size is None else int(chunk_size)
+    return max(1, min(BLOCK_CHUNKS * chunk // B, n)), chunk
 
 
 def _draw_blocks(smoother: Any, scenes: Scenes, n: int, block: int, k: int, summary: str,

@@ -3,11 +3,18 @@
 All n noisy copies of a batch go through the base model in one batched call of B * n scenes
 (split into chunks of at most ``chunk_size`` scenes so that the base model's working memory stays
 bounded for any n); the raw outputs ``[B, n, K, T, 2]`` are aggregated to ``[B, k, T, 2]``.
+The chunks are independent, so on the CPU ``workers`` of them run at once, in threads (torch
+releases the GIL inside its operators); each chunk samples from its own generator, seeded from
+the caller's, so the result does not depend on ``workers`` or on the threads' timing.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from typing import Any
 
 import torch
@@ -20,9 +27,12 @@ from trajectories.scene import Scenes
 __all__ = [
     "AGGREGATES",
     "DEFAULT_CHUNK_SIZE",
-    "DEFAULT_CPU_CHUNK_SIZE",
+    "DEFAULT_CPU_CHUNK_ROWS",
     "SmoothedPredictor",
+    "default_chunk_size",
+    "default_workers",
     "median",
+    "ordered_map",
     "trim_count",
     "trimmed_mean",
 ]
@@ -30,10 +40,38 @@ __all__ = [
 AGGREGATES = ("index_mean", "pool", "mean", "median", "trimmed")
 #: Default maximum number of scenes per base-model call on an accelerator.
 DEFAULT_CHUNK_SIZE = 8192
-#: Default on the CPU: recurrent base models are memory-bound there, and their time per scene
-#: grows once a call's activations outgrow the caches (the CVAE, 1 thread: ~1.0 s per 5120 scenes
-#: in calls of 256-512 scenes, ~2.1 s in one call; benchmarks/smoothing.py).
-DEFAULT_CPU_CHUNK_SIZE = 512
+#: Default size of a base-model call on the CPU, in rows of ``scenes * (k + 1)`` (one encoder row
+#: and k decoder rows per scene for a CVAE-like model): recurrent base models are memory-bound
+#: there, and their time per row grows once a call's activations outgrow the caches. The CVAE,
+#: 2 workers (benchmarks/smoothing.py): k = 20 in calls of 64 scenes 1.4 s per 5000 scenes, of 512
+#: scenes 2.0 s; k = 6 in calls of 128-512 scenes 0.50-0.55 s per 5120 scenes, of 1024 0.64 s.
+DEFAULT_CPU_CHUNK_ROWS = 2048
+
+
+def default_chunk_size(device: torch.device | str, k: int) -> int:
+    """Default maximum scenes per base-model call for k samples per scene: on the CPU
+    ``max(1, DEFAULT_CPU_CHUNK_ROWS // (k + 1))`` (k = 6: 292, k = 20: 97), on an accelerator
+    :data:`DEFAULT_CHUNK_SIZE`. Depends on the device type and k only, so that the draws of a
+    seeded run are the same on every machine of a kind."""
+    if torch.device(device).type != "cpu":
+        return DEFAULT_CHUNK_SIZE
+    return max(1, DEFAULT_CPU_CHUNK_ROWS // (int(k) + 1))
+
+
+def default_workers(device: torch.device | str) -> int:
+    """Chunks evaluated at once by default: ``torch.get_num_threads()`` on the CPU (each chunk's
+    operators then run single-threaded, :func:`ordered_map`), 1 on an accelerator (whose kernels
+    already run in parallel).
+
+    On the CPU, concurrent single-threaded chunks use the cores better than torch's intra-op
+    parallelism within one call: the CVAE's operators are small, and each parallel operator
+    wakes and waits for the other threads. On a shared 2-core machine (OMP_WAIT_POLICY=PASSIVE,
+    ``benchmarks/smoothing.py``) chunks one at a time on 2 threads took between 0.7x and 2.5x
+    their time on 1 thread from run to run, while 2 single-threaded chunks at once were 1.4-1.5x
+    faster than the faster of the two."""
+    if torch.device(device).type != "cpu":
+        return 1
+    return max(1, torch.get_num_threads())
 
 
 def trim_count(trim: float, N: int) -> int:
@@ -70,6 +108,51 @@ def _check_int(value: Any, name: str, minimum: int = 1) -> int:
     return value
 
 
+def ordered_map(fn: Callable[[int], Tensor], count: int, workers: int) -> Iterator[Tensor]:
+    """Yield ``fn(0), ..., fn(count - 1)`` in order, with up to ``workers`` calls running at once
+    (``workers <= 1``: in the caller's thread, one after the other).
+
+    The calls run in threads (torch releases the GIL inside its operators) that inherit the
+    caller's grad mode and inference mode (per-thread state in torch) and split the caller's
+    torch threads among them: each runs its operators on ``max(1, T // workers)`` intra-op threads,
+    T = ``torch.get_num_threads()``, so that ``workers`` concurrent calls use the T threads and no
+    more. (``torch.set_num_threads`` in a thread also sets the default of threads started later;
+    the caller's T is set again when the calls are done.) At most ``workers`` results are
+    computed ahead of the consumer. After an error, calls that have not started are cancelled and
+    the error is raised to the consumer."""
+    workers = min(workers, count)
+    if workers <= 1:
+        yield from map(fn, range(count))
+        return
+    grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
+    threads = torch.get_num_threads()
+    per_worker = max(1, threads // workers)
+
+    def call(i: int) -> Tensor:
+        if torch.get_num_threads() != per_worker:
+            torch.set_num_threads(per_worker)
+        with ExitStack() as modes:
+            modes.enter_context(torch.set_grad_enabled(grad))
+            if inference:
+                modes.enter_context(torch.inference_mode())
+            return fn(i)
+
+    try:
+        with ThreadPoolExecutor(workers, thread_name_prefix="smoothed-chunk") as pool:
+            running = deque(pool.submit(call, i) for i in range(workers))
+            try:
+                for i in range(count):
+                    out = running.popleft().result()
+                    if i + workers < count:
+                        running.append(pool.submit(call, i + workers))
+                    yield out
+            finally:
+                for future in running:
+                    future.cancel()
+    finally:
+        torch.set_num_threads(threads)  # the default for threads started later, as it was
+
+
 @register
 class SmoothedPredictor(Predictor):
     """Randomized smoothing of any base :class:`~trajectories.predictors.base.Predictor`.
@@ -96,18 +179,31 @@ class SmoothedPredictor(Predictor):
     trim : float
         alpha of ``"trimmed"``, in [0, 0.5).
     chunk_size : int or None
-        Maximum scenes per base-model call (default: :data:`DEFAULT_CPU_CHUNK_SIZE` for scenes
-        on the CPU, :data:`DEFAULT_CHUNK_SIZE` on an accelerator). Chunking bounds the base
-        model's working memory: a call holds the result ``[B, n, K, T, 2]`` (chunks are written
-        into it in place), the noise ``[B * n, H, 2]`` and one chunk's activations (CVAE, B = 256,
-        n = 1000, K = 6: 242 MiB with chunks of 512 scenes). A deterministic base gives the same output for every chunk size; a
-        stochastic base consumes its random stream per chunk, so its samples are equal in
+        Maximum scenes per base-model call (default :func:`default_chunk_size`: about
+        2048 / (K + 1) scenes on the CPU, :data:`DEFAULT_CHUNK_SIZE` on an accelerator). Chunking
+        bounds the base model's working memory: a call holds the result ``[B, n, K, T, 2]``
+        (chunks are written into it in place), the noise ``[B * n, H, 2]`` and ``workers``
+        chunks' activations (CVAE, B = 256, n = 1000, K = 6, 2 workers: 279 MiB peak, 141 MiB of
+        it the result). A deterministic base gives the same output for every chunk size; a
+        stochastic base samples from one generator per chunk, so its samples are equal in
         distribution only.
     k : int
         Base samples per draw that :meth:`draws` uses when called without ``k`` (default 6).
+    workers : int or None
+        Chunks evaluated at once, each in its own thread (default :func:`default_workers`:
+        torch's thread count on the CPU, 1 on an accelerator); the torch threads are split among
+        them (:func:`ordered_map`). Up to ``workers`` chunks' activations are alive at a time;
+        ``workers`` changes the speed, never the result. ``base.sample`` must tolerate concurrent
+        calls, as a torch module does that only reads its parameters (pass ``workers=1``
+        otherwise). The threads inherit the caller's grad mode and inference mode.
 
-    One ``torch.Generator`` drives both the noise and the base model's own sampling (the noise
-    of all B * n copies is drawn first). With a zero noise (``PositionNoise(0.0, allow_zero=True)``),
+    One ``torch.Generator`` drives both the noise and the base model's own sampling: the noise
+    of all B * n copies is drawn first; then, where the call has more than one chunk, one seed
+    per chunk (``torch.randint(2**62, ...)``), each seeding a fresh generator on the caller
+    generator's device (the scenes' device where ``generator`` is None: the seeds then come from
+    torch's global generator) for that chunk's base sampling. The draws are therefore the same
+    for every ``workers`` and every scheduling of the threads; with a single chunk the base
+    samples from ``generator`` itself. With a zero noise (``PositionNoise(0.0, allow_zero=True)``),
     which consumes no random numbers, ``n = 1`` and ``"index_mean"``, :meth:`sample` returns
     exactly the base model's output for the same generator state.
     """
@@ -123,6 +219,7 @@ class SmoothedPredictor(Predictor):
         trim: float = 0.1,
         chunk_size: int | None = None,
         k: int = 6,
+        workers: int | None = None,
     ) -> None:
         super().__init__()
         if isinstance(base, dict):
@@ -151,16 +248,23 @@ class SmoothedPredictor(Predictor):
         self.trim = trim
         self.chunk_size = None if chunk_size is None else _check_int(chunk_size, "chunk_size")
         self.k = _check_int(k, "k")
+        self.workers = None if workers is None else _check_int(workers, "workers")
 
     def __repr__(self) -> str:
         return (f"SmoothedPredictor(base={type(self.base).__name__}, noise={self.noise!r}, n={self.n}, "
-                f"aggregate={self.aggregate!r}, trim={self.trim}, chunk_size={self.chunk_size})")
+                f"aggregate={self.aggregate!r}, trim={self.trim}, chunk_size={self.chunk_size}, "
+                f"workers={self.workers})")
 
-    def chunk_size_for(self, device: torch.device | str) -> int:
-        """Scenes per base call for scenes on ``device`` (``chunk_size`` or the device default)."""
+    def chunk_size_for(self, device: torch.device | str, k: int | None = None) -> int:
+        """Scenes per base call for scenes on ``device`` and k samples per draw (default
+        ``self.k``): ``chunk_size``, or :func:`default_chunk_size`."""
         if self.chunk_size is not None:
             return self.chunk_size
-        return DEFAULT_CPU_CHUNK_SIZE if torch.device(device).type == "cpu" else DEFAULT_CHUNK_SIZE
+        return default_chunk_size(device, self.k if k is None else k)
+
+    def workers_for(self, device: torch.device | str) -> int:
+        """Chunks evaluated at once for scenes on ``device`` (``workers`` or :func:`default_workers`)."""
+        return self.workers if self.workers is not None else default_workers(device)
 
     @property
     def horizon(self) -> int | None:  # type: ignore[override]
@@ -175,6 +279,7 @@ class SmoothedPredictor(Predictor):
             "trim": self.trim,
             "chunk_size": self.chunk_size,
             "k": self.k,
+            "workers": self.workers,
         }
 
     # ------------------------------------------------------------------ draws
@@ -189,22 +294,31 @@ class SmoothedPredictor(Predictor):
         k = self.k if k is None else _check_int(k, "k")
         total = scenes.B * n
         eps = self.noise.eps(scenes, n, generator)  # [B*n, H, 2], scene-major
-        chunk = self.chunk_size_for(scenes.device)
-        y = None
-        for start in range(0, total, chunk):
-            stop = min(total, start + chunk)
-            if start == 0 and stop == total:
-                sub = scenes.repeat(n)
-            else:
-                sub = scenes[torch.arange(start, stop, device=scenes.device) // n]
+        chunk = self.chunk_size_for(scenes.device, k)
+        bounds = [(start, min(total, start + chunk)) for start in range(0, total, chunk)]
+        if len(bounds) == 1:
+            noisy = scenes.repeat(n)
+            y = self.base.sample(noisy.with_target_past(self.noise.apply(noisy, noisy.target_past, eps)),
+                                 k, generator=generator)
+            return y.reshape(scenes.B, n, k, *y.shape[2:])
+
+        gen_device = generator.device if generator is not None else scenes.device
+        seeds = torch.randint(2**62, (len(bounds),), generator=generator,
+                              device=generator.device if generator is not None else "cpu").tolist()
+
+        def part(i: int) -> Tensor:  # chunk i: its noisy copies through the base model
+            start, stop = bounds[i]
+            sub = scenes[torch.arange(start, stop, device=scenes.device) // n]
             noisy = sub.with_target_past(self.noise.apply(sub, sub.target_past, eps[start:stop]))
-            part = self.base.sample(noisy, k, generator=generator)  # [stop - start, k, T, 2]
-            if stop - start == total:
-                y = part
-            else:  # written in place (autograd-safe): no second copy of all the draws
-                if y is None:
-                    y = part.new_empty((total, *part.shape[1:]))
-                y[start:stop] = part
+            g = torch.Generator(device=gen_device).manual_seed(seeds[i])
+            return self.base.sample(noisy, k, generator=g)  # [stop - start, k, T, 2]
+
+        y: Tensor | None = None
+        workers = self.workers_for(scenes.device)
+        for (start, stop), out in zip(bounds, ordered_map(part, len(bounds), workers)):
+            if y is None:  # written in place (autograd-safe): no second copy of all the draws
+                y = out.new_empty((total, *out.shape[1:]))
+            y[start:stop] = out
         return y.reshape(scenes.B, n, k, *y.shape[2:])
 
     # ------------------------------------------------------------------ aggregation

@@ -129,6 +129,23 @@ def test_a_checkpoint_is_certified_on_its_own_held_out_split(tmp_path: Path) -> 
         _certify(a, model=str(tmp_path / "nowhere"))
 
 
+def test_certificates_are_byte_identical_for_every_thread_count(tmp_path: Path) -> None:
+    """With several chunks per call, 2 torch threads run 2 chunks at once; the output is the same."""
+    import torch
+
+    ckpt = save_checkpoint(ConstantVelocity(spread=0.5), tmp_path / "ckpt", extra={"data": "synthetic"})
+    before = torch.get_num_threads()
+    outs = []
+    try:
+        for threads in ("1", "2"):
+            out = tmp_path / f"t{threads}.jsonl"
+            assert _certify(out, "--seed", "2", "--chunk-size", "16", "--threads", threads, model=str(ckpt)) == 0
+            outs.append(out.read_bytes())
+    finally:
+        torch.set_num_threads(before)
+    assert outs[0] == outs[1] and len(outs[0].splitlines()) == 4
+
+
 def test_progress_bar_option(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     base = [x for x in BASE if x != "--quiet"]
     assert main(["certify", "--model", "cv", "--out", str(tmp_path / "p.jsonl"), *base]) == 0
