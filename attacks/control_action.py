@@ -69,9 +69,12 @@ from trajectories.metrics import ade
 from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
-__all__ = ["REGIONS", "ControlActionAttack", "Polyline", "a_max_from_data", "polyline_distance"]
+__all__ = ["REGIONS", "STUDY_LR_A", "STUDY_LR_KAPPA", "ControlActionAttack", "Polyline", "a_max_from_data", "polyline_distance"]
 
 REGIONS = ("polyline", "displacement")
+#: The study's step sizes (the defaults): acceleration (m/s^2) and curvature (1/m) per step.
+STUDY_LR_A = 0.4
+STUDY_LR_KAPPA = 0.01
 #: smoothing of the distance inside the barrier only (sqrt(d^2 + eps^2)); the checks use exact distances
 _DIST_EPS = 1e-9
 
@@ -305,8 +308,8 @@ class ControlActionAttack:
         d_max: float,
         iterations: int = 100,
         k: int = 20,
-        lr_kappa: float = 0.01,
-        lr_a: float = 0.4,
+        lr_kappa: float = STUDY_LR_KAPPA,
+        lr_a: float = STUDY_LR_A,
         decay: float = 0.99,
         barrier_lambda: float = 2.5,
         grad_clip_a: float = 40.0,

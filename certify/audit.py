@@ -148,11 +148,12 @@ def _attack(predictor: Any, d_max: float, cfg: dict[str, Any], seed: int, chunk:
             adaptive: bool = False) -> Any:
     """The control-action attack; adaptive attacks (on a smoothed model) use scaled step sizes."""
     from attacks import ControlActionAttack
+    from attacks.control_action import STUDY_LR_A, STUDY_LR_KAPPA
 
     a = cfg["attack"]
     scale = a["adaptive_step_scale"] if adaptive else 1.0
     return ControlActionAttack(predictor, d_max, iterations=a["iterations"], k=a["k"], eot_draws=a["eot_draws"],
-                               lr_a=0.4 * scale, lr_kappa=0.01 * scale, seed=seed).run(chunk)
+                               lr_a=STUDY_LR_A * scale, lr_kappa=STUDY_LR_KAPPA * scale, seed=seed).run(chunk)
 
 
 def _check_record(check: Any) -> dict[str, Any]:

@@ -7,7 +7,10 @@ model (CVAE, MultiModal), under two attack protocols:
   (:class:`attacks.ControlActionAttack`) is computed on the *unsmoothed* base model (trained
   without noise) and the perturbed pasts are fed to every smoothed model;
 * ``adaptive``: the attack is computed on each smoothed model itself,
-  ``ControlActionAttack(SmoothedPredictor(model, noise, n=...), d_max, eot_draws=...)``.
+  ``ControlActionAttack(SmoothedPredictor(model, noise, n=...), d_max, eot_draws=...)``, with
+  its step sizes ``lr_a`` and ``lr_kappa`` (``attack.options`` or the attack's defaults)
+  multiplied by ``adaptive.step_scale`` (default 1: the study's steps, which barely move a
+  smoothed model).
 
 ``d_max = 0`` is the clean input (no attack is run). Each cell reports, on the (attacked) test
 scenes, the ADE of the evaluated predictor (mean over the K = ``eval.k`` samples and the observed
@@ -204,6 +207,7 @@ SCHEMA: dict[str | None, dict[str, _Spec]] = {
         "n": _int(20, 1),
         "eot_draws": _int(20, 1),
         "k": _int(4, 1),
+        "step_scale": _float(1.0),
     },
     "eval": {
         "k": _int(20, 6),
@@ -764,6 +768,7 @@ class Experiment:
         if key in self._attacks:
             return self._attacks[key]
         from attacks import ControlActionAttack
+        from attacks.control_action import STUDY_LR_A, STUDY_LR_KAPPA
 
         _, test = self.data
         acfg = self.config["attack"]
@@ -794,7 +799,11 @@ class Experiment:
             options = dict(acfg["options"])
             options.update(iterations=acfg["iterations"], k=acfg["k"])
             if attacked.smoothing != "none":
-                options.update(eot_draws=self.config["adaptive"]["eot_draws"], k=self.config["adaptive"]["k"])
+                adaptive = self.config["adaptive"]
+                options.update(eot_draws=adaptive["eot_draws"], k=adaptive["k"])
+                steps = {"lr_a": STUDY_LR_A, "lr_kappa": STUDY_LR_KAPPA}  # the attack's defaults
+                for lr, default in steps.items():  # adaptive.step_scale: larger steps on a smoothed model
+                    options[lr] = options.get(lr, default) * adaptive["step_scale"]
             if "a_max" not in options:
                 options["a_max"] = self.a_max
             seed = _seed(self.config["seed"], "attack", name, attacked.tag, float(d_max), start)

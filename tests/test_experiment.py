@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import shutil
@@ -267,6 +268,33 @@ def test_transfer_attacks_the_base_model_and_adaptive_the_smoothed_one(tmp_path:
     base_row = rows[Cell("transfer", "cv", Setting("none"), 0.5).key]
     assert transfer["attack_ade"] == base_row["attack_ade"]  # the transferred attack's own score
     assert adaptive["attack_ade"] != transfer["attack_ade"]
+
+
+def test_adaptive_step_scale_multiplies_only_the_adaptive_attacks_steps(tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    import attacks
+
+    built = []
+    original = attacks.ControlActionAttack.__init__
+
+    @functools.wraps(original)  # keeps the signature that validates attack.options
+    def recording(self, predictor, d_max, **kwargs):
+        built.append(kwargs)
+        original(self, predictor, d_max, **kwargs)
+
+    monkeypatch.setattr(attacks.ControlActionAttack, "__init__", recording)
+    cfg = _tiny_cv_config()
+    cfg["attack"]["options"] = {"lr_a": 0.2}
+    cfg["adaptive"]["step_scale"] = 10.0
+    run_experiment(cfg, tmp_path / "scaled", progress=False)
+    (base_kw, smoothed_kw) = built
+    assert base_kw["lr_a"] == 0.2 and "lr_kappa" not in base_kw  # transfer: as configured
+    assert smoothed_kw["lr_a"] == pytest.approx(2.0) and smoothed_kw["lr_kappa"] == pytest.approx(0.1)
+    built.clear()
+    run_experiment(_tiny_cv_config(), tmp_path / "default", progress=False)  # default scale 1
+    assert built[1]["lr_a"] == pytest.approx(0.4) and built[1]["lr_kappa"] == pytest.approx(0.01)
+    with pytest.raises(ExperimentError, match="adaptive.step_scale"):
+        load_config({**_tiny_cv_config(), "adaptive": {"step_scale": 0}})
 
 
 def test_split_none_evaluates_on_the_training_data(tmp_path: Path) -> None:
