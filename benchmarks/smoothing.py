@@ -141,9 +141,11 @@ def timings(args: argparse.Namespace) -> dict:
     def floor():
         return model.sample(expanded, K, generator=g)
 
+    def piece(i: int):  # one chunk, with its own generator as the wrapper gives it
+        return model.sample(pieces[i], K, generator=torch.Generator().manual_seed(i))
+
     def chunked_floor():  # the wrapper's chunks, run as the wrapper runs them
-        return torch.cat(list(ordered_map(lambda i: model.sample(pieces[i], K, generator=torch.Generator()
-                                                                 .manual_seed(i)), len(pieces), workers)))
+        return torch.cat(list(ordered_map(piece, len(pieces), workers)))
 
     threads = torch.get_num_threads()
 
@@ -163,7 +165,7 @@ def timings(args: argparse.Namespace) -> dict:
         for fn in fns.values():  # warm-up
             fn()
         for _ in tqdm(range(args.repeats), desc="timing rounds", file=sys.stderr):
-            for key, fn in fns.items():  # interleaved, so that load drift hits all three alike
+            for key, fn in fns.items():  # interleaved, so that load drift hits all alike
                 runs[key] += wall_times(fn, 1)
     med = {k: statistics.median(v) for k, v in runs.items()}
     best = {k: min(v) for k, v in runs.items()}

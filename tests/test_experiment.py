@@ -297,6 +297,33 @@ def test_adaptive_step_scale_multiplies_only_the_adaptive_attacks_steps(tmp_path
         load_config({**_tiny_cv_config(), "adaptive": {"step_scale": 0}})
 
 
+def test_worst_of_attacks_script_takes_the_per_scene_envelope(tmp_path: Path) -> None:
+    import importlib.util
+    import json
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "worst_of_attacks.py"
+    spec = importlib.util.spec_from_file_location("worst_of_attacks", script)
+    worst_of_attacks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(worst_of_attacks)
+
+    run_experiment(_tiny_cv_config(), tmp_path / "a", progress=False)
+    cfg = _tiny_cv_config()
+    cfg["grid"]["protocols"] = ["adaptive"]
+    cfg["adaptive"]["step_scale"] = 10.0
+    run_experiment(cfg, tmp_path / "b", progress=False)
+    out = tmp_path / "worst.json"
+    assert worst_of_attacks.main([str(tmp_path / "a"), str(tmp_path / "b"), "--d-max", "0.5", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["row"] for r in rows] == ["none", "pos-0.5-eval"]
+    none, pos = rows
+    assert none["diff_vs_unsmoothed"] == 0 and set(pos["mean_ade"]) == {"a:transfer", "a:adaptive", "b:adaptive"}
+    assert pos["worst"] >= max(pos["mean_ade"].values()) - 1e-9
+    assert sum(pos["worst_share"].values()) == pytest.approx(1.0)
+    assert pos["se"] > 0
+    with pytest.raises(SystemExit, match="no config.toml"):
+        worst_of_attacks.main([str(tmp_path / "nothing")])
+
+
 def test_split_none_evaluates_on_the_training_data(tmp_path: Path) -> None:
     from trajectories.datasets import default_data
 
