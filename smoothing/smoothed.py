@@ -296,23 +296,22 @@ class SmoothedPredictor(Predictor):
         eps = self.noise.eps(scenes, n, generator)  # [B*n, H, 2], scene-major
         chunk = self.chunk_size_for(scenes.device, k)
         bounds = [(start, min(total, start + chunk)) for start in range(0, total, chunk)]
-        if len(bounds) == 1:
-            noisy = scenes.repeat(n)
-            y = self.base.sample(noisy.with_target_past(self.noise.apply(noisy, noisy.target_past, eps)),
-                                 k, generator=generator)
-            return y.reshape(scenes.B, n, k, *y.shape[2:])
-
+        single = len(bounds) == 1  # the base samples from `generator` itself
+        if not single:  # one seeded generator per chunk: the same draws for every `workers`
+            seeds = torch.randint(2**62, (len(bounds),), generator=generator,
+                                  device=generator.device if generator is not None else "cpu").tolist()
         gen_device = generator.device if generator is not None else scenes.device
-        seeds = torch.randint(2**62, (len(bounds),), generator=generator,
-                              device=generator.device if generator is not None else "cpu").tolist()
 
         def part(i: int) -> Tensor:  # chunk i: its noisy copies through the base model
             start, stop = bounds[i]
-            sub = scenes[torch.arange(start, stop, device=scenes.device) // n]
+            sub = scenes.repeat(n) if single else scenes[torch.arange(start, stop, device=scenes.device) // n]
             noisy = sub.with_target_past(self.noise.apply(sub, sub.target_past, eps[start:stop]))
-            g = torch.Generator(device=gen_device).manual_seed(seeds[i])
+            g = generator if single else torch.Generator(device=gen_device).manual_seed(seeds[i])
             return self.base.sample(noisy, k, generator=g)  # [stop - start, k, T, 2]
 
+        if single:
+            y = part(0)
+            return y.reshape(scenes.B, n, k, *y.shape[2:])
         y: Tensor | None = None
         workers = self.workers_for(scenes.device)
         for (start, stop), out in zip(bounds, ordered_map(part, len(bounds), workers)):
