@@ -1,6 +1,6 @@
 """Certificates, statistics helpers, uncertainty, empirical checks, reports and the CLI.
 
-The public names below are imported lazily (PEP 562), so ``import certify.cli`` (and
+The public names below are imported lazily (PEP 562), so ``import trajcert.cli`` (and
 ``trajcert --help``) does not pull in scipy, torch or the smoothing package.
 """
 

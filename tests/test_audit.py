@@ -13,8 +13,8 @@ from pathlib import Path
 import html5lib
 import pytest
 
-from certify.audit_config import load_audit_config
-from certify.cli import main
+from trajcert.studies.audit_config import load_audit_config
+from trajcert.cli import main
 
 TINY = """
 [data]
@@ -120,7 +120,7 @@ def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path) -> None:
     interrupted = tmp_path / "interrupted"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "certify.cli", "audit", "--config", str(config), "--out", str(interrupted), "--quiet"],
+        [sys.executable, "-m", "trajcert", "audit", "--config", str(config), "--out", str(interrupted), "--quiet"],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     chunks = interrupted / "work" / "chunks.jsonl"

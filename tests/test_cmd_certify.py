@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from certify import CertificateWarning, read_jsonl
-from certify.cli import main
+from trajcert.cli import main
 from trajectories.datasets import default_data
 from trajectories.predictors import ConstantVelocity
 from trajectories.training import save_checkpoint

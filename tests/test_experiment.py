@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from certify import cli, experiment
-from certify.experiment import (
+from trajcert import cli
+from trajcert.studies import grid as experiment
+from trajcert.studies.grid import (
     Cell,
     ExperimentError,
     Setting,
@@ -301,7 +302,7 @@ def test_worst_of_attacks_script_takes_the_per_scene_envelope(tmp_path: Path) ->
     import importlib.util
     import json
 
-    script = Path(__file__).resolve().parents[1] / "scripts" / "worst_of_attacks.py"
+    script = Path(__file__).resolve().parents[1] / "trajcert" / "studies" / "worst_of_attacks.py"
     spec = importlib.util.spec_from_file_location("worst_of_attacks", script)
     worst_of_attacks = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(worst_of_attacks)

@@ -20,7 +20,7 @@ from matplotlib.patches import Rectangle
 from scipy.stats import mannwhitneyu
 
 from attacks import ControlActionAttack, WhitenedL2PGD
-from certify import plots
+from trajcert.report import figures as plots
 from certify.certificate import CertificateWarning
 from certify.percentile import percentile_certificate
 from certify.uncertainty import auroc_attacked_vs_clean, spearman_with_error, variance_proxy

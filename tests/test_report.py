@@ -12,7 +12,8 @@ import pytest
 import torch
 from matplotlib.figure import Figure
 
-from certify import plots, report
+from trajcert.report import figures as plots
+from trajcert.report import html as report
 from trajectories.predictors.constant_velocity import ConstantVelocity
 from trajectories.scene import Scenes
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from certify.cli import main
+from trajcert.cli import main
 from trajectories import Scenes
 from trajectories.predictors import CVAE, ConstantVelocity, MultiModal, Predictor
 from trajectories.training import build_model, evaluate, load_checkpoint, save_checkpoint, train

@@ -45,7 +45,7 @@ print(cert.statement)
 print("radii (whitened):", cert.radii, " in metres:", cert.radii_m)
 print("certified ADE bound per radius [m]:", cert.certified_ade(scene.target_future)[0])
 print("abstains:", cert.abstain[0])"""),
-    new_code_cell("""from certify import plots
+    new_code_cell("""from trajcert.report import figures as plots
 from smoothing import SmoothedPredictor
 
 with torch.no_grad():
@@ -73,7 +73,7 @@ study = [
     new_code_cell(SMALL),
     new_code_cell("""import tempfile
 from pathlib import Path
-from certify.experiment import Experiment, load_config, read_results
+from trajcert.studies.grid import Experiment, load_config, read_results
 
 out = Path(tempfile.mkdtemp()) / "smoke"
 config = load_config("smoke")
@@ -81,7 +81,7 @@ stats = Experiment(config, out, resume=False, progress=False).run()
 stats"""),
     new_code_cell("""print((out / "table_transfer.md").read_text())"""),
     new_code_cell("""print((out / "table_adaptive.md").read_text())"""),
-    new_code_cell("""from certify import plots
+    new_code_cell("""from trajcert.report import figures as plots
 rows = [r for r in read_results(out / "results.csv") if r["protocol"] == "transfer"]
 fig = plots.plot_ade_vs_dmax(rows)
 fig"""),
@@ -95,8 +95,8 @@ audit = [
     new_code_cell(SMALL),
     new_code_cell("""import tempfile
 from pathlib import Path
-from certify.audit import run_audit
-from certify.audit_config import load_audit_config
+from trajcert.studies.audit import run_audit
+from trajcert.studies.audit_config import load_audit_config
 
 overrides = {"data": {"n_synthetic": 160, "max_scenes": 4 if SMALL else 16},
              "model": {"epochs": 1 if SMALL else 8},

@@ -1,4 +1,4 @@
-"""Audit configuration: the built-in default (``certify/configs/audit.toml``) plus user overrides.
+"""Audit configuration: the built-in default (``trajcert/configs/audit/default.toml``) plus user overrides.
 
 A user config (TOML) is merged key by key onto the default; ``[[gate]]`` entries replace the
 default gate as a whole. Unknown sections or keys, wrong types and out-of-range values are a
@@ -36,7 +36,7 @@ def setting_name(noise: str, sigma: float) -> str:
 
 
 def default_audit_config() -> dict[str, Any]:
-    text = resources.files("certify").joinpath("configs/audit.toml").read_text(encoding="utf-8")
+    text = resources.files("trajcert").joinpath("configs/audit/default.toml").read_text(encoding="utf-8")
     return tomllib.loads(text)
 
 

@@ -281,7 +281,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from certify.certificate import CertificateWarning
-    from certify.runner import certify_to_jsonl
+    from trajcert.studies.certify_run import certify_to_jsonl
     from smoothing import noise_from_name
     from trajectories.datasets import default_data
 

@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0 if argv else 2
     name = argv[0]
-    module = importlib.import_module(f"certify.cmd_{name}")
+    module = importlib.import_module(f"trajcert.cli.{name}")
     sub = argparse.ArgumentParser(prog=f"trajcert {name}", description=COMMANDS[name])
     module.add_arguments(sub)
     args = sub.parse_args(argv[1:])

@@ -11,7 +11,7 @@ over scenes, and how often each attack is the per-scene worst.
 
 Run (after ``trajcert experiment``; see docs/results.md, "Table 3")::
 
-    python scripts/worst_of_attacks.py runs/paper-lgap runs/paper-lgap-adaptive-x10 --d-max 1 \\
+    python trajcert/studies/worst_of_attacks.py runs/paper-lgap runs/paper-lgap-adaptive-x10 --d-max 1 \\
         --json runs/paper-lgap-adaptive-x10/worst_of_three.json
 """
 
@@ -23,7 +23,7 @@ import math
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import torch
 
-    from certify.experiment import Cell, Experiment, Setting, load_config, settings
+    from trajcert.studies.grid import Cell, Experiment, Setting, load_config, settings
 
     experiments = []
     for run in args.runs:

@@ -3,7 +3,7 @@
 On held-out L-GAP subjects (``default_data("lgap")`` test split, the split the CVAE was trained
 with), with the trained CVAE and position noise ``PositionNoise(sigma)``:
 
-1. per scene, three certificates from fresh draws (per-scene seeds, ``certify.runner``):
+1. per scene, three certificates from fresh draws (per-scene seeds, ``trajcert.studies.certify_run``):
    percentile (median) smoothing, bounded mean (output range ``p_0 +- v_max t dt`` with ``v_max``
    above the fastest target speed of the *training* split) and alpha-trimming (accepted box of
    half-widths ``eps_y[t]`` calibrated on *training* scenes: the ``--eps-quantile`` quantile of the
@@ -22,7 +22,7 @@ scene, attack and method), ``table.md`` (the tables of docs/results.md) and the 
 (``--figure``, default ``docs/figures/lgap_certified_ade.png``). Stages already on disk are
 reused with ``--resume``. Every draw is seeded from ``--seed``.
 
-Run: ``python scripts/lgap_certified.py`` (``--help`` for the options).
+Run: ``python trajcert/studies/certified.py`` (``--help`` for the options).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(ROOT)
 
@@ -164,7 +164,7 @@ def training_speed(train: Any) -> float:
 # ------------------------------------------------------------------------------------------ stages
 def certificates(model, scenes, noise, args, opts, out: Path, progress: bool) -> dict[str, Any]:
     from certify import read_jsonl
-    from certify.runner import certify_to_jsonl
+    from trajcert.studies.certify_run import certify_to_jsonl
 
     certs = {}
     for method in METHODS:
@@ -402,7 +402,7 @@ def figure(certs, cert_ade, checks, args, path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from certify.plots import plot_certified_ade_curve
+    from trajcert.report.figures import plot_certified_ade_curve
 
     fig, axes = plt.subplots(2, 2, figsize=(12, 9))
     xmax = max(args.radii) * 1.6
@@ -557,7 +557,7 @@ def main(argv: list[str] | None = None) -> int:
         return float(np.median(np.where(np.isfinite(v), v, np.inf)))
 
     results = {
-        "command": "python scripts/lgap_certified.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python trajcert/studies/certified.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "settings": {k: v for k, v in vars(args).items()},
         "model": {"checkpoint": args.checkpoint, "model_pt_sha256": digest, **spec},
         "scenes": {

@@ -10,7 +10,7 @@ HELP = "audit a model before deployment: attacks, certificates, gate verdicts, H
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None,
-                        help="TOML file merged onto the built-in default (certify/configs/audit.toml)")
+                        help="TOML file merged onto the built-in default (trajcert/configs/audit/default.toml)")
     parser.add_argument("--data", default=None, help="synthetic | lgap | eth:<scene> (overrides the config)")
     parser.add_argument("--model", default=None, help="checkpoint directory; default: train and cache a CVAE")
     parser.add_argument("--out", default="audit-report", help="output folder (default audit-report/)")
@@ -21,8 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from certify.audit import run_audit
-    from certify.audit_config import load_audit_config
+    from trajcert.studies.audit import run_audit
+    from trajcert.studies.audit_config import load_audit_config
 
     overrides: dict = {}
     if args.data is not None:

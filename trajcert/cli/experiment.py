@@ -3,7 +3,7 @@
     trajcert experiment --config paper-lgap --out runs/paper-lgap
     trajcert experiment --config smoke --out /tmp/smoke          # < 1 min on synthetic data
 
-See :mod:`certify.experiment` for the protocol and the files written to ``--out``.
+See :mod:`trajcert.studies.grid` for the protocol and the files written to ``--out``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from certify.experiment import Experiment, ExperimentError, load_config
+    from trajcert.studies.grid import Experiment, ExperimentError, load_config
 
     overrides = {}
     if args.split is not None:

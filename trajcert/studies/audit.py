@@ -35,10 +35,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from certify.audit_config import setting_name, to_toml
+from trajcert.studies.audit_config import setting_name, to_toml
 from certify.certificate import Certificate
 from certify.empirical import compare_attack
-from certify.runner import make_certificate, scene_seed
+from trajcert.studies.certify_run import make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
@@ -379,7 +379,7 @@ def _summaries(data: dict[str, Any], cfg: dict[str, Any]) -> tuple[dict[str, Any
 
 
 def _figures(data: dict[str, Any], cfg: dict[str, Any], test: Scenes, model: Predictor) -> tuple[dict, dict, list]:
-    from certify import plots
+    from trajcert.report import figures as plots
 
     radii = np.asarray(cfg["certificate"]["radii"], dtype=np.float64)
     first = next(iter(data["settings"]))
@@ -476,14 +476,14 @@ def run_audit(
     log: Callable[[str], None] = print,
     stop_after: int | None = None,
 ) -> AuditOutcome:
-    """Run the audit described by a validated config (see :mod:`certify.audit_config`).
+    """Run the audit described by a validated config (see :mod:`trajcert.studies.audit_config`).
 
     Writes ``OUT/report.html``, ``summary.json``, ``certificates.jsonl`` (one line per scene and
     setting), the figures as PNG, ``config.toml`` (the exact configuration) and ``work/`` (the
     resumable per-chunk results). ``stop_after`` (tests): raise KeyboardInterrupt after that many
     newly computed chunks, as a Ctrl-C would.
     """
-    from certify.report import save_figures, write_report
+    from trajcert.report.html import save_figures, write_report
 
     out = Path(out_dir)
     work = out / "work"

@@ -218,7 +218,7 @@ SCHEMA: dict[str | None, dict[str, _Spec]] = {
 
 
 def _builtin_config_names() -> list[str]:
-    root = importlib.resources.files("certify") / "configs"
+    root = importlib.resources.files("trajcert") / "configs" / "experiment"
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
@@ -226,7 +226,7 @@ def load_config(source: str | os.PathLike | dict, overrides: dict[str, Any] | No
     """Read, validate and complete a config.
 
     ``source``: a built-in config name (``"paper-lgap"``, ``"smoke"``; shipped in
-    ``certify/configs/``), a path to a ``.toml`` file, or an already parsed dict. ``overrides``
+    ``trajcert/configs/experiment/``), a path to a ``.toml`` file, or an already parsed dict. ``overrides``
     maps dotted keys (``"data.split"``) to values applied before validation. Returns the resolved
     config (every key present) as nested dicts; raises :class:`ExperimentError` naming the key.
     """
@@ -256,7 +256,7 @@ def _config_text(source: str) -> str:
     names = _builtin_config_names()
     if source not in names:
         raise ExperimentError(f"unknown config {source!r}: expected a .toml file or one of {names}")
-    return (importlib.resources.files("certify") / "configs" / f"{source}.toml").read_text()
+    return (importlib.resources.files("trajcert") / "configs" / "experiment" / f"{source}.toml").read_text()
 
 
 def _deepcopy(d: Any) -> Any:
