@@ -10,9 +10,15 @@ from pathlib import Path
 import nbformat
 from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
 
+
+def figure_cell(source: str):
+    """A code cell that must show at least one figure (tests/test_notebooks.py checks the image)."""
+    return new_code_cell(source, metadata={"tags": ["figure"]})
+
 HERE = Path(__file__).resolve().parents[1] / "notebooks"
 
-SMALL = """import os
+SMALL = """%matplotlib inline
+import os
 SMALL = os.environ.get("TRAJCERT_NOTEBOOK_SMALL") == "1"  # the test suite runs the notebooks small
 import torch
 torch.manual_seed(0)"""
@@ -45,7 +51,7 @@ print(cert.statement)
 print("radii (whitened):", cert.radii, " in metres:", cert.radii_m)
 print("certified ADE bound per radius [m]:", cert.certified_ade(scene.target_future)[0])
 print("abstains:", cert.abstain[0])"""),
-    new_code_cell("""from trajcert.report import figures as plots
+    figure_cell("""from trajcert.report import figures as plots
 from smoothing import SmoothedPredictor
 
 with torch.no_grad():
@@ -81,7 +87,7 @@ stats = Experiment(config, out, resume=False, progress=False).run()
 stats"""),
     new_code_cell("""print((out / "table_transfer.md").read_text())"""),
     new_code_cell("""print((out / "table_adaptive.md").read_text())"""),
-    new_code_cell("""from trajcert.report import figures as plots
+    figure_cell("""from trajcert.report import figures as plots
 rows = [r for r in read_results(out / "results.csv") if r["protocol"] == "transfer"]
 fig = plots.plot_ade_vs_dmax(rows)
 fig"""),
@@ -108,7 +114,7 @@ out = Path(tempfile.mkdtemp()) / "audit-report"
 outcome = run_audit(cfg, out, progress=False, log=lambda m: None)
 for g in outcome.gate:
     print("PASS" if g["passed"] else "FAIL", g["name"], round(g["value"], 3))"""),
-    new_code_cell("""from IPython.display import Image, display
+    figure_cell("""from IPython.display import Image, display
 for name in ("certified_ade", "certified_accuracy", "ade_vs_dmax", "variance_vs_error", "variance_roc"):
     display(Image(filename=str(out / f"{name}.png")))"""),
     new_code_cell("""import json
