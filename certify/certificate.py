@@ -13,8 +13,9 @@ on other scenes' values (only on the shared generator stream).
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import math
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,14 +25,20 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from certify import jsonio
 from trajectories.predictors.base import Predictor, evaluation_mode
 from trajectories.scene import Scenes
 
 __all__ = [
+    "BYTES_PER_DRAW_VALUE",
+    "MEMORY_FRACTION",
     "Certificate",
     "CertificateWarning",
+    "DrawSpec",
     "check_radii",
     "draw_plan",
+    "make_certificate",
+    "memory_limit",
     "noise_description",
     "read_jsonl",
     "sample_summaries",
@@ -41,7 +48,8 @@ Summary = Literal["mean", "sample"]
 
 
 class CertificateWarning(UserWarning):
-    """Raised (as a warning) when a certificate abstains because n cannot reach alpha and radius."""
+    """Raised (as a warning) when a certificate abstains because n cannot reach alpha and radius,
+    or when its statement is about a clipped statistic that differs from the unclipped one."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -71,13 +79,143 @@ def noise_description(noise: Any) -> tuple[str, float, bool]:
     return name, sigma, is_position
 
 
-def _smoothed(predictor: Predictor, noise: Any, n: int, chunk_size: int | None) -> Any:
-    from smoothing import SmoothedPredictor
+# ---------------------------------------------------------------------------------------------
+# memory: an up-front estimate refuses an n that cannot fit
 
-    return SmoothedPredictor(predictor, noise, n=n, chunk_size=chunk_size)
+#: Bytes a certificate holds per summary value ``z_i[t, c]`` (B * n * T * 2 values) at its peak,
+#: measured with ``benchmarks/denoised.py --memory`` style tracking of ``ru_maxrss`` on the CPU
+#: (ConstantVelocity, B = 1, T = 12, n = 10^6, in a fresh process): percentile (the float32
+#: summaries, their float64 transposed copy, the sort's values and int64 indices, the padded
+#: order statistics) 36 bytes measured -> 48; bounded mean (float64 summaries, the clipped copy,
+#: the clip masks, the variance) 29 measured -> 40; alpha-trimming (float64 summaries, the
+#: in-box test) 17 measured -> 24. The margin covers the allocator's fragmentation.
+BYTES_PER_DRAW_VALUE = {"percentile": 48, "bounded-mean": 40, "alpha-trimming": 24, "summaries": 8}
+#: Share of the machine's physical memory a certificate may plan to use.
+MEMORY_FRACTION = 0.5
 
 
-@torch.no_grad()
+def memory_limit() -> int:
+    """Bytes a certificate may plan to hold: :data:`MEMORY_FRACTION` of the physical memory
+    (``os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")``); 8 GiB where unknown."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
+        total = 16 * 2**30
+    return int(MEMORY_FRACTION * total)
+
+
+# ---------------------------------------------------------------------------------------------
+# the draws: one specification shared by every certificate method
+
+
+@dataclass(frozen=True)
+class DrawSpec:
+    """What a certificate's draws are: n summaries ``z_i = S(f(D(x + eps_i)))`` per scene.
+
+    ``noise``: the smoothing noise (eps_i i.i.d. on the target's past); ``n`` draws per scene;
+    ``k`` base samples per noisy input and ``summary`` S (``"mean"`` over the k samples, or
+    ``"sample"``: the single sample, k = 1); ``chunk_size``: noisy scenes per base-model call
+    (None: the smoother's per-device default); ``denoiser``: the denoiser D of denoised smoothing
+    (DESIGN 4.1; None: the identity), bound to the noise (:func:`smoothing.bind_denoiser`: a
+    Kalman smoother gets the noise's sigma, spec strings are parsed). Counts must be integers
+    (10.0 is 10; 10.5 is refused, never truncated). ``where`` names the caller in errors.
+    """
+
+    noise: Any
+    n: int
+    k: int = 1
+    summary: Summary = "mean"
+    chunk_size: int | None = None
+    denoiser: Any = None
+    where: str = field(default="sample_summaries", compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        from certify.bounds import check_count
+        from smoothing import bind_denoiser
+
+        w = self.where
+        if self.summary not in ("mean", "sample"):
+            raise ValueError(f"{w}: summary must be 'mean' or 'sample', got {self.summary!r}")
+        object.__setattr__(self, "n", check_count(self.n, "n", where=f"{w}: "))
+        object.__setattr__(self, "k", check_count(self.k, "k", where=f"{w}: "))
+        if self.summary == "sample" and self.k != 1:
+            raise ValueError(f"{w}: summary='sample' uses one base sample per draw (k=1), got k={self.k}")
+        if self.chunk_size is not None:
+            chunk = check_count(self.chunk_size, "chunk_size (noisy scenes per base-model call)", where=f"{w}: ")
+            object.__setattr__(self, "chunk_size", chunk)
+        try:
+            object.__setattr__(self, "denoiser", bind_denoiser(self.denoiser, self.noise))
+        except ValueError as err:
+            raise ValueError(f"{w}: denoiser: {err}") from None
+
+    @classmethod
+    def for_certificate(cls, noise: Any, n: int, summary: Summary, k: int | None, chunk_size: int | None,
+                        denoiser: Any, where: str, *, n_name: str = "n", n_minimum: int = 1) -> DrawSpec:
+        """The draws of a certificate method: k defaults to 20 for ``summary="mean"`` and 1 for
+        ``"sample"``; ``n`` (called ``n_name`` in errors) must be an integer >= ``n_minimum``."""
+        from certify.bounds import check_count
+
+        n = check_count(n, n_name, minimum=n_minimum, where=f"{where}: ")
+        K = (20 if summary == "mean" else 1) if k is None else k
+        return cls(noise, n, K, summary, chunk_size, denoiser, where=where)
+
+    def with_n(self, n: int) -> DrawSpec:
+        return dataclasses.replace(self, n=n)
+
+    # ------------------------------------------------------------------ descriptions
+    def denoiser_description(self) -> dict[str, Any] | None:
+        from smoothing import describe_denoiser
+
+        return describe_denoiser(self.denoiser)
+
+    def summary_text(self) -> str:
+        """``S(f(D(x + delta + eps)))`` with S and D spelled out, for certificate statements."""
+        s = f"S = {self.summary} of {self.k} base samples"
+        if self.denoiser is None:
+            return f"S(f(x + delta + eps)) ({s})"
+        return f"S(f(D(x + delta + eps))) ({s}; denoiser D = {self.denoiser!r})"
+
+    def norm_text(self, radius: str) -> str:
+        """``||delta||_w <= radius under Noise(sigma)``, plus the projected norm where it applies."""
+        from smoothing import LinearDenoiser, PositionNoise
+
+        name, sigma, _ = noise_description(self.noise)
+        text = f"||delta||_w <= {radius} under {name}(sigma={sigma:g})"
+        if isinstance(self.denoiser, LinearDenoiser) and isinstance(self.noise, PositionNoise):
+            text += (" (equally for every delta with ||P_row(D) delta||_2 / sigma <= the same radius, "
+                     "smoothing.projected_whitened_norm: D is linear)")
+        return text
+
+    # ------------------------------------------------------------------ memory
+    def check_memory(self, B: int, T: int, method: str, draws: int | None = None) -> int:
+        """Refuse, before anything is allocated, draws whose estimated peak memory exceeds
+        :func:`memory_limit`: ``B * draws * T * 2 * BYTES_PER_DRAW_VALUE[method]`` bytes plus one
+        block of raw base outputs (``draws`` defaults to n). Returns the estimate in bytes."""
+        m = self.n if draws is None else int(draws)
+        block, chunk = draw_plan(m, B, self.chunk_size, "cpu", self.k)
+        estimate = B * m * T * 2 * BYTES_PER_DRAW_VALUE[method] + B * block * self.k * T * 2 * 4
+        limit = memory_limit()
+        if estimate > limit:
+            raise ValueError(
+                f"{self.where}: n={m} draws of B={B} scenes (T={T}) need about {estimate / 2**30:.3g} GiB "
+                f"({BYTES_PER_DRAW_VALUE[method] * T * 2} bytes per draw and scene), more than the limit of "
+                f"{limit / 2**30:.3g} GiB ({MEMORY_FRACTION:g} of the physical memory); certify fewer scenes "
+                "per call or lower n"
+            )
+        return estimate
+
+    # ------------------------------------------------------------------ drawing
+    @torch.no_grad()
+    def draw(self, predictor: Predictor, scenes: Scenes, generator: torch.Generator | None = None) -> Tensor:
+        """The summaries [B, n, T, 2] (detached); see :func:`sample_summaries`."""
+        block, chunk = draw_plan(self.n, scenes.B, self.chunk_size, scenes.device, self.k)
+        from smoothing import SmoothedPredictor
+
+        smoother = SmoothedPredictor(predictor, self.noise, n=block, chunk_size=chunk, denoiser=self.denoiser)
+        with evaluation_mode(predictor):  # certify the deployed (evaluation-mode) model
+            return _draw_blocks(smoother, scenes, self.n, block, self.k, self.summary, generator, self.where)
+
+
 def sample_summaries(
     predictor: Predictor,
     scenes: Scenes,
@@ -89,33 +227,30 @@ def sample_summaries(
     generator: torch.Generator | None = None,
     chunk_size: int | None = None,
     where: str = "sample_summaries",
+    denoiser: Any = None,
 ) -> Tensor:
-    """The n summaries ``z_i = S(f(x + eps_i))`` per scene, ``[B, n, T, 2]`` (detached).
+    """The n summaries ``z_i = S(f(D(x + eps_i)))`` per scene, ``[B, n, T, 2]`` (detached).
 
     ``eps_i`` are i.i.d. draws of ``noise`` on the target's past (``noise.draw``, via
-    ``smoothing.SmoothedPredictor.draws``), ``f`` is ``predictor`` with its own sampling (``k``
-    samples per noisy input) and ``S`` is the mean over the k samples (``summary="mean"``) or the
-    single sample (``summary="sample"``, k must be 1). ``chunk_size`` bounds the number of noisy
+    ``smoothing.SmoothedPredictor.draws``), ``D`` the ``denoiser`` (identity for None; DESIGN
+    4.1), ``f`` is ``predictor`` with its own sampling (``k`` samples per noisy input) and ``S``
+    is the mean over the k samples (``summary="mean"``) or the single sample
+    (``summary="sample"``, k must be 1). ``chunk_size`` bounds the number of noisy
     scenes per base-model call (default: the smoother's per-device default, :func:`draw_plan`);
     the draws are made in blocks of ``max(1, BLOCK_CHUNKS * chunk_size // B)`` copies per scene,
     each block one :meth:`smoothing.SmoothedPredictor.draws` call whose chunks run
     ``smoothing.default_workers`` at a time, and reduced to summaries at once, so memory stays at
     about ``BLOCK_CHUNKS * chunk_size * k * T * 2`` raw values plus the ``B * n * T * 2`` summaries,
     for any n. The draws depend on the seed, B and ``chunk_size`` (not on the number of workers,
-    threads or anything else).
+    threads or anything else). Same as ``DrawSpec(noise, n, k, summary, chunk_size,
+    denoiser).draw(predictor, scenes, generator)``.
 
-    Raises ValueError naming the scene index when the predictor returns a non-finite value.
+    Raises ValueError naming the scene index when the predictor returns a non-finite value, and
+    for non-integer counts.
     """
-    if summary not in ("mean", "sample"):
-        raise ValueError(f"{where}: summary must be 'mean' or 'sample', got {summary!r}")
-    if summary == "sample" and k != 1:
-        raise ValueError(f"{where}: summary='sample' uses one base sample per draw (k=1), got k={k}")
-    if chunk_size is not None and int(chunk_size) < 1:
-        raise ValueError(f"{where}: expected chunk_size >= 1 scenes per base-model call, got {chunk_size!r}")
-    block, chunk = draw_plan(n, scenes.B, chunk_size, scenes.device, k)
-    smoother = _smoothed(predictor, noise, block, chunk)
-    with evaluation_mode(predictor):  # certify the deployed (evaluation-mode) model
-        return _draw_blocks(smoother, scenes, n, block, k, summary, generator, where)
+    spec = DrawSpec(noise, n, k, summary, chunk_size, denoiser, where=where)
+    spec.check_memory(scenes.B, predictor.horizon_for(scenes), "summaries")
+    return spec.draw(predictor, scenes, generator)
 
 
 #: Chunks per :func:`sample_summaries` block (at least the number of workers worth running).
@@ -159,53 +294,27 @@ def _draw_blocks(smoother: Any, scenes: Scenes, n: int, block: int, k: int, summ
 
 
 # ---------------------------------------------------------------------------------------------
-# JSON encoding: finite floats stay numbers, +-inf become the strings "inf" / "-inf", NaN null
+# JSON encoding: one encoder for the project (certify.jsonio): finite floats stay numbers,
+# +-inf become the strings "inf" / "-inf", NaN "nan" (files written before it hold null for NaN)
 
 
 def _encode(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return _encode(value.tolist())
-    if isinstance(value, (list, tuple)):
-        return [_encode(v) for v in value]
-    if isinstance(value, dict):
-        return {str(k): _encode(v) for k, v in value.items()}
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        if math.isnan(v):
-            return None
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return v
-    return value
+    return jsonio.encode(value)
 
 
 def _decode_number(value: Any) -> Any:
     if isinstance(value, list):
         return [_decode_number(v) for v in value]
-    if value is None:
+    if value is None:  # NaN in files written before certify.jsonio
         return float("nan")
-    if value == "inf":
-        return float("inf")
-    if value == "-inf":
-        return float("-inf")
-    return value
+    return jsonio.decode(value)
 
 
 def _decode_params(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _decode_params(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_decode_params(v) for v in value]
-    if value in ("inf", "-inf"):
-        return float(value)
-    return value
+    return jsonio.decode(value)
 
 
-_HEADER = ("method", "noise", "sigma", "n", "alpha", "seed", "statement", "radii", "radii_m", "params")
+_HEADER = ("method", "noise", "sigma", "n", "alpha", "seed", "statement", "radii", "radii_m", "params", "denoiser")
 
 
 @dataclass
@@ -245,6 +354,10 @@ class Certificate:
         Method parameters (JSON-serialisable scalars and lists), e.g. ``p``, ``band``, ``trim``.
     per_scene : dict of str -> ndarray [B, ...]
         Method-specific per-scene results, e.g. alpha-trimming's certified ``radius``.
+    denoiser : dict or None
+        The denoiser D of denoised smoothing the draws went through (DESIGN 4.1;
+        :func:`smoothing.describe_denoiser`), None without one (and in JSON lines written before
+        the field existed).
 
     For alpha-trimming, which certifies one radius per scene rather than a box per radius, the box
     at a query radius rho is the accepted box A when ``rho <= per_scene["radius"]`` and an
@@ -272,6 +385,7 @@ class Certificate:
     statement: str = ""
     params: dict[str, Any] = field(default_factory=dict)
     per_scene: dict[str, np.ndarray] = field(default_factory=dict)
+    denoiser: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         self.radii = np.asarray(self.radii, dtype=np.float64).reshape(-1)
@@ -385,6 +499,7 @@ class Certificate:
             "radii": _encode(self.radii),
             "radii_m": None if self.radii_m is None else _encode(self.radii_m),
             "params": _encode(self.params),
+            "denoiser": _encode(self.denoiser),
         }
         out = []
         for b in range(self.B):
@@ -448,6 +563,7 @@ class Certificate:
             n_needed=np.asarray([_decode_number(r["n_needed"]) for r in recs], dtype=np.float64),
             scene_id=None if any(i is None for i in ids) else np.asarray(ids, dtype=np.int64),
             per_scene={k: np.asarray([_decode_number(r["per_scene"][k]) for r in recs]) for k in per_keys},
+            denoiser=_decode_params(first.get("denoiser")),
         )
 
     @classmethod
@@ -456,11 +572,62 @@ class Certificate:
         return cls.from_records([rec for c in certificates for rec in c.records()])
 
 
+def make_certificate(
+    method: str,
+    spec: DrawSpec,
+    scenes: Scenes,
+    *,
+    alpha: float,
+    seed: int,
+    radii: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    center: np.ndarray,
+    statement: str,
+    params: dict[str, Any],
+    abstain: np.ndarray | None = None,
+    reasons: list[list[str]] | None = None,
+    n_needed: np.ndarray | None = None,
+    per_scene: dict[str, np.ndarray] | None = None,
+) -> Certificate:
+    """The one construction of a method's :class:`Certificate` from its boxes [B, R, T, 2].
+
+    Fills in what every method records the same way: the noise's name and sigma, ``n`` (the
+    spec's), ``radii_m`` (rho * sigma for position noise), the scene ids, the denoiser's
+    description, ``summary`` and ``k`` in ``params``; no abstention, empty reasons and NaN
+    ``n_needed`` unless given.
+    """
+    noise_name, sigma, is_position = noise_description(spec.noise)
+    B, R = lower.shape[0], radii.shape[0]
+    return Certificate(
+        method=method,
+        noise=noise_name,
+        sigma=sigma,
+        n=spec.n,
+        alpha=alpha,
+        seed=int(seed),
+        radii=radii,
+        radii_m=radii * sigma if is_position else None,
+        lower=lower,
+        upper=upper,
+        abstain=np.zeros((B, R), dtype=bool) if abstain is None else abstain,
+        reasons=[[""] * R for _ in range(B)] if reasons is None else reasons,
+        n_needed=np.full((B, R), np.nan) if n_needed is None else n_needed,
+        center=center,
+        scene_id=None if scenes.scene_id is None else scenes.scene_id.cpu().numpy(),
+        statement=statement,
+        params={**params, "summary": spec.summary, "k": spec.k},
+        per_scene={} if per_scene is None else per_scene,
+        denoiser=spec.denoiser_description(),
+    )
+
+
 def read_jsonl(path_or_file: str | Path | IO[str]) -> Certificate:
-    """Read a file written by :meth:`Certificate.to_jsonl` (blank lines ignored)."""
+    """Read a file written by :meth:`Certificate.to_jsonl` or ``trajcert certify`` (blank lines
+    ignored; a run file's header line is skipped and its line checksums are checked)."""
     if hasattr(path_or_file, "read"):
-        text = path_or_file.read()  # type: ignore[union-attr]
+        text, where = path_or_file.read(), "JSON lines"  # type: ignore[union-attr]
     else:
-        text = Path(path_or_file).read_text(encoding="utf-8")
-    records = [json.loads(line) for line in text.splitlines() if line.strip()]
+        text, where = Path(path_or_file).read_text(encoding="utf-8"), str(path_or_file)
+    _, records = jsonio.read_records(text, where)
     return Certificate.from_records(records)
