@@ -1,0 +1,231 @@
+"""Certified tubes and collision checks (DESIGN 6.6) on constructed scenes with known answers."""
+
+from __future__ import annotations
+
+import math
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from certify.certificate import Certificate
+from certify.tubes import box_sizes, collision_rates, collision_status, headings_from_path, status_from_boxes
+
+
+def _cert(lower: np.ndarray, upper: np.ndarray, radii: list[float] | None = None) -> Certificate:
+    """A hand-made certificate with boxes [B, R, T, 2]."""
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    B, R, T, _ = lower.shape
+    radii = list(np.arange(R, dtype=float)) if radii is None else radii
+    return Certificate(
+        method="test", noise="PositionNoise", sigma=1.0, n=1, alpha=0.05, seed=0, radii=np.asarray(radii),
+        lower=lower, upper=upper, abstain=~np.isfinite(lower).all(axis=(2, 3)), reasons=[[""] * R] * B,
+        n_needed=np.full((B, R), np.nan), center=_centre(lower[:, 0], upper[:, 0]),
+    )
+
+
+def _centre(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    return np.where(finite, (np.where(finite, lo, 0) + np.where(finite, hi, 0)) / 2, 0.0)
+
+
+def _boxes_at(centres: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return centres - half, centres + half
+
+
+def test_box_sizes_by_hand() -> None:
+    lo = np.zeros((2, 2, 3, 2))
+    hi = np.zeros((2, 2, 3, 2))
+    hi[0, 0] = [[2, 0], [6, 8], [0, 2]]  # half diagonals 1, 5, 1
+    hi[0, 1] = [[2, 2], [2, 2], [6, 8]]  # sqrt2, sqrt2, 5
+    hi[1, 0] = 1.0
+    lo[1, 1, 1] = -np.inf  # abstention at one step -> infinite sizes
+    hi[1, 1] = 1.0
+    abd, fbd = box_sizes(_cert(lo, hi))
+    assert abd.shape == fbd.shape == (2, 2)
+    np.testing.assert_allclose(abd[0], [7 / 3, (2 * math.sqrt(2) + 5) / 3])
+    np.testing.assert_allclose(fbd[0], [1.0, 5.0])
+    assert abd[1, 0] == pytest.approx(math.sqrt(2) / 2) and fbd[1, 0] == pytest.approx(math.sqrt(2) / 2)
+    assert math.isinf(abd[1, 1]) and fbd[1, 1] == pytest.approx(math.sqrt(2) / 2)
+
+
+def _disc_scene() -> tuple[Certificate, np.ndarray]:
+    """Ego at the origin for T = 4 steps; r_ego + r_tar = 2. Scenes (one radius each):
+    0 misses at every step (distance 3), 1 touches at step 2 (distance exactly 2), 2 lies inside the
+    collision zone at step 2 (farthest corner 1.118), 3 overlaps it partly at step 1."""
+    T = 4
+    far = np.array([[3.5, 0.0]] * T)  # box [3, 4] x [-1, 1]: distance 3 from the origin
+    centres = np.stack([far] * 4)  # [B, T, 2]
+    half = np.broadcast_to(np.array([0.5, 1.0]), (4, T, 2)).copy()
+    centres[1, 2] = [2.5, 0.0]  # box [2, 3] x [-1, 1]: touches the zone at step 2
+    centres[2, 2], half[2, 2] = [0.75, 0.0], [0.25, 0.5]  # box [0.5, 1] x [-0.5, 0.5]
+    centres[3, 1] = [1.5, 0.0]  # box [1, 2] x [-1, 1]: partly inside
+    lo, hi = _boxes_at(centres, half)
+    return _cert(lo[:, None], hi[:, None]), np.zeros((4, T, 2))
+
+
+def test_disc_collision_known_answers() -> None:
+    cert, ego = _disc_scene()
+    status = collision_status(cert, ego, 1.0, 1.0)
+    assert status.shape == (4, 1)
+    assert status[:, 0].tolist() == ["free", "undecided", "colliding", "undecided"]
+    # a slightly smaller footprint makes the touching box free, a larger one makes the partial box colliding
+    assert collision_status(cert, ego, 1.0, 0.999)[1, 0] == "free"
+    assert collision_status(cert, ego, 1.0, 1.0 + math.sqrt(5) - 2)[3, 0] == "colliding"
+    # the containing box is colliding only while its farthest corner (sqrt(1.25)) is within reach
+    assert collision_status(cert, ego, 0.5, 0.62)[2, 0] == "colliding"
+    assert collision_status(cert, ego, 0.5, 0.62)[0, 0] == "free"
+    assert collision_status(cert, ego, 0.5, 0.61)[2, 0] == "undecided"
+    # NaN ego steps are skipped: without step 2 the touching scene is free, the containing one not colliding
+    ego_nan = ego.copy()
+    ego_nan[:, 2] = np.nan
+    assert collision_status(cert, ego_nan, 1.0, 1.0)[:, 0].tolist() == ["free", "free", "free", "undecided"]
+    # no observed ego step: nothing is certified
+    assert (collision_status(cert, np.full_like(ego, np.nan), 1.0, 1.0) == "undecided").all()
+
+
+def test_disc_status_over_radii_and_abstention() -> None:
+    T = 3
+    ego = np.stack([np.stack([np.arange(T) * 1.0, np.zeros(T)], -1)])  # ego moves along x
+    centre = ego + np.array([0.0, 4.0])  # the target 4 m to the side
+    halves = [0.5, 1.5, 2.5]  # growing boxes over rho
+    lo = np.stack([centre - h for h in halves], axis=1)
+    hi = np.stack([centre + h for h in halves], axis=1)
+    lo[:, 2] = -np.inf  # the last radius abstains
+    hi[:, 2] = np.inf
+    cert = _cert(lo, hi, radii=[0.0, 0.5, 1.0])
+    status = collision_status(cert, ego, 1.0, 1.0)
+    # rho 0: distance 3.5 > 2 free; rho 0.5: distance 2.5 > 2 free... with r = 2.6: undecided
+    assert status[0].tolist() == ["free", "free", "undecided"]
+    assert collision_status(cert, ego, 1.3, 1.3)[0].tolist() == ["free", "undecided", "undecided"]
+    rates = collision_rates(np.concatenate([status, collision_status(cert, ego, 1.3, 1.3)]), cert.radii)
+    assert list(rates) == [0.0, 0.5, 1.0]
+    assert rates[0.0]["free"] == 1.0 and rates[0.5]["free"] == 0.5 and rates[1.0]["undecided"] == 1.0
+    assert rates[0.5]["n"] == 2 and rates[0.5]["free_ci"][0] < 0.5 < rates[0.5]["free_ci"][1]
+    assert sum(rates[0.5][s] for s in ("free", "colliding", "undecided")) == pytest.approx(1.0)
+    # a dilation of the boxes by a margin (the robust tube) shrinks what is free
+    assert collision_status(cert, ego, 1.0, 1.0, margin=1.0)[0].tolist() == ["free", "undecided", "undecided"]
+    with pytest.raises(ValueError, match="ego_future"):
+        collision_status(cert, ego[:, :2], 1.0, 1.0)
+    with pytest.raises(ValueError, match="status"):
+        collision_rates(np.array([["free", "maybe"]]))
+
+
+def _point_cert(points: np.ndarray) -> Certificate:
+    """Degenerate boxes (single points) [B, T, 2], one radius."""
+    return _cert(points[:, None], points[:, None])
+
+
+def test_rectangle_collision_known_answers() -> None:
+    T = 2
+    ego = np.zeros((1, T, 2))
+    ego[0, :, 0] = [0.0, 0.0]
+    heading0 = np.zeros((1, T))
+    kw = dict(ego_size=(4.0, 2.0), tar_size=(2.0, 1.0), ego_heading=heading0, tar_heading=heading0)
+    # ego spans x in [-2, 2]; a target of half length 1 at x = 3.5 leaves a 0.5 m gap
+    for x, r, want in [(3.5, 0.0, "free"), (3.5, 0.499, "free"), (3.5, 0.5, "colliding"),
+                       (3.0, 0.0, "colliding")]:  # x = 3: the rectangles touch
+        pts = np.array([[[x, 0.0], [10.0, 0.0]]])
+        got = collision_status(_point_cert(pts), ego, r, 0.0, "rectangle", **kw)[0, 0]
+        assert got == want, (x, r, got)
+    # the ego turned by 90 degrees spans x in [-1, 1]: a target at x = 2.2 (heading 0) leaves 0.2 m
+    kw90 = {**kw, "ego_heading": np.full((1, T), math.pi / 2)}
+    pts = np.array([[[2.2, 0.0], [10.0, 0.0]]])
+    assert collision_status(_point_cert(pts), ego, 0.0, 0.1999, "rectangle", **kw90)[0, 0] == "free"
+    assert collision_status(_point_cert(pts), ego, 0.0, 0.2001, "rectangle", **kw90)[0, 0] == "colliding"
+    # corner to corner: target 2 x 2 at (4, 3) against the ego's corner (2, 1): distance sqrt(2)
+    kwc = {**kw, "tar_size": (2.0, 2.0)}
+    pts = np.array([[[4.0, 3.0], [10.0, 10.0]]])
+    assert collision_status(_point_cert(pts), ego, 0.7, 0.71, "rectangle", **kwc)[0, 0] == "free"
+    assert collision_status(_point_cert(pts), ego, 0.7, 0.72, "rectangle", **kwc)[0, 0] == "colliding"
+    # a box around the target: free iff the box's nearest point keeps the gap, colliding iff its farthest does
+    lo, hi = np.array([[[3.0, -0.5], [10.0, 0.0]]]), np.array([[[4.0, 0.5], [10.0, 0.0]]])  # centres 3..4
+    box = _cert(lo[:, None], hi[:, None])
+    assert collision_status(box, ego, 0.0, 0.0, "rectangle", **kw)[0, 0] == "undecided"  # touches at x = 3
+    assert collision_status(box, ego, 0.0, 0.499, "rectangle", **kw)[0, 0] == "undecided"
+    # farthest corner (4, 0.5): x-gap 1, y overlap -> distance 1
+    assert collision_status(box, ego, 0.5, 0.5, "rectangle", **kw)[0, 0] == "colliding"
+    box_far = _cert((lo + [1.0, 0.0])[:, None], (hi + [1.0, 0.0])[:, None])  # centres 4..5: gap >= 1
+    assert collision_status(box_far, ego, 0.5, 0.49, "rectangle", **kw)[0, 0] == "free"
+    with pytest.raises(ValueError, match="tar_size"):
+        collision_status(box, ego, 0.0, 0.0, "rectangle", ego_size=(4.0, 2.0))
+
+
+def test_rectangle_with_any_target_heading_and_path_headings() -> None:
+    ego = np.stack([np.stack([np.linspace(0, 3, 4), np.zeros(4)], -1)])  # moving along +x: heading 0
+    np.testing.assert_allclose(headings_from_path(ego), 0.0)
+    up = ego[..., ::-1].copy()  # moving along +y
+    np.testing.assert_allclose(headings_from_path(up), math.pi / 2)
+    with pytest.raises(ValueError, match="does not move"):
+        headings_from_path(np.zeros((1, 4, 2)))
+    # a point ego and a 2 x 1 target 3 m away at some step: any heading -> circumscribed radius sqrt(1.25)
+    pts = ego + np.array([0.0, 3.0])
+    cert = _point_cert(pts)
+    kw = dict(ego_size=(0.0, 0.0), tar_size=(2.0, 1.0), ego_heading=0.0)
+    assert collision_status(cert, ego, 0.0, 3 - math.sqrt(1.25) - 1e-3, "rectangle", **kw)[0, 0] == "free"
+    assert collision_status(cert, ego, 0.0, 3 - math.sqrt(1.25) + 1e-3, "rectangle", **kw)[0, 0] != "free"
+    # heading along the path (x): the target's half width 0.5 faces the ego
+    assert collision_status(cert, ego, 0.0, 2.49, "rectangle", tar_heading="path", **kw)[0, 0] == "free"
+    # colliding for every heading: within the inscribed disc's reach (half width 0.5)
+    assert collision_status(cert, ego, 0.0, 2.5, "rectangle", **kw)[0, 0] == "colliding"
+    assert collision_status(cert, ego, 0.0, 2.49, "rectangle", **kw)[0, 0] == "undecided"
+
+
+def _cvx_distance(c_lo: np.ndarray, c_hi: np.ndarray, e: np.ndarray, he: float, ht: float,
+                  ego_size: tuple[float, float], tar_size: tuple[float, float]) -> float:
+    """min over c in the box, target and ego rectangle points of the distance (cvxpy)."""
+    def rot(h: float) -> np.ndarray:
+        return np.array([[math.cos(h), -math.sin(h)], [math.sin(h), math.cos(h)]])
+
+    c, a, b = cp.Variable(2), cp.Variable(2), cp.Variable(2)
+    ht_half, he_half = np.array(tar_size) / 2, np.array(ego_size) / 2
+    cons = [c >= c_lo, c <= c_hi, cp.abs(a) <= ht_half, cp.abs(b) <= he_half]
+    prob = cp.Problem(cp.Minimize(cp.norm(c + rot(ht) @ a - e - rot(he) @ b)), cons)
+    prob.solve(solver=cp.CLARABEL)
+    return float(prob.value)
+
+
+def test_rectangle_distances_match_a_convex_solver() -> None:
+    """The free check's exact distance against cvxpy on random boxes, headings and sizes."""
+    rng = np.random.default_rng(0)
+    n = 25
+    centres = rng.uniform(-6, 6, size=(n, 1, 2))
+    half = rng.uniform(0, 1.5, size=(n, 1, 2))
+    lo, hi = centres - half, centres + half
+    ego = rng.uniform(-1, 1, size=(n, 1, 2))
+    he, ht = rng.uniform(-math.pi, math.pi, size=(n, 1)), rng.uniform(-math.pi, math.pi, size=(n, 1))
+    ego_size, tar_size = (4.5, 1.8), (4.0, 2.0)
+    want = np.array([_cvx_distance(lo[i, 0], hi[i, 0], ego[i, 0], he[i, 0], ht[i, 0], ego_size, tar_size)
+                     for i in range(n)])
+    assert (want > 0.05).sum() > 5 and (want < 1e-6).sum() > 2  # both sides of the check are exercised
+    for i in range(n):  # free exactly when the distance exceeds r_ego + r_tar
+        for r in (want[i] - 1e-4, want[i] + 1e-4):
+            if r < 0:
+                continue
+            got = status_from_boxes(lo[i:i + 1, None], hi[i:i + 1, None], ego[i:i + 1], r, 0.0, ego_size=ego_size,
+                                    tar_size=tar_size, ego_heading=he[i:i + 1], tar_heading=ht[i:i + 1])[0, 0]
+            assert (got == "free") == (r < want[i]), (i, r, want[i], got)
+    # colliding: the farthest corner's distance against cvxpy at the 4 corners (the convex maximum)
+    for i in range(n):
+        corners = [np.array([x, y]) for x in (lo[i, 0, 0], hi[i, 0, 0]) for y in (lo[i, 0, 1], hi[i, 0, 1])]
+        far = max(_cvx_distance(k, k, ego[i, 0], he[i, 0], ht[i, 0], ego_size, tar_size) for k in corners)
+        for r in (far - 1e-4, far + 1e-4):
+            if r < 0:
+                continue
+            got = status_from_boxes(lo[i:i + 1, None], hi[i:i + 1, None], ego[i:i + 1], r, 0.0, ego_size=ego_size,
+                                    tar_size=tar_size, ego_heading=he[i:i + 1], tar_heading=ht[i:i + 1])[0, 0]
+            assert (got == "colliding") == (r >= far), (i, r, far, got)
+
+
+def test_zero_rectangles_equal_discs() -> None:
+    rng = np.random.default_rng(1)
+    B, R, T = 30, 2, 5
+    centres = rng.uniform(-4, 4, size=(B, R, T, 2))
+    half = rng.uniform(0, 1.5, size=(B, R, T, 2))
+    ego = rng.uniform(-1, 1, size=(B, T, 2))
+    cert = _cert(centres - half, centres + half)
+    disc = collision_status(cert, ego, 1.0, 0.8)
+    rect = collision_status(cert, ego, 1.0, 0.8, "rectangle", ego_size=(0.0, 0.0), tar_size=(0.0, 0.0),
+                            ego_heading=0.0, tar_heading=0.0)
+    np.testing.assert_array_equal(disc, rect)
+    assert len(set(disc.ravel())) == 3  # all three outcomes occur
