@@ -31,9 +31,9 @@ from certify.bounds import check_count, check_probability, clopper_pearson
 from certify.certificate import (
     Certificate,
     CertificateWarning,
+    DrawSpec,
     check_radii,
-    noise_description,
-    sample_summaries,
+    make_certificate,
 )
 from smoothing import median, trim_count, trimmed_mean
 from trajectories.predictors.base import Predictor
@@ -89,20 +89,21 @@ def deployment_output(
     k: int | None = None,
     generator: torch.Generator | None = None,
     chunk_size: int | None = None,
+    denoiser: object = None,
 ) -> Tensor:
     """The deployment smoother g(x) [B, T, 2]: coordinate-wise trimmed mean of n_deploy summaries.
 
     Trims ``trim_count(trim, n_deploy)`` values from each tail of every coordinate
     (:func:`smoothing.trimmed_mean`); the summaries are those of :func:`alpha_trimming_certificate`
     (``summary="sample"``: one base sample per draw, which is
-    ``SmoothedPredictor(predictor, noise, n=n_deploy, aggregate="trimmed", trim=trim).sample(scenes, 1)``).
+    ``SmoothedPredictor(predictor, noise, n=n_deploy, aggregate="trimmed", trim=trim,
+    denoiser=denoiser).sample(scenes, 1)``).
     """
-    n_deploy = check_count(n_deploy, "n_deploy", where="deployment_output: ")
-    trim = check_trim(trim, "deployment_output")
-    K = (20 if summary == "mean" else 1) if k is None else k
-    z = sample_summaries(predictor, scenes, noise, n_deploy, k=K, summary=summary, generator=generator,
-                         chunk_size=chunk_size, where="deployment_output")
-    return trimmed_mean(z, trim, dim=1)
+    where = "deployment_output"
+    spec = DrawSpec.for_certificate(noise, n_deploy, summary, k, chunk_size, denoiser, where, n_name="n_deploy")
+    trim = check_trim(trim, where)
+    spec.check_memory(scenes.B, predictor.horizon_for(scenes), "alpha-trimming")
+    return trimmed_mean(spec.draw(predictor, scenes, generator), trim, dim=1)
 
 
 def draws_needed(fraction: np.ndarray, target: np.ndarray, beta: float, cap: float = 1e12) -> np.ndarray:
@@ -172,6 +173,7 @@ def alpha_trimming_certificate(
     summary: Literal["mean", "sample"] = "sample",
     k: int | None = None,
     chunk_size: int | None = None,
+    denoiser: object = None,
 ) -> Certificate:
     """Certified radius of the alpha-trimmed deployment smoother for every scene.
 
@@ -196,26 +198,30 @@ def alpha_trimming_certificate(
     certify an abstained radius. ``center`` is the box centre c.
     ``summary="sample"`` (default, k = 1) matches
     ``SmoothedPredictor(..., aggregate="trimmed", trim=trim, n=n_deploy).sample(scenes, 1)``.
+    All draws are ``z_i = S(f(D(x + eps_i)))`` with D the ``denoiser`` (DESIGN 4.1; identity
+    for None), in the certification and in the deployment smoother alike; with a linear denoiser
+    under position noise the radius also holds in ``smoothing.projected_whitened_norm``.
     """
     where = "alpha_trimming_certificate"
-    n0 = check_count(n0, "n0", where=f"{where}: ")
-    n_tr = check_count(n_tr, "n_tr", where=f"{where}: ")
+    selection = DrawSpec.for_certificate(noise, n0, summary, k, chunk_size, denoiser, where, n_name="n0")
+    n0 = selection.n
+    estimation = selection.with_n(check_count(n_tr, "n_tr", where=f"{where}: "))
+    n_tr = estimation.n
     n_deploy = check_count(n_deploy, "n_deploy", where=f"{where}: ")
     beta = check_probability(beta, "beta", where=f"{where}: ")
     P = check_probability(P, "P", where=f"{where}: ")
     trim = check_trim(trim, where)
     radii_arr = check_radii([0.0] if radii is None else radii, where)
-    K = (20 if summary == "mean" else 1) if k is None else check_count(k, "k", where=f"{where}: ")
     T_pred = predictor.horizon_for(scenes)
     eps = _eps_array(eps_y, T_pred)
     q_star = required_base_probability(n_deploy, trim, P)
     k_trim = trim_count(trim, n_deploy)
 
+    selection.check_memory(scenes.B, T_pred, "alpha-trimming", draws=n0 + n_tr)
     generator = torch.Generator().manual_seed(int(seed))
-    draw = {"k": K, "summary": summary, "generator": generator, "chunk_size": chunk_size, "where": where}
-    z0 = sample_summaries(predictor, scenes, noise, n0, **draw)  # selection [B, n0, T, 2]
+    z0 = selection.draw(predictor, scenes, generator)  # [B, n0, T, 2]
     centre = median(z0.double(), dim=1).cpu().numpy()  # [B, T, 2]
-    z1 = sample_summaries(predictor, scenes, noise, n_tr, **draw).double().cpu().numpy()  # estimation
+    z1 = estimation.draw(predictor, scenes, generator).double().cpu().numpy()  # [B, n_tr, T, 2]
     B = z1.shape[0]
     inside = (np.abs(z1 - centre[:, None]) <= eps[None, None]).all(axis=(2, 3))  # [B, n_tr]
     k_A = inside.sum(axis=1)
@@ -258,31 +264,16 @@ def alpha_trimming_certificate(
             CertificateWarning, stacklevel=2,
         )
 
-    noise_name, sigma, is_position = noise_description(noise)
     statement = (
         f"With probability >= {1 - beta:g} over the n0={n0} + n_tr={n_tr} certification draws, for every "
-        f"perturbation delta of the target's past with ||delta||_w <= rho (the scene's certified radius, under "
-        f"{noise_name}(sigma={sigma:g})), the deployment smoother g(x + delta) - the coordinate-wise trimmed mean "
-        f"of n_deploy={n_deploy} fresh summaries (S = {summary} of {K} base samples), trimming k={k_trim} from "
-        f"each tail - lies in the box A = [lower, upper] with probability >= {P:g} over its own draws."
+        f"perturbation delta of the target's past with {estimation.norm_text('rho')} (rho the scene's certified "
+        f"radius), the deployment smoother g(x + delta) - the coordinate-wise trimmed mean of n_deploy={n_deploy} "
+        f"fresh summaries {estimation.summary_text()}, trimming k={k_trim} from each tail - lies in the box "
+        f"A = [lower, upper] with probability >= {P:g} over its own draws."
     )
-    return Certificate(
-        method="alpha-trimming",
-        noise=noise_name,
-        sigma=sigma,
-        n=n_tr,
-        alpha=beta,
-        seed=int(seed),
-        radii=radii_arr,
-        radii_m=radii_arr * sigma if is_position else None,
-        lower=lower,
-        upper=upper,
-        abstain=abstain,
-        reasons=reasons,
-        n_needed=n_needed,
-        center=centre,
-        scene_id=None if scenes.scene_id is None else scenes.scene_id.cpu().numpy(),
-        statement=statement,
+    return make_certificate(
+        "alpha-trimming", estimation, scenes, alpha=beta, seed=seed, radii=radii_arr, lower=lower, upper=upper,
+        center=centre, statement=statement, abstain=abstain, reasons=reasons, n_needed=n_needed,
         params={
             "n0": n0,
             "n_tr": n_tr,
@@ -293,8 +284,6 @@ def alpha_trimming_certificate(
             "n_deploy": n_deploy,
             "P": P,
             "q_star": q_star,
-            "summary": summary,
-            "k": K,
         },
         per_scene={"radius": rho, "radius_base": rho_f, "p_A": p_A, "k_A": k_A},
     )

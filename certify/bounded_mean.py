@@ -15,6 +15,7 @@ monotone transform of one interval, the boxes hold for all radii at once.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Literal
 
@@ -22,16 +23,20 @@ import numpy as np
 import torch
 from scipy import stats
 
-from certify.bounds import check_count, check_probability, empirical_bernstein_halfwidth, hoeffding_halfwidth
-from certify.certificate import Certificate, check_radii, noise_description, sample_summaries
+from certify.bounds import check_probability, empirical_bernstein_halfwidth, hoeffding_halfwidth
+from certify.certificate import Certificate, CertificateWarning, DrawSpec, check_radii, make_certificate
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["DEFAULT_V_MAX", "bounded_mean_certificate", "default_output_box", "lipschitz_interval"]
+__all__ = ["CLIP_WARNING_FRACTION", "DEFAULT_V_MAX", "bounded_mean_certificate", "default_output_box",
+           "lipschitz_interval"]
 
 #: Default speed bound (m/s) of the output range: 20 m/s = 72 km/h covers the urban driving of
 #: L-GAP (left turns at an intersection) and, with a wide margin, pedestrians (ETH/UCY).
 DEFAULT_V_MAX = 20.0
+#: Largest share of the draws clipped in one coordinate before the certificate warns (and flags
+#: the scene in ``per_scene["clipped"]``) that its clipped mean is not the plain smoothed mean.
+CLIP_WARNING_FRACTION = 0.05
 
 
 def default_output_box(
@@ -99,10 +104,12 @@ def bounded_mean_certificate(
     seed: int = 0,
     chunk_size: int | None = None,
     k: int | None = None,
+    denoiser: object = None,
 ) -> Certificate:
     """Bounded-mean boxes for the clipped mean-smoothed prediction at every radius in ``radii``.
 
-    Draws ``z_i = S(f(x + eps_i))`` (i = 1..n, the base model's own sampling included; ``S`` as in
+    Draws ``z_i = S(f(D(x + eps_i)))`` (i = 1..n, the base model's own sampling included; ``D``
+    the ``denoiser``, DESIGN 4.1, identity for None; ``S`` as in
     :func:`certify.certificate.sample_summaries`, default k = 20 for ``summary="mean"``), clips
     each coordinate to ``[a_j, b_j]`` (``box=(a, b)`` broadcastable to [B, T, 2], or
     :func:`default_output_box` with ``v_max`` and ``margin``), and bounds ``g_j(x) = E clip(z_j)``
@@ -112,35 +119,39 @@ def bounded_mean_certificate(
 
     Guarantee, per scene: with probability >= 1 - alpha over the n draws, for every radius rho in
     ``radii`` and every perturbation delta of the target's past with ``||delta||_w <= rho`` (the
-    whitened norm of ``noise``), the clipped smoothed mean ``g(x + delta) = E_eps clip(S(f(x +
-    delta + eps)), a, b)`` lies in ``[lower, upper]`` at every step and coordinate (jointly over
-    all coordinates and radii). ``g`` equals the plain smoothed mean when the draws stay inside
-    ``[a, b]``; ``per_scene["clip_fraction"]`` reports the share of clipped coordinate values.
+    whitened norm of ``noise``; with a linear denoiser under position noise also every delta
+    with ``smoothing.projected_whitened_norm <= rho``), the clipped smoothed mean
+    ``g(x + delta) = E_eps clip(S(f(D(x + delta + eps))), a, b)`` lies in ``[lower, upper]`` at
+    every step and coordinate (jointly over all coordinates and radii). ``g`` equals the plain
+    smoothed mean when the draws stay inside ``[a, b]``; ``per_scene["clip_fraction"]`` reports
+    the share of clipped coordinate values and ``per_scene["clip_fraction_max"]`` the largest
+    share of clipped draws in any one coordinate; where that exceeds
+    :data:`CLIP_WARNING_FRACTION` (``per_scene["clipped"]``) a :class:`CertificateWarning` says
+    that the certified clipped mean differs from the plain mean there.
 
     The boxes are always finite (at worst ``[a, b]``), so this method never abstains.
     ``center`` is the clipped sample mean.
     """
     where = "bounded_mean_certificate"
-    n = check_count(n, "n", minimum=2 if confidence == "bernstein" else 1, where=f"{where}: ")
+    spec = DrawSpec.for_certificate(noise, n, summary, k, chunk_size, denoiser, where,
+                                    n_minimum=2 if confidence == "bernstein" else 1)
+    n = spec.n
     alpha = check_probability(alpha, "alpha", where=f"{where}: ")
     if confidence not in ("hoeffding", "bernstein"):
         raise ValueError(f"{where}: confidence must be 'hoeffding' or 'bernstein', got {confidence!r}")
     radii_arr = check_radii(radii, where)
-    K = (20 if summary == "mean" else 1) if k is None else check_count(k, "k", where=f"{where}: ")
     # the output range is fixed before any draw
     T_pred = predictor.horizon_for(scenes)
     if box is None:
         a, b = default_output_box(scenes, T_pred, v_max, margin)
     else:
         a, b = _box_arrays(box, scenes.B, T_pred)
-    generator = torch.Generator().manual_seed(int(seed))
-    z = sample_summaries(
-        predictor, scenes, noise, n, k=K, summary=summary, generator=generator, chunk_size=chunk_size, where=where
-    ).double().cpu().numpy()  # [B, n, T, 2]
+    spec.check_memory(scenes.B, T_pred, "bounded-mean")
+    z = spec.draw(predictor, scenes, torch.Generator().manual_seed(int(seed))).double().cpu().numpy()  # [B, n, T, 2]
     B, _, T, _ = z.shape
     if (B, T) != a.shape[:2]:
         raise ValueError(f"{where}: predictor returned T={T} steps, expected T={a.shape[1]}")
-    q, R = 2 * T, radii_arr.shape[0]
+    q = 2 * T
     zc = np.clip(z, a[:, None], b[:, None])
     mean = zc.mean(axis=1)  # [B, T, 2]
     if confidence == "hoeffding":
@@ -149,40 +160,35 @@ def bounded_mean_certificate(
         h = empirical_bernstein_halfwidth(n, zc.var(axis=1, ddof=1), b - a, alpha / q)
     g_low, g_high = np.maximum(mean - h, a), np.minimum(mean + h, b)
     lower, upper = lipschitz_interval(g_low, g_high, a, b, radii_arr)  # [B, R, T, 2]
-    clip_fraction = ((z < a[:, None]) | (z > b[:, None])).mean(axis=(1, 2, 3))
+    clipped = (z < a[:, None]) | (z > b[:, None])  # [B, n, T, 2]
+    clip_fraction = clipped.mean(axis=(1, 2, 3))
+    clip_max = clipped.mean(axis=1).reshape(B, -1).max(axis=1)  # [B]: the worst coordinate
+    heavy = clip_max > CLIP_WARNING_FRACTION
+    if heavy.any():
+        worst = int(np.argmax(clip_max))
+        warnings.warn(
+            f"{where}: {int(heavy.sum())} of {B} scenes have more than {CLIP_WARNING_FRACTION:.0%} of their n={n} "
+            f"draws clipped to the output box in some coordinate (scene {worst}: {clip_max[worst]:.1%}); the "
+            "certified clipped mean differs from the plain smoothed mean there (widen the box: v_max, margin)",
+            CertificateWarning, stacklevel=2,
+        )
 
-    noise_name, sigma, is_position = noise_description(noise)
     statement = (
         f"With probability >= {1 - alpha:g} over the n={n} noisy draws, for every radius rho in the grid and every "
-        f"perturbation delta of the target's past with ||delta||_w <= rho under {noise_name}(sigma={sigma:g}), "
-        f"the clipped smoothed mean E_eps clip(S(f(x + delta + eps)), a, b) (S = {summary} of {K} base samples; "
-        f"{confidence} confidence) lies in [lower, upper], jointly over all T={T} steps, both coordinates and "
-        f"all radii."
+        f"perturbation delta of the target's past with {spec.norm_text('rho')}, the clipped smoothed mean "
+        f"E_eps clip({spec.summary_text()}, a, b) ({confidence} confidence) lies in [lower, upper], jointly over "
+        f"all T={T} steps, both coordinates and all radii."
     )
-    return Certificate(
-        method="bounded-mean",
-        noise=noise_name,
-        sigma=sigma,
-        n=n,
-        alpha=alpha,
-        seed=int(seed),
-        radii=radii_arr,
-        radii_m=radii_arr * sigma if is_position else None,
-        lower=lower,
-        upper=upper,
-        abstain=np.zeros((B, R), dtype=bool),
-        reasons=[[""] * R for _ in range(B)],
-        n_needed=np.full((B, R), np.nan),
-        center=mean,
-        scene_id=None if scenes.scene_id is None else scenes.scene_id.cpu().numpy(),
-        statement=statement,
+    return make_certificate(
+        "bounded-mean", spec, scenes, alpha=alpha, seed=seed, radii=radii_arr, lower=lower, upper=upper,
+        center=mean, statement=statement,
         params={
             "confidence": confidence,
-            "summary": summary,
-            "k": K,
             "v_max": None if box is not None else float(v_max),
             "margin": None if box is not None else float(margin),
             "box": "given" if box is not None else "default",
+            "clip_warning_fraction": CLIP_WARNING_FRACTION,
         },
-        per_scene={"box_lower": a, "box_upper": b, "g_low": g_low, "g_high": g_high, "clip_fraction": clip_fraction},
+        per_scene={"box_lower": a, "box_upper": b, "g_low": g_low, "g_high": g_high, "clip_fraction": clip_fraction,
+                   "clip_fraction_max": clip_max, "clipped": heavy},
     )

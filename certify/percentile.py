@@ -33,9 +33,9 @@ from certify.bounds import (
 from certify.certificate import (
     Certificate,
     CertificateWarning,
+    DrawSpec,
     check_radii,
-    noise_description,
-    sample_summaries,
+    make_certificate,
 )
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
@@ -141,41 +141,44 @@ def percentile_certificate(
     seed: int = 0,
     chunk_size: int | None = None,
     k: int | None = None,
+    denoiser: object = None,
 ) -> Certificate:
     """Percentile-smoothing boxes for every scene and every whitened radius in ``radii``.
 
-    Draws ``z_i = S(f(x + eps_i))`` (i = 1..n, eps_i i.i.d. from ``noise`` on the target's past,
-    the base model's own sampling included; ``S`` = mean of ``k`` base samples for
-    ``summary="mean"`` (default k = 20), the single sample for ``summary="sample"`` (k = 1)), and
-    takes per coordinate the order statistics of :func:`order_statistic_indices`.
+    Draws ``z_i = S(f(D(x + eps_i)))`` (i = 1..n, eps_i i.i.d. from ``noise`` on the target's past,
+    the base model's own sampling included; ``D`` the ``denoiser`` of denoised smoothing, DESIGN
+    4.1, the identity for None; ``S`` = mean of ``k`` base samples for ``summary="mean"``
+    (default k = 20), the single sample for ``summary="sample"`` (k = 1)), and takes per
+    coordinate the order statistics of :func:`order_statistic_indices`.
 
     Guarantee, per scene: with probability >= 1 - alpha over the n draws, for every radius rho in
     ``radii`` and every perturbation delta of the target's past with ``||delta||_w <= rho``
-    (the whitened norm of ``noise``; ``rho * sigma`` metres for position noise), the smoothed
-    p-th percentile of every coordinate of ``S(f(x + delta + eps))`` lies in ``[lower, upper]``
-    (all T steps, both coordinates, both sides and all radii jointly). ``band="binomial"`` splits
-    alpha as ``alpha / (2 q R)`` per bound (q = 2T, R radii); ``band="dkw"`` uses one DKW band per
+    (the whitened norm of ``noise``; ``rho * sigma`` metres for position noise; with a linear
+    denoiser under position noise also every delta with
+    ``smoothing.projected_whitened_norm <= rho``), the smoothed p-th percentile of every
+    coordinate of ``S(f(D(x + delta + eps)))`` lies in ``[lower, upper]`` (all T steps, both
+    coordinates, both sides and all radii jointly). ``band="binomial"`` splits alpha as
+    ``alpha / (2 q R)`` per bound (q = 2T, R radii); ``band="dkw"`` uses one DKW band per
     coordinate at ``alpha / q``, valid for all radii at once.
 
     Where n is too small for a radius (no order statistic gives a finite bound) every scene
     abstains at that radius: the box is infinite, the reason is recorded, ``n_needed`` holds the
     smallest n that would give finite bounds at that alpha, and a :class:`CertificateWarning`
-    is issued. ``center`` is the sample p-quantile (order statistic ``ceil(p n)``).
+    is issued. ``center`` is the sample p-quantile (order statistic ``ceil(p n)``). An n whose
+    draws cannot fit in memory is refused before drawing (:meth:`DrawSpec.check_memory`).
 
     Returns a :class:`~certify.certificate.Certificate` with boxes [B, R, T, 2].
     """
     where = "percentile_certificate"
-    n = check_count(n, "n", where=f"{where}: ")
+    spec = DrawSpec.for_certificate(noise, n, summary, k, chunk_size, denoiser, where)
+    n = spec.n
     alpha = check_probability(alpha, "alpha", where=f"{where}: ")
     p = check_probability(p, "p", where=f"{where}: ")
     if band not in ("binomial", "dkw"):
         raise ValueError(f"{where}: band must be 'binomial' or 'dkw', got {band!r}")
     radii_arr = check_radii(radii, where)
-    K = (20 if summary == "mean" else 1) if k is None else check_count(k, "k", where=f"{where}: ")
-    generator = torch.Generator().manual_seed(int(seed))
-    z = sample_summaries(
-        predictor, scenes, noise, n, k=K, summary=summary, generator=generator, chunk_size=chunk_size, where=where
-    )  # [B, n, T, 2]
+    spec.check_memory(scenes.B, predictor.horizon_for(scenes), "percentile")
+    z = spec.draw(predictor, scenes, torch.Generator().manual_seed(int(seed)))  # [B, n, T, 2]
     B, _, T, _ = z.shape
     q, R = 2 * T, radii_arr.shape[0]
     a = _per_bound_level(alpha, q, R, band)
@@ -211,38 +214,17 @@ def percentile_certificate(
     lower[:, abstain_r] = -np.inf
     upper[:, abstain_r] = np.inf
 
-    noise_name, sigma, is_position = noise_description(noise)
     statement = (
         f"With probability >= {1 - alpha:g} over the n={n} noisy draws, for every radius rho in the grid and "
-        f"every perturbation delta of the target's past with ||delta||_w <= rho under {noise_name}"
-        f"(sigma={sigma:g}), the {p:g}-th percentile of every coordinate of S(f(x + delta + eps)) "
-        f"(S = {summary} of {K} base samples) lies in [lower, upper], jointly over all T={T} steps, "
+        f"every perturbation delta of the target's past with {spec.norm_text('rho')}, the {p:g}-th percentile "
+        f"of every coordinate of {spec.summary_text()} lies in [lower, upper], jointly over all T={T} steps, "
         f"both coordinates and all radii."
     )
-    return Certificate(
-        method="percentile",
-        noise=noise_name,
-        sigma=sigma,
-        n=n,
-        alpha=alpha,
-        seed=int(seed),
-        radii=radii_arr,
-        radii_m=radii_arr * sigma if is_position else None,
-        lower=lower,
-        upper=upper,
+    return make_certificate(
+        "percentile", spec, scenes, alpha=alpha, seed=seed, radii=radii_arr, lower=lower, upper=upper,
+        center=center, statement=statement,
         abstain=np.broadcast_to(abstain_r, (B, R)).copy(),
         reasons=[list(reasons_r) for _ in range(B)],
         n_needed=np.broadcast_to(n_needed_r, (B, R)).copy(),
-        center=center,
-        scene_id=None if scenes.scene_id is None else scenes.scene_id.cpu().numpy(),
-        statement=statement,
-        params={
-            "p": p,
-            "band": band,
-            "summary": summary,
-            "k": K,
-            "a": a,
-            "k_lower": k_l.tolist(),
-            "k_upper": k_u.tolist(),
-        },
+        params={"p": p, "band": band, "a": a, "k_lower": k_l.tolist(), "k_upper": k_u.tolist()},
     )

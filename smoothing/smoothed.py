@@ -20,6 +20,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from smoothing.denoisers import DenoisedNoise, bind_denoiser, describe_denoiser
 from smoothing.noise import Noise, noise_from_config
 from trajectories.predictors.base import Predictor, build, register
 from trajectories.scene import Scenes
@@ -196,6 +197,15 @@ class SmoothedPredictor(Predictor):
         ``workers`` changes the speed, never the result. ``base.sample`` must tolerate concurrent
         calls, as a torch module does that only reads its parameters (pass ``workers=1``
         otherwise). The threads inherit the caller's grad mode and inference mode.
+    denoiser : nn.Module, spec string, config dict or None
+        Denoised smoothing (DESIGN 4.1): applied to the target's noisy past of every draw before
+        the base model, ``f(D(x + eps_i))`` (a :mod:`smoothing.denoisers` module called as
+        ``denoiser(past [N, H, 2], dt)``, a spec such as ``"projection:1"`` or
+        ``"kalman:cv"`` (:func:`smoothing.denoiser_from_spec`), or its
+        :func:`smoothing.describe_denoiser` dict). A Kalman smoother without sigma gets the noise's
+        sigma (:func:`smoothing.bind_denoiser`). A submodule (``.to()`` moves it, a learned one's
+        weights are in the state dict); gradients flow through it (adaptive attacks). Its
+        description is ``config()["denoiser"]`` (the key is absent without a denoiser).
 
     One ``torch.Generator`` drives both the noise and the base model's own sampling: the noise
     of all B * n copies is drawn first; then, where the call has more than one chunk, one seed
@@ -220,6 +230,7 @@ class SmoothedPredictor(Predictor):
         chunk_size: int | None = None,
         k: int = 6,
         workers: int | None = None,
+        denoiser: Any = None,
     ) -> None:
         super().__init__()
         if isinstance(base, dict):
@@ -249,11 +260,12 @@ class SmoothedPredictor(Predictor):
         self.chunk_size = None if chunk_size is None else _check_int(chunk_size, "chunk_size")
         self.k = _check_int(k, "k")
         self.workers = None if workers is None else _check_int(workers, "workers")
+        self.denoiser = bind_denoiser(denoiser, noise)
 
     def __repr__(self) -> str:
         return (f"SmoothedPredictor(base={type(self.base).__name__}, noise={self.noise!r}, n={self.n}, "
                 f"aggregate={self.aggregate!r}, trim={self.trim}, chunk_size={self.chunk_size}, "
-                f"workers={self.workers})")
+                f"workers={self.workers}, denoiser={self.denoiser!r})")
 
     def chunk_size_for(self, device: torch.device | str, k: int | None = None) -> int:
         """Scenes per base call for scenes on ``device`` and k samples per draw (default
@@ -271,7 +283,7 @@ class SmoothedPredictor(Predictor):
         return self.base.horizon
 
     def config(self) -> dict[str, Any]:
-        return {
+        cfg = {
             "base": {"name": self.base.name, "config": self.base.config()},
             "noise": self.noise.config(),
             "n": self.n,
@@ -281,13 +293,23 @@ class SmoothedPredictor(Predictor):
             "k": self.k,
             "workers": self.workers,
         }
+        if self.denoiser is not None:
+            cfg["denoiser"] = describe_denoiser(self.denoiser)
+        return cfg
+
+    def denoise(self, scenes: Scenes, noisy_past: Tensor) -> Tensor:
+        """The base model's input past [N, H, 2] for the noisy target pasts ``noisy_past`` of
+        ``scenes`` (N scenes, which supply dt): ``denoiser(noisy_past, dt)``, or ``noisy_past``
+        itself without a denoiser."""
+        return noisy_past if self.denoiser is None else self.denoiser(noisy_past, scenes.dt)
 
     # ------------------------------------------------------------------ draws
     def draws(self, scenes: Scenes, n: int | None = None, k: int | None = None,
               generator: torch.Generator | None = None) -> Tensor:
         """Raw base outputs on n noisy copies of each scene, [B, n, K, T, 2] (K = k).
 
-        Draw i of scene b is the base model's K samples on the i-th noisy copy of scene b.
+        Draw i of scene b is the base model's K samples on the i-th noisy copy of scene b (its
+        target past denoised by :meth:`denoise`).
         Differentiable w.r.t. ``scenes.past``.
         """
         n = self.n if n is None else _check_int(n, "n")
@@ -305,7 +327,8 @@ class SmoothedPredictor(Predictor):
         def part(i: int) -> Tensor:  # chunk i: its noisy copies through the base model
             start, stop = bounds[i]
             sub = scenes.repeat(n) if single else scenes[torch.arange(start, stop, device=scenes.device) // n]
-            noisy = sub.with_target_past(self.noise.apply(sub, sub.target_past, eps[start:stop]))
+            noisy_past = self.noise.apply(sub, sub.target_past, eps[start:stop])
+            noisy = sub.with_target_past(self.denoise(sub, noisy_past))
             g = generator if single else torch.Generator(device=gen_device).manual_seed(seeds[i])
             return self.base.sample(noisy, k, generator=g)  # [stop - start, k, T, 2]
 
@@ -353,6 +376,6 @@ class SmoothedPredictor(Predictor):
         return self.aggregate_draws(self.draws(scenes, self.n, k, generator), k, generator)
 
     def loss(self, scenes: Scenes) -> Tensor:
-        """The base model's loss on one noisy copy of the batch (noisy training; the noise comes
-        from torch's global generator, which ``trajectories.training.train`` seeds)."""
-        return self.base.loss(self.noise(scenes))
+        """The base model's loss on one noisy, denoised copy of the batch (noisy training; the
+        noise comes from torch's global generator, which ``trajectories.training.train`` seeds)."""
+        return self.base.loss(DenoisedNoise(self.noise, self.denoiser)(scenes))
