@@ -173,12 +173,8 @@ def bounded_mean_certificate(
             CertificateWarning, stacklevel=2,
         )
 
-    statement = (
-        f"With probability >= {1 - alpha:g} over the n={n} noisy draws, for every radius rho in the grid and every "
-        f"perturbation delta of the target's past with {spec.norm_text('rho')}, the clipped smoothed mean "
-        f"E_eps clip({spec.summary_text()}, a, b) ({confidence} confidence) lies in [lower, upper], jointly over "
-        f"all T={T} steps, both coordinates and all radii."
-    )
+    statement = spec.grid_statement(
+        alpha, T, f"the clipped smoothed mean E_eps clip({spec.summary_text()}, a, b) ({confidence} confidence)")
     return make_certificate(
         "bounded-mean", spec, scenes, alpha=alpha, seed=seed, radii=radii_arr, lower=lower, upper=upper,
         center=mean, statement=statement,

@@ -83,13 +83,13 @@ def noise_description(noise: Any) -> tuple[str, float, bool]:
 # memory: an up-front estimate refuses an n that cannot fit
 
 #: Bytes a certificate holds per summary value ``z_i[t, c]`` (B * n * T * 2 values) at its peak,
-#: measured with ``benchmarks/denoised.py --memory`` style tracking of ``ru_maxrss`` on the CPU
-#: (ConstantVelocity, B = 1, T = 12, n = 10^6, in a fresh process): percentile (the float32
-#: summaries, their float64 transposed copy, the sort's values and int64 indices, the padded
-#: order statistics) 36 bytes measured -> 48; bounded mean (float64 summaries, the clipped copy,
-#: the clip masks, the variance) 29 measured -> 40; alpha-trimming (float64 summaries, the
-#: in-box test) 17 measured -> 24. The margin covers the allocator's fragmentation.
-BYTES_PER_DRAW_VALUE = {"percentile": 48, "bounded-mean": 40, "alpha-trimming": 24, "summaries": 8}
+#: with about 30 % margin over the peak measured by ``python benchmarks/denoised.py --memory``
+#: (ConstantVelocity, B = 1, T = 12, n = 10^6, fresh process, VmHWM - VmRSS): percentile 30.4
+#: bytes (float32 summaries, their float64 transposed copy, the sort, the padded order statistics),
+#: bounded mean 18.1 (float64 summaries, the clipped copy, the clip masks), alpha-trimming 27.6
+#: (the selection and estimation summaries, float64 copies, the in-box test); ``summaries``: the
+#: float32 draws and their concatenation (sample_summaries alone).
+BYTES_PER_DRAW_VALUE = {"percentile": 40, "bounded-mean": 24, "alpha-trimming": 36, "summaries": 8}
 #: Share of the machine's physical memory a certificate may plan to use.
 MEMORY_FRACTION = 0.5
 
@@ -185,6 +185,15 @@ class DrawSpec:
             text += (" (equally for every delta with ||P_row(D) delta||_2 / sigma <= the same radius, "
                      "smoothing.projected_whitened_norm: D is linear)")
         return text
+
+    def grid_statement(self, alpha: float, T: int, claim: str) -> str:
+        """The statement of boxes over a radius grid: with probability >= 1 - alpha over the n
+        draws, for every radius and every perturbation within it, ``claim`` lies in the box."""
+        return (
+            f"With probability >= {1 - alpha:g} over the n={self.n} noisy draws, for every radius rho in the grid "
+            f"and every perturbation delta of the target's past with {self.norm_text('rho')}, {claim} lies in "
+            f"[lower, upper], jointly over all T={T} steps, both coordinates and all radii."
+        )
 
     # ------------------------------------------------------------------ memory
     def check_memory(self, B: int, T: int, method: str, draws: int | None = None) -> int:

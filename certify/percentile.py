@@ -214,12 +214,7 @@ def percentile_certificate(
     lower[:, abstain_r] = -np.inf
     upper[:, abstain_r] = np.inf
 
-    statement = (
-        f"With probability >= {1 - alpha:g} over the n={n} noisy draws, for every radius rho in the grid and "
-        f"every perturbation delta of the target's past with {spec.norm_text('rho')}, the {p:g}-th percentile "
-        f"of every coordinate of {spec.summary_text()} lies in [lower, upper], jointly over all T={T} steps, "
-        f"both coordinates and all radii."
-    )
+    statement = spec.grid_statement(alpha, T, f"the {p:g}-th percentile of every coordinate of {spec.summary_text()}")
     return make_certificate(
         "percentile", spec, scenes, alpha=alpha, seed=seed, radii=radii_arr, lower=lower, upper=upper,
         center=center, statement=statement,

@@ -77,13 +77,7 @@ def _check_past(past: Tensor, owner: str, H: int | None = None) -> None:
 
 
 def _check_dt(dt: Any, owner: str) -> float:
-    try:
-        value = float(dt)
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}: expected a time step dt > 0 (seconds), got {dt!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{owner}: expected a time step dt > 0 (seconds), got {dt!r}")
-    return value
+    return _positive(dt, "a time step dt (seconds)", owner)
 
 
 def _check_int(value: Any, name: str, owner: str, minimum: int) -> int:
