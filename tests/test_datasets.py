@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -66,6 +67,12 @@ def test_load_lgap_lookup(lgap_path: Path, tmp_path: Path, monkeypatch: pytest.M
 
 
 # ---------------------------------------------------------------- ETH/UCY
+def world(s: Scenes) -> Scenes:
+    """The scenes in the source's coordinates (scene-local positions + info["origin"])."""
+    o = s.info["origin"][:, None, None]
+    return dataclasses.replace(s, past=(s.past.double() + o).float(), future=(s.future.double() + o).float())
+
+
 def _write(folder: Path, name: str, rows: list[tuple[float, float, float, float]]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / f"{name}.txt").write_text("".join(f"{f}\t{p}\t{x}\t{y}\n" for f, p, x, y in rows))
@@ -86,7 +93,10 @@ def test_eth_windows_on_a_hand_made_file(tmp_path: Path) -> None:
         (30, 1),
     ]
     assert s.dt == 0.4 and s.A == 3 and s.H == 2 and s.T == 1 and set(s.group_id.tolist()) == {0}
-    first = s[0]
+    # scene-local: the target's last observed position is the origin, kept in info["origin"]
+    assert torch.equal(s.past[:, 0, -1], torch.zeros(s.B, 2))
+    assert s.info["origin"].dtype == torch.float64 and s.info["origin"][0].tolist() == [1.0, 0.0]
+    first = world(s[0])
     # target ped 1, frames 0, 10 | 20; neighbours at frame 10: ped 3 (1 m away), then ped 2 (5 m)
     assert first.past[0, 0].tolist() == [[0.0, 0.0], [1.0, 0.0]] and first.future[0, 0].tolist() == [
         [2.0, 0.0]
@@ -96,7 +106,7 @@ def test_eth_windows_on_a_hand_made_file(tmp_path: Path) -> None:
     assert math.isnan(first.past[0, 2, 0, 0]) and first.past[0, 2, 1].tolist() == [1.0, 5.0]
     assert first.info["n_agents"].tolist() == [3]
     # ped 2's window (frames 10, 20 | 30): its neighbour is ped 1; the third slot is padding
-    w = s[2]
+    w = world(s[2])
     assert w.past[0, 0].tolist() == [[1.0, 5.0], [2.0, 5.0]] and w.past[0, 1].tolist() == [
         [1.0, 0.0],
         [2.0, 0.0],
@@ -139,6 +149,7 @@ def test_eth_real_scene_against_raw_file(eth_dir: Path) -> None:
     assert s.dt == 0.4 and set(s.group_id.tolist()) == {ETH_UCY_FILES.index("biwi_eth")}
     assert torch.isfinite(s.target_past).all() and torch.isfinite(s.target_future).all()
     raw = np.loadtxt(eth_dir / "biwi_eth.txt")
+    s = world(s)
     for i in (0, 100, 363):
         ped, frame = int(s.info["ped_id"][i]), int(s.info["frame"][i])
         frames = frame + 10 * np.arange(-7, 13)
@@ -323,3 +334,58 @@ def test_default_data_lgap_and_eth(lgap_path: Path, eth_dir: Path) -> None:
     assert len(set(train.group_id.tolist())) == 7 and train.H == 8 and train.T == 12
     a, b = default_data("eth:biwi_hotel", root=eth_dir, split="none")
     assert a is b and a.B == test.B
+
+
+# ---------------------------------------------------------------- bad input (issue 10, item 3)
+def test_lgap_npz_that_is_not_a_zip_names_the_file(tmp_path: Path) -> None:
+    bad = tmp_path / "broken.npz"
+    bad.write_bytes(b"this is not a zip archive\n" * 4)
+    with pytest.raises(ValueError) as e:
+        load_lgap(bad)
+    assert str(bad) in str(e.value) and "not an npz" in str(e.value)
+
+
+def test_lgap_npz_missing_a_key_names_it(tmp_path: Path) -> None:
+    partial = tmp_path / "partial.npz"
+    np.savez(partial, past=np.zeros((4, 2, 12, 2)), future=np.zeros((4, 2, 18, 2)))
+    with pytest.raises(ValueError) as e:
+        load_lgap(partial)
+    msg = str(e.value)
+    assert str(partial) in msg and "missing" in msg and "subject_id" in msg and "'past'" not in msg.split("holds")[0]
+
+
+def test_lgap_npz_with_wrong_shapes(tmp_path: Path) -> None:
+    arrays = {
+        "past": np.zeros((4, 2, 10, 2)), "future": np.zeros((4, 2, 18, 2)), "agents": np.array(["ego", "tar"]),
+        "dt": np.float32(0.1), "accepted": np.zeros(4, bool), "path_id": np.arange(4), "t0": np.zeros(4),
+        "future_len": np.full(4, 18), "subject_id": np.arange(4),
+    }
+    np.savez(tmp_path / "short.npz", **arrays)
+    with pytest.raises(ValueError, match=r"short.npz: expected past \[B, 2, 12, 2\]"):
+        load_lgap(tmp_path / "short.npz")
+
+
+def test_eth_garbage_line_names_file_and_line(tmp_path: Path) -> None:
+    rows = [(10 * k, 1, float(k), 0.0) for k in range(30)]
+    _write(tmp_path, "biwi_eth", rows)
+    path = tmp_path / "biwi_eth.txt"
+    lines = path.read_text().splitlines()
+    lines[4] = "50\t1\tabc\t0.0"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError) as e:
+        load_eth_ucy("biwi_eth", root=tmp_path)
+    assert str(path) in str(e.value) and "line 5" in str(e.value) and "non-numeric" in str(e.value)
+    lines[4] = "50\t1\t4.0"  # a missing field
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=r"biwi_eth.txt: line 5: expected 4 fields"):
+        load_eth_ucy("biwi_eth", root=tmp_path)
+
+
+def test_eth_duplicate_rows_name_file_and_lines(tmp_path: Path) -> None:
+    rows = [(10 * k, 1, float(k), 0.0) for k in range(30)]
+    rows.insert(7, (60, 1, 9.0, 9.0))  # a second row for pedestrian 1 at frame 60 (line 8; the first is line 7)
+    _write(tmp_path, "biwi_eth", rows)
+    with pytest.raises(ValueError) as e:
+        load_eth_ucy("biwi_eth", root=tmp_path)
+    msg = str(e.value)
+    assert "duplicate" in msg and "biwi_eth.txt line 7" in msg and "line 8" in msg and "frame=60" in msg

@@ -7,6 +7,7 @@ agent's past is ever smoothed or attacked; models receive positions only.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -14,12 +15,33 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["Scenes"]
+__all__ = ["FLOAT32_WARN_METRES", "Scenes"]
+
+#: Scenes warns when the target's float32 coordinates reach this far from the origin (metres):
+#: float32 then resolves about 1 mm or worse, enough to bias attacks and whitened norms.
+FLOAT32_WARN_METRES = 1.0e4
 
 
 def _bad(field_name: str, message: str, scene: int | None = None) -> ValueError:
     where = f" (scene {scene})" if scene is not None else ""
     return ValueError(f"Scenes.{field_name}{where}: {message}")
+
+
+def _warn_if_far(target_past: Tensor, target_future: Tensor) -> None:
+    """A UserWarning when the target's float32 (or coarser) coordinates exceed FLOAT32_WARN_METRES."""
+    if target_past.dtype == torch.float64 or target_past.numel() == 0:
+        return
+    tf = torch.nan_to_num(target_future.detach().abs(), nan=0.0)
+    reach = max(float(target_past.detach().abs().max()), float(tf.max()) if tf.numel() else 0.0)
+    if reach > FLOAT32_WARN_METRES:
+        warnings.warn(
+            f"Scenes: the target's coordinates reach {reach:.0f} m from the origin in {target_past.dtype} "
+            f"(resolution about {reach * torch.finfo(target_past.dtype).eps:.1e} m); make them scene-local "
+            "(subtract the target's last observed position, as the trajectories.datasets loaders do) or "
+            "use float64",
+            UserWarning,
+            stacklevel=4,
+        )
 
 
 def _as_long(value: Any, batch: int, field_name: str) -> Tensor:
@@ -131,6 +153,7 @@ class Scenes:
         if not bool(finite.all()):
             i = int((~finite).nonzero()[0, 0])
             raise _bad("past", f"target's observed past [H={H}, 2] has non-finite values", scene=i)
+        _warn_if_far(tp, self.target_future)
 
     # ------------------------------------------------------------------ shapes
     @property

@@ -21,7 +21,8 @@ file (the other four benchmark scenes plus crowds_zara03 and uni_examples), ``sp
 eight files. Short aliases are accepted: ``eth``, ``hotel``, ``zara1``, ``zara2``.
 
 A sample is one pedestrian window of H + T consecutive annotated frames in which the pedestrian
-is present throughout; that pedestrian is the target (agent index 0). Its neighbours are the other
+is present throughout; that pedestrian is the target (agent index 0). Coordinates are
+scene-local: the target's last observed position is subtracted and kept in ``info["origin"]``. Its neighbours are the other
 pedestrians present at the last observed frame, nearest first, at most ``max_agents - 1`` of
 them; their positions are NaN at the frames where they are not annotated and the agent axis is
 padded with NaN up to ``max_agents``.
@@ -35,9 +36,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import pandas as pd
 import torch
 
 from trajectories.datasets.lgap import default_data_root
+from trajectories.datasets.tracks import tracks_to_scenes
 from trajectories.scene import Scenes
 
 __all__ = ["ETH_UCY_DT", "ETH_UCY_EXTRA", "ETH_UCY_FILES", "ETH_UCY_SCENES", "load_eth_ucy", "scene_files"]
@@ -67,6 +70,8 @@ _ALIASES = {"eth": "biwi_eth", "hotel": "biwi_hotel", "zara1": "crowds_zara01", 
 #: Seconds between consecutive annotations (10 frames at 25 fps).
 ETH_UCY_DT = 0.4
 _FRAME_STEP = 10
+#: Video frames per second (frame numbers count these).
+ETH_UCY_FPS = 25.0
 
 
 def scene_files(scene: str, split: Literal["test", "train", "all"] = "test") -> tuple[str, ...]:
@@ -103,68 +108,47 @@ def _find_dir(root: str | os.PathLike | None) -> Path:
 
 
 @functools.lru_cache(maxsize=16)
-def _dense(path: str, mtime_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Positions [P, F, 2] (NaN where absent), pedestrian ids [P], frame numbers [F], step."""
-    rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    if rows.shape[1] != 4:
-        raise ValueError(f"load_eth_ucy: {path}: expected 4 columns 'frame ped_id x y', got {rows.shape[1]}")
-    if not np.isfinite(rows).all():
-        raise ValueError(f"load_eth_ucy: {path}: non-finite values")
-    frames = rows[:, 0].round().astype(np.int64)
+def _read(path: str, mtime_ns: int) -> pd.DataFrame:
+    """One file as a table ``frame, ped_id, x, y`` (+ ``_line``, the file's line numbers); a
+    ValueError naming the file, line and problem for a line that is not four numbers."""
+    rows, lines = [], []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for number, line in enumerate(f, start=1):
+            fields = line.split()
+            if not fields:
+                continue
+            if len(fields) != 4:
+                raise ValueError(
+                    f"load_eth_ucy: {path}: line {number}: expected 4 fields 'frame ped_id x y', "
+                    f"got {len(fields)}: {line.strip()[:60]!r}"
+                )
+            try:
+                values = [float(v) for v in fields]
+            except ValueError:
+                raise ValueError(
+                    f"load_eth_ucy: {path}: line {number}: non-numeric value in {line.strip()[:60]!r}"
+                ) from None
+            if not all(np.isfinite(values)):
+                raise ValueError(f"load_eth_ucy: {path}: line {number}: non-finite value in {line.strip()[:60]!r}")
+            if values[0] != round(values[0]) or values[1] != round(values[1]):
+                raise ValueError(
+                    f"load_eth_ucy: {path}: line {number}: frame and ped_id must be integers, got {fields[:2]}"
+                )
+            rows.append(values)
+            lines.append(number)
+    if not rows:
+        raise ValueError(f"load_eth_ucy: {path}: no rows")
+    a = np.asarray(rows, dtype=np.float64)
+    frames = a[:, 0].astype(np.int64)
     ufr = np.unique(frames)
     step = int(np.gcd.reduce(np.diff(ufr))) if len(ufr) > 1 else _FRAME_STEP
     if step != _FRAME_STEP:
         raise ValueError(
             f"load_eth_ucy: {path}: frames are {step} apart, expected {_FRAME_STEP} (= {ETH_UCY_DT} s)"
         )
-    f0 = int(ufr[0])
-    fi = (frames - f0) // step
-    F = int(fi.max()) + 1
-    peds, pi = np.unique(rows[:, 1].round().astype(np.int64), return_inverse=True)
-    pos = np.full((len(peds) + 1, F, 2), np.nan)  # one extra all-NaN row for padding
-    pos[pi, fi] = rows[:, 2:4]
-    frame_numbers = f0 + step * np.arange(F)
-    pos.setflags(write=False)
-    return pos, peds, frame_numbers, step
-
-
-def _windows(
-    pos: np.ndarray, H: int, T: int, stride: int, max_agents: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """All windows of one file: past [S, A, H, 2], future [S, A, T, 2], target ped [S], start [S]."""
-    P = pos.shape[0] - 1  # last row is the NaN pad
-    F = pos.shape[1]
-    L = H + T
-    if F < L:
-        empty = np.zeros((0, max_agents, L, 2), np.float32)
-        return empty[:, :, :H], empty[:, :, H:], np.zeros(0, np.int64), np.zeros(0, np.int64)
-    present = np.isfinite(pos[:P, :, 0])  # [P, F]
-    c = np.concatenate([np.zeros((P, 1), np.int64), np.cumsum(present, axis=1)], axis=1)
-    full = (c[:, L:] - c[:, :-L]) == L  # [P, F - L + 1]: present throughout the window
-    full[:, np.arange(full.shape[1]) % stride != 0] = False
-    start, ped = np.nonzero(full.T)  # ordered by time, then pedestrian
-    last = start + H - 1
-    # pedestrians present per frame, padded with the NaN row P: [F, M]
-    fr, who = np.nonzero(present.T)
-    count = np.bincount(fr, minlength=F)
-    rank = np.arange(len(fr)) - np.concatenate([[0], np.cumsum(count)[:-1]])[fr]
-    here = np.full((F, max(int(count.max()), 1)), P)
-    here[fr, rank] = who
-    cand = here[last]  # [S, M] candidate neighbours (the target itself included)
-    diff = pos[cand, last[:, None]] - pos[ped, last][:, None]
-    dist = np.sqrt((diff * diff).sum(axis=-1))
-    dist[~np.isfinite(dist) | (cand == ped[:, None])] = np.inf
-    order = np.argsort(dist, axis=1, kind="stable")[:, : max_agents - 1]
-    nb = np.where(
-        np.isfinite(np.take_along_axis(dist, order, axis=1)), np.take_along_axis(cand, order, axis=1), P
+    return pd.DataFrame(
+        {"frame": frames, "ped_id": a[:, 1].astype(np.int64), "x": a[:, 2], "y": a[:, 3], "_line": lines}
     )
-    agents = np.full((len(start), max_agents), P)
-    agents[:, 0] = ped
-    agents[:, 1 : 1 + nb.shape[1]] = nb
-    flat = pos.astype(np.float32).reshape(-1, 2)  # row a * F + f
-    index = (agents * F)[:, :, None] + (start[:, None] + np.arange(L))[:, None, :]  # [S, A, L]
-    out = np.take(flat, index, axis=0)
-    return out[:, :, :H], out[:, :, H:], ped, start
 
 
 def load_eth_ucy(
@@ -193,11 +177,20 @@ def load_eth_ucy(
 
     Returns
     -------
-    Scenes with ``past [B, A, H, 2]``, ``future [B, A, T, 2]`` (neighbours NaN where not
-    annotated, NaN padding), ``target = 0``, ``ego = None``, dt = 0.4, ``group_id`` = file index
-    in :data:`ETH_UCY_FILES`, ``scene_id`` = running sample index, and ``info`` with ``ped_id``,
-    ``frame`` (the frame number of the last observed step) and ``n_agents`` (observed agents at
-    the last observed frame, target included), each [B] long.
+    Scenes with ``past [B, A, H, 2]``, ``future [B, A, T, 2]`` in scene-local coordinates (the
+    target's last observed position subtracted, kept in ``info["origin"]`` [B, 2] float64;
+    neighbours NaN where not annotated, NaN padding), ``target = 0``, ``ego = None``, dt = 0.4,
+    ``group_id`` = file index in :data:`ETH_UCY_FILES`, ``scene_id`` = running sample index, and
+    ``info`` with ``ped_id``, ``frame`` (the frame number of the last observed step) and
+    ``n_agents`` (observed agents at the last observed frame, target included), each [B] long,
+    plus the labels of :func:`trajectories.datasets.load_tracks` (``time``, ``agent_type``, ...).
+    Built by :func:`trajectories.datasets.tracks.tracks_to_scenes` (no resampling: dt is the
+    annotation step).
+
+    Raises
+    ------
+    ValueError naming the file and line of a line that is not four numbers, of duplicate
+    (frame, ped_id) rows, or frames not 10 apart.
     """
     if H < 2 or T < 1:
         raise ValueError(f"load_eth_ucy: expected H >= 2 and T >= 1, got H={H}, T={T}")
@@ -207,35 +200,28 @@ def load_eth_ucy(
         )
     files = scene_files(scene, split)
     folder = _find_dir(root)
-    pasts, futures, infos, groups = [], [], [], []
+    tables = []
     for name in files:
         path = folder / f"{name}.txt"
         if not path.is_file():
             raise FileNotFoundError(f"load_eth_ucy: {path} not found (scene {scene!r}, split {split!r})")
-        pos, peds, frame_numbers, _ = _dense(str(path), path.stat().st_mtime_ns)
-        past, future, ped, start = _windows(pos, H, T, stride, max_agents)
-        pasts.append(past)
-        futures.append(future)
-        groups.append(np.full(len(ped), ETH_UCY_FILES.index(name), np.int64))
-        infos.append(
-            {
-                "ped_id": peds[ped],
-                "frame": frame_numbers[start + H - 1],
-                "n_agents": np.isfinite(past[:, :, -1, 0]).sum(axis=1),
-            }
+        table = _read(str(path), path.stat().st_mtime_ns).copy()
+        table["scene"] = ETH_UCY_FILES.index(name)
+        table["_file"] = str(path)
+        tables.append(table)
+    source = str(folder / f"{files[0]}.txt") if len(files) == 1 else str(folder)
+    try:
+        s = tracks_to_scenes(
+            pd.concat(tables, ignore_index=True), source,
+            columns={"scene": "scene", "track": "ped_id", "time": "frame"}, time_scale=1.0 / ETH_UCY_FPS,
+            dt=ETH_UCY_DT, past=H, future=T, stride=stride, agents=max_agents, group_by="scene",
+            who="load_eth_ucy",
         )
-    past = np.concatenate(pasts)
-    if len(past) == 0:
-        raise ValueError(f"load_eth_ucy: no window of H + T = {H + T} frames in {files}")
-    info = {k: torch.from_numpy(np.concatenate([i[k] for i in infos]).astype(np.int64)) for k in infos[0]}
-    return Scenes(
-        past=torch.from_numpy(np.ascontiguousarray(past)),
-        future=torch.from_numpy(np.ascontiguousarray(np.concatenate(futures))),
-        dt=ETH_UCY_DT,
-        target=0,
-        ego=None,
-        scene_id=torch.arange(len(past)),
-        group_id=torch.from_numpy(np.concatenate(groups)),
-        info=info,
-        meta={"source": "eth_ucy", "scene": _ALIASES.get(scene, scene), "split": split, "files": files},
-    )
+    except ValueError as e:
+        raise ValueError(str(e).replace("load_tracks:", "load_eth_ucy:", 1)) from None
+    frame = torch.round(s.info["time"] * ETH_UCY_FPS).long()
+    ped = torch.tensor([int(n) for n in s.meta["track_names"]], dtype=torch.long)[s.info["track"]]
+    s.info.update({"ped_id": ped, "frame": frame})
+    s.agent_names = None
+    s.meta.update({"source": "eth_ucy", "scene": _ALIASES.get(scene, scene), "split": split, "files": files})
+    return s

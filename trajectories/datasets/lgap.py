@@ -14,6 +14,7 @@ It is never unpickled (``allow_pickle=False``).
 from __future__ import annotations
 
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,7 @@ import torch
 
 from trajectories.scene import Scenes
 
-__all__ = ["LGAP_RELATIVE", "default_data_root", "find_data_file", "load_lgap"]
+__all__ = ["LGAP_KEYS", "LGAP_RELATIVE", "default_data_root", "find_data_file", "load_lgap"]
 
 #: Location of the L-GAP file inside a data folder.
 LGAP_RELATIVE = Path("lgap") / "lgap_left_turns.npz"
@@ -62,6 +63,30 @@ def find_data_file(relative: Path | str, path: str | os.PathLike | None = None) 
     )
 
 
+#: The arrays ``load_lgap`` reads from the npz file.
+LGAP_KEYS = ("past", "future", "agents", "dt", "accepted", "path_id", "t0", "future_len", "subject_id")
+
+
+def _read_npz(file: Path, keys: tuple[str, ...], who: str = "load_lgap") -> dict[str, np.ndarray]:
+    """The named arrays of an npz file (never unpickled); a ValueError naming the file and the
+    problem if it is not an npz (zip) archive, misses a key or holds an unreadable array."""
+    if not zipfile.is_zipfile(file):
+        raise ValueError(f"{who}: {file}: not an npz file (not a zip archive); expected numpy's savez format")
+    try:
+        with np.load(file, allow_pickle=False) as d:
+            missing = [k for k in keys if k not in d.files]
+            arrays = {} if missing else {k: d[k] for k in keys}
+            present = sorted(d.files)
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise ValueError(f"{who}: {file}: unreadable npz file ({type(e).__name__}: {e})") from None
+    if missing:
+        raise ValueError(f"{who}: {file}: missing array(s) {missing}; the file holds {present}, expected {list(keys)}")
+    bad = [k for k, v in arrays.items() if not isinstance(v, np.ndarray)]
+    if bad:
+        raise ValueError(f"{who}: {file}: member(s) {bad} are not numpy arrays (no .npy header)")
+    return arrays
+
+
 def load_lgap(path: str | os.PathLike | None = None, future_steps: int = 12) -> Scenes:
     """Load L-GAP as :class:`Scenes` (float32, on the CPU).
 
@@ -79,22 +104,31 @@ def load_lgap(path: str | os.PathLike | None = None, future_steps: int = 12) -> 
     subjects), ``scene_id`` = row index, and ``info`` with ``accepted`` [B] bool (the target
     turned before the ego passed), ``path_id`` [B] (trial), ``t0`` [B] (prediction time, s) and
     ``future_len`` [B] (valid future steps of the source, 12..18).
+
+    Raises
+    ------
+    FileNotFoundError where no file is found; ValueError naming the file and the problem where it
+    is not an npz (zip) archive, misses one of :data:`LGAP_KEYS` or has the wrong shapes.
     """
     file = find_data_file(LGAP_RELATIVE, path)
-    with np.load(file, allow_pickle=False) as d:
-        past = d["past"]
-        future = d["future"]
-        agents = tuple(str(a) for a in d["agents"])
-        dt = round(float(d["dt"]), 6)  # stored as float32 0.1
-        info_np = {k: d[k] for k in ("accepted", "path_id", "t0", "future_len")}
-        subject = d["subject_id"]
+    arrays = _read_npz(file, LGAP_KEYS)
+    past, future = arrays["past"], arrays["future"]
+    agents = tuple(str(a) for a in arrays["agents"])
+    dt = round(float(arrays["dt"]), 6)  # stored as float32 0.1
+    info_np = {k: arrays[k] for k in ("accepted", "path_id", "t0", "future_len")}
+    subject = arrays["subject_id"]
+    B = past.shape[0] if past.ndim == 4 else -1
+    if past.ndim != 4 or past.shape[1:] != (2, 12, 2) or future.ndim != 4 or future.shape[:2] != (B, 2):
+        raise ValueError(
+            f"load_lgap: {file}: expected past [B, 2, 12, 2] and future [B, 2, T, 2], got "
+            f"{tuple(past.shape)} and {tuple(future.shape)}"
+        )
     max_t = future.shape[2]
     if not 1 <= int(future_steps) <= max_t:
         raise ValueError(f"load_lgap: future_steps must be in [1, {max_t}], got {future_steps}")
     if agents != ("ego", "tar"):
         raise ValueError(f"load_lgap: {file} has agents {agents}, expected ('ego', 'tar')")
     future = future[:, :, : int(future_steps)]
-    B = past.shape[0]
     info = {
         "accepted": torch.from_numpy(info_np["accepted"].astype(bool)),
         "path_id": torch.from_numpy(info_np["path_id"].astype(np.int64)),
