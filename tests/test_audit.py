@@ -111,7 +111,7 @@ def test_bad_gate_config_is_a_clear_error(tmp_path: Path, capsys: pytest.Capture
     code = main(["audit", "--config", str(_config(tmp_path, bad)), "--out", str(tmp_path / "r"), "--quiet"])
     assert code == 2
     assert "gate[0].radius" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="unknown key 'attack.itrations'"):
+    with pytest.raises(ValueError, match="unknown config key 'attack.itrations'"):
         load_audit_config(overrides={"attack": {"itrations": 3}})
 
 
@@ -146,3 +146,77 @@ def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path) -> None:
     assert len(log) == 3 and log[:n_done] == (fresh / "work" / "chunks.jsonl").read_text().splitlines()[:n_done]
     assert (interrupted / "report.html").read_bytes() == (fresh / "report.html").read_bytes()
     assert (interrupted / "certificates.jsonl").read_bytes() == (fresh / "certificates.jsonl").read_bytes()
+
+
+# ------------------------------------------------------------------------------ config-time probes
+def test_default_toml_is_the_schema_default() -> None:
+    from trajcert import config
+    from trajcert.studies.audit_config import SCHEMA
+
+    assert config.validate(SCHEMA, config.read_toml("default", "audit")) == config.validate(
+        SCHEMA, config.defaults(SCHEMA))
+    assert load_audit_config() == config.load(SCHEMA, "default", command="audit")
+
+
+PROBES = {
+    "attack.pgd_radius": "[attack]\npgd_radius = inf\n",
+    "smoothing.sigmas[1]": "[smoothing]\nsigmas = [0.25, inf]\n",
+    "certificate.radii[2]": "[certificate]\nradii = [0.0, 0.5, inf]\n",
+    "certificate.radii[0]": "[certificate]\nradii = [nan]\n",
+    "attack.d_max[0]": "[attack]\nd_max = [inf]\n",
+    "'gate'": "gate = []\n",
+    "gate[0].max": '[[gate]]\nmetric = "abstention_rate"\nsetting = "pos-0.25"\nradius = 0.25\nmax = nan\n',
+    "gate[0].min": '[[gate]]\nmetric = "inside_rate"\nsetting = "pos-0.25"\nmin = -inf\n',
+    "attack.iterations": "[attack]\niterations = 2.5\n",
+    "certificate.n": "[certificate]\nn = 1e3\n",
+}
+
+
+@pytest.mark.parametrize("key", list(PROBES))
+def test_bad_values_are_refused_at_config_time(key: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(PROBES[key])
+    out = tmp_path / "r"
+    assert main(["audit", "--config", str(path), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert key in err and "Traceback" not in err
+    assert not (out / "work").exists()  # refused before any work
+
+
+def _tiny_run(tmp_path: Path, replace: dict[str, str] | None = None, gate: str = PASSING_GATE) -> tuple[int, dict]:
+    """A 2-scene audit of TINY with some of its lines replaced; (exit code, summary.json)."""
+    text = TINY.replace("max_scenes = 6", "max_scenes = 2")
+    for old, new in (replace or {}).items():
+        assert old in text
+        text = text.replace(old, new)
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    cfg = tmp_path / "audit.toml"
+    cfg.write_text(text + gate)
+    out = tmp_path / "report"
+    code = main(["audit", "--config", str(cfg), "--out", str(out), "--quiet"])
+    return code, json.loads((out / "summary.json").read_text())
+
+
+def test_alpha_trim_with_the_default_k_runs(tmp_path: Path) -> None:
+    # before: alpha-trimming's one-sample summary with k = 4 crashed in the middle of the run
+    code, summary = _tiny_run(tmp_path, {"n = 120": 'method = "alpha-trim"\nn = 120'})
+    assert code in (0, 1)
+    assert summary["summary"]["certificate"].startswith("alpha-trim")
+    lines = [json.loads(x) for x in (tmp_path / "report" / "certificates.jsonl").read_text().splitlines()]
+    assert len(lines) == 2 and all(x["method"] == "alpha-trimming" for x in lines)
+    assert all(x["params"]["summary"] == "mean" and x["params"]["k"] == 4 for x in lines)
+
+
+def test_an_attack_that_ran_no_iteration_fails_the_gate(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    code, summary = _tiny_run(tmp_path / "normal")
+    assert code == 0 and not any(g["metric"] == "attacks_ran" for g in summary["gate"])
+    for name, replace in (("iterations", {"iterations = 2": "iterations = 0"}),
+                          ("pgd", {"pgd_steps = 2": "pgd_steps = 0"})):
+        capsys.readouterr()
+        code, summary = _tiny_run(tmp_path / name, replace)
+        assert code == 1, name
+        row = [g for g in summary["gate"] if g["metric"] == "attacks_ran"]
+        assert len(row) == 1 and not row[0]["passed"] and summary["summary"]["gate verdict"] == "FAIL"
+        assert ("transfer:0.5" in row[0]["description"]) == (name == "iterations")
+        assert ("pos-0.25/pgd" in row[0]["description"]) == (name == "pgd")
+        assert "[FAIL] every attack ran at least one optimisation step" in capsys.readouterr().out

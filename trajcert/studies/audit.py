@@ -35,9 +35,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from trajcert.studies.audit_config import setting_name, to_toml
 from certify.certificate import Certificate
 from certify.empirical import compare_attack
+from trajcert.seeds import derive_seed, generator
+from trajcert.studies.audit_config import setting_name, to_toml
 from trajcert.studies.certify_run import make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
 from trajectories.predictors.base import Predictor
@@ -103,7 +104,7 @@ def _predict(predictor: Any, scenes: Scenes, k: int, seed: int) -> tuple[np.ndar
     from certify.uncertainty import variance_proxy
     from smoothing import SmoothedPredictor
 
-    g = torch.Generator().manual_seed(seed)
+    g = generator(seed)
     if isinstance(predictor, SmoothedPredictor):
         draws = predictor.draws(scenes, n=predictor.n, k=k, generator=g)  # [B, n, k, T, 2]
         pred = predictor.aggregate_draws(draws, k, generator=g)
@@ -162,38 +163,55 @@ def _check_record(check: Any) -> dict[str, Any]:
             "empirical_ade": _f(check.empirical_ade), "certified_ade": _f(check.certified_ade)}
 
 
+def _ran(result: Any) -> bool:
+    """Whether an attack ran at least one optimisation step (``AttackResult.ran``)."""
+    ran = getattr(result, "ran", None)
+    return bool(result.loss_history.shape[0] > 0) if ran is None else bool(ran)
+
+
+def _certificate_options(ce: dict[str, Any]) -> dict[str, Any]:
+    """Method options of the audit's certificates: ``k`` base samples per draw, summarised by their
+    mean (alpha-trimming's default summary is one sample, which k > 1 contradicts)."""
+    opts: dict[str, Any] = {"k": ce["k"]}
+    if ce["method"] == "percentile":
+        opts["band"] = ce["band"]
+    if ce["method"] == "alpha-trim":
+        opts["summary"] = "mean" if ce["k"] > 1 else "sample"
+    return opts
+
+
 def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: int) -> dict[str, Any]:
     from attacks import WhitenedL2PGD
 
     ids = chunk.scene_id.tolist()
-    seed = scene_seed(cfg["seed"], ids[0])
-    torch.manual_seed(seed)
+    base, first = cfg["seed"], ids[0]  # every stream: derive_seed(seed, stage, first scene id, ...)
+    torch.manual_seed(derive_seed(base, "chunk", first))
     sm, at, ce = cfg["smoothing"], cfg["attack"], cfg["certificate"]
     k = sm["k"]
     rec: dict[str, Any] = {"chunk": index, "scene_ids": ids, "settings": {}}
-    base_clean, _ = _predict(model, chunk, k, seed)
+    base_clean, _ = _predict(model, chunk, k, derive_seed(base, "predict", first, "base"))
     rec["base"] = {"clean_ade": _f(base_clean), "transfer": {}}
     transfer: dict[float, Any] = {}
     for d in at["d_max"]:
-        res = _attack(model, d, cfg, seed + 1, chunk)
+        res = _attack(model, d, cfg, derive_seed(base, "transfer", first, d), chunk)
         transfer[d] = res
-        err, _ = _predict(model, res.scenes, k, seed + 2)
+        err, _ = _predict(model, res.scenes, k, derive_seed(base, "predict", first, "base"))
         rec["base"]["transfer"][str(d)] = {
             "ade": _f(err), "max_displacement": _f(res.max_displacement),
-            "feasible_violations": int(res.feasibility.n_final_violations)}
+            "feasible_violations": int(res.feasibility.n_final_violations), "ran": _ran(res)}
     for noise_kind in sm["noises"]:
         for sigma in sm["sigmas"]:
             name = setting_name(noise_kind, sigma)
             noise = make_noise(noise_kind, sigma)
             smoothed = _smoothed(model, noise, sm["n_eval"])
             s_rec: dict[str, Any] = {}
-            clean_err, clean_u = _predict(smoothed, chunk, k, seed + 3)
+            predict_seed = derive_seed(base, "predict", first, name)  # common random numbers per setting
+            check_seed = derive_seed(base, "reestimate", first, name)
+            clean_err, clean_u = _predict(smoothed, chunk, k, predict_seed)
             s_rec["clean"] = {"ade": _f(clean_err), "u": _f(clean_u)}
             certs = []
             for b in range(chunk.B):
-                opts: dict[str, Any] = {"k": ce["k"]}
-                if ce["method"] == "percentile":
-                    opts["band"] = ce["band"]
+                opts = _certificate_options(ce)
                 cert = make_certificate(ce["method"], model, chunk[b], noise, radii=ce["radii"], n=ce["n"],
                                         alpha=ce["alpha"], seed=scene_seed(cfg["seed"], ids[b]), options=opts)
                 cert.seed = cfg["seed"]
@@ -204,20 +222,21 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
             attacks: dict[str, Any] = {}
             for d in at["d_max"]:
                 for kind in ("transfer", "adaptive"):
-                    res = transfer[d] if kind == "transfer" else _attack(smoothed, d, cfg, seed + 4, chunk, adaptive=True)
-                    err, u = _predict(smoothed, res.scenes, k, seed + 5)
+                    res = transfer[d] if kind == "transfer" else _attack(
+                        smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True)
+                    err, u = _predict(smoothed, res.scenes, k, predict_seed)
                     check = compare_attack(cert, model, noise, chunk, res.scenes.target_past,
-                                           label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"], seed=seed + 6)
+                                           label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"], seed=check_seed)
                     attacks[f"{kind}:{d:g}"] = {
                         "kind": kind, "d_max": d, "ade": _f(err), "u": _f(u), "check": _check_record(check),
-                        "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None}
+                        "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None, "ran": _ran(res)}
             pgd = WhitenedL2PGD(smoothed, noise, at["pgd_radius"], steps=at["pgd_steps"], eot_draws=at["eot_draws"],
-                                seed=seed + 7, k=k).run(chunk)
-            err, u = _predict(smoothed, pgd.scenes, k, seed + 5)
+                                seed=derive_seed(base, "pgd", first, name), k=k).run(chunk)
+            err, u = _predict(smoothed, pgd.scenes, k, predict_seed)
             check = compare_attack(cert, model, noise, chunk, pgd.scenes.target_past,
-                                   label=f"pgd rho={at['pgd_radius']:g}", n_reestimate=ce["n_check"], seed=seed + 6)
+                                   label=f"pgd rho={at['pgd_radius']:g}", n_reestimate=ce["n_check"], seed=check_seed)
             attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
-                              "check": _check_record(check), "past": None}
+                              "check": _check_record(check), "past": None, "ran": _ran(pgd)}
             s_rec["attacks"] = attacks
             rec["settings"][name] = s_rec
     return rec
@@ -233,6 +252,11 @@ def _collect(chunks: list[dict[str, Any]]) -> dict[str, Any]:
     }
     out["violations"] = sum(c["base"]["transfer"][d]["feasible_violations"] for c in chunks
                             for d in c["base"]["transfer"])
+    not_ran = {f"transfer:{float(d):g}" for c in chunks for d, t in c["base"]["transfer"].items()
+               if not t.get("ran", True)}
+    not_ran |= {f"{name}/{key}" for c in chunks for name, r in c["settings"].items()
+                for key, a in r["attacks"].items() if not a.get("ran", True)}
+    out["attacks_not_run"] = sorted(not_ran)
     settings = {}
     for name in chunks[0]["settings"]:
         recs = [c["settings"][name] for c in chunks]
@@ -304,6 +328,12 @@ def evaluate_gate(data: dict[str, Any], cfg: dict[str, Any]) -> list[dict[str, A
         results.append({"name": g["name"], "metric": g["metric"], "comparison": comparison, "threshold": threshold,
                         "value": value, "passed": bool(passed and not math.isnan(value)),
                         "description": f"{g['metric']} ({desc})" + (" — not measurable" if math.isnan(value) else "")})
+    not_ran = data.get("attacks_not_run", [])
+    if not_ran:  # an attack that ran no step measured nothing: never read it as robustness
+        results.append({"name": "every attack ran at least one optimisation step", "metric": "attacks_ran",
+                        "comparison": "==", "threshold": 0.0, "value": float(len(not_ran)), "passed": False,
+                        "description": f"attacks that ran 0 iterations / steps: {', '.join(not_ran)} "
+                                       "(attack.iterations or attack.pgd_steps is 0)"})
     return results
 
 
@@ -368,8 +398,9 @@ def _summaries(data: dict[str, Any], cfg: dict[str, Any]) -> tuple[dict[str, Any
                                if n_cov else math.nan})
         d_top = max(cfg["attack"]["d_max"])
         adv = s["attacks"][f"adaptive:{d_top:g}"]
-        rho_s = spearman_with_error(s["clean_u"], s["clean_ade"])
-        var_rows.append({"setting": name, "Spearman(u, ADE) clean": float(rho_s.statistic),
+        finite = np.isfinite(s["clean_u"]) & np.isfinite(s["clean_ade"])
+        rho_s = float(spearman_with_error(s["clean_u"], s["clean_ade"]).statistic) if finite.sum() >= 3 else math.nan
+        var_rows.append({"setting": name, "Spearman(u, ADE) clean": rho_s,
                          f"AUROC adaptive d_max={d_top:g}": auroc_attacked_vs_clean(s["clean_u"], adv["u"]).auroc,
                          "mean u clean": _mean(s["clean_u"]), "mean u attacked": _mean(adv["u"])})
     tables = {"ADE (mean over samples) versus d_max": study_rows, "Certified ADE bound over the radius grid": cert_rows,
@@ -434,7 +465,7 @@ def _figures(data: dict[str, Any], cfg: dict[str, Any], test: Scenes, model: Pre
         sid = int(ids[j])
         one = test[pos[sid]]
         with torch.no_grad():
-            g = torch.Generator().manual_seed(scene_seed(cfg["seed"], sid))
+            g = generator(scene_seed(cfg["seed"], sid))
             base_pred = model.sample(one, cfg["smoothing"]["k"], generator=g)[0]
             sm_pred = smoothed.sample(one, cfg["smoothing"]["k"], generator=g)[0]
         r_idx = int(np.searchsorted(radii, cfg["attack"]["pgd_radius"]))

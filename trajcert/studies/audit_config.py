@@ -1,24 +1,32 @@
-"""Audit configuration: the built-in default (``trajcert/configs/audit/default.toml``) plus user overrides.
+"""Audit configuration: a declared schema (:mod:`trajcert.config`) whose defaults are the built-in
+``trajcert/configs/audit/default.toml``, plus user overrides.
 
-A user config (TOML) is merged key by key onto the default; ``[[gate]]`` entries replace the
+A user config (TOML) is merged key by key onto the defaults; ``[[gate]]`` entries replace the
 default gate as a whole. Unknown sections or keys, wrong types and out-of-range values are a
-``ValueError`` naming the key and what was expected.
+:class:`~trajcert.config.ConfigError` (a ValueError) naming the dotted key and what was expected.
+Checked here at config time rather than mid-run: finite radii, sigmas and PGD radius; a non-empty
+gate with finite thresholds; gate entries that refer to settings, radii and budgets of the run;
+``certificate.method = "alpha-trim"`` with ``k > 1`` (its draws then summarise k base samples by
+their mean, ``summary = "mean"``).
 """
 
 from __future__ import annotations
 
-import copy
-import sys
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from trajcert import config
+from trajcert.config import ConfigError, Float, Int, List, Str, Table, TableList
 
-__all__ = ["GATE_METRICS", "default_audit_config", "load_audit_config", "setting_name", "to_toml"]
+__all__ = [
+    "GATE_METRICS",
+    "SCHEMA",
+    "default_audit_config",
+    "load_audit_config",
+    "setting_name",
+    "to_toml",
+    "validate",
+]
 
 GATE_METRICS = (
     "certified_ade_median",
@@ -28,6 +36,7 @@ GATE_METRICS = (
     "inside_rate",
     "auroc",
 )
+CERTIFICATE_METHODS = ("percentile", "bounded-mean", "alpha-trim")
 
 
 def setting_name(noise: str, sigma: float) -> str:
@@ -35,156 +44,136 @@ def setting_name(noise: str, sigma: float) -> str:
     return f"{noise}-{float(sigma):g}"
 
 
+def _data_name(v: str) -> bool:
+    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4)
+
+
+def _positive(default: float, doc: str = "") -> Float:
+    return Float(default, lo=0.0, lo_open=True, doc=doc)
+
+
+_GATE = Table(fields={
+    "name": Str(),
+    "metric": Str(choices=GATE_METRICS),
+    "setting": Str(what="a setting '<noise>-<sigma>' of the run (or 'base' for attacked_* metrics)"),
+    "radius": Float(lo=0.0),
+    "d_max": Float(lo=0.0, lo_open=True),
+    "attack": Str(choices=("pgd", "transfer", "adaptive", "all")),
+    "max": Float(),
+    "min": Float(),
+})
+
+_DEFAULT_GATE = [
+    {"name": "certified ADE bound at rho = 0.5 (median)", "metric": "certified_ade_median", "setting": "pos-0.25",
+     "radius": 0.5, "max": 6.0},
+    {"name": "abstention rate at rho = 0.5", "metric": "abstention_rate", "setting": "pos-0.25", "radius": 0.5,
+     "max": 0.1},
+    {"name": "worst adaptive attacked ADE at d_max = 1 m", "metric": "attacked_ade_max", "setting": "pos-0.25",
+     "attack": "adaptive", "d_max": 1.0, "max": 15.0},
+    {"name": "inside-the-certificate rate (PGD at the certified radius)", "metric": "inside_rate",
+     "setting": "pos-0.25", "attack": "pgd", "min": 0.9},
+]
+
+#: The audit's config schema; its defaults are ``trajcert/configs/audit/default.toml`` (a test checks).
+SCHEMA = Table(fields={
+    "seed": Int(0, lo=0),
+    "data": Table(fields={
+        "name": Str("synthetic", test=_data_name, what="'synthetic', 'lgap' or 'eth:<scene>'"),
+        "n_synthetic": Int(600, lo=32),
+        "split": Str("group", choices=("group", "none")),
+        "max_scenes": Int(24, lo=1),
+    }),
+    "model": Table(fields={
+        "name": Str("cvae", choices=("cv", "cvae", "multimodal")),
+        "epochs": Int(8, lo=0),
+        "batch_size": Int(64, lo=1),
+        "lr": _positive(0.002),
+        "cache_dir": Str(".trajcert-cache", what="a path"),
+    }),
+    "smoothing": Table(fields={
+        "noises": List(["pos", "ctrl"], item=Str(choices=("pos", "ctrl"))),
+        "sigmas": List([0.25, 0.5], item=_positive(0.25, "metres")),
+        "n_eval": Int(20, lo=1),
+        "k": Int(4, lo=1),
+    }),
+    "attack": Table(fields={
+        "d_max": List([0.25, 0.5, 1.0], item=_positive(0.5, "metres")),
+        # 0 is accepted so that a run can show the machinery, but the gate then fails (see audit.py)
+        "iterations": Int(30, lo=0),
+        "k": Int(4, lo=1),
+        "eot_draws": Int(4, lo=1),
+        "adaptive_step_scale": _positive(10.0),
+        "pgd_radius": Float(0.5, lo=0.0, doc="whitened radius"),
+        "pgd_steps": Int(10, lo=0),
+    }),
+    "certificate": Table(fields={
+        "method": Str("percentile", choices=CERTIFICATE_METHODS),
+        "n": Int(500, lo=1),
+        "n_check": Int(200, lo=1),
+        "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+        "band": Str("dkw", choices=("binomial", "dkw")),
+        "radii": List([0.0, 0.25, 0.5, 0.75, 1.0], item=Float(lo=0.0, doc="whitened radius"), increasing=True),
+        "k": Int(4, lo=1),
+    }),
+    "report": Table(fields={
+        "worst_scenes": Int(3, lo=0),
+        "chunk_scenes": Int(6, lo=1),
+    }),
+    "gate": TableList(item=_GATE, default=_DEFAULT_GATE),
+})
+
+
 def default_audit_config() -> dict[str, Any]:
-    text = resources.files("trajcert").joinpath("configs/audit/default.toml").read_text(encoding="utf-8")
-    return tomllib.loads(text)
+    """The built-in default (``trajcert/configs/audit/default.toml``), resolved."""
+    return config.load(SCHEMA, "default", command="audit")
 
 
-def _merge(base: dict[str, Any], user: dict[str, Any], where: str = "") -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for key, value in user.items():
-        path = f"{where}{key}"
-        if key == "gate":
-            out[key] = copy.deepcopy(value)
-            continue
-        if key not in base:
-            raise ValueError(f"audit config: unknown key {path!r}; expected one of {sorted(base)}")
-        if isinstance(base[key], dict):
-            if not isinstance(value, dict):
-                raise ValueError(f"audit config: {path!r} must be a table, got {type(value).__name__}")
-            out[key] = _merge(base[key], value, f"{path}.")
-        else:
-            out[key] = value
-    return out
+def _fail(where: str, message: str) -> ConfigError:
+    return ConfigError(f"config key {where!r}: {message}")
 
 
-def _expect(cfg: dict[str, Any], path: str, kind: type | tuple, check: Any = None, what: str = "") -> None:
-    node: Any = cfg
-    for part in path.split("."):
-        node = node[part]
-    ok = isinstance(node, kind) and not (isinstance(node, bool) and kind in (int, float, (int, float)))
-    if ok and check is not None:
-        ok = bool(check(node))
-    if not ok:
-        raise ValueError(f"audit config: {path!r} = {node!r}; expected {what or kind}")
+def _check_gate_entry(g: dict[str, Any], where: str, cfg: dict[str, Any], settings: set[str]) -> None:
+    metric = g.get("metric")
+    if metric is None:
+        raise _fail(f"{where}.metric", f"missing; expected one of {list(GATE_METRICS)}")
+    if ("max" in g) == ("min" in g):
+        raise _fail(where, "give exactly one of 'max' or 'min'")
+    attacked = metric.startswith("attacked")
+    setting = g.get("setting")
+    if setting is None or (setting not in settings and not (setting == "base" and attacked)):
+        raise _fail(f"{where}.setting", f"{setting!r}; expected one of {sorted(settings)}"
+                    + (" or 'base'" if attacked else ""))
+    radii = cfg["certificate"]["radii"]
+    if metric in ("certified_ade_median", "abstention_rate") and g.get("radius") not in radii:
+        raise _fail(f"{where}.radius", f"{g.get('radius')!r}; expected one of certificate.radii {radii}")
+    d_max = cfg["attack"]["d_max"]
+    if metric in ("attacked_ade_mean", "attacked_ade_max", "auroc") and g.get("d_max") not in d_max:
+        raise _fail(f"{where}.d_max", f"{g.get('d_max')!r}; expected one of attack.d_max {d_max}")
+    if attacked and g.get("attack") not in ("transfer", "adaptive"):
+        raise _fail(f"{where}.attack", f"{g.get('attack')!r}; expected 'transfer' or 'adaptive'")
+    g.setdefault("name", f"{metric} ({setting})")
 
 
 def validate(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Check types and ranges; returns ``cfg``."""
-    num = (int, float)
-    _expect(cfg, "seed", int, lambda v: v >= 0, "an integer >= 0")
-    _expect(cfg, "data.name", str, lambda v: v in ("synthetic", "lgap") or v.startswith("eth:"),
-            "'synthetic', 'lgap' or 'eth:<scene>'")
-    _expect(cfg, "data.n_synthetic", int, lambda v: v >= 32, "an integer >= 32")
-    _expect(cfg, "data.split", str, lambda v: v in ("group", "none"), "'group' or 'none'")
-    _expect(cfg, "data.max_scenes", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "model.name", str, lambda v: v in ("cv", "cvae", "multimodal"), "'cv', 'cvae' or 'multimodal'")
-    _expect(cfg, "model.epochs", int, lambda v: v >= 0, "an integer >= 0")
-    _expect(cfg, "model.batch_size", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "model.lr", num, lambda v: v > 0, "a number > 0")
-    _expect(cfg, "model.cache_dir", str, None, "a path")
-    _expect(cfg, "smoothing.noises", list, lambda v: len(v) > 0 and all(x in ("pos", "ctrl") for x in v),
-            "a non-empty list of 'pos' / 'ctrl'")
-    _expect(cfg, "smoothing.sigmas", list,
-            lambda v: len(v) > 0 and all(isinstance(x, num) and x > 0 for x in v), "a non-empty list of sigmas > 0")
-    _expect(cfg, "smoothing.n_eval", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "smoothing.k", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "attack.d_max", list,
-            lambda v: len(v) > 0 and all(isinstance(x, num) and x > 0 for x in v), "a non-empty list of d_max > 0")
-    _expect(cfg, "attack.iterations", int, lambda v: v >= 0, "an integer >= 0")
-    _expect(cfg, "attack.k", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "attack.eot_draws", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "attack.adaptive_step_scale", (int, float), lambda v: v > 0, "a number > 0")
-    _expect(cfg, "attack.pgd_radius", num, lambda v: v >= 0, "a whitened radius >= 0")
-    _expect(cfg, "attack.pgd_steps", int, lambda v: v >= 0, "an integer >= 0")
-    _expect(cfg, "certificate.method", str, lambda v: v in ("percentile", "bounded-mean", "alpha-trim"),
-            "'percentile', 'bounded-mean' or 'alpha-trim'")
-    _expect(cfg, "certificate.n", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "certificate.n_check", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "certificate.alpha", num, lambda v: 0 < v < 1, "a probability in (0, 1)")
-    _expect(cfg, "certificate.band", str, lambda v: v in ("binomial", "dkw"), "'binomial' or 'dkw'")
-    _expect(cfg, "certificate.radii", list,
-            lambda v: len(v) > 0 and all(isinstance(x, num) and x >= 0 for x in v) and list(v) == sorted(set(v)),
-            "an increasing list of whitened radii >= 0")
-    _expect(cfg, "certificate.k", int, lambda v: v >= 1, "an integer >= 1")
-    _expect(cfg, "report.worst_scenes", int, lambda v: v >= 0, "an integer >= 0")
-    _expect(cfg, "report.chunk_scenes", int, lambda v: v >= 1, "an integer >= 1")
-    gates = cfg.get("gate", [])
-    if not isinstance(gates, list):
-        raise ValueError("audit config: 'gate' must be an array of tables ([[gate]])")
-    allowed = {"name", "metric", "setting", "radius", "d_max", "attack", "max", "min"}
-    settings = {setting_name(n, s) for n in cfg["smoothing"]["noises"] for s in cfg["smoothing"]["sigmas"]}
-    for i, g in enumerate(gates):
-        where = f"gate[{i}]"
-        if not isinstance(g, dict):
-            raise ValueError(f"audit config: {where} must be a table")
-        extra = set(g) - allowed
-        if extra:
-            raise ValueError(f"audit config: {where}: unknown key(s) {sorted(extra)}; expected {sorted(allowed)}")
-        if g.get("metric") not in GATE_METRICS:
-            raise ValueError(f"audit config: {where}.metric = {g.get('metric')!r}; expected one of {GATE_METRICS}")
-        if ("max" in g) == ("min" in g):
-            raise ValueError(f"audit config: {where}: give exactly one of 'max' or 'min'")
-        bound = g.get("max", g.get("min"))
-        if not isinstance(bound, num) or isinstance(bound, bool):
-            raise ValueError(f"audit config: {where}: threshold must be a number, got {bound!r}")
-        setting = g.get("setting")
-        if setting is None or (setting not in settings and not (setting == "base" and g["metric"].startswith("attacked"))):
-            raise ValueError(f"audit config: {where}.setting = {setting!r}; expected one of {sorted(settings)}"
-                             + (" or 'base'" if g["metric"].startswith("attacked") else ""))
-        if g["metric"] in ("certified_ade_median", "abstention_rate"):
-            if g.get("radius") not in cfg["certificate"]["radii"]:
-                raise ValueError(f"audit config: {where}.radius = {g.get('radius')!r}; expected one of "
-                                 f"certificate.radii {cfg['certificate']['radii']}")
-        if g["metric"] in ("attacked_ade_mean", "attacked_ade_max", "auroc"):
-            if g.get("d_max") not in cfg["attack"]["d_max"]:
-                raise ValueError(f"audit config: {where}.d_max = {g.get('d_max')!r}; expected one of "
-                                 f"attack.d_max {cfg['attack']['d_max']}")
-        if g["metric"].startswith("attacked") and g.get("attack") not in ("transfer", "adaptive"):
-            raise ValueError(f"audit config: {where}.attack = {g.get('attack')!r}; expected 'transfer' or 'adaptive'")
-        if g["metric"] == "inside_rate" and g.get("attack", "all") not in ("pgd", "transfer", "adaptive", "all"):
-            raise ValueError(f"audit config: {where}.attack = {g.get('attack')!r}; expected pgd | transfer | "
-                             "adaptive | all")
-        g.setdefault("name", f"{g['metric']} ({setting})")
-    return cfg
+    """Check a (merged) audit config against :data:`SCHEMA` and across keys; returns the resolved
+    config (every key present, gate entries named)."""
+    out = config.validate(SCHEMA, cfg)
+    settings = {setting_name(n, s) for n in out["smoothing"]["noises"] for s in out["smoothing"]["sigmas"]}
+    for i, g in enumerate(out["gate"]):
+        _check_gate_entry(g, f"gate[{i}]", out, settings)
+    return out
 
 
 def load_audit_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The default audit config merged with a TOML file and then with ``overrides``; validated."""
-    cfg = default_audit_config()
-    if path is not None:
-        p = Path(path)
-        if not p.exists():
-            raise ValueError(f"audit config: file {p} does not exist")
-        try:
-            user = tomllib.loads(p.read_text(encoding="utf-8"))
-        except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"audit config: {p} is not valid TOML: {err}") from None
-        cfg = _merge(cfg, user)
+    """The defaults merged with a TOML file (or built-in name) and then with ``overrides`` (nested or
+    dotted keys); validated. Raises ConfigError (a ValueError) naming the key."""
+    raw = config.merge(SCHEMA, config.defaults(SCHEMA),
+                       {} if path is None else config.read_toml(path, "audit"))
     if overrides:
-        cfg = _merge(cfg, overrides)
-    return validate(cfg)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ValueError(f"to_toml: unsupported value {v!r}")
+        raw = config.merge(SCHEMA, raw, config.nest(overrides))
+    return validate(raw)
 
 
 def to_toml(cfg: dict[str, Any]) -> str:
-    """Serialise a resolved config (scalars, lists, one level of tables, [[gate]])."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in cfg.items() if not isinstance(v, (dict, list))
-             or (isinstance(v, list) and k != "gate")]
-    for k, v in cfg.items():
-        if isinstance(v, dict):
-            lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
-    for g in cfg.get("gate", []):
-        lines += ["", "[[gate]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in g.items()]
-    return "\n".join(lines) + "\n"
+    """Serialise a resolved config (tables and the ``[[gate]]`` array); reads back equal."""
+    return config.dump_toml(cfg)

@@ -47,8 +47,10 @@ def certificate_method(method: str) -> str:
 
 
 def scene_seed(seed: int, scene_id: int) -> int:
-    """A per-scene seed: deterministic in (seed, scene_id), different across scenes."""
-    return (int(seed) * 1_000_003 + int(scene_id) * 7_919 + 12_345) % (2**63 - 1)
+    """A per-scene seed: ``trajcert.seeds.derive_seed(seed, "scene", scene_id)``."""
+    from trajcert.seeds import derive_seed
+
+    return derive_seed(int(seed), "scene", int(scene_id))
 
 
 def make_certificate(

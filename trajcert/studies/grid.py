@@ -31,7 +31,7 @@ use it), and one noisy-trained model per (smoothing, sigma) for the "train & eva
 * ``OUT/config.toml``: the exact resolved config (a resumed run must match it);
 * ``OUT/log.txt``: one timestamped line per stage (training, attacks, cells).
 
-Every random stream is a ``torch.Generator`` seeded from the config seed and the cell's identity
+Every random stream is a ``torch.Generator`` seeded with ``trajcert.seeds.derive_seed(config seed, cell identity)``
 (not from the order of computation), so an interrupted and resumed run gives the same numbers as
 an uninterrupted one. Evaluation uses common random numbers: all cells of one table row (one
 model and setting; every d_max, both protocols) share one evaluation seed, so for each scene the
@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib.resources
 import inspect
 import io
 import math
@@ -50,7 +49,6 @@ import os
 import shutil
 import sys
 import time
-import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +57,10 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
+
+from trajcert import config
+from trajcert.config import Bool, ConfigError, Float, FreeTable, Int, List, OneOf, Str, Table
+from trajcert.seeds import derive_seed, generator
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -83,239 +85,143 @@ __all__ = [
 ]
 
 
-class ExperimentError(ValueError):
+class ExperimentError(ConfigError):
     """A bad config, a config that does not match the one in OUT, or an unusable OUT folder."""
 
 
 # ---------------------------------------------------------------------------- config schema
-@dataclass(frozen=True)
-class _Spec:
-    """One config key: its default, a predicate on the (type-checked) value and its description."""
-
-    default: Any
-    kind: str  # "int", "float", "bool", "str", "list", "table"
-    expect: str
-    check: Callable[[Any], bool] = lambda v: True
-    item: _Spec | None = None  # for lists: the spec of each element
-
-    def validate(self, value: Any, key: str) -> Any:
-        value = _typed(value, self.kind, key, self.expect)
-        if self.kind == "list":
-            if not value:
-                raise ExperimentError(f"config key {key!r}: expected a non-empty list of {self.expect}, got []")
-            value = [self.item.validate(v, f"{key}[{i}]") for i, v in enumerate(value)]
-            if len(set(map(repr, value))) != len(value):
-                raise ExperimentError(f"config key {key!r}: expected distinct values, got {value!r}")
-        if not self.check(value):
-            raise ExperimentError(f"config key {key!r}: expected {self.expect}, got {value!r}")
-        return value
-
-
-def _typed(value: Any, kind: str, key: str, expect: str) -> Any:
-    ok = {
-        "int": isinstance(value, int) and not isinstance(value, bool),
-        "float": isinstance(value, (int, float)) and not isinstance(value, bool),
-        "bool": isinstance(value, bool),
-        "str": isinstance(value, str),
-        "list": isinstance(value, list),
-        "table": isinstance(value, dict),
-        "int|str": (isinstance(value, int) and not isinstance(value, bool)) or isinstance(value, str),
-    }[kind]
-    if not ok:
-        raise ExperimentError(
-            f"config key {key!r}: expected {expect} ({kind}), got {value!r} ({type(value).__name__})"
-        )
-    return float(value) if kind == "float" else value
-
-
-def _int(default: int, lo: int = 0) -> _Spec:
-    return _Spec(default, "int", f"an integer >= {lo}", lambda v: v >= lo)
-
-
-def _float(default: float, lo: float = 0.0, strict: bool = True) -> _Spec:
-    op = ">" if strict else ">="
-    return _Spec(default, "float", f"a finite number {op} {lo}",
-                 lambda v: math.isfinite(v) and (v > lo if strict else v >= lo))
-
-
-def _choice(default: str, choices: Iterable[str]) -> _Spec:
-    choices = tuple(choices)
-    return _Spec(default, "str", f"one of {list(choices)}", lambda v: v in choices)
-
-
-def _list(default: list, item: _Spec, what: str) -> _Spec:
-    return _Spec(default, "list", what, item=item)
-
-
 SMOOTHINGS = ("none", "pos", "ctrl")
 APPLIED = ("eval", "train_eval")
 PROTOCOLS = ("transfer", "adaptive")
 AGGREGATES = ("index_mean", "pool", "mean", "median", "trimmed")
 
-#: section -> key -> spec; ``None`` as the section name holds top-level keys. Tables of free
-#: keyword arguments (``models.<name>``, ``attack.options``) are validated by the constructors.
-SCHEMA: dict[str | None, dict[str, _Spec]] = {
-    None: {
-        "name": _Spec("experiment", "str", "a non-empty string", lambda v: bool(v.strip())),
-        "seed": _int(0),
-        "device": _Spec("cpu", "str", "a torch device string such as 'cpu' or 'cuda'",
-                        lambda v: bool(v.strip())),
-    },
-    "data": {
-        "name": _Spec("synthetic", "str", "'synthetic', 'lgap' or 'eth:<scene>'",
-                      lambda v: v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4)),
-        "split": _choice("group", ("group", "none")),
-        "split_seed": _int(0),  # default_data's seed: which 4 of the 16 subjects are held out
-        "n_synthetic": _int(1024, 1),
-        "max_train_scenes": _int(0),
-        "max_test_scenes": _int(0),
-        "subset_seed": _int(0),
-    },
-    "models": {
-        "names": _list(["cvae", "multimodal"], _Spec("", "str", "a registered predictor name"),
-                       "registered predictor names"),
-    },
-    "training": {
-        "epochs": _int(20, 0),
-        "epochs_by_model": _Spec({}, "table", "a table model name -> epochs (an integer >= 0) overriding 'epochs'"),
-        "batch_size": _int(64, 1),
-        "lr": _float(1e-3),
-        "seed": _int(0),
-    },
-    "grid": {
-        "protocols": _list(list(PROTOCOLS), _choice("transfer", PROTOCOLS), f"values in {list(PROTOCOLS)}"),
-        "smoothing": _list(list(SMOOTHINGS), _choice("none", SMOOTHINGS), f"values in {list(SMOOTHINGS)}"),
-        "sigma": _list([0.25, 0.5, 1.0], _float(0.5), "numbers > 0 (metres)"),
-        "applied": _list(list(APPLIED), _choice("eval", APPLIED), f"values in {list(APPLIED)}"),
-        "d_max": _list([0.0, 0.25, 0.5, 1.0], _float(0.0, strict=False), "numbers >= 0 (metres)"),
-    },
-    "smoothing": {
-        "n": _int(20, 1),
-        "aggregate": _choice("index_mean", AGGREGATES),
-        "trim": _Spec(0.1, "float", "a number in [0, 0.5)", lambda v: 0 <= v < 0.5),
-        "ctrl_order": _Spec(2, "int|str", "1, 2 or 'unicycle'", lambda v: v in (1, 2, "unicycle")),
-        "noise_initial_state": _Spec(True, "bool", "true or false"),
-        "chunk_size": _int(0),
-    },
-    "attack": {
-        "iterations": _int(100, 0),
-        "k": _int(20, 1),
-        "batch_size": _int(64, 1),
-        "options": _Spec({}, "table", "a table of extra ControlActionAttack keyword arguments"),
-    },
-    "adaptive": {
-        "n": _int(20, 1),
-        "eot_draws": _int(20, 1),
-        "k": _int(4, 1),
-        "step_scale": _float(1.0),
-    },
-    "eval": {
-        "k": _int(20, 6),
-        "batch_size": _int(128, 1),
-        "seed": _int(0),
-    },
-}
+
+def _data_name(v: str) -> bool:
+    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4)
 
 
-def _builtin_config_names() -> list[str]:
-    root = importlib.resources.files("trajcert") / "configs" / "experiment"
-    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+def _count(default: int, lo: int = 0) -> Int:
+    return Int(default, lo=lo)
+
+
+def _positive(default: float) -> Float:
+    return Float(default, lo=0.0, lo_open=True)
+
+
+#: The experiment's config schema (:mod:`trajcert.config`). Tables of free keyword arguments
+#: (``models.<name>``, ``attack.options``) are checked against the constructors by :func:`resolve_config`.
+SCHEMA = Table(fields={
+    "name": Str("experiment"),
+    "seed": _count(0),
+    "device": Str("cpu", what="a torch device string such as 'cpu' or 'cuda'"),
+    "data": Table(fields={
+        "name": Str("synthetic", test=_data_name, what="'synthetic', 'lgap' or 'eth:<scene>'"),
+        "split": Str("group", choices=("group", "none")),
+        "split_seed": _count(0),  # default_data's seed: which 4 of the 16 subjects are held out
+        "n_synthetic": _count(1024, 1),
+        "max_train_scenes": _count(0),
+        "max_test_scenes": _count(0),
+        "subset_seed": _count(0),
+    }),
+    "models": Table(fields={"names": List(["cvae", "multimodal"], item=Str(what="a registered predictor name"))},
+                    extra=FreeTable(), extra_doc="or a [models.<name>] table of constructor arguments"),
+    "training": Table(fields={
+        "epochs": _count(20),
+        "epochs_by_model": FreeTable(doc="model name -> epochs (an integer >= 0) overriding 'epochs'"),
+        "batch_size": _count(64, 1),
+        "lr": _positive(1e-3),
+        "seed": _count(0),
+    }),
+    "grid": Table(fields={
+        "protocols": List(list(PROTOCOLS), item=Str(choices=PROTOCOLS)),
+        "smoothing": List(list(SMOOTHINGS), item=Str(choices=SMOOTHINGS)),
+        "sigma": List([0.25, 0.5, 1.0], item=_positive(0.5), doc="metres"),
+        "applied": List(list(APPLIED), item=Str(choices=APPLIED)),
+        "d_max": List([0.0, 0.25, 0.5, 1.0], item=Float(lo=0.0), doc="metres"),
+    }),
+    "smoothing": Table(fields={
+        "n": _count(20, 1),
+        "aggregate": Str("index_mean", choices=AGGREGATES),
+        "trim": Float(0.1, lo=0.0, hi=0.5, hi_open=True),
+        "ctrl_order": OneOf(2, values=(1, 2, "unicycle")),
+        "noise_initial_state": Bool(True),
+        "chunk_size": _count(0),
+    }),
+    "attack": Table(fields={
+        "iterations": _count(100, 1),
+        "k": _count(20, 1),
+        "batch_size": _count(64, 1),
+        "options": FreeTable(doc="extra ControlActionAttack keyword arguments"),
+    }),
+    "adaptive": Table(fields={
+        "n": _count(20, 1),
+        "eot_draws": _count(20, 1),
+        "k": _count(4, 1),
+        "step_scale": _positive(1.0),
+    }),
+    "eval": Table(fields={
+        "k": _count(20, 6),
+        "batch_size": _count(128, 1),
+        "seed": _count(0),
+    }),
+})
 
 
 def load_config(source: str | os.PathLike | dict, overrides: dict[str, Any] | None = None) -> dict:
     """Read, validate and complete a config.
 
     ``source``: a built-in config name (``"paper-lgap"``, ``"smoke"``; shipped in
-    ``trajcert/configs/experiment/``), a path to a ``.toml`` file, or an already parsed dict. ``overrides``
-    maps dotted keys (``"data.split"``) to values applied before validation. Returns the resolved
-    config (every key present) as nested dicts; raises :class:`ExperimentError` naming the key.
+    ``trajcert/configs/experiment/``), a path to a ``.toml`` file, or an already parsed dict,
+    merged key by key onto :data:`SCHEMA`'s defaults. ``overrides`` maps dotted keys
+    (``"data.split"``) to values applied before validation. Returns the resolved config (every key
+    present) as nested dicts; raises :class:`ExperimentError` naming the key.
     """
-    if isinstance(source, dict):
-        raw = _deepcopy(source)
-    else:
-        text = _config_text(str(source))
-        try:
-            raw = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ExperimentError(f"config {source}: not valid TOML: {exc}") from None
-    for dotted, value in (overrides or {}).items():
-        *sections, key = dotted.split(".")
-        table = raw
-        for s in sections:
-            table = table.setdefault(s, {})
-        table[key] = value
+    try:
+        raw = config.merge(SCHEMA, config.defaults(SCHEMA),
+                           source if isinstance(source, dict) else config.read_toml(source, "experiment"))
+        if overrides:
+            raw = config.merge(SCHEMA, raw, config.nest(overrides))
+    except ConfigError as exc:
+        raise ExperimentError(str(exc)) from None
     return resolve_config(raw)
 
 
-def _config_text(source: str) -> str:
-    path = Path(source)
-    if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
-            raise ExperimentError(f"config file {source!r} not found")
-        return path.read_text()
-    names = _builtin_config_names()
-    if source not in names:
-        raise ExperimentError(f"unknown config {source!r}: expected a .toml file or one of {names}")
-    return (importlib.resources.files("trajcert") / "configs" / "experiment" / f"{source}.toml").read_text()
-
-
-def _deepcopy(d: Any) -> Any:
-    if isinstance(d, dict):
-        return {k: _deepcopy(v) for k, v in d.items()}
-    if isinstance(d, list):
-        return [_deepcopy(v) for v in d]
-    return d
-
-
 def resolve_config(raw: dict) -> dict:
-    """Validate ``raw`` against :data:`SCHEMA` and fill in defaults; unknown keys are errors."""
+    """Validate ``raw`` against :data:`SCHEMA` and fill in defaults; unknown keys are errors.
+
+    Beyond the schema: every model name is registered and its ``[models.<name>]`` table holds
+    constructor arguments, ``attack.options`` are ControlActionAttack arguments not set by the
+    experiment itself, and ``training.epochs_by_model`` names models of ``models.names``.
+    """
     from trajectories.predictors import REGISTRY
 
-    raw = _deepcopy(raw)
-    out: dict[str, Any] = {}
-    sections = [s for s in SCHEMA if s is not None]
-    for key in raw:
-        if key in SCHEMA[None] or key in sections:
-            continue
-        raise ExperimentError(
-            f"unknown config key {key!r}; expected one of {sorted(SCHEMA[None]) + sections}"
-        )
-    for key, spec in SCHEMA[None].items():
-        out[key] = spec.validate(raw.get(key, _deepcopy(spec.default)), key)
-    for section in sections:
-        given = raw.get(section, {})
-        if not isinstance(given, dict):
-            raise ExperimentError(f"config key {section!r}: expected a table [{section}], got {given!r}")
-        table: dict[str, Any] = {}
-        extra = set(given) - set(SCHEMA[section])
-        if section == "models":
-            extra -= set(given.get("names", SCHEMA["models"]["names"].default))
-        if extra:
-            raise ExperimentError(
-                f"unknown config key '{section}.{min(extra)}'; expected one of {sorted(SCHEMA[section])}"
-                + (" or a [models.<name>] table of constructor arguments" if section == "models" else "")
-            )
-        for key, spec in SCHEMA[section].items():
-            table[key] = spec.validate(given.get(key, _deepcopy(spec.default)), f"{section}.{key}")
-        out[section] = table
-    for name in out["models"]["names"]:
+    try:
+        out = config.validate(SCHEMA, raw)
+    except ConfigError as exc:
+        raise ExperimentError(str(exc)) from None
+    names = out["models"]["names"]
+    extra = sorted(set(out["models"]) - {"names"} - set(names))
+    if extra:
+        raise ExperimentError(f"unknown config key 'models.{extra[0]}'; expected one of ['names'] or a "
+                              f"[models.<name>] table for a name in models.names {names}")
+    for name in names:
         if name not in REGISTRY:
             raise ExperimentError(f"config key 'models.names': unknown predictor {name!r}; "
                                   f"expected one of {sorted(REGISTRY)}")
-        kwargs = raw.get("models", {}).get(name, {})
-        if not isinstance(kwargs, dict):
-            raise ExperimentError(f"config key 'models.{name}': expected a table of constructor arguments")
+        out["models"][name] = kwargs = out["models"].get(name, {})
         _check_kwargs(REGISTRY[name].__init__, kwargs, f"models.{name}", set())
-        out["models"][name] = kwargs
     from attacks import ControlActionAttack
 
     _check_kwargs(ControlActionAttack.__init__, out["attack"]["options"], "attack.options",
                   {"predictor", "d_max", "iterations", "k", "eot_draws", "seed"})
     for name, epochs in out["training"]["epochs_by_model"].items():
         key = f"training.epochs_by_model.{name}"
-        if name not in out["models"]["names"]:
-            raise ExperimentError(f"config key {key!r}: {name!r} is not in models.names {out['models']['names']}")
-        _int(0).validate(epochs, key)
+        if name not in names:
+            raise ExperimentError(f"config key {key!r}: {name!r} is not in models.names {names}")
+        try:
+            _count(0).check(epochs, key)
+        except ConfigError as exc:
+            raise ExperimentError(str(exc)) from None
     return out
 
 
@@ -330,42 +236,12 @@ def _check_kwargs(fn: Callable, kwargs: dict, key: str, reserved: set[str]) -> N
             raise ExperimentError(f"unknown config key '{key}.{name}'; expected one of {sorted(params - reserved)}")
 
 
-def dump_toml(config: dict) -> str:
-    """Serialise a resolved config (nested tables of str/int/float/bool and lists) as TOML."""
-
-    def value(v: Any, key: str) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, int):
-            return str(v)
-        if isinstance(v, float):
-            if not math.isfinite(v):
-                raise ExperimentError(f"config key {key!r}: cannot write non-finite {v!r}")
-            return repr(v)
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x, key) for x in v) + "]"
-        raise ExperimentError(f"config key {key!r}: cannot write {type(v).__name__} to TOML")
-
-    lines: list[str] = []
-
-    def table(d: dict, prefix: str) -> None:
-        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
-        tables = {k: v for k, v in d.items() if isinstance(v, dict)}
-        if prefix and (scalars or not tables):
-            lines.append(f"\n[{prefix}]")
-        for k, v in scalars.items():
-            lines.append(f"{_toml_key(k)} = {value(v, prefix + '.' + k if prefix else k)}")
-        for k, v in tables.items():
-            table(v, f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k))
-
-    table(config, "")
-    return "\n".join(lines).lstrip("\n") + "\n"
-
-
-def _toml_key(k: str) -> str:
-    return k if k.replace("_", "").replace("-", "").isalnum() else '"' + k + '"'
+def dump_toml(cfg: dict) -> str:
+    """Serialise a resolved config as TOML (:func:`trajcert.config.dump_toml`; reads back equal)."""
+    try:
+        return config.dump_toml(cfg)
+    except ConfigError as exc:
+        raise ExperimentError(str(exc)) from None
 
 
 # ---------------------------------------------------------------------------- the grid
@@ -448,17 +324,6 @@ def cells(config: dict) -> list[Cell]:
         for setting in settings(config)
         for d in config["grid"]["d_max"]
     ]
-
-
-def _seed(base: int, *parts: Any) -> int:
-    """A stable 63-bit seed from the config seed and a cell/stage identity (order independent)."""
-    return (int(base) * 1_000_003 + zlib.crc32(repr(parts).encode())) % (2**63 - 1)
-
-
-def _generator(seed: int) -> torch.Generator:
-    g = torch.Generator()
-    g.manual_seed(seed)
-    return g
 
 
 # ---------------------------------------------------------------------------- results file
@@ -651,7 +516,7 @@ class Experiment:
             except (tomllib.TOMLDecodeError, ExperimentError) as exc:
                 raise ExperimentError(f"{cfg_path} is not a valid experiment config ({exc}); "
                                       "use --no-resume or another --out") from None
-            diff = _diff(previous, self.config)
+            diff = config.diff(previous, self.config)
             if diff:
                 raise ExperimentError(
                     f"{self.out} holds a run with a different config (first differences: "
@@ -725,7 +590,7 @@ class Experiment:
             if train_tag != "base":
                 smoothing, sigma = train_tag.split("-", 1)
                 noise = self._noise(smoothing, float(sigma))
-            seed = _seed(tcfg["seed"], "train", name)  # same init and batches for every noise
+            seed = derive_seed(tcfg["seed"], "train", name)  # same init and batches for every noise
             model = training.build_model(name, seed=seed, **self.config["models"][name])
             train, _ = self.data
             start = time.perf_counter()
@@ -806,7 +671,7 @@ class Experiment:
                     options[lr] = options.get(lr, default) * adaptive["step_scale"]
             if "a_max" not in options:
                 options["a_max"] = self.a_max
-            seed = _seed(self.config["seed"], "attack", name, attacked.tag, float(d_max), start)
+            seed = derive_seed(self.config["seed"], "attack", name, attacked.tag, float(d_max), start)
             attack = ControlActionAttack(predictor, d_max, seed=seed, **options)
             scenes = test[start:stop].to(self.device)
             result = attack.run(scenes)
@@ -853,7 +718,7 @@ class Experiment:
         scenes, _ = self.attacked_scenes(cell)
         ecfg = self.config["eval"]
         predictor = self.predictor(cell.model, cell.setting)
-        gen = _generator(_seed(ecfg["seed"], "eval", cell.model, cell.setting.tag))
+        gen = generator(derive_seed(ecfg["seed"], "eval", cell.model, cell.setting.tag))
         out: dict[str, list[Tensor]] = {"ade": [], "min_ade_6": [], "fde": []}
         with torch.no_grad():
             for s in range(0, scenes.B, ecfg["batch_size"]):
@@ -924,15 +789,6 @@ class Experiment:
                               render_table(self.rows, self.config, protocol, fmt, n_scenes=n))
 
 
-def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
-        return out
-    return [] if a == b else [f"{prefix}: {a!r} -> {b!r}"]
-
-
 def _nanmean(parts: list[Tensor]) -> float:
     x = torch.cat(parts).double()
     return float(x[torch.isfinite(x)].mean()) if torch.isfinite(x).any() else float("nan")
@@ -986,8 +842,8 @@ def _load_data(config: dict) -> tuple[Any, Any, Any]:
     train, test = datasets.default_data(d["name"], seed=d["split_seed"], n_synthetic=d["n_synthetic"],
                                         split=d["split"])
     everything = train if d["split"] == "none" else Scenes.cat([train, test])
-    train = _subset(train, d["max_train_scenes"], _seed(d["subset_seed"], "train"))
-    test = _subset(test, d["max_test_scenes"], _seed(d["subset_seed"], "test"))
+    train = _subset(train, d["max_train_scenes"], derive_seed(d["subset_seed"], "train"))
+    test = _subset(test, d["max_test_scenes"], derive_seed(d["subset_seed"], "test"))
     return train, test, everything
 
 
@@ -995,7 +851,7 @@ def _subset(scenes: Any, m: int, seed: int) -> Any:
     """A seeded random subset of ``m`` scenes in their original order (all if m = 0 or m >= B)."""
     if m == 0 or m >= scenes.B:
         return scenes
-    idx = torch.randperm(scenes.B, generator=_generator(seed))[:m].sort().values
+    idx = torch.randperm(scenes.B, generator=generator(seed))[:m].sort().values
     return scenes[idx]
 
 
