@@ -126,7 +126,7 @@ def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path) -> None:
     chunks = interrupted / "work" / "chunks.jsonl"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
-        if chunks.exists() and chunks.read_text().count("\n") >= 1:
+        if chunks.exists() and chunks.read_text().count("\n") >= 2:  # the header line and one chunk
             break
         time.sleep(0.05)
     assert proc.poll() is None, "the audit finished before it could be interrupted"
@@ -134,7 +134,7 @@ def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path) -> None:
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "--resume" in err
-    n_done = chunks.read_text().count("\n")
+    n_done = chunks.read_text().count("\n") - 1  # the first line is the run's header
     assert 1 <= n_done < 3
     assert not (interrupted / "report.html").exists()
 
@@ -143,7 +143,7 @@ def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path) -> None:
     fresh = tmp_path / "fresh"
     assert main(["audit", "--config", str(config), "--out", str(fresh), "--quiet"]) == 0
     log = (interrupted / "work" / "chunks.jsonl").read_text().splitlines()
-    assert len(log) == 3 and log[:n_done] == (fresh / "work" / "chunks.jsonl").read_text().splitlines()[:n_done]
+    assert len(log) == 1 + 3 and log[:1 + n_done] == (fresh / "work" / "chunks.jsonl").read_text().splitlines()[:1 + n_done]
     assert (interrupted / "report.html").read_bytes() == (fresh / "report.html").read_bytes()
     assert (interrupted / "certificates.jsonl").read_bytes() == (fresh / "certificates.jsonl").read_bytes()
 

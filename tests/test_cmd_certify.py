@@ -49,7 +49,8 @@ def test_one_line_per_scene_and_byte_identical_with_the_same_seed(tmp_path: Path
     assert _certify(a, "--seed", "3") == 0
     assert _certify(b, "--seed", "3") == 0
     assert _certify(c, "--seed", "4") == 0
-    lines = a.read_text().splitlines()
+    header, *lines = a.read_text().splitlines()
+    assert json.loads(header)["fingerprint"]["seed"] == 3  # the run's settings, in the header line
     recs = [json.loads(x) for x in lines]
     assert len(recs) == 4 and [r["scene_id"] for r in recs] == _test_ids()
     assert all(r["method"] == "percentile" and r["n"] == 60 and r["seed"] == 3 for r in recs)
@@ -66,14 +67,14 @@ def test_resume_completes_a_torn_file_byte_identically_and_skips_finished_scenes
     assert _certify(full, "--seed", "1") == 0
     ids = _test_ids()
     assert set().union(*calls) == set(ids)
-    lines = full.read_text().splitlines(keepends=True)
-    part.write_text(lines[0] + lines[1] + lines[2][: len(lines[2]) // 2])  # interrupted mid-line
+    header, *lines = full.read_text().splitlines(keepends=True)
+    part.write_text(header + lines[0] + lines[1] + lines[2][: len(lines[2]) // 2])  # interrupted mid-line
     calls.clear()
     assert _certify(part, "--seed", "1", "--resume") == 0
     assert part.read_bytes() == full.read_bytes()
     assert set().union(*calls) == set(ids[2:])  # the torn scene and the missing one only
     # scenes finished out of order (the first line lost) are also completed to the same bytes
-    part.write_text(lines[1] + lines[3])
+    part.write_text(header + lines[1] + lines[3])
     calls.clear()
     assert _certify(part, "--seed", "1", "--resume") == 0
     assert part.read_bytes() == full.read_bytes()
@@ -84,13 +85,17 @@ def test_resume_completes_a_torn_file_byte_identically_and_skips_finished_scenes
     assert calls == [] and part.read_bytes() == full.read_bytes()
 
 
-def test_resume_refuses_a_file_written_with_other_settings(tmp_path: Path) -> None:
+def test_resume_refuses_a_file_written_with_other_settings(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "c.jsonl"
     assert _certify(out, "--seed", "1") == 0
-    out.write_text(out.read_text().splitlines(keepends=True)[0])
-    with pytest.raises(SystemExit, match="seed=1, this run has seed=2"):
-        _certify(out, "--seed", "2", "--resume")
-    with pytest.raises(SystemExit, match="n=60, this run has n=61"):
+    out.write_text("".join(out.read_text().splitlines(keepends=True)[:2]))
+    before = out.read_bytes()
+    capsys.readouterr()
+    assert _certify(out, "--seed", "2", "--resume") == 2
+    assert "other settings (seed: 1 -> 2)" in capsys.readouterr().err
+    assert (
         main(
             [
                 "certify",
@@ -111,9 +116,13 @@ def test_resume_refuses_a_file_written_with_other_settings(tmp_path: Path) -> No
                 "--resume",
             ]
         )
+        == 2
+    )
+    assert "other settings (n: 60 -> 61)" in capsys.readouterr().err
+    assert out.read_bytes() == before  # refused, nothing written
 
 
-def test_a_checkpoint_is_certified_on_its_own_held_out_split(tmp_path: Path) -> None:
+def test_a_checkpoint_is_certified_on_its_own_held_out_split(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The split (and the synthetic data) follow the seed the model was trained with."""
     ckpt = save_checkpoint(
         ConstantVelocity(spread=0.5),
@@ -122,11 +131,11 @@ def test_a_checkpoint_is_certified_on_its_own_held_out_split(tmp_path: Path) -> 
     )
     a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
     assert _certify(a, "--seed", "2", model=str(ckpt)) == 0
-    assert [json.loads(x)["scene_id"] for x in a.read_text().splitlines()] == _test_ids(seed=5)
+    assert [json.loads(x)["scene_id"] for x in a.read_text().splitlines()[1:]] == _test_ids(seed=5)
     assert _certify(b, "--seed", "2", model=str(ckpt)) == 0
     assert a.read_bytes() == b.read_bytes()  # the model's own sampling is seeded too
-    with pytest.raises(SystemExit, match="missing checkpoint file"):
-        _certify(a, model=str(tmp_path / "nowhere"))
+    assert _certify(tmp_path / "n.jsonl", model=str(tmp_path / "nowhere")) == 2
+    assert "missing checkpoint file" in capsys.readouterr().err
 
 
 def test_certificates_are_byte_identical_for_every_thread_count(tmp_path: Path) -> None:
@@ -143,7 +152,7 @@ def test_certificates_are_byte_identical_for_every_thread_count(tmp_path: Path) 
             outs.append(out.read_bytes())
     finally:
         torch.set_num_threads(before)
-    assert outs[0] == outs[1] and len(outs[0].splitlines()) == 4
+    assert outs[0] == outs[1] and len(outs[0].splitlines()) == 1 + 4
 
 
 def test_progress_bar_option(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -223,18 +232,18 @@ def test_too_few_draws_give_abstention_lines_with_the_needed_n_and_a_warning(
             )
             == 0
         )
-    recs = [json.loads(x) for x in out.read_text().splitlines()]
+    recs = [json.loads(x) for x in out.read_text().splitlines()[1:]]
     assert len(recs) == 3
     for r in recs:
         assert r["abstain"] == [False, True]
-        assert r["n_needed"][0] is None and r["n_needed"][1] > 20
+        assert r["n_needed"][0] == "nan" and r["n_needed"][1] > 20
         assert "n >= " in r["reasons"][1] and r["upper"][1][0] == ["inf", "inf"]
     err = capsys.readouterr().err
     assert "3 abstained at some radius" in err and f"up to n={recs[0]['n_needed'][1]:g} draws" in err
 
 
 def test_a_model_returning_nan_is_an_error_naming_the_scene(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     ids = _test_ids()
     bad_id = ids[2]
@@ -247,7 +256,7 @@ def test_a_model_returning_nan_is_an_error_naming_the_scene(
 
     monkeypatch.setattr(ConstantVelocity, "sample", sample)
     out = tmp_path / "nan.jsonl"
-    with pytest.raises(SystemExit, match=rf"scene 2 \(scene_id {bad_id}\).*non-finite predictions"):
-        _certify(out)
+    assert _certify(out) == 2
+    assert re.search(rf"scene 2 \(scene_id {bad_id}\).*non-finite predictions", capsys.readouterr().err)
     # the scenes before it were written and flushed
-    assert [json.loads(x)["scene_id"] for x in out.read_text().splitlines()] == ids[:2]
+    assert [json.loads(x)["scene_id"] for x in out.read_text().splitlines()[1:]] == ids[:2]

@@ -176,6 +176,8 @@ def array_hash(*arrays: Any) -> str:
         if hasattr(a, "detach"):
             a = a.detach().cpu().numpy()
         x = np.ascontiguousarray(np.asarray(a))
+        if x.dtype == object:
+            raise TypeError("array_hash: expected numeric arrays, got an object array")
         h.update(f"{x.dtype.str}{x.shape}".encode())
         h.update(x.tobytes())
     return h.hexdigest()
@@ -200,9 +202,13 @@ def scenes_hash(scenes: Any) -> str:
 
 
 def _value_hash(value: Any) -> str:
-    if value is None or isinstance(value, (str, int, float, bool, tuple)):
-        return hashlib.sha256(repr(value).encode()).hexdigest()
-    return array_hash(value)
+    if hasattr(value, "detach") or isinstance(value, np.ndarray):
+        return array_hash(value)
+    try:
+        text = dumps(value, sort_keys=True)
+    except TypeError:
+        text = repr(value)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 # ------------------------------------------------------------------------------------ whole files

@@ -1,4 +1,9 @@
-"""``trajcert audit``: the deployment audit with a gate (non-zero exit code when a threshold fails)."""
+"""``trajcert audit``: the deployment audit with a gate (exit status 1 when a threshold fails).
+
+Exit status: 0 every gate threshold passed, 1 the gate failed, 2 bad usage or input (a bad config
+key, an existing audit in --out without --resume or --force, --resume with another config, model
+or data), 3 internal error, 130 Ctrl-C (finished chunks are kept; rerun with --resume).
+"""
 
 from __future__ import annotations
 
@@ -16,11 +21,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="audit-report", help="output folder (default audit-report/)")
     parser.add_argument("--max-scenes", type=int, default=None, help="audit the first N held-out scenes")
     parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--resume", action="store_true", help="continue an interrupted audit in --out")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the audit in --out (refused when it was started with another config, "
+                             "model or data; an empty --out starts fresh)")
+    parser.add_argument("--force", action="store_true",
+                        help="replace the audit in --out (deletes only the files that audit wrote)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
+    from trajcert.store import UsageError
     from trajcert.studies.audit import run_audit
     from trajcert.studies.audit_config import load_audit_config
 
@@ -31,18 +41,13 @@ def run(args: argparse.Namespace) -> int:
         overrides.setdefault("data", {})["max_scenes"] = args.max_scenes
     if args.seed is not None:
         overrides["seed"] = args.seed
-    try:
-        cfg = load_audit_config(args.config, overrides)
-    except ValueError as err:
-        print(f"trajcert audit: {err}", file=sys.stderr)
-        return 2
+    if args.resume and args.force:
+        raise UsageError("--resume and --force: give one (continue the audit in --out, or replace it)")
+    cfg = load_audit_config(args.config, overrides)  # ValueError naming the key: exit status 2
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    try:
-        outcome = run_audit(cfg, args.out, model_dir=args.model, resume=args.resume, progress=not args.quiet, log=log)
-    except KeyboardInterrupt:
-        print(f"\ntrajcert audit: interrupted; finished chunks are kept in {args.out}/work — "
-              "rerun with --resume to continue", file=sys.stderr)
-        return 130
+    # Ctrl-C: exit status 130 (trajcert.cli.main); finished chunks stay in OUT/work for --resume
+    outcome = run_audit(cfg, args.out, model_dir=args.model, resume=args.resume, force=args.force,
+                        progress=not args.quiet, log=log)
     for g in outcome.gate:
         verdict = "PASS" if g["passed"] else "FAIL"
         print(f"[{verdict}] {g['name']}: {g['value']:.4g} {g['comparison']} {g['threshold']:g}")

@@ -5,9 +5,12 @@ Example (L-GAP held-out subjects, the trained CVAE, position noise of 0.25 m)::
     trajcert certify --model runs/lgap-cvae --data lgap --noise pos --sigma 0.25 --n 1000 \\
         --alpha 0.05 --method percentile --radii 0 0.5 1 2 --out certificates.jsonl
 
-Each scene's line (:meth:`certify.Certificate.records`) is written and flushed as soon as the
-scene is done; ``--resume`` skips the scenes already in ``--out`` (a torn last line is redone);
-``--seed`` fixes every draw (the same seed gives a byte-identical file). The held-out split is the
+The file starts with a header line holding the run's fingerprint (every setting, the model file's
+SHA-256 and the data's identity); each scene's line (:meth:`certify.Certificate.records` plus a
+checksum) is written and flushed as soon as the scene is done. ``--resume`` skips the scenes
+already in ``--out`` (a torn last line is redone) and is refused for a file written with other
+settings; an existing ``--out`` is replaced only with ``--force``; ``--out -`` streams to standard
+output. ``--seed`` fixes every draw (the same seed gives a byte-identical file). The held-out split is the
 one the model was trained with: by default the data set, split and seed recorded in the
 checkpoint (``trajcert train``), overridable with ``--data``, ``--split-seed``.
 """
@@ -220,9 +223,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--out",
         default="certificates.jsonl",
-        help="output JSON-lines file (one line per scene) (default %(default)s)",
+        help="output JSON-lines file: a header line with the run's settings, then one line per scene; "
+        "'-' or /dev/stdout streams to standard output (default %(default)s)",
     )
-    g.add_argument("--resume", action="store_true", help="skip the scenes already in --out (same settings)")
+    g.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue --out: skip the scenes already there (refused when it was written with other "
+        "settings, model or data; a missing file starts fresh)",
+    )
+    g.add_argument("--force", action="store_true", help="replace an existing --out (never done without it)")
     g.add_argument(
         "--chunk-size",
         type=_positive_int("--chunk-size"),
@@ -248,8 +258,20 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
     return opts
 
 
+def _model_identity(name: str, model: Any) -> dict[str, Any]:
+    """The model's part of the run fingerprint: the checkpoint files' SHA-256, or the built-in's config."""
+    from trajcert.store import file_hash
+    from trajectories.training import CONFIG_FILE, MODEL_FILE
+
+    if name == "cv":
+        return {"builtin": "cv", "config": model.config()}
+    directory = Path(name)
+    return {"model_sha256": file_hash(directory / MODEL_FILE), "config_sha256": file_hash(directory / CONFIG_FILE)}
+
+
 def _model_and_split(args: argparse.Namespace) -> tuple[Any, str, int, str]:
     """(model in eval mode, data name, split seed, split kind) — the checkpoint's unless overridden."""
+    from trajcert.store import UsageError
     from trajectories.predictors import ConstantVelocity
     from trajectories.training import load_checkpoint
 
@@ -260,7 +282,7 @@ def _model_and_split(args: argparse.Namespace) -> tuple[Any, str, int, str]:
         try:
             model, spec = load_checkpoint(args.model)
         except ValueError as err:
-            raise SystemExit(f"trajcert certify: {err}") from None
+            raise UsageError(f"--model {args.model}: {err}") from None
         extra = spec.get("extra", {}) or {}
     data = args.data or extra.get("data") or "synthetic"
     if args.data and extra.get("data") and args.data != extra["data"]:
@@ -281,10 +303,13 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from certify.certificate import CertificateWarning
-    from trajcert.studies.certify_run import certify_to_jsonl
     from smoothing import noise_from_name
+    from trajcert.store import UsageError, scenes_hash
+    from trajcert.studies.certify_run import certify_to_jsonl
     from trajectories.datasets import default_data
 
+    if args.resume and args.force:
+        raise UsageError("--resume and --force: give one (continue the run in --out, or replace it)")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -293,8 +318,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         train, test = default_data(data, seed=split_seed, split=split)
     except (ValueError, FileNotFoundError) as err:
-        raise SystemExit(f"trajcert certify: --data {data}: {err}") from None
+        raise UsageError(f"--data {data}: {err}") from None
     scenes = test if args.split == "test" else train
+    identity = {
+        "model": _model_identity(args.model, model),
+        "data": {"name": data, "split": split, "split_seed": split_seed, "side": args.split,
+                 "scenes_sha256": scenes_hash(scenes)},
+    }
     if args.max_scenes is not None:
         scenes = scenes[: args.max_scenes]
     noise = noise_from_name(args.noise, args.sigma)
@@ -312,19 +342,18 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         options=options,
         resume=args.resume,
+        force=args.force,
+        identity=identity,
         progress=not args.quiet,
     )
     with warnings.catch_warnings():
         warnings.simplefilter("always", CertificateWarning)
-        try:
-            for cert in runs:
-                count += 1
-                n_abstain_all += int(cert.abstain.all())
-                n_abstain_any += int(cert.abstain.any())
-                wanted = cert.n_needed[cert.abstain]
-                needed.extend(float(v) for v in wanted if math.isfinite(v))
-        except ValueError as err:  # bad input or a model returning NaN: a clear message, no traceback
-            raise SystemExit(f"trajcert certify: {err}") from None
+        for cert in runs:  # bad input or a model returning NaN: ValueError, exit status 2
+            count += 1
+            n_abstain_all += int(cert.abstain.all())
+            n_abstain_any += int(cert.abstain.any())
+            wanted = cert.n_needed[cert.abstain]
+            needed.extend(float(v) for v in wanted if math.isfinite(v))
     print(
         f"trajcert certify: certified {count} new scene(s) of {scenes.B} ({data}, {args.split} split, "
         f"split seed {split_seed}) into {args.out}; {n_abstain_any} abstained at some radius, "

@@ -25,7 +25,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from tqdm.auto import tqdm
 from certify.certificate import Certificate
 from certify.empirical import compare_attack
 from trajcert.seeds import derive_seed, generator
+from trajcert.store import RunDir, decode, dumps, encode, file_hash, fingerprint, scenes_hash
 from trajcert.studies.audit_config import setting_name, to_toml
 from trajcert.studies.certify_run import make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
@@ -116,33 +116,14 @@ def _predict(predictor: Any, scenes: Scenes, k: int, seed: int) -> tuple[np.ndar
     return err, (None if u is None else np.asarray(u, dtype=np.float64))
 
 
-def _f(x: Any) -> list:
-    """JSON-ready nested list (NaN -> None, inf -> 'inf')."""
-    a = np.asarray(x, dtype=np.float64)
-
-    def enc(v: float) -> Any:
-        if math.isnan(v):
-            return None
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return float(v)
-
-    return np.vectorize(enc, otypes=[object])(a).tolist() if a.ndim else enc(float(a))
+def _f(x: Any) -> Any:
+    """JSON-ready nested list of floats (the run store's encoder: +-inf "inf"/"-inf", NaN "nan")."""
+    return encode(np.asarray(x, dtype=np.float64))
 
 
 def _unf(x: Any) -> np.ndarray:
-    def dec(v: Any) -> float:
-        if v is None:
-            return math.nan
-        if v == "inf":
-            return math.inf
-        if v == "-inf":
-            return -math.inf
-        return float(v)
-
-    if isinstance(x, list):
-        return np.asarray([_unf(v) for v in x], dtype=np.float64)
-    return np.float64(dec(x))
+    """The float64 array of a :func:`_f` value (also reads null as NaN)."""
+    return np.asarray(decode(x), dtype=np.float64)
 
 
 def _attack(predictor: Any, d_max: float, cfg: dict[str, Any], seed: int, chunk: Scenes,
@@ -481,21 +462,6 @@ def _figures(data: dict[str, Any], cfg: dict[str, Any], test: Scenes, model: Pre
     return figs, caps, worst
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return None if math.isnan(v) else ("inf" if v == math.inf else "-inf" if v == -math.inf else v)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 # ------------------------------------------------------------------------------------ driver
 def run_audit(
     cfg: dict[str, Any],
@@ -503,6 +469,7 @@ def run_audit(
     *,
     model_dir: str | Path | None = None,
     resume: bool = False,
+    force: bool = False,
     progress: bool = True,
     log: Callable[[str], None] = print,
     stop_after: int | None = None,
@@ -510,67 +477,91 @@ def run_audit(
     """Run the audit described by a validated config (see :mod:`trajcert.studies.audit_config`).
 
     Writes ``OUT/report.html``, ``summary.json``, ``certificates.jsonl`` (one line per scene and
-    setting), the figures as PNG, ``config.toml`` (the exact configuration) and ``work/`` (the
-    resumable per-chunk results). ``stop_after`` (tests): raise KeyboardInterrupt after that many
-    newly computed chunks, as a Ctrl-C would.
+    setting), the figures as PNG, ``config.toml`` (the exact configuration) and
+    ``work/chunks.jsonl`` (the resumable per-chunk results), each file atomically, through a
+    :class:`trajcert.store.RunDir`: ``OUT/manifest.jsonl`` holds :func:`audit_fingerprint` and
+    names every file written. ``resume`` continues only an audit with the same fingerprint (the
+    config, the model file's hash, the data); a folder holding an audit is refused without
+    ``resume`` or ``force``; ``force`` deletes only the files the earlier audit wrote.
+    ``config.toml`` is written only after the fingerprint was checked. ``stop_after`` (tests):
+    raise KeyboardInterrupt after that many newly computed chunks, as a Ctrl-C would.
     """
-    from trajcert.report.html import save_figures, write_report
-
     out = Path(out_dir)
-    work = out / "work"
-    if not resume and work.exists():
-        shutil.rmtree(work)
-    work.mkdir(parents=True, exist_ok=True)
     config_text = to_toml(cfg)
-    (out / "config.toml").write_text(config_text, encoding="utf-8")
-    stamp = work / "config.toml"
-    if resume and stamp.exists() and stamp.read_text(encoding="utf-8") != config_text:
-        raise ValueError(f"audit --resume: {out} was started with a different configuration ({stamp}); "
-                         "rerun without --resume or choose another --out")
-    stamp.write_text(config_text, encoding="utf-8")
     train, test = _data(cfg)
-    model, model_desc = prepare_model(cfg, train, model_dir, progress=progress, log=log)
-    model.eval()
     test = test[: cfg["data"]["max_scenes"]]
     if test.scene_id is None:
         import dataclasses
 
         test = dataclasses.replace(test, scene_id=torch.arange(test.B))
+    loaded = None if model_dir is None else prepare_model(cfg, train, model_dir, progress=progress, log=log)
+    fp = audit_fingerprint(cfg, model_dir, train, test)
+    with RunDir(out, fp, kind="audit", resume=resume, force=force, outputs=AUDIT_OUTPUTS) as run:
+        run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
+        model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
+        model.eval()
+        done, computed, resumed = _chunks(run, model, test, cfg, progress, stop_after)
+        return _report(run, done, model, model_desc, test, cfg, config_text, computed, resumed, progress)
+
+
+#: what an audit writes (besides the figures); a folder holding any of them without a manifest is
+#: refused unless --force
+AUDIT_OUTPUTS = ("report.html", "summary.json", "certificates.jsonl", "config.toml", "work/chunks.jsonl",
+                 "work/config.toml")
+
+
+def audit_fingerprint(cfg: dict[str, Any], model_dir: str | Path | None, train: Scenes,
+                      test: Scenes) -> dict[str, Any]:
+    """The audit's run fingerprint: the whole validated config (but the model cache folder), the
+    model (its checkpoint files' SHA-256, or "trained on the fly" from the config) and the data
+    (name, split, hashes of the training and the audited scenes)."""
+    from trajectories.training import CONFIG_FILE, MODEL_FILE
+
+    config = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k != "cache_dir"}}
+    if model_dir is None:
+        model: dict[str, Any] = {"trained_on_the_fly": dict(config["model"])}
+    else:
+        model = {"model_sha256": file_hash(Path(model_dir) / MODEL_FILE),
+                 "config_sha256": file_hash(Path(model_dir) / CONFIG_FILE)}
+    data = {"name": cfg["data"]["name"], "split": cfg["data"]["split"], "train_sha256": scenes_hash(train),
+            "audited_sha256": scenes_hash(test)}
+    return fingerprint({"command": "audit", "config": config, "model": model, "data": data})
+
+
+def _chunks(run: RunDir, model: Predictor, test: Scenes, cfg: dict[str, Any], progress: bool,
+            stop_after: int | None) -> tuple[dict[int, dict[str, Any]], int, int]:
+    """Compute the chunks missing from ``work/chunks.jsonl``; (chunk index -> record, computed, resumed)."""
     size = cfg["report"]["chunk_scenes"]
     starts = list(range(0, test.B, size))
-    path = work / "chunks.jsonl"
-    done: dict[int, dict[str, Any]] = {}
-    if resume and path.exists():
-        good = []
-        for line in path.read_text(encoding="utf-8").splitlines(keepends=True):
-            if not line.endswith("\n"):
-                break
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                break
-            done[int(rec["chunk"])] = rec
-            good.append(line)
-        path.write_text("".join(good), encoding="utf-8")
-    resumed = len(done)
     computed = 0
-    with open(path, "a", encoding="utf-8") as f:
+    with run.jsonl("work/chunks.jsonl", kind="audit-chunks") as chunks:
+        done: dict[int, dict[str, Any]] = {int(r["chunk"]): r for r in chunks.records}
+        resumed = len(done)
         bar = tqdm(total=len(starts), initial=resumed, desc="audit: attacks + certificates", unit="chunk",
                    disable=not progress)
         for index, start in enumerate(starts):
             if index in done:
                 continue
-            rec = _process_chunk(model, test[start:start + size], cfg, index)
-            f.write(json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n")
-            f.flush()
-            done[index] = rec
+            chunks.append(_process_chunk(model, test[start:start + size], cfg, index))
+            done[index] = chunks.records[-1]  # as read back on resume: one representation
             computed += 1
             bar.update(1)
             if stop_after is not None and computed >= stop_after:
                 bar.close()
                 raise KeyboardInterrupt(f"stop_after={stop_after} chunks (test hook)")
         bar.close()
-    chunks = [done[i] for i in range(len(starts))]
+    return {i: done[i] for i in range(len(starts))}, computed, resumed
+
+
+def _report(run: RunDir, done: dict[int, dict[str, Any]], model: Predictor, model_desc: str, test: Scenes,
+            cfg: dict[str, Any], config_text: str, computed: int, resumed: int, progress: bool) -> AuditOutcome:
+    """Gate, summary, figures and report from the chunk records, each file written atomically."""
+    import io
+
+    from trajcert.report.html import figure_to_png_bytes, write_report
+
+    out = run.path
+    chunks = [done[i] for i in sorted(done)]
     data = _collect(chunks)
     gate = evaluate_gate(data, cfg)
     summary, tables = _summaries(data, cfg)
@@ -583,16 +574,18 @@ def run_audit(
     with tqdm(total=3, desc="audit: report", disable=not progress) as bar:
         figs, caps, worst = _figures(data, cfg, test, model)
         bar.update(1)
-        save_figures(figs, out)
+        for name, fig in figs.items():
+            run.write_bytes(f"{name}.png", figure_to_png_bytes(fig, dpi=110))
         bar.update(1)
-        with open(out / "certificates.jsonl", "w", encoding="utf-8") as cf:
-            for s in data["settings"].values():
-                s["certificate"].to_jsonl(cf)
-        (out / "summary.json").write_text(json.dumps(_jsonable({"summary": summary, "gate": gate, "tables": tables}),
-                                                     indent=2, allow_nan=False) + "\n", encoding="utf-8")
-        write_report(out / "report.html", summary, {k: v for k, v in figs.items() if not k.startswith("scene_")},
-                     title="trajcert audit report", config_text=config_text, gate_results=gate, tables=tables,
-                     worst_scenes=worst, captions=caps, seed=cfg["seed"], date="not recorded (reproducible report)")
+        certs = io.StringIO()
+        for s in data["settings"].values():
+            s["certificate"].to_jsonl(certs)
+        run.write_text("certificates.jsonl", certs.getvalue())
+        run.write_text("summary.json", dumps({"summary": summary, "gate": gate, "tables": tables}, indent=2) + "\n")
+        with run.staged("report.html") as tmp:
+            write_report(tmp, summary, {k: v for k, v in figs.items() if not k.startswith("scene_")},
+                         title="trajcert audit report", config_text=config_text, gate_results=gate, tables=tables,
+                         worst_scenes=worst, captions=caps, seed=cfg["seed"], date="not recorded (reproducible report)")
         bar.update(1)
     import matplotlib.pyplot as plt
 

@@ -4,16 +4,15 @@ Shared by ``trajcert certify`` and ``trajcert audit``. Each scene is certified o
 ``torch.Generator`` seeded from ``(seed, scene_id)`` (:func:`scene_seed`), so a scene's line does
 not depend on which other scenes were certified, in which order, or whether the run was
 interrupted: rerunning with the same seed gives a byte-identical file, and ``resume=True`` skips
-the scenes whose lines are already there (after checking that they were written with the same
-settings). Each line is flushed as soon as its scene is done.
+the scenes whose lines are already there (after checking that the file's fingerprint, in its
+header line, is this run's). The file is a :class:`trajcert.store.JsonlRun`; each line is flushed
+as soon as its scene is done.
 """
 
 from __future__ import annotations
 
-import json
-import math
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +20,16 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from certify.certificate import Certificate, noise_description
+from trajcert.store import (
+    JsonlRun,
+    RunMismatchError,
+    array_hash,
+    encode,
+    fingerprint,
+    is_stream,
+    read_run,
+    scenes_hash,
+)
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
@@ -30,6 +39,7 @@ __all__ = [
     "certify_to_jsonl",
     "done_scene_ids",
     "make_certificate",
+    "run_fingerprint",
     "scene_seed",
 ]
 
@@ -102,86 +112,72 @@ def make_certificate(
     )
 
 
-def _read_complete_lines(path: Path) -> tuple[list[str], bool]:
-    """(complete JSON lines, whether a torn or unreadable tail was found)."""
-    good: list[str] = []
-    for line in path.read_text(encoding="utf-8").splitlines(keepends=True):
-        if not line.endswith("\n"):
-            return good, True
-        try:
-            rec = json.loads(line)
-            int(rec["scene_id"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            return good, True
-        good.append(line)
-    return good, False
-
-
-def done_scene_ids(path: Path) -> set[int]:
-    """scene ids already in a JSON-lines file. A torn or unreadable line (an interrupted write) and
-    everything after it is dropped from the file, never trusted."""
+def done_scene_ids(path: str | Path) -> set[int]:
+    """scene ids already in a run file of :func:`certify_to_jsonl` (a torn last line is not
+    counted; a damaged middle line is a :class:`trajcert.store.CorruptRunError`)."""
     path = Path(path)
     if not path.exists():
         return set()
-    good, torn = _read_complete_lines(path)
-    if torn:
-        path.write_text("".join(good), encoding="utf-8")
-    return {int(json.loads(line)["scene_id"]) for line in good}
+    _, records, _ = read_run(path)
+    return {int(r["scene_id"]) for r in records}
 
 
-def _check_resumable(
-    path: Path,
+def _noise_identity(noise: object) -> dict[str, Any]:
+    name, sigma, _ = noise_description(noise)
+    params = {k: v for k, v in sorted(vars(noise).items())
+              if not k.startswith("_") and (v is None or isinstance(v, (bool, int, float, str, list, tuple)))}
+    return {"name": name, "sigma": sigma, "params": params}
+
+
+def _model_identity(predictor: Predictor) -> dict[str, Any]:
+    """The predictor's class, config and a hash of its parameters and buffers (state dict)."""
+    out: dict[str, Any] = {"class": type(predictor).__name__}
+    config = getattr(predictor, "config", None)
+    if callable(config):
+        try:
+            out["config"] = encode(config())
+        except TypeError:
+            out["config"] = repr(config())
+    state = getattr(predictor, "state_dict", None)
+    if callable(state):
+        items = sorted(state().items())
+        out["state_sha256"] = array_hash(*[v for _, v in items]) if items else None
+    return out
+
+
+def run_fingerprint(
     method: str,
+    predictor: Predictor,
+    scenes: Scenes,
+    noise: object,
+    *,
+    radii: list[float],
     n: int,
     alpha: float,
     seed: int,
-    radii: list[float],
-    noise: object,
-    ids: list[int],
-) -> None:
-    """ValueError unless every line of ``path`` was written by a run with the same settings and scenes."""
-    name, sigma, _ = noise_description(noise)
-    expected = {
+    options: dict[str, Any] | None = None,
+    identity: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The fingerprint of a certify run (:func:`trajcert.store.fingerprint`): method, noise (class,
+    sigma, parameters), n, alpha, seed, radii, the method options (k, band, p, ..., chunk_size) and
+    the identities of the model and the data. ``identity`` may give ``model`` (e.g. the checkpoint's
+    :func:`~trajcert.store.file_hash`) and ``data`` (name, split, hash of the split); by default the
+    model is identified by its class, config and state-dict hash and the data by
+    :func:`~trajcert.store.scenes_hash` of ``scenes``."""
+    ident = dict(identity or {})
+    return fingerprint({
+        "command": "certify",
         "method": certificate_method(method),
+        "noise": _noise_identity(noise),
         "n": int(n),
         "alpha": float(alpha),
         "seed": int(seed),
-        "noise": name,
-        "sigma": float(sigma),
-    }
-    wanted = set(ids)
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        rec = json.loads(line)
-        for key, value in expected.items():
-            if rec.get(key) != value:
-                raise ValueError(
-                    f"resume: line {number} of {path} (scene_id {rec.get('scene_id')}) was written with "
-                    f"{key}={rec.get(key)!r}, this run has {key}={value!r}; "
-                    f"use a new output file or drop --resume"
-                )
-        got = [float(v) for v in rec.get("radii", [])]
-        if len(got) != len(radii) or any(
-            not math.isclose(a, float(b), rel_tol=0, abs_tol=0) for a, b in zip(got, radii)
-        ):
-            raise ValueError(
-                f"resume: line {number} of {path} was written with radii={got}, "
-                f"this run has radii={list(radii)}; "
-                f"use a new output file or drop --resume"
-            )
-        if int(rec["scene_id"]) not in wanted:
-            raise ValueError(
-                f"resume: line {number} of {path} holds scene_id {rec['scene_id']}, "
-                f"which is not among this run's "
-                f"{len(ids)} scenes (different data, split or --max-scenes?)"
-            )
-
-
-def _ordered_lines(path: Path, order: list[int]) -> None:
-    """Rewrite the file with its lines in ``order`` of scene ids (stable, byte-identical output)."""
-    lines = {}
-    for line in path.read_text(encoding="utf-8").splitlines(keepends=True):
-        lines[int(json.loads(line)["scene_id"])] = line
-    path.write_text("".join(lines[i] for i in order if i in lines), encoding="utf-8")
+        "seeding": "per-scene generator seed = scene_seed(seed, scene_id)",
+        "radii": [float(r) for r in radii],
+        "options": dict(options or {}),
+        "model": ident.get("model") or _model_identity(predictor),
+        "data": ident.get("data") or {"scenes_sha256": scenes_hash(scenes)},
+    })
 
 
 def certify_to_jsonl(
@@ -197,83 +193,83 @@ def certify_to_jsonl(
     seed: int = 0,
     options: dict[str, Any] | None = None,
     resume: bool = False,
+    force: bool = False,
+    identity: Mapping[str, Any] | None = None,
     progress: bool = True,
     on_scene: Callable[[int, Certificate], None] | None = None,
 ) -> Iterator[Certificate]:
-    """Certify each scene of ``scenes`` and append its JSON line to ``out``; yields certificates.
+    """Certify each scene of ``scenes`` and append its line to the run file ``out``; yields certificates.
 
-    Scene b is certified alone (B = 1) with the generator seed ``scene_seed(seed, scene_id)``;
-    its line is written and flushed before the next scene starts. Scenes need unique
-    ``scene_id`` (their row index is used when absent). With ``resume`` the scenes already in
-    ``out`` are skipped (not yielded; a torn last line is dropped and redone), after checking that
-    the file was written with the same method, n, alpha, seed, noise, sigma and radii and holds
-    only scenes of this run (ValueError otherwise); without it ``out`` is overwritten. Once the
-    iterator is exhausted the file is put in the order of ``scenes``, so an interrupted and
-    resumed run writes the same bytes as an uninterrupted one.
+    ``out`` is a :class:`trajcert.store.JsonlRun` (kind ``"certify"``): a header line with
+    :func:`run_fingerprint`, then one sealed line per scene (:meth:`Certificate.records`, plus a
+    checksum; :func:`certify.read_jsonl` reads it). Scene b is certified alone (B = 1) with the
+    generator seed ``scene_seed(seed, scene_id)``; its line is written, flushed and fsynced before
+    the next scene starts. Scenes need unique ``scene_id`` (their row index is used when absent).
+
+    ``resume``: skip the scenes already in ``out`` (a torn last line is cut off and redone); refused
+    (:class:`trajcert.store.RunMismatchError` naming the differing settings) when ``out`` was
+    written with another fingerprint or holds scenes that are not in ``scenes``; a missing ``out``
+    starts fresh. Without ``resume`` an existing ``out`` is refused unless ``force`` (it is then
+    replaced once the first scene is done). ``out`` may be ``-`` / ``/dev/stdout`` (streamed, no
+    resume). A lock refuses a second concurrent run on ``out``. Once the iterator is exhausted the
+    file is put in the order of ``scenes``, so an interrupted and resumed run writes the same bytes
+    as an uninterrupted one.
 
     Warnings of the certificates (e.g. :class:`~certify.certificate.CertificateWarning` for an
     abstention, with the n that would be needed) are re-issued once per distinct message. A model
     returning non-finite predictions raises ValueError naming the scene's row and scene_id.
     """
-    path = Path(out)
-    path.parent.mkdir(parents=True, exist_ok=True)
     certificate_method(method)  # fail early on an unknown method
     ids = [int(i) for i in scenes.scene_id.tolist()] if scenes.scene_id is not None else list(range(scenes.B))
     if len(set(ids)) != len(ids):
         raise ValueError("certify_to_jsonl: scene_id must be unique within the batch")
     radii = [float(r) for r in radii]
-    if resume:
-        done = done_scene_ids(path)
-        _check_resumable(path, method, n, alpha, seed, radii, noise, ids)
-    else:
-        done = set()
-        path.write_text("", encoding="utf-8")
-    todo = [b for b, sid in enumerate(ids) if sid not in done]
-    seen: set[str] = set()
-    bar = tqdm(
-        total=len(ids),
-        initial=len(ids) - len(todo),
-        desc=f"certify ({method})",
-        disable=not progress,
-        unit="scene",
-    )
-    try:
-        with open(path, "a", encoding="utf-8") as f:
+    fp = run_fingerprint(method, predictor, scenes, noise, radii=radii, n=n, alpha=alpha, seed=seed,
+                         options=options, identity=identity)
+    if not is_stream(out):
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+    with JsonlRun(out, fp, kind="certify", resume=resume, force=force) as run:
+        wanted = set(ids)
+        for number, rec in enumerate(run.records, start=2):
+            if int(rec["scene_id"]) not in wanted:
+                raise RunMismatchError(
+                    f"--resume: line {number} of {out} holds scene_id {rec['scene_id']}, which is not among "
+                    f"this run's {len(ids)} scenes (different data, split or --max-scenes?)", ["scene_id"])
+        done = {int(r["scene_id"]) for r in run.records}
+        todo = [b for b, sid in enumerate(ids) if sid not in done]
+        seen: set[str] = set()
+        bar = tqdm(total=len(ids), initial=len(ids) - len(todo), desc=f"certify ({method})",
+                   disable=not progress, unit="scene")
+        try:
             for b in todo:
-                with warnings.catch_warnings(record=True) as caught:
-                    warnings.simplefilter("always")
-                    try:
-                        cert = make_certificate(
-                            method,
-                            predictor,
-                            scenes[b],
-                            noise,
-                            radii=radii,
-                            n=n,
-                            alpha=alpha,
-                            seed=scene_seed(seed, ids[b]),
-                            options=options,
-                        )
-                    except ValueError as err:
-                        raise ValueError(f"certify: scene {b} (scene_id {ids[b]}): {err}") from err
-                for w in caught:
-                    text = str(w.message)
-                    if text not in seen:
-                        seen.add(text)
-                        warnings.warn(
-                            f"scene_id {ids[b]} (and possibly later scenes): {text}", w.category, stacklevel=2
-                        )
-                cert.scene_id = np.asarray([ids[b]], dtype=np.int64)
-                cert.seed = int(seed)  # the run's seed; the scene's generator is scene_seed(seed, id)
-                cert.params = {
-                    **cert.params,
-                    "seeding": "per-scene generator seed = scene_seed(seed, scene_id)",
-                }
-                cert.to_jsonl(f)  # writes and flushes the scene's line
+                cert = _certify_one(method, predictor, scenes, noise, b, ids[b], radii, n, alpha, seed, options, seen)
+                for rec in cert.records():
+                    run.append(rec)
                 bar.update(1)
                 if on_scene is not None:
                     on_scene(ids[b], cert)
                 yield cert
-    finally:
-        bar.close()
-    _ordered_lines(path, ids)
+        finally:
+            bar.close()
+        run.reorder(lambda r: int(r["scene_id"]), ids)
+
+
+def _certify_one(method: str, predictor: Predictor, scenes: Scenes, noise: object, b: int, scene_id: int,
+                 radii: list[float], n: int, alpha: float, seed: int, options: dict[str, Any] | None,
+                 seen: set[str]) -> Certificate:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            cert = make_certificate(method, predictor, scenes[b], noise, radii=radii, n=n, alpha=alpha,
+                                    seed=scene_seed(seed, scene_id), options=options)
+        except ValueError as err:
+            raise ValueError(f"certify: scene {b} (scene_id {scene_id}): {err}") from err
+    for w in caught:
+        text = str(w.message)
+        if text not in seen:
+            seen.add(text)
+            warnings.warn(f"scene_id {scene_id} (and possibly later scenes): {text}", w.category, stacklevel=3)
+    cert.scene_id = np.asarray([scene_id], dtype=np.int64)
+    cert.seed = int(seed)  # the run's seed; the scene's generator is scene_seed(seed, id)
+    cert.params = {**cert.params, "seeding": "per-scene generator seed = scene_seed(seed, scene_id)"}
+    return cert
