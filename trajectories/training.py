@@ -1,21 +1,28 @@
 """One training loop for every predictor, evaluation, and checkpoints.
 
 * :func:`train`: Adam, gradient clipping, seeded shuffling (and seeded dropout / noise draws),
-  a tqdm progress bar, validation metrics per epoch, and an optional ``noise`` callable applied to
-  every training batch (one fresh draw per batch: the seed study's "train & eval" smoothing).
+  a tqdm progress bar, an optional ``noise`` callable applied to every training batch (one fresh
+  draw per batch: the seed study's "train & eval" smoothing), and model selection: a validation
+  split carved from the training groups (``val_fraction``) or given (``val_scenes``), evaluated
+  every epoch, the best epoch's weights kept, early stopping after ``patience`` epochs without
+  improvement, and both curves (train loss, validation metrics) in ``history.jsonl``.
 * :func:`evaluate`: ADE (mean over the k samples, the seed paper's metric), minADE_k and FDE
-  (mean over samples), each averaged over scenes.
+  (mean over samples), each averaged over scenes; scenes with non-finite predictions are
+  reported and make the metrics NaN (never dropped).
 * :func:`save_checkpoint` / :func:`load_checkpoint`: ``model.pt`` (a state dict only, loaded with
   ``weights_only=True``) and ``config.json`` (``{"name", "config", "extra"}``), the model rebuilt
   through the predictor registry.
-* :func:`build_model`: construct a registered predictor with seeded parameter initialisation.
+* :func:`build_model`: construct a registered predictor with seeded parameter initialisation,
+  its horizon taken from the training data.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -24,29 +31,59 @@ import torch
 from torch import Tensor
 
 from trajectories import metrics
-from trajectories.predictors.base import Predictor, build
+from trajectories.predictors.base import REGISTRY, Predictor, build, check_horizon
 from trajectories.scene import Scenes
 
-__all__ = ["Noise", "build_model", "evaluate", "load_checkpoint", "save_checkpoint", "train"]
+__all__ = ["HISTORY_FILE", "METRICS", "Noise", "build_model", "evaluate", "load_checkpoint", "save_checkpoint",
+           "train"]
 
 #: ``noise(scenes, generator) -> Scenes``: same B, a noisy target past (e.g. ``smoothing.PositionNoise``)
 Noise = Callable[[Scenes, torch.Generator], Scenes]
 
 MODEL_FILE = "model.pt"
 CONFIG_FILE = "config.json"
+HISTORY_FILE = "history.jsonl"
+#: the metrics of :func:`evaluate`, each a possible selection metric of :func:`train`
+METRICS = ("ade", "min_ade", "fde", "min_fde")
 
 
-def build_model(name: str, seed: int = 0, **config: Any) -> Predictor:
+def _fixed_horizon(name: str) -> bool:
+    """True where the registered class takes a ``horizon`` argument whose default is an int."""
+    cls = REGISTRY.get(name)
+    if cls is None:
+        return False
+    param = inspect.signature(cls.__init__).parameters.get("horizon")
+    return param is not None and param.default is not None
+
+
+def build_model(name: str, seed: int = 0, *, scenes: Scenes | None = None, **config: Any) -> Predictor:
     """``build(name, **config)`` with parameters initialised from ``torch.manual_seed(seed)``
-    (the global RNG state of the caller is restored afterwards)."""
+    (the global RNG state of the caller is restored afterwards).
+
+    ``scenes``: the training data. A model with a fixed horizon (CVAE, MultiModal) then predicts
+    ``scenes.T`` steps unless ``config`` names a ``horizon``, which must equal ``scenes.T``
+    (:func:`~trajectories.predictors.check_horizon`); a model that follows the data
+    (``ConstantVelocity``) is left as it is.
+    """
+    if scenes is not None and "horizon" not in config and _fixed_horizon(name):
+        config = {**config, "horizon": int(scenes.T)}
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return build(name, **config)
+        model = build(name, **config)
+    if scenes is not None:
+        check_horizon(model, scenes, "build_model")
+    return model
 
 
 def _batches(n: int, batch_size: int, generator: torch.Generator | None) -> list[Tensor]:
     order = torch.randperm(n, generator=generator) if generator is not None else torch.arange(n)
     return list(order.split(batch_size))
+
+
+def _scene_ids(batch: Scenes, idx: Tensor, rows: Tensor) -> list[int]:
+    """Ids of the rows ``rows`` of ``batch`` (``scene_id`` where set, else the index ``idx``)."""
+    ids = batch.scene_id if batch.scene_id is not None else idx
+    return [int(i) for i in ids[rows.to(ids.device)].tolist()]
 
 
 @torch.no_grad()
@@ -56,40 +93,50 @@ def evaluate(
     k: int = 6,
     batch_size: int = 256,
     generator: torch.Generator | None = None,
-) -> dict[str, float]:
-    """Metrics of ``model.sample(scenes, k)`` against the targets' futures, means over scenes.
+) -> dict[str, Any]:
+    """Metrics of ``model.sample(scenes, k)`` [B, k, T, 2] against the targets' futures, means over scenes.
 
     Returns ``{"ade": ADE (mean over the k samples and the observed steps), "min_ade": minADE_k,
     "fde": FDE (mean over samples, at the last observed step), "min_fde": minFDE_k, "k": k,
-    "n": number of scenes with an observed future}`` (metres).
+    "n": number of scenes with an observed future, "n_nonfinite": scenes whose prediction has a
+    NaN or an infinity, "nonfinite_scenes": their ``scene_id`` (their index in ``scenes`` where
+    ``scene_id`` is None)}`` (metres). Where any scene's prediction is non-finite, every metric is
+    NaN: a broken scene is never left out of a mean (a model would score better by failing).
+
+    Raises ValueError when the model's horizon differs from ``scenes.T``
+    (:func:`~trajectories.predictors.check_horizon`) or its output is not ``[B, k, T, 2]``.
     """
-    if k < 1:
-        raise ValueError(f"evaluate: expected k >= 1, got {k}")
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"evaluate: expected an integer k >= 1, got {k!r}")
+    T = check_horizon(model, scenes, "evaluate")
     was_training = model.training
     model.eval()
-    sums = {"ade": 0.0, "min_ade": 0.0, "fde": 0.0, "min_fde": 0.0}
+    sums = {name: 0.0 for name in METRICS}
     count = 0
+    bad_ids: list[int] = []
     try:
         for idx in _batches(scenes.B, batch_size, None):
             batch = scenes[idx]
-            T = model.horizon_for(batch)
-            pred = model.sample(batch, k, generator=generator)[:, :, : min(T, batch.T)]
-            truth = batch.target_future[:, : pred.shape[2]].to(pred.dtype)
-            values = {
-                "ade": metrics.ade(pred, truth),
-                "min_ade": metrics.min_ade(pred, truth),
-                "fde": metrics.fde(pred, truth),
-                "min_fde": metrics.min_fde(pred, truth),
-            }
-            ok = torch.isfinite(values["ade"])
-            count += int(ok.sum())
+            pred = model.sample(batch, k, generator=generator)
+            if tuple(pred.shape) != (batch.B, k, T, 2):
+                raise ValueError(f"evaluate: {model.name!r} returned {tuple(pred.shape)}, expected "
+                                 f"[B={batch.B}, k={k}, T={T}, 2]")
+            finite = torch.isfinite(pred).flatten(1).all(dim=1)  # [b]
+            bad_ids += _scene_ids(batch, idx, (~finite).nonzero().flatten())
+            truth = batch.target_future.to(pred.dtype)
+            observed = torch.isfinite(truth).all(dim=-1).any(dim=-1)  # [b]
+            count += int(observed.sum())
+            ok = observed & finite
+            values = {"ade": metrics.ade(pred, truth), "min_ade": metrics.min_ade(pred, truth),
+                      "fde": metrics.fde(pred, truth), "min_fde": metrics.min_fde(pred, truth)}
             for name, v in values.items():
                 sums[name] += float(v[ok].sum())
     finally:
         model.train(was_training)
-    out: dict[str, float] = {name: (s / count if count else math.nan) for name, s in sums.items()}
-    out["k"] = k
-    out["n"] = count
+    out: dict[str, Any] = {
+        name: (s / count if count and not bad_ids else math.nan) for name, s in sums.items()
+    }
+    out.update(k=k, n=count, n_nonfinite=len(bad_ids), nonfinite_scenes=bad_ids)
     return out
 
 
@@ -109,6 +156,95 @@ def _logger(log: Callable[[dict], Any] | str | Path | None) -> Callable[[dict], 
     return write
 
 
+def _check_arguments(epochs: Any, batch_size: Any, lr: Any, lr_schedule: str, select: str | None,
+                     patience: Any, val_fraction: Any) -> None:
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 0 or batch_size < 1:
+        raise ValueError(f"train: expected epochs >= 0 and batch_size >= 1, got {epochs}, {batch_size}")
+    if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+        raise ValueError(f"train: expected a finite learning rate lr > 0, got {lr!r}")
+    if lr_schedule not in ("constant", "cosine"):
+        raise ValueError(f"train: lr_schedule must be 'constant' or 'cosine', got {lr_schedule!r}")
+    if select is not None and select not in METRICS:
+        raise ValueError(f"train: select must be one of {METRICS} or None, got {select!r}")
+    if patience is not None and (isinstance(patience, bool) or not isinstance(patience, int) or patience < 1):
+        raise ValueError(f"train: expected patience to be an integer >= 1 or None, got {patience!r}")
+    if not (isinstance(val_fraction, (int, float)) and 0.0 <= val_fraction < 1.0):
+        raise ValueError(f"train: expected val_fraction in [0, 1), got {val_fraction!r}")
+
+
+def _validation(train_scenes: Scenes, val_scenes: Scenes | None, val_fraction: float,
+                seed: int) -> tuple[Scenes, Scenes | None, list[int] | None]:
+    """(train, val, val groups): val carved from the training groups when ``val_fraction > 0``."""
+    if val_fraction <= 0:
+        return train_scenes, val_scenes, None
+    if val_scenes is not None:
+        raise ValueError("train: give either val_scenes or val_fraction > 0, not both")
+    from trajectories.datasets.splits import train_val_split
+
+    fit, val = train_val_split(train_scenes, val_fraction=float(val_fraction), seed=seed)
+    return fit, val, val.meta["holdout"]["val_groups"]
+
+
+class _Best:
+    """The best epoch so far by a validation metric (lower is better, NaN never best)."""
+
+    def __init__(self, model: Predictor) -> None:
+        self.model = model
+        self.value = math.inf
+        self.state: dict[str, Tensor] | None = None
+        self.epoch: int | None = None
+        self.since = 0
+
+    def update(self, epoch: int, value: float) -> bool:
+        if math.isfinite(value) and value < self.value:
+            self.value, self.epoch, self.since = value, epoch, 0
+            self.state = {key: v.detach().clone() for key, v in self.model.state_dict().items()}
+            return True
+        self.since += 1
+        return False
+
+
+def _optimiser(params: list[torch.nn.Parameter], lr: float, weight_decay: float, lr_schedule: str,
+               total_steps: int) -> tuple[torch.optim.Optimizer, Any]:
+    opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    scheduler = None
+    if lr_schedule == "cosine":
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(total_steps, 1), eta_min=lr / 20)
+    return opt, scheduler
+
+
+def _epoch(model: Predictor, scenes: Scenes, batch_size: int, opt: torch.optim.Optimizer, scheduler: Any,
+           params: list[torch.nn.Parameter], grad_clip: float | None, noise: Noise | None, shuffle: torch.Generator,
+           noise_gen: torch.Generator, epoch: int, bar: Any) -> float:
+    """One pass over ``scenes`` in seeded random batches; the mean training loss."""
+    model.train()
+    total, seen = 0.0, 0
+    for idx in _batches(scenes.B, batch_size, shuffle):
+        batch = scenes[idx]
+        if noise is not None:
+            batch = noise(batch, noise_gen)
+        loss = model.loss(batch)
+        if not torch.isfinite(loss):
+            raise ValueError(f"train: non-finite loss {float(loss)} in epoch {epoch}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(params, grad_clip)
+        opt.step()
+        if scheduler is not None:
+            scheduler.step()
+        total += float(loss.detach()) * batch.B
+        seen += batch.B
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(epoch=epoch, loss=f"{total / seen:.4f}")
+    return total / max(seen, 1)
+
+
+_KEYS = ("epoch", "train_loss", "val_ade", "val_min_ade", "val_fde", "val_min_fde", "val_nonfinite", "best",
+         "time_s")
+
+
 def train(
     model: Predictor,
     train_scenes: Scenes,
@@ -125,88 +261,104 @@ def train(
     log: Callable[[dict], Any] | str | Path | None = None,
     val_k: int = 6,
     lr_schedule: str = "constant",
-) -> dict[str, list]:
-    """Train ``model`` in place by minimising ``model.loss(batch)`` with Adam.
+    val_fraction: float = 0.0,
+    select: str | None = "min_ade",
+    patience: int | None = None,
+    out_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    """Train ``model`` in place by minimising ``model.loss(batch)`` with Adam; keep the best epoch.
 
-    Every epoch shuffles ``train_scenes`` with a generator seeded by ``seed``; dropout and any
+    Every epoch shuffles the training scenes with a generator seeded by ``seed``; dropout and any
     other randomness inside the model use the global RNG seeded by ``seed`` for the duration of
     the call (the caller's RNG state is restored). If ``noise`` is given, each training batch is
     replaced by ``noise(batch, generator)`` (one fresh draw per batch, its own seeded generator).
     Gradients are clipped to the L2 norm ``grad_clip`` (None: no clipping). ``lr_schedule``:
     ``"constant"``, or ``"cosine"`` (cosine decay per batch from ``lr`` to ``lr / 20`` over the
-    run, which steadies the final model). After every epoch the
-    validation metrics of :func:`evaluate` (k = ``val_k``, a generator seeded by ``seed``) are recorded when
-    ``val_scenes`` is given; they are reported, never used to pick a model.
+    run, which steadies the final model).
+
+    Validation and selection: ``val_fraction > 0`` carves about that share of ``train_scenes``
+    as a validation split by group (``group_id``: whole subjects or recordings, seeded by ``seed``;
+    :func:`trajectories.datasets.train_val_split`), which is then not trained on; or pass
+    ``val_scenes`` (never the test split: it selects the model). After every epoch the metrics of
+    :func:`evaluate` on it (k = ``val_k``, the same seeded generator each epoch) are recorded; with
+    ``select`` (one of :data:`METRICS`, default ``"min_ade"``) the weights of the epoch with the
+    lowest finite value are restored at the end (``select=None``: the last epoch is kept), and
+    ``patience`` stops training after that many epochs without improvement (None: all epochs).
 
     ``log``: a callable receiving each epoch's record, or a path of a JSON-lines file written
-    incrementally. Models without trainable parameters (``ConstantVelocity``) return at once.
+    incrementally; ``out_dir``: write ``out_dir/history.jsonl`` (one of the two). Each record holds
+    ``epoch``, ``train_loss`` (mean over the epoch's batches), ``val_ade``, ``val_min_ade``,
+    ``val_fde``, ``val_min_fde``, ``val_nonfinite`` (absent without validation), ``best`` (this
+    epoch is the best so far) and ``time_s`` (cumulative wall time). Models without trainable
+    parameters (``ConstantVelocity``) return at once.
 
-    Returns the history ``{"epoch", "train_loss", "val_ade", "val_min_ade", "val_fde",
-    "time_s"}`` (lists, one entry per epoch; ``time_s`` is the cumulative wall time).
+    Returns the history: those keys as lists (one entry per epoch run; NaN where absent) plus
+    ``best_epoch`` (the epoch whose weights the model holds at the end), ``stopped_early``,
+    ``select`` (the selection metric, None without validation), ``n_train``, ``n_val`` and
+    ``val_groups`` (the carved split's groups).
     """
-    history: dict[str, list] = {"epoch": [], "train_loss": [], "val_ade": [], "val_min_ade": [], "val_fde": [],
-                                "time_s": []}
+    history: dict[str, Any] = {key: [] for key in _KEYS}
+    history.update(best_epoch=None, stopped_early=False, select=None, n_train=train_scenes.B, n_val=0,
+                   val_groups=None)
     if not model.trainable:
         return history
-    if epochs < 0 or batch_size < 1:
-        raise ValueError(f"train: expected epochs >= 0 and batch_size >= 1, got {epochs}, {batch_size}")
-    if lr_schedule not in ("constant", "cosine"):
-        raise ValueError(f"train: lr_schedule must be 'constant' or 'cosine', got {lr_schedule!r}")
-    write = _logger(log)
+    _check_arguments(epochs, batch_size, lr, lr_schedule, select, patience, val_fraction)
+    if log is not None and out_dir is not None:
+        raise ValueError("train: give either log or out_dir, not both")
+    check_horizon(model, train_scenes, "train")
+    train_scenes, val_scenes, val_groups = _validation(train_scenes, val_scenes, val_fraction, seed)
+    if val_scenes is not None:
+        check_horizon(model, val_scenes, "train (validation split)")
+    elif patience is not None:
+        raise ValueError("train: patience needs validation scenes (val_scenes or val_fraction > 0)")
+    select = select if val_scenes is not None else None
+    history.update(select=select, n_train=train_scenes.B, n_val=0 if val_scenes is None else val_scenes.B,
+                   val_groups=val_groups)
+    write = _logger(Path(out_dir) / HISTORY_FILE if out_dir is not None else log)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    n_batches = math.ceil(train_scenes.B / batch_size)
+    opt, scheduler = _optimiser(params, lr, weight_decay, lr_schedule, epochs * n_batches)
     shuffle = torch.Generator().manual_seed(seed)
     noise_gen = torch.Generator().manual_seed(seed + 1)
-    n_batches = math.ceil(train_scenes.B / batch_size)
-    scheduler = None
-    if lr_schedule == "cosine":
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs * n_batches, 1), eta_min=lr / 20)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=epochs * n_batches, desc=f"train {model.name}", unit="batch", leave=False)
+    best = _Best(model)
     start = time.perf_counter()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         try:
             for epoch in range(1, epochs + 1):
-                model.train()
-                total, seen = 0.0, 0
-                for idx in _batches(train_scenes.B, batch_size, shuffle):
-                    batch = train_scenes[idx]
-                    if noise is not None:
-                        batch = noise(batch, noise_gen)
-                    loss = model.loss(batch)
-                    if not torch.isfinite(loss):
-                        raise ValueError(f"train: non-finite loss {float(loss)} in epoch {epoch}")
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if grad_clip is not None:
-                        torch.nn.utils.clip_grad_norm_(params, grad_clip)
-                    opt.step()
-                    if scheduler is not None:
-                        scheduler.step()
-                    total += float(loss.detach()) * batch.B
-                    seen += batch.B
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(epoch=epoch, loss=f"{total / seen:.4f}")
-                record: dict[str, Any] = {"epoch": epoch, "train_loss": total / max(seen, 1)}
+                loss = _epoch(model, train_scenes, batch_size, opt, scheduler, params, grad_clip, noise, shuffle,
+                              noise_gen, epoch, bar)
+                record: dict[str, Any] = {"epoch": epoch, "train_loss": loss, "best": False}
                 if val_scenes is not None:
                     val = evaluate(model, val_scenes, k=val_k, generator=torch.Generator().manual_seed(seed))
-                    record.update(val_ade=val["ade"], val_min_ade=val["min_ade"], val_fde=val["fde"])
+                    record.update({f"val_{name}": val[name] for name in METRICS}, val_nonfinite=val["n_nonfinite"])
+                    record["best"] = select is not None and best.update(epoch, val[select])
                     if bar is not None:
-                        bar.set_postfix(epoch=epoch, loss=f"{record['train_loss']:.4f}",
-                                        val_min_ade=f"{val['min_ade']:.3f}")
+                        bar.set_postfix(epoch=epoch, loss=f"{loss:.4f}", val_min_ade=f"{val['min_ade']:.3f}")
                 record["time_s"] = time.perf_counter() - start
-                for key in history:
+                for key in _KEYS:
                     history[key].append(record.get(key, math.nan))
                 write(record)
+                if patience is not None and best.since >= patience:
+                    history["stopped_early"] = epoch < epochs
+                    break
         finally:
             if bar is not None:
                 bar.close()
             model.eval()
+    if best.state is not None:
+        model.load_state_dict(best.state)
+        history["best_epoch"] = best.epoch
+    elif history["epoch"]:
+        history["best_epoch"] = history["epoch"][-1]
+        if select is not None:
+            warnings.warn(f"train: no epoch had a finite validation {select}; keeping the last epoch",
+                          RuntimeWarning, stacklevel=2)
     return history
 
 

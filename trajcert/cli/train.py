@@ -1,29 +1,44 @@
-"""``trajcert train``: train a base predictor, evaluate it on the held-out split, save it.
+"""``trajcert train``: train a base predictor, select its best epoch, evaluate it on the held-out split.
 
 Example (the README's L-GAP table)::
 
     trajcert train --data lgap --model cvae --out runs/lgap-cvae
 
-writes ``DIR/model.pt`` + ``DIR/config.json`` (a checkpoint for
-:func:`trajectories.training.load_checkpoint`; ``extra`` records data, split, seed, training noise
-and metrics), ``DIR/history.jsonl`` (one line per epoch, written as training goes) and
-``DIR/metrics.json``, and prints ADE (mean over the k samples), minADE_k and FDE on the test split.
+carves a validation split from the training groups (``--val-fraction``, whole subjects), keeps
+the epoch with the best validation ``--select`` metric (early stopping after ``--patience``
+epochs without improvement) and writes ``DIR/model.pt`` + ``DIR/config.json`` (a checkpoint for
+:func:`trajectories.training.load_checkpoint`; ``extra`` records data, split, seed, training
+noise, selection and metrics), ``DIR/history.jsonl`` (one line per epoch with the training loss
+and the validation metrics, written as training goes) and ``DIR/metrics.json``, and prints ADE
+(mean over the k samples), minADE_k and FDE on the test split. The model's horizon is the
+training data's number of future steps unless ``--horizon`` names it.
+
+``--model MODULE:FACTORY`` trains (if it has parameters) and evaluates your own model; that
+imports and runs your module (see :mod:`trajcert.cli.model_args`). Bad arguments exit with
+code 2 and a one-line message.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from trajcert.cli.model_args import load_factory, parse_factory
 
 HELP = "train a base predictor (optionally with smoothing noise) and evaluate it on the held-out split"
 
 #: epochs used when --epochs is not given (tuned on L-GAP to train in well under 5 minutes on 2 cores)
 DEFAULT_EPOCHS = {"cv": 0, "cvae": 100, "multimodal": 60}
 MODELS = ("cv", "cvae", "multimodal")
+#: epochs used for a MODULE:FACTORY model when --epochs is not given
+DEFAULT_USER_EPOCHS = 30
+SELECT = ("ade", "min_ade", "fde", "min_fde")
 
 
 def _data_name(value: str) -> str:
@@ -32,41 +47,93 @@ def _data_name(value: str) -> str:
     raise argparse.ArgumentTypeError(f"expected synthetic, lgap or eth:<scene>, got {value!r}")
 
 
+def _model_name(value: str) -> str:
+    if value in MODELS or parse_factory(value) is not None:
+        return value
+    raise argparse.ArgumentTypeError(f"expected one of {', '.join(MODELS)} or MODULE:FACTORY, got {value!r}")
+
+
 def _json_object(value: str) -> dict:
     try:
         out = json.loads(value)
     except json.JSONDecodeError as err:
-        raise argparse.ArgumentTypeError(f"--model-config: not JSON ({err})") from None
+        raise argparse.ArgumentTypeError(f"not JSON ({err})") from None
     if not isinstance(out, dict):
-        raise argparse.ArgumentTypeError("--model-config: expected a JSON object")
+        raise argparse.ArgumentTypeError("expected a JSON object")
     return out
+
+
+def _integer(minimum: int) -> Any:
+    def parse(value: str) -> int:
+        try:
+            out = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value!r}") from None
+        if out < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return out
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _number(positive: bool, below_one: bool = False) -> Any:
+    what = "a finite number " + ("in [0, 1)" if below_one else "> 0" if positive else ">= 0")
+
+    def parse(value: str) -> float:
+        try:
+            out = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {value!r}") from None
+        ok = math.isfinite(out) and (out > 0 if positive else out >= 0) and (out < 1 or not below_one)
+        if not ok:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
+        return out
+
+    parse.__name__ = what
+    return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=_data_name, default="synthetic",
                         help="synthetic (built-in gap-acceptance generator), lgap, or eth:<scene> (default synthetic)")
-    parser.add_argument("--model", choices=MODELS, default="cvae", help="base predictor (default cvae)")
+    parser.add_argument("--model", type=_model_name, default="cvae", metavar="MODEL",
+                        help=f"base predictor: {', '.join(MODELS)} (default cvae), or MODULE:FACTORY, which "
+                             "IMPORTS YOUR PYTHON MODULE and RUNS ITS CODE (an explicit opt-in: use only code you "
+                             "trust); FACTORY(**--model-config) returns a Predictor, a torch.nn.Module or a "
+                             "function of target pasts [B, H, 2] (see trajectories.predictors.from_callable)")
     parser.add_argument("--out", type=Path, required=True, help="output directory (checkpoint, metrics, history)")
-    parser.add_argument("--epochs", type=int, default=None,
-                        help=f"training epochs (default per model: {DEFAULT_EPOCHS})")
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--weight-decay", type=float, default=0.0)
+    parser.add_argument("--epochs", type=_integer(0), default=None,
+                        help=f"maximum training epochs (default per model: {DEFAULT_EPOCHS}; "
+                             f"MODULE:FACTORY: {DEFAULT_USER_EPOCHS})")
+    parser.add_argument("--batch-size", type=_integer(1), default=64)
+    parser.add_argument("--lr", type=_number(positive=True), default=1e-3, help="learning rate (finite, > 0)")
+    parser.add_argument("--weight-decay", type=_number(positive=False), default=0.0)
     parser.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine",
                         help="learning-rate schedule (default cosine: decays to lr/20 over the run)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the split, the initialisation and the training")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the splits, the initialisation and the training")
     parser.add_argument("--split", choices=("group", "none"), default="group",
                         help="group: hold out test groups (L-GAP subjects, ETH/UCY scene); none: train and "
                              "evaluate on all data (the seed paper's protocol)")
+    parser.add_argument("--val-fraction", type=_number(positive=False, below_one=True), default=0.15,
+                        help="share of the training scenes held out by group as a validation split that selects "
+                             "the best epoch (default 0.15; 0: no validation, keep the last epoch)")
+    parser.add_argument("--select", choices=SELECT, default="min_ade",
+                        help="validation metric whose best epoch is kept (default min_ade, at --k samples)")
+    parser.add_argument("--patience", type=_integer(1), default=20,
+                        help="stop after this many epochs without a better validation metric (default 20)")
+    parser.add_argument("--horizon", type=_integer(1), default=None,
+                        help="future steps the model predicts (default: the training data's; must match it)")
     parser.add_argument("--smoothing", choices=("none", "pos", "ctrl"), default="none",
                         help="noise on each training batch: pos = PositionNoise(sigma), "
                              "ctrl = ControlNoise(sigma, order=2)")
-    parser.add_argument("--sigma", type=float, default=None, help="smoothing noise level in metres (required with --smoothing)")
-    parser.add_argument("--k", type=int, default=6, help="samples per scene for evaluation (default 6)")
+    parser.add_argument("--sigma", type=_number(positive=True), default=None,
+                        help="smoothing noise level in metres (required with --smoothing)")
+    parser.add_argument("--k", type=_integer(1), default=6, help="samples per scene for evaluation (default 6)")
     parser.add_argument("--model-config", type=_json_object, default={},
-                        help='JSON object of model constructor arguments, e.g. \'{"hidden": 32}\'')
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--max-train", type=int, default=None,
+                        help='JSON object of model constructor (or factory) arguments, e.g. \'{"hidden": 32}\'')
+    parser.add_argument("--threads", type=_integer(1), default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--max-train", type=_integer(1), default=None,
                         help="use at most this many training scenes (a seeded random subset; for quick runs)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -92,72 +159,114 @@ def load_data(name: str, split: str, seed: int) -> tuple[Any, Any]:
     return default_data(name, seed=seed, split=split)
 
 
+def check_model_config(name: str, config: dict[str, Any]) -> None:
+    """Refuse ``--model-config`` keys that the built-in model ``name`` does not take (ValueError)."""
+    from trajectories.predictors import REGISTRY
+
+    params = inspect.signature(REGISTRY[name].__init__).parameters.values()
+    accepted = [p.name for p in params if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    unknown = sorted(set(config) - set(accepted))
+    if unknown:
+        raise ValueError(f"--model-config: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} for "
+                         f"the {name!r} model; it takes {', '.join(accepted)}")
+
+
+def make_model(args: argparse.Namespace, train_scenes: Any) -> Any:
+    """The model to train: a built-in one (horizon from the data unless ``--horizon``) or the user's
+    ``MODULE:FACTORY`` (imported and called here), its horizon checked against the data."""
+    import torch
+
+    from trajectories.predictors import as_predictor, check_horizon
+    from trajectories.training import build_model
+
+    config = dict(args.model_config)
+    where = f"trajcert train --model {args.model}"
+    if args.model in MODELS:
+        check_model_config(args.model, config)
+        if args.horizon is not None:
+            if config.get("horizon", args.horizon) != args.horizon:
+                raise ValueError(f"--horizon {args.horizon} and --model-config horizon {config['horizon']} differ")
+            config["horizon"] = args.horizon
+        try:
+            model = build_model(args.model, seed=args.seed, scenes=train_scenes, **config)
+        except TypeError as err:
+            raise ValueError(f"--model-config {json.dumps(args.model_config)}: {err}") from None
+    else:
+        horizon = args.horizon if args.horizon is not None else train_scenes.T
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(args.seed)  # a seeded initialisation of the user's parameters
+            made = load_factory(args.model, horizon=horizon, config=config)
+        model = as_predictor(made, horizon=None if getattr(made, "horizon", None) else horizon, name=args.model)
+    check_horizon(model, train_scenes, where)
+    return model
+
+
+def _evaluate_line(args: argparse.Namespace, result: dict[str, Any], n_test: int) -> str:
+    return (f"{args.model} on {args.data} (test split, {n_test} scenes, k={args.k}): "
+            f"ADE {result['ade']:.4f} m  minADE_{args.k} {result['min_ade']:.4f} m  FDE {result['fde']:.4f} m")
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from trajectories.training import build_model, evaluate, save_checkpoint, train
+    from trajectories.predictors import check_horizon
+    from trajectories.training import evaluate, save_checkpoint, train
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    epochs = DEFAULT_EPOCHS[args.model] if args.epochs is None else args.epochs
-    if epochs < 0 or args.batch_size < 1 or args.k < 1:
-        raise SystemExit("trajcert train: expected --epochs >= 0, --batch-size >= 1, --k >= 1")
-    try:
-        noise = make_noise(args.smoothing, args.sigma)
-    except ValueError as err:
-        raise SystemExit(f"trajcert train: {err}") from None
+    noise = make_noise(args.smoothing, args.sigma)
     train_scenes, test_scenes = load_data(args.data, args.split, args.seed)
     if args.max_train is not None and args.max_train < train_scenes.B:
         g = torch.Generator().manual_seed(args.seed)
         train_scenes = train_scenes[torch.randperm(train_scenes.B, generator=g)[: args.max_train]]
-    model = build_model(args.model, seed=args.seed, **args.model_config)
+    user = args.model not in MODELS
+    model = make_model(args, train_scenes)
+    check_horizon(model, test_scenes, "trajcert train (test split)")
+    default_epochs = DEFAULT_USER_EPOCHS if user else DEFAULT_EPOCHS[args.model]
+    epochs = default_epochs if args.epochs is None else args.epochs
+    validate = model.trainable and args.val_fraction > 0
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     history = train(
-        model,
-        train_scenes,
-        test_scenes,
-        epochs=epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        lr_schedule=args.lr_schedule,
-        noise=noise,
-        seed=args.seed,
-        progress=not args.no_progress,
-        log=args.out / "history.jsonl",
+        model, train_scenes, None, epochs=epochs, batch_size=args.batch_size, lr=args.lr,
+        weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, noise=noise, seed=args.seed,
+        progress=not args.no_progress, out_dir=args.out, val_k=args.k,
+        val_fraction=args.val_fraction if validate else 0.0, select=args.select if validate else None,
+        patience=args.patience if validate else None,
     )
     train_time = time.perf_counter() - start
     result = evaluate(model, test_scenes, k=args.k, generator=torch.Generator().manual_seed(args.seed))
+    trained = len(history["epoch"])
     metrics = {
-        "data": args.data,
-        "model": args.model,
-        "split": args.split,
-        "n_train": train_scenes.B,
-        "n_test": test_scenes.B,
-        "epochs": epochs if model.trainable else 0,
-        "train_time_s": round(train_time, 2),
-        "threads": torch.get_num_threads(),
-        "seed": args.seed,
-        "k": args.k,
-        "ade": result["ade"],
-        f"min_ade_{args.k}": result["min_ade"],
-        "fde": result["fde"],
-        f"min_fde_{args.k}": result["min_fde"],
-        "smoothing": None if noise is None else noise.config(),
+        "data": args.data, "model": args.model, "split": args.split, "horizon": test_scenes.T,
+        "n_train": history["n_train"], "n_val": history["n_val"], "val_fraction": args.val_fraction if validate else 0.0,
+        "val_groups": history["val_groups"], "n_test": test_scenes.B, "epochs": trained,
+        "max_epochs": epochs if model.trainable else 0, "best_epoch": history["best_epoch"],
+        "select": history["select"], "stopped_early": history["stopped_early"],
+        "train_time_s": round(train_time, 2), "threads": torch.get_num_threads(), "seed": args.seed, "k": args.k,
+        "ade": result["ade"], f"min_ade_{args.k}": result["min_ade"], "fde": result["fde"],
+        f"min_fde_{args.k}": result["min_fde"], "n_nonfinite": result["n_nonfinite"],
+        "nonfinite_scenes": result["nonfinite_scenes"], "smoothing": None if noise is None else noise.config(),
         "final_train_loss": history["train_loss"][-1] if history["train_loss"] else None,
     }
-    save_checkpoint(
-        model,
-        args.out,
-        extra={"data": args.data, "split": args.split, "seed": args.seed, "epochs": metrics["epochs"],
-               "noise": metrics["smoothing"], "metrics": {k: metrics[k] for k in ("ade", f"min_ade_{args.k}", "fde")}},
-    )
+    wrote = [args.out / "metrics.json"]
+    if not user or model.trainable:
+        extra = {"data": args.data, "split": args.split, "seed": args.seed, "epochs": trained,
+                 "best_epoch": history["best_epoch"], "select": history["select"], "noise": metrics["smoothing"],
+                 "metrics": {k: metrics[k] for k in ("ade", f"min_ade_{args.k}", "fde")}}
+        if user:
+            extra["factory"] = args.model
+        save_checkpoint(model, args.out, extra=extra)
+        wrote.append(args.out / "model.pt")
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    print(
-        f"{args.model} on {args.data} (test split, {metrics['n_test']} scenes, k={args.k}): "
-        f"ADE {result['ade']:.4f} m  minADE_{args.k} {result['min_ade']:.4f} m  FDE {result['fde']:.4f} m  "
-        f"(trained {metrics['epochs']} epochs in {train_time:.1f} s on {metrics['threads']} threads)"
-    )
-    print(f"wrote {args.out / 'metrics.json'} and the checkpoint {args.out / 'model.pt'}")
+    selection = (f", best epoch {history['best_epoch']} by validation {history['select']} on {history['n_val']} "
+                 f"scenes" if history["select"] else "")
+    print(f"{_evaluate_line(args, result, test_scenes.B)}  (trained {trained} epochs{selection} in "
+          f"{train_time:.1f} s on {metrics['threads']} threads)")
+    if result["n_nonfinite"]:
+        shown = ", ".join(str(i) for i in result["nonfinite_scenes"][:10])
+        print(f"warning: {result['n_nonfinite']} of {test_scenes.B} test scenes have non-finite predictions "
+              f"(scene ids {shown}{', ...' if result['n_nonfinite'] > 10 else ''}); the metrics are NaN",
+              file=sys.stderr)
+    print(f"wrote {' and '.join(str(p) for p in wrote)}")
     return 0
