@@ -213,7 +213,8 @@ def test_cli_train_on_tiny_synthetic_data(tmp_path, capsys):
     assert metrics["min_ade_6"] <= metrics["ade"] + 1e-9
     model, info = load_checkpoint(out)
     assert isinstance(model, MultiModal) and info["extra"]["data"] == "synthetic"
-    assert len((out / "history.jsonl").read_text().splitlines()) == 1
+    (line,) = [json.loads(x) for x in (out / "history.jsonl").read_text().splitlines()]
+    assert line["epoch"] == 1 and math.isfinite(line["train_loss"]) and math.isfinite(line["val_min_ade"])
 
 
 def test_cli_train_with_smoothing_records_the_noise(tmp_path):
@@ -435,6 +436,13 @@ def plain(horizon):
         steps = torch.arange(1, horizon + 1, dtype=past.dtype) * dt
         return past[:, -1, None] + steps[None, :, None] * v[:, None]
     return cv, horizon
+
+
+def broken(horizon):
+    def fn(past, dt):
+        out = plain(horizon)[0](past, dt)
+        return torch.where((past[:, -1, 0] > 0)[:, None, None], torch.full_like(out, float("nan")), out)
+    return fn, horizon
 '''
 
 
@@ -460,3 +468,9 @@ def test_cli_train_a_users_module_factory(tmp_path, monkeypatch, capsys):
     rc, printed, err = run_cli(["train", "--model", f"{module}:plain", "--out", str(plain), "--no-progress"], capsys)
     assert rc == 0, err
     assert json.loads((plain / "metrics.json").read_text())["epochs"] == 0 and not (plain / "model.pt").exists()
+    # a model that fails on some scenes: reported, and the metrics are NaN
+    rc, printed, err = run_cli(["train", "--model", f"{module}:broken", "--out", str(tmp_path / "broken"),
+                                "--no-progress"], capsys)
+    metrics = json.loads((tmp_path / "broken" / "metrics.json").read_text())
+    assert rc == 0 and metrics["n_nonfinite"] > 0 and len(metrics["nonfinite_scenes"]) == metrics["n_nonfinite"]
+    assert math.isnan(metrics["ade"]) and f"{metrics['n_nonfinite']} of {metrics['n_test']} test scenes" in err
