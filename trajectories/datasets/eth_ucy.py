@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -43,7 +44,15 @@ from trajectories.datasets.lgap import default_data_root
 from trajectories.datasets.tracks import tracks_to_scenes
 from trajectories.scene import Scenes
 
-__all__ = ["ETH_UCY_DT", "ETH_UCY_EXTRA", "ETH_UCY_FILES", "ETH_UCY_SCENES", "load_eth_ucy", "scene_files"]
+__all__ = [
+    "ETH_UCY_DT",
+    "ETH_UCY_EXTRA",
+    "ETH_UCY_FILES",
+    "ETH_UCY_SCENES",
+    "load_eth_files",
+    "load_eth_ucy",
+    "scene_files",
+]
 
 #: All files, in the order that defines ``group_id``.
 ETH_UCY_FILES: tuple[str, ...] = (
@@ -200,22 +209,53 @@ def load_eth_ucy(
         )
     files = scene_files(scene, split)
     folder = _find_dir(root)
-    tables = []
+    paths = []
     for name in files:
         path = folder / f"{name}.txt"
         if not path.is_file():
             raise FileNotFoundError(f"load_eth_ucy: {path} not found (scene {scene!r}, split {split!r})")
+        paths.append(path)
+    s = load_eth_files(paths, H=H, T=T, stride=stride, max_agents=max_agents)
+    s.meta.update({"scene": _ALIASES.get(scene, scene), "split": split, "files": files})
+    return s
+
+
+def load_eth_files(
+    paths: Sequence[str | os.PathLike],
+    H: int = 8,
+    T: int = 12,
+    stride: int = 1,
+    max_agents: int = 16,
+    dt: float = ETH_UCY_DT,
+) -> Scenes:
+    """Any files in the ETH/UCY layout (``frame ped_id x y``, frames 10 apart at 25 fps) as
+    :class:`Scenes`, one scene per file, laid out as :func:`load_eth_ucy` (which calls this).
+
+    ``group_id`` is the file's index in :data:`ETH_UCY_FILES` for the eight known names, else
+    ``len(ETH_UCY_FILES) +`` its position in ``paths``. ``dt`` other than 0.4 s resamples.
+    """
+    if H < 2 or T < 1:
+        raise ValueError(f"load_eth_ucy: expected H >= 2 and T >= 1, got H={H}, T={T}")
+    if stride < 1 or max_agents < 1:
+        raise ValueError(f"load_eth_ucy: expected stride >= 1 and max_agents >= 1, got {stride}, {max_agents}")
+    if not paths:
+        raise ValueError("load_eth_ucy: no file given")
+    tables = []
+    for i, p in enumerate(paths):
+        path = Path(p)
+        if not path.is_file():
+            raise FileNotFoundError(f"load_eth_ucy: {path} not found")
         table = _read(str(path), path.stat().st_mtime_ns).copy()
-        table["scene"] = ETH_UCY_FILES.index(name)
+        stem = path.stem
+        table["scene"] = ETH_UCY_FILES.index(stem) if stem in ETH_UCY_FILES else len(ETH_UCY_FILES) + i
         table["_file"] = str(path)
         tables.append(table)
-    source = str(folder / f"{files[0]}.txt") if len(files) == 1 else str(folder)
+    source = str(paths[0]) if len(paths) == 1 else str(Path(paths[0]).parent)
     try:
         s = tracks_to_scenes(
             pd.concat(tables, ignore_index=True), source,
             columns={"scene": "scene", "track": "ped_id", "time": "frame"}, time_scale=1.0 / ETH_UCY_FPS,
-            dt=ETH_UCY_DT, past=H, future=T, stride=stride, agents=max_agents, group_by="scene",
-            who="load_eth_ucy",
+            dt=dt, past=H, future=T, stride=stride, agents=max_agents, group_by="scene", who="load_eth_ucy",
         )
     except ValueError as e:
         raise ValueError(str(e).replace("load_tracks:", "load_eth_ucy:", 1)) from None
@@ -223,5 +263,5 @@ def load_eth_ucy(
     ped = torch.tensor([int(n) for n in s.meta["track_names"]], dtype=torch.long)[s.info["track"]]
     s.info.update({"ped_id": ped, "frame": frame})
     s.agent_names = None
-    s.meta.update({"source": "eth_ucy", "scene": _ALIASES.get(scene, scene), "split": split, "files": files})
+    s.meta.update({"source": "eth_ucy", "files": tuple(Path(p).stem for p in paths)})
     return s

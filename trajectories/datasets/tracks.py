@@ -508,7 +508,7 @@ def _resolve_dt(table: _Table, opts: _Options) -> tuple[float, np.ndarray, float
     typical = float(np.nanmedian(native))
     native = np.where(np.isfinite(native), native, typical)
     if opts.dt is not None:
-        return opts.dt, native, float(f"{typical * opts.time_scale:.9g}")
+        return opts.dt, native, float(f"{typical * opts.time_scale:.12g}")
     spread = np.abs(native - typical) > 1e-6 * typical
     if spread.any():
         i = int(np.argmax(spread))
@@ -560,7 +560,7 @@ def _to_scenes(table: _Table, cat: dict[str, np.ndarray], opts: _Options, dt: fl
     }
     out_meta = {
         "source": "tracks", "table": table.source, "columns": table.extra.get("columns", {}),
-        "dt": dt, "native_dt": native_dt, "frame_rate": 1.0 / native_dt if native_dt > 0 else float("nan"),
+        "dt": dt, "native_dt": native_dt, "frame_rate": float(f"{1.0 / native_dt:.9g}"),
         "past": opts.past, "future": opts.future, "stride": opts.stride, "agents": opts.agents,
         "target_types": sorted(opts.target_types) if opts.target_types else None, "min_speed": opts.min_speed,
         "group_by": opts.group_by, "scene_names": table.scene_names, "track_names": table.track_names,
