@@ -482,7 +482,7 @@ def train_denoiser(
                 opt.zero_grad()
                 value.backward()
                 opt.step()
-                total += float(value) * batch.B
+                total += float(value.detach()) * batch.B
                 count += batch.B
             if log is not None:
                 log({"epoch": epoch, "loss": total / count, "objective": loss})
