@@ -3,27 +3,42 @@
 ``u(x)`` = mean over future steps t of ``trace Cov[z_t]``, the covariance of the summaries
 ``z_i = S(f(x + eps_i))`` over the n smoothing draws (the smoothed predictor's variance, m^2).
 It is evaluated as a proxy by its Spearman correlation with the prediction error, the AUROC of
-telling attacked from clean inputs, and the coverage of Gaussian intervals built from the draws.
+telling attacked from clean inputs (with a confidence interval, and the verdict "no better than
+chance" where it contains 0.5), paired tests of clean against attacked versions of the same scenes
+(Wilcoxon signed-rank), and the coverage of intervals built from the *pooled base samples*
+(:func:`interval_coverage`; K-averaged summaries spread less by construction).
+:func:`evaluate_proxy` runs all of these on the draws of clean and attacked scenes.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 from scipy import stats
 from torch import Tensor
 
 __all__ = [
+    "MIN_PROXY_DRAWS",
     "AurocResult",
     "IntervalCoverage",
+    "PairedTest",
+    "ProxyEvaluation",
     "auroc_attacked_vs_clean",
+    "delong_interval",
+    "evaluate_proxy",
     "gaussian_interval_coverage",
+    "interval_coverage",
+    "paired_wilcoxon",
     "spearman_with_error",
     "variance_proxy",
 ]
+
+#: Fewest smoothing draws per scene for an evaluation of u (:func:`evaluate_proxy`).
+MIN_PROXY_DRAWS = 100
 
 
 def _numpy(x: np.ndarray | Tensor | Sequence[float]) -> np.ndarray:
@@ -80,10 +95,16 @@ def spearman_with_error(u: np.ndarray | Tensor, err: np.ndarray | Tensor):  # ->
 
 @dataclass(frozen=True)
 class AurocResult:
-    """AUROC of ``u`` for telling attacked (positive) from clean inputs.
+    """AUROC of ``u`` for telling attacked (positive) from clean inputs, with a confidence interval.
 
     ``auroc = U / (n_clean n_attacked) = P(u_attacked > u_clean) + P(tie) / 2``, with U the
-    Mann-Whitney statistic of the attacked sample; ``pvalue`` of the two-sided Mann-Whitney test.
+    Mann-Whitney statistic of the attacked sample (``statistic``). ``pvalue``: the two-sided
+    Mann-Whitney test for independent samples, or for ``paired`` samples (the clean and attacked
+    versions of the same scenes) the two-sided Wilcoxon signed-rank test of ``u_attacked - u_clean``
+    (``test`` names which). ``[ci_low, ci_high]``: a ``level`` confidence interval for the AUROC,
+    by ``ci_method`` ("delong": DeLong et al. 1988, normal approximation, clipped to [0, 1], for
+    independent samples; "bootstrap": scipy's percentile bootstrap over scenes, pairs kept together
+    when paired, seeded).
     """
 
     auroc: float
@@ -91,32 +112,244 @@ class AurocResult:
     pvalue: float
     n_clean: int
     n_attacked: int
+    ci_low: float = math.nan
+    ci_high: float = math.nan
+    level: float = 0.95
+    ci_method: str = "delong"
+    paired: bool = False
+    test: str = "mannwhitneyu"
+
+    @property
+    def contains_chance(self) -> bool:
+        """True where the interval contains 0.5 (or is undefined)."""
+        return not (self.ci_low > 0.5 or self.ci_high < 0.5)
+
+    @property
+    def verdict(self) -> str:
+        """One sentence on what the AUROC shows, stating the interval."""
+        head = f"AUROC {self.auroc:.2f} ({self.level:.0%} CI {self.ci_low:.2f} to {self.ci_high:.2f}, " \
+               f"{self.n_attacked} attacked vs {self.n_clean} clean)"
+        if self.contains_chance:
+            return f"{head}: the variance proxy is no better than chance at telling attacked from clean inputs."
+        if self.ci_low > 0.5:
+            return f"{head}: the variance proxy is better than chance at telling attacked from clean inputs."
+        return (f"{head}: worse than chance; u is lower on attacked inputs than on clean ones, so flagging "
+                f"high u does not detect these attacks.")
 
 
-def auroc_attacked_vs_clean(u_clean: np.ndarray | Tensor, u_attacked: np.ndarray | Tensor) -> AurocResult:
-    """AUROC of the proxy for attacked versus clean inputs via ``scipy.stats.mannwhitneyu`` (NaNs dropped)."""
+def delong_interval(u_clean: np.ndarray, u_attacked: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
+    """``(auroc, ci_low, ci_high)`` by DeLong's variance (independent samples; midranks for ties).
+
+    ``Var = s10 / n_attacked + s01 / n_clean`` with the structural components
+    ``V10_i = P(u_attacked_i > u_clean) + tie / 2`` and ``V01_j`` likewise (DeLong, DeLong and
+    Clarke-Pearson 1988); the interval ``auroc +- z_{(1 + level)/2} sqrt(Var)`` clipped to [0, 1].
+    """
+    c, a = np.asarray(u_clean, dtype=np.float64), np.asarray(u_attacked, dtype=np.float64)
+    m, n = a.size, c.size
+    r_all = stats.rankdata(np.concatenate([a, c]))
+    v10 = (r_all[:m] - stats.rankdata(a)) / n  # per attacked value: share of clean values below
+    v01 = 1.0 - (r_all[m:] - stats.rankdata(c)) / m  # per clean value: share of attacked values above
+    auc = float(v10.mean())
+    var = (v10.var(ddof=1) / m if m > 1 else 0.0) + (v01.var(ddof=1) / n if n > 1 else 0.0)
+    z = stats.norm.ppf((1 + level) / 2)
+    half = z * math.sqrt(max(var, 0.0))
+    return auc, max(0.0, auc - half), min(1.0, auc + half)
+
+
+def _auc_statistic(c: np.ndarray, a: np.ndarray, axis: int = -1) -> np.ndarray:
+    return stats.mannwhitneyu(a, c, axis=axis).statistic / (a.shape[axis] * c.shape[axis])
+
+
+def auroc_attacked_vs_clean(
+    u_clean: np.ndarray | Tensor,
+    u_attacked: np.ndarray | Tensor,
+    *,
+    paired: bool = False,
+    level: float = 0.95,
+    ci_method: Literal["delong", "bootstrap"] | None = None,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> AurocResult:
+    """AUROC of the proxy for attacked versus clean inputs (``scipy.stats.mannwhitneyu``), with a CI.
+
+    ``paired=True``: ``u_clean[i]`` and ``u_attacked[i]`` are the same scene (pairs with a NaN are
+    dropped; the p-value is then the Wilcoxon signed-rank test's and the interval a bootstrap over
+    scenes that keeps pairs together). Otherwise NaNs are dropped from each sample and the interval
+    is DeLong's (``ci_method`` overrides: "bootstrap" resamples each sample independently).
+    The bootstrap (``scipy.stats.bootstrap``, percentile, ``n_boot`` resamples) is seeded by ``seed``.
+    """
     c, a = _numpy(u_clean).reshape(-1), _numpy(u_attacked).reshape(-1)
-    c, a = c[np.isfinite(c)], a[np.isfinite(a)]
+    if not 0 < level < 1:
+        raise ValueError(f"auroc_attacked_vs_clean: expected level in (0, 1), got {level!r}")
+    if paired:
+        if c.shape != a.shape:
+            raise ValueError(f"auroc_attacked_vs_clean: paired samples need the same shape [B], got {c.shape} "
+                             f"and {a.shape}")
+        keep = np.isfinite(c) & np.isfinite(a)
+        c, a = c[keep], a[keep]
+    else:
+        c, a = c[np.isfinite(c)], a[np.isfinite(a)]
     if c.size == 0 or a.size == 0:
         raise ValueError(f"auroc_attacked_vs_clean: expected finite values in both samples, got {c.size} and {a.size}")
+    method = ci_method or ("bootstrap" if paired else "delong")
+    if method not in ("delong", "bootstrap"):
+        raise ValueError(f"auroc_attacked_vs_clean: ci_method must be 'delong' or 'bootstrap', got {ci_method!r}")
     res = stats.mannwhitneyu(a, c, alternative="two-sided")
-    return AurocResult(float(res.statistic) / (a.size * c.size), float(res.statistic), float(res.pvalue),
-                       int(c.size), int(a.size))
+    auc = float(res.statistic) / (a.size * c.size)
+    pvalue, test = float(res.pvalue), "mannwhitneyu"
+    if paired:
+        pvalue, test = _wilcoxon_p(a - c), "wilcoxon"
+    if method == "delong":
+        _, lo, hi = delong_interval(c, a, level)
+    elif min(a.size, c.size) < 2 or np.all(np.concatenate([a, c]) == a[0]):
+        lo = hi = auc  # nothing to resample
+    else:
+        boot = stats.bootstrap((c, a), _auc_statistic, n_resamples=int(n_boot), paired=paired, vectorized=True,
+                               confidence_level=level, method="percentile", rng=np.random.default_rng(seed))
+        lo, hi = float(boot.confidence_interval.low), float(boot.confidence_interval.high)
+    return AurocResult(auc, float(res.statistic), pvalue, int(c.size), int(a.size), float(lo), float(hi),
+                       float(level), method, bool(paired), test)
+
+
+def _wilcoxon_p(diff: np.ndarray) -> float:
+    if not np.any(diff != 0):
+        return 1.0
+    return float(stats.wilcoxon(diff).pvalue)
+
+
+@dataclass(frozen=True)
+class PairedTest:
+    """Wilcoxon signed-rank test of ``attacked - clean`` over scenes (the two versions of a scene are paired).
+
+    ``n``: pairs used (both finite); ``n_zero``: pairs with no difference (dropped by the test,
+    ``zero_method="wilcox"``); ``median_difference``, ``mean_difference`` and its standard error
+    ``se_difference = std / sqrt(n)``; ``statistic`` and ``pvalue`` from ``scipy.stats.wilcoxon``
+    (``alternative`` as given; pvalue 1 when every difference is zero).
+    """
+
+    statistic: float
+    pvalue: float
+    n: int
+    n_zero: int
+    median_difference: float
+    mean_difference: float
+    se_difference: float
+    alternative: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def paired_wilcoxon(
+    clean: np.ndarray | Tensor,
+    attacked: np.ndarray | Tensor,
+    alternative: Literal["two-sided", "greater", "less"] = "two-sided",
+) -> PairedTest:
+    """Paired test of a per-scene quantity (u, an error) on clean versus attacked versions of the scenes.
+
+    ``clean`` and ``attacked`` [B] (NaN pairs dropped); ``alternative="greater"`` tests whether the
+    attacked values tend to be larger. Raises ValueError on shape mismatch or fewer than 2 pairs.
+    """
+    c, a = _numpy(clean).reshape(-1), _numpy(attacked).reshape(-1)
+    if c.shape != a.shape:
+        raise ValueError(f"paired_wilcoxon: expected clean and attacked of the same shape [B], got {c.shape} "
+                         f"and {a.shape}")
+    keep = np.isfinite(c) & np.isfinite(a)
+    if keep.sum() < 2:
+        raise ValueError(f"paired_wilcoxon: expected at least 2 finite pairs, got {int(keep.sum())}")
+    d = a[keep] - c[keep]
+    if np.any(d != 0):
+        res = stats.wilcoxon(d, alternative=alternative)
+        stat, p = float(res.statistic), float(res.pvalue)
+    else:
+        stat, p = 0.0, 1.0
+    return PairedTest(stat, p, int(d.size), int((d == 0).sum()), float(np.median(d)), float(d.mean()),
+                      float(d.std(ddof=1) / math.sqrt(d.size)), alternative)
 
 
 @dataclass(frozen=True)
 class IntervalCoverage:
-    """Coverage of per-coordinate Gaussian intervals ``mean +- Phi^-1((1 + level) / 2) std``.
+    """Coverage of per-coordinate intervals built from the draws.
 
     ``coverage[l]``: share of observed (scene, step, coordinate) values of the truth inside the
     interval at ``levels[l]``; ``per_scene [B, L]`` likewise per scene (NaN without observed steps);
-    ``count``: the number of observed values.
+    ``count``: the number of observed values. ``se [L]``: standard error of the scene mean of
+    ``per_scene`` (values within a scene are correlated, scenes are not); ``method``: "gaussian"
+    (``mean +- Phi^-1((1 + level) / 2) std``) or "quantile" (the central empirical interval);
+    ``samples``: draws per scene the intervals were built from; ``source``: "pool" (n * K base
+    samples), "mean" (K-averaged summaries) or "summaries" (given [B, n, T, 2]).
     """
 
     levels: np.ndarray
     coverage: np.ndarray
     per_scene: np.ndarray
     count: int
+    se: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    method: str = "gaussian"
+    samples: int = 0
+    source: str = ""
+
+
+def _coverage(inside: np.ndarray, observed: np.ndarray, lv: np.ndarray, method: str, samples: int,
+              source: str) -> IntervalCoverage:
+    """inside [L, B, T, 2], observed [B, T, 2] -> IntervalCoverage."""
+    inside = inside & observed[None]
+    count_b = observed.sum(axis=(1, 2))  # [B]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_scene = (inside.sum(axis=(2, 3)) / count_b[None]).T  # [B, L]
+    per_scene = np.where(count_b[:, None] > 0, per_scene, np.nan)
+    total = int(observed.sum())
+    coverage = inside.sum(axis=(1, 2, 3)) / max(total, 1) if total else np.full(lv.shape, np.nan)
+    ok = per_scene[np.isfinite(per_scene[:, 0])]
+    se = ok.std(axis=0, ddof=1) / math.sqrt(ok.shape[0]) if ok.shape[0] > 1 else np.full(lv.shape, np.nan)
+    return IntervalCoverage(lv, np.asarray(coverage, dtype=np.float64), per_scene, total, se, method, samples, source)
+
+
+def _levels(levels: Sequence[float], where: str) -> np.ndarray:
+    lv = np.asarray(levels, dtype=np.float64).reshape(-1)
+    if lv.size == 0 or np.any((lv <= 0) | (lv >= 1)):
+        raise ValueError(f"{where}: expected levels in (0, 1), got {list(levels)}")
+    return lv
+
+
+def interval_coverage(
+    draws: np.ndarray | Tensor,
+    truth: np.ndarray | Tensor,
+    levels: Sequence[float] = (0.5, 0.9, 0.95),
+    method: Literal["quantile", "gaussian"] = "quantile",
+) -> IntervalCoverage:
+    """Coverage of intervals from the *pooled base samples*: ``draws`` [B, n, K, T, 2] are the raw
+    base-model outputs on n noisy inputs (``SmoothedPredictor.draws``); all n * K samples of a scene
+    are pooled, and per step and coordinate the interval is the central empirical ``level``
+    interval (``method="quantile"``, ``numpy.quantile`` at ``(1 -+ level) / 2``) or the Gaussian one.
+    ``truth`` [B, T, 2] (NaN = missing, left out). A calibrated predictive distribution covers about
+    ``level``. K-averaged summaries [B, n, T, 2] are refused: their spread is smaller by construction
+    (pass one-sample draws as [B, n, 1, T, 2]).
+    """
+    z = _numpy(draws)
+    if z.ndim != 5:
+        raise ValueError(
+            f"interval_coverage: expected raw base draws [B, n, K, T, 2], got shape {z.shape}; K-averaged "
+            f"summaries spread less than the predictive distribution (one-sample draws: [B, n, 1, T, 2])"
+        )
+    zz = _summaries(z, "pool", "interval_coverage")  # [B, n*K, T, 2]
+    y = _numpy(truth)
+    if y.shape != (zz.shape[0],) + zz.shape[2:]:
+        raise ValueError(f"interval_coverage: expected truth [B={zz.shape[0]}, T={zz.shape[2]}, 2], got {y.shape}")
+    lv = _levels(levels, "interval_coverage")
+    if method == "quantile":
+        lo = np.quantile(zz, (1 - lv) / 2, axis=1)  # [L, B, T, 2]
+        hi = np.quantile(zz, (1 + lv) / 2, axis=1)
+        with np.errstate(invalid="ignore"):
+            inside = (y[None] >= lo) & (y[None] <= hi)
+    elif method == "gaussian":
+        mean, std = zz.mean(axis=1), zz.std(axis=1, ddof=1)
+        half = stats.norm.ppf((1 + lv) / 2)[:, None, None, None] * std[None]
+        with np.errstate(invalid="ignore"):
+            inside = np.abs(y - mean)[None] <= half
+    else:
+        raise ValueError(f"interval_coverage: method must be 'quantile' or 'gaussian', got {method!r}")
+    return _coverage(inside, np.isfinite(y), lv, method, zz.shape[1], "pool")
 
 
 def gaussian_interval_coverage(
@@ -130,6 +363,8 @@ def gaussian_interval_coverage(
     Per scene, step and coordinate: the sample mean and standard deviation (ddof = 1) of the n
     draws give the interval ``mean +- Phi^-1((1 + level) / 2) std``; ``truth`` [B, T, 2] (NaN =
     missing, left out) is checked against it. A calibrated proxy covers about ``level``.
+    With ``summary="mean"`` the spread is that of K-averaged summaries, smaller than the
+    predictive distribution's by construction; :func:`interval_coverage` pools the base samples.
     """
     zz = _summaries(z, summary, "gaussian_interval_coverage")
     y = _numpy(truth)
@@ -137,17 +372,112 @@ def gaussian_interval_coverage(
         raise ValueError(
             f"gaussian_interval_coverage: expected truth [B={zz.shape[0]}, T={zz.shape[2]}, 2], got {y.shape}"
         )
-    lv = np.asarray(levels, dtype=np.float64).reshape(-1)
-    if lv.size == 0 or np.any((lv <= 0) | (lv >= 1)):
-        raise ValueError(f"gaussian_interval_coverage: expected levels in (0, 1), got {list(levels)}")
+    lv = _levels(levels, "gaussian_interval_coverage")
     mean, std = zz.mean(axis=1), zz.std(axis=1, ddof=1)  # [B, T, 2]
     half = stats.norm.ppf((1 + lv) / 2)[:, None, None, None] * std[None]  # [L, B, T, 2]
-    observed = np.isfinite(y)
-    inside = (np.abs(y - mean)[None] <= half) & observed[None]  # [L, B, T, 2]
-    count_b = observed.sum(axis=(1, 2))  # [B]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        per_scene = (inside.sum(axis=(2, 3)) / count_b[None]).T  # [B, L]
-    per_scene = np.where(count_b[:, None] > 0, per_scene, np.nan)
-    total = int(observed.sum())
-    coverage = inside.sum(axis=(1, 2, 3)) / max(total, 1) if total else np.full(lv.shape, np.nan)
-    return IntervalCoverage(lv, np.asarray(coverage, dtype=np.float64), per_scene, total)
+    with np.errstate(invalid="ignore"):
+        inside = np.abs(y - mean)[None] <= half  # [L, B, T, 2]
+    source = summary if _numpy(z).ndim == 5 else "summaries"
+    return _coverage(inside, np.isfinite(y), lv, "gaussian", zz.shape[1], source)
+
+
+# ------------------------------------------------------------------------------- the evaluation
+@dataclass
+class ProxyEvaluation:
+    """The variance proxy evaluated on clean and attacked versions of the same B scenes.
+
+    ``u_clean``, ``u_attacked`` [B] (m^2); ``spearman_clean`` / ``spearman_attacked``: scipy results
+    of u against the error; ``auroc``: paired AUROC with a bootstrap CI (:class:`AurocResult`);
+    ``u_test``, ``error_test``: paired Wilcoxon tests of attacked against clean (u, error);
+    ``coverage_clean`` / ``coverage_attacked``: pooled-sample interval coverage (:func:`interval_coverage`).
+    """
+
+    u_clean: np.ndarray
+    u_attacked: np.ndarray
+    spearman_clean: Any
+    spearman_attacked: Any
+    auroc: AurocResult
+    u_test: PairedTest
+    error_test: PairedTest
+    coverage_clean: IntervalCoverage
+    coverage_attacked: IntervalCoverage
+    n_draws: int
+
+    def findings(self) -> list[str]:
+        """Plain sentences on what the numbers show, each stating the numbers it rests on."""
+        out = [self.auroc.verdict]
+        t = self.u_test
+        direction = "higher" if t.median_difference > 0 else "lower" if t.median_difference < 0 else "unchanged"
+        out.append(f"Paired over {t.n} scenes, u is {direction} on attacked inputs (median difference "
+                   f"{t.median_difference:.3g} m^2, Wilcoxon p = {t.pvalue:.3g}).")
+        for name, res in (("clean", self.spearman_clean), ("attacked", self.spearman_attacked)):
+            out.append(f"Spearman correlation of u with the error on {name} inputs: {res.statistic:.2f} "
+                       f"(p = {res.pvalue:.3g}).")
+        for name, cov in (("clean", self.coverage_clean), ("attacked", self.coverage_attacked)):
+            parts = ", ".join(f"{lv:.0%} intervals cover {c:.1%} (s.e. {s:.1%})"
+                              for lv, c, s in zip(cov.levels, cov.coverage, cov.se))
+            out.append(f"Intervals from the {cov.samples} pooled base samples per scene, {name} inputs: {parts}.")
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        a = self.auroc
+        return {
+            "n_scenes": int(self.u_clean.size), "n_draws": self.n_draws,
+            "auroc": {"auroc": a.auroc, "ci": [a.ci_low, a.ci_high], "level": a.level, "ci_method": a.ci_method,
+                      "pvalue": a.pvalue, "test": a.test, "verdict": a.verdict},
+            "u_test": self.u_test.to_dict(), "error_test": self.error_test.to_dict(),
+            "spearman_clean": [float(self.spearman_clean.statistic), float(self.spearman_clean.pvalue)],
+            "spearman_attacked": [float(self.spearman_attacked.statistic), float(self.spearman_attacked.pvalue)],
+            "coverage_clean": dict(zip([f"{lv:g}" for lv in self.coverage_clean.levels],
+                                       self.coverage_clean.coverage.tolist())),
+            "coverage_attacked": dict(zip([f"{lv:g}" for lv in self.coverage_attacked.levels],
+                                          self.coverage_attacked.coverage.tolist())),
+            "findings": self.findings(),
+        }
+
+
+def evaluate_proxy(
+    draws_clean: np.ndarray | Tensor,
+    draws_attacked: np.ndarray | Tensor,
+    truth: np.ndarray | Tensor,
+    error_clean: np.ndarray | Tensor,
+    error_attacked: np.ndarray | Tensor,
+    *,
+    truth_attacked: np.ndarray | Tensor | None = None,
+    levels: Sequence[float] = (0.5, 0.9, 0.95),
+    level: float = 0.95,
+    seed: int = 0,
+    n_boot: int = 2000,
+    min_draws: int = MIN_PROXY_DRAWS,
+) -> ProxyEvaluation:
+    """Evaluate u honestly on the raw draws [B, n, K, T, 2] of the clean and attacked versions of B scenes.
+
+    u from the K-averaged summaries (DESIGN 7); the AUROC paired (bootstrap CI over scenes, seeded);
+    Wilcoxon signed-rank tests of u and of the error (``error_clean`` / ``error_attacked`` [B], e.g.
+    ADE) attacked against clean; interval coverage from the pooled base samples against ``truth``
+    [B, T, 2] (``truth_attacked``: the attacked scenes' future when the attack moved it).
+    Raises ValueError when fewer than ``min_draws`` draws per scene are given.
+    """
+    dc, da = _numpy(draws_clean), _numpy(draws_attacked)
+    for name, d in (("draws_clean", dc), ("draws_attacked", da)):
+        if d.ndim != 5:
+            raise ValueError(f"evaluate_proxy: expected {name} as raw draws [B, n, K, T, 2], got shape {d.shape}")
+        if d.shape[1] < min_draws:
+            raise ValueError(f"evaluate_proxy: {name} has n={d.shape[1]} draws per scene; at least "
+                             f"{min_draws} are needed for u")
+    if dc.shape[0] != da.shape[0]:
+        raise ValueError(f"evaluate_proxy: expected the same B scenes clean and attacked, got {dc.shape[0]} "
+                         f"and {da.shape[0]}")
+    u_c, u_a = variance_proxy(dc), variance_proxy(da)
+    return ProxyEvaluation(
+        u_clean=u_c,
+        u_attacked=u_a,
+        spearman_clean=spearman_with_error(u_c, error_clean),
+        spearman_attacked=spearman_with_error(u_a, error_attacked),
+        auroc=auroc_attacked_vs_clean(u_c, u_a, paired=True, level=level, n_boot=n_boot, seed=seed),
+        u_test=paired_wilcoxon(u_c, u_a),
+        error_test=paired_wilcoxon(error_clean, error_attacked),
+        coverage_clean=interval_coverage(dc, truth, levels),
+        coverage_attacked=interval_coverage(da, truth if truth_attacked is None else truth_attacked, levels),
+        n_draws=int(dc.shape[1]),
+    )

@@ -99,3 +99,119 @@ def test_proxy_from_certificate_draws() -> None:
                          generator=torch.Generator().manual_seed(0))
     u = variance_proxy(z)
     assert u.shape == (2,) and np.all(u > 0)
+
+
+# ------------------------------------------------------------------ honest evaluation (DESIGN 7, issue 12)
+from certify.uncertainty import (  # noqa: E402
+    delong_interval,
+    evaluate_proxy,
+    interval_coverage,
+    paired_wilcoxon,
+)
+
+
+def test_delong_matches_the_structural_components_by_brute_force() -> None:
+    rng = np.random.default_rng(4)
+    c, a = rng.normal(size=30).round(1), (rng.normal(size=25) + 0.7).round(1)
+    psi = (a[:, None] > c[None]) + 0.5 * (a[:, None] == c[None])  # [n_a, n_c]
+    v10, v01 = psi.mean(axis=1), psi.mean(axis=0)
+    se = math.sqrt(v10.var(ddof=1) / a.size + v01.var(ddof=1) / c.size)
+    auc, lo, hi = delong_interval(c, a)
+    assert auc == pytest.approx(psi.mean())
+    assert (lo, hi) == pytest.approx((auc - 1.959964 * se, auc + 1.959964 * se), abs=1e-5)
+
+
+def test_auroc_intervals_cover_the_true_auroc() -> None:
+    """95% intervals (DeLong unpaired, bootstrap paired) contain the true AUROC in >= 95% - 3 s.e. of repeats."""
+    rng = np.random.default_rng(5)
+    reps, n, d = 300, 80, 0.6
+    true_auc = stats.norm.cdf(d / 2)  # u = s + e (var 2 each), attacked shifted by d: P(u_a > u_c') = Phi(d / 2)
+    hits_delong = hits_boot = 0
+    for i in range(reps):
+        s = rng.normal(size=n)
+        clean, attacked = s + rng.normal(size=n), s + d + rng.normal(size=n)
+        r = auroc_attacked_vs_clean(clean, rng.normal(size=n) * math.sqrt(2) + d)  # independent samples
+        hits_delong += r.ci_low <= true_auc <= r.ci_high
+        rp = auroc_attacked_vs_clean(clean, attacked, paired=True, n_boot=400, seed=i)
+        hits_boot += rp.ci_low <= true_auc <= rp.ci_high
+        assert rp.test == "wilcoxon" and rp.ci_method == "bootstrap"
+    limit = 0.95 - 3 * math.sqrt(0.95 * 0.05 / reps)
+    assert hits_delong / reps >= limit
+    assert hits_boot / reps >= limit - 0.01  # percentile bootstrap: about 1 point below nominal at n = 80
+    assert hits_delong / reps <= 0.995 and hits_boot / reps <= 0.995  # not vacuous
+
+
+def test_auroc_verdict_wording() -> None:
+    rng = np.random.default_rng(6)
+    s = rng.normal(size=200)
+    same = auroc_attacked_vs_clean(s + rng.normal(size=200), s + rng.normal(size=200), paired=True)
+    assert same.contains_chance and "no better than chance" in same.verdict
+    assert f"{same.auroc:.2f}" in same.verdict and f"{same.ci_low:.2f}" in same.verdict
+    better = auroc_attacked_vs_clean(s, s + 2 + rng.normal(size=200), paired=True)
+    assert better.ci_low > 0.5 and "better than chance" in better.verdict
+    assert "no better than chance" not in better.verdict
+    worse = auroc_attacked_vs_clean(s + 2, s + rng.normal(size=200) * 0.1)
+    assert worse.ci_high < 0.5 and "worse than chance" in worse.verdict
+    assert "no better than chance" not in worse.verdict
+    with pytest.raises(ValueError, match="same shape"):
+        auroc_attacked_vs_clean(s, s[:10], paired=True)
+
+
+def test_paired_wilcoxon_against_scipy_and_independent_tests() -> None:
+    rng = np.random.default_rng(7)
+    s = rng.normal(size=40) * 3  # large scene effect: an independent-sample test misses the shift
+    clean, attacked = s + 0.1 * rng.normal(size=40), s + 0.3 + 0.1 * rng.normal(size=40)
+    attacked[3] = np.nan
+    res = paired_wilcoxon(clean, attacked, alternative="greater")
+    keep = np.isfinite(attacked)
+    ref = stats.wilcoxon(attacked[keep] - clean[keep], alternative="greater")
+    assert res.n == 39 and res.pvalue == pytest.approx(ref.pvalue) and res.statistic == pytest.approx(ref.statistic)
+    assert res.pvalue < 1e-6 and stats.mannwhitneyu(attacked[keep], clean[keep]).pvalue > 0.05
+    assert res.mean_difference == pytest.approx(np.mean(attacked[keep] - clean[keep]))
+    assert paired_wilcoxon(clean, clean).pvalue == 1.0
+    with pytest.raises(ValueError, match="shape"):
+        paired_wilcoxon(clean, attacked[:5])
+
+
+def _predictive_draws(rng: np.random.Generator, B: int, n: int, K: int, T: int) -> tuple[np.ndarray, np.ndarray]:
+    """Base samples = mean + input-noise effect (sd 0.3) + the model's own spread (sd 1): the pooled
+    samples have the predictive law of the truth, the K-averaged summaries a much narrower one."""
+    mu = rng.normal(size=(B, 1, 1, T, 2)) * 3
+    draws = mu + 0.3 * rng.normal(size=(B, n, 1, T, 2)) + rng.normal(size=(B, n, K, T, 2))
+    truth = (mu[:, 0, 0] + 0.3 * rng.normal(size=(B, T, 2)) + rng.normal(size=(B, T, 2)))
+    return draws, truth
+
+
+def test_interval_coverage_pools_the_base_samples() -> None:
+    rng = np.random.default_rng(8)
+    draws, truth = _predictive_draws(rng, 300, 40, 10, 4)
+    truth[0, 1] = np.nan
+    for method in ("quantile", "gaussian"):
+        res = interval_coverage(draws, truth, method=method)
+        assert res.samples == 400 and res.source == "pool" and res.count == 300 * 4 * 2 - 2
+        for lv, cov, se in zip(res.levels, res.coverage, res.se):
+            assert abs(cov - lv) <= 3 * se + 0.01  # 0.01: finite-sample width of the intervals
+    summaries = gaussian_interval_coverage(draws, truth)  # K-averaged: too narrow
+    assert np.all(summaries.coverage < summaries.levels - 0.25) and summaries.source == "mean"
+    with pytest.raises(ValueError, match="K-averaged"):
+        interval_coverage(draws.mean(axis=2), truth)
+
+
+def test_evaluate_proxy_findings_state_the_numbers() -> None:
+    rng = np.random.default_rng(9)
+    B, n, K, T = 60, 120, 2, 3
+    clean, truth = _predictive_draws(rng, B, n, K, T)
+    attacked = clean + rng.normal(size=(B, 1, 1, 1, 1))  # shifted, same spread: u carries no signal
+    err_c = np.linalg.norm(clean.mean(axis=(1, 2)) - truth, axis=-1).mean(axis=-1)
+    err_a = np.linalg.norm(attacked.mean(axis=(1, 2)) - truth, axis=-1).mean(axis=-1)
+    ev = evaluate_proxy(clean, attacked, truth, err_c, err_a, n_boot=300)
+    np.testing.assert_allclose(ev.u_clean, variance_proxy(clean))
+    assert ev.auroc.paired and ev.auroc.contains_chance
+    findings = ev.findings()
+    assert "no better than chance" in findings[0] and f"{ev.auroc.auroc:.2f}" in findings[0]
+    assert f"p = {ev.u_test.pvalue:.3g}" in findings[1]
+    assert f"{ev.spearman_clean.statistic:.2f}" in findings[2]
+    assert f"{ev.coverage_clean.coverage[1]:.1%}" in findings[4]
+    assert ev.to_dict()["findings"] == findings and ev.error_test.mean_difference > 0
+    with pytest.raises(ValueError, match="at least 100"):
+        evaluate_proxy(clean[:, :50], attacked[:, :50], truth, err_c, err_a)
