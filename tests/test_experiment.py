@@ -144,7 +144,10 @@ def test_interrupted_run_resumes_to_the_same_results(smoke: dict, tmp_path: Path
     first = run_experiment("smoke", out, progress=False, max_cells=7)  # stop after 7 cells
     assert first["cells_computed"] == 7 and first["trained"] == 0
     assert len(read_results(out / "results.csv")) == 7
-    # a kill in the middle of writing a row, and a lost attack chunk
+    # a kill in the middle of writing a row (results.jsonl is the store; results.csv is derived from
+    # it and rewritten whole), and a lost attack chunk
+    with open(out / "results.jsonl", "a") as fh:
+        fh.write('{"protocol":"adaptive","model":"cvae","smoothing":"pos","sigma":0.5,"ap')
     with open(out / "results.csv", "a") as fh:
         fh.write("adaptive,cvae,pos,0.5,ev")
     chunks = sorted((out / "attacks").rglob("*.npz"))

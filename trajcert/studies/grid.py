@@ -25,11 +25,15 @@ use it), and one noisy-trained model per (smoothing, sigma) for the "train & eva
 * ``OUT/models/<model>-<tag>/``: checkpoints (``save_checkpoint``/``load_checkpoint``);
 * ``OUT/attacks/<model>/<attacked>/d<d_max>/<start>.npz``: perturbed target pasts per chunk of
   scenes (``allow_pickle=False``);
-* ``OUT/results.csv``: one row per cell, appended and flushed as computed; a resumed run skips
-  cells already there;
-* ``OUT/table_{transfer,adaptive}.{md,tex}``: the two tables, rewritten after every cell;
+* ``OUT/results.jsonl``: one sealed JSON line per cell (:class:`trajcert.store.JsonlRun`),
+  appended and fsynced as computed; a resumed run skips cells already there;
+* ``OUT/results.csv`` and ``OUT/table_{transfer,adaptive}.{md,tex}``: the rows and the two
+  tables, rewritten atomically after every cell;
 * ``OUT/config.toml``: the exact resolved config (a resumed run must match it);
-* ``OUT/log.txt``: one timestamped line per stage (training, attacks, cells).
+* ``OUT/log.txt``: one timestamped line per stage (training, attacks, cells);
+* ``OUT/manifest.jsonl``: the run's fingerprint (the config and the data's hash) and every file
+  the run wrote (:class:`trajcert.store.RunDir`); ``--resume`` continues only the same run, and
+  ``--force`` deletes only the listed files.
 
 Every random stream is a ``torch.Generator`` seeded with ``trajcert.seeds.derive_seed(config seed, cell identity)``
 (not from the order of computation), so an interrupted and resumed run gives the same numbers as
@@ -41,12 +45,10 @@ same smoothing noise and base-model samples are drawn on the clean and on the at
 from __future__ import annotations
 
 import csv
-import dataclasses
 import inspect
 import io
 import math
 import os
-import shutil
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -61,6 +63,7 @@ from torch import Tensor
 from trajcert import config
 from trajcert.config import Bool, ConfigError, Float, FreeTable, Int, List, OneOf, Str, Table
 from trajcert.seeds import derive_seed, generator
+from trajcert.store import RunDir, encode, scenes_hash
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -78,6 +81,7 @@ __all__ = [
     "dump_toml",
     "load_config",
     "read_results",
+    "results_csv",
     "render_table",
     "resolve_config",
     "run_experiment",
@@ -343,41 +347,39 @@ def _row_key(row: dict) -> tuple[str, ...]:
             repr(float(row["d_max"])))
 
 
-def read_results(path: str | os.PathLike, repair: bool = False) -> list[dict]:
-    """Rows of ``results.csv`` with numbers parsed (``sigma`` None for no smoothing).
+def read_results(path: str | os.PathLike) -> list[dict]:
+    """Rows of ``results.csv`` with numbers parsed (``sigma`` None for no smoothing); [] when absent.
 
-    A run killed while writing may leave a partial last line; it is dropped (and, with
-    ``repair=True``, the file is rewritten without it).
+    The file is written atomically from ``results.jsonl`` after every cell, so it is always
+    complete: a malformed line is an :class:`ExperimentError` naming the file and the line.
     """
     path = Path(path)
     if not path.exists():
         return []
-    text = path.read_text()
-    rows, good_lines = [], []
-    lines = text.splitlines(keepends=True)
+    lines = path.read_text().splitlines(keepends=True)
     if not lines or lines[0].strip() != ",".join(RESULT_FIELDS):
-        if repair and text.strip():
-            raise ExperimentError(f"{path}: unexpected header; expected {','.join(RESULT_FIELDS)}")
-        return []
-    for line in lines[1:]:
-        if not line.endswith("\n"):
-            continue  # partial write
+        raise ExperimentError(f"{path}: unexpected header; expected {','.join(RESULT_FIELDS)}")
+    rows = []
+    for number, line in enumerate(lines[1:], start=2):
         values = next(csv.reader([line]), [])
-        if len(values) != len(RESULT_FIELDS):
-            continue
+        if not line.endswith("\n") or len(values) != len(RESULT_FIELDS):
+            raise ExperimentError(f"{path}, line {number}: expected {len(RESULT_FIELDS)} fields and a newline; "
+                                  "the file was changed (rerun the experiment with --resume to rewrite it)")
         row = dict(zip(RESULT_FIELDS, values))
         try:
             for k in _FLOAT_FIELDS:
                 row[k] = None if row[k] == "" else float(row[k])
             for k in _INT_FIELDS:
                 row[k] = int(row[k])
-        except ValueError:
-            continue
+        except ValueError as err:
+            raise ExperimentError(f"{path}, line {number}: {err}") from None
         rows.append(row)
-        good_lines.append(line)
-    if repair and len(good_lines) != len(lines) - 1:
-        path.write_text(lines[0] + "".join(good_lines))
     return rows
+
+
+def results_csv(rows: list[dict]) -> str:
+    """The text of ``results.csv``: the header and one line per row."""
+    return ",".join(RESULT_FIELDS) + "\n" + "".join(_format_csv_row(r) for r in rows)
 
 
 def _format_csv_row(row: dict) -> str:
@@ -472,21 +474,25 @@ def _tex_escape(s: str) -> str:
 
 
 # ---------------------------------------------------------------------------- the runner
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+#: files an experiment writes at the top of OUT; a folder holding any of them without a manifest is
+#: refused unless --force
+EXPERIMENT_OUTPUTS = ("results.jsonl", "results.csv", "config.toml", "log.txt", "table_transfer.md",
+                      "table_adaptive.md", "table_transfer.tex", "table_adaptive.tex")
 
 
 class Experiment:
     """The grid runner. ``Experiment(config, out).run()`` computes every missing cell.
 
-    ``config``: a resolved config (:func:`load_config`). ``out``: the output folder (created).
-    ``resume=False`` deletes this runner's own artefacts in ``out`` (results, tables, config,
-    model and attack caches, log) before starting. ``progress``: tqdm bars per stage.
+    ``config``: a resolved config (:func:`load_config`). ``out``: the output folder (created), a
+    :class:`trajcert.store.RunDir` whose fingerprint is the config and the data's hash.
+    ``resume`` (default): continue the run in ``out`` when it has the same fingerprint
+    (:class:`trajcert.store.RunMismatchError` naming the keys otherwise; an empty ``out`` starts
+    fresh); ``resume=False``: refuse a folder holding a run unless ``force``, which deletes the
+    files that run wrote (and nothing else). ``progress``: tqdm bars per stage. The folder is
+    locked until :meth:`close` (``with Experiment(...) as ex``).
     """
 
-    def __init__(self, config: dict, out: str | os.PathLike, *, resume: bool = True,
+    def __init__(self, config: dict, out: str | os.PathLike, *, resume: bool = True, force: bool = False,
                  progress: bool = True) -> None:
         self.config = resolve_config(config)
         self.out = Path(out)
@@ -498,40 +504,55 @@ class Experiment:
         self._attacks: dict[tuple[str, str, float], dict[str, np.ndarray]] = {}
         self._data: tuple[Any, Any] | None = None
         self._a_max: float | None = None
-        self._prepare(resume)
+        self._prepare(resume, force)
 
     # ------------------------------------------------------------------ output folder
-    def _prepare(self, resume: bool) -> None:
-        self.out.mkdir(parents=True, exist_ok=True)
+    def _prepare(self, resume: bool, force: bool) -> None:
         cfg_path = self.out / "config.toml"
-        if not resume:
-            for name in ("results.csv", "config.toml", "log.txt", "table_transfer.md", "table_adaptive.md",
-                         "table_transfer.tex", "table_adaptive.tex"):
-                (self.out / name).unlink(missing_ok=True)
-            for name in ("models", "attacks"):
-                shutil.rmtree(self.out / name, ignore_errors=True)
-        if cfg_path.exists():
+        if resume and not force and cfg_path.is_file():  # the clearest message: the config's own keys
             try:
                 previous = resolve_config(tomllib.loads(cfg_path.read_text()))
             except (tomllib.TOMLDecodeError, ExperimentError) as exc:
                 raise ExperimentError(f"{cfg_path} is not a valid experiment config ({exc}); "
-                                      "use --no-resume or another --out") from None
+                                      "use --force to replace the run, or another --out") from None
             diff = config.diff(previous, self.config)
             if diff:
                 raise ExperimentError(
                     f"{self.out} holds a run with a different config (first differences: "
-                    f"{'; '.join(diff[:5])}); use --no-resume to start over or another --out"
+                    f"{'; '.join(diff[:5])}); use --force to replace it, or another --out"
                 )
-        else:
-            _atomic_write(cfg_path, dump_toml(self.config))
+        train, test, self._all = _load_data(self.config)
+        self._data = (train, test)
+        fp = {"command": "experiment", "config": self.config,
+              "data": {"train_sha256": scenes_hash(train), "test_sha256": scenes_hash(test)}}
+        self.run_dir = RunDir(self.out, fp, kind="experiment", resume=resume, force=force,
+                              outputs=EXPERIMENT_OUTPUTS)
+        try:
+            self.run_dir.write_text("config.toml", dump_toml(self.config))
+            self.results = self.run_dir.jsonl("results.jsonl", kind="experiment-results")
+        except BaseException:
+            self.run_dir.abort()
+            raise
         self.results_path = self.out / "results.csv"
-        self.rows = read_results(self.results_path, repair=True)
-        if not self.results_path.exists() or not self.results_path.read_text().strip():
-            self.results_path.write_text(",".join(RESULT_FIELDS) + "\n")
+        self.rows = [dict(r) for r in self.results.records]
+        self.log(f"data {self.config['data']['name']} split={self.config['data']['split']}: "
+                 f"{train.B} training scenes, {test.B} evaluation scenes")
+
+    def close(self) -> None:
+        """Close the results file and release the folder's lock."""
+        if getattr(self, "run_dir", None) is not None:
+            self.results.close()
+            self.run_dir.close()
+            self.run_dir = None
+
+    def __enter__(self) -> Experiment:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def log(self, message: str) -> None:
-        with open(self.out / "log.txt", "a") as fh:
-            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
+        self.run_dir.append_text("log.txt", f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
 
     def _bar(self, iterable: Iterable, **kwargs: Any) -> Iterable:
         from tqdm.auto import tqdm
@@ -542,11 +563,9 @@ class Experiment:
     @property
     def data(self) -> tuple[Any, Any]:
         """(train, test) Scenes: the test scenes are the (subset of) scenes every cell evaluates."""
-        if self._data is None:
+        if self._data is None:  # loaded by _prepare (the data's hash is part of the fingerprint)
             train, test, self._all = _load_data(self.config)
             self._data = (train, test)
-            self.log(f"data {self.config['data']['name']} split={self.config['data']['split']}: "
-                     f"{train.B} training scenes, {test.B} evaluation scenes")
         return self._data
 
     @property
@@ -599,10 +618,13 @@ class Experiment:
                                      None, epochs=epochs, batch_size=tcfg["batch_size"], lr=tcfg["lr"],
                                      noise=noise, seed=seed, progress=self.progress)
             seconds = time.perf_counter() - start
-            shutil.rmtree(directory, ignore_errors=True)
+            rel = directory.relative_to(self.out)
+            (directory / "DONE").unlink(missing_ok=True)
+            for name_ in (training.MODEL_FILE, training.CONFIG_FILE):
+                self.run_dir.register(rel / name_)
             training.save_checkpoint(model, directory, extra={"train_tag": train_tag, "seconds": seconds,
-                                                              "history": _jsonable(history)})
-            (directory / "DONE").write_text(f"{seconds:.3f}\n")
+                                                              "history": encode(history)})
+            self.run_dir.write_text(str(rel / "DONE"), f"{seconds:.3f}\n")
             self.stats["trained"] += 1
             self.log(f"trained {name}-{train_tag} in {seconds:.1f} s")
         model = model.to(self.device).eval()
@@ -681,9 +703,8 @@ class Experiment:
                 "max_displacement": result.max_displacement.detach().cpu().numpy(),
                 **_feasibility_flags(result.feasibility, stop - start),
             }
-            tmp = path.with_name(path.stem + ".tmp.npz")
-            np.savez(tmp, **chunk)
-            os.replace(tmp, path)
+            with self.run_dir.staged(str(path.relative_to(self.out))) as tmp:
+                np.savez(tmp, **chunk)
             chunks.append(chunk)
             computed += 1
             self.stats["attack_chunks_computed"] += 1
@@ -754,7 +775,7 @@ class Experiment:
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_cells: int | None = None) -> dict[str, int]:
-        """Compute every cell not yet in ``results.csv``; returns counters of what was done.
+        """Compute every cell not yet in ``results.jsonl``; returns counters of what was done.
 
         ``max_cells``: stop after computing that many new cells (a deliberate interruption,
         used by the tests; the run is resumable like a killed one).
@@ -768,11 +789,8 @@ class Experiment:
             if max_cells is not None and self.stats["cells_computed"] >= max_cells:
                 break
             row = self.evaluate(cell)
-            with open(self.results_path, "a") as fh:
-                fh.write(_format_csv_row(row))
-                fh.flush()
-                os.fsync(fh.fileno())
-            self.rows.append(row)
+            self.results.append(row)
+            self.rows.append(dict(self.results.records[-1]))  # as read back on resume
             self.stats["cells_computed"] += 1
             self.log(f"cell {cell.protocol} {cell.model} {cell.setting.tag} d_max={cell.d_max:g}: "
                      f"ADE {row['ade']:.4f} ({row['seconds']:.1f} s)")
@@ -781,35 +799,18 @@ class Experiment:
         return dict(self.stats)
 
     def write_tables(self) -> None:
-        """(Re)write ``table_{protocol}.{md,tex}`` from the rows computed so far."""
+        """(Re)write ``results.csv`` and ``table_{protocol}.{md,tex}`` (atomically) from the rows so far."""
         n = self._data[1].B if self._data is not None else (self.rows[0]["n_scenes"] if self.rows else None)
+        self.run_dir.write_text("results.csv", results_csv(self.rows))
         for protocol in self.config["grid"]["protocols"]:
             for fmt in ("md", "tex"):
-                _atomic_write(self.out / f"table_{protocol}.{fmt}",
-                              render_table(self.rows, self.config, protocol, fmt, n_scenes=n))
+                self.run_dir.write_text(f"table_{protocol}.{fmt}",
+                                        render_table(self.rows, self.config, protocol, fmt, n_scenes=n))
 
 
 def _nanmean(parts: list[Tensor]) -> float:
     x = torch.cat(parts).double()
     return float(x[torch.isfinite(x)].mean()) if torch.isfinite(x).any() else float("nan")
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Tensor):
-        return x.tolist()
-    if isinstance(x, (np.ndarray, np.generic)):
-        return x.tolist()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, (int, float, str, bool)) or x is None:
-        return x
-    if dataclasses.is_dataclass(x):
-        return _jsonable(dataclasses.asdict(x))
-    return repr(x)
 
 
 def _feasibility_flags(feasibility: Any, b: int) -> dict[str, np.ndarray]:
@@ -856,8 +857,9 @@ def _subset(scenes: Any, m: int, seed: int) -> Any:
 
 
 def run_experiment(config: str | os.PathLike | dict, out: str | os.PathLike, *, resume: bool = True,
-                   progress: bool = True, overrides: dict[str, Any] | None = None,
+                   force: bool = False, progress: bool = True, overrides: dict[str, Any] | None = None,
                    max_cells: int | None = None) -> dict[str, int]:
     """Load ``config`` (name, file or dict; dotted ``overrides``) and run the grid into ``out``."""
     cfg = load_config(config, overrides)
-    return Experiment(cfg, out, resume=resume, progress=progress).run(max_cells=max_cells)
+    with Experiment(cfg, out, resume=resume, force=force, progress=progress) as experiment:
+        return experiment.run(max_cells=max_cells)
