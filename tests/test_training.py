@@ -315,6 +315,8 @@ def test_val_fraction_carves_whole_groups_and_history_has_both_curves(tmp_path):
         train(Linear(), scenes, scenes, epochs=1, progress=False, val_fraction=0.2)
     with pytest.raises(ValueError, match="patience needs validation"):
         train(Linear(), scenes, epochs=1, progress=False, patience=2)
+    with pytest.raises(ValueError, match="patience needs a selection metric"):
+        train(Linear(), scenes, scenes, epochs=1, progress=False, patience=2, select=None)
     with pytest.raises(ValueError, match="select must be one of"):
         train(Linear(), scenes, scenes, epochs=1, progress=False, select="accuracy")
     with pytest.raises(ValueError, match="learning rate"):

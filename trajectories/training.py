@@ -311,6 +311,8 @@ def train(
         check_horizon(model, val_scenes, "train (validation split)")
     elif patience is not None:
         raise ValueError("train: patience needs validation scenes (val_scenes or val_fraction > 0)")
+    if patience is not None and select is None:
+        raise ValueError("train: patience needs a selection metric (select), got select=None")
     select = select if val_scenes is not None else None
     history.update(select=select, n_train=train_scenes.B, n_val=0 if val_scenes is None else val_scenes.B,
                    val_groups=val_groups)
