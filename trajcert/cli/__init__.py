@@ -28,6 +28,7 @@ COMMANDS: dict[str, str] = {
     "experiment": "run the seed study's experiment grid (smoothing x sigma x applied x d_max)",
     "certify": "compute per-scene certificates and write them as JSON lines",
     "audit": "audit a model before deployment: attacks, certificates, gate verdicts, HTML report",
+    "study": "run a configured study (the certified L-GAP study: certificates against attacks)",
 }
 
 EXIT_OK, EXIT_GATE_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130

@@ -1,129 +1,222 @@
-"""Certified robustness on L-GAP: certified ADE curves of three certificates against real attacks.
+"""The certified study: certified ADE curves of three certificates against real attacks.
 
-On held-out L-GAP subjects (``default_data("lgap")`` test split, the split the CVAE was trained
-with), with the trained CVAE and position noise ``PositionNoise(sigma)``:
+``trajcert study --config lgap-certified`` (``trajcert/configs/study/lgap-certified.toml``). On the
+held-out split of a trained checkpoint (its data, split and split seed), a seeded subset of
+``data.scenes_per_subject`` scenes per held-out subject, with ``noise.kind`` noise of ``noise.sigma``:
 
-1. per scene, three certificates from fresh draws (per-scene seeds, ``trajcert.studies.certify_run``):
-   percentile (median) smoothing, bounded mean (output range ``p_0 +- v_max t dt`` with ``v_max``
-   above the fastest target speed of the *training* split) and alpha-trimming (accepted box of
-   half-widths ``eps_y[t]`` calibrated on *training* scenes: the ``--eps-quantile`` quantile of the
-   per-step deviation of single draws from their median);
-2. attacks on the target's past: the control-action attack on the base CVAE (*transfer*) and on
-   ``SmoothedPredictor(cvae, noise, n)`` with EOT (*adaptive*) for each ``--d-max``, and the
-   whitened-L2 PGD on the smoothed predictor at the radii ``--pgd-radii`` (EOT);
+1. per scene, three certificates from fresh draws (per-scene seeds,
+   :func:`trajcert.studies.certify_run.scene_seed`): percentile (median) smoothing, bounded mean
+   (output box ``p_0 +- v_max t dt``, ``v_max`` from the *training* split:
+   :func:`certify.calibration.speed_limit_from_data`) and alpha-trimming (accepted box of
+   half-widths ``eps_y[t]`` calibrated on *training* scenes: :func:`certify.calibration.box_from_summaries`);
+2. attacks on the target's past: the control-action attack on the base model (*transfer*) and on
+   ``SmoothedPredictor(model, noise, n)`` with EOT (*adaptive*) for each ``attack.d_max``, and the
+   whitened-L2 PGD on the smoothed predictor at the radii ``attack.pgd_radii``;
 3. for every attack and certificate, :func:`certify.empirical.compare_attack`: the attack's
-   whitened norm, whether a certified box covers it, whether the re-estimated smoothed output at the
-   attacked input lies inside, and its empirical ADE against the certified ADE bound.
+   whitened norm, whether a certified box covers it, whether the re-estimated smoothed output at
+   the attacked input lies inside, and its empirical ADE against the certified ADE bound.
 
-Writes, under ``--out`` (default ``runs/lgap-certified``): the certificates as JSON lines (one per
-method, resumable), the attacks' perturbed pasts (``attacks.npz``), ``results.json`` (settings,
-certified ADE per radius, summaries with Clopper-Pearson intervals), ``checks.csv`` (one row per
-scene, attack and method), ``table.md`` (the tables of docs/results.md) and the figure
-(``--figure``, default ``docs/figures/lgap_certified_ade.png``). Stages already on disk are
-reused with ``--resume``. Every draw is seeded from ``--seed``.
-
-Run: ``python trajcert/studies/certified.py`` (``--help`` for the options).
+Everything is written through the run store (:class:`trajcert.store.RunDir`) into ``--out``: the
+fingerprint (the config's settings, the checkpoint's hash, the hashes of the certified and the
+training scenes) is in ``manifest.jsonl``; ``--resume`` continues a run with the same fingerprint
+and refuses another one naming the differing keys; nothing is overwritten without ``--force``.
+Stages (resumable JSON lines): ``certificates_<method>.jsonl`` (one line per scene),
+``attacks.jsonl`` (one line per attack: the perturbed pasts), ``checks.jsonl`` (one line per
+attack: the checks of all three methods). Outputs: ``results.json`` (settings, certified ADE per
+radius, summaries with Clopper-Pearson intervals), ``checks.csv`` (one row per scene, attack and
+method), ``table.md`` (the tables of docs/results.md) and the figure (``report.figure``). Every
+random stream is seeded with :func:`trajcert.seeds.derive_seed` from ``seed``.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
-import hashlib
-import json
+import io
 import math
-import sys
 import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[2]
-if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
-    sys.path[0] = str(ROOT)
+import numpy as np
+import torch
+from torch import Tensor
+
+from trajcert import config
+from trajcert.config import ConfigError, Float, Int, List, Str, Table
+from trajcert.seeds import derive_seed, generator
+
+__all__ = [
+    "LABELS",
+    "METHODS",
+    "SCHEMA",
+    "AttackRecord",
+    "CheckRecord",
+    "StudyOutcome",
+    "held_out_subset",
+    "load_study_config",
+    "run_certified_study",
+]
 
 METHODS = ("percentile", "bounded-mean", "alpha-trim")
 LABELS = {"percentile": "percentile (median)", "bounded-mean": "bounded mean", "alpha-trim": "alpha-trimming"}
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
-    p.add_argument("--checkpoint", default=str(ROOT / "runs" / "lgap-cvae"), help="trained L-GAP CVAE")
-    p.add_argument("--out", default=str(ROOT / "runs" / "lgap-certified"), help="results directory")
-    p.add_argument("--figure", default=str(ROOT / "docs" / "figures" / "lgap_certified_ade.png"))
-    p.add_argument(
-        "--scenes-per-subject",
-        type=int,
-        default=15,
-        help="test scenes per held-out subject (a seeded random subset; 0 = all)",
-    )
-    p.add_argument("--sigma", type=float, default=0.25, help="position noise std (m)")
-    p.add_argument("--n", type=int, default=2000, help="certification draws per scene (alpha-trim: n_tr)")
-    p.add_argument("--alpha", type=float, default=0.05, help="failure probability (alpha-trim: beta)")
-    p.add_argument(
-        "--radii",
-        type=float,
-        nargs="+",
-        default=[0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5],
-        help="whitened radii of the certificates",
-    )
-    p.add_argument("--k", type=int, default=1, help="base samples per draw averaged into one summary")
-    p.add_argument(
-        "--v-max",
-        type=float,
-        default=None,
-        help="bounded mean: speed (m/s) of the output range (default: the training split's "
-        "fastest target speed, rounded up to 1 m/s)",
-    )
-    p.add_argument("--trim", type=float, default=0.1, help="alpha-trim: share trimmed per tail")
-    p.add_argument("--P", type=float, default=0.9, help="alpha-trim: required in-box probability")
-    p.add_argument("--n-deploy", type=int, default=100, help="alpha-trim: draws of the deployment smoother")
-    p.add_argument("--n0", type=int, default=200, help="alpha-trim: selection draws (box centre)")
-    p.add_argument(
-        "--eps-quantile",
-        type=float,
-        default=0.995,
-        help="alpha-trim: quantile of the training deviations that sets eps_y[t]",
-    )
-    p.add_argument("--calibration-scenes", type=int, default=32, help="training scenes calibrating eps_y")
-    p.add_argument(
-        "--n-reestimate", type=int, default=6000, help="fresh draws re-estimating attacked outputs"
-    )
-    p.add_argument(
-        "--d-max", type=float, nargs="+", default=[0.25, 0.5, 1.0], help="control-action d_max (m)"
-    )
-    p.add_argument("--transfer-iterations", type=int, default=100)
-    p.add_argument("--transfer-k", type=int, default=20, help="samples per step of the transfer attack")
-    p.add_argument("--adaptive-iterations", type=int, default=100)
-    p.add_argument("--adaptive-k", type=int, default=20, help="samples per draw of the adaptive attacks")
-    p.add_argument(
-        "--eot-draws", type=int, default=8, help="smoothing draws per step of the adaptive attacks"
-    )
-    p.add_argument("--smoothed-n", type=int, default=20, help="n of the attacked SmoothedPredictor")
-    p.add_argument(
-        "--pgd-radii",
-        type=float,
-        nargs="+",
-        default=[0.5, 1.0, 2.0],
-        help="whitened radii of the PGD attacks (run just inside each, so a grid radius covers them)",
-    )
-    p.add_argument("--pgd-steps", type=int, default=40)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--resume", action="store_true", help="reuse the stages already in --out")
-    p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+# ------------------------------------------------------------------------------------------ config
+def _data_name(v: str) -> bool:
+    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4)
+
+
+def _positive(default: float) -> Float:
+    return Float(default, lo=0.0, lo_open=True)
+
+
+def _probability(default: float) -> Float:
+    return Float(default, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+
+
+def _radii(default: list[float], lo_open: bool = False) -> List:
+    return List(default, item=Float(lo=0.0, lo_open=lo_open), increasing=True)
+
+
+#: The certified study's config schema (:mod:`trajcert.config`); defaults: the L-GAP study.
+SCHEMA = Table(fields={
+    "study": Str("certified", choices=("certified",)),
+    "name": Str("lgap-certified"),
+    "seed": Int(0, lo=0),
+    "model": Table(fields={"checkpoint": Str("runs/lgap-cvae", what="a checkpoint folder")}),
+    "data": Table(fields={
+        "name": Str("lgap", test=_data_name, what="'synthetic', 'lgap' or 'eth:<scene>' (the checkpoint's data)"),
+        "n_synthetic": Int(1024, lo=32),
+        "scenes_per_subject": Int(15, lo=0),
+    }),
+    "noise": Table(fields={"kind": Str("pos", choices=("pos", "ctrl")), "sigma": _positive(0.25)}),
+    "certificate": Table(fields={
+        "n": Int(2000, lo=1),
+        "alpha": _probability(0.05),
+        "radii": _radii([0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5]),
+        "k": Int(1, lo=1),
+        "band": Str("binomial", choices=("binomial", "dkw")),
+    }),
+    "bounded_mean": Table(fields={
+        "v_max": Float(0.0, lo=0.0),
+        "speed_quantile": Float(1.0, lo=0.0, hi=1.0, lo_open=True),
+        "confidence": Str("hoeffding", choices=("hoeffding", "bernstein")),
+    }),
+    "alpha_trim": Table(fields={
+        "trim": Float(0.1, lo=0.0, hi=0.5, hi_open=True),
+        "P": _probability(0.9),
+        "n_deploy": Int(100, lo=1),
+        "n0": Int(200, lo=1),
+        "eps_quantile": Float(0.995, lo=0.0, hi=1.0, lo_open=True),
+        "calibration_scenes": Int(32, lo=1),
+        "calibration_draws": Int(400, lo=2),
+    }),
+    "check": Table(fields={"n_reestimate": Int(6000, lo=1)}),
+    "attack": Table(fields={
+        "d_max": _radii([0.25, 0.5, 1.0], lo_open=True),
+        "region": Str("polyline", choices=("polyline", "displacement")),
+        "transfer_iterations": Int(100, lo=1),
+        "transfer_k": Int(20, lo=1),
+        "adaptive_iterations": Int(100, lo=1),
+        "adaptive_k": Int(20, lo=1),
+        "eot_draws": Int(8, lo=1),
+        "smoothed_n": Int(20, lo=1),
+        "pgd_radii": _radii([0.5, 1.0, 2.0], lo_open=True),
+        "pgd_steps": Int(40, lo=1),
+    }),
+    "report": Table(fields={"figure": Str("lgap_certified_ade.png", what="a .png path")}),
+})
+
+
+def load_study_config(source: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None = None
+                      ) -> dict[str, Any]:
+    """A study config: a built-in name (``trajcert/configs/study/``), a ``.toml`` path or a dict,
+    merged key by key onto the defaults, then ``overrides`` (dotted keys); ConfigError naming the key."""
+    return config.load(SCHEMA, source, command="study", overrides=overrides)
+
+
+def _fingerprint_settings(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The settings that change a result: all but the run's name, the checkpoint's path (its hash is
+    in the fingerprint instead) and where the figure goes."""
+    out = {k: v for k, v in cfg.items() if k not in ("name", "report")}
+    out["model"] = {k: v for k, v in cfg["model"].items() if k != "checkpoint"}
+    return out
+
+
+# ------------------------------------------------------------------------------------------ records
+@dataclass
+class AttackRecord:
+    """One attack of the study: ``label`` (``"transfer d_max=0.5"``, ``"PGD rho=1"``), ``kind``
+    (transfer / adaptive / PGD), the perturbed target pasts ``past`` [B, H, 2] and diagnostics."""
+
+    label: str
+    kind: str
+    past: Tensor
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"label": self.label, "kind": self.kind, "past": self.past.double().tolist(), "info": self.info}
+
+    @classmethod
+    def from_json(cls, rec: Mapping[str, Any], dtype: torch.dtype) -> AttackRecord:
+        return cls(label=rec["label"], kind=rec["kind"], past=torch.tensor(rec["past"], dtype=dtype),
+                   info=dict(rec.get("info", {})))
+
+
+_CHECK_ARRAYS = ("rho_adv", "radius_index", "covered", "inside", "empirical_ade", "certified_ade")
+_CHECK_SCALARS = ("alpha", "expected_inside_rate", "n_reestimate")
+
+
+@dataclass
+class CheckRecord:
+    """The empirical checks of one attack (or the clean inputs) against every method's certificate."""
+
+    label: str
+    checks: dict[str, Any]  # method -> certify.empirical.EmpiricalCheck
+
+    def to_json(self) -> dict[str, Any]:
+        return {"label": self.label, "checks": {
+            m: {k: np.asarray(getattr(c, k)).tolist() for k in (*_CHECK_ARRAYS, *_CHECK_SCALARS)}
+            for m, c in self.checks.items()}}
+
+    @classmethod
+    def from_json(cls, rec: Mapping[str, Any], scene_ids: Mapping[str, np.ndarray]) -> CheckRecord:
+        from certify.empirical import EmpiricalCheck
+
+        checks = {}
+        for m, c in rec["checks"].items():
+            arrays = {k: np.asarray(c[k]) for k in _CHECK_ARRAYS}
+            arrays["covered"], arrays["inside"] = arrays["covered"].astype(bool), arrays["inside"].astype(bool)
+            arrays["radius_index"] = arrays["radius_index"].astype(np.int64)
+            for k in ("rho_adv", "empirical_ade", "certified_ade"):
+                arrays[k] = arrays[k].astype(np.float64)
+            checks[m] = EmpiricalCheck(label=rec["label"], scene_id=scene_ids[m], **arrays,
+                                       **{k: c[k] for k in _CHECK_SCALARS})
+        return cls(label=rec["label"], checks=checks)
+
+
+@dataclass
+class StudyOutcome:
+    """What the study produced: where, the results (as in ``results.json``) and what was reused."""
+
+    out_dir: Path
+    results: dict[str, Any]
+    figure: Path
+    computed: dict[str, int]
+    resumed: dict[str, int]
 
 
 # ------------------------------------------------------------------------------------------ data
 def held_out_subset(test: Any, per_subject: int, seed: int) -> Any:
-    """``per_subject`` scenes of each held-out subject (seeded), in scene-id order."""
-    import torch
-
+    """``per_subject`` scenes of each held-out subject (``group_id``; a seeded random choice), in
+    scene-id order; all scenes when ``per_subject`` is 0."""
     if per_subject <= 0:
         return test
-    g = torch.Generator().manual_seed(seed)
+    if test.group_id is None:
+        raise ValueError("held_out_subset: the test scenes have no group_id (subjects); set data.scenes_per_subject = 0")
+    g = generator(seed)
     keep = []
     for subject in torch.unique(test.group_id).tolist():
         rows = (test.group_id == subject).nonzero().flatten()
@@ -133,213 +226,213 @@ def held_out_subset(test: Any, per_subject: int, seed: int) -> Any:
     return test[rows]
 
 
-def calibrate_eps_y(
-    model: Any, train: Any, noise: Any, args: argparse.Namespace
-) -> tuple[list[float], float]:
-    """eps_y[t] from training scenes, and the share of training draws inside that box (all t, both axes)."""
-    import torch
-
-    from certify.certificate import sample_summaries
-
-    g = torch.Generator().manual_seed(args.seed + 101)
-    rows = torch.randperm(train.B, generator=g)[: args.calibration_scenes]
-    z = sample_summaries(model, train[rows], noise, 400, k=1, summary="sample", generator=g)  # [B, 400, T, 2]
-    med = z.median(dim=1, keepdim=True).values
-    dev = (z - med).abs()  # [B, 400, T, 2]
-    eps = torch.quantile(
-        dev.amax(-1).transpose(0, 2).reshape(z.shape[2], -1).double(), args.eps_quantile, dim=1
-    )
-    inside = (dev <= eps.to(dev.dtype)[None, None, :, None]).flatten(2).all(-1).double().mean()
-    return [float(v) for v in eps], float(inside)
+@dataclass
+class _Setup:
+    model: Any
+    spec: dict[str, Any]
+    train: Any
+    test: Any
+    scenes: Any
+    noise: Any
+    model_hash: str
 
 
-def training_speed(train: Any) -> float:
-    import torch
+def _setup(cfg: Mapping[str, Any]) -> _Setup:
+    import dataclasses
 
-    p = torch.cat([train.target_past, train.target_future], dim=1)
-    v = (p[:, 1:] - p[:, :-1]).norm(dim=-1) / train.dt
-    return float(v[torch.isfinite(v)].max())
+    from smoothing import noise_from_name
+    from trajcert.store import file_hash
+    from trajectories.datasets import default_data
+    from trajectories.training import load_checkpoint
+
+    checkpoint = Path(cfg["model"]["checkpoint"])
+    if not (checkpoint / "model.pt").is_file():
+        raise ValueError(f"config key 'model.checkpoint': {checkpoint} holds no model.pt; train one with "
+                         f"`trajcert train --data {cfg['data']['name']} --out {checkpoint}`")
+    model, spec = load_checkpoint(checkpoint)
+    model.eval()
+    extra = spec.get("extra", {})
+    if extra.get("data") != cfg["data"]["name"]:
+        raise ValueError(f"config key 'data.name': {cfg['data']['name']!r}, but {checkpoint} was trained on "
+                         f"{extra.get('data')!r}")
+    train, test = default_data(cfg["data"]["name"], seed=int(extra.get("seed", 0)),
+                               n_synthetic=cfg["data"]["n_synthetic"], split=extra.get("split", "group"))
+    if test.scene_id is None:
+        test = dataclasses.replace(test, scene_id=torch.arange(test.B))
+    scenes = held_out_subset(test, cfg["data"]["scenes_per_subject"], derive_seed(cfg["seed"], "subset"))
+    noise = noise_from_name(cfg["noise"]["kind"], cfg["noise"]["sigma"])
+    return _Setup(model, spec, train, test, scenes, noise, file_hash(checkpoint))
 
 
 # ------------------------------------------------------------------------------------------ stages
-def certificates(model, scenes, noise, args, opts, out: Path, progress: bool) -> dict[str, Any]:
-    from certify import read_jsonl
-    from trajcert.studies.certify_run import certify_to_jsonl
+def _calibrate(cfg: Mapping[str, Any], s: _Setup) -> tuple[float, list[float], float]:
+    """(v_max, eps_y [T], the share of calibration draws inside the eps_y box)."""
+    from certify.calibration import box_from_summaries, speed_limit_from_data
+    from certify.certificate import sample_summaries
 
+    bm, at = cfg["bounded_mean"], cfg["alpha_trim"]
+    v_max = bm["v_max"] or speed_limit_from_data(s.train, quantile=bm["speed_quantile"], step=1.0)
+    g = generator(derive_seed(cfg["seed"], "calibration"))
+    rows = torch.randperm(s.train.B, generator=g)[: at["calibration_scenes"]]
+    z = sample_summaries(s.model, s.train[rows], s.noise, at["calibration_draws"], k=1, summary="sample", generator=g)
+    eps, inside = box_from_summaries(z, at["eps_quantile"])
+    return float(v_max), [float(e) for e in eps], inside
+
+
+def _options(cfg: Mapping[str, Any], v_max: float, eps_y: list[float]) -> dict[str, dict[str, Any]]:
+    ce, at = cfg["certificate"], cfg["alpha_trim"]
+    summary = "sample" if ce["k"] == 1 else "mean"
+    return {
+        "percentile": {"band": ce["band"], "k": ce["k"], "summary": "mean"},
+        "bounded-mean": {"confidence": cfg["bounded_mean"]["confidence"], "v_max": v_max, "k": ce["k"],
+                         "summary": "mean"},
+        "alpha-trim": {"trim": at["trim"], "P": at["P"], "n_deploy": at["n_deploy"], "n0": at["n0"],
+                       "eps_y": [[e, e] for e in eps_y], "k": ce["k"], "summary": summary},
+    }
+
+
+def _bar(total: int, initial: int, desc: str, progress: bool) -> Any:
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, disable=not progress, leave=False)
+
+
+def _certificates(run: Any, cfg: Mapping[str, Any], s: _Setup, opts: Mapping[str, Any], progress: bool,
+                  counts: dict[str, dict[str, int]]) -> dict[str, Any]:
+    """Per method, the Certificate of every scene (``certificates_<method>.jsonl``, one line per scene)."""
+    import warnings
+
+    from certify.certificate import Certificate, CertificateWarning
+    from trajcert.studies.certify_run import make_certificate, scene_seed
+
+    ce = cfg["certificate"]
+    ids = [int(i) for i in s.scenes.scene_id.tolist()]
     certs = {}
     for method in METHODS:
-        path = out / f"certificates_{method}.jsonl"
-        for _ in certify_to_jsonl(
-            method,
-            model,
-            scenes,
-            noise,
-            path,
-            radii=args.radii,
-            n=args.n,
-            alpha=args.alpha,
-            seed=args.seed,
-            options=opts[method],
-            resume=args.resume,
-            progress=progress,
-        ):
-            pass
-        certs[method] = read_jsonl(path)
+        jl = run.jsonl(f"certificates_{method}.jsonl", kind=f"study-certificates-{method}")
+        done = {int(r["scene_id"]) for r in jl.records}
+        todo = [b for b, sid in enumerate(ids) if sid not in done]
+        bar = _bar(len(ids), len(ids) - len(todo), f"certify ({method})", progress)
+        for b in todo:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", CertificateWarning)  # abstentions are reported in the tables
+                cert = make_certificate(method, s.model, s.scenes[b], s.noise, radii=ce["radii"], n=ce["n"],
+                                        alpha=ce["alpha"], seed=scene_seed(cfg["seed"], ids[b]), options=opts[method])
+            cert.scene_id = np.asarray([ids[b]], dtype=np.int64)
+            cert.seed = int(cfg["seed"])
+            jl.append(cert.records()[0])
+            bar.update(1)
+        bar.close()
+        jl.reorder(lambda r: int(r["scene_id"]), ids)
+        jl.close()
+        certs[method] = Certificate.from_records(jl.records)
+        counts["computed"][f"certificates_{method}"] = len(todo)
+        counts["resumed"][f"certificates_{method}"] = len(ids) - len(todo)
     return certs
 
 
-def run_attacks(model, scenes, noise, args, out: Path, progress: bool) -> dict[str, Any]:
-    """Perturbed target pasts [B, H, 2] per attack label (cached in attacks.npz), and timings."""
-    import numpy as np
-    import torch
-
+def _attack_plan(cfg: Mapping[str, Any], s: _Setup, progress: bool) -> list[tuple[str, str, Callable[[], Any]]]:
     from attacks import ControlActionAttack, WhitenedL2PGD
     from smoothing import SmoothedPredictor
 
-    path = out / "attacks.npz"
-    saved: dict[str, np.ndarray] = {}
-    if args.resume and path.exists():
-        with np.load(path, allow_pickle=False) as f:
-            saved = {k: f[k] for k in f.files}
-    smoothed = SmoothedPredictor(model, noise, n=args.smoothed_n)
-    plan = []
-    for d in args.d_max:
-        plan.append(
-            (
-                f"transfer d_max={d:g}",
-                lambda d=d: ControlActionAttack(
-                    model,
-                    d,
-                    iterations=args.transfer_iterations,
-                    k=args.transfer_k,
-                    seed=args.seed + 11,
-                    progress=progress,
-                ).run(scenes),
-            )
-        )
-        plan.append(
-            (
-                f"adaptive d_max={d:g}",
-                lambda d=d: ControlActionAttack(
-                    smoothed,
-                    d,
-                    iterations=args.adaptive_iterations,
-                    k=args.adaptive_k,
-                    eot_draws=args.eot_draws,
-                    seed=args.seed + 12,
-                    progress=progress,
-                ).run(scenes),
-            )
-        )
-    for r in args.pgd_radii:
-        plan.append(
-            (
-                f"PGD rho={r:g}",
-                lambda r=r: WhitenedL2PGD(
-                    smoothed,
-                    noise,
-                    r * (1 - 1e-4),
-                    steps=args.pgd_steps,
-                    eot_draws=args.eot_draws,
-                    k=args.adaptive_k,
-                    seed=args.seed + 13,
-                ).run(scenes),
-            )
-        )
-    pasts: dict[str, torch.Tensor] = {}
-    info: dict[str, Any] = {}
-    for label, attack in plan:
-        if label in saved:
-            pasts[label] = torch.as_tensor(saved[label])
+    at, seed = cfg["attack"], cfg["seed"]
+    smoothed = SmoothedPredictor(s.model, s.noise, n=at["smoothed_n"])
+    plan: list[tuple[str, str, Callable[[], Any]]] = []
+    for d in at["d_max"]:
+        plan.append((f"transfer d_max={d:g}", "transfer", lambda d=d: ControlActionAttack(
+            s.model, d, iterations=at["transfer_iterations"], k=at["transfer_k"], region=at["region"],
+            seed=derive_seed(seed, "transfer", d), progress=progress).run(s.scenes)))
+        plan.append((f"adaptive d_max={d:g}", "adaptive", lambda d=d: ControlActionAttack(
+            smoothed, d, iterations=at["adaptive_iterations"], k=at["adaptive_k"], eot_draws=at["eot_draws"],
+            region=at["region"], seed=derive_seed(seed, "adaptive", d), progress=progress).run(s.scenes)))
+    for r in at["pgd_radii"]:
+        plan.append((f"PGD rho={r:g}", "PGD", lambda r=r: WhitenedL2PGD(
+            smoothed, s.noise, r * (1 - 1e-4), steps=at["pgd_steps"], eot_draws=at["eot_draws"], k=at["adaptive_k"],
+            seed=derive_seed(seed, "pgd", r)).run(s.scenes)))
+    return plan
+
+
+def _attack_info(res: Any, seconds: float) -> dict[str, Any]:
+    return {
+        "seconds": round(seconds, 1),
+        "iterations": getattr(res, "iterations", None),
+        "max_displacement_median": float(res.max_displacement.median()),
+        "max_displacement_max": float(res.max_displacement.max()),
+        "l2_median": float(res.delta.flatten(1).norm(dim=1).median()),
+        "l2_max": float(res.delta.flatten(1).norm(dim=1).max()),
+        "attacked_model_ade_median": float(res.ade.median()),  # the attacked predictor's own ADE
+        "feasibility_final_violations": int(res.feasibility.final_violations.sum()),
+    }
+
+
+def _attacks(run: Any, cfg: Mapping[str, Any], s: _Setup, progress: bool,
+             counts: dict[str, dict[str, int]]) -> list[AttackRecord]:
+    """Every attack's perturbed pasts (``attacks.jsonl``, one line per attack)."""
+    plan = _attack_plan(cfg, s, progress)
+    jl = run.jsonl("attacks.jsonl", kind="study-attacks")
+    done = {r["label"]: r for r in jl.records}
+    dtype = s.scenes.past.dtype
+    computed = 0
+    for label, kind, attack in plan:
+        if label in done:
             continue
         t0 = time.perf_counter()
         res = attack()
-        info[label] = {
-            "seconds": round(time.perf_counter() - t0, 1),
-            "max_displacement_median": float(res.max_displacement.median()),
-            "max_displacement_max": float(res.max_displacement.max()),
-            "attacked_model_ade_median": float(res.ade.median()),  # the attacked predictor's own ADE
-            "feasibility_final_violations": int(res.feasibility.final_violations.sum()),
-        }
-        pasts[label] = res.scenes.target_past.detach().clone()
-        saved[label] = pasts[label].numpy()
-        np.savez(path, **saved)  # written after every attack
-        print(f"  {label}: {info[label]['seconds']} s", file=sys.stderr)
-    return {"pasts": pasts, "info": info}
+        if not getattr(res, "ran", True):
+            raise ValueError(f"attack {label}: ran no optimisation step; its perturbation measures nothing")
+        rec = AttackRecord(label, kind, res.scenes.target_past.detach().clone(), _attack_info(res, time.perf_counter() - t0))
+        jl.append(rec.to_json())
+        done[label] = jl.records[-1]
+        computed += 1
+    order = [label for label, _, _ in plan]
+    jl.reorder(lambda r: r["label"], order)
+    jl.close()
+    counts["computed"]["attacks"], counts["resumed"]["attacks"] = computed, len(plan) - computed
+    return [AttackRecord.from_json(done[label], dtype) for label in order]
 
 
-_CHECK_ARRAYS = ("rho_adv", "radius_index", "covered", "inside", "empirical_ade", "certified_ade")
-_CHECK_SCALARS = ("alpha", "expected_inside_rate", "n_reestimate")
-
-
-def compare_all(
-    model, scenes, noise, certs, pasts, args, out: Path, progress: bool
-) -> dict[str, dict[str, Any]]:
-    """EmpiricalCheck per (attack, method); percentile and bounded mean share one set of fresh draws.
-
-    The checks are saved to ``checks.npz`` after every attack and reused with ``--resume``.
-    """
-    import numpy as np
-    import torch
-    from tqdm.auto import tqdm
-
+def _check_one(cfg: Mapping[str, Any], s: _Setup, certs: Mapping[str, Any], label: str, past: Tensor) -> CheckRecord:
     from certify.certificate import sample_summaries
-    from certify.empirical import EmpiricalCheck, compare_attack
+    from certify.empirical import compare_attack
 
-    path = out / "checks.npz"
-    saved: dict[str, np.ndarray] = {}
-    if args.resume and path.exists():
-        with np.load(path, allow_pickle=False) as f:
-            saved = {k: f[k] for k in f.files}
-    checks: dict[str, dict[str, Any]] = {}
-    labels = ["clean (no attack)", *pasts]
-    for i, label in enumerate(tqdm(labels, desc="re-estimating", disable=not progress)):
-        if all(f"{label}|{m}|rho_adv" in saved for m in METHODS):
-            checks[label] = {
-                m: EmpiricalCheck(
-                    label=label,
-                    scene_id=certs[m].scene_id,
-                    **{k: saved[f"{label}|{m}|{k}"] for k in _CHECK_ARRAYS},
-                    **{k: saved[f"{label}|{m}|{k}"].item() for k in _CHECK_SCALARS},
-                )
-                for m in METHODS
-            }
+    attacked = s.scenes.with_target_past(past.to(s.scenes.past.dtype))
+    pc = certs["percentile"]
+    z = sample_summaries(s.model, attacked, s.noise, cfg["check"]["n_reestimate"], k=int(pc.params["k"]),
+                         summary=pc.params["summary"], generator=generator(derive_seed(cfg["seed"], "reestimate", label)))
+    checks = {}
+    for method in METHODS:
+        checks[method] = compare_attack(certs[method], s.model, s.noise, s.scenes, past, label=label,
+                                        summaries=z if method != "alpha-trim" else None,
+                                        seed=derive_seed(cfg["seed"], "deploy", label))
+    return CheckRecord(label, checks)
+
+
+def _checks(run: Any, cfg: Mapping[str, Any], s: _Setup, certs: Mapping[str, Any], attacks: list[AttackRecord],
+            progress: bool, counts: dict[str, dict[str, int]]) -> list[CheckRecord]:
+    """Per attack (and the clean inputs), the checks of every method (``checks.jsonl``); percentile and
+    bounded mean share one set of fresh draws at each attacked input."""
+    jl = run.jsonl("checks.jsonl", kind="study-checks")
+    done = {r["label"]: r for r in jl.records}
+    pasts = {"clean (no attack)": s.scenes.target_past, **{a.label: a.past for a in attacks}}
+    ids = {m: certs[m].scene_id for m in METHODS}
+    bar = _bar(len(pasts), sum(label in done for label in pasts), "re-estimating", progress)
+    computed = 0
+    for label, past in pasts.items():
+        if label in done:
             continue
-        past = scenes.target_past if label.startswith("clean") else pasts[label]
-        attacked = scenes.with_target_past(past.to(scenes.past.dtype))
-        g = torch.Generator().manual_seed(args.seed + 1000 + i)
-        pc = certs["percentile"]
-        z = sample_summaries(
-            model,
-            attacked,
-            noise,
-            args.n_reestimate,
-            k=int(pc.params["k"]),
-            summary=pc.params["summary"],
-            generator=g,
-        )
-        checks[label] = {}
-        for method in METHODS:
-            shared = z if method != "alpha-trim" else None
-            c = compare_attack(
-                certs[method],
-                model,
-                noise,
-                scenes,
-                past,
-                label=label,
-                summaries=shared,
-                seed=args.seed + 2000 + i,
-            )
-            checks[label][method] = c
-            for k in (*_CHECK_ARRAYS, *_CHECK_SCALARS):
-                saved[f"{label}|{method}|{k}"] = np.asarray(getattr(c, k))
-        np.savez(path, **saved)
-    return checks
+        jl.append(_check_one(cfg, s, certs, label, past).to_json())
+        done[label] = jl.records[-1]
+        computed += 1
+        bar.update(1)
+    bar.close()
+    jl.reorder(lambda r: r["label"], list(pasts))
+    jl.close()
+    counts["computed"]["checks"], counts["resumed"]["checks"] = computed, len(pasts) - computed
+    return [CheckRecord.from_json(done[label], ids) for label in pasts]
 
 
 # ------------------------------------------------------------------------------------------ outputs
-def _fmt(x: float, digits: int = 2) -> str:
+def _fmt(x: float | None, digits: int = 2) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "–"
     if isinstance(x, float) and math.isinf(x):
@@ -347,253 +440,209 @@ def _fmt(x: float, digits: int = 2) -> str:
     return f"{x:.{digits}f}"
 
 
-def tables(certs, cert_ade, checks, args) -> str:
-    import numpy as np
+def _median_with_abstentions(v: np.ndarray) -> float:
+    return float(np.median(np.where(np.isfinite(v), v, np.inf)))
 
-    lines = [
-        "| rho | metres | "
-        + " | ".join(f"{LABELS[m]}: median certified ADE (m) [abstain]" for m in METHODS)
-        + " |",
-        "|" + "---|" * (2 + len(METHODS)),
-    ]
-    for j, r in enumerate(args.radii):
-        cells = []
+
+def render_tables(cfg: Mapping[str, Any], certs: Mapping[str, Any], cert_ade: Mapping[str, np.ndarray],
+                  checks: list[CheckRecord]) -> str:
+    """The two Markdown tables of docs/results.md: median certified ADE per radius (abstentions in
+    brackets), and every attack against every certificate."""
+    radii, sigma = cfg["certificate"]["radii"], cfg["noise"]["sigma"]
+    lines = ["| rho | metres | " + " | ".join(f"{LABELS[m]}: median certified ADE (m) [abstain]" for m in METHODS)
+             + " |", "|" + "---|" * (2 + len(METHODS))]
+    for j, r in enumerate(radii):
+        cells = [f"{_fmt(_median_with_abstentions(cert_ade[m][:, j]))} [{int(certs[m].abstain[:, j].sum())}/"
+                 f"{cert_ade[m].shape[0]}]" for m in METHODS]
+        lines.append(f"| {r:g} | {r * sigma:.3g} | " + " | ".join(cells) + " |")
+    rows = ["| attack | median rho_adv | method | covered (95% CI) | inside / covered (95% CI) | "
+            "median empirical ADE (m) | median certified ADE, covered (m) |", "|" + "---|" * 7]
+    for rec in checks:
         for m in METHODS:
-            v = cert_ade[m][:, j]
-            med = float(np.median(np.where(np.isfinite(v), v, np.inf)))
-            cells.append(f"{_fmt(med)} [{int(certs[m].abstain[:, j].sum())}/{len(v)}]")
-        lines.append(f"| {r:g} | {r * args.sigma:.3g} | " + " | ".join(cells) + " |")
-    out = "\n".join(lines) + "\n\n"
-    head = (
-        "| attack | median rho_adv | method | covered (95% CI) | inside / covered (95% CI) | "
-        "median empirical ADE (m) | median certified ADE, covered (m) |"
-    )
-    rows = [head, "|" + "---|" * 7]
-    for label, per in checks.items():
-        for m in METHODS:
-            s = per[m].summary()
+            s = rec.checks[m].summary()
             lo, hi = s["covered_rate_ci"]
             ilo, ihi = s["inside_rate_ci"]
-            inside = (
-                f"{s['inside_rate']:.2f} ({ilo:.2f}–{ihi:.2f}) of {s['n_covered']}"
-                if s["n_covered"]
-                else "– (none covered)"
-            )
-            rows.append(
-                f"| {label} | {s['rho_adv_median']:.2f} | {LABELS[m]} | {s['covered_rate']:.2f} "
-                f"({lo:.2f}–{hi:.2f}) | {inside} | {_fmt(s['empirical_ade_median'])} | "
-                f"{_fmt(s['certified_ade_median_covered'])} |"
-            )
-    return out + "\n".join(rows) + "\n"
+            inside = (f"{s['inside_rate']:.2f} ({ilo:.2f}–{ihi:.2f}) of {s['n_covered']}" if s["n_covered"]
+                      else "– (none covered)")
+            rows.append(f"| {rec.label} | {s['rho_adv_median']:.2f} | {LABELS[m]} | {s['covered_rate']:.2f} "
+                        f"({lo:.2f}–{hi:.2f}) | {inside} | {_fmt(s['empirical_ade_median'])} | "
+                        f"{_fmt(s['certified_ade_median_covered'])} |")
+    return "\n".join(lines) + "\n\n" + "\n".join(rows) + "\n"
 
 
-def _curve_and_upper(values):
+def _checks_csv(checks: list[CheckRecord]) -> str:
+    rows = [{**rec, "method": m} for c in checks for m in METHODS for rec in c.checks[m].records()]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def _results(cfg: Mapping[str, Any], s: _Setup, calibration: tuple[float, list[float], float],
+             certs: Mapping[str, Any], cert_ade: Mapping[str, np.ndarray], attacks: list[AttackRecord],
+             checks: list[CheckRecord], fingerprint: Mapping[str, Any]) -> dict[str, Any]:
+    v_max, eps_y, inside = calibration
+    R = len(cfg["certificate"]["radii"])
+    return {
+        "config": dict(cfg),
+        "fingerprint": dict(fingerprint),
+        "model": {"checkpoint": cfg["model"]["checkpoint"], "sha256": s.model_hash, **s.spec},
+        "scenes": {"n": s.scenes.B, "scene_ids": s.scenes.scene_id.tolist(),
+                   "subjects": sorted(set(s.scenes.group_id.tolist())) if s.scenes.group_id is not None else [],
+                   "test_split_scenes": s.test.B},
+        "v_max": v_max,
+        "eps_y": eps_y,
+        "eps_y_training_inside_share": inside,
+        "certified_ade_median": {m: [_median_with_abstentions(cert_ade[m][:, j]) for j in range(R)] for m in METHODS},
+        "abstain": {m: certs[m].abstain.sum(axis=0).tolist() for m in METHODS},
+        "alpha_trim_radius_median": float(np.median(certs["alpha-trim"].per_scene["radius"])),
+        "checks": {c.label: {m: c.checks[m].summary() for m in METHODS} for c in checks},
+        "attacks": {a.label: a.info for a in attacks},
+    }
+
+
+def _curve_and_upper(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Median and upper quartile over scenes [R] of certified ADEs [B, R] (+inf: abstention)."""
-    import numpy as np
-
     v = np.where(np.isfinite(values), values, np.inf)
     return np.quantile(v, 0.5, axis=0, method="higher"), np.quantile(v, 0.75, axis=0, method="higher")
 
 
-def figure(certs, cert_ade, checks, args, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
+def _curve_panel(ax: Any, method: str, certs: Mapping[str, Any], cert_ade: Mapping[str, np.ndarray],
+                 checks: list[CheckRecord], xmax: float) -> None:
     from trajcert.report.figures import plot_certified_ade_curve
 
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
-    xmax = max(args.radii) * 1.6
-    attack_labels = [k for k in checks if not k.startswith("clean")]
-    kinds = ("transfer", "adaptive", "PGD")
-    for ax, m in zip(axes.flat, METHODS):
-        pts = []
-        for kind in kinds:  # one scatter per kind of attack (all its d_max / radii together)
-            sel = [checks[label][m] for label in attack_labels if label.startswith(kind)]
-            if sel:
-                names = ", ".join(label.split(" ", 1)[1] for label in attack_labels if label.startswith(kind))
-                pts.append(
-                    {
-                        "whitened_norm": np.concatenate([c.rho_adv for c in sel]),
-                        "ade": np.concatenate([c.empirical_ade for c in sel]),
-                        "label": f"{kind} ({names})",
-                    }
-                )
-        plot_certified_ade_curve(
-            certs[m].radii, cert_ade[m], attack_points=pts, radii_m=certs[m].radii_m, ax=ax, title=None
-        )
-        beyond = sum(int((checks[label][m].rho_adv > xmax).sum()) for label in attack_labels)
-        total = sum(checks[label][m].B for label in attack_labels)
-        with np.errstate(invalid="ignore"):  # quantiles over +inf (abstentions) stay +inf
-            curve, upper = _curve_and_upper(cert_ade[m])
-        shown = np.concatenate([curve[np.isfinite(curve)], upper[np.isfinite(upper)]])
-        top = max([float(shown.max()) if shown.size else 1.0] + [float(np.nanmax(p["ade"])) for p in pts])
-        ax.set_xlim(0, xmax)
-        ax.set_ylim(0, 1.1 * top)
-        ax.set_title(
-            f"{LABELS[m]} ({beyond} of {total} attack points lie beyond rho = {xmax:g})", fontsize=10
-        )
-        ax.legend(fontsize=7, loc="center right" if m == "alpha-trim" else "upper left")
-    ax = axes.flat[3]
-    y = np.arange(len(attack_labels))
+    attacked = [c for c in checks if not c.label.startswith("clean")]
+    pts = []
+    for kind in ("transfer", "adaptive", "PGD"):  # one scatter per kind of attack (all its budgets together)
+        sel = [c for c in attacked if c.label.startswith(kind)]
+        if sel:
+            names = ", ".join(c.label.split(" ", 1)[1] for c in sel)
+            pts.append({"whitened_norm": np.concatenate([c.checks[method].rho_adv for c in sel]),
+                        "ade": np.concatenate([c.checks[method].empirical_ade for c in sel]),
+                        "label": f"{kind} ({names})"})
+    cert = certs[method]
+    plot_certified_ade_curve(cert.radii, cert_ade[method], attack_points=pts, radii_m=cert.radii_m, ax=ax, title=None)
+    beyond = sum(int((c.checks[method].rho_adv > xmax).sum()) for c in attacked)
+    total = sum(c.checks[method].B for c in attacked)
+    with np.errstate(invalid="ignore"):  # quantiles over +inf (abstentions) stay +inf
+        curve, upper = _curve_and_upper(cert_ade[method])
+    shown = np.concatenate([curve[np.isfinite(curve)], upper[np.isfinite(upper)]])
+    top = max([float(shown.max()) if shown.size else 1.0] + [float(np.nanmax(p["ade"])) for p in pts])
+    ax.set_xlim(0, xmax)
+    ax.set_ylim(0, 1.1 * top)
+    ax.set_title(f"{LABELS[method]} ({beyond} of {total} attack points lie beyond rho = {xmax:g})", fontsize=10)
+    ax.legend(fontsize=7, loc="center right" if method == "alpha-trim" else "upper left")
+
+
+def _inside_panel(ax: Any, checks: list[CheckRecord], alpha: float) -> None:
+    attacked = [c for c in checks if not c.label.startswith("clean")]
+    y = np.arange(len(attacked))
     for i, m in enumerate(METHODS):
         rates, err_lo, err_hi, cov = [], [], [], []
-        for label in attack_labels:
-            s = checks[label][m].summary()
+        for c in attacked:
+            s = c.checks[m].summary()
             r = s["inside_rate"] if s["n_covered"] else np.nan
             rates.append(r)
             err_lo.append(r - s["inside_rate_ci"][0] if s["n_covered"] else 0)
             err_hi.append(s["inside_rate_ci"][1] - r if s["n_covered"] else 0)
             cov.append(s["covered_rate"])
         off = (i - 1) * 0.25
-        ax.errorbar(
-            rates, y + off, xerr=[err_lo, err_hi], fmt="o", ms=4, capsize=2, label=f"{LABELS[m]}: inside"
-        )
-        ax.scatter(
-            cov,
-            y + off,
-            marker="s",
-            s=18,
-            facecolors="none",
-            edgecolors=f"C{i}",
-            label=f"{LABELS[m]}: covered share",
-        )
-    ax.axvline(1 - args.alpha, color="grey", ls="--", lw=1, label=f"1 - alpha = {1 - args.alpha:g}")
+        ax.errorbar(rates, y + off, xerr=[err_lo, err_hi], fmt="o", ms=4, capsize=2, label=f"{LABELS[m]}: inside")
+        ax.scatter(cov, y + off, marker="s", s=18, facecolors="none", edgecolors=f"C{i}",
+                   label=f"{LABELS[m]}: covered share")
+    ax.axvline(1 - alpha, color="grey", ls="--", lw=1, label=f"1 - alpha = {1 - alpha:g}")
     ax.set_yticks(y)
-    ax.set_yticklabels(attack_labels, fontsize=7)
+    ax.set_yticklabels([c.label for c in attacked], fontsize=7)
     ax.invert_yaxis()
     ax.set_xlim(-0.02, 1.02)
     ax.set_xlabel("share of scenes (inside: of the covered; 95% Clopper-Pearson)")
     ax.set_title("inside-the-certificate rate and covered share per attack", fontsize=10)
     ax.legend(fontsize=6, loc="lower left")
     ax.grid(True, alpha=0.3)
-    fig.suptitle(
-        f"L-GAP held-out subjects, CVAE, PositionNoise(sigma={args.sigma:g} m), n={args.n}, "
-        f"alpha={args.alpha:g}: certified ADE bound (median, IQR) and attacks",
-        fontsize=11,
-    )
+
+
+def render_figure(cfg: Mapping[str, Any], certs: Mapping[str, Any], cert_ade: Mapping[str, np.ndarray],
+                  checks: list[CheckRecord], data_desc: str, path: Path) -> None:
+    """The study's figure: per method the certified ADE curve with the attack points, and the inside
+    rates of every attack; saved to ``path`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
+    xmax = max(cfg["certificate"]["radii"]) * 1.6
+    for ax, m in zip(axes.flat, METHODS):
+        _curve_panel(ax, m, certs, cert_ade, checks, xmax)
+    _inside_panel(axes.flat[3], checks, cfg["certificate"]["alpha"])
+    ce = cfg["certificate"]
+    fig.suptitle(f"{data_desc}, {cfg['noise']['kind']} noise sigma={cfg['noise']['sigma']:g} m, n={ce['n']}, "
+                 f"alpha={ce['alpha']:g}: certified ADE bound (median, IQR) and attacks", fontsize=11)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    import numpy as np
-    import torch
+# ------------------------------------------------------------------------------------------ driver
+def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: bool = False, force: bool = False,
+                        figure: str | Path | None = None, progress: bool = True,
+                        log: Callable[[str], None] = print) -> StudyOutcome:
+    """Run the certified study described by a resolved config (:func:`load_study_config`) into
+    ``out_dir`` through the run store (see the module docstring); ``figure`` overrides
+    ``report.figure`` (relative paths: inside ``out_dir``)."""
+    from certify.certificate import Certificate  # noqa: F401 (import early: fail before any work)
+    from trajcert.store import RunDir, dumps, fingerprint, scenes_hash, staged
 
-    from smoothing import PositionNoise
-    from trajectories.datasets import default_data
-    from trajectories.training import load_checkpoint
-
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    progress = not args.no_progress
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    cfg = config.validate(SCHEMA, dict(cfg))
+    torch.manual_seed(derive_seed(cfg["seed"], "global"))  # streams without an explicit generator
     start = time.perf_counter()
-    digest = hashlib.sha256((Path(args.checkpoint) / "model.pt").read_bytes()).hexdigest()
-    stamp = out / "model.sha256"
-    if args.resume and stamp.exists() and stamp.read_text().strip() != digest:
-        raise SystemExit(
-            f"{args.checkpoint}/model.pt changed since the stages in {out} were computed "
-            f"(sha256 {stamp.read_text().strip()[:12]}... -> {digest[:12]}...); rerun without --resume"
-        )
-    stamp.write_text(digest + "\n")
-    model, spec = load_checkpoint(args.checkpoint)
-    extra = spec.get("extra", {})
-    if extra.get("data") != "lgap":
-        raise SystemExit(f"{args.checkpoint}: expected a model trained on lgap, got {extra.get('data')!r}")
-    train, test = default_data("lgap", seed=int(extra.get("seed", 0)), split=extra.get("split", "group"))
-    scenes = held_out_subset(test, args.scenes_per_subject, args.seed)
-    noise = PositionNoise(args.sigma)
-    v_max = args.v_max if args.v_max is not None else float(math.ceil(training_speed(train)))
-    eps_y, eps_inside = calibrate_eps_y(model, train, noise, args)
-    opts = {
-        "percentile": {"band": "binomial", "k": args.k, "summary": "mean"},
-        "bounded-mean": {"confidence": "hoeffding", "v_max": v_max, "k": args.k, "summary": "mean"},
-        "alpha-trim": {
-            "trim": args.trim,
-            "P": args.P,
-            "n_deploy": args.n_deploy,
-            "n0": args.n0,
-            "eps_y": [[e, e] for e in eps_y],
-            "k": 1,
-            "summary": "sample",
-        },
-    }
-    print(
-        f"{scenes.B} held-out scenes (subjects {sorted(set(scenes.group_id.tolist()))}); v_max={v_max} m/s; "
-        f"eps_y={np.round(eps_y, 2).tolist()} (training in-box share {eps_inside:.4f})",
-        file=sys.stderr,
-    )
-    timings = {}
-    t0 = time.perf_counter()
-    certs = certificates(model, scenes, noise, args, opts, out, progress)
-    timings["certificates_s"] = round(time.perf_counter() - t0, 1)
-    t0 = time.perf_counter()
-    attacks = run_attacks(model, scenes, noise, args, out, progress)
-    timings["attacks_s"] = round(time.perf_counter() - t0, 1)
-    t0 = time.perf_counter()
-    checks = compare_all(model, scenes, noise, certs, attacks["pasts"], args, out, progress)
-    timings["reestimates_s"] = round(time.perf_counter() - t0, 1)
-    truth = scenes.target_future.double().numpy()
-    cert_ade = {m: certs[m].certified_ade(truth) for m in METHODS}
-
-    rows = []
-    for per in checks.values():
-        for m in METHODS:
-            for rec in per[m].records():
-                rows.append({**rec, "method": m})
-    with open(out / "checks.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-    def med(v):
-        return float(np.median(np.where(np.isfinite(v), v, np.inf)))
-
-    results = {
-        "command": "python trajcert/studies/certified.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "settings": {k: v for k, v in vars(args).items()},
-        "model": {"checkpoint": args.checkpoint, "model_pt_sha256": digest, **spec},
-        "scenes": {
-            "n": scenes.B,
-            "scene_ids": scenes.scene_id.tolist(),
-            "subjects": sorted(set(scenes.group_id.tolist())),
-            "test_split_scenes": test.B,
-        },
-        "v_max": v_max,
-        "eps_y": eps_y,
-        "eps_y_training_inside_share": eps_inside,
-        "certified_ade_median": {
-            m: [med(cert_ade[m][:, j]) for j in range(len(args.radii))] for m in METHODS
-        },
-        "abstain": {m: certs[m].abstain.sum(axis=0).tolist() for m in METHODS},
-        "alpha_trim_radius_median": float(np.median(certs["alpha-trim"].per_scene["radius"])),
-        "n_needed_max": {
-            m: float(np.nanmax(np.where(certs[m].abstain, certs[m].n_needed, np.nan)))
-            if certs[m].abstain.any()
-            else None
-            for m in METHODS
-        },
-        "checks": {label: {m: per[m].summary() for m in METHODS} for label, per in checks.items()},
-        "attacks": attacks["info"],
-        "timings": {**timings, "total_s": round(time.perf_counter() - start, 1)},
-    }
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
-    (out / "table.md").write_text(tables(certs, cert_ade, checks, args))
-    figure(certs, cert_ade, checks, args, Path(args.figure))
-    print(
-        f"wrote {out}/results.json, checks.csv, table.md and {args.figure} "
-        f"in {results['timings']['total_s']} s",
-        file=sys.stderr,
-    )
-    return 0
+    s = _setup(cfg)
+    fp = fingerprint({"settings": _fingerprint_settings(cfg), "model_sha256": s.model_hash,
+                      "data": {"name": cfg["data"]["name"], "scenes": scenes_hash(s.scenes),
+                               "train": scenes_hash(s.train)}})
+    calibration = _calibrate(cfg, s)
+    v_max, eps_y, inside = calibration
+    log(f"{s.scenes.B} held-out scenes; v_max={v_max:g} m/s; eps_y={np.round(eps_y, 2).tolist()} "
+        f"(calibration in-box share {inside:.4f})")
+    outputs = ["results.json", "checks.csv", "table.md"]
+    counts: dict[str, dict[str, int]] = {"computed": {}, "resumed": {}}
+    with RunDir(out_dir, fp, kind="study-certified", resume=resume, force=force, outputs=outputs) as run:
+        timings = {}
+        t0 = time.perf_counter()
+        certs = _certificates(run, cfg, s, _options(cfg, v_max, eps_y), progress, counts)
+        timings["certificates_s"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        attacks = _attacks(run, cfg, s, progress, counts)
+        timings["attacks_s"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        checks = _checks(run, cfg, s, certs, attacks, progress, counts)
+        timings["reestimates_s"] = round(time.perf_counter() - t0, 1)
+        truth = s.scenes.target_future.double().numpy()
+        cert_ade = {m: certs[m].certified_ade(truth) for m in METHODS}
+        results = _results(cfg, s, calibration, certs, cert_ade, attacks, checks, fp)
+        results["timings"] = {**timings, "total_s": round(time.perf_counter() - start, 1)}
+        results["work"] = counts
+        run.write_text("checks.csv", _checks_csv(checks))
+        run.write_text("table.md", render_tables(cfg, certs, cert_ade, checks))
+        run.write_text("results.json", dumps(results, indent=2) + "\n")
+        target = Path(figure if figure is not None else cfg["report"]["figure"])
+        if not target.is_absolute():
+            target = Path(out_dir) / target
+        desc = f"{cfg['data']['name']} held-out subjects, {s.spec.get('name', 'model')}"
+        if Path(out_dir).resolve() in target.resolve().parents:
+            with run.staged(target.resolve().relative_to(Path(out_dir).resolve()).as_posix()) as tmp:
+                render_figure(cfg, certs, cert_ade, checks, desc, tmp)
+        else:
+            with staged(target) as tmp:
+                render_figure(cfg, certs, cert_ade, checks, desc, tmp)
+    return StudyOutcome(out_dir=Path(out_dir), results=results, figure=target, computed=counts["computed"],
+                        resumed=counts["resumed"])
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def study_from_name(source: str | Path, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The resolved config of ``--config`` for ``trajcert study`` (the study kind from its ``study`` key)."""
+    cfg = load_study_config(source, overrides)
+    if cfg["study"] != "certified":  # pragma: no cover - the schema allows only "certified" today
+        raise ConfigError(f"config key 'study': unknown study {cfg['study']!r}")
+    return cfg
