@@ -229,3 +229,33 @@ def test_zero_rectangles_equal_discs() -> None:
                             ego_heading=0.0, tar_heading=0.0)
     np.testing.assert_array_equal(disc, rect)
     assert len(set(disc.ravel())) == 3  # all three outcomes occur
+
+
+def test_plot_tube_draws_boxes_robust_region_and_ego() -> None:
+    from matplotlib.patches import Circle, FancyBboxPatch, Rectangle
+
+    from certify.conformal import RobustTube
+    from trajcert.report.tubes import plot_tube
+    from trajectories.scene import Scenes
+
+    B, H, T = 2, 4, 3
+    past = np.zeros((B, 2, H, 2))
+    past[:, 1, :, 0] = np.arange(H)
+    future = np.zeros((B, 2, T, 2))
+    future[:, 1, :, 0] = H + np.arange(T)
+    scenes = Scenes(past=past, future=future, dt=0.1, target=1, ego=0, scene_id=np.arange(B))
+    centre = future[:, 1]
+    cert = _cert(np.stack([centre - 0.2, centre - 0.5], 1), np.stack([centre + 0.2, centre + 0.5], 1),
+                 radii=[0.0, 1.0])
+    robust = RobustTube(cert, 0.5, np.array([0.1, 0.2, 0.3]), 0.1, 0.01, np.zeros(5))
+    ego = np.stack([np.stack([np.zeros(T), 3.0 - np.arange(T)], -1)] * B)
+    status = collision_status(cert, ego, 1.0, 1.0)
+    fig = plot_tube(scenes, 1, cert, robust=robust, ego_future=ego, r_ego=1.0, status=status)
+    ax = fig.axes[0]
+    assert sum(isinstance(p, Rectangle) and not isinstance(p, FancyBboxPatch) for p in ax.patches) == 2 * T
+    assert sum(isinstance(p, FancyBboxPatch) for p in ax.patches) == T
+    assert sum(isinstance(p, Circle) for p in ax.patches) == T
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert any(status[1, 1] in lab and "rho=1" in lab for lab in labels)
+    with pytest.raises(ValueError, match="index"):
+        plot_tube(scenes, 5, cert)
