@@ -494,6 +494,7 @@ def _scene_windows(table: _Table, scene: int, rows: slice, step: float, native: 
         "window": window.astype(np.float32), "origin": origin, "track": tracks[g.owner[p]],
         "k_last": g.k[p] + opts.past - 1, "t0": np.full(len(p), t.min()),
         "agent_type": np.append(table.track_type[tracks], -1)[agents],
+        "agent_track": np.append(tracks, -1)[agents],
         "n_agents": np.isfinite(window[:, :, opts.past - 1, 0]).sum(axis=1),
         "has_ego": np.full(len(p), ego_local >= 0), "scene": np.full(len(p), scene),
     }
@@ -557,6 +558,7 @@ def _to_scenes(table: _Table, cat: dict[str, np.ndarray], opts: _Options, dt: fl
         "time": torch.from_numpy(time_s.astype(np.float64)),
         "n_agents": torch.from_numpy(cat["n_agents"].astype(np.int64)),
         "agent_type": torch.from_numpy(cat["agent_type"].astype(np.int64)),
+        "agent_track": torch.from_numpy(cat["agent_track"].astype(np.int64)),
     }
     out_meta = {
         "source": "tracks", "table": table.source, "columns": table.extra.get("columns", {}),
@@ -634,7 +636,8 @@ def load_tracks(
     observed position), ``scene`` [B] (index into ``meta["scene_names"]``), ``track`` [B] (index
     into ``meta["track_names"]``), ``time`` [B] float64 (seconds, of the last observed step),
     ``n_agents`` [B] (agents of the window observed at the last step, target included) and
-    ``agent_type`` [B, A] (index into ``meta["type_names"]``, -1 where absent or untyped).
+    ``agent_type`` [B, A] (index into ``meta["type_names"]``, -1 where absent or untyped) and
+    ``agent_track`` [B, A] (index into ``meta["track_names"]``, -1 for padding).
     ``meta`` holds ``dt``, ``native_dt`` (the original step, s), ``frame_rate`` and ``counts``
     (tracks, gaps, short tracks, candidate and dropped windows by reason).
 
