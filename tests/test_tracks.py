@@ -148,7 +148,7 @@ def test_every_window_matches_the_known_trajectories(dt: float | None) -> None:
     ref = reference(ts, step, H, T)
     broken = ref.pop("__broken__")
     got = {(s.meta["track_names"][int(k)], round(float(t), 9)) for k, t in zip(s.info["track"], s.info["time"])}
-    assert got == set(ref) and s.B == len(ref)
+    assert got == set(ref) and len(ref) == s.B
     counts = s.meta["counts"]
     assert counts["gap_windows"] == broken > 0 and counts["gaps"] == 1 and counts["kept"] == s.B
     assert s.info["origin"].dtype == torch.float64 and tuple(s.info["origin"].shape) == (s.B, 2)

@@ -473,11 +473,15 @@ def _scene_windows(table: _Table, scene: int, rows: slice, step: float, native: 
     tracks = np.unique(table.track[rows])
     local = np.searchsorted(tracks, table.track[rows])
     t = table.time[rows]
-    g = _grid(t, table.xy[rows], local, tracks, step, float(t.min()), native)
+    t0 = float(t.min())
+    anchor = None if table.anchor is None else float(table.anchor[scene])
+    k_anchor = None
+    if anchor is not None and np.isfinite(anchor):  # put the anchor on the grid
+        k_anchor = int(np.floor((anchor - t0) / step + _SNAP))
+        t0 = anchor - k_anchor * step
+    g = _grid(t, table.xy[rows], local, tracks, step, t0, native)
     counts.tracks += len(tracks)
     counts.gaps += g.gaps
-    anchor = None if table.anchor is None else table.anchor[scene]
-    k_anchor = int(round((anchor - float(t.min())) / step)) if anchor is not None and np.isfinite(anchor) else None
     p = _filter(table, g, _starts(table, g, k_anchor, opts, counts), opts, dt, counts)
     counts.kept += len(p)
     if len(p) == 0:
@@ -492,7 +496,7 @@ def _scene_windows(table: _Table, scene: int, rows: slice, step: float, native: 
     window -= origin[:, None, None]
     return {
         "window": window.astype(np.float32), "origin": origin, "track": tracks[g.owner[p]],
-        "k_last": g.k[p] + opts.past - 1, "t0": np.full(len(p), t.min()),
+        "k_last": g.k[p] + opts.past - 1, "t0": np.full(len(p), t0),
         "agent_type": np.append(table.track_type[tracks], -1)[agents],
         "agent_track": np.append(tracks, -1)[agents],
         "n_agents": np.isfinite(window[:, :, opts.past - 1, 0]).sum(axis=1),
