@@ -203,7 +203,7 @@ class ConformalRegion:
         B, T, _ = self.centres.shape
         y = _future(future, B, T, "ConformalRegion.covers")
         d = np.linalg.norm(y - self.centres, axis=-1)  # NaN at missing steps
-        return np.where(np.isnan(d), True, d <= self.radii).all(axis=-1)
+        return np.asarray(np.where(np.isnan(d), True, d <= self.radii).all(axis=-1), dtype=bool)
 
     def sizes(self) -> dict[str, np.ndarray]:
         """``{"mean_radius": [B], "final_radius": [B], "mean_area": [B]}`` in metres (m^2): the
@@ -370,7 +370,7 @@ class RobustTube:
         c = self.certificate
         y = _future(future, c.B, c.T, "RobustTube.covers")
         d = _nearest(c.lower, c.upper, y)
-        return np.where(np.isnan(d), True, d <= self.margin).all(axis=-1)
+        return np.asarray(np.where(np.isnan(d), True, d <= self.margin).all(axis=-1), dtype=bool)
 
     def sizes(self) -> dict[str, np.ndarray]:
         """``{"mean_radius", "final_radius", "mean_area"}``, each [B, R]: the radius of the smallest disc
@@ -432,7 +432,7 @@ class RobustConformal:
         if self.alpha + 2 * self.alpha_c >= 1:
             raise ValueError(f"RobustConformal: expected alpha + 2 alpha_c < 1, got {alpha} + 2 * {alpha_c}")
         self.noise, self.n, self.weights = noise, int(n), weights
-        self.cert_kwargs = {"p": p, "summary": summary, "band": band, "k": k, "chunk_size": chunk_size}
+        self.cert_kwargs: dict[str, Any] = {"p": p, "summary": summary, "band": band, "k": k, "chunk_size": chunk_size}
         self.seed = int(seed)
         self.predictor: Any = None
         self.scores: np.ndarray | None = None
@@ -465,7 +465,7 @@ class RobustConformal:
     def tube(self, scenes: Scenes, radii: Sequence[float] | np.ndarray, seed: int | None = None) -> RobustTube:
         """The robust tube at the observed ``scenes`` (x' = x + delta) for every whitened radius in ``radii``
         (certificate seed: ``seed``, default the calibration seed + 1)."""
-        if self.weights_ is None:
+        if self.weights_ is None or self.scores is None:
             raise ValueError("RobustConformal.tube: call fit(...) first")
         cert = self._certificate(scenes, radii, self.seed + 1 if seed is None else int(seed))
         if self.weights_.size != cert.T:

@@ -219,7 +219,7 @@ def status_from_boxes(
     m = _margin(margin, B, R, T)
     observed = np.isfinite(e).all(axis=-1)  # [B, T]
     e0 = np.where(observed[..., None], e, 0.0)[:, None]  # [B, 1, T, 2]
-    finite = np.isfinite(lo).all(axis=-1) & np.isfinite(hi).all(axis=-1)  # [B, R, T]
+    finite = np.asarray(np.isfinite(lo).all(axis=-1) & np.isfinite(hi).all(axis=-1), dtype=bool)  # [B, R, T]
     (le, we), (lt, wt) = ego_size, tar_size
     rect_ego = le > 0 or we > 0
     rect_tar = lt > 0 or wt > 0
@@ -228,13 +228,17 @@ def status_from_boxes(
     r_free, r_coll = r, r  # the target's disc stand-in when its heading is "any"
     poly_edges = []
     if rect_ego:
-        he = np.broadcast_to(np.where(np.isfinite(ego_heading), ego_heading, 0.0)[:, None], (B, R, T))
+        if ego_heading is None:
+            raise ValueError("collision_status: an ego rectangle needs ego_heading [B, T] in radians")
+        eh = np.asarray(ego_heading, dtype=np.float64)
+        he = np.broadcast_to(np.where(np.isfinite(eh), eh, 0.0)[:, None], (B, R, T))
         poly_edges.append(_rect_edges(le, we, he))
     if rect_tar:
         if tar_heading is None:
             r_free, r_coll = r + r_circ_tar, r + 0.5 * min(lt, wt)
         else:
-            ht = np.broadcast_to(np.where(np.isfinite(tar_heading), tar_heading, 0.0)[:, None], (B, R, T))
+            th = np.asarray(tar_heading, dtype=np.float64)
+            ht = np.broadcast_to(np.where(np.isfinite(th), th, 0.0)[:, None], (B, R, T))
             poly_edges.append(_rect_edges(lt, wt, ht))
     lo_f, hi_f = np.where(finite[..., None], lo, 0.0), np.where(finite[..., None], hi, 0.0)
     centre, half = (lo_f + hi_f) / 2.0, (hi_f - lo_f) / 2.0
@@ -253,8 +257,8 @@ def status_from_boxes(
     coll_step = finite & (far + m <= r_coll)
     obs = observed[:, None]  # [B, 1, T]
     any_obs = obs.any(axis=-1)
-    free = any_obs & np.where(obs, free_step, True).all(axis=-1)
-    colliding = (obs & coll_step).any(axis=-1)
+    free = np.asarray(any_obs & np.where(obs, free_step, True).all(axis=-1), dtype=bool)
+    colliding = np.asarray((obs & coll_step).any(axis=-1), dtype=bool)
     out = np.full((B, R), "undecided", dtype="<U9")
     out[free] = "free"
     out[colliding] = "colliding"

@@ -58,7 +58,8 @@ def _draw_robust(ax: Axes, robust: RobustTube, index: int) -> list[np.ndarray]:
     label = f"robust region (level {robust.level:.2f}, {_radius_label(robust.certificate, 0)})"
     for t, pad in enumerate(robust.margin):
         if np.isfinite(lo[t]).all() and np.isfinite(hi[t]).all() and np.isfinite(pad):
-            ax.add_patch(FancyBboxPatch(tuple(lo[t]), *(hi[t] - lo[t]), boxstyle=f"round,pad={pad}",
+            w, h = (float(v) for v in hi[t] - lo[t])
+            ax.add_patch(FancyBboxPatch(tuple(lo[t]), w, h, boxstyle=f"round,pad={pad}",
                                         facecolor="none", edgecolor=ROBUST_COLOR, lw=0.9,
                                         label=label if t == 0 else None))
             pts += [lo[t] - pad, hi[t] + pad]
