@@ -41,3 +41,11 @@ def test_scenes(name: str) -> tuple[Any, str]:
         except (FileNotFoundError, ValueError, OSError):
             name = "synthetic"
     return datasets.default_data(name)[1], name
+
+
+def status_kib(key: str) -> int:
+    """A ``/proc/self/status`` field in KiB (Linux), e.g. ``VmRSS`` or ``VmHWM``; OSError where absent."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
+    raise OSError(f"{key} not in /proc/self/status")

@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(ROOT)
 sys.path.append(str(Path(__file__).resolve().parent))  # after the packages: the shared set-up
-from _common import load_model, test_scenes  # noqa: E402
+from _common import load_model, status_kib, test_scenes  # noqa: E402
 
 RATIO_TARGET = 1.3
 MEMORY_TARGET_MIB = 1024.0
@@ -184,13 +184,6 @@ def timings(args: argparse.Namespace) -> dict:
     }
 
 
-def _status_kib(key: str) -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(key + ":"):
-            return int(line.split()[1])
-    raise OSError(f"{key} not in /proc/self/status")
-
-
 def memory_child(args: argparse.Namespace) -> None:
     """One memory configuration in this process; prints one JSON line."""
     torch, model, _, scene, _ = setup(args)
@@ -204,7 +197,7 @@ def memory_child(args: argparse.Namespace) -> None:
             model, scene, noise, args.radii, 200, args.alpha, k=args.k, band=args.band
         )  # warm-up
         try:
-            before, method = _status_kib("VmRSS"), "VmHWM - VmRSS (clear_refs reset)"
+            before, method = status_kib("VmRSS"), "VmHWM - VmRSS (clear_refs reset)"
             Path("/proc/self/clear_refs").write_text("5")
         except OSError:
             before, method = (
@@ -230,7 +223,7 @@ def memory_child(args: argparse.Namespace) -> None:
             model.sample(noise.draw(scene, b - a, torch.Generator().manual_seed(0)), args.k)
         seconds = time.perf_counter() - t0
         peak = (
-            _status_kib("VmHWM")
+            status_kib("VmHWM")
             if method.startswith("VmHWM")
             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         )

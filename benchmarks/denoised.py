@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(ROOT)
 sys.path.append(str(Path(__file__).resolve().parent))  # after the packages: the shared set-up
-from _common import load_model, test_scenes  # noqa: E402
+from _common import load_model, status_kib, test_scenes  # noqa: E402
 
 TARGETS = {"projection:1": 1.1, "kalman:cv": 1.1, "savgol:7:2": 1.1, "learned": 1.5}
 
@@ -98,13 +98,6 @@ def timings(args: argparse.Namespace) -> dict[str, float]:
     return med
 
 
-def _status_kib(key: str) -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(key + ":"):
-            return int(line.split()[1])
-    raise OSError(f"{key} not in /proc/self/status")
-
-
 def memory_child(args: argparse.Namespace) -> None:
     import torch
 
@@ -130,10 +123,10 @@ def memory_child(args: argparse.Namespace) -> None:
                                        n_deploy=100, P=0.9)
 
     call(1000)  # warm-up
-    before = _status_kib("VmRSS")
+    before = status_kib("VmRSS")
     Path("/proc/self/clear_refs").write_text("5")
     call(args.memory_n)
-    peak = _status_kib("VmHWM")
+    peak = status_kib("VmHWM")
     print(json.dumps({"method": method, "bytes_per_value": (peak - before) * 1024 / (args.memory_n * T * 2)}))
 
 
