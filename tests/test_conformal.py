@@ -182,3 +182,46 @@ def test_robust_tube_under_whitened_pgd(robust_setup: tuple[RobustConformal, Sce
     ego = held.future[torch.arange(held.B), 0].numpy()
     status = tube.collision_status(ego, 1.0, 1.0)
     assert status.shape == (held.B, 1) and set(status.ravel()) <= {"free", "colliding", "undecided"}
+
+
+def test_robust_calibration_scores_are_the_farthest_box_points(robust_setup: tuple[RobustConformal, Scenes]) -> None:
+    """s^_i = max_t max_{b in B0_t(x_i)} ||y_t - b|| / (t dt), recomputed from the radius-0 certificate."""
+    from certify.percentile import percentile_certificate
+
+    train, test = default_data("synthetic", seed=0)
+    calibration, _ = calibration_split(Scenes.cat([train, test]), by="scene", seed=0, fraction=0.5)
+    rc, _ = robust_setup
+    cert0 = percentile_certificate(ConstantVelocity(), calibration, PositionNoise(SIGMA), [0.0], N, ALPHA_C,
+                                   summary="sample", seed=5)
+    y = calibration.target_future.double().numpy()
+    w = 0.1 * np.arange(1, calibration.T + 1)
+    corners = [np.stack([cert0.lower[:, 0, :, 0] if i else cert0.upper[:, 0, :, 0],
+                         cert0.lower[:, 0, :, 1] if j else cert0.upper[:, 0, :, 1]], -1) for i in (0, 1) for j in (0, 1)]
+    far = np.max([np.linalg.norm(c - y, axis=-1) for c in corners], axis=0)  # [m, T]
+    np.testing.assert_allclose(rc.scores, (far / w).max(axis=1), rtol=1e-12)
+    assert rc.tau == conformal_quantile(rc.scores, ALPHA)
+    # the convenience function calibrates the same way (the draws depend on the batch, so refit on it)
+    part = calibration[:100]
+    tube = robust_tube(ConstantVelocity(), part, calibration[:5], PositionNoise(SIGMA), [0.5],
+                       n=N, alpha=ALPHA, alpha_c=ALPHA_C, summary="sample", seed=5)
+    same = RobustConformal(PositionNoise(SIGMA), N, ALPHA, ALPHA_C, summary="sample", seed=5)
+    assert tube.tau == same.fit(ConstantVelocity(), part).tau and tube.certificate.B == 5
+    with pytest.raises(ValueError, match="alpha"):
+        RobustConformal(PositionNoise(SIGMA), N, alpha=0.5, alpha_c=0.3)
+
+
+@pytest.mark.slow
+def test_lgap_coverage_clean_and_under_pgd(lgap_path) -> None:
+    """Held-out L-GAP scenes (constant velocity: nothing trained), calibration split by scene."""
+    from attacks import WhitenedL2PGD
+    from trajectories.datasets import load_lgap
+
+    scenes = load_lgap(lgap_path)
+    calibration, test = calibration_split(scenes, by="scene", seed=0)
+    sc = SplitConformal(ALPHA).fit(ConstantVelocity(), calibration)
+    assert sc.covers(test, sc.region(test)).mean() >= _limit(1 - ALPHA, test.B, sc.m)
+    noise = PositionNoise(0.25)
+    rc = RobustConformal(noise, 200, ALPHA, 0.01, summary="sample", seed=1).fit(ConstantVelocity(), calibration)
+    result = WhitenedL2PGD(ConstantVelocity(), noise, 1.0, steps=20, loss="ade_truth", k=1, seed=2).run(test)
+    tube = rc.tube(result.scenes, [1.0])
+    assert tube.covers(test)[:, 0].mean() >= _limit(tube.level, test.B, rc.m)
