@@ -147,6 +147,8 @@ def _diff(a: Any, b: Any, prefix: str) -> list[tuple[str, Any, Any]]:
 
 
 def _short(x: Any) -> str:
+    if isinstance(x, str) and len(x) > 40:  # a hash: its first digits tell two apart
+        return repr(x[:12] + "...")
     text = repr(x)
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -365,8 +367,11 @@ def read_run(path: str | os.PathLike, *, repair: bool = False) -> tuple[dict[str
     records: list[dict[str, Any]] = []
     header: dict[str, Any] | None = None
     keep = 0  # bytes of the good prefix
+    head = f'{{"{HEADER_KEY}":'.encode()
     for i, raw in enumerate(lines):
-        last = i == len(lines) - 1
+        # a torn tail is only ever the last line, and a torn first line is a prefix of a header:
+        # anything else (a foreign file) is refused, never cut
+        last = i == len(lines) - 1 and (i > 0 or head.startswith(raw[: len(head)]))
         try:
             line = raw.decode("utf-8")
         except UnicodeDecodeError:
@@ -374,12 +379,16 @@ def read_run(path: str | os.PathLike, *, repair: bool = False) -> tuple[dict[str
         if line is None or not line.endswith("\n"):
             if last:
                 break  # torn tail
-            raise CorruptRunError(f"{p}, line {i + 1}: not UTF-8 text; the file was damaged, it is not used")
+            raise CorruptRunError(f"{p}, line {i + 1}: not a complete UTF-8 line; the file is not a trajcert "
+                                  "run file or was damaged, and is not used")
         try:
             rec = unseal(line)
         except ValueError as err:
             if last and _not_json(line):
                 break  # torn tail that happened to end in a newline
+            if i == 0:
+                raise CorruptRunError(f"{p}, line 1: not a trajcert run file ({err}); "
+                                      "use another --out, or --force to replace it") from None
             raise CorruptRunError(
                 f"{p}, line {i + 1}: {err}; the file was changed or damaged after it was written and is not used "
                 "(move it away, or use --force to replace it)"

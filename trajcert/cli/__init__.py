@@ -12,6 +12,7 @@ Ctrl-C is status 130 with a one-line message.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
 import sys
@@ -19,8 +20,8 @@ import tempfile
 import time
 import traceback
 
-__all__ = ["COMMANDS", "EXIT_BAD_INPUT", "EXIT_GATE_FAILED", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_OK",
-           "EXIT_STATUS", "main"]
+__all__ = ["COMMANDS", "EXIT_BAD_INPUT", "EXIT_BROKEN_PIPE", "EXIT_GATE_FAILED", "EXIT_INTERNAL",
+           "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_STATUS", "main"]
 
 #: sub-command -> one-line help
 COMMANDS: dict[str, str] = {
@@ -29,9 +30,10 @@ COMMANDS: dict[str, str] = {
     "certify": "compute per-scene certificates and write them as JSON lines",
     "audit": "audit a model before deployment: attacks, certificates, gate verdicts, HTML report",
     "study": "run a configured study (the certified L-GAP study: certificates against attacks)",
+    "data": "inspect data: what a file or folder would load (scenes, agents, dt, speeds, gaps, types)",
 }
 
-EXIT_OK, EXIT_GATE_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_OK, EXIT_GATE_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 0, 1, 2, 3, 130, 141
 
 #: the exit codes, as ``trajcert --help`` and every command's ``--help`` print them
 EXIT_STATUS = """\
@@ -44,6 +46,7 @@ exit status (every command):
   3    internal error: a short message naming the file that holds the traceback
        (--debug prints the traceback instead)
   130  interrupted (Ctrl-C); finished work is kept: rerun with --resume to continue
+  141  the reader of a streamed output (--out - | head) closed it
 
 outputs: an existing output is never overwritten or deleted without --force; --resume continues
 a run only with the same settings (the fingerprint in the output's header or manifest).
@@ -137,6 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"\n{_interrupted(name, args)}", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # the reader of a streamed output (--out - | head) stopped reading
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        print(f"trajcert {name}: the reader closed standard output (broken pipe); stopped", file=sys.stderr)
+        return EXIT_BROKEN_PIPE
     except SystemExit as exc:
         if isinstance(exc.code, str):  # SystemExit("message"): a command's refusal
             print(_prefixed(name, _one_line(exc)), file=sys.stderr)
