@@ -85,7 +85,9 @@ def decode(value: Any) -> Any:
 def dumps(value: Any, *, indent: int | None = None, sort_keys: bool = False) -> str:
     """Strict JSON text of :func:`encode` (compact without ``indent``; no trailing newline)."""
     separators = (",", ":") if indent is None else (",", ": ")
-    return json.dumps(encode(value), allow_nan=False, indent=indent, sort_keys=sort_keys, separators=separators)
+    return json.dumps(
+        encode(value), allow_nan=False, indent=indent, sort_keys=sort_keys, separators=separators
+    )
 
 
 def loads(text: str) -> Any:

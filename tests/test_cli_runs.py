@@ -70,14 +70,18 @@ def test_certify_resume_with_other_settings_is_refused_naming_the_key(
     assert out.read_bytes() == before  # nothing mixed in
 
 
-def test_certify_resume_with_another_model_file_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_certify_resume_with_another_model_file_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "c.jsonl"
     a, b = _ckpt(tmp_path, "a", 0.5), _ckpt(tmp_path, "b", 0.7)
     assert _certify(out, model=a) == 0
     before = out.read_bytes()
     capsys.readouterr()
     assert _certify(out, "--resume", model=b) == 2
-    assert re.search(r"other settings \(model\.config_sha256: '[0-9a-f]{12}\.\.\.' -> '[0-9a-f]{12}\.\.\.'\)", _err(capsys))
+    assert re.search(
+        r"other settings \(model\.config_sha256: '[0-9a-f]{12}\.\.\.' -> '[0-9a-f]{12}\.\.\.'\)", _err(capsys)
+    )
     assert out.read_bytes() == before
     # the same model copied elsewhere is the same model: resuming is fine
     import shutil
@@ -89,7 +93,9 @@ def test_certify_resume_with_another_model_file_is_refused(tmp_path: Path, capsy
 def test_certify_resume_with_another_eth_ucy_scene_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], eth_dir: Path
 ) -> None:
-    scenes = sorted(p.stem for p in eth_dir.glob("*.txt"))[:2] or sorted(p.name for p in eth_dir.iterdir())[:2]
+    scenes = (
+        sorted(p.stem for p in eth_dir.glob("*.txt"))[:2] or sorted(p.name for p in eth_dir.iterdir())[:2]
+    )
     assert len(scenes) == 2
     out = tmp_path / "c.jsonl"
     names = [f"eth:{Path(s).stem}" for s in scenes]
@@ -169,8 +175,9 @@ LOCKER = textwrap.dedent("""
 
 def test_a_second_concurrent_run_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "c.jsonl"
-    proc = subprocess.Popen([sys.executable, "-c", LOCKER, f"{out}.lock"], stdout=subprocess.PIPE, text=True,
-                            cwd=ROOT, env=ENV)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", LOCKER, f"{out}.lock"], stdout=subprocess.PIPE, text=True, cwd=ROOT, env=ENV
+    )
     try:
         assert proc.stdout.readline().strip() == "locked"
         assert _certify(out) == 2
@@ -186,13 +193,24 @@ def test_out_dev_stdout_streams_without_hanging(tmp_path: Path) -> None:
     ref = tmp_path / "ref.jsonl"
     assert _certify(ref) == 0
     for target in ("/dev/stdout", "-"):
-        proc = subprocess.run([sys.executable, "-m", "trajcert", "certify", "--model", "cv", "--out", target, *BASE],
-                              cwd=tmp_path, env=ENV, capture_output=True, timeout=240)
+        proc = subprocess.run(
+            [sys.executable, "-m", "trajcert", "certify", "--model", "cv", "--out", target, *BASE],
+            cwd=tmp_path,
+            env=ENV,
+            capture_output=True,
+            timeout=240,
+        )
         assert proc.returncode == 0, proc.stderr
         assert proc.stdout == ref.read_bytes()  # the same bytes as the file (header and lines)
         assert not list(tmp_path.glob("*.lock"))
-    proc = subprocess.run([sys.executable, "-m", "trajcert", "certify", "--model", "cv", "--out", "-", "--resume",
-                           *BASE], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(
+        [sys.executable, "-m", "trajcert", "certify", "--model", "cv", "--out", "-", "--resume", *BASE],
+        cwd=tmp_path,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert proc.returncode == 2 and "--resume needs a regular output file" in proc.stderr
 
 
@@ -259,11 +277,30 @@ def test_exit_code_130_on_keyboard_interrupt(
 
 @pytest.mark.slow
 def test_sigint_exits_130_and_the_resumed_file_is_byte_identical(tmp_path: Path) -> None:
-    args = ["certify", "--model", "cv", "--n", "200000", "--radii", "0", "0.5", "--max-scenes", "4", "--quiet",
-            "--seed", "7"]
+    args = [
+        "certify",
+        "--model",
+        "cv",
+        "--n",
+        "200000",
+        "--radii",
+        "0",
+        "0.5",
+        "--max-scenes",
+        "4",
+        "--quiet",
+        "--seed",
+        "7",
+    ]
     out, ref = tmp_path / "c.jsonl", tmp_path / "ref.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "trajcert", *args, "--out", str(out)], cwd=tmp_path, env=ENV,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "trajcert", *args, "--out", str(out)],
+        cwd=tmp_path,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
         if out.exists() and out.read_text().count("\n") >= 2:  # the header and one scene
@@ -321,7 +358,9 @@ def _audit(tmp_path: Path, out: Path, *extra: str) -> int:
     return main(["audit", "--config", str(cfg), "--out", str(out), "--quiet", *extra])
 
 
-def test_audit_resume_with_another_model_or_config_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_audit_resume_with_another_model_or_config_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     out = tmp_path / "report"
     a, b = _ckpt(tmp_path, "a", 0.5), _ckpt(tmp_path, "b", 0.7)
     assert _audit(tmp_path, out, "--model", a) == 0
@@ -345,7 +384,9 @@ def test_audit_keeps_files_it_did_not_write(tmp_path: Path, capsys: pytest.Captu
     assert _audit(tmp_path, out) == 2  # an audit is there: neither --resume nor --force
     assert "use --resume to continue it or --force to replace it" in _err(capsys)
     assert _audit(tmp_path, out, "--force") == 0
-    assert (out / "work" / "mine.txt").read_text() == "a user's file" and (out / "notes.md").read_text() == "notes"
+    assert (out / "work" / "mine.txt").read_text() == "a user's file" and (
+        out / "notes.md"
+    ).read_text() == "notes"
     assert (out / "report.html").exists()
 
 
@@ -360,13 +401,18 @@ def test_audit_refuses_stdout_and_resume_on_a_missing_folder_starts_fresh(
 
 # ------------------------------------------------------------------------------------ experiment
 def _tiny_experiment(tmp_path: Path) -> Path:
-    cfg = load_config({
-        "name": "tiny", "data": {"name": "synthetic", "n_synthetic": 48, "max_test_scenes": 4},
-        "models": {"names": ["cv"], "cv": {"spread": 0.5}},
-        "grid": {"smoothing": ["none", "pos"], "sigma": [0.5], "applied": ["eval"], "d_max": [0.0, 0.5]},
-        "smoothing": {"n": 3}, "attack": {"iterations": 2, "k": 3}, "adaptive": {"n": 2, "eot_draws": 5, "k": 2},
-        "eval": {"k": 6},
-    })
+    cfg = load_config(
+        {
+            "name": "tiny",
+            "data": {"name": "synthetic", "n_synthetic": 48, "max_test_scenes": 4},
+            "models": {"names": ["cv"], "cv": {"spread": 0.5}},
+            "grid": {"smoothing": ["none", "pos"], "sigma": [0.5], "applied": ["eval"], "d_max": [0.0, 0.5]},
+            "smoothing": {"n": 3},
+            "attack": {"iterations": 2, "k": 3},
+            "adaptive": {"n": 2, "eot_draws": 5, "k": 2},
+            "eval": {"k": 6},
+        }
+    )
     path = tmp_path / "tiny.toml"
     path.write_text(dump_toml(cfg))
     return path

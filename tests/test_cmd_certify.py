@@ -122,7 +122,9 @@ def test_resume_refuses_a_file_written_with_other_settings(
     assert out.read_bytes() == before  # refused, nothing written
 
 
-def test_a_checkpoint_is_certified_on_its_own_held_out_split(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_checkpoint_is_certified_on_its_own_held_out_split(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The split (and the synthetic data) follow the seed the model was trained with."""
     ckpt = save_checkpoint(
         ConstantVelocity(spread=0.5),
@@ -148,7 +150,9 @@ def test_certificates_are_byte_identical_for_every_thread_count(tmp_path: Path) 
     try:
         for threads in ("1", "2"):
             out = tmp_path / f"t{threads}.jsonl"
-            assert _certify(out, "--seed", "2", "--chunk-size", "16", "--threads", threads, model=str(ckpt)) == 0
+            assert (
+                _certify(out, "--seed", "2", "--chunk-size", "16", "--threads", threads, model=str(ckpt)) == 0
+            )
             outs.append(out.read_bytes())
     finally:
         torch.set_num_threads(before)

@@ -30,14 +30,31 @@ from trajcert.store import (
     read_run,
 )
 
-FP = {"method": "percentile", "n": 100, "alpha": 0.05, "k": 20, "band": "dkw", "p": 0.5,
-      "radii": [0.0, 0.5], "model": {"sha256": "ab" * 32}, "data": {"name": "synthetic", "split": "group"}}
+FP = {
+    "method": "percentile",
+    "n": 100,
+    "alpha": 0.05,
+    "k": 20,
+    "band": "dkw",
+    "p": 0.5,
+    "radii": [0.0, 0.5],
+    "model": {"sha256": "ab" * 32},
+    "data": {"name": "synthetic", "split": "group"},
+}
 
 
 # ------------------------------------------------------------------------------------ JSON
 def test_json_round_trips_non_finite_floats_exactly() -> None:
-    value = {"a": [1.0, math.inf, -math.inf, math.nan, 0.1 + 0.2], "b": np.array([[1.5, np.inf]]),
-             "c": np.float32(2.5), "d": np.int64(3), "e": True, "f": None, "g": "text", "h": (1, 2)}
+    value = {
+        "a": [1.0, math.inf, -math.inf, math.nan, 0.1 + 0.2],
+        "b": np.array([[1.5, np.inf]]),
+        "c": np.float32(2.5),
+        "d": np.int64(3),
+        "e": True,
+        "f": None,
+        "g": "text",
+        "h": (1, 2),
+    }
     text = jsonio.dumps(value)
     json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON token {c}"))
     back = jsonio.loads(text)
@@ -113,9 +130,19 @@ def test_resume_continues_the_same_run_and_a_missing_file_starts_fresh(tmp_path:
     assert [r["i"] for r in read_run(path)[1]] == [0, 1]
 
 
-@pytest.mark.parametrize("key, value", [("k", 5), ("band", "binomial"), ("p", 0.9),
-                                        ("model", {"sha256": "cd" * 32}), ("data", {"name": "eth:hotel"})])
-def test_resume_with_other_settings_is_refused_naming_the_key(tmp_path: Path, key: str, value: object) -> None:
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("k", 5),
+        ("band", "binomial"),
+        ("p", 0.9),
+        ("model", {"sha256": "cd" * 32}),
+        ("data", {"name": "eth:hotel"}),
+    ],
+)
+def test_resume_with_other_settings_is_refused_naming_the_key(
+    tmp_path: Path, key: str, value: object
+) -> None:
     path = tmp_path / "r.jsonl"
     _write(path, [{"i": 0}])
     before = path.read_bytes()
@@ -223,8 +250,12 @@ HOLD = textwrap.dedent("""
 
 def test_a_second_run_is_refused_while_the_lock_is_held(tmp_path: Path) -> None:
     lock = tmp_path / "out.jsonl.lock"
-    proc = subprocess.Popen([sys.executable, "-c", HOLD, str(lock)], stdout=subprocess.PIPE, text=True,
-                            cwd=Path(__file__).resolve().parents[1])
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(lock)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     try:
         assert proc.stdout.readline().strip() == "locked"
         with pytest.raises(RunLockedError, match=rf"another trajcert run \(pid {proc.pid}"):
@@ -240,7 +271,9 @@ def test_a_second_run_is_refused_while_the_lock_is_held(tmp_path: Path) -> None:
 
 
 def test_a_stale_lock_file_of_a_dead_pid_is_taken_over(tmp_path: Path) -> None:
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
     lock = tmp_path / "x.lock"
     lock.write_text(f"{dead.stdout.strip()} host\n")
     with RunLock(lock) as held:

@@ -52,6 +52,7 @@ __all__ = [
     "JsonlRun",
     "RunDir",
     "RunExistsError",
+    "RunFile",
     "RunLock",
     "RunLockedError",
     "RunMismatchError",
@@ -141,8 +142,17 @@ def _diff(a: Any, b: Any, prefix: str) -> list[tuple[str, Any, Any]]:
             else:
                 out += _diff(a[k], b[k], key)
         return out
-    same = a == b and type(a) is type(b) or (isinstance(a, (int, float)) and isinstance(b, (int, float))
-                                              and not isinstance(a, bool) and not isinstance(b, bool) and a == b)
+    same = (
+        a == b
+        and type(a) is type(b)
+        or (
+            isinstance(a, (int, float))
+            and isinstance(b, (int, float))
+            and not isinstance(a, bool)
+            and not isinstance(b, bool)
+            and a == b
+        )
+    )
     return [] if same else [(prefix or "<root>", a, b)]
 
 
@@ -243,7 +253,9 @@ def staged(path: str | os.PathLike) -> Iterator[Path]:
     exception it is removed and ``path`` is untouched."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}", dir=target.parent)
+    fd, tmp_name = tempfile.mkstemp(
+        prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}", dir=target.parent
+    )
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -351,7 +363,9 @@ def _header(kind: str, fp: Mapping[str, Any]) -> dict[str, Any]:
     return {HEADER_KEY: FORMAT_VERSION, "kind": kind, "fingerprint": fp}
 
 
-def read_run(path: str | os.PathLike, *, repair: bool = False) -> tuple[dict[str, Any] | None, list[dict[str, Any]], list[str]]:
+def read_run(
+    path: str | os.PathLike, *, repair: bool = False
+) -> tuple[dict[str, Any] | None, list[dict[str, Any]], list[str]]:
     """(header, records, raw lines) of a run file written by :class:`JsonlRun`.
 
     A torn last line (no newline, or not JSON: an interrupted write) is dropped, and with
@@ -379,24 +393,30 @@ def read_run(path: str | os.PathLike, *, repair: bool = False) -> tuple[dict[str
         if line is None or not line.endswith("\n"):
             if last:
                 break  # torn tail
-            raise CorruptRunError(f"{p}, line {i + 1}: not a complete UTF-8 line; the file is not a trajcert "
-                                  "run file or was damaged, and is not used")
+            raise CorruptRunError(
+                f"{p}, line {i + 1}: not a complete UTF-8 line; the file is not a trajcert "
+                "run file or was damaged, and is not used"
+            )
         try:
             rec = unseal(line)
         except ValueError as err:
             if last and _not_json(line):
                 break  # torn tail that happened to end in a newline
             if i == 0:
-                raise CorruptRunError(f"{p}, line 1: not a trajcert run file ({err}); "
-                                      "use another --out, or --force to replace it") from None
+                raise CorruptRunError(
+                    f"{p}, line 1: not a trajcert run file ({err}); "
+                    "use another --out, or --force to replace it"
+                ) from None
             raise CorruptRunError(
                 f"{p}, line {i + 1}: {err}; the file was changed or damaged after it was written and is not used "
                 "(move it away, or use --force to replace it)"
             ) from None
         if i == 0:
             if HEADER_KEY not in rec:
-                raise CorruptRunError(f"{p}, line 1: not a trajcert run file (no header line); "
-                                      "use another --out, or --force to replace it")
+                raise CorruptRunError(
+                    f"{p}, line 1: not a trajcert run file (no header line); "
+                    "use another --out, or --force to replace it"
+                )
             header = rec
         elif HEADER_KEY in rec:
             raise CorruptRunError(f"{p}, line {i + 1}: a second header line; two runs were mixed in one file")
@@ -438,8 +458,17 @@ class JsonlRun:
     record was appended); leaving it with an exception writes nothing more and releases the lock.
     """
 
-    def __init__(self, path: str | os.PathLike, fingerprint_: Mapping[str, Any], *, kind: str,
-                 resume: bool = False, force: bool = False, lock: bool = True, fsync: bool = True) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        fingerprint_: Mapping[str, Any],
+        *,
+        kind: str,
+        resume: bool = False,
+        force: bool = False,
+        lock: bool = True,
+        fsync: bool = True,
+    ) -> None:
         self.path = Path(os.fspath(path))
         self.kind = kind
         self.fingerprint = fingerprint(fingerprint_)
@@ -471,21 +500,27 @@ class JsonlRun:
             return
         if not resume:
             if not force:
-                raise RunExistsError(f"output {self.path} already exists; use --resume to continue it "
-                                     "or --force to replace it")
+                raise RunExistsError(
+                    f"output {self.path} already exists; use --resume to continue it or --force to replace it"
+                )
             return  # replaced lazily
         header, records, lines = read_run(self.path, repair=True)
         if header is None:  # empty, or only a torn header: nothing to continue
             return
         if header.get("kind") != self.kind:
-            raise RunMismatchError(f"--resume: {self.path} holds a {header.get('kind')!r} run, not {self.kind!r}; "
-                                   "use another --out, or --force to replace it", ["kind"])
+            raise RunMismatchError(
+                f"--resume: {self.path} holds a {header.get('kind')!r} run, not {self.kind!r}; "
+                "use another --out, or --force to replace it",
+                ["kind"],
+            )
         old = header.get("fingerprint", {})
         keys = diff_fingerprints(old, self.fingerprint)
         if keys:
             raise RunMismatchError(
                 f"--resume: {self.path} was written with other settings ({describe_diff(old, self.fingerprint)}); "
-                "use the same settings, another --out, or --force to replace it", keys)
+                "use the same settings, another --out, or --force to replace it",
+                keys,
+            )
         self.records, self._lines = records, lines[1:]
         self._pending_replace = False
         self.resumed = True
@@ -500,7 +535,8 @@ class JsonlRun:
                 self._write(first)
             return
         if self.stream:
-            self._file = sys.stdout if os.fspath(self.path) in _STDOUT_NAMES else open(self.path, "w", encoding="utf-8")  # noqa: SIM115
+            to_stdout = os.fspath(self.path) in _STDOUT_NAMES
+            self._file = sys.stdout if to_stdout else open(self.path, "w", encoding="utf-8")  # noqa: SIM115
             self._write(self._header_line() + first)
             return
         if self._pending_replace:
@@ -535,7 +571,9 @@ class JsonlRun:
         keys = [key(r) for r in self.records]
         missing = [k for k in keys if k not in pos]
         if missing:
-            raise ValueError(f"{self.path}: records {missing[:5]} are not among this run's {len(order)} items")
+            raise ValueError(
+                f"{self.path}: records {missing[:5]} are not among this run's {len(order)} items"
+            )
         perm = sorted(range(len(keys)), key=lambda i: pos[keys[i]])
         if perm == list(range(len(keys))):
             return
@@ -585,6 +623,10 @@ class JsonlRun:
             self.abort()
 
 
+#: another name of :class:`JsonlRun` (the run store's one append-only file type)
+RunFile = JsonlRun
+
+
 # ------------------------------------------------------------------------------------ run folders
 class RunDir:
     """A run folder with a manifest of the files the run wrote and a lock.
@@ -601,11 +643,21 @@ class RunDir:
     MANIFEST = "manifest.jsonl"
     LOCK = ".trajcert.lock"
 
-    def __init__(self, path: str | os.PathLike, fingerprint_: Mapping[str, Any], *, kind: str,
-                 resume: bool = False, force: bool = False, outputs: Iterable[str] = ()) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        fingerprint_: Mapping[str, Any],
+        *,
+        kind: str,
+        resume: bool = False,
+        force: bool = False,
+        outputs: Iterable[str] = (),
+    ) -> None:
         if is_stream(path):
-            raise UsageError(f"--out {os.fspath(path)}: this command writes a folder of files; "
-                             "give a folder path (streaming to standard output is not possible)")
+            raise UsageError(
+                f"--out {os.fspath(path)}: this command writes a folder of files; "
+                "give a folder path (streaming to standard output is not possible)"
+            )
         self.path = Path(path)
         if self.path.exists() and not self.path.is_dir():
             raise UsageError(f"--out {self.path} is a file; expected a folder")
@@ -626,15 +678,21 @@ class RunDir:
         kind = f"{self.kind}-manifest"
         if manifest.exists() and not resume:
             if not force:
-                raise RunExistsError(f"{self.path} already holds a {self.kind} run ({manifest}); use --resume to "
-                                     "continue it or --force to replace it")
+                raise RunExistsError(
+                    f"{self.path} already holds a {self.kind} run ({manifest}); use --resume to "
+                    "continue it or --force to replace it"
+                )
             self._delete_recorded(manifest)
         elif not manifest.exists() and not force:
             existing = [o for o in outputs if (self.path / o).exists()]
             if existing:
-                raise RunExistsError(f"{self.path} already holds {', '.join(existing)} (not from a recorded run); "
-                                     "use --force to overwrite them, or another --out")
-        self.manifest = JsonlRun(manifest, self.fingerprint, kind=kind, resume=resume, force=force, lock=False)
+                raise RunExistsError(
+                    f"{self.path} already holds {', '.join(existing)} (not from a recorded run); "
+                    "use --force to overwrite them, or another --out"
+                )
+        self.manifest = JsonlRun(
+            manifest, self.fingerprint, kind=kind, resume=resume, force=force, lock=False
+        )
         self.files = {str(r["file"]) for r in self.manifest.records}
         return self.manifest.resumed
 
@@ -644,7 +702,9 @@ class RunDir:
         for name in names:
             target = (self.path / name).resolve()
             if self.path.resolve() not in target.parents:
-                raise CorruptRunError(f"{manifest}: lists {name!r}, outside {self.path}; not deleting anything")
+                raise CorruptRunError(
+                    f"{manifest}: lists {name!r}, outside {self.path}; not deleting anything"
+                )
         for name in names:
             (self.path / name).unlink(missing_ok=True)
         for name in names:  # folders the run created and left empty
@@ -686,7 +746,9 @@ class RunDir:
     def jsonl(self, name: str, *, kind: str, fsync: bool = True) -> JsonlRun:
         """A :class:`JsonlRun` in the folder, with the folder's fingerprint, resumed with the folder."""
         path = self.register(name)
-        return JsonlRun(path, self.fingerprint, kind=kind, resume=self.resumed, force=True, lock=False, fsync=fsync)
+        return JsonlRun(
+            path, self.fingerprint, kind=kind, resume=self.resumed, force=True, lock=False, fsync=fsync
+        )
 
     def append_text(self, name: str, text: str) -> None:
         """Register and append to a text file (a log)."""

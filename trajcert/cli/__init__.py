@@ -20,8 +20,17 @@ import tempfile
 import time
 import traceback
 
-__all__ = ["COMMANDS", "EXIT_BAD_INPUT", "EXIT_BROKEN_PIPE", "EXIT_GATE_FAILED", "EXIT_INTERNAL",
-           "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_STATUS", "main"]
+__all__ = [
+    "COMMANDS",
+    "EXIT_BAD_INPUT",
+    "EXIT_BROKEN_PIPE",
+    "EXIT_GATE_FAILED",
+    "EXIT_INTERNAL",
+    "EXIT_INTERRUPTED",
+    "EXIT_OK",
+    "EXIT_STATUS",
+    "main",
+]
 
 #: sub-command -> one-line help
 COMMANDS: dict[str, str] = {
@@ -33,7 +42,14 @@ COMMANDS: dict[str, str] = {
     "data": "inspect data: what a file or folder would load (scenes, agents, dt, speeds, gaps, types)",
 }
 
-EXIT_OK, EXIT_GATE_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 0, 1, 2, 3, 130, 141
+EXIT_OK, EXIT_GATE_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = (
+    0,
+    1,
+    2,
+    3,
+    130,
+    141,
+)
 
 #: the exit codes, as ``trajcert --help`` and every command's ``--help`` print them
 EXIT_STATUS = """\
@@ -90,8 +106,9 @@ def _prefixed(name: str, text: str) -> str:
 def _interrupted(name: str, args: argparse.Namespace | None) -> str:
     out = getattr(args, "out", None)
     if out is not None and hasattr(args, "resume"):
-        return (f"trajcert {name}: interrupted; finished work is kept in {out} — rerun with --resume "
-                "to continue")
+        return (
+            f"trajcert {name}: interrupted; finished work is kept in {out} — rerun with --resume to continue"
+        )
     return f"trajcert {name}: interrupted"
 
 
@@ -100,8 +117,9 @@ def _internal(name: str, err: BaseException) -> str:
     text = "".join(traceback.format_exception(type(err), err, err.__traceback__))
     where = "rerun with --debug to see the traceback"
     try:
-        fd, path = tempfile.mkstemp(prefix=f"trajcert-{name}-{time.strftime('%Y%m%d-%H%M%S')}-",
-                                    suffix=".traceback.txt")
+        fd, path = tempfile.mkstemp(
+            prefix=f"trajcert-{name}-{time.strftime('%Y%m%d-%H%M%S')}-", suffix=".traceback.txt"
+        )
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(f"trajcert {name} (pid {os.getpid()}), argv: {sys.argv!r}\n{text}")
         where = f"traceback written to {path}; rerun with --debug to see it here"
@@ -130,8 +148,12 @@ def main(argv: list[str] | None = None) -> int:
     args: argparse.Namespace | None = None
     try:
         module = importlib.import_module(f"trajcert.cli.{name}")
-        sub = argparse.ArgumentParser(prog=f"trajcert {name}", description=COMMANDS[name], epilog=EXIT_STATUS,
-                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+        sub = argparse.ArgumentParser(
+            prog=f"trajcert {name}",
+            description=COMMANDS[name],
+            epilog=EXIT_STATUS,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
         module.add_arguments(sub)
         sub.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
         args = sub.parse_args(argv[1:])

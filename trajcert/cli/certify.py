@@ -266,7 +266,10 @@ def _model_identity(name: str, model: Any) -> dict[str, Any]:
     if name == "cv":
         return {"builtin": "cv", "config": model.config()}
     directory = Path(name)
-    return {"model_sha256": file_hash(directory / MODEL_FILE), "config_sha256": file_hash(directory / CONFIG_FILE)}
+    return {
+        "model_sha256": file_hash(directory / MODEL_FILE),
+        "config_sha256": file_hash(directory / CONFIG_FILE),
+    }
 
 
 def _model_and_split(args: argparse.Namespace) -> tuple[Any, str, int, str]:
@@ -322,8 +325,13 @@ def run(args: argparse.Namespace) -> int:
     scenes = test if args.split == "test" else train
     identity = {
         "model": _model_identity(args.model, model),
-        "data": {"name": data, "split": split, "split_seed": split_seed, "side": args.split,
-                 "scenes_sha256": scenes_hash(scenes)},
+        "data": {
+            "name": data,
+            "split": split,
+            "split_seed": split_seed,
+            "side": args.split,
+            "scenes_sha256": scenes_hash(scenes),
+        },
     }
     if args.max_scenes is not None:
         scenes = scenes[: args.max_scenes]

@@ -124,8 +124,11 @@ def done_scene_ids(path: str | Path) -> set[int]:
 
 def _noise_identity(noise: object) -> dict[str, Any]:
     name, sigma, _ = noise_description(noise)
-    params = {k: v for k, v in sorted(vars(noise).items())
-              if not k.startswith("_") and (v is None or isinstance(v, (bool, int, float, str, list, tuple)))}
+    params = {
+        k: v
+        for k, v in sorted(vars(noise).items())
+        if not k.startswith("_") and (v is None or isinstance(v, (bool, int, float, str, list, tuple)))
+    }
     return {"name": name, "sigma": sigma, "params": params}
 
 
@@ -165,19 +168,21 @@ def run_fingerprint(
     model is identified by its class, config and state-dict hash and the data by
     :func:`~trajcert.store.scenes_hash` of ``scenes``."""
     ident = dict(identity or {})
-    return fingerprint({
-        "command": "certify",
-        "method": certificate_method(method),
-        "noise": _noise_identity(noise),
-        "n": int(n),
-        "alpha": float(alpha),
-        "seed": int(seed),
-        "seeding": "per-scene generator seed = scene_seed(seed, scene_id)",
-        "radii": [float(r) for r in radii],
-        "options": dict(options or {}),
-        "model": ident.get("model") or _model_identity(predictor),
-        "data": ident.get("data") or {"scenes_sha256": scenes_hash(scenes)},
-    })
+    return fingerprint(
+        {
+            "command": "certify",
+            "method": certificate_method(method),
+            "noise": _noise_identity(noise),
+            "n": int(n),
+            "alpha": float(alpha),
+            "seed": int(seed),
+            "seeding": "per-scene generator seed = scene_seed(seed, scene_id)",
+            "radii": [float(r) for r in radii],
+            "options": dict(options or {}),
+            "model": ident.get("model") or _model_identity(predictor),
+            "data": ident.get("data") or {"scenes_sha256": scenes_hash(scenes)},
+        }
+    )
 
 
 def certify_to_jsonl(
@@ -224,8 +229,18 @@ def certify_to_jsonl(
     if len(set(ids)) != len(ids):
         raise ValueError("certify_to_jsonl: scene_id must be unique within the batch")
     radii = [float(r) for r in radii]
-    fp = run_fingerprint(method, predictor, scenes, noise, radii=radii, n=n, alpha=alpha, seed=seed,
-                         options=options, identity=identity)
+    fp = run_fingerprint(
+        method,
+        predictor,
+        scenes,
+        noise,
+        radii=radii,
+        n=n,
+        alpha=alpha,
+        seed=seed,
+        options=options,
+        identity=identity,
+    )
     if not is_stream(out):
         Path(out).parent.mkdir(parents=True, exist_ok=True)
     with JsonlRun(out, fp, kind="certify", resume=resume, force=force) as run:
@@ -234,15 +249,24 @@ def certify_to_jsonl(
             if int(rec["scene_id"]) not in wanted:
                 raise RunMismatchError(
                     f"--resume: line {number} of {out} holds scene_id {rec['scene_id']}, which is not among "
-                    f"this run's {len(ids)} scenes (different data, split or --max-scenes?)", ["scene_id"])
+                    f"this run's {len(ids)} scenes (different data, split or --max-scenes?)",
+                    ["scene_id"],
+                )
         done = {int(r["scene_id"]) for r in run.records}
         todo = [b for b, sid in enumerate(ids) if sid not in done]
         seen: set[str] = set()
-        bar = tqdm(total=len(ids), initial=len(ids) - len(todo), desc=f"certify ({method})",
-                   disable=not progress, unit="scene")
+        bar = tqdm(
+            total=len(ids),
+            initial=len(ids) - len(todo),
+            desc=f"certify ({method})",
+            disable=not progress,
+            unit="scene",
+        )
         try:
             for b in todo:
-                cert = _certify_one(method, predictor, scenes, noise, b, ids[b], radii, n, alpha, seed, options, seen)
+                cert = _certify_one(
+                    method, predictor, scenes, noise, b, ids[b], radii, n, alpha, seed, options, seen
+                )
                 for rec in cert.records():
                     run.append(rec)
                 bar.update(1)
@@ -254,21 +278,43 @@ def certify_to_jsonl(
         run.reorder(lambda r: int(r["scene_id"]), ids)
 
 
-def _certify_one(method: str, predictor: Predictor, scenes: Scenes, noise: object, b: int, scene_id: int,
-                 radii: list[float], n: int, alpha: float, seed: int, options: dict[str, Any] | None,
-                 seen: set[str]) -> Certificate:
+def _certify_one(
+    method: str,
+    predictor: Predictor,
+    scenes: Scenes,
+    noise: object,
+    b: int,
+    scene_id: int,
+    radii: list[float],
+    n: int,
+    alpha: float,
+    seed: int,
+    options: dict[str, Any] | None,
+    seen: set[str],
+) -> Certificate:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            cert = make_certificate(method, predictor, scenes[b], noise, radii=radii, n=n, alpha=alpha,
-                                    seed=scene_seed(seed, scene_id), options=options)
+            cert = make_certificate(
+                method,
+                predictor,
+                scenes[b],
+                noise,
+                radii=radii,
+                n=n,
+                alpha=alpha,
+                seed=scene_seed(seed, scene_id),
+                options=options,
+            )
         except ValueError as err:
             raise ValueError(f"certify: scene {b} (scene_id {scene_id}): {err}") from err
     for w in caught:
         text = str(w.message)
         if text not in seen:
             seen.add(text)
-            warnings.warn(f"scene_id {scene_id} (and possibly later scenes): {text}", w.category, stacklevel=3)
+            warnings.warn(
+                f"scene_id {scene_id} (and possibly later scenes): {text}", w.category, stacklevel=3
+            )
     cert.scene_id = np.asarray([scene_id], dtype=np.int64)
     cert.seed = int(seed)  # the run's seed; the scene's generator is scene_seed(seed, id)
     cert.params = {**cert.params, "seeding": "per-scene generator seed = scene_seed(seed, scene_id)"}
