@@ -355,3 +355,79 @@ def test_other_sources_are_refused(tmp_path: Path) -> None:
     one = pd.DataFrame({"track": [1, 2], "time": [0.0, 0.0], "x": [0.0, 1.0], "y": [0.0, 0.0]})
     with pytest.raises(ValueError, match="no track has two time stamps"):
         load_tracks(one)
+
+
+# ---------------------------------------------------------------- CLI: --data options and `trajcert data inspect`
+def test_data_inspect_reports_what_load_tracks_loads(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import json
+
+    from trajcert.cli import main
+
+    df = table(tracks())
+    df.rename(columns={"x": "px"}).to_csv(tmp_path / "t.csv", index=False)
+    rc = main(["data", "inspect", str(tmp_path / "t.csv"), "--json", "--dt", "0.1", "--past", "8", "--future", "12",
+               "--columns", "x=px", "--agents", "3"])
+    assert rc == 0
+    got = json.loads(capsys.readouterr().out)
+    s = load_tracks(df, dt=0.1, past=8, future=12, agents=3)
+    assert (got["scenes"], got["agents"], got["past"], got["future"]) == (s.B, 3, 8, 12)
+    assert got["dt"] == 0.1 and got["native_dt"] == pytest.approx(0.04) and got["frame_rate"] == pytest.approx(25)
+    assert got["counts"] == s.meta["counts"] and got["counts"]["gap_windows"] > 0 and got["counts"]["gaps"] == 1
+    v = ((s.target_past[:, -1] - s.target_past[:, -2]).double().norm(dim=-1) / 0.1).numpy()
+    assert got["target_speed"]["p50"] == pytest.approx(float(np.median(v)), rel=1e-6)
+    assert got["target_speed"]["p100"] == pytest.approx(10.0, rel=1e-4)  # the bus at 10 m/s
+    assert got["target_types"] == {"bus": sum(1 for k in s.info["track"] if s.meta["track_names"][int(k)] == "f"),
+                                   "car": got["target_types"]["car"], "ped": got["target_types"]["ped"]}
+    assert sum(got["target_types"].values()) == s.B
+    assert got["origin_extent"]["x"][0] == pytest.approx(float(s.info["origin"][:, 0].min()))
+    assert got["groups"] == 6 and got["recordings"] == 2 and got["tracks"] == 6
+    # the text form names the same facts
+    assert main(["data", "inspect", str(tmp_path / "t.csv"), "--dt", "0.1", "--columns", "x=px"]) == 0
+    text = capsys.readouterr().out
+    assert "resampled dt = 0.1 s" in text and "25 frames/s" in text and "dropped for gaps" in text
+
+
+def test_data_inspect_bad_input_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from trajcert.cli import main
+
+    assert main(["data", "inspect", str(tmp_path / "none.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "none.csv" in err and "Traceback" not in err
+    table(tracks()).to_csv(tmp_path / "t.csv", index=False)
+    assert main(["data", "inspect", str(tmp_path / "t.csv"), "--past", "400"]) == 2
+    assert "shorter than past + future" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["data", "inspect", str(tmp_path / "t.csv"), "--columns", "speed=v"])
+    assert e.value.code == 2 and "unknown name 'speed'" in capsys.readouterr().err
+
+
+def test_scenes_from_args_split_by_group(tmp_path: Path) -> None:
+    import argparse
+
+    from trajcert.cli.data_args import add_data_arguments, parse_columns, scenes_from_args
+
+    table(tracks()).to_csv(tmp_path / "t.csv", index=False)
+    parser = argparse.ArgumentParser()
+    add_data_arguments(parser)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(["--data", str(tmp_path / "t.csv"), "--dt", "0.1", "--past", "8", "--future", "12"])
+    train, test = scenes_from_args(args)
+    g_train, g_test = set(train.group_id.tolist()), set(test.group_id.tolist())
+    assert g_train and g_test and not g_train & g_test and train.B + test.B == load_tracks(
+        tmp_path / "t.csv", dt=0.1, past=8, future=12).B
+    again = scenes_from_args(args)[1]
+    assert torch.equal(again.info["origin"], test.info["origin"])  # seeded
+    splits = {tuple(scenes_from_args(args, seed=k)[1].meta["holdout"]["test_groups"]) for k in range(6)}
+    assert len(splits) > 1  # the seed matters
+    by_scene = parser.parse_args(["--data", str(tmp_path / "t.csv"), "--dt", "0.1", "--group-by", "scene"])
+    tr, te = scenes_from_args(by_scene)
+    assert {tuple(set(tr.info["scene"].tolist())), tuple(set(te.info["scene"].tolist()))} == {(0,), (1,)}
+    syn = parser.parse_args(["--data", "synthetic"])
+    a, b = scenes_from_args(syn)
+    assert a.B + b.B == 1024 and not set(a.group_id.tolist()) & set(b.group_id.tolist())
+    with pytest.raises(ValueError, match="apply to files"):
+        scenes_from_args(parser.parse_args(["--data", "synthetic", "--dt", "0.2"]))
+    assert parse_columns("x=xCenter, y=yCenter,track=trackId") == {"x": "xCenter", "y": "yCenter", "track": "trackId"}
+    for bad in ("x", "x=", "speed=v", "x=a,x=b", ""):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_columns(bad)

@@ -259,9 +259,11 @@ def load_eth_files(
         )
     except ValueError as e:
         raise ValueError(str(e).replace("load_tracks:", "load_eth_ucy:", 1)) from None
-    frame = torch.round(s.info["time"] * ETH_UCY_FPS).long()
-    ped = torch.tensor([int(n) for n in s.meta["track_names"]], dtype=torch.long)[s.info["track"]]
-    s.info.update({"ped_id": ped, "frame": frame})
+    info = s.info
+    assert info is not None  # tracks_to_scenes always labels its windows
+    frame = torch.round(info["time"] * ETH_UCY_FPS).long()
+    ped = torch.tensor([int(n) for n in s.meta["track_names"]], dtype=torch.long)[info["track"]]
+    info.update({"ped_id": ped, "frame": frame})
     s.agent_names = None
     s.meta.update({"source": "eth_ucy", "files": tuple(Path(p).stem for p in paths)})
     return s

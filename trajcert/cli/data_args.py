@@ -1,0 +1,180 @@
+"""``--data PATH`` and the loading options, for every command that reads scenes (DESIGN 10.1).
+
+:func:`add_data_arguments` adds ``--data`` (a file or folder in any format of
+:func:`trajectories.datasets.load_path`, or a built-in name: ``synthetic``, ``lgap``,
+``eth:<scene>``) with ``--format``, ``--dt``, ``--past``, ``--future``, ``--stride``, ``--agents``,
+``--target-types``, ``--min-speed``, ``--group-by``, ``--columns x=...,y=...``, ``--frame-rate`` and
+``--recording``; :func:`scenes_from_args` turns the parsed arguments into ``(train, test)`` split by
+group (no group on both sides), seeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+from trajectories import Scenes
+from trajectories.datasets import FORMATS, TRACK_COLUMNS, default_data, load_path, split_by_group
+from trajectories.datasets.tracks import GROUP_BY
+
+__all__ = [
+    "BUILTIN_DATA",
+    "add_data_arguments",
+    "add_loading_arguments",
+    "load_from_args",
+    "loading_options",
+    "parse_columns",
+    "parse_types",
+    "scenes_from_args",
+]
+
+#: Names ``--data`` accepts besides paths (``eth:<scene>`` takes an ETH/UCY scene name).
+BUILTIN_DATA = ("synthetic", "lgap", "eth:<scene>")
+
+
+def parse_columns(text: str) -> dict[str, str]:
+    """``"x=xCenter,y=yCenter"`` -> ``{"x": "xCenter", "y": "yCenter"}`` (keys among TRACK_COLUMNS)."""
+    out: dict[str, str] = {}
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        key, sep, value = part.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or not key or not value:
+            raise argparse.ArgumentTypeError(f"--columns: expected NAME=COLUMN pairs like x=xCenter,y=yCenter, got {part!r}")
+        if key not in TRACK_COLUMNS:
+            raise argparse.ArgumentTypeError(f"--columns: unknown name {key!r}; expected among {', '.join(TRACK_COLUMNS)}")
+        if key in out:
+            raise argparse.ArgumentTypeError(f"--columns: {key!r} given twice")
+        out[key] = value
+    if not out:
+        raise argparse.ArgumentTypeError("--columns: expected NAME=COLUMN pairs like x=xCenter,y=yCenter")
+    return out
+
+
+def parse_types(text: str) -> list[str]:
+    """``"car,truck"`` -> ``["car", "truck"]``."""
+    types = [t.strip() for t in text.split(",") if t.strip()]
+    if not types:
+        raise argparse.ArgumentTypeError("--target-types: expected a comma-separated list like car,truck")
+    return types
+
+
+def _count(name: str, low: int):
+    def parse(value: str) -> int:
+        try:
+            v = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= {low}, got {value!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= {low}, got {value!r}")
+        return v
+
+    return parse
+
+
+def _number(name: str, strict: bool):
+    def parse(value: str) -> float:
+        try:
+            v = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a number, got {value!r}") from None
+        if not math.isfinite(v) or v < 0 or (strict and v == 0):
+            raise argparse.ArgumentTypeError(f"{name}: expected a finite number {'>' if strict else '>='} 0, got {value!r}")
+        return v
+
+    return parse
+
+
+def add_loading_arguments(parser: argparse.ArgumentParser) -> None:
+    """The loading options (everything but the path); each defaults to the format's own default."""
+    g = parser.add_argument_group("data loading (defaults: the format's; see trajcert data inspect)")
+    g.add_argument("--format", choices=("auto", *FORMATS), default="auto",
+                   help="format of the data (default: detected from the file names and columns)")
+    g.add_argument("--dt", type=_number("--dt", True), default=None,
+                   help="time step in seconds; tracks are resampled to it (default: the format's, e.g. 0.1)")
+    g.add_argument("--past", type=_count("--past", 2), default=None, help="observed steps H")
+    g.add_argument("--future", type=_count("--future", 1), default=None, help="predicted steps T")
+    g.add_argument("--stride", type=_count("--stride", 1), default=None, help="keep every n-th window (default 1)")
+    g.add_argument("--agents", type=_count("--agents", 1), default=None,
+                   help="agents per scene: the target and its nearest neighbours (default 2)")
+    g.add_argument("--target-types", type=parse_types, default=None, metavar="T1,T2",
+                   help="only targets of these agent types (e.g. car,truck or veh)")
+    g.add_argument("--min-speed", type=_number("--min-speed", False), default=None,
+                   help="only targets at least this fast (m/s) at the last observed step")
+    g.add_argument("--group-by", choices=GROUP_BY, default=None,
+                   help="held-out groups: one per track or per scene/recording (default: the format's)")
+    g.add_argument("--columns", type=parse_columns, default=None, metavar="x=COL,y=COL",
+                   help=f"generic tables: the table's names for {', '.join(TRACK_COLUMNS)}")
+    g.add_argument("--frame-rate", type=_number("--frame-rate", True), default=None,
+                   help="generic tables: the time column counts frames at this rate (default: seconds)")
+    g.add_argument("--recording", default=None, help="inD/rounD/exiD: the recording number (default: all)")
+
+
+def add_data_arguments(parser: argparse.ArgumentParser, *, default: str | None = None,
+                       required: bool = False) -> None:
+    """``--data PATH`` and the loading options (:func:`add_loading_arguments`)."""
+    parser.add_argument(
+        "--data", default=default, required=required and default is None, metavar="PATH",
+        help="the data: a file or folder (Argoverse 2 parquet, inD/rounD/exiD folder or XX_tracks.csv, DUT "
+             "folder or CSV, ETH/UCY .txt, any CSV/parquet track table with --columns) or a built-in name "
+             f"({', '.join(BUILTIN_DATA)})" + (f"; default {default}" if default else ""),
+    )
+    add_loading_arguments(parser)
+
+
+def loading_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The keyword options of :func:`trajectories.datasets.load_path` that were given."""
+    names = ("dt", "past", "future", "stride", "agents", "target_types", "min_speed", "group_by", "columns",
+             "frame_rate", "recording")
+    return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+
+
+def _is_builtin(name: str) -> bool:
+    return name in ("synthetic", "lgap") or name.startswith("eth:")
+
+
+def load_from_args(args: argparse.Namespace, path: str | Path | None = None) -> Scenes:
+    """The scenes of ``path`` (default ``args.data``) with the options of ``args``."""
+    target = path if path is not None else getattr(args, "data", None)
+    if target is None:
+        raise ValueError("no data: pass --data PATH")
+    fmt = getattr(args, "format", "auto")
+    return load_path(target, format=None if fmt == "auto" else fmt, **loading_options(args))
+
+
+def scenes_from_args(args: argparse.Namespace, *, seed: int | None = None,
+                     n_test: int | None = None) -> tuple[Scenes, Scenes]:
+    """``(train, test)`` for ``args.data``.
+
+    A built-in name goes through :func:`trajectories.datasets.default_data` (its own held-out
+    split; ``args.split`` = ``"none"`` keeps it unsplit). A path is loaded by
+    :func:`load_from_args` and split by :func:`trajectories.datasets.split_by_group`: ``n_test``
+    groups (default a quarter, at least 1) held out, drawn with ``seed`` (default ``args.split_seed``,
+    else ``args.seed``, else 0). Both parts record ``meta["holdout"]``.
+    """
+    if seed is None:
+        seed = getattr(args, "split_seed", None)
+        seed = getattr(args, "seed", 0) if seed is None else seed
+    seed = int(seed or 0)
+    data = getattr(args, "data", None)
+    if data is None:
+        raise ValueError("no data: pass --data PATH or a built-in name (" + ", ".join(BUILTIN_DATA) + ")")
+    split = getattr(args, "split", "group")
+    if _is_builtin(str(data)) and not Path(str(data)).exists():
+        if loading_options(args) or getattr(args, "format", "auto") != "auto":
+            raise ValueError(f"--data {data}: the loading options (--dt, --past, ...) apply to files, not to "
+                             "built-in data sets")
+        return default_data(str(data), seed=seed, split=split)
+    scenes = load_from_args(args)
+    if split == "none":
+        return scenes, scenes
+    groups = scenes.group_id.unique() if scenes.group_id is not None else []
+    if len(groups) < 2:
+        raise ValueError(
+            f"--data {data}: {len(groups)} group(s) of {scenes.meta.get('group_by', '?')}; a held-out split needs "
+            "at least 2: use --group-by track, or more recordings"
+        )
+    return split_by_group(scenes, n_test=n_test, seed=seed)
