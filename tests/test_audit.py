@@ -13,8 +13,8 @@ from pathlib import Path
 import html5lib
 import pytest
 
-from trajcert.studies.audit_config import load_audit_config
 from trajcert.cli import main
+from trajcert.studies.audit_config import load_audit_config
 
 TINY = """
 [data]
@@ -220,3 +220,28 @@ def test_an_attack_that_ran_no_iteration_fails_the_gate(tmp_path: Path, capsys: 
         assert ("transfer:0.5" in row[0]["description"]) == (name == "iterations")
         assert ("pos-0.25/pgd" in row[0]["description"]) == (name == "pgd")
         assert "[FAIL] every attack ran at least one optimisation step" in capsys.readouterr().out
+
+
+def test_gate_rows_are_typed_records_that_read_like_dicts() -> None:
+    import math as _math
+
+    from certify.jsonio import dumps
+    from trajcert.studies.audit_records import AttackRecord, CheckRecord, GateRow
+
+    row = GateRow(name="n", metric="inside_rate", comparison=">=", threshold=0.9, value=_math.nan, passed=False,
+                  description="d")
+    assert row["passed"] is False and row.threshold == 0.9 and dict(row)["metric"] == "inside_rate"
+    assert list(row) == ["name", "metric", "comparison", "threshold", "value", "passed", "description"]
+    assert json.loads(dumps(row))["value"] == "nan"
+    with pytest.raises(KeyError):
+        row["nope"]
+    check = CheckRecord.from_chunks([
+        {"rho_adv": [0.1, "inf"], "radius_index": [0, -1], "covered": [True, False], "inside": [True, False],
+         "empirical_ade": [1.0, 2.0], "certified_ade": [3.0, None]},
+        {"rho_adv": [0.2], "radius_index": [1], "covered": [True], "inside": [False], "empirical_ade": [1.5],
+         "certified_ade": [2.5]}])
+    assert check.rho_adv.tolist() == [0.1, _math.inf, 0.2] and _math.isnan(check.certified_ade[1])
+    assert check.n_covered == 2 and check.violations == 1 and check.inside_rate() == 0.5
+    attack = AttackRecord(kind="transfer", d_max=0.5, ade=check.empirical_ade, u=check.rho_adv, check=check)
+    assert attack.key == ("transfer", 0.5) and attack.label == "transfer:0.5"
+    assert AttackRecord(kind="pgd", d_max=None, ade=check.empirical_ade, u=check.rho_adv, check=check).label == "pgd"

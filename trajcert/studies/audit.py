@@ -37,14 +37,15 @@ from tqdm.auto import tqdm
 from certify.certificate import Certificate
 from certify.empirical import compare_attack
 from trajcert.seeds import derive_seed, generator
-from trajcert.store import RunDir, decode, dumps, encode, file_hash, fingerprint, scenes_hash
+from trajcert.store import RunDir, dumps, encode, file_hash, fingerprint, scenes_hash
 from trajcert.studies.audit_config import setting_name, to_toml
+from trajcert.studies.audit_records import AttackRecord, AuditData, GateRow, SettingRecord
 from trajcert.studies.certify_run import make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["AuditOutcome", "evaluate_gate", "make_noise", "prepare_model", "run_audit"]
+__all__ = ["AuditData", "AuditOutcome", "GateRow", "evaluate_gate", "make_noise", "prepare_model", "run_audit"]
 
 
 # ------------------------------------------------------------------------------------ set-up
@@ -119,11 +120,6 @@ def _predict(predictor: Any, scenes: Scenes, k: int, seed: int) -> tuple[np.ndar
 def _f(x: Any) -> Any:
     """JSON-ready nested list of floats (the run store's encoder: +-inf "inf"/"-inf", NaN "nan")."""
     return encode(np.asarray(x, dtype=np.float64))
-
-
-def _unf(x: Any) -> np.ndarray:
-    """The float64 array of a :func:`_f` value (also reads null as NaN)."""
-    return np.asarray(decode(x), dtype=np.float64)
 
 
 def _attack(predictor: Any, d_max: float, cfg: dict[str, Any], seed: int, chunk: Scenes,
@@ -224,80 +220,37 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
 
 
 # ------------------------------------------------------------------------------------ aggregation
-def _collect(chunks: list[dict[str, Any]]) -> dict[str, Any]:
-    """Concatenate per-chunk records into arrays per setting."""
-    out: dict[str, Any] = {"scene_ids": [i for c in chunks for i in c["scene_ids"]]}
-    out["base_clean"] = np.concatenate([_unf(c["base"]["clean_ade"]) for c in chunks])
-    out["base_transfer"] = {
-        d: np.concatenate([_unf(c["base"]["transfer"][d]["ade"]) for c in chunks]) for d in chunks[0]["base"]["transfer"]
-    }
-    out["violations"] = sum(c["base"]["transfer"][d]["feasible_violations"] for c in chunks
-                            for d in c["base"]["transfer"])
-    not_ran = {f"transfer:{float(d):g}" for c in chunks for d, t in c["base"]["transfer"].items()
-               if not t.get("ran", True)}
-    not_ran |= {f"{name}/{key}" for c in chunks for name, r in c["settings"].items()
-                for key, a in r["attacks"].items() if not a.get("ran", True)}
-    out["attacks_not_run"] = sorted(not_ran)
-    settings = {}
-    for name in chunks[0]["settings"]:
-        recs = [c["settings"][name] for c in chunks]
-        s: dict[str, Any] = {
-            "clean_ade": np.concatenate([_unf(r["clean"]["ade"]) for r in recs]),
-            "clean_u": np.concatenate([_unf(r["clean"]["u"]) for r in recs]),
-            "certificate": Certificate.from_records([x for r in recs for x in r["certificate"]]),
-            "certified_ade": np.concatenate([_unf(r["certified_ade"]) for r in recs]),
-            "attacks": {},
-        }
-        for key in recs[0]["attacks"]:
-            parts = [r["attacks"][key] for r in recs]
-            a = {"kind": parts[0]["kind"], "d_max": parts[0]["d_max"],
-                 "ade": np.concatenate([_unf(p["ade"]) for p in parts]),
-                 "u": np.concatenate([_unf(p["u"]) for p in parts])}
-            for field in ("rho_adv", "empirical_ade", "certified_ade"):
-                a[field] = np.concatenate([_unf(p["check"][field]) for p in parts])
-            for field in ("covered", "inside", "radius_index"):
-                a[field] = np.concatenate([np.asarray(p["check"][field]) for p in parts])
-            if parts[0]["past"] is not None:
-                a["past"] = np.concatenate([_unf(p["past"]) for p in parts])
-            s["attacks"][key] = a
-        settings[name] = s
-    out["settings"] = settings
-    return out
+def _values(values: np.ndarray, metric: str) -> float:
+    return float(np.nanmax(values) if metric == "attacked_ade_max" else np.nanmean(values))
 
 
-def _inside_rate(a: dict[str, Any]) -> tuple[float, int]:
-    n = int(a["covered"].sum())
-    return ((float((a["inside"] & a["covered"]).sum()) / n) if n else math.nan), n
-
-
-def _metric(data: dict[str, Any], cfg: dict[str, Any], g: dict[str, Any]) -> float:
+def _metric(data: AuditData, cfg: dict[str, Any], g: dict[str, Any]) -> float:
     metric = g["metric"]
     radii = cfg["certificate"]["radii"]
     if g["setting"] == "base":
-        values = data["base_transfer"][str(g["d_max"])]
-        return float(np.nanmax(values) if metric == "attacked_ade_max" else np.nanmean(values))
-    s = data["settings"][g["setting"]]
+        return _values(data.base_transfer[float(g["d_max"])], metric)
+    s = data.settings[g["setting"]]
     if metric == "certified_ade_median":
-        return float(np.median(s["certified_ade"][:, radii.index(g["radius"])]))
+        return float(np.median(s.certified_ade[:, radii.index(g["radius"])]))
     if metric == "abstention_rate":
-        return float(s["certificate"].abstain[:, radii.index(g["radius"])].mean())
+        return float(s.certificate.abstain[:, radii.index(g["radius"])].mean())
     if metric in ("attacked_ade_max", "attacked_ade_mean"):
-        values = s["attacks"][f"{g['attack']}:{g['d_max']:g}"]["ade"]
-        return float(np.nanmax(values) if metric == "attacked_ade_max" else np.nanmean(values))
+        return _values(s.attack(g["attack"], g["d_max"]).ade, metric)
     if metric == "inside_rate":
         which = g.get("attack", "all")
-        rates = [_inside_rate(a) for a in s["attacks"].values() if which == "all" or a["kind"] == which]
-        rates = [r for r, n in rates if n > 0]
+        rates = [a.check.inside_rate() for a in s.attacks.values()
+                 if (which == "all" or a.kind == which) and a.check.n_covered > 0]
         return float(min(rates)) if rates else math.nan
     if metric == "auroc":
         from certify.uncertainty import auroc_attacked_vs_clean
 
-        return float(auroc_attacked_vs_clean(s["clean_u"], s["attacks"][f"adaptive:{g['d_max']:g}"]["u"]).auroc)
+        return float(auroc_attacked_vs_clean(s.clean_u, s.attack("adaptive", g["d_max"]).u).auroc)
     raise ValueError(f"gate: unknown metric {metric!r}")
 
 
-def evaluate_gate(data: dict[str, Any], cfg: dict[str, Any]) -> list[dict[str, Any]]:
-    """Per gate entry: name, comparison, threshold, measured value, passed (NaN never passes)."""
+def evaluate_gate(data: AuditData, cfg: dict[str, Any]) -> list[GateRow]:
+    """One :class:`GateRow` per gate entry (NaN never passes), plus a failing row when an attack ran
+    no optimisation step (``attack.iterations`` or ``attack.pgd_steps`` 0): it measured nothing."""
     results = []
     for g in cfg.get("gate", []):
         value = _metric(data, cfg, g)
@@ -306,15 +259,15 @@ def evaluate_gate(data: dict[str, Any], cfg: dict[str, Any]) -> list[dict[str, A
         else:
             comparison, threshold, passed = ">=", float(g["min"]), value >= g["min"]
         desc = ", ".join(f"{k}={g[k]}" for k in ("setting", "radius", "attack", "d_max") if k in g)
-        results.append({"name": g["name"], "metric": g["metric"], "comparison": comparison, "threshold": threshold,
-                        "value": value, "passed": bool(passed and not math.isnan(value)),
-                        "description": f"{g['metric']} ({desc})" + (" — not measurable" if math.isnan(value) else "")})
-    not_ran = data.get("attacks_not_run", [])
-    if not_ran:  # an attack that ran no step measured nothing: never read it as robustness
-        results.append({"name": "every attack ran at least one optimisation step", "metric": "attacks_ran",
-                        "comparison": "==", "threshold": 0.0, "value": float(len(not_ran)), "passed": False,
-                        "description": f"attacks that ran 0 iterations / steps: {', '.join(not_ran)} "
-                                       "(attack.iterations or attack.pgd_steps is 0)"})
+        results.append(GateRow(name=g["name"], metric=g["metric"], comparison=comparison, threshold=threshold,
+                               value=value, passed=bool(passed and not math.isnan(value)),
+                               description=f"{g['metric']} ({desc})"
+                               + (" — not measurable" if math.isnan(value) else "")))
+    if data.attacks_not_run:  # an attack that ran no step measured nothing: never read it as robustness
+        results.append(GateRow(name="every attack ran at least one optimisation step", metric="attacks_ran",
+                               comparison="==", threshold=0.0, value=float(len(data.attacks_not_run)), passed=False,
+                               description=f"attacks that ran 0 iterations / steps: {', '.join(data.attacks_not_run)} "
+                                           "(attack.iterations or attack.pgd_steps is 0)"))
     return results
 
 
@@ -324,14 +277,14 @@ class AuditOutcome:
     """What an audit produced: the summary, the gate verdicts and where the report is."""
 
     summary: dict[str, Any]
-    gate: list[dict[str, Any]]
+    gate: list[GateRow]
     out_dir: Path
     computed_chunks: int
     resumed_chunks: int
 
     @property
     def passed(self) -> bool:
-        return all(g["passed"] for g in self.gate)
+        return all(g.passed for g in self.gate)
 
     @property
     def exit_code(self) -> int:
@@ -344,121 +297,143 @@ def _mean(x: np.ndarray) -> float:
     return float(x.mean()) if x.size else math.nan
 
 
-def _summaries(data: dict[str, Any], cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, list]]:
+def _study_rows(data: AuditData, cfg: dict[str, Any]) -> list[dict[str, Any]]:
+    rows = [{"setting": "none", "d_max": 0.0, "transfer ADE": _mean(data.base_clean),
+             "adaptive ADE": _mean(data.base_clean)}]
+    for d, v in data.base_transfer.items():
+        rows.append({"setting": "none", "d_max": d, "transfer ADE": _mean(v), "adaptive ADE": _mean(v)})
+    for name, s in data.settings.items():
+        rows.append({"setting": name, "d_max": 0.0, "transfer ADE": _mean(s.clean_ade),
+                     "adaptive ADE": _mean(s.clean_ade)})
+        for d in cfg["attack"]["d_max"]:
+            rows.append({"setting": name, "d_max": float(d), "transfer ADE": _mean(s.attack("transfer", d).ade),
+                         "adaptive ADE": _mean(s.attack("adaptive", d).ade)})
+    return rows
+
+
+def _check_row(name: str, a: AttackRecord) -> dict[str, Any]:
+    c = a.check
+    return {"setting": name, "attack": a.label, "median ||delta||_w": float(np.median(c.rho_adv)),
+            "covered scenes": c.n_covered, "inside rate": c.inside_rate(), "violations": c.violations,
+            "mean empirical ADE (m)": _mean(c.empirical_ade),
+            "median certified ADE (m)": float(np.median(c.certified_ade[c.covered])) if c.n_covered else math.nan}
+
+
+def _variance_row(s: SettingRecord, d_top: float) -> dict[str, Any]:
     from certify.uncertainty import auroc_attacked_vs_clean, spearman_with_error
 
+    adv = s.attack("adaptive", d_top)
+    finite = np.isfinite(s.clean_u) & np.isfinite(s.clean_ade)
+    rho_s = float(spearman_with_error(s.clean_u, s.clean_ade).statistic) if finite.sum() >= 3 else math.nan
+    return {"setting": s.name, "Spearman(u, ADE) clean": rho_s,
+            f"AUROC adaptive d_max={d_top:g}": auroc_attacked_vs_clean(s.clean_u, adv.u).auroc,
+            "mean u clean": _mean(s.clean_u), "mean u attacked": _mean(adv.u)}
+
+
+def _summaries(data: AuditData, cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, list]]:
     radii = cfg["certificate"]["radii"]
-    summary: dict[str, Any] = {"audited scenes": len(data["scene_ids"]),
-                               "base clean ADE (m)": _mean(data["base_clean"]),
-                               "attack feasibility violations": data["violations"]}
-    study_rows, cert_rows, check_rows, var_rows = [], [], [], []
-    study_rows.append({"setting": "none", "d_max": 0.0, "transfer ADE": _mean(data["base_clean"]),
-                       "adaptive ADE": _mean(data["base_clean"])})
-    for d, v in data["base_transfer"].items():
-        study_rows.append({"setting": "none", "d_max": float(d), "transfer ADE": _mean(v), "adaptive ADE": _mean(v)})
-    for name, s in data["settings"].items():
-        study_rows.append({"setting": name, "d_max": 0.0, "transfer ADE": _mean(s["clean_ade"]),
-                           "adaptive ADE": _mean(s["clean_ade"])})
-        for d in cfg["attack"]["d_max"]:
-            study_rows.append({"setting": name, "d_max": float(d),
-                               "transfer ADE": _mean(s["attacks"][f"transfer:{d:g}"]["ade"]),
-                               "adaptive ADE": _mean(s["attacks"][f"adaptive:{d:g}"]["ade"])})
-        row = {"setting": name}
+    summary: dict[str, Any] = {"audited scenes": len(data.scene_ids), "base clean ADE (m)": _mean(data.base_clean),
+                               "attack feasibility violations": data.violations}
+    cert_rows, check_rows, var_rows = [], [], []
+    d_top = max(cfg["attack"]["d_max"])
+    for name, s in data.settings.items():
+        row: dict[str, Any] = {"setting": name}
         for j, r in enumerate(radii):
-            ca = s["certified_ade"][:, j]
-            row[f"rho={r:g}: median bound (m)"] = float(np.median(ca))
-            row[f"rho={r:g}: abstain"] = float(s["certificate"].abstain[:, j].mean())
+            row[f"rho={r:g}: median bound (m)"] = float(np.median(s.certified_ade[:, j]))
+            row[f"rho={r:g}: abstain"] = float(s.certificate.abstain[:, j].mean())
         cert_rows.append(row)
-        for key, a in s["attacks"].items():
-            rate, n_cov = _inside_rate(a)
-            check_rows.append({"setting": name, "attack": key, "median ||delta||_w": float(np.median(a["rho_adv"])),
-                               "covered scenes": n_cov, "inside rate": rate,
-                               "violations": int((a["covered"] & ~a["inside"]).sum()),
-                               "mean empirical ADE (m)": _mean(a["empirical_ade"]),
-                               "median certified ADE (m)": float(np.median(a["certified_ade"][a["covered"]]))
-                               if n_cov else math.nan})
-        d_top = max(cfg["attack"]["d_max"])
-        adv = s["attacks"][f"adaptive:{d_top:g}"]
-        finite = np.isfinite(s["clean_u"]) & np.isfinite(s["clean_ade"])
-        rho_s = float(spearman_with_error(s["clean_u"], s["clean_ade"]).statistic) if finite.sum() >= 3 else math.nan
-        var_rows.append({"setting": name, "Spearman(u, ADE) clean": rho_s,
-                         f"AUROC adaptive d_max={d_top:g}": auroc_attacked_vs_clean(s["clean_u"], adv["u"]).auroc,
-                         "mean u clean": _mean(s["clean_u"]), "mean u attacked": _mean(adv["u"])})
-    tables = {"ADE (mean over samples) versus d_max": study_rows, "Certified ADE bound over the radius grid": cert_rows,
+        check_rows += [_check_row(name, a) for a in s.attacks.values()]
+        var_rows.append(_variance_row(s, d_top))
+    tables = {"ADE (mean over samples) versus d_max": _study_rows(data, cfg),
+              "Certified ADE bound over the radius grid": cert_rows,
               "Certified versus empirical (inside-the-certificate rate)": check_rows,
               "Variance proxy": var_rows}
     return summary, tables
 
 
-def _figures(data: dict[str, Any], cfg: dict[str, Any], test: Scenes, model: Predictor) -> tuple[dict, dict, list]:
-    from trajcert.report import figures as plots
-
-    radii = np.asarray(cfg["certificate"]["radii"], dtype=np.float64)
-    first = next(iter(data["settings"]))
-    s = data["settings"][first]
-    cert: Certificate = s["certificate"]
-    figs: dict[str, Any] = {}
-    caps: dict[str, str] = {}
-    points = [{"whitened_norm": a["rho_adv"], "ade": a["empirical_ade"], "label": key}
-              for key, a in s["attacks"].items() if key.startswith("adaptive") or key == "pgd"]
-    points += [{"whitened_norm": s["attacks"][f"transfer:{max(cfg['attack']['d_max']):g}"]["rho_adv"],
-                "ade": s["attacks"][f"transfer:{max(cfg['attack']['d_max']):g}"]["empirical_ade"],
-                "label": f"transfer:{max(cfg['attack']['d_max']):g}"}]
-    figs["certified_ade"] = plots.plot_certified_ade_curve(radii, s["certified_ade"], attack_points=points,
-                                                           radii_m=cert.radii_m, title=f"Certified ADE bound ({first})")
-    caps["certified_ade"] = (f"Certified ADE bound over the whitened radius ({first}; median and interquartile band "
-                             "over scenes) with the empirical ADE of each attack at its whitened norm. Points right "
-                             "of the grid are beyond any certified radius.")
-    figs["certified_accuracy"] = plots.plot_certified_accuracy(radii, s["certified_ade"], abstain=cert.abstain,
-                                                               radii_m=cert.radii_m)
-    caps["certified_accuracy"] = "Share of scenes whose certified ADE bound is below each tolerance."
+def _ade_rows(data: AuditData, cfg: dict[str, Any]) -> list[dict[str, Any]]:
+    """Rows of :func:`trajcert.report.figures.plot_ade_vs_dmax`: ADE per setting, protocol and d_max."""
     rows = []
-    for d, v in [("0", data["base_clean"])] + list(data["base_transfer"].items()):
+    for d, v in [(0.0, data.base_clean), *data.base_transfer.items()]:
         for protocol in ("transfer", "adaptive"):
             rows.append({"model": "base", "protocol": protocol, "smoothing": "none", "sigma": None, "applied": "eval",
                          "d_max": float(d), "ade": _mean(v)})
-    for name, st in data["settings"].items():
+    for name, st in data.settings.items():
         kind, sigma = name.split("-")
         for protocol in ("transfer", "adaptive"):
             rows.append({"model": "base", "protocol": protocol, "smoothing": kind, "sigma": float(sigma),
-                         "applied": "eval", "d_max": 0.0, "ade": _mean(st["clean_ade"])})
+                         "applied": "eval", "d_max": 0.0, "ade": _mean(st.clean_ade)})
             for d in cfg["attack"]["d_max"]:
                 rows.append({"model": "base", "protocol": protocol, "smoothing": kind, "sigma": float(sigma),
-                             "applied": "eval", "d_max": float(d),
-                             "ade": _mean(st["attacks"][f"{protocol}:{d:g}"]["ade"])})
-    figs["ade_vs_dmax"] = plots.plot_ade_vs_dmax(rows, split_by="protocol")
-    caps["ade_vs_dmax"] = "ADE under the control-action attack, transferred from the base model and adaptive."
-    d_top = max(cfg["attack"]["d_max"])
-    adv = s["attacks"][f"adaptive:{d_top:g}"]
-    figs["variance_vs_error"] = plots.plot_variance_vs_error(s["clean_u"], s["clean_ade"], attacked_u=adv["u"],
-                                                             attacked_err=adv["ade"])
-    caps["variance_vs_error"] = f"Variance proxy u(x) against the smoothed ADE ({first}), clean and adaptive d_max={d_top:g}."
-    figs["variance_roc"] = plots.plot_variance_roc(s["clean_u"], adv["u"])
-    caps["variance_roc"] = "ROC of the variance proxy for telling attacked from clean inputs."
-    # worst scenes: highest adaptive attacked ADE at the largest budget
-    order = np.argsort(-np.nan_to_num(adv["ade"], nan=-np.inf), kind="stable")[: cfg["report"]["worst_scenes"]]
-    worst = []
-    ids = data["scene_ids"]
+                             "applied": "eval", "d_max": float(d), "ade": _mean(st.attack(protocol, d).ade)})
+    return rows
+
+
+def _worst_scenes(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor,
+                  figs: dict[str, Any]) -> list[dict[str, Any]]:
+    """The scenes with the highest adaptive attacked ADE at the largest budget, drawn one by one."""
+    from trajcert.report import figures as plots
+
+    radii = np.asarray(cfg["certificate"]["radii"], dtype=np.float64)
+    first = next(iter(data.settings))
+    s = data.settings[first]
+    adv = s.attack("adaptive", max(cfg["attack"]["d_max"]))
+    order = np.argsort(-np.nan_to_num(adv.ade, nan=-np.inf), kind="stable")[: cfg["report"]["worst_scenes"]]
     pos = {int(i): j for j, i in enumerate(test.scene_id.tolist())}
     kind, sigma = first.split("-")
     smoothed = _smoothed(model, make_noise(kind, float(sigma)), cfg["smoothing"]["n_eval"])
+    r_idx = min(int(np.searchsorted(radii, cfg["attack"]["pgd_radius"])), len(radii) - 1)
+    records = s.certificate.records()
+    worst = []
     for j in order:
-        sid = int(ids[j])
+        sid = int(data.scene_ids[j])
         one = test[pos[sid]]
         with torch.no_grad():
             g = generator(scene_seed(cfg["seed"], sid))
             base_pred = model.sample(one, cfg["smoothing"]["k"], generator=g)[0]
             sm_pred = smoothed.sample(one, cfg["smoothing"]["k"], generator=g)[0]
-        r_idx = int(np.searchsorted(radii, cfg["attack"]["pgd_radius"]))
-        r_idx = min(r_idx, len(radii) - 1)
+        assert adv.past is not None  # adaptive attacks keep their pasts
         fig = plots.plot_scene(one, 0, base_pred=base_pred, smoothed_pred=sm_pred,
-                               attacked_past=torch.as_tensor(adv["past"][j]), certificate=Certificate.from_records([cert.records()[j]]),
-                               radius_index=r_idx, title=f"scene {sid}")
+                               attacked_past=torch.as_tensor(adv.past[j]),
+                               certificate=Certificate.from_records([records[j]]), radius_index=r_idx,
+                               title=f"scene {sid}")
         worst.append({"title": f"scene {sid}", "figure": fig, "details": {
-            "adaptive attacked ADE (m)": float(adv["ade"][j]), "clean smoothed ADE (m)": float(s["clean_ade"][j]),
-            "||delta||_w": float(adv["rho_adv"][j]), f"certified ADE at rho={radii[r_idx]:g}":
-            float(s["certified_ade"][j, r_idx])}})
+            "adaptive attacked ADE (m)": float(adv.ade[j]), "clean smoothed ADE (m)": float(s.clean_ade[j]),
+            "||delta||_w": float(adv.check.rho_adv[j]), f"certified ADE at rho={radii[r_idx]:g}":
+            float(s.certified_ade[j, r_idx])}})
         figs[f"scene_{sid}"] = fig
+    return worst
+
+
+def _figures(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor) -> tuple[dict, dict, list]:
+    from trajcert.report import figures as plots
+
+    radii = np.asarray(cfg["certificate"]["radii"], dtype=np.float64)
+    first = next(iter(data.settings))
+    s = data.settings[first]
+    cert: Certificate = s.certificate
+    figs: dict[str, Any] = {}
+    caps: dict[str, str] = {}
+    d_top = max(cfg["attack"]["d_max"])
+    shown = [a for a in s.attacks.values() if a.kind in ("adaptive", "pgd")] + [s.attack("transfer", d_top)]
+    points = [{"whitened_norm": a.check.rho_adv, "ade": a.check.empirical_ade, "label": a.label} for a in shown]
+    figs["certified_ade"] = plots.plot_certified_ade_curve(radii, s.certified_ade, attack_points=points,
+                                                           radii_m=cert.radii_m, title=f"Certified ADE bound ({first})")
+    caps["certified_ade"] = (f"Certified ADE bound over the whitened radius ({first}; median and interquartile band "
+                             "over scenes) with the empirical ADE of each attack at its whitened norm. Points right "
+                             "of the grid are beyond any certified radius.")
+    figs["certified_accuracy"] = plots.plot_certified_accuracy(radii, s.certified_ade, abstain=cert.abstain,
+                                                               radii_m=cert.radii_m)
+    caps["certified_accuracy"] = "Share of scenes whose certified ADE bound is below each tolerance."
+    figs["ade_vs_dmax"] = plots.plot_ade_vs_dmax(_ade_rows(data, cfg), split_by="protocol")
+    caps["ade_vs_dmax"] = "ADE under the control-action attack, transferred from the base model and adaptive."
+    adv = s.attack("adaptive", d_top)
+    figs["variance_vs_error"] = plots.plot_variance_vs_error(s.clean_u, s.clean_ade, attacked_u=adv.u,
+                                                             attacked_err=adv.ade)
+    caps["variance_vs_error"] = f"Variance proxy u(x) against the smoothed ADE ({first}), clean and adaptive d_max={d_top:g}."
+    figs["variance_roc"] = plots.plot_variance_roc(s.clean_u, adv.u)
+    caps["variance_roc"] = "ROC of the variance proxy for telling attacked from clean inputs."
+    worst = _worst_scenes(data, cfg, test, model, figs)
     return figs, caps, worst
 
 
@@ -562,7 +537,7 @@ def _report(run: RunDir, done: dict[int, dict[str, Any]], model: Predictor, mode
 
     out = run.path
     chunks = [done[i] for i in sorted(done)]
-    data = _collect(chunks)
+    data = AuditData.from_chunks(chunks)
     gate = evaluate_gate(data, cfg)
     summary, tables = _summaries(data, cfg)
     # the cache path is left out of the report so that reruns and resumed runs match byte for byte
@@ -570,7 +545,7 @@ def _report(run: RunDir, done: dict[int, dict[str, Any]], model: Predictor, mode
     summary["data"] = f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes)"
     summary["certificate"] = (f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "
                               f"alpha={cfg['certificate']['alpha']}, band={cfg['certificate']['band']}")
-    summary["gate verdict"] = "PASS" if all(g["passed"] for g in gate) else "FAIL"
+    summary["gate verdict"] = "PASS" if all(g.passed for g in gate) else "FAIL"
     with tqdm(total=3, desc="audit: report", disable=not progress) as bar:
         figs, caps, worst = _figures(data, cfg, test, model)
         bar.update(1)
@@ -578,8 +553,8 @@ def _report(run: RunDir, done: dict[int, dict[str, Any]], model: Predictor, mode
             run.write_bytes(f"{name}.png", figure_to_png_bytes(fig, dpi=110))
         bar.update(1)
         certs = io.StringIO()
-        for s in data["settings"].values():
-            s["certificate"].to_jsonl(certs)
+        for s in data.settings.values():
+            s.certificate.to_jsonl(certs)
         run.write_text("certificates.jsonl", certs.getvalue())
         run.write_text("summary.json", dumps({"summary": summary, "gate": gate, "tables": tables}, indent=2) + "\n")
         with run.staged("report.html") as tmp:
