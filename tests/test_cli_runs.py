@@ -390,6 +390,23 @@ def test_audit_keeps_files_it_did_not_write(tmp_path: Path, capsys: pytest.Captu
     assert (out / "report.html").exists()
 
 
+def test_audit_outputs_are_byte_identical_between_two_runs(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _audit(tmp_path, a, "--seed", "5") == 0
+    assert _audit(tmp_path, b, "--seed", "5") == 0
+    for name in (
+        "summary.json",
+        "report.html",
+        "certificates.jsonl",
+        "config.toml",
+        "work/chunks.jsonl",
+        "manifest.jsonl",
+    ):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    summary = json.loads((a / "summary.json").read_text())
+    assert summary["summary"]["gate verdict"] == "PASS"
+
+
 def test_audit_refuses_stdout_and_resume_on_a_missing_folder_starts_fresh(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
