@@ -457,7 +457,7 @@ class Certificate:
         y = np.asarray(points.detach().cpu() if isinstance(points, Tensor) else points, dtype=np.float64)
         if y.shape != (self.B, self.T, 2):
             raise ValueError(f"Certificate.{name}: expected shape [B={self.B}, T={self.T}, 2], got {y.shape}")
-        mask = np.isfinite(y).all(axis=-1)  # [B, T]
+        mask = np.asarray(np.isfinite(y).all(axis=-1))  # [B, T]
         ys = np.where(mask[..., None], y, 0.0)[:, None]  # [B, 1, T, 2]
         with np.errstate(invalid="ignore"):
             worst = np.maximum(np.abs(self.lower - ys), np.abs(self.upper - ys))  # [B, R, T, 2]
@@ -492,7 +492,7 @@ class Certificate:
         lo, hi = self.box(radius_index)
         finite = np.isfinite(y)
         inside = (lo <= y) & (y <= hi)
-        return np.where(finite, inside, True).all(axis=(1, 2))
+        return np.asarray(np.where(finite, inside, True).all(axis=(1, 2)))
 
     # ------------------------------------------------------------------ serialisation
     def records(self) -> list[dict[str, Any]]:

@@ -359,7 +359,7 @@ class LearnedDenoiser(Denoiser):
         dt = _check_dt(dt, "LearnedDenoiser")
         if abs(dt - self.dt) > 1e-9 * max(1.0, self.dt):
             raise ValueError(f"LearnedDenoiser: trained for dt={self.dt} s, called with dt={dt} s")
-        w = self.net[0].weight
+        w = next(self.net.parameters())
         x = past.to(dtype=w.dtype, device=w.device)
         local = (x - x[:, -1:, :]) / self.scale
         out = x + self.scale * self.net(local.flatten(1)).view_as(x)

@@ -333,14 +333,15 @@ class SmoothedPredictor(Predictor):
             return self.base.sample(noisy, k, generator=g)  # [stop - start, k, T, 2]
 
         if single:
-            y = part(0)
-            return y.reshape(scenes.B, n, k, *y.shape[2:])
+            only = part(0)
+            return only.reshape(scenes.B, n, k, *only.shape[2:])
         y: Tensor | None = None
         workers = self.workers_for(scenes.device)
         for (start, stop), out in zip(bounds, ordered_map(part, len(bounds), workers)):
             if y is None:  # written in place (autograd-safe): no second copy of all the draws
                 y = out.new_empty((total, *out.shape[1:]))
             y[start:stop] = out
+        assert y is not None  # at least one chunk (total >= 1)
         return y.reshape(scenes.B, n, k, *y.shape[2:])
 
     # ------------------------------------------------------------------ aggregation
