@@ -5,10 +5,10 @@ Example (the README's L-GAP table)::
     trajcert train --data lgap --model cvae --out runs/lgap-cvae
 
 carves a validation split from the training groups (``--val-fraction``, whole subjects), keeps
-the epoch with the best validation ``--select`` metric (early stopping after ``--patience``
-epochs without improvement) and writes ``DIR/model.pt`` + ``DIR/config.json`` (a checkpoint for
-:func:`trajectories.training.load_checkpoint`; ``extra`` records data, split, seed, training
-noise, selection and metrics), ``DIR/history.jsonl`` (one line per epoch with the training loss
+the epoch with the best validation ``--select`` metric (optionally stopping early after
+``--patience`` epochs without improvement) and writes ``DIR/model.pt`` + ``DIR/config.json``
+(a checkpoint for :func:`trajectories.training.load_checkpoint`; ``extra`` records data, split,
+seed, training noise, selection and metrics), ``DIR/history.jsonl`` (one line per epoch with the training loss
 and the validation metrics, written as training goes) and ``DIR/metrics.json``, and prints ADE
 (mean over the k samples), minADE_k and FDE on the test split. The model's horizon is the
 training data's number of future steps unless ``--horizon`` names it.
@@ -120,8 +120,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the best epoch (default 0.15; 0: no validation, keep the last epoch)")
     parser.add_argument("--select", choices=SELECT, default="min_ade",
                         help="validation metric whose best epoch is kept (default min_ade, at --k samples)")
-    parser.add_argument("--patience", type=_integer(1), default=20,
-                        help="stop after this many epochs without a better validation metric (default 20)")
+    parser.add_argument("--patience", type=_integer(0), default=0,
+                        help="stop after this many epochs without a better validation metric (default 0: run "
+                             "every epoch and keep the best; early stopping also cuts the cosine schedule short: "
+                             "on L-GAP patience 20 stopped the CVAE at epoch 29 of 100 with a worse model)")
     parser.add_argument("--horizon", type=_integer(1), default=None,
                         help="future steps the model predicts (default: the training data's; must match it)")
     parser.add_argument("--smoothing", choices=("none", "pos", "ctrl"), default="none",
@@ -232,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
         weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, noise=noise, seed=args.seed,
         progress=not args.no_progress, out_dir=args.out, val_k=args.k,
         val_fraction=args.val_fraction if validate else 0.0, select=args.select if validate else None,
-        patience=args.patience if validate else None,
+        patience=args.patience if validate and args.patience > 0 else None,
     )
     train_time = time.perf_counter() - start
     result = evaluate(model, test_scenes, k=args.k, generator=torch.Generator().manual_seed(args.seed))
