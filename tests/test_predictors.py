@@ -285,3 +285,24 @@ def test_rigid_motion_equivariance_for_moving_targets(zoo, name):
     a = model.sample(s, 4, generator=torch.Generator().manual_seed(0))
     b = model.sample(moved, 4, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(b, a @ R.T - 2.0, atol=2e-3, rtol=1e-3)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_builtins_follow_the_documented_protocol(zoo, name):
+    """The protocol of trajectories.predictors.base: an nn.Module with sample, horizon, name and a
+    JSON config that rebuilds it; check_horizon accepts the data it was built for."""
+    import json
+
+    from trajectories.predictors import Predictor, check_horizon
+
+    model = zoo[name]
+    assert isinstance(model, Predictor) and isinstance(model, torch.nn.Module)
+    assert model.horizon is None or (isinstance(model.horizon, int) and model.horizon >= 1)
+    config = json.loads(json.dumps(model.config()))
+    rebuilt = build(model.name, **config)
+    assert type(rebuilt) is type(model) and rebuilt.config() == model.config()
+    s = make_scenes()
+    assert check_horizon(model, s) == s.T == model.horizon_for(s)
+    if model.horizon is not None:
+        with pytest.raises(ValueError, match=f"predicts {model.horizon} future steps but the data has T=7"):
+            check_horizon(model, make_scenes(T=7))
