@@ -300,6 +300,17 @@ def test_run_dir_force_deletes_only_the_files_it_wrote(tmp_path: Path) -> None:
         assert (out / "notes.md").exists()
 
 
+def test_run_dir_force_with_a_damaged_manifest_deletes_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    with RunDir(out, FP, kind="t") as d:
+        d.write_text("report.html", "<html/>")
+    manifest = out / RunDir.MANIFEST
+    manifest.write_text(manifest.read_text().replace("report.html", "../../etc.html"))
+    with pytest.raises(CorruptRunError, match="nothing was deleted"):
+        RunDir(out, FP, kind="t", force=True)
+    assert (out / "report.html").read_text() == "<html/>"
+
+
 def test_run_dir_resume_checks_the_fingerprint(tmp_path: Path) -> None:
     out = tmp_path / "run"
     with RunDir(out, FP, kind="t", resume=True) as d:  # nothing there: fresh

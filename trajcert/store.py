@@ -697,7 +697,13 @@ class RunDir:
         return self.manifest.resumed
 
     def _delete_recorded(self, manifest: Path) -> None:
-        _, records, _ = read_run(manifest, repair=False)
+        try:
+            _, records, _ = read_run(manifest, repair=False)
+        except CorruptRunError as err:
+            raise CorruptRunError(
+                f"--force: {err} — so it cannot tell which files the earlier run wrote; nothing was deleted "
+                f"(remove {self.path} by hand, or use another --out)"
+            ) from None
         names = sorted({str(r["file"]) for r in records}, reverse=True)
         for name in names:
             target = (self.path / name).resolve()
