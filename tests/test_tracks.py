@@ -264,8 +264,8 @@ def test_scenes_warn_on_far_float32_coordinates() -> None:
     s = load_tracks(table(tracks(3.5e5)), dt=0.1, past=8, future=12)
     with pytest.warns(UserWarning, match="scene-local"):
         Scenes(past=s.past + 3.5e5, future=s.future, dt=s.dt)
-    with pytest.warns(UserWarning, match="10 km|reach"):
-        Scenes(past=s.past, future=s.future + 2e4, dt=s.dt)  # the target's future too
+    with pytest.warns(UserWarning, match="reach 120[0-9][0-9] m"):
+        Scenes(past=s.past - 1.2e4, future=s.future, dt=s.dt)
     import warnings
 
     with warnings.catch_warnings():

@@ -27,12 +27,12 @@ def _bad(field_name: str, message: str, scene: int | None = None) -> ValueError:
     return ValueError(f"Scenes.{field_name}{where}: {message}")
 
 
-def _warn_if_far(target_past: Tensor, target_future: Tensor) -> None:
-    """A UserWarning when the target's float32 (or coarser) coordinates exceed FLOAT32_WARN_METRES."""
+def _warn_if_far(target_past: Tensor) -> None:
+    """A UserWarning when the target's observed float32 (or coarser) coordinates exceed
+    FLOAT32_WARN_METRES (the past only: the part that is smoothed and attacked; cheap)."""
     if target_past.dtype == torch.float64 or target_past.numel() == 0:
         return
-    tf = torch.nan_to_num(target_future.detach().abs(), nan=0.0)
-    reach = max(float(target_past.detach().abs().max()), float(tf.max()) if tf.numel() else 0.0)
+    reach = float(target_past.detach().abs().amax())
     if reach > FLOAT32_WARN_METRES:
         warnings.warn(
             f"Scenes: the target's coordinates reach {reach:.0f} m from the origin in {target_past.dtype} "
@@ -153,7 +153,7 @@ class Scenes:
         if not bool(finite.all()):
             i = int((~finite).nonzero()[0, 0])
             raise _bad("past", f"target's observed past [H={H}, 2] has non-finite values", scene=i)
-        _warn_if_far(tp, self.target_future)
+        _warn_if_far(tp)
 
     # ------------------------------------------------------------------ shapes
     @property
