@@ -14,7 +14,9 @@ import pytest
 from trajcert import cli
 from trajcert.studies import grid as experiment
 from trajcert.studies.grid import (
+    RESULT_FIELDS,
     Cell,
+    CellResult,
     ExperimentError,
     Setting,
     cells,
@@ -89,6 +91,12 @@ def test_smoke_writes_every_cell_and_four_tables(smoke: dict) -> None:
             assert by_key[c.key]["ade"] == by_key[twin.key]["ade"]
     # the resolved config is written and reads back to the same config
     assert load_config(out / "config.toml") == cfg
+    # every row is a typed CellResult; the file format (its columns, in order) is unchanged
+    assert RESULT_FIELDS == ["protocol", "model", "smoothing", "sigma", "applied", "d_max", "ade", "min_ade_6", "fde",
+                             "attack_ade", "max_displacement_mean", "max_displacement_max", "n_violated", "n_reset",
+                             "n_infeasible", "n_scenes", "eval_k", "seconds"]
+    for r in rows:
+        assert CellResult.from_row(r).as_row() == r
 
 
 @pytest.mark.parametrize("protocol", ["transfer", "adaptive"])

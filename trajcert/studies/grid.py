@@ -52,7 +52,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,7 @@ else:  # pragma: no cover
 
 __all__ = [
     "RESULT_FIELDS",
+    "CellResult",
     "SCHEMA",
     "Cell",
     "Experiment",
@@ -331,11 +332,49 @@ def cells(config: dict) -> list[Cell]:
 
 
 # ---------------------------------------------------------------------------- results file
-RESULT_FIELDS = [
-    "protocol", "model", "smoothing", "sigma", "applied", "d_max",
-    "ade", "min_ade_6", "fde", "attack_ade", "max_displacement_mean", "max_displacement_max",
-    "n_violated", "n_reset", "n_infeasible", "n_scenes", "eval_k", "seconds",
-]
+@dataclass(frozen=True)
+class CellResult:
+    """One cell's result (one record of ``results.jsonl``, one row of ``results.csv``).
+
+    The cell (protocol, model, smoothing, sigma (None without smoothing), applied ("" without),
+    d_max in m); the means over the evaluated scenes of the ADE, minADE_6 and FDE (m); the attack's
+    own achieved ADE on the model it attacked (None at d_max = 0), the per-step displacement of the
+    perturbation (mean and max over scenes, m) and the counts of scenes whose perturbation was
+    repaired (``n_violated``), reset (``n_reset``) or is infeasible (``n_infeasible``); the number of
+    scenes, the K samples per scene and the cell's wall time (s).
+    """
+
+    protocol: str
+    model: str
+    smoothing: str
+    sigma: float | None
+    applied: str
+    d_max: float
+    ade: float
+    min_ade_6: float
+    fde: float
+    attack_ade: float | None
+    max_displacement_mean: float
+    max_displacement_max: float
+    n_violated: int
+    n_reset: int
+    n_infeasible: int
+    n_scenes: int
+    eval_k: int
+    seconds: float
+
+    def as_row(self) -> dict[str, Any]:
+        """The record as a dict with the keys :data:`RESULT_FIELDS` (in that order)."""
+        return asdict(self)
+
+    @classmethod
+    def from_row(cls, row: dict[str, Any]) -> CellResult:
+        """A row read back from ``results.jsonl`` or :func:`read_results` (extra keys refused)."""
+        return cls(**row)
+
+
+#: the fields of a result row, in file order (:class:`CellResult`)
+RESULT_FIELDS = [f.name for f in fields(CellResult)]
 _FLOAT_FIELDS = {"sigma", "d_max", "ade", "min_ade_6", "fde", "attack_ade", "max_displacement_mean",
                  "max_displacement_max", "seconds"}
 _INT_FIELDS = {"n_violated", "n_reset", "n_infeasible", "n_scenes", "eval_k"}
@@ -751,9 +790,9 @@ class Experiment:
                 out["fde"].append(metrics.fde(pred, truth).cpu())
         return {k: torch.cat(v) for k, v in out.items()}
 
-    def evaluate(self, cell: Cell) -> dict:
-        """Compute one result row (see :data:`RESULT_FIELDS`): means over scenes of
-        :meth:`scene_metrics` plus the attack's diagnostics."""
+    def evaluate(self, cell: Cell) -> CellResult:
+        """Compute one cell's :class:`CellResult`: means over scenes of :meth:`scene_metrics` plus the
+        attack's diagnostics."""
         start = time.perf_counter()
         row: dict[str, Any] = {"protocol": cell.protocol, "model": cell.model, "smoothing": cell.setting.smoothing,
                                "sigma": cell.setting.sigma, "applied": cell.setting.applied or "",
@@ -771,7 +810,7 @@ class Experiment:
         m = self.scene_metrics(cell)
         row.update(ade=_nanmean([m["ade"]]), min_ade_6=_nanmean([m["min_ade_6"]]), fde=_nanmean([m["fde"]]),
                    n_scenes=scenes.B, eval_k=self.config["eval"]["k"], seconds=time.perf_counter() - start)
-        return row
+        return CellResult.from_row(row)
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_cells: int | None = None) -> dict[str, int]:
@@ -789,11 +828,11 @@ class Experiment:
             if max_cells is not None and self.stats["cells_computed"] >= max_cells:
                 break
             row = self.evaluate(cell)
-            self.results.append(row)
+            self.results.append(row.as_row())
             self.rows.append(dict(self.results.records[-1]))  # as read back on resume
             self.stats["cells_computed"] += 1
             self.log(f"cell {cell.protocol} {cell.model} {cell.setting.tag} d_max={cell.d_max:g}: "
-                     f"ADE {row['ade']:.4f} ({row['seconds']:.1f} s)")
+                     f"ADE {row.ade:.4f} ({row.seconds:.1f} s)")
             self.write_tables()
         self.log("stats " + " ".join(f"{k}={v}" for k, v in self.stats.items()))
         return dict(self.stats)
