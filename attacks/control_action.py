@@ -61,9 +61,10 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from attacks.checks import check_count, check_finite_positive
 from attacks.eot import check_mode, expected_loss, is_smoothed
 from attacks.losses import AttackLoss, make_loss
-from attacks.result import AttackResult, Feasibility
+from attacks.result import AttackResult, Feasibility, attack_norms
 from trajectories.dynamics import Unicycle
 from trajectories.metrics import ade
 from trajectories.predictors.base import evaluation_mode
@@ -327,10 +328,16 @@ class ControlActionAttack:
         loss: AttackLoss | str | None = None,
         eot_mode: str = "aggregate",
     ) -> None:
+        owner = "ControlActionAttack"
+        # d_max must be a finite number of metres: inf (or NaN) would make the barrier flat and the
+        # attack return an unconstrained (or no) perturbation that reads like a robust model;
+        # d_max = 0 is the clean baseline (no step is run, flagged by AttackResult.ran = False)
+        d_max = check_finite_positive(d_max, "d_max", owner, allow_zero=True, unit="(metres)")
+        iterations = check_count(iterations, "iterations", owner, 0)
+        k = check_count(k, "k", owner, 1)
+        eot_draws = check_count(eot_draws, "eot_draws", owner, 1)
+        max_retries = check_count(max_retries, "max_retries", owner, 0)
         checks = {
-            "d_max": (d_max, d_max >= 0),
-            "iterations": (iterations, iterations >= 0),
-            "k": (k, k >= 1),
             "lr_kappa": (lr_kappa, lr_kappa >= 0),
             "lr_a": (lr_a, lr_a >= 0),
             "decay": (decay, 0 < decay <= 1),
@@ -340,8 +347,6 @@ class ControlActionAttack:
             "delta_a_max": (delta_a_max, delta_a_max >= 0),
             "delta_kappa_max": (delta_kappa_max, delta_kappa_max >= 0),
             "kappa_max": (kappa_max, kappa_max >= 0),
-            "eot_draws": (eot_draws, eot_draws >= 1),
-            "max_retries": (max_retries, max_retries >= 0),
         }
         for name, (value, ok) in checks.items():
             if not ok or (isinstance(value, float) and math.isnan(value)):
@@ -406,12 +411,31 @@ class ControlActionAttack:
         hi = torch.minimum(lim_delta, torch.maximum(ctrl, lim_total) - ctrl).clamp(min=0.0)
         loss_fn = self.loss.prepare(self.predictor, clean, self.k, generator=gen)
 
-        def objective(delta: Tensor) -> Tensor:
-            """Per-scene loss ``-objective + barrier`` [B] at ``delta``."""
+        def objective(delta: Tensor, generator: torch.Generator = gen) -> tuple[Tensor, Tensor]:
+            """Per-scene attack objective [B] and the minimised loss ``-objective + barrier`` [B]."""
             pos = geo.positions(delta)
-            obj = expected_loss(self.predictor, geo.scenes(pos), loss_fn, self.k, self.eot_draws, gen,
-                                mode=self.eot_mode)
-            return -obj.double() + geo.barrier(pos)
+            obj = expected_loss(self.predictor, geo.scenes(pos), loss_fn, self.k, self.eot_draws, generator,
+                                mode=self.eot_mode).double()
+            return obj, -obj + geo.barrier(pos)
+
+        # The best iterate per scene: the largest objective, scored for every iterate with the same
+        # random numbers (a generator re-seeded before each scoring), so that iterates are compared
+        # on equal terms and the noise of the sampled objective does not pick a lucky one. Iterate 0
+        # is the zero perturbation: the kept perturbation never scores below the clean input.
+        best_delta = torch.zeros_like(ctrl)
+        best_obj = torch.full((B,), -math.inf, dtype=torch.float64, device=dev)
+        best_it = torch.zeros(B, dtype=torch.long, device=dev)
+        score_gen = torch.Generator().manual_seed(self.seed + 2)
+
+        def consider(m: int, d: Tensor) -> None:
+            nonlocal best_delta, best_obj, best_it
+            score_gen.manual_seed(self.seed + 2)
+            with torch.no_grad():
+                obj, total = objective(d.detach(), score_gen)
+            better = torch.isfinite(total) & torch.isfinite(obj) & (obj > best_obj)
+            best_delta = torch.where(better[:, None, None], d.detach(), best_delta)
+            best_obj = torch.where(better, obj.detach(), best_obj)
+            best_it = torch.where(better, torch.full_like(best_it, m), best_it)
 
         delta = torch.zeros_like(ctrl)
         last_good = delta.clone()  # last iterate with a finite loss (always feasible)
@@ -428,7 +452,8 @@ class ControlActionAttack:
         steps = tqdm(range(iterations), disable=not self.progress, desc="control-action attack", leave=False)
         for m in steps:
             d = delta.clone().requires_grad_(True)
-            total = objective(d)
+            consider(m, d)
+            _, total = objective(d)
             finite = torch.isfinite(total)
             (grad,) = torch.autograd.grad(torch.where(finite, total, torch.zeros_like(total)).sum(), d,
                                           allow_unused=True)
@@ -453,10 +478,15 @@ class ControlActionAttack:
             delta = self._backtrack(geo, delta, proposal, step_ok, backtracks)
 
         if iterations > 0:  # the last step's iterate has not been evaluated yet
+            consider(iterations, delta)
             with torch.no_grad():
-                bad = ~torch.isfinite(objective(delta)) & ~frozen
+                _, total = objective(delta)
+            bad = ~torch.isfinite(total) & ~frozen
             retries[bad] += 1
-            delta = torch.where(bad[:, None, None], last_good, delta)
+        # keep the best iterate, not the last (every accepted iterate is strictly feasible); scenes
+        # reset to zero (retries exhausted) stay at zero
+        delta = torch.where(resets[:, None, None], torch.zeros_like(delta), best_delta)
+        best_it = torch.where(resets, torch.full_like(best_it, -1), best_it)
 
         def violations(dl: Tensor) -> Tensor:
             """Final check with exact distances and the control box (non-strict, 1e-9 m tolerance)."""
@@ -471,11 +501,17 @@ class ControlActionAttack:
             fix = torch.where(fallback_ok[:, None, None], last_good, torch.zeros_like(delta))
             delta = torch.where(violated[:, None, None], fix, delta)
             resets |= violated & ~fallback_ok
+        best_it = torch.where(violated, torch.full_like(best_it, -1), best_it)  # replaced: not the kept one
         final_violations = violations(delta)
         with torch.no_grad():
             attacked = geo.scenes(geo.positions(delta)).detach()
-        return self._result(clean, attacked, delta, history, a_max, violated, retries, resets, backtracks,
-                            final_violations)
+        result = self._result(clean, attacked, delta, history, a_max, violated, retries, resets, backtracks,
+                              final_violations)
+        result.iterations = iterations
+        result.best_iteration = best_it.cpu()
+        result.score = best_obj.cpu() if iterations > 0 else None
+        result.whitened, result.projected = attack_norms(self.predictor, None, clean, attacked.target_past)
+        return result
 
     def _backtrack(self, geo: _Geometry, delta: Tensor, proposal: Tensor, active: Tensor,
                    backtracks: Tensor) -> Tensor:

@@ -26,19 +26,22 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
+from attacks.checks import check_count, check_finite_positive
 from attacks.eot import check_mode, expected_loss, is_smoothed
 from attacks.losses import AttackLoss, make_loss
-from attacks.result import AttackResult, Feasibility
+from attacks.projection import project_realistic
+from attacks.result import AttackResult, Feasibility, attack_norms
+from smoothing.noise import PositionNoise
 from trajectories.metrics import ade
 from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
-__all__ = ["WhitenedL2PGD", "perturb_iterative", "pgd", "project_l2_ball", "random_in_ball"]
+__all__ = ["PGDOutput", "WhitenedGeometry", "WhitenedL2PGD", "perturb_iterative", "pgd", "project_l2_ball", "random_in_ball"]
 
 
 def _per_scene(value: float | Tensor, B: int, like: Tensor) -> Tensor:
@@ -97,18 +100,24 @@ def perturb_iterative(
     step_size: float | Tensor,
     rho: float | Tensor,
     mask: Tensor | None = None,
+    project: Callable[[Tensor], Tensor] | None = None,
+    on_step: Callable[[int, Tensor], None] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Normalised-L2 projected gradient ascent from ``u0 [B, ...]`` on ``loss_fn(u) -> [B]``.
 
-    Each step: ``u <- project_l2_ball(u + step_size * g / ||g||, rho, mask)`` with ``g`` the
-    gradient of ``sum_b loss_fn(u)_b`` (scenes are independent). Scenes whose loss or gradient is
-    non-finite do not move in that step. Returns the final ``u`` and the loss history [steps, B]
+    Each step: ``u <- P(u + step_size * g / ||g||)`` with ``g`` the gradient of
+    ``sum_b loss_fn(u)_b`` (scenes are independent) and ``P`` = ``project`` (a map ``[B, ...] ->
+    [B, ...]`` onto the feasible set, e.g. :func:`attacks.projection.project_realistic`), by default
+    :func:`project_l2_ball` with ``rho`` and ``mask``. Scenes whose loss or gradient is non-finite
+    do not move in that step. ``on_step(m, u)``, if given, is called with each new iterate (m = 1 ..
+    steps; e.g. to keep the best iterate). Returns the final ``u`` and the loss history [steps, B]
     (the loss at the iterate each step started from).
     """
     B = u0.shape[0]
     eta = _per_scene(step_size, B, u0)
     shape = (-1,) + (1,) * (u0.dim() - 1)
-    u = project_l2_ball(u0.detach(), rho, mask)
+    proj = project if project is not None else (lambda v: project_l2_ball(v, rho, mask))
+    u = proj(u0.detach())
     history = torch.full((steps, B), math.nan, dtype=u0.dtype)
     for m in range(steps):
         v = u.clone().requires_grad_(True)
@@ -125,8 +134,20 @@ def perturb_iterative(
         n = _norm(g)
         step = g * (eta / torch.where(n > 0, n, torch.ones_like(n))).view(shape)
         history[m] = loss.detach().to(history.dtype).cpu()
-        u = project_l2_ball(u + step, rho, mask)
+        u = proj(u + step).detach()
+        if on_step is not None:
+            on_step(m + 1, u)
     return u, history
+
+
+class PGDOutput(NamedTuple):
+    """What :func:`pgd` returns: the kept iterate ``u [B, ...]``, its ``score [B]``, the loss history
+    [steps, B] of the restart it came from and ``best_iteration [B]`` (the step it was reached at)."""
+
+    u: Tensor
+    score: Tensor
+    history: Tensor
+    best_iteration: Tensor
 
 
 def pgd(
@@ -141,38 +162,166 @@ def pgd(
     generator: torch.Generator | None = None,
     dtype: torch.dtype = torch.float64,
     device: torch.device | str = "cpu",
-) -> tuple[Tensor, Tensor, Tensor]:
+    project: Callable[[Tensor], Tensor] | None = None,
+    score_fn: Callable[[Tensor], Tensor] | None = None,
+    score_every: int = 0,
+) -> PGDOutput:
     """PGD with restarts in the ball ``||u||_2 <= rho`` (free coordinates ``mask``), maximising ``loss_fn``.
 
     ``step_size=None`` uses ``2.5 * rho / steps`` (Madry et al.). Each restart starts uniformly in
-    the ball (``random_start``; otherwise at 0), runs :func:`perturb_iterative` and is scored by one
-    more evaluation of ``loss_fn`` at its final iterate; per scene the best restart is kept.
-    Returns ``u [B, ...]``, its score [B] and the loss history of the kept restart [steps, B].
+    the ball (``random_start``; otherwise at 0; then ``project``-ed when given), runs
+    :func:`perturb_iterative` (with ``project``) and is scored by ``score_fn`` (default
+    ``loss_fn``, evaluated without gradients): ``score_every = 0`` scores the final iterate of each
+    restart only; ``score_every = s > 0`` scores the starting point, every s-th iterate and the
+    last one. Per scene the best-scoring iterate over all restarts is kept (ties: the earlier).
+    Returns a :class:`PGDOutput`.
     """
-    if steps < 0 or restarts < 1:
+    if steps < 0 or restarts < 1 or score_every < 0:
         raise ValueError(
-            f"pgd: expected steps >= 0 and restarts >= 1, got steps={steps}, restarts={restarts}"
+            f"pgd: expected steps >= 0, restarts >= 1 and score_every >= 0, got steps={steps}, "
+            f"restarts={restarts}, score_every={score_every}"
         )
     B = shape[0]
+    view = (-1,) + (1,) * (len(shape) - 1)
     r = _per_scene(rho, B, torch.zeros((), dtype=dtype, device=device))
     eta = 2.5 * r / max(steps, 1) if step_size is None else _per_scene(step_size, B, r)
+    score_of = score_fn if score_fn is not None else loss_fn
     best_u = torch.zeros(shape, dtype=dtype, device=device)
     best = torch.full((B,), -math.inf, dtype=dtype, device=device)
+    best_it = torch.zeros(B, dtype=torch.long)
     best_hist = torch.full((steps, B), math.nan, dtype=dtype)
+
+    def consider(m: int, u: Tensor) -> Tensor:
+        nonlocal best_u, best, best_it
+        with torch.no_grad():
+            sc = score_of(u).detach().to(dtype)
+        sc = torch.where(torch.isfinite(sc), sc, torch.full_like(sc, -math.inf))
+        better = sc > best
+        best_u = torch.where(better.view(view), u.detach(), best_u)
+        best = torch.where(better, sc, best)
+        best_it = torch.where(better.cpu(), torch.full_like(best_it, m), best_it)
+        return better.cpu()
+
     for _ in range(restarts):
         if random_start:
             u0 = random_in_ball(shape, r, mask, generator=generator, dtype=dtype).to(device)
         else:
             u0 = torch.zeros(shape, dtype=dtype, device=device)
-        u, hist = perturb_iterative(u0, loss_fn, steps, eta, r, mask)
+        if project is not None:
+            u0 = project(u0)
+        from_here = torch.zeros(B, dtype=torch.bool)
+
+        def on_step(m: int, u: Tensor) -> None:
+            nonlocal from_here
+            if score_every and (m % score_every == 0 or m == steps):
+                from_here |= consider(m, u)
+
+        if score_every:
+            from_here |= consider(0, u0)
+        u, hist = perturb_iterative(u0, loss_fn, steps, eta, r, mask, project=project,
+                                    on_step=on_step if score_every else None)
+        if not score_every:
+            from_here |= consider(steps, u)
+        best_hist[:, from_here] = hist[:, from_here].to(dtype)
+    return PGDOutput(best_u, best, best_hist, best_it)
+
+
+class WhitenedGeometry:
+    """Whitened coordinates of one batch (float64) for the attacks in the ball ``||delta||_w <= rho``.
+
+    ``past_of(u)`` = ``x + from_coords(c + s * u) - from_coords(c)`` (exactly x at u = 0), ``mask``
+    the coordinates that carry noise, ``project(u)`` the exact projection onto the feasible set:
+    the ball, intersected with the per-step bound ``||delta_t|| <= d_max`` and the first two points
+    fixed when ``realistic_d_max`` is given (position noise only: there ``delta = sigma u`` and the
+    set is the second-order cone of :mod:`attacks.projection`). ``repair(u)`` runs the final check
+    and shrinks (then resets) scenes that fail it (see :meth:`repair`).
+    """
+
+    def __init__(self, noise: Any, clean: Scenes, rho: float | Tensor, realistic_d_max: float | None,
+                 owner: str) -> None:
+        B, H = clean.B, clean.H
+        self.noise, self.owner, self.dtype = noise, owner, clean.past.dtype
+        self.clean = clean
+        self.clean64 = dataclasses.replace(clean, past=clean.past.double(), future=clean.future.double())
+        self.x64 = self.clean64.target_past
         with torch.no_grad():
-            score = loss_fn(u).detach().to(dtype)
-        score = torch.where(torch.isfinite(score), score, torch.full_like(score, -math.inf))
-        better = score > best
-        best_u = torch.where(better.view((-1,) + (1,) * (len(shape) - 1)), u, best_u)
-        best = torch.where(better, score, best)
-        best_hist[:, better.cpu()] = hist[:, better.cpu()].to(dtype)
-    return best_u, best, best_hist
+            self.c = noise.to_coords(self.clean64, self.x64).detach()
+            self.s = noise.stds(self.clean64).detach().double()
+            self.base = noise.from_coords(self.clean64, self.c).detach()
+        if self.c.shape != (B, H, 2) or self.s.shape != (B, H, 2):
+            raise ValueError(
+                f"{owner}: noise coordinates {tuple(self.c.shape)} / stds {tuple(self.s.shape)}, "
+                f"expected [B={B}, H={H}, 2]"
+            )
+        self.mask = self.s > 0
+        self.rho = _per_scene(rho, B, torch.zeros((), dtype=torch.float64, device=clean.device))
+        self.d_max = realistic_d_max
+        if realistic_d_max is not None:
+            if not isinstance(noise, PositionNoise):
+                raise ValueError(
+                    f"{owner}: realistic_d_max needs position noise (delta = sigma * u, so the per-step "
+                    f"bound is a cone in the attack's coordinates), got {noise!r}"
+                )
+            if H < 3:
+                raise ValueError(f"{owner}: realistic_d_max fixes the first two points; needs H >= 3, got {H}")
+            self.d_u = realistic_d_max / float(noise.sigma)  # the per-step bound in whitened units
+
+    def past_of(self, u: Tensor) -> Tensor:
+        """Perturbed past in float64 [B, H, 2] (exactly x when u = 0)."""
+        return self.x64 + (self.noise.from_coords(self.clean64, self.c + self.s * u) - self.base)
+
+    def project(self, u: Tensor) -> Tensor:
+        """Exact projection of ``u [B, H, 2]`` onto the feasible set (whitened units)."""
+        if self.d_max is None:
+            return project_l2_ball(u, self.rho, self.mask)
+        return project_realistic(u, self.rho, self.d_u, fixed=2)
+
+    def check(self, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Stored (scene dtype) perturbed past and whether it violates a constraint, up to its rounding."""
+        rho = self.rho
+        with torch.no_grad():
+            exact = self.past_of(u)
+            stored = exact.to(self.dtype)
+            wn = self.noise.whitened_norm(self.clean64, stored.double())
+            # rounding to the scene dtype moves the point by err: ||delta||_w <= rho + ||err||_w
+            w_err = self.noise.whitened_norm(self.clean64, self.x64 + (stored.double() - exact))
+            w_err = torch.where(torch.isfinite(w_err), w_err, torch.zeros_like(w_err))
+            ok = torch.isfinite(wn) & (wn <= rho + w_err + 1e-6 * (1 + rho))
+            if self.d_max is not None:
+                delta = stored.double() - self.x64
+                step = torch.linalg.vector_norm(delta, dim=-1)
+                tol = 1e-6 * (1 + self.d_max) + 8 * torch.finfo(self.dtype).eps * self.x64.abs().amax(-1)
+                ok &= (step <= self.d_max + tol).all(dim=1) & (delta[:, :2] == 0).flatten(1).all(dim=1)
+        return stored, ~ok
+
+    def repair(self, u: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(u, violated, resets, final_violations)``: counted, never silently kept. Scenes that fail
+        the check are shrunk towards 0 (nonlinear coordinates, e.g. the unicycle, round-trip only
+        approximately) and reset to 0 when no shrunk point passes."""
+        _, violated = self.check(u)
+        final = violated
+        resets = torch.zeros_like(violated)
+        for factor in (1 - 1e-6, 1 - 1e-4, 0.99, 0.9, 0.5, 0.0):
+            if not final.any():
+                break
+            shrunk = torch.where(final[:, None, None], u * factor, u)
+            _, still = self.check(shrunk)
+            u = torch.where((final & ~still)[:, None, None], shrunk, u)
+            resets |= final & ~still & (factor == 0.0)
+            final = final & still
+        _, final = self.check(u)
+        return u, violated, resets, final
+
+    def feasibility(self, violated: Tensor, resets: Tensor, final: Tensor) -> Feasibility:
+        zeros = torch.zeros(violated.shape[0], dtype=torch.long)
+        limits = {"rho": float(self.rho.max()), "rho_min": float(self.rho.min())}
+        if self.d_max is not None:
+            limits["d_max"] = float(self.d_max)
+        return Feasibility(
+            constraint="whitened_l2" if self.d_max is None else "whitened_l2+displacement",
+            limits=limits, violated=violated.cpu(), retries=zeros, resets=resets.cpu(),
+            backtracks=zeros.clone(), final_violations=final.cpu(),
+        )
 
 
 class WhitenedL2PGD:
@@ -197,6 +346,10 @@ class WhitenedL2PGD:
         Objective over the smoothing draws of a smoothed predictor (:mod:`attacks.eot`).
     seed : int
         Seeds the random start and the predictor's (and smoothing's) sampling.
+    realistic_d_max : float or None
+        Restrict to realistic perturbations: also ``||delta_t||_2 <= realistic_d_max`` metres per
+        step with the first two observed points fixed (position noise only); every step projects
+        exactly onto that second-order cone (:func:`attacks.projection.project_realistic`).
     """
 
     method = "whitened_l2_pgd"
@@ -215,21 +368,24 @@ class WhitenedL2PGD:
         seed: int = 0,
         k: int = 20,
         eot_mode: str = "aggregate",
+        realistic_d_max: float | None = None,
     ) -> None:
+        owner = type(self).__name__
         r = torch.as_tensor(rho, dtype=torch.float64)
         if bool((r < 0).any()) or not bool(torch.isfinite(r).all()):
-            raise ValueError(f"WhitenedL2PGD: expected finite rho >= 0, got {rho!r}")
-        if steps < 0 or restarts < 1 or eot_draws < 1 or k < 1:
-            raise ValueError(
-                f"WhitenedL2PGD: expected steps >= 0, restarts >= 1, eot_draws >= 1, k >= 1; got "
-                f"steps={steps}, restarts={restarts}, eot_draws={eot_draws}, k={k}"
-            )
-        if step_size is not None and not step_size > 0:
-            raise ValueError(f"WhitenedL2PGD: expected step_size > 0 or None, got {step_size!r}")
+            raise ValueError(f"{owner}: expected finite rho >= 0, got {rho!r}")
+        self.steps = check_count(steps, "steps", owner, 0)
+        self.restarts = check_count(restarts, "restarts", owner, 1)
+        self.eot_draws = check_count(eot_draws, "eot_draws", owner, 1)
+        self.k = check_count(k, "k", owner, 1)
+        if step_size is not None:
+            step_size = check_finite_positive(step_size, "step_size", owner)
+        self.realistic_d_max = None if realistic_d_max is None else check_finite_positive(
+            realistic_d_max, "realistic_d_max", owner, unit="(metres)")
         self.predictor, self.noise, self.rho = predictor, noise, rho
-        self.steps, self.step_size, self.restarts = int(steps), step_size, int(restarts)
-        self.random_start, self.eot_draws = bool(random_start), int(eot_draws)
-        self.seed, self.k = int(seed), int(k)
+        self.step_size = step_size
+        self.random_start = bool(random_start)
+        self.seed = int(seed)
         self.loss = make_loss(loss)
         self.eot_mode = check_mode(eot_mode)
 
@@ -240,90 +396,52 @@ class WhitenedL2PGD:
             "random_start": self.random_start, "eot_draws": self.eot_draws,
             "eot_mode": self.eot_mode, "seed": self.seed, "k": self.k,
             "loss": self.loss.config(), "noise": repr(self.noise), "adaptive": is_smoothed(self.predictor),
+            "realistic_d_max": self.realistic_d_max,
         }
 
     def run(self, scenes: Scenes) -> AttackResult:
         if not isinstance(scenes, Scenes):
-            raise ValueError(f"WhitenedL2PGD.run: expected Scenes, got {type(scenes).__name__}")
+            raise ValueError(f"{type(self).__name__}.run: expected Scenes, got {type(scenes).__name__}")
         with evaluation_mode(self.predictor):
             return self._run(scenes.detach())
 
-    def _run(self, clean: Scenes) -> AttackResult:
-        B, H = clean.B, clean.H
-        dtype = clean.past.dtype
-        gen = torch.Generator().manual_seed(self.seed)
-        # the geometry (coordinates, projection, final check) is done in float64
-        clean64 = dataclasses.replace(clean, past=clean.past.double(), future=clean.future.double())
-        x64 = clean64.target_past
-        with torch.no_grad():
-            c = self.noise.to_coords(clean64, x64).detach()
-            s = self.noise.stds(clean64).detach().double()
-            base = self.noise.from_coords(clean64, c).detach()
-        if c.shape != (B, H, 2) or s.shape != (B, H, 2):
-            raise ValueError(
-                f"WhitenedL2PGD: noise coordinates {tuple(c.shape)} / stds {tuple(s.shape)}, "
-                f"expected [B={B}, H={H}, 2]"
-            )
-        mask = s > 0
-        rho = _per_scene(self.rho, B, torch.zeros((), dtype=torch.float64, device=clean.device))
+    def _objective(self, clean: Scenes, geo: WhitenedGeometry, gen: torch.Generator) -> Callable[[Tensor], Tensor]:
+        """The per-scene objective ``u -> [B]`` to maximise (EOT over ``eot_draws`` draws)."""
         loss_fn = self.loss.prepare(self.predictor, clean, self.k, generator=gen)
 
-        def past_of(u: Tensor) -> Tensor:
-            """Perturbed past in float64 (exactly x when u = 0)."""
-            return x64 + (self.noise.from_coords(clean64, c + s * u) - base)
-
         def objective(u: Tensor) -> Tensor:
-            sc = clean.with_target_past(past_of(u).to(dtype))
-            return expected_loss(self.predictor, sc, loss_fn, self.k, self.eot_draws, gen,
-                                 mode=self.eot_mode)
+            sc = clean.with_target_past(geo.past_of(u).to(clean.past.dtype))
+            return expected_loss(self.predictor, sc, loss_fn, self.k, self.eot_draws, gen, mode=self.eot_mode)
 
-        u, _, history = pgd(
-            objective, (B, H, 2), rho, steps=self.steps, step_size=self.step_size, restarts=self.restarts,
-            random_start=self.random_start, mask=mask, generator=gen, device=clean.device,
+        return objective
+
+    def _search(self, clean: Scenes, geo: WhitenedGeometry, gen: torch.Generator) -> PGDOutput:
+        return pgd(
+            self._objective(clean, geo, gen), (clean.B, clean.H, 2), geo.rho, steps=self.steps,
+            step_size=self.step_size, restarts=self.restarts, random_start=self.random_start,
+            mask=geo.mask, generator=gen, device=clean.device, project=geo.project,
         )
 
-        def check(u: Tensor) -> tuple[Tensor, Tensor]:
-            """Stored (scene dtype) perturbed past and whether ||delta||_w <= rho, up to its rounding."""
-            with torch.no_grad():
-                exact = past_of(u)
-                stored = exact.to(dtype)
-                wn = self.noise.whitened_norm(clean64, stored.double())
-                # rounding to the scene dtype moves the point by err: ||delta||_w <= rho + ||err||_w
-                w_err = self.noise.whitened_norm(clean64, x64 + (stored.double() - exact))
-                w_err = torch.where(torch.isfinite(w_err), w_err, torch.zeros_like(w_err))
-                ok = torch.isfinite(wn) & (wn <= rho + w_err + 1e-6 * (1 + rho))
-            return stored, ~ok
-
-        stored, violated = check(u)
-        final_violations = violated
-        # counted, never silently kept: shrink towards 0 (nonlinear coordinates, e.g. the unicycle,
-        # round-trip only approximately) and reset to 0 when no shrunk point passes
-        resets = torch.zeros_like(violated)
-        for factor in (1 - 1e-6, 1 - 1e-4, 0.99, 0.9, 0.5, 0.0):
-            if not final_violations.any():
-                break
-            shrunk = torch.where(final_violations[:, None, None], u * factor, u)
-            _, still = check(shrunk)
-            u = torch.where((final_violations & ~still)[:, None, None], shrunk, u)
-            resets |= final_violations & ~still & (factor == 0.0)
-            final_violations = final_violations & still
-        stored, final_violations = check(u)
+    def _run(self, clean: Scenes) -> AttackResult:
+        gen = torch.Generator().manual_seed(self.seed)
+        geo = WhitenedGeometry(self.noise, clean, self.rho, self.realistic_d_max, type(self).__name__)
+        out = self._search(clean, geo, gen)
+        u, violated, resets, final = geo.repair(out.u)
+        stored, _ = geo.check(u)
         attacked = clean.with_target_past(stored).detach()
-        violated, final_violations = violated.cpu(), final_violations.cpu()
-        zeros = torch.zeros(B, dtype=torch.long)
-        feas = Feasibility(
-            constraint="whitened_l2", limits={"rho": float(rho.max()), "rho_min": float(rho.min())},
-            violated=violated, retries=zeros, resets=resets.cpu(), backtracks=zeros.clone(),
-            final_violations=final_violations,
-        )
+        best_it = torch.where(resets.cpu(), torch.full_like(out.best_iteration, -1), out.best_iteration)
         eval_gen = torch.Generator().manual_seed(self.seed + 1)
         with torch.no_grad():
             clean_ade = ade(self.predictor.sample(clean, self.k, generator=eval_gen), clean.target_future)
             eval_gen.manual_seed(self.seed + 1)
             att_ade = ade(self.predictor.sample(attacked, self.k, generator=eval_gen), attacked.target_future)
         delta = attacked.target_past - clean.target_past
+        whitened, projected = attack_norms(self.predictor, self.noise, clean, attacked.target_past)
         return AttackResult(
-            scenes=attacked, clean=clean, delta=delta, loss_history=history.to(dtype), ade=att_ade,
-            clean_ade=clean_ade, max_displacement=torch.linalg.vector_norm(delta, dim=-1).max(dim=-1).values,
-            feasibility=feas, future_delta=None, method=self.method, params=self.config(),
+            scenes=attacked, clean=clean, delta=delta, loss_history=out.history.to(clean.past.dtype),
+            ade=att_ade, clean_ade=clean_ade,
+            max_displacement=torch.linalg.vector_norm(delta, dim=-1).max(dim=-1).values,
+            feasibility=geo.feasibility(violated, resets, final), future_delta=None, method=self.method,
+            params=self.config(), iterations=self.steps, best_iteration=best_it,
+            score=out.score.detach().cpu(), whitened=whitened, projected=projected,
         )

@@ -8,6 +8,7 @@ to its last feasible iterate or to zero), never silently kept.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -15,9 +16,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
+import smoothing
 from trajectories.scene import Scenes
 
-__all__ = ["AttackResult", "Feasibility"]
+__all__ = ["AttackResult", "Feasibility", "attack_norms"]
 
 
 def _ids(mask: Tensor) -> list[int]:
@@ -102,6 +104,34 @@ class Feasibility:
         }
 
 
+def attack_norms(
+    predictor: Any, noise: Any, clean: Scenes, perturbed_past: Tensor
+) -> tuple[Tensor | None, Tensor | None]:
+    """``(whitened [B], projected [B] or None)`` norms of a perturbed past (float64, detached).
+
+    ``noise`` (or, when None, ``predictor.noise`` of a smoothed predictor) gives ``||delta||_w``;
+    without either both are None. The projected norm ``||P delta|| / sigma`` needs the smoothed
+    predictor's ``denoiser`` and ``smoothing.projected_whitened_norm``; it is None without a
+    denoiser, or where that function refuses the denoiser (ValueError: not a linear projection).
+    """
+    noise = getattr(predictor, "noise", None) if noise is None else noise
+    if noise is None:
+        return None, None
+    c64 = dataclasses.replace(clean, past=clean.past.double(), future=clean.future.double())
+    past = perturbed_past.detach().double()
+    with torch.no_grad():
+        whitened = noise.whitened_norm(c64, past).detach().cpu().double()
+        denoiser = getattr(predictor, "denoiser", None)
+        projected = None
+        fn = getattr(smoothing, "projected_whitened_norm", None)
+        if denoiser is not None and fn is not None:
+            try:
+                projected = fn(noise, c64, past, denoiser).detach().cpu().double()
+            except ValueError:  # not a linear denoiser: only the plain norm applies
+                projected = None
+    return whitened, projected
+
+
 def _nanmean(x: Tensor) -> float:
     x = x[torch.isfinite(x)]
     return float(x.mean()) if x.numel() else math.nan
@@ -144,6 +174,24 @@ class AttackResult:
         Attack name.
     params : dict
         The attack's settings (JSON-serialisable).
+    iterations : int or None
+        Optimisation steps the attack actually ran (0: the perturbation was not optimised, e.g.
+        ``iterations=0``, ``steps=0`` or ``d_max=0``; read :attr:`ran`). None when unknown.
+    best_iteration : Tensor [B] long or None
+        The iterate kept per scene (attacks keep their best iterate, not their last): 0 is the
+        starting point (zero perturbation for the control-action attack), m the iterate after m
+        steps; -1 where the kept iterate was replaced (reset to zero, or repaired after a failed
+        final check).
+    score : Tensor [B] or None
+        The value the kept iterate was selected by (the attack's objective, re-estimated where the
+        attack says so), larger = stronger.
+    whitened : Tensor [B] or None
+        ``||delta||_w`` under the noise the attack is stated in (DESIGN 5; the smoothed predictor's
+        noise, or the PGD's), float64; None without a noise (a base predictor attacked by the
+        control-action attack: call :meth:`whitened_norm`).
+    projected : Tensor [B] or None
+        ``||P delta|| / sigma`` (DESIGN 4.1) where the smoothed predictor has a linear (projection)
+        denoiser, else None.
     """
 
     scenes: Scenes
@@ -158,10 +206,21 @@ class AttackResult:
     control_delta: Tensor | None = None
     method: str = ""
     params: dict[str, Any] = field(default_factory=dict)
+    iterations: int | None = None
+    best_iteration: Tensor | None = None
+    score: Tensor | None = None
+    whitened: Tensor | None = None
+    projected: Tensor | None = None
 
     @property
     def B(self) -> int:
         return self.delta.shape[0]
+
+    @property
+    def ran(self) -> bool:
+        """False when the attack ran no optimisation step (``iterations == 0``): its perturbation
+        is zero or a random start, not an attack, and must not be read as robustness."""
+        return self.iterations is None or self.iterations > 0
 
     def whitened_norm(self, noise: Any) -> Tensor:
         """``||delta||_w`` [B] of the past perturbation under a noise model (DESIGN 5).
@@ -174,9 +233,11 @@ class AttackResult:
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable summary (means over scenes with a finite value)."""
         clean = _nanmean(self.clean_ade)
-        return {
+        out = {
             "method": self.method,
             "params": self.params,
+            "iterations": self.iterations,
+            "ran": self.ran,
             "n_scenes": self.B,
             "ade_mean": _nanmean(self.ade),
             "clean_ade_mean": _nanmean(self.clean_ade),
@@ -185,3 +246,8 @@ class AttackResult:
             "max_displacement_max": float(self.max_displacement.max()) if self.B else math.nan,
             "feasibility": self.feasibility.to_dict(),
         }
+        for name in ("whitened", "projected"):
+            value = getattr(self, name)
+            out[f"{name}_norm_median"] = float(value.median()) if value is not None and self.B else None
+            out[f"{name}_norm_max"] = float(value.max()) if value is not None and self.B else None
+        return out

@@ -247,6 +247,19 @@ def test_a_max_from_data_percentiles() -> None:
 def test_bad_arguments_raise() -> None:
     with pytest.raises(ValueError, match="d_max"):
         ControlActionAttack(ConstantVelocity(), -1.0)
+    for bad in (math.inf, math.nan, -math.inf):  # inf: a flat barrier that reads like a robust model
+        with pytest.raises(ValueError, match="d_max a finite number"):
+            ControlActionAttack(ConstantVelocity(), bad)
+    for name, value in (("iterations", 2.5), ("eot_draws", 1.5), ("k", 3.0), ("max_retries", 1.2),
+                        ("iterations", True), ("k", 0)):
+        with pytest.raises(ValueError, match=name):
+            ControlActionAttack(ConstantVelocity(), 0.5, **{name: value})
+    for name, value in (("steps", 2.5), ("eot_draws", 1.5), ("restarts", 1.0), ("k", 2.2)):
+        with pytest.raises(ValueError, match=name):
+            WhitenedL2PGD(ConstantVelocity(), PositionNoise(0.5), 1.0, **{name: value})
+    for bad in (math.inf, math.nan, 0.0, -0.1):
+        with pytest.raises(ValueError, match="realistic_d_max"):
+            WhitenedL2PGD(ConstantVelocity(), PositionNoise(0.5), 1.0, realistic_d_max=bad)
     with pytest.raises(ValueError, match="region"):
         ControlActionAttack(ConstantVelocity(), 1.0, region="box")
     with pytest.raises(ValueError, match="rho"):
@@ -255,6 +268,61 @@ def test_bad_arguments_raise() -> None:
         sc = make_scenes(3)
         short = Scenes(past=sc.past[:, :, -2:], future=sc.future, dt=DT, target=0)
         ControlActionAttack(ConstantVelocity(), 1.0).run(short)
+
+
+def test_zero_iterations_are_flagged_in_the_result() -> None:
+    sc = make_scenes(6, seed=12)
+    for kwargs in ({"d_max": 0.5, "iterations": 0}, {"d_max": 0.0, "iterations": 5}):
+        res = ControlActionAttack(ConstantVelocity(spread=0.1), **kwargs).run(sc)
+        assert res.iterations == 0 and not res.ran and res.to_dict()["ran"] is False
+    res = ControlActionAttack(ConstantVelocity(spread=0.1), 0.5, iterations=2).run(sc)
+    assert res.iterations == 2 and res.ran and res.to_dict()["iterations"] == 2
+    pgd0 = WhitenedL2PGD(ConstantVelocity(), PositionNoise(0.5), 1.0, steps=0).run(sc)
+    assert pgd0.iterations == 0 and not pgd0.ran  # a random start is not an attack
+
+
+def test_control_action_keeps_its_best_iterate_not_its_last() -> None:
+    """At a small d_max the barrier pulls late iterates back: the last one can lower the error.
+
+    With a deterministic predictor the kept perturbation is the best iterate of the run, so it
+    never has a lower ADE than the clean scene (the old code returned the last iterate: 21 of the
+    60 scenes below their clean ADE here)."""
+    sc = make_scenes(60, seed=3, standing=0.3)
+    res = ControlActionAttack(ConstantVelocity(spread=0.0), 0.05, iterations=30, k=1).run(sc)
+    assert res.feasibility.ok
+    assert bool((res.ade >= res.clean_ade - 1e-6).all()), int((res.ade < res.clean_ade - 1e-6).sum())
+    assert bool((res.ade > res.clean_ade + 1e-4).float().mean() > 0.9)
+    # the kept iterate's objective is the largest of the run, and the returned ADE is that objective
+    assert res.best_iteration is not None and bool((res.best_iteration >= 0).all())
+    assert torch.allclose(res.ade.double(), res.score, atol=1e-5)
+    assert bool((res.best_iteration < 30).float().mean() > 0.2)  # often not the last one
+
+
+def test_attack_results_carry_the_whitened_norm() -> None:
+    sc = make_scenes(8, seed=13, standing=0.0)
+    noise = PositionNoise(0.2)
+    smoothed = SmoothedPredictor(ConstantVelocity(spread=0.1), noise, n=4)
+    res = ControlActionAttack(smoothed, 0.3, iterations=3, k=2, eot_draws=2).run(sc)
+    assert torch.allclose(res.whitened, noise.whitened_norm(res.clean, res.scenes.target_past).double())
+    assert res.projected is None  # no denoiser
+    assert ControlActionAttack(ConstantVelocity(), 0.3, iterations=2).run(sc).whitened is None
+    pg = WhitenedL2PGD(ConstantVelocity(), noise, 0.7, steps=3, k=1).run(sc)
+    assert bool((pg.whitened <= 0.7 + 1e-4).all()) and pg.to_dict()["whitened_norm_max"] <= 0.7 + 1e-4  # float32
+
+
+def test_realistic_pgd_stays_in_the_ball_and_the_per_step_bound() -> None:
+    sc = make_scenes(30, seed=14, standing=0.0)
+    noise, rho, d_max = PositionNoise(0.3), 2.0, 0.1
+    res = WhitenedL2PGD(ConstantVelocity(spread=0.1), noise, rho, steps=12, k=4, realistic_d_max=d_max).run(sc)
+    assert res.feasibility.ok and res.feasibility.constraint == "whitened_l2+displacement"
+    assert bool((res.delta.norm(dim=-1) <= d_max + 1e-5).all())  # float32 positions of ~20 m
+    assert bool((res.delta[:, :2] == 0).all())
+    assert bool((res.whitened <= rho + 1e-4).all())
+    assert bool((res.max_displacement >= 0.9 * d_max).all())  # the per-step bound binds (rho*sigma = 0.6 m)
+    free = WhitenedL2PGD(ConstantVelocity(spread=0.1), noise, rho, steps=12, k=4).run(sc)
+    assert float(free.max_displacement.min()) > d_max  # without it, single steps move further
+    with pytest.raises(ValueError, match="position noise"):
+        WhitenedL2PGD(ConstantVelocity(), ControlNoise(0.3, order=1), 1.0, realistic_d_max=0.1).run(sc)
 
 
 # ---------------------------------------------------------------------- PGD
@@ -383,8 +451,11 @@ def test_cvae_attacked_ade_grows_with_d_max(tiny_cvae) -> None:
     means = []
     # Ten iterations at the study's step sizes (0.4 * 0.99^m for a) do not reach the boundary of
     # the per-step d_max region, so the budget would not bind; 5x larger steps make it bind.
+    # (The attack keeps its best iterate, which at small d_max is much stronger than the last one:
+    # 10 iterations reach 0.59 m at d_max = 0.25 where the last iterate had 0.26 m; 20 iterations let
+    # the larger budgets catch up, so that the ordering tests the budget, not the iteration count.)
     for d_max in (0.0, 0.25, 0.5, 1.0):
-        res = ControlActionAttack(model, d_max, iterations=10, k=5, lr_a=2.0, lr_kappa=0.05).run(test)
+        res = ControlActionAttack(model, d_max, iterations=20, k=5, lr_a=2.0, lr_kappa=0.05).run(test)
         assert res.feasibility.ok
         means.append(float(res.ade.mean()))
     assert means[0] < means[1] < means[2] < means[3], means
