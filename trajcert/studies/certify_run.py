@@ -122,17 +122,36 @@ def done_scene_ids(path: str | Path) -> set[int]:
     return {int(r["scene_id"]) for r in records}
 
 
+def _identity(value: Any, depth: int = 0) -> Any:
+    """A JSON-able, deterministic description of a setting's value for the fingerprint: plain values
+    as they are; objects by their ``describe()`` (denoisers), their ``config()`` and parameter hash
+    (models), or their class and public attributes (noise models), never by ``repr`` (addresses)."""
+    try:
+        return encode(value)
+    except TypeError:
+        pass
+    out: dict[str, Any] = {"class": type(value).__name__}
+    describe = getattr(value, "describe", None)
+    if callable(describe):
+        out["describe"] = _identity(describe(), depth + 1)
+        return out
+    if hasattr(value, "state_dict") or callable(getattr(value, "config", None)):
+        return _model_identity(value)
+    if depth < 3 and hasattr(value, "__dict__"):
+        out["attributes"] = {
+            k: _identity(v, depth + 1) for k, v in sorted(vars(value).items()) if not k.startswith("_")
+        }
+    return out
+
+
 def _noise_identity(noise: object) -> dict[str, Any]:
     name, sigma, _ = noise_description(noise)
-    params = {
-        k: v
-        for k, v in sorted(vars(noise).items())
-        if not k.startswith("_") and (v is None or isinstance(v, (bool, int, float, str, list, tuple)))
-    }
+    ident = _identity(noise)  # a dataclass: its fields; another object: its public attributes
+    params = ident.get("attributes", ident) if isinstance(ident, dict) else ident
     return {"name": name, "sigma": sigma, "params": params}
 
 
-def _model_identity(predictor: Predictor) -> dict[str, Any]:
+def _model_identity(predictor: Any) -> dict[str, Any]:
     """The predictor's class, config and a hash of its parameters and buffers (state dict)."""
     out: dict[str, Any] = {"class": type(predictor).__name__}
     config = getattr(predictor, "config", None)
@@ -140,7 +159,7 @@ def _model_identity(predictor: Predictor) -> dict[str, Any]:
         try:
             out["config"] = encode(config())
         except TypeError:
-            out["config"] = repr(config())
+            out["config"] = {k: _identity(v, 3) for k, v in config().items()}
     state = getattr(predictor, "state_dict", None)
     if callable(state):
         items = sorted(state().items())
@@ -178,7 +197,7 @@ def run_fingerprint(
             "seed": int(seed),
             "seeding": "per-scene generator seed = scene_seed(seed, scene_id)",
             "radii": [float(r) for r in radii],
-            "options": dict(options or {}),
+            "options": {k: _identity(v) for k, v in (options or {}).items()},
             "model": ident.get("model") or _model_identity(predictor),
             "data": ident.get("data") or {"scenes_sha256": scenes_hash(scenes)},
         }
