@@ -22,12 +22,28 @@ What rate to expect over covered scenes:
 
 * percentile and bounded mean: the *population* statistic at ``x + delta`` lies in the box for all
   covered scenes at once with probability ``>= 1 - alpha`` per scene. The re-estimate has its own
-  Monte Carlo error (order ``1 / sqrt(n_reestimate)``), so use ``n_reestimate`` well above the
-  certificate's n when an attack sits near the edge of the box (a worst-case attack at exactly a grid
-  radius does); :attr:`EmpiricalCheck.expected_inside_rate` is ``1 - alpha``.
+  Monte Carlo error (order ``1 / sqrt(n_reestimate)``), which a point comparison would read as
+  certificate failures whenever an attack sits near the edge of the box (a worst-case attack at
+  exactly a grid radius does). Two defences, both on by default (DESIGN 9, issue 14 item 5):
+  the re-estimate uses ``10 n`` fresh draws (:data:`REESTIMATE_FACTOR`), and a violation is
+  counted only where a confidence interval of the re-estimated statistic lies entirely outside the
+  box in some coordinate (``rule="ci"``): for the percentile the distribution-free order-statistic
+  interval ``[z_(l), z_(u)]`` of the p-quantile (binomial indices, :func:`statistic_interval`),
+  for the clipped mean a CLT interval (default; ``"hoeffding"`` and ``"bernstein"`` are the
+  finite-sample alternatives), each at level ``1 - ci_alpha / q`` per coordinate (Bonferroni over
+  the q = 2T coordinates), so that with probability ``>= 1 - ci_alpha`` every coordinate's
+  interval holds the population statistic. A flagged violation is then a real one except with
+  probability ``ci_alpha``, and over covered scenes the flagged rate is at most ``alpha +
+  ci_alpha``: :attr:`EmpiricalCheck.expected_inside_rate` is ``1 - alpha - ci_alpha`` (``rule=
+  "point"``, the plain comparison of the point estimate: ``1 - alpha``, with the caveat above).
 * alpha-trimming: with probability ``>= 1 - beta`` the certificate is valid, and then one run of
   the deployment smoother lands in A with probability ``>= P``; the expected rate is
-  ``(1 - beta) * P``.
+  ``(1 - beta) * P``. The certified output is itself one random run, so its point is compared
+  (``rule`` does not apply).
+
+:func:`tightness` measures how close the attacks come to the certified bound: per scene and grid
+radius the worst deviation of the re-estimated statistic at the attacked inputs from the clean one,
+over the certified deviation bound of the box (DESIGN 6.4), with per-radius medians and maxima.
 
 :meth:`EmpiricalCheck.summary` reports the rates with two-sided Clopper-Pearson intervals.
 """
@@ -42,9 +58,16 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy import stats
 from torch import Tensor
 
-from certify.bounds import clopper_pearson
+from certify.bounds import (
+    binomial_lower_index,
+    binomial_upper_index,
+    clopper_pearson,
+    empirical_bernstein_halfwidth,
+    hoeffding_halfwidth,
+)
 from certify.certificate import Certificate, noise_description, sample_summaries
 from smoothing.smoothed import trimmed_mean
 from trajectories.metrics import ade
@@ -52,13 +75,29 @@ from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
 __all__ = [
+    "CHECK_RULES",
+    "DEFAULT_CI_ALPHA",
+    "MEAN_INTERVALS",
+    "REESTIMATE_FACTOR",
     "EmpiricalCheck",
+    "Tightness",
     "compare_attack",
     "radius_indices",
     "reestimate_seed",
     "smoothed_statistic",
+    "statistic_interval",
     "summarise",
+    "tightness",
 ]
+
+#: Default re-estimation size: this many times the certificate's n fresh draws.
+REESTIMATE_FACTOR = 10
+#: How a violation is counted: ``"ci"`` (the statistic's confidence interval lies outside the box) or
+#: ``"point"`` (the point estimate lies outside).
+CHECK_RULES = ("ci", "point")
+#: Default failure probability of the check's confidence intervals (jointly over the q coordinates).
+DEFAULT_CI_ALPHA = 0.01
+MEAN_INTERVALS = ("clt", "hoeffding", "bernstein")
 
 #: Offset between a certificate's seed and the default seed of its re-estimation draws, so that the
 #: re-estimate never reuses the certificate's own noise stream.
@@ -90,6 +129,57 @@ def radius_indices(radii: Sequence[float] | np.ndarray, rho: Sequence[float] | n
     return np.where(ok, order[np.minimum(pos, r.size - 1)], -1).astype(np.int64)
 
 
+def _summaries(
+    certificate: Certificate, predictor: Predictor, scenes: Scenes, noise: object, n: int, seed: int,
+    chunk_size: int | None, summaries: Tensor | None, where: str,
+) -> Tensor:
+    """The re-estimation summaries [B, n, T, 2] (drawn, or ``summaries`` checked)."""
+    params = certificate.params
+    summary = params.get("summary", "mean")
+    k = int(params.get("k", 20 if summary == "mean" else 1))
+    if certificate.method == "alpha-trimming":
+        n = int(params["n_deploy"])
+    if summaries is not None:
+        z = torch.as_tensor(summaries).detach()
+        if z.dim() != 4 or z.shape[0] != scenes.B or z.shape[-1] != 2 or z.shape[2] != certificate.T:
+            raise ValueError(
+                f"{where}: expected summaries [B={scenes.B}, n, T={certificate.T}, 2], "
+                f"got {tuple(z.shape)}"
+            )
+        if certificate.method == "alpha-trimming" and z.shape[1] != n:
+            raise ValueError(
+                f"{where}: the deployment smoother uses n_deploy={n} draws, got summaries of {z.shape[1]}"
+            )
+        bad = ~torch.isfinite(z).flatten(1).all(dim=1)
+        if bool(bad.any()):
+            raise ValueError(f"{where}: summaries of scene {int(bad.nonzero()[0, 0])} are not finite")
+        return z
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise ValueError(f"{where}: expected n >= 1 re-estimation draws, got {n!r}")
+    generator = torch.Generator().manual_seed(int(seed))
+    return sample_summaries(
+        predictor, scenes, noise, int(n), k=k, summary=summary, generator=generator, chunk_size=chunk_size,
+        where=where,
+    )  # [B, n, T, 2]
+
+
+def _statistic(certificate: Certificate, z: Tensor) -> np.ndarray:
+    method, params = certificate.method, certificate.params
+    n = int(z.shape[1])
+    if method == "percentile":
+        p = float(params.get("p", 0.5))
+        order = max(1, math.ceil(p * n))
+        return torch.kthvalue(z, order, dim=1).values.double().cpu().numpy()
+    if method == "bounded-mean":
+        zd = z.double().cpu()
+        lo = torch.as_tensor(certificate.per_scene["box_lower"], dtype=zd.dtype)[:, None]
+        hi = torch.as_tensor(certificate.per_scene["box_upper"], dtype=zd.dtype)[:, None]
+        return torch.minimum(torch.maximum(zd, lo), hi).mean(dim=1).numpy()
+    if method == "alpha-trimming":
+        return trimmed_mean(z.double(), float(params["trim"]), dim=1).cpu().numpy()
+    raise ValueError(f"smoothed_statistic: unknown certificate method {method!r}")
+
+
 @torch.no_grad()
 def smoothed_statistic(
     certificate: Certificate,
@@ -116,64 +206,68 @@ def smoothed_statistic(
       ``params["n_deploy"]`` draws trimming ``params["k_trim"]`` per tail (``n`` is ignored: the
       deployed smoother's own n is what is certified).
     """
-    method = certificate.method
-    params = certificate.params
-    summary = params.get("summary", "mean")
-    k = int(params.get("k", 20 if summary == "mean" else 1))
-    if method == "alpha-trimming":
-        n = int(params["n_deploy"])
-    if summaries is not None:
-        z = torch.as_tensor(summaries).detach()
-        if z.dim() != 4 or z.shape[0] != scenes.B or z.shape[-1] != 2 or z.shape[2] != certificate.T:
-            raise ValueError(
-                f"smoothed_statistic: expected summaries [B={scenes.B}, n, T={certificate.T}, 2], "
-                f"got {tuple(z.shape)}"
-            )
-        if method == "alpha-trimming" and z.shape[1] != n:
-            raise ValueError(
-                f"smoothed_statistic: the deployment smoother uses n_deploy={n} draws, "
-                f"got summaries of {z.shape[1]}"
-            )
-        bad = ~torch.isfinite(z).flatten(1).all(dim=1)
-        if bool(bad.any()):
-            raise ValueError(
-                f"smoothed_statistic: summaries of scene {int(bad.nonzero()[0, 0])} are not finite"
-            )
-        n = int(z.shape[1])
-    else:
-        if isinstance(n, bool) or int(n) != n or n < 1:
-            raise ValueError(f"smoothed_statistic: expected n >= 1 re-estimation draws, got {n!r}")
-        n = int(n)
-        generator = torch.Generator().manual_seed(int(seed))
-        z = sample_summaries(
-            predictor,
-            scenes,
-            noise,
-            n,
-            k=k,
-            summary=summary,
-            generator=generator,
-            chunk_size=chunk_size,
-            where="smoothed_statistic",
-        )  # [B, n, T, 2]
-    if method == "percentile":
-        p = float(params.get("p", 0.5))
-        order = max(1, math.ceil(p * n))
-        return torch.kthvalue(z, order, dim=1).values.double().cpu().numpy()
-    if method == "bounded-mean":
-        zd = z.double().cpu()
-        lo = torch.as_tensor(certificate.per_scene["box_lower"], dtype=zd.dtype)[:, None]
-        hi = torch.as_tensor(certificate.per_scene["box_upper"], dtype=zd.dtype)[:, None]
-        return torch.minimum(torch.maximum(zd, lo), hi).mean(dim=1).numpy()
-    if method == "alpha-trimming":
-        return trimmed_mean(z.double(), float(params["trim"]), dim=1).cpu().numpy()
-    raise ValueError(f"smoothed_statistic: unknown certificate method {method!r}")
+    if certificate.method not in ("percentile", "bounded-mean", "alpha-trimming"):
+        raise ValueError(f"smoothed_statistic: unknown certificate method {certificate.method!r}")
+    z = _summaries(certificate, predictor, scenes, noise, n, seed, chunk_size, summaries, "smoothed_statistic")
+    return _statistic(certificate, z)
 
 
-def _expected_inside_rate(certificate: Certificate) -> float:
+def statistic_interval(
+    certificate: Certificate, z: Tensor | np.ndarray, ci_alpha: float = DEFAULT_CI_ALPHA,
+    mean_interval: str = "clt",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Confidence interval ``(low, high)`` [B, T, 2] of the certified statistic from summaries ``z`` [B, n, T, 2].
+
+    Guarantee, per scene: with probability ``>= 1 - ci_alpha`` over the n draws, the population
+    statistic (the p-percentile, or the clipped mean ``E clip(z, a, b)``) lies in ``[low, high]``
+    in every one of the q = 2T coordinates at once (level ``ci_alpha / q`` per coordinate,
+    Bonferroni). Percentile: ``[z_(l), z_(u)]`` with ``l`` the largest k with
+    ``BinomCDF(k - 1; n, p) <= g / 2`` and ``u`` the smallest k with ``BinomCDF(k - 1; n, p) >=
+    1 - g / 2`` (g = ci_alpha / q; distribution-free; -inf / +inf where n is too small). Bounded
+    mean: the clipped mean +- ``Phi^-1(1 - g / 2) s / sqrt(n)`` (``"clt"``, asymptotic),
+    +- the Hoeffding half-width ``(b - a) sqrt(ln(2 / g) / (2 n))`` (``"hoeffding"``), or the
+    empirical-Bernstein one (``"bernstein"``), the last two exact for every n.
+    """
+    if not 0 < ci_alpha < 1:
+        raise ValueError(f"statistic_interval: expected ci_alpha in (0, 1), got {ci_alpha!r}")
+    zt = torch.as_tensor(z).detach().double().cpu()
+    if zt.dim() != 4 or zt.shape[-1] != 2:
+        raise ValueError(f"statistic_interval: expected summaries [B, n, T, 2], got {tuple(zt.shape)}")
+    B, n, T, _ = zt.shape
+    g = ci_alpha / (2 * T)
+    if certificate.method == "percentile":
+        p = float(certificate.params.get("p", 0.5))
+        lo_k = int(binomial_lower_index(n, p, g / 2))
+        hi_k = int(binomial_upper_index(n, p, g / 2))
+        zs = torch.sort(zt, dim=1).values
+        low = zs[:, lo_k - 1].numpy() if lo_k >= 1 else np.full((B, T, 2), -np.inf)
+        high = zs[:, hi_k - 1].numpy() if hi_k <= n else np.full((B, T, 2), np.inf)
+        return low, high
+    if certificate.method == "bounded-mean":
+        if mean_interval not in MEAN_INTERVALS:
+            raise ValueError(f"statistic_interval: mean_interval must be one of {MEAN_INTERVALS}, got {mean_interval!r}")
+        a = np.asarray(certificate.per_scene["box_lower"], dtype=np.float64)
+        b = np.asarray(certificate.per_scene["box_upper"], dtype=np.float64)
+        zc = np.clip(zt.numpy(), a[:, None], b[:, None])
+        mean = zc.mean(axis=1)
+        if mean_interval == "clt" or n < 2:
+            sd = zc.std(axis=1, ddof=1) if n > 1 else np.full_like(mean, np.inf)
+            half = stats.norm.ppf(1 - g / 2) * sd / math.sqrt(n)
+        elif mean_interval == "hoeffding":
+            half = hoeffding_halfwidth(n, b - a, g)
+        else:
+            half = empirical_bernstein_halfwidth(n, zc.var(axis=1, ddof=1), b - a, g)
+        return mean - half, mean + half
+    raise ValueError(
+        f"statistic_interval: no confidence interval for method {certificate.method!r} "
+        f"(percentile and bounded-mean have one)"
+    )
+
+
+def _expected_inside_rate(certificate: Certificate, ci_alpha: float) -> float:
     if certificate.method == "alpha-trimming":
         return (1.0 - certificate.alpha) * float(certificate.params["P"])
-    return 1.0 - certificate.alpha
+    return 1.0 - certificate.alpha - ci_alpha
 
 
 @dataclass
@@ -186,8 +280,15 @@ class EmpiricalCheck:
     re-estimated smoothed output at ``x + delta`` lies in that box; False where not covered),
     ``empirical_ade`` (ADE of that output against the ground truth), ``certified_ade`` (the bound
     of that box; NaN where not covered), ``alpha`` (the certificate's; beta for alpha-trimming),
-    ``expected_inside_rate`` (``1 - alpha``, or ``(1 - beta) P`` for alpha-trimming),
-    ``n_reestimate`` (draws of the re-estimate), ``scene_id``.
+    ``expected_inside_rate`` (``1 - alpha - ci_alpha``, ``1 - alpha`` with the point rule, or
+    ``(1 - beta) P`` for alpha-trimming), ``n_reestimate`` (draws of the re-estimate), ``scene_id``.
+
+    How ``inside`` was decided (module docstring): ``rule`` (``"ci"``: False only where the
+    confidence interval ``[stat_low, stat_high]`` of the re-estimated statistic lies entirely
+    outside the box in some coordinate; ``"point"``: the point estimate ``statistic`` is in the
+    box), ``ci_alpha`` (the intervals' joint failure probability; 0 for the point rule),
+    ``point_inside`` (the point rule's answer, always computed), ``statistic`` / ``stat_low`` /
+    ``stat_high`` [B, T, 2] (None where not computed).
     """
 
     label: str
@@ -202,10 +303,23 @@ class EmpiricalCheck:
     extra: dict[str, Any] = field(default_factory=dict)
     expected_inside_rate: float = math.nan
     n_reestimate: int = 0
+    rule: str = "point"
+    ci_alpha: float = 0.0
+    point_inside: np.ndarray | None = None
+    statistic: np.ndarray | None = None
+    stat_low: np.ndarray | None = None
+    stat_high: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if math.isnan(self.expected_inside_rate):
-            self.expected_inside_rate = 1.0 - float(self.alpha)
+            self.expected_inside_rate = 1.0 - float(self.alpha) - float(self.ci_alpha)
+        if self.point_inside is None:
+            self.point_inside = np.asarray(self.inside, dtype=bool).copy()
+
+    @property
+    def violations(self) -> np.ndarray:
+        """[B] bool: covered scenes counted as violations (``covered & ~inside``)."""
+        return self.covered & ~self.inside
 
     @property
     def B(self) -> int:
@@ -246,6 +360,9 @@ class EmpiricalCheck:
             "ci_confidence": confidence,
             "expected_inside_rate": self.expected_inside_rate,
             "violations": int((cov & ~self.inside).sum()),
+            "point_violations": int((cov & ~self.point_inside).sum()),
+            "rule": self.rule,
+            "ci_alpha": float(self.ci_alpha),
             "n_reestimate": int(self.n_reestimate),
             "rho_adv_median": float(np.median(self.rho_adv)) if self.B else math.nan,
             "rho_adv_max": float(np.max(self.rho_adv)) if self.B else math.nan,
@@ -329,18 +446,32 @@ def compare_attack(
     seed: int | None = None,
     chunk_size: int | None = None,
     summaries: Tensor | None = None,
+    rule: str = "ci",
+    ci_alpha: float = DEFAULT_CI_ALPHA,
+    mean_interval: str = "clt",
 ) -> EmpiricalCheck:
     """Check one attack against a certificate computed on ``clean`` with the same noise model.
 
     ``certificate``: B scenes, computed on ``clean`` (B scenes, same order; scene ids are compared
     when both have them) under ``noise`` (same class and sigma, else ValueError).
     ``attacked_past`` [B, H, 2]: the target's perturbed past (``AttackResult.scenes.target_past``).
-    ``n_reestimate`` fresh draws (default: the certificate's n; ignored for alpha-trimming, whose
-    deployment smoother has its own n) re-estimate the smoothed output at the attacked input with
-    a generator seeded by ``seed`` (default :func:`reestimate_seed`, never the certificate's seed),
-    or come from ``summaries`` [B, n, T, 2] drawn beforehand at the attacked input (see
-    :func:`smoothed_statistic`).
+    ``n_reestimate`` fresh draws (default: ``REESTIMATE_FACTOR * n`` = 10 times the certificate's
+    n; ignored for alpha-trimming, whose deployment smoother has its own n) re-estimate the
+    smoothed output at the attacked input with a generator seeded by ``seed`` (default
+    :func:`reestimate_seed`, never the certificate's seed), or come from ``summaries`` [B, n, T, 2]
+    drawn beforehand at the attacked input (see :func:`smoothed_statistic`).
+
+    ``rule="ci"`` (default) counts a violation only where the confidence interval of the
+    re-estimated statistic (:func:`statistic_interval` at ``ci_alpha``, the clipped mean's with
+    ``mean_interval``) lies entirely outside the box in some coordinate; ``rule="point"`` compares
+    the point estimate. Alpha-trimming always uses the point rule (its certified output is one run).
     """
+    if rule not in CHECK_RULES:
+        raise ValueError(f"compare_attack: rule must be one of {CHECK_RULES}, got {rule!r}")
+    if not 0 < ci_alpha < 1:
+        raise ValueError(f"compare_attack: expected ci_alpha in (0, 1), got {ci_alpha!r}")
+    if mean_interval not in MEAN_INTERVALS:
+        raise ValueError(f"compare_attack: mean_interval must be one of {MEAN_INTERVALS}, got {mean_interval!r}")
     if certificate.B != clean.B:
         raise ValueError(
             f"compare_attack: certificate has B={certificate.B} scenes, clean scenes B={clean.B}"
@@ -369,23 +500,28 @@ def compare_attack(
     rho = noise.whitened_norm(clean64, attacked_past.double()).detach().cpu().double().numpy()  # [B]
     idx, covered, boxes = _selected_boxes(certificate, rho)
 
-    n_re = certificate.n if n_reestimate is None else int(n_reestimate)
+    n_re = REESTIMATE_FACTOR * certificate.n if n_reestimate is None else int(n_reestimate)
     if certificate.method == "alpha-trimming":
         n_re = int(certificate.params["n_deploy"])
+        rule = "point"
     elif summaries is not None:
         n_re = int(summaries.shape[1])
     attacked = clean.with_target_past(attacked_past.to(clean.past.dtype))
-    stat = smoothed_statistic(
-        certificate,
-        predictor,
-        attacked,
-        noise,
-        n_re,
-        seed=reestimate_seed(certificate) if seed is None else int(seed),
-        chunk_size=chunk_size,
-        summaries=summaries,
-    )  # [B, T, 2]
-    inside = boxes.contains(stat, 0) & covered
+    with torch.no_grad():
+        z = _summaries(certificate, predictor, attacked, noise, n_re,
+                       reestimate_seed(certificate) if seed is None else int(seed), chunk_size, summaries,
+                       "compare_attack")
+    stat = _statistic(certificate, z)  # [B, T, 2]
+    point_inside = boxes.contains(stat, 0) & covered
+    low = high = None
+    if rule == "ci":
+        low, high = statistic_interval(certificate, z, ci_alpha, mean_interval)
+        # a violation only where the interval misses the box: below its lower or above its upper edge
+        outside = (high < boxes.lower[:, 0]) | (low > boxes.upper[:, 0])
+        inside = ~outside.reshape(clean.B, -1).any(axis=1) & covered
+    else:
+        inside = point_inside
+    del z
     truth = clean.target_future.detach().cpu().double()
     empirical = ade(torch.as_tensor(stat)[:, None], truth).numpy()  # [B], NaN-aware
     certified = np.where(covered, boxes.certified_ade(truth.numpy())[:, 0], np.nan)
@@ -400,11 +536,136 @@ def compare_attack(
         alpha=certificate.alpha,
         scene_id=certificate.scene_id,
         extra={"method": certificate.method, "noise": certificate.noise, "sigma": certificate.sigma},
-        expected_inside_rate=_expected_inside_rate(certificate),
+        expected_inside_rate=_expected_inside_rate(certificate, ci_alpha if rule == "ci" else 0.0),
         n_reestimate=n_re,
+        rule=rule,
+        ci_alpha=ci_alpha if rule == "ci" else 0.0,
+        point_inside=point_inside,
+        statistic=stat,
+        stat_low=low,
+        stat_high=high,
     )
 
 
 def summarise(checks: Sequence[EmpiricalCheck], confidence: float = 0.95) -> list[dict[str, Any]]:
     """Summaries of several checks (one dict each)."""
     return [c.summary(confidence) for c in checks]
+
+
+@dataclass
+class Tightness:
+    """How close attacks come to a certificate's bound, per scene and grid radius (DESIGN 9).
+
+    Fields ([B, R'] arrays over the R' attacked grid radii ``radii``, at indices ``radius_index`` of
+    the certificate's grid): ``deviation`` — the empirical worst deviation, over the attacks given
+    at that radius and covered by it, of the statistic re-estimated at the attacked input from the
+    clean statistic re-estimated with the same draws' seed (common random numbers: a zero attack
+    gives 0), ``(1/T) sum_t ||h_t(x + delta) - h_t(x)||``; ``certified`` — the certified deviation
+    bound of the box at that radius from the clean smoothed prediction (the certificate's
+    ``center``, :meth:`Certificate.certified_deviation`; inf where it abstains); ``ratio`` —
+    deviation / certified (NaN where no covered attack, an infinite or a zero bound). ``n_attacks``
+    [R'] attacks given per radius, ``n_reestimate`` the draws of every re-estimate.
+    """
+
+    radii: np.ndarray
+    radius_index: np.ndarray
+    deviation: np.ndarray
+    certified: np.ndarray
+    ratio: np.ndarray
+    n_attacks: np.ndarray
+    n_reestimate: int
+    method: str = ""
+
+    def summary(self) -> list[dict[str, Any]]:
+        """Per radius: the median and the maximum of the ratio over scenes with a finite ratio."""
+        out = []
+        for j, rho in enumerate(self.radii):
+            r = self.ratio[:, j]
+            r = r[np.isfinite(r)]
+            out.append({
+                "rho": float(rho),
+                "radius_index": int(self.radius_index[j]),
+                "n_scenes": int(r.size),
+                "n_attacks": int(self.n_attacks[j]),
+                "ratio_median": float(np.median(r)) if r.size else math.nan,
+                "ratio_max": float(np.max(r)) if r.size else math.nan,
+                "deviation_median": float(np.nanmedian(self.deviation[:, j]))
+                if np.isfinite(self.deviation[:, j]).any() else math.nan,
+                "certified_median": float(np.median(self.certified[:, j])),
+                "n_reestimate": int(self.n_reestimate),
+                "method": self.method,
+            })
+        return out
+
+
+def tightness(
+    certificate: Certificate,
+    predictor: Predictor,
+    noise: object,
+    clean: Scenes,
+    attacks: dict[int, Sequence[Tensor]],
+    *,
+    n_reestimate: int | None = None,
+    seed: int | None = None,
+    chunk_size: int | None = None,
+) -> Tightness:
+    """Tightness ratio of a percentile or bounded-mean certificate against attacks, per grid radius.
+
+    ``attacks`` maps a grid radius index r to the attacked target pasts [B, H, 2] of one or more
+    attacks at that radius (e.g. :class:`attacks.StatisticPGD` runs at ``certificate.radii[r]``,
+    or any attack within it). An attack counts at r only where its whitened norm under ``noise``
+    is at most ``radii[r]`` (others are left out for that scene). Each re-estimate uses
+    ``n_reestimate`` draws (default ``REESTIMATE_FACTOR * n``) from a generator seeded with
+    ``seed`` (default :func:`reestimate_seed`), the same seed at the clean input (common random
+    numbers). Returns a :class:`Tightness`; a ratio near 1 says the bound is what an attacker
+    reaches, a ratio r says the bound is at most 1 / r times too loose for these attacks.
+    """
+    if certificate.method not in ("percentile", "bounded-mean"):
+        raise ValueError(
+            f"tightness: expected a percentile or bounded-mean certificate, got {certificate.method!r}"
+        )
+    if certificate.B != clean.B:
+        raise ValueError(f"tightness: certificate has B={certificate.B} scenes, clean scenes B={clean.B}")
+    _check_noise(certificate, noise)
+    if not attacks:
+        raise ValueError("tightness: expected attacks as {radius_index: [attacked past [B, H, 2], ...]}")
+    n_re = REESTIMATE_FACTOR * certificate.n if n_reestimate is None else int(n_reestimate)
+    seed = reestimate_seed(certificate) if seed is None else int(seed)
+    clean = clean.detach()
+    clean64 = dataclasses.replace(clean, past=clean.past.double(), future=clean.future.double())
+
+    def stat_at(past: Tensor) -> np.ndarray:
+        sc = clean.with_target_past(past.to(clean.past.dtype))
+        with torch.no_grad():
+            z = _summaries(certificate, predictor, sc, noise, n_re, seed, chunk_size, None, "tightness")
+        return _statistic(certificate, z)
+
+    reference = stat_at(clean.target_past)
+    indices = sorted(int(r) for r in attacks)
+    for r in indices:
+        if not -certificate.R <= r < certificate.R:
+            raise ValueError(f"tightness: radius index {r} out of range for the grid of R={certificate.R} radii")
+    certified_all = certificate.certified_deviation()  # [B, R]
+    B, R2 = clean.B, len(indices)
+    dev = np.full((B, R2), np.nan)
+    n_att = np.zeros(R2, dtype=np.int64)
+    for j, r in enumerate(indices):
+        for past in attacks[r]:
+            past = torch.as_tensor(past).detach()
+            if tuple(past.shape) != (clean.B, clean.H, 2):
+                raise ValueError(
+                    f"tightness: expected attacked pasts [B={clean.B}, H={clean.H}, 2] at radius index {r}, "
+                    f"got {tuple(past.shape)}"
+                )
+            rho = noise.whitened_norm(clean64, past.double()).detach().cpu().double().numpy()
+            within = np.isfinite(rho) & (rho <= certificate.radii[r] * (1 + 1e-9) + 1e-12)
+            d = np.linalg.norm(stat_at(past) - reference, axis=-1).mean(axis=-1)  # [B]
+            dev[:, j] = np.where(within, np.fmax(dev[:, j], d), dev[:, j])
+            n_att[j] += 1
+    certified = certified_all[:, indices]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(np.isfinite(certified) & (certified > 0), dev / certified, np.nan)
+    return Tightness(
+        radii=certificate.radii[indices], radius_index=np.asarray(indices, dtype=np.int64), deviation=dev,
+        certified=certified, ratio=ratio, n_attacks=n_att, n_reestimate=n_re, method=certificate.method,
+    )

@@ -23,7 +23,17 @@ import torch
 from statsmodels.stats.proportion import proportion_confint
 
 from certify import alpha_trimming_certificate, bounded_mean_certificate, percentile_certificate
-from certify.empirical import EmpiricalCheck, compare_attack, radius_indices, reestimate_seed, summarise
+from certify.empirical import (
+    DEFAULT_CI_ALPHA,
+    REESTIMATE_FACTOR,
+    EmpiricalCheck,
+    compare_attack,
+    radius_indices,
+    reestimate_seed,
+    statistic_interval,
+    summarise,
+    tightness,
+)
 from smoothing import ControlNoise, PositionNoise
 from trajectories.predictors import ConstantVelocity
 from trajectories.scene import Scenes
@@ -109,7 +119,8 @@ def test_worst_case_attack_within_the_radius_is_covered_and_inside_at_the_expect
     np.testing.assert_allclose(check.rho_adv, rho, rtol=1e-5)
     if method != "alpha-trimming":
         assert check.covered.all() and (check.radius_index == radii.index(0.5)).all()
-        assert check.expected_inside_rate == pytest.approx(0.9)
+        assert check.rule == "ci" and check.ci_alpha == DEFAULT_CI_ALPHA
+        assert check.expected_inside_rate == pytest.approx(0.9 - DEFAULT_CI_ALPHA)
     else:
         np.testing.assert_array_equal(check.covered, cert.per_scene["radius"] >= check.rho_adv)
         assert check.covered.mean() > 0.9
@@ -320,3 +331,126 @@ def test_shared_summaries_give_the_same_check_as_drawing_them() -> None:
     bad[4, 0, 0, 0] = float("inf")
     with pytest.raises(ValueError, match="scene 4"):
         compare_attack(pc, CV, NOISE, scenes, attacked, summaries=bad)
+
+
+# ---------------------------------------------------------------------------- Monte Carlo correction (issue 14.5)
+
+
+def test_the_default_reestimate_is_ten_times_n() -> None:
+    scenes = _scenes(4)
+    cert = _certificate("percentile", scenes, [0.0, 0.5])
+    check = compare_attack(cert, CV, NOISE, scenes, scenes.target_past, chunk_size=CHUNK)
+    assert REESTIMATE_FACTOR == 10 and check.n_reestimate == 10 * cert.n
+    assert check.summary()["n_reestimate"] == 4000 and check.summary()["rule"] == "ci"
+
+
+@pytest.mark.parametrize("method", ["percentile", "bounded-mean"])
+@pytest.mark.parametrize("rho", [0.0, 0.5 * (1 - 1e-4)])
+def test_flagged_violation_rate_within_the_radius_is_at_most_alpha(method: str, rho: float) -> None:
+    """Unattacked (rho = 0) and the worst attack just inside the grid radius 0.5, re-estimated with
+    as many draws as the certificate (n): with the CI rule the flagged rate stays <= alpha + 3 s.e.,
+    and every CI flag is also a point-rule flag (the CI rule only removes Monte Carlo noise)."""
+    B, alpha = 300, 0.1
+    scenes = _scenes(B)
+    cert = _certificate(method, scenes, [0.0, 0.5])
+    attacked = _worst_attack(scenes, rho).float() if rho > 0 else scenes.target_past
+    check = compare_attack(cert, CV, NOISE, scenes, attacked, n_reestimate=cert.n, chunk_size=CHUNK)
+    assert check.covered.all()
+    flagged = check.violations.mean()
+    assert flagged <= alpha + 3 * math.sqrt(alpha * (1 - alpha) / B), check.summary()
+    point_flags = check.covered & ~check.point_inside
+    assert not (check.violations & ~point_flags).any()
+    assert check.summary()["point_violations"] >= check.summary()["violations"]
+
+
+def test_point_rule_reads_monte_carlo_noise_as_violations() -> None:
+    """Negative control for the correction: statistics sitting exactly on the box edge (a box whose
+    upper edge is the population median) are flagged by the point rule about half the time, by the
+    CI rule at most ci_alpha of the time."""
+    B = 300
+    scenes = _scenes(B)
+    cert = _certificate("percentile", scenes, [0.0])
+    truth = CV.sample(scenes, 1)[:, 0].double().numpy()  # the population median of every coordinate
+    edge = dataclasses.replace(cert, upper=truth[:, None].copy(), lower=truth[:, None] - 10.0)
+    kw = {"n_reestimate": 400, "chunk_size": CHUNK}
+    point = compare_attack(edge, CV, NOISE, scenes, scenes.target_past, rule="point", **kw)
+    ci = compare_attack(edge, CV, NOISE, scenes, scenes.target_past, rule="ci", ci_alpha=0.05, **kw)
+    assert point.violations.mean() > 0.5  # any of the 2T coordinates above its edge
+    assert ci.violations.mean() <= 0.05 + 3 * math.sqrt(0.05 * 0.95 / B)
+    assert point.rule == "point" and point.ci_alpha == 0.0 and point.expected_inside_rate == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("method,interval", [("percentile", None), ("bounded-mean", "clt"),
+                                             ("bounded-mean", "hoeffding"), ("bounded-mean", "bernstein")])
+def test_statistic_interval_covers_the_population_statistic(method: str, interval: str | None) -> None:
+    """CV under position noise: the population median and (unclipped) mean are the clean output.
+    With ci_alpha = 0.2 the intervals miss it in some coordinate at most 0.2 + 3 s.e. of the time."""
+    from certify.certificate import sample_summaries
+
+    B, ci_alpha = 400, 0.2
+    scenes = _scenes(B)
+    cert = _certificate(method, scenes, [0.0])
+    z = sample_summaries(CV, scenes, NOISE, 200, k=1, generator=torch.Generator().manual_seed(5), chunk_size=CHUNK)
+    low, high = statistic_interval(cert, z, ci_alpha, **({"mean_interval": interval} if interval else {}))
+    truth = CV.sample(scenes, 1)[:, 0].double().numpy()
+    miss = ((truth < low) | (truth > high)).reshape(B, -1).any(axis=1)
+    assert miss.mean() <= ci_alpha + 3 * math.sqrt(ci_alpha * (1 - ci_alpha) / B)
+    assert (high > low).all()
+    if interval in (None, "clt"):
+        assert miss.mean() > 0.01  # not vacuous: the intervals are tight enough to miss sometimes
+
+
+def test_compare_attack_refuses_bad_rules() -> None:
+    scenes = _scenes(3)
+    cert = _certificate("percentile", scenes, [0.0])
+    with pytest.raises(ValueError, match="rule"):
+        compare_attack(cert, CV, NOISE, scenes, scenes.target_past, rule="loose")
+    with pytest.raises(ValueError, match="ci_alpha"):
+        compare_attack(cert, CV, NOISE, scenes, scenes.target_past, ci_alpha=0.0)
+    with pytest.raises(ValueError, match="mean_interval"):
+        compare_attack(cert, CV, NOISE, scenes, scenes.target_past, mean_interval="bootstrap")
+
+
+# ---------------------------------------------------------------------------- tightness
+
+
+@pytest.mark.parametrize("method", ["percentile", "bounded-mean"])
+def test_tightness_ratio_of_the_worst_attack(method: str) -> None:
+    """The analytic worst attack for the last step's x coordinate: the ratio is positive, at most 1
+    (the population deviation lies within the certified one) and grows with the radius; a zero
+    attack has deviation 0 exactly (common random numbers)."""
+    B = 40
+    scenes = _scenes(B)
+    radii = [0.0, 0.5, 1.0]
+    cert = _certificate(method, scenes, radii)
+    attacks = {1: [_worst_attack(scenes, 0.5 * (1 - 1e-4)).float(), scenes.target_past],
+               2: [_worst_attack(scenes, 1.0 - 1e-4).float()],
+               0: [scenes.target_past]}
+    t = tightness(cert, CV, NOISE, scenes, attacks, n_reestimate=2000, chunk_size=CHUNK)
+    np.testing.assert_array_equal(t.radius_index, [0, 1, 2])
+    assert (t.deviation[:, 0] == 0).all() and (t.ratio[:, 0] == 0).all()
+    assert (t.ratio[:, 1:] > 0).all() and (t.ratio[:, 1:] <= 1.0).all()
+    assert np.median(t.ratio[:, 2]) > np.median(t.ratio[:, 1])
+    np.testing.assert_allclose(t.certified, cert.certified_deviation())
+    # CV is linear, so with common random numbers the statistic moves by exactly W delta: the attack
+    # moves p_{H-1} and p_{H-2} along (1 + T, -T) / norm by rho sigma, and step t by that dot (1 + t, -t)
+    steps = np.arange(1, T + 1)
+    shift = (1.0 - 1e-4) * SIGMA * ((1 + steps) * (1 + T) + steps * T) / np.hypot(1 + T, T)
+    # (exact for the percentile; the clipped mean loses the few draws clipped at the output range)
+    np.testing.assert_allclose(t.deviation[:, 2], shift.mean(), rtol=1e-4 if method == "percentile" else 5e-3)
+    s = t.summary()
+    assert [r["rho"] for r in s] == radii and s[1]["n_attacks"] == 2 and s[1]["n_scenes"] == B
+    assert s[2]["ratio_max"] >= s[2]["ratio_median"] > 0
+
+
+def test_tightness_leaves_out_attacks_beyond_the_radius_and_checks_input() -> None:
+    scenes = _scenes(6)
+    cert = _certificate("percentile", scenes, [0.0, 0.5])
+    t = tightness(cert, CV, NOISE, scenes, {1: [_worst_attack(scenes, 2.0).float()]}, n_reestimate=200)
+    assert np.isnan(t.ratio).all() and t.summary()[0]["n_scenes"] == 0
+    with pytest.raises(ValueError, match="out of range"):
+        tightness(cert, CV, NOISE, scenes, {5: [scenes.target_past]})
+    with pytest.raises(ValueError, match="percentile or bounded-mean"):
+        tightness(_certificate("alpha-trimming", scenes, [0.0]), CV, NOISE, scenes, {0: [scenes.target_past]})
+    with pytest.raises(ValueError, match=r"\[B=6, H=6, 2\]"):
+        tightness(cert, CV, NOISE, scenes, {1: [scenes.target_past[:, 1:]]})
