@@ -221,7 +221,8 @@ class DrawSpec:
         from smoothing import SmoothedPredictor
 
         smoother = SmoothedPredictor(predictor, self.noise, n=block, chunk_size=chunk, denoiser=self.denoiser)
-        with evaluation_mode(predictor):  # certify the deployed (evaluation-mode) model
+        # certify the deployed (evaluation-mode) model and denoiser
+        with evaluation_mode(predictor), evaluation_mode(self.denoiser):
             return _draw_blocks(smoother, scenes, self.n, block, self.k, self.summary, generator, self.where)
 
 

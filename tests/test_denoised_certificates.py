@@ -307,6 +307,25 @@ def test_the_three_methods_draw_through_one_spec_with_the_denoiser() -> None:
         percentile_certificate(CV, sc, NOISE, [0.0], n=50, alpha=0.1, k=1, denoiser="projection:7")
 
 
+class _ModeSpy(torch.nn.Module):
+    """Identity denoiser that records the training flag it is called in."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.modes: list[bool] = []
+
+    def forward(self, past: torch.Tensor, dt: float) -> torch.Tensor:
+        self.modes.append(self.training)
+        return past
+
+
+def test_the_denoiser_is_certified_in_evaluation_mode_and_its_mode_restored() -> None:
+    spy = _ModeSpy().train()
+    cert = percentile_certificate(CV, _scenes(2), NOISE, [0.0], n=20, alpha=0.2, k=1, denoiser=spy)
+    assert spy.modes and not any(spy.modes) and spy.training
+    assert cert.denoiser == {"name": "_ModeSpy", "repr": "_ModeSpy()"}
+
+
 def test_certificate_json_records_the_denoiser_and_reads_old_lines(tmp_path) -> None:
     sc = _scenes(3)
     cert = percentile_certificate(CV, sc, NOISE, [0.0, 0.5], n=100, alpha=0.1, k=1, denoiser=Projection(2))
