@@ -507,6 +507,12 @@ class JsonlRun:
         header, records, lines = read_run(self.path, repair=True)
         if header is None:  # empty, or only a torn header: nothing to continue
             return
+        if header.get(HEADER_KEY) != FORMAT_VERSION:
+            raise RunMismatchError(
+                f"--resume: {self.path} was written in run-file format {header.get(HEADER_KEY)!r}, this version "
+                f"writes {FORMAT_VERSION}; use another --out, or --force to replace it",
+                [HEADER_KEY],
+            )
         if header.get("kind") != self.kind:
             raise RunMismatchError(
                 f"--resume: {self.path} holds a {header.get('kind')!r} run, not {self.kind!r}; "
@@ -560,7 +566,7 @@ class JsonlRun:
             raise ValueError(f"JsonlRun {self.path}: already closed")
         line = seal(record)
         self._ensure_open(line)
-        self.records.append(decode(loads(dumps(record))))
+        self.records.append(loads(dumps(record)))  # as read back on resume
         self._lines.append(line)
 
     def reorder(self, key: Callable[[dict[str, Any]], Any], order: Sequence[Any]) -> None:
