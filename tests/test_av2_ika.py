@@ -305,3 +305,12 @@ def test_ika_translation_and_bad_files(tmp_path: Path) -> None:
         load_ika(tmp_path / "b", 7)
     with pytest.raises(FileNotFoundError, match="09_tracks.csv"):
         load_ika(tmp_path / "b", 9)
+
+
+def test_av2_detected_in_a_folder_and_a_file(tmp_path: Path) -> None:
+    write_av2(tmp_path, n=2)
+    assert detect_format(tmp_path) == "av2" and detect_format(next(tmp_path.rglob("*.parquet"))) == "av2"
+    s = load_path(tmp_path, agents=3)
+    assert s.meta["format"] == "av2" and s.B == 2 and s.A == 3 and s.T == 60
+    with pytest.raises(ValueError, match="columns= applies to generic track tables"):
+        load_path(tmp_path, columns={"x": "position_x"})

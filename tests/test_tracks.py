@@ -431,3 +431,29 @@ def test_scenes_from_args_split_by_group(tmp_path: Path) -> None:
     for bad in ("x", "x=", "speed=v", "x=a,x=b", ""):
         with pytest.raises(argparse.ArgumentTypeError):
             parse_columns(bad)
+
+
+def test_load_path_detects_generic_tables(tmp_path: Path) -> None:
+    from trajectories.datasets import detect_format, load_path
+
+    df = table(tracks())
+    df.to_csv(tmp_path / "t.csv", index=False)
+    df.to_parquet(tmp_path / "t.parquet")
+    assert detect_format(tmp_path / "t.csv") == "tracks" and detect_format(tmp_path / "t.parquet") == "tracks"
+    ref = load_tracks(df, dt=0.1, past=8, future=12)
+    for name in ("t.csv", "t.parquet"):
+        s = load_path(tmp_path / name, dt=0.1, past=8, future=12, agents=None)  # None: the loader's default
+        assert s.meta["format"] == "tracks" and torch.allclose(s.past, ref.past, atol=1e-6, equal_nan=True)
+    forced = load_path(tmp_path / "t.csv", format="tracks", dt=0.1, past=8, future=12)
+    assert forced.B == ref.B
+    with pytest.raises(ValueError, match="unknown format"):
+        load_path(tmp_path / "t.csv", format="kitti")
+    with pytest.raises(ValueError, match="does not apply"):
+        load_path(tmp_path / "t.csv", recording=3)
+    (tmp_path / "notes.md").write_text("x")
+    with pytest.raises(ValueError, match="unknown file type"):
+        detect_format(tmp_path / "notes.md")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="cannot tell the format"):
+        load_path(empty)

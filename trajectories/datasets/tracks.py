@@ -50,6 +50,7 @@ GROUP_BY: tuple[str, ...] = ("track", "scene", "recording")
 #: A grid point between two samples more than this many original steps apart is a gap.
 GAP_STEPS = 1.5
 _SNAP = 1e-6  # grid points this close (in steps) to a sample take the sample
+_CHUNK_VALUES = 1 << 22  # windows are cut in chunks of about this many (agent, step) positions
 
 
 # ---------------------------------------------------------------------------------- reading
@@ -321,12 +322,10 @@ class _Grid:
 
     def index(self, local: np.ndarray, k: np.ndarray) -> np.ndarray:
         """Flat rows of local tracks ``local`` (m = pad) at grid indices ``k`` (broadcast)."""
-        pad = len(self.tracks)
-        lo = np.append(self.kf, 0)[local]
-        hi = np.append(self.kl, -1)[local]
-        off = np.append(self.off, 0)[local]
-        inside = (local < pad) & (k >= lo) & (k <= hi)
-        return np.where(inside, off + (k - lo), len(self.k))
+        lo = np.append(self.kf, 1)[local]  # the pad's range 1..0 is empty
+        hi = np.append(self.kl, 0)[local]
+        rows = np.append(self.off, 0)[local] + (k - lo)
+        return np.where((k >= lo) & (k <= hi), rows, len(self.k))
 
 
 def _grid(t: np.ndarray, xy: np.ndarray, local: np.ndarray, tracks: np.ndarray, step: float,
@@ -429,27 +428,29 @@ def _filter(table: _Table, g: _Grid, p: np.ndarray, opts: _Options, dt: float, c
     return p
 
 
-def _present(g: _Grid) -> tuple[np.ndarray, int]:
-    """[K, M] local tracks present at each grid index (pad m), K = max grid index + 1."""
+def _present(g: _Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Local tracks present at each grid index, [K, M] (pad m), and their positions [K, M, 2]
+    (NaN for the pad), K = max grid index + 1; in track order within a grid index."""
     m = len(g.tracks)
     rows = np.nonzero(g.valid[:-1])[0]
     kk = g.k[rows]
     order = np.argsort(kk, kind="stable")  # rows are in track order, so ties stay in track order
-    kk, who = kk[order], g.owner[rows][order]
+    rows, kk = rows[order], kk[order]
     size = int(g.k.max()) + 1 if len(g.k) else 1
     count = np.bincount(kk, minlength=size)
     rank = np.arange(len(kk)) - np.concatenate([[0], np.cumsum(count)[:-1]])[kk]
-    here = np.full((size, max(int(count.max()) if len(count) else 1, 1)), m)
-    here[kk, rank] = who
-    return here, m
+    width = max(int(count.max()) if len(count) else 1, 1)
+    here = np.full((size, width), m)
+    here[kk, rank] = g.owner[rows]
+    where = np.full((size, width, 2), np.nan)
+    where[kk, rank] = g.pos[rows]
+    return here, where
 
 
 def _agents(g: _Grid, p: np.ndarray, ego: int, opts: _Options) -> np.ndarray:
     """[S, A] local track indices (m = pad): target, the ego if any, then the nearest others."""
-    A = opts.agents
-    here, pad = _present(g)
+    A, pad = opts.agents, len(g.tracks)
     target = g.owner[p]
-    k_last = g.k[p] + opts.past - 1
     out = np.full((len(p), A), pad)
     out[:, 0] = target
     first = 1
@@ -457,9 +458,11 @@ def _agents(g: _Grid, p: np.ndarray, ego: int, opts: _Options) -> np.ndarray:
         out[:, 1] = ego
         first = 2
     if first < A:
+        here, where = _present(g)
+        k_last = g.k[p] + opts.past - 1
         cand = here[k_last]  # [S, M]
-        where = g.index(cand, k_last[:, None])
-        d = np.linalg.norm(g.pos[where] - g.pos[p + opts.past - 1][:, None], axis=-1)
+        diff = where[k_last] - g.pos[p + opts.past - 1][:, None]  # [S, M, 2]
+        d = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
         d[~np.isfinite(d) | (cand == target[:, None]) | (cand == ego)] = np.inf
         order = np.argsort(d, axis=1, kind="stable")[:, : A - first]
         near = np.take_along_axis(cand, order, axis=1)
@@ -490,16 +493,23 @@ def _scene_windows(table: _Table, scene: int, rows: slice, step: float, native: 
     ego = table.ego_track[scene]
     ego_local = int(np.searchsorted(tracks, ego)) if ego >= 0 and ego in tracks else -1
     agents = _agents(g, p, ego_local, opts)
-    steps = g.k[p][:, None] + np.arange(opts.length)  # [S, L]
-    window = g.pos[g.index(agents[:, :, None], steps[:, None, :])]  # [S, A, L, 2] float64
-    origin = window[:, 0, opts.past - 1].copy()
-    window -= origin[:, None, None]
+    chunk = max(1, _CHUNK_VALUES // (opts.agents * opts.length))  # bounds the float64 temporaries
+    windows, origins = [], []
+    for c in range(0, len(p), chunk):
+        pc, ac = p[c : c + chunk], agents[c : c + chunk]
+        steps = g.k[pc][:, None] + np.arange(opts.length)  # [S, L]
+        window = g.pos[g.index(ac[:, :, None], steps[:, None, :])]  # [S, A, L, 2] float64
+        origin = window[:, 0, opts.past - 1].copy()
+        window -= origin[:, None, None]
+        windows.append(window.astype(np.float32))
+        origins.append(origin)
+    window32 = np.concatenate(windows)
     return {
-        "window": window.astype(np.float32), "origin": origin, "track": tracks[g.owner[p]],
+        "window": window32, "origin": np.concatenate(origins), "track": tracks[g.owner[p]],
         "k_last": g.k[p] + opts.past - 1, "t0": np.full(len(p), t0),
         "agent_type": np.append(table.track_type[tracks], -1)[agents],
         "agent_track": np.append(tracks, -1)[agents],
-        "n_agents": np.isfinite(window[:, :, opts.past - 1, 0]).sum(axis=1),
+        "n_agents": np.isfinite(window32[:, :, opts.past - 1, 0]).sum(axis=1),
         "has_ego": np.full(len(p), ego_local >= 0), "scene": np.full(len(p), scene),
     }
 
