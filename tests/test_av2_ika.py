@@ -283,6 +283,9 @@ def test_ika_filters_groups_and_missing_neighbours(tmp_path: Path) -> None:
     early = [i for i in range(cars.B) if float(cars.info["time"][i]) < 3.9]  # before the pedestrian's frame 100
     assert early and all(cars.meta["track_names"][a] != "2" for i in early for a in cars.info["agent_track"][i].tolist()
                          if a >= 0)
+    assert load_ika(tmp_path, "7").B == load_ika(tmp_path, 7).B == load_ika(tmp_path, [7]).B > 0
+    with pytest.raises(ValueError, match="recording must be a recording number"):
+        load_ika(tmp_path, "seven")
     rec = load_ika(tmp_path, None, group_by="recording")
     assert set(rec.group_id.tolist()) == {7}
     assert load_path(tmp_path / "07_tracks.csv").B == load_ika(tmp_path, 7).B

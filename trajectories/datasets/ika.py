@@ -42,12 +42,14 @@ def ika_recordings(directory: str | os.PathLike) -> list[str]:
 
 
 def _recording_name(directory: Path, recording: int | str) -> str:
-    if isinstance(recording, (int, np.integer)) and not isinstance(recording, bool):
-        for name in ika_recordings(directory):
-            if int(name) == int(recording):
-                return name
-        return f"{int(recording):02d}"
-    return str(recording)
+    """The file prefix of a recording given as 7, "7" or "07" (as found in ``directory``)."""
+    text = str(recording).strip()
+    if isinstance(recording, bool) or not text.isdigit():
+        raise ValueError(f"load_ika: recording must be a recording number like 7 or '07', got {recording!r}")
+    for name in ika_recordings(directory):
+        if int(name) == int(text):
+            return name
+    return f"{int(text):02d}"
 
 
 def _csv(path: Path, needed: Sequence[str]) -> pd.DataFrame:
