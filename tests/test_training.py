@@ -476,3 +476,34 @@ def test_cli_train_a_users_module_factory(tmp_path, monkeypatch, capsys):
     metrics = json.loads((tmp_path / "broken" / "metrics.json").read_text())
     assert rc == 0 and metrics["n_nonfinite"] > 0 and len(metrics["nonfinite_scenes"]) == metrics["n_nonfinite"]
     assert math.isnan(metrics["ade"]) and f"{metrics['n_nonfinite']} of {metrics['n_test']} test scenes" in err
+
+
+def test_refit_trains_again_on_every_scene_for_the_best_number_of_epochs():
+    fit, val = straight_scenes(32, 2.0), straight_scenes(16, 1.0, seed=1)
+    records: list[dict] = []
+    model = Linear()
+    with torch.no_grad():
+        model.w.fill_(-0.55)
+    history = train(model, fit, val, epochs=12, batch_size=16, lr=0.1, grad_clip=None, progress=False,
+                    refit=True, log=records.append)
+    best = history["best_epoch"]
+    assert 2 <= best < 12 and history["refit"]["epochs"] == best and history["refit"]["n_train"] == 48
+    assert [r["phase"] for r in records] == ["fit"] * 12 + ["refit"] * best
+    # exactly a fresh run from the same initial weights on train + validation for `best` epochs
+    ref = Linear()
+    with torch.no_grad():
+        ref.w.fill_(-0.55)
+    train(ref, Scenes.cat([fit, val]), epochs=best, batch_size=16, lr=0.1, grad_clip=None, progress=False)
+    assert torch.equal(model.w.detach(), ref.w.detach())
+
+
+def test_cli_train_refit(tmp_path, capsys):
+    out = tmp_path / "refit"
+    rc, printed, err = run_cli(["train", "--model", "multimodal", "--epochs", "2", "--max-train", "64", "--refit",
+                                "--out", str(out), "--no-progress", "--model-config",
+                                '{"hidden": 8, "heads": 2, "layers": 1}'], capsys)
+    assert rc == 0, err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["refit"] == metrics["best_epoch"] and "refitted on 64 scenes" in printed
+    phases = [json.loads(x)["phase"] for x in (out / "history.jsonl").read_text().splitlines()]
+    assert phases == ["fit", "fit"] + ["refit"] * metrics["best_epoch"]

@@ -203,6 +203,36 @@ class _Best:
         self.since += 1
         return False
 
+    def restore(self, history: dict[str, Any], select: str | None) -> None:
+        """Load the best epoch's weights into the model (or keep the last epoch's, warning where a
+        selection found no finite value) and record the kept epoch in ``history["best_epoch"]``."""
+        if self.state is not None:
+            self.model.load_state_dict(self.state)
+            history["best_epoch"] = self.epoch
+        elif history["epoch"]:
+            history["best_epoch"] = history["epoch"][-1]
+            if select is not None:
+                warnings.warn(f"train: no epoch had a finite validation {select}; keeping the last epoch",
+                              RuntimeWarning, stacklevel=3)
+
+
+def _check_validation(model: Predictor, val_scenes: Scenes | None, select: str | None,
+                      patience: int | None) -> None:
+    if val_scenes is not None:
+        check_horizon(model, val_scenes, "train (validation split)")
+    elif patience is not None:
+        raise ValueError("train: patience needs validation scenes (val_scenes or val_fraction > 0)")
+    if patience is not None and select is None:
+        raise ValueError("train: patience needs a selection metric (select), got select=None")
+
+
+def _progress_bar(progress: bool, total: int, name: str) -> Any:
+    if not progress:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=f"train {name}", unit="batch", leave=False)
+
 
 def _optimiser(params: list[torch.nn.Parameter], lr: float, weight_decay: float, lr_schedule: str,
                total_steps: int) -> tuple[torch.optim.Optimizer, Any]:
@@ -265,6 +295,7 @@ def train(
     select: str | None = "min_ade",
     patience: int | None = None,
     out_dir: str | Path | None = None,
+    refit: bool = False,
 ) -> dict[str, Any]:
     """Train ``model`` in place by minimising ``model.loss(batch)`` with Adam; keep the best epoch.
 
@@ -284,6 +315,10 @@ def train(
     ``select`` (one of :data:`METRICS`, default ``"min_ade"``) the weights of the epoch with the
     lowest finite value are restored at the end (``select=None``: the last epoch is kept), and
     ``patience`` stops training after that many epochs without improvement (None: all epochs).
+    ``refit``: after selecting the best epoch E, restore the initial weights and train again on all
+    the training scenes, the validation split included, for E epochs (the same seed; a cosine
+    schedule then decays over those E epochs); the refitted model is returned, its epochs are
+    logged with ``"phase": "refit"`` and summarised in ``history["refit"]``.
 
     ``log``: a callable receiving each epoch's record, or a path of a JSON-lines file written
     incrementally; ``out_dir``: write ``out_dir/history.jsonl`` (one of the two). Each record holds
@@ -295,7 +330,7 @@ def train(
     Returns the history: those keys as lists (one entry per epoch run; NaN where absent) plus
     ``best_epoch`` (the epoch whose weights the model holds at the end), ``stopped_early``,
     ``select`` (the selection metric, None without validation), ``n_train``, ``n_val`` and
-    ``val_groups`` (the carved split's groups).
+    ``val_groups`` (the carved split's groups); every record has ``"phase": "fit"``.
     """
     history: dict[str, Any] = {key: [] for key in _KEYS}
     history.update(best_epoch=None, stopped_early=False, select=None, n_train=train_scenes.B, n_val=0,
@@ -306,13 +341,10 @@ def train(
     if log is not None and out_dir is not None:
         raise ValueError("train: give either log or out_dir, not both")
     check_horizon(model, train_scenes, "train")
+    every_scene = train_scenes if val_scenes is None else Scenes.cat([train_scenes, val_scenes])
+    initial = {key: v.detach().clone() for key, v in model.state_dict().items()} if refit else None
     train_scenes, val_scenes, val_groups = _validation(train_scenes, val_scenes, val_fraction, seed)
-    if val_scenes is not None:
-        check_horizon(model, val_scenes, "train (validation split)")
-    elif patience is not None:
-        raise ValueError("train: patience needs validation scenes (val_scenes or val_fraction > 0)")
-    if patience is not None and select is None:
-        raise ValueError("train: patience needs a selection metric (select), got select=None")
+    _check_validation(model, val_scenes, select, patience)
     select = select if val_scenes is not None else None
     history.update(select=select, n_train=train_scenes.B, n_val=0 if val_scenes is None else val_scenes.B,
                    val_groups=val_groups)
@@ -322,11 +354,7 @@ def train(
     opt, scheduler = _optimiser(params, lr, weight_decay, lr_schedule, epochs * n_batches)
     shuffle = torch.Generator().manual_seed(seed)
     noise_gen = torch.Generator().manual_seed(seed + 1)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=epochs * n_batches, desc=f"train {model.name}", unit="batch", leave=False)
+    bar = _progress_bar(progress, epochs * n_batches, model.name)
     best = _Best(model)
     start = time.perf_counter()
     with torch.random.fork_rng(devices=[]):
@@ -335,7 +363,7 @@ def train(
             for epoch in range(1, epochs + 1):
                 loss = _epoch(model, train_scenes, batch_size, opt, scheduler, params, grad_clip, noise, shuffle,
                               noise_gen, epoch, bar)
-                record: dict[str, Any] = {"epoch": epoch, "train_loss": loss, "best": False}
+                record: dict[str, Any] = {"phase": "fit", "epoch": epoch, "train_loss": loss, "best": False}
                 if val_scenes is not None:
                     val = evaluate(model, val_scenes, k=val_k, generator=torch.Generator().manual_seed(seed))
                     record.update({f"val_{name}": val[name] for name in METRICS}, val_nonfinite=val["n_nonfinite"])
@@ -353,14 +381,14 @@ def train(
             if bar is not None:
                 bar.close()
             model.eval()
-    if best.state is not None:
-        model.load_state_dict(best.state)
-        history["best_epoch"] = best.epoch
-    elif history["epoch"]:
-        history["best_epoch"] = history["epoch"][-1]
-        if select is not None:
-            warnings.warn(f"train: no epoch had a finite validation {select}; keeping the last epoch",
-                          RuntimeWarning, stacklevel=2)
+    best.restore(history, select)
+    if initial is not None and select is not None and best.state is not None:
+        model.load_state_dict(initial)
+        again = train(model, every_scene, None, epochs=int(history["best_epoch"]), batch_size=batch_size, lr=lr,
+                      weight_decay=weight_decay, grad_clip=grad_clip, noise=noise, seed=seed, progress=progress,
+                      log=lambda record: write({**record, "phase": "refit"}), lr_schedule=lr_schedule, select=None)
+        history["refit"] = {"epochs": len(again["epoch"]), "n_train": every_scene.B,
+                            "train_loss": again["train_loss"]}
     return history
 
 

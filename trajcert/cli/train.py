@@ -124,6 +124,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop after this many epochs without a better validation metric (default 0: run "
                              "every epoch and keep the best; early stopping also cuts the cosine schedule short: "
                              "on L-GAP patience 20 stopped the CVAE at epoch 29 of 100 with a worse model)")
+    parser.add_argument("--refit", action="store_true",
+                        help="after selecting the best epoch E on the validation split, train again from the same "
+                             "initialisation on every training scene (validation included) for E epochs")
     parser.add_argument("--horizon", type=_integer(1), default=None,
                         help="future steps the model predicts (default: the training data's; must match it)")
     parser.add_argument("--smoothing", choices=("none", "pos", "ctrl"), default="none",
@@ -234,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
         weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, noise=noise, seed=args.seed,
         progress=not args.no_progress, out_dir=args.out, val_k=args.k,
         val_fraction=args.val_fraction if validate else 0.0, select=args.select if validate else None,
-        patience=args.patience if validate and args.patience > 0 else None,
+        patience=args.patience if validate and args.patience > 0 else None, refit=args.refit and validate,
     )
     train_time = time.perf_counter() - start
     result = evaluate(model, test_scenes, k=args.k, generator=torch.Generator().manual_seed(args.seed))
@@ -245,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
         "val_groups": history["val_groups"], "n_test": test_scenes.B, "epochs": trained,
         "max_epochs": epochs if model.trainable else 0, "best_epoch": history["best_epoch"],
         "select": history["select"], "stopped_early": history["stopped_early"],
+        "refit": history.get("refit", {}).get("epochs"),
         "train_time_s": round(train_time, 2), "threads": torch.get_num_threads(), "seed": args.seed, "k": args.k,
         "ade": result["ade"], f"min_ade_{args.k}": result["min_ade"], "fde": result["fde"],
         f"min_fde_{args.k}": result["min_fde"], "n_nonfinite": result["n_nonfinite"],
@@ -263,6 +267,8 @@ def run(args: argparse.Namespace) -> int:
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     selection = (f", best epoch {history['best_epoch']} by validation {history['select']} on {history['n_val']} "
                  f"scenes" if history["select"] else "")
+    if "refit" in history:
+        selection += f", refitted on {history['refit']['n_train']} scenes"
     print(f"{_evaluate_line(args, result, test_scenes.B)}  (trained {trained} epochs{selection} in "
           f"{train_time:.1f} s on {metrics['threads']} threads)")
     if result["n_nonfinite"]:
