@@ -9,7 +9,10 @@ setting of the certified study) of the trained L-GAP CVAE (``--checkpoint``; an 
 (hidden 64, 2 layers, trained for one epoch by ``train_denoiser``; its cost does not depend on its
 weights). The configurations are timed interleaved over ``--repeats`` rounds after a warm-up, in
 one process, and the ratio of each denoised median time to the non-denoised median is printed
-(targets: <= 1.1 for the linear denoisers, <= 1.5 for the learned one).
+(targets: <= 1.1 for the linear denoisers, <= 1.5 for the learned one), with the ratio of the
+fastest rounds and, less exposed to other load on a shared machine, ``1 + t_D / t_plain``: the
+denoiser's own time on the certificate's B * n noisy pasts in the smoother's chunks over the
+fastest non-denoised certificate.
 
 Memory (``--memory``): for each certificate method, a fresh subprocess certifies one scene of the
 analytic ``ConstantVelocity`` model (T = 12) with ``--memory-n`` draws (default 10^6), resetting the
@@ -87,15 +90,37 @@ def timings(args: argparse.Namespace) -> dict[str, float]:
         for _ in range(args.repeats):
             for name, d in denoisers.items():
                 times[name].append(run(d))
+        own = {name: _denoiser_seconds(d, scenes, args) for name, d in denoisers.items() if d is not None}
     med = {name: statistics.median(t) for name, t in times.items()}
-    for name, t in med.items():
-        if name == "none":
-            print(f"{'none':>14}: {t:.3f} s")
-            continue
-        ratio = t / med["none"]
+    best = {name: min(t) for name, t in times.items()}
+    print(f"{'none':>14}: median {med['none']:.3f} s, fastest {best['none']:.3f} s")
+    for name in own:
+        ratio, fastest = med[name] / med["none"], best[name] / best["none"]
+        alone = 1.0 + own[name] / best["none"]
         verdict = "ok" if ratio <= TARGETS[name] else "ABOVE TARGET"
-        print(f"{name:>14}: {t:.3f} s  ratio {ratio:.3f} (target <= {TARGETS[name]}) {verdict}")
+        print(f"{name:>14}: median {med[name]:.3f} s, fastest {best[name]:.3f} s; ratio of medians {ratio:.3f}, "
+              f"of fastest {fastest:.3f}, 1 + denoiser alone / fastest plain {alone:.4f} "
+              f"(target <= {TARGETS[name]}) {verdict}")
     return med
+
+
+def _denoiser_seconds(denoiser, scenes, args: argparse.Namespace) -> float:
+    """The denoiser's own time on the certificate's B * n noisy pasts, in the smoother's chunks
+    (fastest of ``--repeats``): the work a denoised certificate adds."""
+    import torch
+
+    from smoothing import default_chunk_size
+
+    rows = torch.randn(scenes.B * args.n, scenes.H, 2, generator=torch.Generator().manual_seed(0))
+    rows = rows + scenes.target_past.repeat_interleave(args.n, dim=0)
+    chunk = default_chunk_size("cpu", 1)
+    out = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        for start in range(0, rows.shape[0], chunk):
+            denoiser(rows[start:start + chunk], scenes.dt)
+        out.append(time.perf_counter() - t0)
+    return min(out)
 
 
 def memory_child(args: argparse.Namespace) -> None:
