@@ -189,7 +189,22 @@ def test_a_second_concurrent_run_is_refused(tmp_path: Path, capsys: pytest.Captu
     assert _certify(out) == 0  # the holder is gone: its stale lock file is taken over
 
 
-def test_out_dev_stdout_streams_without_hanging(tmp_path: Path) -> None:
+def test_out_dev_stdout_streams_the_same_bytes_in_process(
+    tmp_path: Path, capsysbinary: pytest.CaptureFixture[bytes]
+) -> None:
+    ref = tmp_path / "ref.jsonl"
+    assert _certify(ref) == 0
+    capsysbinary.readouterr()
+    for target in ("/dev/stdout", "-"):
+        assert _certify(target) == 0
+        assert capsysbinary.readouterr().out == ref.read_bytes()  # header and lines, as in the file
+    assert not Path("/dev/stdout.lock").exists() and not list(tmp_path.glob("*.lock"))
+    assert _certify("-", "--resume") == 2
+    assert b"--resume needs a regular output file" in capsysbinary.readouterr().err
+
+
+@pytest.mark.slow
+def test_out_dev_stdout_does_not_hang_in_a_real_process(tmp_path: Path) -> None:
     ref = tmp_path / "ref.jsonl"
     assert _certify(ref) == 0
     for target in ("/dev/stdout", "-"):
@@ -201,17 +216,8 @@ def test_out_dev_stdout_streams_without_hanging(tmp_path: Path) -> None:
             timeout=240,
         )
         assert proc.returncode == 0, proc.stderr
-        assert proc.stdout == ref.read_bytes()  # the same bytes as the file (header and lines)
+        assert proc.stdout == ref.read_bytes()
         assert not list(tmp_path.glob("*.lock"))
-    proc = subprocess.run(
-        [sys.executable, "-m", "trajcert", "certify", "--model", "cv", "--out", "-", "--resume", *BASE],
-        cwd=tmp_path,
-        env=ENV,
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert proc.returncode == 2 and "--resume needs a regular output file" in proc.stderr
 
 
 # ------------------------------------------------------------------------------------ exit codes
@@ -358,6 +364,7 @@ def _audit(tmp_path: Path, out: Path, *extra: str) -> int:
     return main(["audit", "--config", str(cfg), "--out", str(out), "--quiet", *extra])
 
 
+@pytest.mark.slow
 def test_audit_resume_with_another_model_or_config_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
@@ -375,6 +382,7 @@ def test_audit_resume_with_another_model_or_config_is_refused(
     assert _audit(tmp_path, out, "--model", a, "--resume") == 0  # the same run: nothing to redo
 
 
+@pytest.mark.slow
 def test_audit_keeps_files_it_did_not_write(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "report"
     (out / "work").mkdir(parents=True)
@@ -390,6 +398,7 @@ def test_audit_keeps_files_it_did_not_write(tmp_path: Path, capsys: pytest.Captu
     assert (out / "report.html").exists()
 
 
+@pytest.mark.slow
 def test_audit_outputs_are_byte_identical_between_two_runs(tmp_path: Path) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
     assert _audit(tmp_path, a, "--seed", "5") == 0
@@ -407,6 +416,7 @@ def test_audit_outputs_are_byte_identical_between_two_runs(tmp_path: Path) -> No
     assert summary["summary"]["gate verdict"] == "PASS"
 
 
+@pytest.mark.slow
 def test_audit_refuses_stdout_and_resume_on_a_missing_folder_starts_fresh(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
