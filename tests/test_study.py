@@ -179,3 +179,17 @@ def test_an_interrupted_study_resumes_to_the_same_results(tiny: dict, tmp_path: 
     # --force starts over and (same seeds) writes the same results again
     assert cli.main(["study", "--config", str(tiny["config"]), "--out", str(out), "--quiet", "--force"]) == 0
     assert (out / "table.md").read_bytes() == (tiny["out"] / "table.md").read_bytes()
+
+
+def test_a_figure_outside_the_run_is_replaced_only_with_force(tiny: dict, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture) -> None:
+    figure = tmp_path / "docs" / "fig.png"
+    figure.parent.mkdir()
+    figure.write_bytes(b"not ours")
+    args = ["study", "--config", str(tiny["config"]), "--out", str(tmp_path / "o"), "--quiet", "--figure", str(figure)]
+    assert cli.main(args) == 2
+    assert "--force" in capsys.readouterr().err and figure.read_bytes() == b"not ours"
+    assert not (tmp_path / "o").exists()  # refused before any work
+    assert cli.main([*args, "--resume", "--force"]) == 2
+    assert cli.main([*args, "--force"]) == 0
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -352,9 +352,9 @@ def _attack_plan(cfg: Mapping[str, Any], s: _Setup, progress: bool) -> list[tupl
     return plan
 
 
-def _attack_info(res: Any, seconds: float) -> dict[str, Any]:
+def _attack_info(res: Any) -> dict[str, Any]:
+    """Diagnostics of an attack (deterministic: no timings, so that a resumed run writes the same bytes)."""
     return {
-        "seconds": round(seconds, 1),
         "iterations": getattr(res, "iterations", None),
         "max_displacement_median": float(res.max_displacement.median()),
         "max_displacement_max": float(res.max_displacement.max()),
@@ -376,11 +376,10 @@ def _attacks(run: Any, cfg: Mapping[str, Any], s: _Setup, progress: bool,
     for label, kind, attack in plan:
         if label in done:
             continue
-        t0 = time.perf_counter()
         res = attack()
         if not getattr(res, "ran", True):
             raise ValueError(f"attack {label}: ran no optimisation step; its perturbation measures nothing")
-        rec = AttackRecord(label, kind, res.scenes.target_past.detach().clone(), _attack_info(res, time.perf_counter() - t0))
+        rec = AttackRecord(label, kind, res.scenes.target_past.detach().clone(), _attack_info(res))
         jl.append(rec.to_json())
         done[label] = jl.records[-1]
         computed += 1
@@ -585,6 +584,20 @@ def render_figure(cfg: Mapping[str, Any], certs: Mapping[str, Any], cert_ade: Ma
 
 
 # ------------------------------------------------------------------------------------------ driver
+def _figure_path(cfg: Mapping[str, Any], out_dir: str | Path, figure: str | Path | None, force: bool) -> Path:
+    """Where the figure goes; a file outside ``out_dir`` (not in the run's manifest) is replaced only
+    with ``force``."""
+    target = Path(figure if figure is not None else cfg["report"]["figure"])
+    if target.suffix != ".png":
+        raise ValueError(f"figure {target}: expected a .png path")
+    if not target.is_absolute():
+        target = Path(out_dir) / target
+    outside = Path(out_dir).resolve() not in target.resolve().parents
+    if outside and target.exists() and not force:
+        raise ValueError(f"figure {target} already exists (outside --out {out_dir}); use --force to replace it")
+    return target
+
+
 def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: bool = False, force: bool = False,
                         figure: str | Path | None = None, progress: bool = True,
                         log: Callable[[str], None] = print) -> StudyOutcome:
@@ -595,6 +608,9 @@ def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: 
     from trajcert.store import RunDir, dumps, fingerprint, scenes_hash, staged
 
     cfg = config.validate(SCHEMA, dict(cfg))
+    if resume and force:
+        raise ValueError("--resume and --force: give one (continue the run in --out, or replace it)")
+    target = _figure_path(cfg, out_dir, figure, force)
     torch.manual_seed(derive_seed(cfg["seed"], "global"))  # streams without an explicit generator
     start = time.perf_counter()
     s = _setup(cfg)
@@ -626,9 +642,6 @@ def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: 
         run.write_text("checks.csv", _checks_csv(checks))
         run.write_text("table.md", render_tables(cfg, certs, cert_ade, checks))
         run.write_text("results.json", dumps(results, indent=2) + "\n")
-        target = Path(figure if figure is not None else cfg["report"]["figure"])
-        if not target.is_absolute():
-            target = Path(out_dir) / target
         desc = f"{cfg['data']['name']} held-out subjects, {s.spec.get('name', 'model')}"
         if Path(out_dir).resolve() in target.resolve().parents:
             with run.staged(target.resolve().relative_to(Path(out_dir).resolve()).as_posix()) as tmp:
