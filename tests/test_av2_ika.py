@@ -43,7 +43,9 @@ def circle(cx: float, cy: float, r: float, w: float) -> Callable[[np.ndarray], n
     return lambda t: np.stack([cx + r * np.cos(w * t), cy + r * np.sin(w * t)], -1)
 
 
-def check(s: Scenes, truths: dict[str, Truth], rate: float, scene_of: Callable[[int], str] | None = None) -> None:
+def check(
+    s: Scenes, truths: dict[str, Truth], rate: float, scene_of: Callable[[int], str] | None = None
+) -> None:
     """Every window of ``s`` against the truth (positions, NaN where absent, origin, nearest order)."""
     names = s.meta["track_names"]
     H, T = s.H, s.T
@@ -76,9 +78,16 @@ def av2_truths(k: int, shift: float = 0.0) -> dict[str, Truth]:
     return {
         f"focal{k}": Truth(f"focal{k}", "vehicle", all_steps, circle(X, Y, 30.0, 0.3), 1 / 30, 9.0),
         "AV": Truth("AV", "vehicle", all_steps, line(X - 20.0, Y - 35.0, 11.0, 0.0), speed=11.0),
-        f"ped{k}": Truth(f"ped{k}", "pedestrian", np.arange(30, 110), line(X + 31.0, Y + 1.0, 0.0, 1.3), speed=1.3),
-        f"gap{k}": Truth(f"gap{k}", "cyclist", all_steps[(all_steps < 40) | (all_steps > 44)],
-                         line(X + 25.0, Y - 6.0, 4.0, 0.0), speed=4.0),
+        f"ped{k}": Truth(
+            f"ped{k}", "pedestrian", np.arange(30, 110), line(X + 31.0, Y + 1.0, 0.0, 1.3), speed=1.3
+        ),
+        f"gap{k}": Truth(
+            f"gap{k}",
+            "cyclist",
+            all_steps[(all_steps < 40) | (all_steps > 44)],
+            line(X + 25.0, Y - 6.0, 4.0, 0.0),
+            speed=4.0,
+        ),
         f"far{k}": Truth(f"far{k}", "vehicle", np.arange(0, 80), line(X + 400.0, Y, -3.0, 0.0), speed=3.0),
     }
 
@@ -90,12 +99,22 @@ def av2_frame(k: int, truths: dict[str, Truth]) -> pd.DataFrame:
     for name, tr in truths.items():
         xy = tr.f(tr.steps / AV2_RATE)
         v = np.gradient(xy, axis=0) * AV2_RATE
-        parts.append(pd.DataFrame({
-            "observed": tr.steps < 50, "track_id": name, "object_type": tr.kind,
-            "object_category": category[name.rstrip("0123456789")], "timestep": tr.steps.astype(np.int64),
-            "position_x": xy[:, 0], "position_y": xy[:, 1], "heading": np.arctan2(v[:, 1], v[:, 0]),
-            "velocity_x": v[:, 0], "velocity_y": v[:, 1],
-        }))
+        parts.append(
+            pd.DataFrame(
+                {
+                    "observed": tr.steps < 50,
+                    "track_id": name,
+                    "object_type": tr.kind,
+                    "object_category": category[name.rstrip("0123456789")],
+                    "timestep": tr.steps.astype(np.int64),
+                    "position_x": xy[:, 0],
+                    "position_y": xy[:, 1],
+                    "heading": np.arctan2(v[:, 1], v[:, 0]),
+                    "velocity_x": v[:, 0],
+                    "velocity_y": v[:, 1],
+                }
+            )
+        )
     df = pd.concat(parts, ignore_index=True)
     df["scenario_id"] = sid
     df["start_timestamp"] = np.int64(315_969_630_419_000_000 + k)
@@ -163,8 +182,11 @@ def test_av2_sliding_windows_targets_and_filters(tmp_path: Path) -> None:
     assert kinds == {"focal0", "ped0", "gap0"}
     # gap0 (missing 40..44) keeps only windows clear of the gap: starts 0..? none of 0, 10, .. 60 with
     # [k, k + 49] clear of 40..44 except k = 50, 60
-    gap_t = sorted(round(float(t), 6) for t, k in zip(scored.info["time"], scored.info["track"])
-                   if scored.meta["track_names"][int(k)] == "gap0")
+    gap_t = sorted(
+        round(float(t), 6)
+        for t, k in zip(scored.info["time"], scored.info["track"])
+        if scored.meta["track_names"][int(k)] == "gap0"
+    )
     assert gap_t == [6.9, 7.9] and scored.meta["counts"]["gap_windows"] == 5
     peds = load_av2(tmp_path, anchor=False, past=20, future=30, targets="all", target_types="pedestrian")
     assert {peds.meta["track_names"][int(k)] for k in peds.info["track"]} == {"ped0"}
@@ -201,13 +223,43 @@ def test_av2_bad_files(tmp_path: Path) -> None:
 
 # ================================================================ inD / rounD / exiD
 IKA_RATE = 25.0
-TRACK_COLS = ("recordingId", "trackId", "frame", "trackLifetime", "xCenter", "yCenter", "heading", "width",
-              "length", "xVelocity", "yVelocity", "xAcceleration", "yAcceleration", "lonVelocity",
-              "latVelocity", "lonAcceleration", "latAcceleration")
+TRACK_COLS = (
+    "recordingId",
+    "trackId",
+    "frame",
+    "trackLifetime",
+    "xCenter",
+    "yCenter",
+    "heading",
+    "width",
+    "length",
+    "xVelocity",
+    "yVelocity",
+    "xAcceleration",
+    "yAcceleration",
+    "lonVelocity",
+    "latVelocity",
+    "lonAcceleration",
+    "latAcceleration",
+)
 META_COLS = ("recordingId", "trackId", "initialFrame", "finalFrame", "numFrames", "width", "length", "class")
-REC_COLS = ("recordingId", "locationId", "frameRate", "speedLimit", "weekday", "startTime", "duration",
-            "numTracks", "numVehicles", "numVRUs", "latLocation", "lonLocation", "xUtmOrigin", "yUtmOrigin",
-            "orthoPxToMeter")
+REC_COLS = (
+    "recordingId",
+    "locationId",
+    "frameRate",
+    "speedLimit",
+    "weekday",
+    "startTime",
+    "duration",
+    "numTracks",
+    "numVehicles",
+    "numVRUs",
+    "latLocation",
+    "lonLocation",
+    "xUtmOrigin",
+    "yUtmOrigin",
+    "orthoPxToMeter",
+)
 
 
 def ika_truths(shift: float = 0.0) -> dict[str, Truth]:
@@ -231,24 +283,67 @@ def write_ika(root: Path, rec: int = 7, shift: float = 0.0) -> dict[str, Truth]:
         v = np.gradient(xy, axis=0) * IKA_RATE
         a = np.gradient(v, axis=0) * IKA_RATE
         n = len(tr.steps)
-        rows.append(pd.DataFrame({
-            "recordingId": rec, "trackId": int(name), "frame": tr.steps, "trackLifetime": tr.steps - tr.steps[0],
-            "xCenter": xy[:, 0], "yCenter": xy[:, 1], "heading": np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360,
-            "width": 1.8, "length": 4.5, "xVelocity": v[:, 0], "yVelocity": v[:, 1], "xAcceleration": a[:, 0],
-            "yAcceleration": a[:, 1], "lonVelocity": np.linalg.norm(v, axis=1), "latVelocity": 0.0,
-            "lonAcceleration": 0.0, "latAcceleration": 0.0,
-        }))
-        meta.append({"recordingId": rec, "trackId": int(name), "initialFrame": int(tr.steps[0]),
-                     "finalFrame": int(tr.steps[-1]), "numFrames": n, "width": 1.8, "length": 4.5, "class": tr.kind})
+        rows.append(
+            pd.DataFrame(
+                {
+                    "recordingId": rec,
+                    "trackId": int(name),
+                    "frame": tr.steps,
+                    "trackLifetime": tr.steps - tr.steps[0],
+                    "xCenter": xy[:, 0],
+                    "yCenter": xy[:, 1],
+                    "heading": np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360,
+                    "width": 1.8,
+                    "length": 4.5,
+                    "xVelocity": v[:, 0],
+                    "yVelocity": v[:, 1],
+                    "xAcceleration": a[:, 0],
+                    "yAcceleration": a[:, 1],
+                    "lonVelocity": np.linalg.norm(v, axis=1),
+                    "latVelocity": 0.0,
+                    "lonAcceleration": 0.0,
+                    "latAcceleration": 0.0,
+                }
+            )
+        )
+        meta.append(
+            {
+                "recordingId": rec,
+                "trackId": int(name),
+                "initialFrame": int(tr.steps[0]),
+                "finalFrame": int(tr.steps[-1]),
+                "numFrames": n,
+                "width": 1.8,
+                "length": 4.5,
+                "class": tr.kind,
+            }
+        )
     tracks = pd.concat(rows, ignore_index=True).sort_values(["frame", "trackId"])
     assert tuple(tracks.columns) == TRACK_COLS
     tracks.to_csv(root / f"{rec:02d}_tracks.csv", index=False)
     pd.DataFrame(meta, columns=list(META_COLS)).to_csv(root / f"{rec:02d}_tracksMeta.csv", index=False)
-    pd.DataFrame([{"recordingId": rec, "locationId": 2, "frameRate": IKA_RATE, "speedLimit": 13.89, "weekday": "monday",
-                   "startTime": 8, "duration": 16.0, "numTracks": 5, "numVehicles": 3, "numVRUs": 2,
-                   "latLocation": 50.89, "lonLocation": 6.1, "xUtmOrigin": 296000.0, "yUtmOrigin": 5629000.0,
-                   "orthoPxToMeter": 0.0815}], columns=list(REC_COLS)).to_csv(root / f"{rec:02d}_recordingMeta.csv",
-                                                                            index=False)
+    pd.DataFrame(
+        [
+            {
+                "recordingId": rec,
+                "locationId": 2,
+                "frameRate": IKA_RATE,
+                "speedLimit": 13.89,
+                "weekday": "monday",
+                "startTime": 8,
+                "duration": 16.0,
+                "numTracks": 5,
+                "numVehicles": 3,
+                "numVRUs": 2,
+                "latLocation": 50.89,
+                "lonLocation": 6.1,
+                "xUtmOrigin": 296000.0,
+                "yUtmOrigin": 5629000.0,
+                "orthoPxToMeter": 0.0815,
+            }
+        ],
+        columns=list(REC_COLS),
+    ).to_csv(root / f"{rec:02d}_recordingMeta.csv", index=False)
     return truths
 
 
@@ -278,11 +373,19 @@ def test_ika_filters_groups_and_missing_neighbours(tmp_path: Path) -> None:
     truths = write_ika(tmp_path)
     cars = load_ika(tmp_path, "07", target_types=("car", "truck"), min_speed=7.0, agents=6)
     assert {cars.meta["track_names"][int(k)] for k in cars.info["track"]} == {"0", "3"}
-    assert (cars.info["agent_track"][:, 5] == -1).all() and torch.isnan(cars.past[:, 5]).all()  # 4 others at most
+    assert (cars.info["agent_track"][:, 5] == -1).all() and torch.isnan(
+        cars.past[:, 5]
+    ).all()  # 4 others at most
     check(cars, truths, IKA_RATE)
-    early = [i for i in range(cars.B) if float(cars.info["time"][i]) < 3.9]  # before the pedestrian's frame 100
-    assert early and all(cars.meta["track_names"][a] != "2" for i in early for a in cars.info["agent_track"][i].tolist()
-                         if a >= 0)
+    early = [
+        i for i in range(cars.B) if float(cars.info["time"][i]) < 3.9
+    ]  # before the pedestrian's frame 100
+    assert early and all(
+        cars.meta["track_names"][a] != "2"
+        for i in early
+        for a in cars.info["agent_track"][i].tolist()
+        if a >= 0
+    )
     assert load_ika(tmp_path, "7").B == load_ika(tmp_path, 7).B == load_ika(tmp_path, [7]).B > 0
     with pytest.raises(ValueError, match="recording must be a recording number"):
         load_ika(tmp_path, "seven")

@@ -351,14 +351,25 @@ def test_lgap_npz_missing_a_key_names_it(tmp_path: Path) -> None:
     with pytest.raises(ValueError) as e:
         load_lgap(partial)
     msg = str(e.value)
-    assert str(partial) in msg and "missing" in msg and "subject_id" in msg and "'past'" not in msg.split("holds")[0]
+    assert (
+        str(partial) in msg
+        and "missing" in msg
+        and "subject_id" in msg
+        and "'past'" not in msg.split("holds")[0]
+    )
 
 
 def test_lgap_npz_with_wrong_shapes(tmp_path: Path) -> None:
     arrays = {
-        "past": np.zeros((4, 2, 10, 2)), "future": np.zeros((4, 2, 18, 2)), "agents": np.array(["ego", "tar"]),
-        "dt": np.float32(0.1), "accepted": np.zeros(4, bool), "path_id": np.arange(4), "t0": np.zeros(4),
-        "future_len": np.full(4, 18), "subject_id": np.arange(4),
+        "past": np.zeros((4, 2, 10, 2)),
+        "future": np.zeros((4, 2, 18, 2)),
+        "agents": np.array(["ego", "tar"]),
+        "dt": np.float32(0.1),
+        "accepted": np.zeros(4, bool),
+        "path_id": np.arange(4),
+        "t0": np.zeros(4),
+        "future_len": np.full(4, 18),
+        "subject_id": np.arange(4),
     }
     np.savez(tmp_path / "short.npz", **arrays)
     with pytest.raises(ValueError, match=r"short.npz: expected past \[B, 2, 12, 2\]"):
@@ -383,7 +394,9 @@ def test_eth_garbage_line_names_file_and_line(tmp_path: Path) -> None:
 
 def test_eth_duplicate_rows_name_file_and_lines(tmp_path: Path) -> None:
     rows = [(10 * k, 1, float(k), 0.0) for k in range(30)]
-    rows.insert(7, (60, 1, 9.0, 9.0))  # a second row for pedestrian 1 at frame 60 (line 8; the first is line 7)
+    rows.insert(
+        7, (60, 1, 9.0, 9.0)
+    )  # a second row for pedestrian 1 at frame 60 (line 8; the first is line 7)
     _write(tmp_path, "biwi_eth", rows)
     with pytest.raises(ValueError) as e:
         load_eth_ucy("biwi_eth", root=tmp_path)

@@ -61,7 +61,11 @@ def test_dut_vehicles_against_the_raw_table(dut_dir: Path, raw: dict) -> None:
     for (clip, name), rows in raw.items():
         if name.startswith("veh"):
             first, last = rows["frame"].min() / DUT_FRAME_RATE, rows["frame"].max() / DUT_FRAME_RATE
-            n = math.floor((last - clip_t0[clip]) / 0.1 + 1e-6) - math.ceil((first - clip_t0[clip]) / 0.1 - 1e-6) + 1
+            n = (
+                math.floor((last - clip_t0[clip]) / 0.1 + 1e-6)
+                - math.ceil((first - clip_t0[clip]) / 0.1 - 1e-6)
+                + 1
+            )
             expected += max(0, n - 30 + 1)
     assert expected == s.B
     X = torch.cat([s.past, s.future], dim=2).double() + s.info["origin"][:, None, None]  # world, [B, A, L, 2]
@@ -77,7 +81,11 @@ def test_dut_vehicles_against_the_raw_table(dut_dir: Path, raw: dict) -> None:
         assert np.abs(speed[i].numpy() - raw_speed).max() < 1e-3
         kalman_gap.append(abs(float(speed[i, 10]) - at(rows, np.array([times[11] - 0.05]), "vel_est")[0]))
         # neighbours: the two nearest other tracks of the clip at the last observed time, NaN where absent
-        others = {n: r for (c, n), r in raw.items() if c == clip and n != s.meta["track_names"][int(s.info["track"][i])]}
+        others = {
+            n: r
+            for (c, n), r in raw.items()
+            if c == clip and n != s.meta["track_names"][int(s.info["track"][i])]
+        }
         here = {n: at(r, np.array([times[11]]))[0] for n, r in others.items()}
         here = {n: p for n, p in here.items() if np.isfinite(p).all()}
         near = sorted(here, key=lambda n: float(np.linalg.norm(here[n] - truth[11])))[:2]
@@ -103,7 +111,9 @@ def test_dut_mixed_agent_types(dut_dir: Path) -> None:
     moving = load_dut(dut_dir, target_types="veh", min_speed=2.0)
     X = every.past[:, 0].double()
     fast = (X[:, -1] - X[:, -2]).norm(dim=-1) / every.dt >= 2.0
-    assert moving.B == int(fast.sum()) < every.B and moving.meta["counts"]["slow_filtered"] == every.B - moving.B
+    assert (
+        moving.B == int(fast.sum()) < every.B and moving.meta["counts"]["slow_filtered"] == every.B - moving.B
+    )
     assert torch.equal(moving.info["origin"], every.info["origin"][fast])
 
 

@@ -60,10 +60,18 @@ def table(ts: list[Track], seconds: bool = True) -> pd.DataFrame:
     for tr in ts:
         fr = tr.frames()
         xy = tr.f(fr / RATE)
-        parts.append(pd.DataFrame({
-            "scene": tr.scene, "track": tr.name, "time": fr / RATE if seconds else fr,
-            "x": xy[:, 0], "y": xy[:, 1], "type": tr.kind,
-        }))
+        parts.append(
+            pd.DataFrame(
+                {
+                    "scene": tr.scene,
+                    "track": tr.name,
+                    "time": fr / RATE if seconds else fr,
+                    "x": xy[:, 0],
+                    "y": xy[:, 1],
+                    "type": tr.kind,
+                }
+            )
+        )
     return pd.concat(parts, ignore_index=True).sample(frac=1.0, random_state=0)  # row order must not matter
 
 
@@ -147,7 +155,9 @@ def test_every_window_matches_the_known_trajectories(dt: float | None) -> None:
     assert s.dt == pytest.approx(step, abs=1e-12) and s.meta["native_dt"] == pytest.approx(0.04, abs=1e-12)
     ref = reference(ts, step, H, T)
     broken = ref.pop("__broken__")
-    got = {(s.meta["track_names"][int(k)], round(float(t), 9)) for k, t in zip(s.info["track"], s.info["time"])}
+    got = {
+        (s.meta["track_names"][int(k)], round(float(t), 9)) for k, t in zip(s.info["track"], s.info["time"])
+    }
     assert got == set(ref) and len(ref) == s.B
     counts = s.meta["counts"]
     assert counts["gap_windows"] == broken > 0 and counts["gaps"] == 1 and counts["kept"] == s.B
@@ -169,8 +179,9 @@ def test_resampling_25hz_to_10hz_speeds_and_grid() -> None:
         if name in speed:
             assert torch.allclose(v[i], torch.tensor(speed[name], dtype=torch.float64), atol=2e-4)
         else:  # the circle: chord speed 2 R sin(w dt / 2) / dt
-            assert torch.allclose(v[i], torch.tensor(2 * 10 * math.sin(0.05 / 2) / 0.1, dtype=torch.float64),
-                                  atol=5e-3)
+            assert torch.allclose(
+                v[i], torch.tensor(2 * 10 * math.sin(0.05 / 2) / 0.1, dtype=torch.float64), atol=5e-3
+            )
     # scene s2's grid starts at its first time stamp (frame 13 = 0.52 s), not at 0
     f_times = s.info["time"][[names[int(k)] == "f" for k in s.info["track"]]]
     steps = (f_times - 0.52 - 0.7) / 0.1
@@ -184,9 +195,15 @@ def test_missing_neighbours_are_nan() -> None:
     assert f and torch.isnan(s.past[f, 1:]).all() and torch.isnan(s.future[f, 1:]).all()
     assert (s.info["agent_track"][f, 1:] == -1).all() and (s.info["n_agents"][f] == 1).all()
     # c appears at t = 2 s: a window of a ending at 2.2 s has c as a neighbour, NaN before 2 s
-    i = next(i for i in range(s.B) if s.meta["track_names"][int(s.info["track"][i])] == "a"
-             and abs(float(s.info["time"][i]) - 2.2) < 1e-9)
-    slot = [s.meta["track_names"][a] if a >= 0 else None for a in s.info["agent_track"][i].tolist()].index("c")
+    i = next(
+        i
+        for i in range(s.B)
+        if s.meta["track_names"][int(s.info["track"][i])] == "a"
+        and abs(float(s.info["time"][i]) - 2.2) < 1e-9
+    )
+    slot = [s.meta["track_names"][a] if a >= 0 else None for a in s.info["agent_track"][i].tolist()].index(
+        "c"
+    )
     valid = torch.isfinite(s.past[i, slot]).all(-1)
     assert valid.tolist() == [False] * 5 + [True] * 3  # past times 1.5..2.2 s; c starts at 2.0 s
 
@@ -220,14 +237,23 @@ def test_stride_groups_and_order() -> None:
     assert key == sorted(key)
     assert s1.group_id.tolist() == s1.info["track"].tolist()
     by_scene = load_tracks(df, dt=0.1, past=8, future=12, group_by="recording")
-    assert torch.equal(by_scene.group_id, by_scene.info["scene"]) and set(by_scene.group_id.tolist()) == {0, 1}
+    assert torch.equal(by_scene.group_id, by_scene.info["scene"]) and set(by_scene.group_id.tolist()) == {
+        0,
+        1,
+    }
     assert s1.scene_id.tolist() == list(range(s1.B))
 
 
 def test_frame_numbers_with_frame_rate_and_column_mapping() -> None:
     df = table(tracks(), seconds=False).rename(columns={"track": "id", "time": "frame", "x": "px", "y": "py"})
-    a = load_tracks(df, columns={"track": "id", "time": "frame", "x": "px", "y": "py"}, frame_rate=RATE,
-                    dt=0.1, past=8, future=12)
+    a = load_tracks(
+        df,
+        columns={"track": "id", "time": "frame", "x": "px", "y": "py"},
+        frame_rate=RATE,
+        dt=0.1,
+        past=8,
+        future=12,
+    )
     b = load_tracks(table(tracks()), dt=0.1, past=8, future=12)
     assert a.B == b.B and torch.allclose(a.past, b.past, atol=1e-5, equal_nan=True)
     assert torch.allclose(a.info["time"], b.info["time"], atol=1e-9)
@@ -252,8 +278,9 @@ def test_translation_to_utm_scale_keeps_scene_local_windows() -> None:
     assert a.B == b.B
     assert torch.allclose(a.past, b.past, rtol=1e-6, atol=1e-6, equal_nan=True)
     assert torch.allclose(a.future, b.future, rtol=1e-6, atol=1e-6, equal_nan=True)
-    assert torch.allclose(b.info["origin"] - a.info["origin"], torch.tensor(shift, dtype=torch.float64),
-                          rtol=0, atol=1e-6)
+    assert torch.allclose(
+        b.info["origin"] - a.info["origin"], torch.tensor(shift, dtype=torch.float64), rtol=0, atol=1e-6
+    )
     # the same windows kept in world coordinates in float32 lose about 3 cm at 3.5e5 m
     world = (b.past.double() + b.info["origin"][:, None, None]).float()
     err = (world.double() - b.info["origin"][:, None, None] - b.past.double()).abs()
@@ -322,6 +349,8 @@ def test_no_window_reports_the_reasons() -> None:
         load_tracks(df, dt=0.1, target_types="tram")
     with pytest.raises(ValueError, match="slower than min_speed = 100"):
         load_tracks(df, dt=0.1, min_speed=100)
+    with pytest.raises(ValueError, match="no type column"):
+        load_tracks(df.drop(columns=["type"]), dt=0.1, target_types="car")
 
 
 @pytest.mark.parametrize(
@@ -365,19 +394,44 @@ def test_data_inspect_reports_what_load_tracks_loads(tmp_path: Path, capsys: pyt
 
     df = table(tracks())
     df.rename(columns={"x": "px"}).to_csv(tmp_path / "t.csv", index=False)
-    rc = main(["data", "inspect", str(tmp_path / "t.csv"), "--json", "--dt", "0.1", "--past", "8", "--future", "12",
-               "--columns", "x=px", "--agents", "3"])
+    rc = main(
+        [
+            "data",
+            "inspect",
+            str(tmp_path / "t.csv"),
+            "--json",
+            "--dt",
+            "0.1",
+            "--past",
+            "8",
+            "--future",
+            "12",
+            "--columns",
+            "x=px",
+            "--agents",
+            "3",
+        ]
+    )
     assert rc == 0
     got = json.loads(capsys.readouterr().out)
     s = load_tracks(df, dt=0.1, past=8, future=12, agents=3)
     assert (got["scenes"], got["agents"], got["past"], got["future"]) == (s.B, 3, 8, 12)
-    assert got["dt"] == 0.1 and got["native_dt"] == pytest.approx(0.04) and got["frame_rate"] == pytest.approx(25)
-    assert got["counts"] == s.meta["counts"] and got["counts"]["gap_windows"] > 0 and got["counts"]["gaps"] == 1
+    assert (
+        got["dt"] == 0.1
+        and got["native_dt"] == pytest.approx(0.04)
+        and got["frame_rate"] == pytest.approx(25)
+    )
+    assert (
+        got["counts"] == s.meta["counts"] and got["counts"]["gap_windows"] > 0 and got["counts"]["gaps"] == 1
+    )
     v = ((s.target_past[:, -1] - s.target_past[:, -2]).double().norm(dim=-1) / 0.1).numpy()
     assert got["target_speed"]["p50"] == pytest.approx(float(np.median(v)), rel=1e-6)
     assert got["target_speed"]["p100"] == pytest.approx(10.0, rel=1e-4)  # the bus at 10 m/s
-    assert got["target_types"] == {"bus": sum(1 for k in s.info["track"] if s.meta["track_names"][int(k)] == "f"),
-                                   "car": got["target_types"]["car"], "ped": got["target_types"]["ped"]}
+    assert got["target_types"] == {
+        "bus": sum(1 for k in s.info["track"] if s.meta["track_names"][int(k)] == "f"),
+        "car": got["target_types"]["car"],
+        "ped": got["target_types"]["ped"],
+    }
     assert sum(got["target_types"].values()) == s.B
     assert got["origin_extent"]["x"][0] == pytest.approx(float(s.info["origin"][:, 0].min()))
     assert got["groups"] == 6 and got["recordings"] == 2 and got["tracks"] == 6
@@ -410,11 +464,17 @@ def test_scenes_from_args_split_by_group(tmp_path: Path) -> None:
     parser = argparse.ArgumentParser()
     add_data_arguments(parser)
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(["--data", str(tmp_path / "t.csv"), "--dt", "0.1", "--past", "8", "--future", "12"])
+    args = parser.parse_args(
+        ["--data", str(tmp_path / "t.csv"), "--dt", "0.1", "--past", "8", "--future", "12"]
+    )
     train, test = scenes_from_args(args)
     g_train, g_test = set(train.group_id.tolist()), set(test.group_id.tolist())
-    assert g_train and g_test and not g_train & g_test and train.B + test.B == load_tracks(
-        tmp_path / "t.csv", dt=0.1, past=8, future=12).B
+    assert (
+        g_train
+        and g_test
+        and not g_train & g_test
+        and train.B + test.B == load_tracks(tmp_path / "t.csv", dt=0.1, past=8, future=12).B
+    )
     again = scenes_from_args(args)[1]
     assert torch.equal(again.info["origin"], test.info["origin"])  # seeded
     splits = {tuple(scenes_from_args(args, seed=k)[1].meta["holdout"]["test_groups"]) for k in range(6)}
@@ -427,7 +487,11 @@ def test_scenes_from_args_split_by_group(tmp_path: Path) -> None:
     assert a.B + b.B == 1024 and not set(a.group_id.tolist()) & set(b.group_id.tolist())
     with pytest.raises(ValueError, match="apply to files"):
         scenes_from_args(parser.parse_args(["--data", "synthetic", "--dt", "0.2"]))
-    assert parse_columns("x=xCenter, y=yCenter,track=trackId") == {"x": "xCenter", "y": "yCenter", "track": "trackId"}
+    assert parse_columns("x=xCenter, y=yCenter,track=trackId") == {
+        "x": "xCenter",
+        "y": "yCenter",
+        "track": "trackId",
+    }
     for bad in ("x", "x=", "speed=v", "x=a,x=b", ""):
         with pytest.raises(argparse.ArgumentTypeError):
             parse_columns(bad)

@@ -32,12 +32,20 @@ __all__ = ["HELP", "add_arguments", "run", "summary"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-    inspect = sub.add_parser("inspect", help="print what PATH would load", description=__doc__,
-                             formatter_class=argparse.RawDescriptionHelpFormatter)
+    inspect = sub.add_parser(
+        "inspect",
+        help="print what PATH would load",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     inspect.add_argument("path", metavar="PATH", help="a data file or folder (any format of --data)")
     inspect.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    inspect.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                         help="show the traceback of an internal error")
+    inspect.add_argument(
+        "--debug",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="show the traceback of an internal error",
+    )
     add_loading_arguments(inspect)
 
 
@@ -55,12 +63,20 @@ def summary(scenes: Scenes) -> dict[str, Any]:
     speed = ((tp[:, -1] - tp[:, -2]).norm(dim=-1) / scenes.dt).numpy()
     types = meta.get("type_names") or []
     out: dict[str, Any] = {
-        "path": meta.get("path"), "format": meta.get("format", meta.get("source")),
-        "scenes": scenes.B, "agents": scenes.A, "past": scenes.H, "future": scenes.T, "dt": scenes.dt,
-        "native_dt": meta.get("native_dt"), "frame_rate": meta.get("frame_rate"),
-        "recordings": len(meta.get("scene_names") or []), "tracks": (meta.get("counts") or {}).get("tracks"),
+        "path": meta.get("path"),
+        "format": meta.get("format", meta.get("source")),
+        "scenes": scenes.B,
+        "agents": scenes.A,
+        "past": scenes.H,
+        "future": scenes.T,
+        "dt": scenes.dt,
+        "native_dt": meta.get("native_dt"),
+        "frame_rate": meta.get("frame_rate"),
+        "recordings": len(meta.get("scene_names") or []),
+        "tracks": (meta.get("counts") or {}).get("tracks"),
         "groups": int(torch.unique(scenes.group_id).numel()) if scenes.group_id is not None else 0,
-        "group_by": meta.get("group_by"), "counts": meta.get("counts"),
+        "group_by": meta.get("group_by"),
+        "counts": meta.get("counts"),
         "target_speed": _quantiles(speed),
     }
     if "agent_type" in info:
@@ -76,8 +92,10 @@ def summary(scenes: Scenes) -> dict[str, Any]:
         out["neighbours_present"] = float(observed.float().mean()) if scenes.A > 1 else None
     if "origin" in info:
         o = info["origin"]
-        out["origin_extent"] = {"x": [float(o[:, 0].min()), float(o[:, 0].max())],
-                                "y": [float(o[:, 1].min()), float(o[:, 1].max())]}
+        out["origin_extent"] = {
+            "x": [float(o[:, 0].min()), float(o[:, 0].max())],
+            "y": [float(o[:, 1].min()), float(o[:, 1].max())],
+        }
     pos = torch.cat([scenes.past, scenes.future], dim=2)
     finite = torch.isfinite(pos)
     out["local_reach"] = float(pos[finite].abs().max()) if finite.any() else 0.0
@@ -106,18 +124,23 @@ def _format(s: dict[str, Any]) -> str:
         )
     q = s["target_speed"]
     if q:
-        lines.append("target speed at the last observed step (m/s): " + ", ".join(
-            f"{k} {v:.3g}" for k, v in q.items()))
+        lines.append(
+            "target speed at the last observed step (m/s): " + ", ".join(f"{k} {v:.3g}" for k, v in q.items())
+        )
     if "target_types" in s:
         lines.append("target types: " + ", ".join(f"{k} {v}" for k, v in s["target_types"].items()))
         if s["neighbour_types"]:
-            lines.append("neighbour types (present at the last observed step): " + ", ".join(
-                f"{k} {v}" for k, v in s["neighbour_types"].items())
-                + f"; neighbour slots filled: {s['neighbours_present']:.0%}")
+            lines.append(
+                "neighbour types (present at the last observed step): "
+                + ", ".join(f"{k} {v}" for k, v in s["neighbour_types"].items())
+                + f"; neighbour slots filled: {s['neighbours_present']:.0%}"
+            )
     if "origin_extent" in s:
         e = s["origin_extent"]
-        lines.append(f"coordinate extent (origins removed, source frame): x {e['x'][0]:.1f} .. {e['x'][1]:.1f} m, "
-                     f"y {e['y'][0]:.1f} .. {e['y'][1]:.1f} m")
+        lines.append(
+            f"coordinate extent (origins removed, source frame): x {e['x'][0]:.1f} .. {e['x'][1]:.1f} m, "
+            f"y {e['y'][0]:.1f} .. {e['y'][1]:.1f} m"
+        )
     lines.append(f"scene-local reach: {s['local_reach']:.1f} m (max |position| after removing the origin)")
     return "\n".join(lines)
 

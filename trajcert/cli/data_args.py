@@ -43,9 +43,13 @@ def parse_columns(text: str) -> dict[str, str]:
         key, sep, value = part.partition("=")
         key, value = key.strip(), value.strip()
         if not sep or not key or not value:
-            raise argparse.ArgumentTypeError(f"--columns: expected NAME=COLUMN pairs like x=xCenter,y=yCenter, got {part!r}")
+            raise argparse.ArgumentTypeError(
+                f"--columns: expected NAME=COLUMN pairs like x=xCenter,y=yCenter, got {part!r}"
+            )
         if key not in TRACK_COLUMNS:
-            raise argparse.ArgumentTypeError(f"--columns: unknown name {key!r}; expected among {', '.join(TRACK_COLUMNS)}")
+            raise argparse.ArgumentTypeError(
+                f"--columns: unknown name {key!r}; expected among {', '.join(TRACK_COLUMNS)}"
+            )
         if key in out:
             raise argparse.ArgumentTypeError(f"--columns: {key!r} given twice")
         out[key] = value
@@ -82,7 +86,9 @@ def _number(name: str, strict: bool):
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name}: expected a number, got {value!r}") from None
         if not math.isfinite(v) or v < 0 or (strict and v == 0):
-            raise argparse.ArgumentTypeError(f"{name}: expected a finite number {'>' if strict else '>='} 0, got {value!r}")
+            raise argparse.ArgumentTypeError(
+                f"{name}: expected a finite number {'>' if strict else '>='} 0, got {value!r}"
+            )
         return v
 
     return parse
@@ -91,44 +97,95 @@ def _number(name: str, strict: bool):
 def add_loading_arguments(parser: argparse.ArgumentParser) -> None:
     """The loading options (everything but the path); each defaults to the format's own default."""
     g = parser.add_argument_group("data loading (defaults: the format's; see trajcert data inspect)")
-    g.add_argument("--format", choices=("auto", *FORMATS), default="auto",
-                   help="format of the data (default: detected from the file names and columns)")
-    g.add_argument("--dt", type=_number("--dt", True), default=None,
-                   help="time step in seconds; tracks are resampled to it (default: the format's, e.g. 0.1)")
+    g.add_argument(
+        "--format",
+        choices=("auto", *FORMATS),
+        default="auto",
+        help="format of the data (default: detected from the file names and columns)",
+    )
+    g.add_argument(
+        "--dt",
+        type=_number("--dt", True),
+        default=None,
+        help="time step in seconds; tracks are resampled to it (default: the format's, e.g. 0.1)",
+    )
     g.add_argument("--past", type=_count("--past", 2), default=None, help="observed steps H")
     g.add_argument("--future", type=_count("--future", 1), default=None, help="predicted steps T")
-    g.add_argument("--stride", type=_count("--stride", 1), default=None, help="keep every n-th window (default 1)")
-    g.add_argument("--agents", type=_count("--agents", 1), default=None,
-                   help="agents per scene: the target and its nearest neighbours (default 2)")
-    g.add_argument("--target-types", type=parse_types, default=None, metavar="T1,T2",
-                   help="only targets of these agent types (e.g. car,truck or veh)")
-    g.add_argument("--min-speed", type=_number("--min-speed", False), default=None,
-                   help="only targets at least this fast (m/s) at the last observed step")
-    g.add_argument("--group-by", choices=GROUP_BY, default=None,
-                   help="held-out groups: one per track or per scene/recording (default: the format's)")
-    g.add_argument("--columns", type=parse_columns, default=None, metavar="x=COL,y=COL",
-                   help=f"generic tables: the table's names for {', '.join(TRACK_COLUMNS)}")
-    g.add_argument("--frame-rate", type=_number("--frame-rate", True), default=None,
-                   help="generic tables: the time column counts frames at this rate (default: seconds)")
+    g.add_argument(
+        "--stride", type=_count("--stride", 1), default=None, help="keep every n-th window (default 1)"
+    )
+    g.add_argument(
+        "--agents",
+        type=_count("--agents", 1),
+        default=None,
+        help="agents per scene: the target and its nearest neighbours (default 2)",
+    )
+    g.add_argument(
+        "--target-types",
+        type=parse_types,
+        default=None,
+        metavar="T1,T2",
+        help="only targets of these agent types (e.g. car,truck or veh)",
+    )
+    g.add_argument(
+        "--min-speed",
+        type=_number("--min-speed", False),
+        default=None,
+        help="only targets at least this fast (m/s) at the last observed step",
+    )
+    g.add_argument(
+        "--group-by",
+        choices=GROUP_BY,
+        default=None,
+        help="held-out groups: one per track or per scene/recording (default: the format's)",
+    )
+    g.add_argument(
+        "--columns",
+        type=parse_columns,
+        default=None,
+        metavar="x=COL,y=COL",
+        help=f"generic tables: the table's names for {', '.join(TRACK_COLUMNS)}",
+    )
+    g.add_argument(
+        "--frame-rate",
+        type=_number("--frame-rate", True),
+        default=None,
+        help="generic tables: the time column counts frames at this rate (default: seconds)",
+    )
     g.add_argument("--recording", default=None, help="inD/rounD/exiD: the recording number (default: all)")
 
 
-def add_data_arguments(parser: argparse.ArgumentParser, *, default: str | None = None,
-                       required: bool = False) -> None:
+def add_data_arguments(
+    parser: argparse.ArgumentParser, *, default: str | None = None, required: bool = False
+) -> None:
     """``--data PATH`` and the loading options (:func:`add_loading_arguments`)."""
     parser.add_argument(
-        "--data", default=default, required=required and default is None, metavar="PATH",
+        "--data",
+        default=default,
+        required=required and default is None,
+        metavar="PATH",
         help="the data: a file or folder (Argoverse 2 parquet, inD/rounD/exiD folder or XX_tracks.csv, DUT "
-             "folder or CSV, ETH/UCY .txt, any CSV/parquet track table with --columns) or a built-in name "
-             f"({', '.join(BUILTIN_DATA)})" + (f"; default {default}" if default else ""),
+        "folder or CSV, ETH/UCY .txt, any CSV/parquet track table with --columns) or a built-in name "
+        f"({', '.join(BUILTIN_DATA)})" + (f"; default {default}" if default else ""),
     )
     add_loading_arguments(parser)
 
 
 def loading_options(args: argparse.Namespace) -> dict[str, Any]:
     """The keyword options of :func:`trajectories.datasets.load_path` that were given."""
-    names = ("dt", "past", "future", "stride", "agents", "target_types", "min_speed", "group_by", "columns",
-             "frame_rate", "recording")
+    names = (
+        "dt",
+        "past",
+        "future",
+        "stride",
+        "agents",
+        "target_types",
+        "min_speed",
+        "group_by",
+        "columns",
+        "frame_rate",
+        "recording",
+    )
     return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
 
 
@@ -145,8 +202,9 @@ def load_from_args(args: argparse.Namespace, path: str | Path | None = None) -> 
     return load_path(target, format=None if fmt == "auto" else fmt, **loading_options(args))
 
 
-def scenes_from_args(args: argparse.Namespace, *, seed: int | None = None,
-                     n_test: int | None = None) -> tuple[Scenes, Scenes]:
+def scenes_from_args(
+    args: argparse.Namespace, *, seed: int | None = None, n_test: int | None = None
+) -> tuple[Scenes, Scenes]:
     """``(train, test)`` for ``args.data``.
 
     A built-in name goes through :func:`trajectories.datasets.default_data` (its own held-out
@@ -165,8 +223,10 @@ def scenes_from_args(args: argparse.Namespace, *, seed: int | None = None,
     split = getattr(args, "split", "group")
     if _is_builtin(str(data)) and not Path(str(data)).exists():
         if loading_options(args) or getattr(args, "format", "auto") != "auto":
-            raise ValueError(f"--data {data}: the loading options (--dt, --past, ...) apply to files, not to "
-                             "built-in data sets")
+            raise ValueError(
+                f"--data {data}: the loading options (--dt, --past, ...) apply to files, not to "
+                "built-in data sets"
+            )
         return default_data(str(data), seed=seed, split=split)
     scenes = load_from_args(args)
     if split == "none":

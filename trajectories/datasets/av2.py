@@ -24,12 +24,34 @@ __all__ = ["AV2_COLUMNS", "AV2_DT", "AV_TRACK_ID", "av2_files", "load_av2"]
 
 #: The columns of an AV2 scenario parquet file.
 AV2_COLUMNS: tuple[str, ...] = (
-    "observed", "track_id", "object_type", "object_category", "timestep", "position_x", "position_y",
-    "heading", "velocity_x", "velocity_y", "scenario_id", "start_timestamp", "end_timestamp",
-    "num_timestamps", "focal_track_id", "city",
+    "observed",
+    "track_id",
+    "object_type",
+    "object_category",
+    "timestep",
+    "position_x",
+    "position_y",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+    "scenario_id",
+    "start_timestamp",
+    "end_timestamp",
+    "num_timestamps",
+    "focal_track_id",
+    "city",
 )
-_NEEDED = ("observed", "track_id", "object_type", "object_category", "timestep", "position_x", "position_y",
-           "scenario_id", "focal_track_id")
+_NEEDED = (
+    "observed",
+    "track_id",
+    "object_type",
+    "object_category",
+    "timestep",
+    "position_x",
+    "position_y",
+    "scenario_id",
+    "focal_track_id",
+)
 #: Seconds between timesteps (10 Hz).
 AV2_DT = 0.1
 #: The track id of the autonomous vehicle in every scenario.
@@ -117,17 +139,33 @@ def load_av2(
     source = str(files[0]) if len(files) == 1 else str(path)
     try:
         scenes = tracks_to_scenes(
-            df, source,
-            columns={"scene": "scenario_id", "track": "track_id", "time": "timestep", "x": "position_x",
-                     "y": "position_y", "type": "object_type"},
-            time_scale=AV2_DT, dt=dt, past=past, future=future, stride=stride, agents=agents,
-            target_types=target_types, min_speed=min_speed, group_by=group_by, who="load_av2",
+            df,
+            source,
+            columns={
+                "scene": "scenario_id",
+                "track": "track_id",
+                "time": "timestep",
+                "x": "position_x",
+                "y": "position_y",
+                "type": "object_type",
+            },
+            time_scale=AV2_DT,
+            dt=dt,
+            past=past,
+            future=future,
+            stride=stride,
+            agents=agents,
+            target_types=target_types,
+            min_speed=min_speed,
+            group_by=group_by,
+            who="load_av2",
         )
     except ValueError as e:
         raise ValueError(str(e).replace("load_tracks:", "load_av2:", 1)) from None
     names = scenes.agent_names
     if names is not None and len(names) >= 2 and names[1] == "ego":
         scenes.agent_names = ("focal" if targets == "focal" else "target", "AV", *names[2:])
-    scenes.meta.update({"source": "av2", "files": [str(f) for f in files], "targets": targets,
-                        "anchor": anchor})
+    scenes.meta.update(
+        {"source": "av2", "files": [str(f) for f in files], "targets": targets, "anchor": anchor}
+    )
     return scenes

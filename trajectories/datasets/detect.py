@@ -92,7 +92,9 @@ def detect_format(path: str | os.PathLike) -> str:
         return "dut" if _DUT_FILE.match(p.name) else "tracks"
     if suffix == ".txt":
         return "eth" if _is_eth_text(p) else "tracks"
-    raise ValueError(f"load_path: {p}: unknown file type {suffix!r}; expected a folder, .csv, .txt or .parquet")
+    raise ValueError(
+        f"load_path: {p}: unknown file type {suffix!r}; expected a folder, .csv, .txt or .parquet"
+    )
 
 
 def _eth(p: Path, opts: dict[str, Any]) -> Scenes:
@@ -128,7 +130,9 @@ def load_path(path: str | os.PathLike, format: str | None = None, **opts: Any) -
     p = Path(path)
     fmt = detect_format(p) if format in (None, "auto") else format
     if fmt not in FORMATS:
-        raise ValueError(f"load_path: unknown format {format!r}; expected one of {FORMATS} (or None to detect)")
+        raise ValueError(
+            f"load_path: unknown format {format!r}; expected one of {FORMATS} (or None to detect)"
+        )
     if not p.exists():
         raise FileNotFoundError(f"load_path: {p} not found")
     opts = {k: v for k, v in opts.items() if v is not None}

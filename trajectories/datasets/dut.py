@@ -43,7 +43,9 @@ def dut_files(path: str | os.PathLike | None = None, clips: Sequence[str] | None
     p = Path(path) if path is not None else default_data_root() / "dut"
     if p.is_file():
         if not _FILE.match(p.name):
-            raise ValueError(f"load_dut: {p}: expected a file named <clip>_traj_veh_filtered.csv or _ped_filtered.csv")
+            raise ValueError(
+                f"load_dut: {p}: expected a file named <clip>_traj_veh_filtered.csv or _ped_filtered.csv"
+            )
         return [p]
     if not p.is_dir():
         raise FileNotFoundError(f"load_dut: {p} not found (expected the DUT folder or one of its CSV files)")
@@ -69,11 +71,18 @@ def _read(file: Path) -> pd.DataFrame:
         raise ValueError(f"load_dut: {file}: missing column(s) {missing}; the file has {list(df.columns)}")
     m = _FILE.match(file.name)
     assert m is not None
-    return pd.DataFrame({
-        "clip": m.group("clip"), "track": m.group("kind") + "_" + df["id"].astype(str), "frame": df["frame"],
-        "x": df["x_est"], "y": df["y_est"], "type": df["label"].astype(str), "_file": str(file),
-        "_line": np.arange(len(df)) + 2,
-    })
+    return pd.DataFrame(
+        {
+            "clip": m.group("clip"),
+            "track": m.group("kind") + "_" + df["id"].astype(str),
+            "frame": df["frame"],
+            "x": df["x_est"],
+            "y": df["y_est"],
+            "type": df["label"].astype(str),
+            "_file": str(file),
+            "_line": np.arange(len(df)) + 2,
+        }
+    )
 
 
 def load_dut(
@@ -113,10 +122,19 @@ def load_dut(
     source = str(files[0]) if len(files) == 1 else str(files[0].parent)
     try:
         scenes = tracks_to_scenes(
-            table, source,
+            table,
+            source,
             columns={"scene": "clip", "track": "track", "time": "frame", "x": "x", "y": "y", "type": "type"},
-            time_scale=1.0 / DUT_FRAME_RATE, dt=dt, past=past, future=future, stride=stride, agents=agents,
-            target_types=target_types, min_speed=min_speed, group_by=group_by, who="load_dut",
+            time_scale=1.0 / DUT_FRAME_RATE,
+            dt=dt,
+            past=past,
+            future=future,
+            stride=stride,
+            agents=agents,
+            target_types=target_types,
+            min_speed=min_speed,
+            group_by=group_by,
+            who="load_dut",
         )
     except ValueError as e:
         raise ValueError(str(e).replace("load_tracks:", "load_dut:", 1)) from None

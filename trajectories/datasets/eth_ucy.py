@@ -138,7 +138,9 @@ def _read(path: str, mtime_ns: int) -> pd.DataFrame:
                     f"load_eth_ucy: {path}: line {number}: non-numeric value in {line.strip()[:60]!r}"
                 ) from None
             if not all(np.isfinite(values)):
-                raise ValueError(f"load_eth_ucy: {path}: line {number}: non-finite value in {line.strip()[:60]!r}")
+                raise ValueError(
+                    f"load_eth_ucy: {path}: line {number}: non-finite value in {line.strip()[:60]!r}"
+                )
             if values[0] != round(values[0]) or values[1] != round(values[1]):
                 raise ValueError(
                     f"load_eth_ucy: {path}: line {number}: frame and ped_id must be integers, got {fields[:2]}"
@@ -237,7 +239,9 @@ def load_eth_files(
     if H < 2 or T < 1:
         raise ValueError(f"load_eth_ucy: expected H >= 2 and T >= 1, got H={H}, T={T}")
     if stride < 1 or max_agents < 1:
-        raise ValueError(f"load_eth_ucy: expected stride >= 1 and max_agents >= 1, got {stride}, {max_agents}")
+        raise ValueError(
+            f"load_eth_ucy: expected stride >= 1 and max_agents >= 1, got {stride}, {max_agents}"
+        )
     if not paths:
         raise ValueError("load_eth_ucy: no file given")
     tables = []
@@ -253,9 +257,17 @@ def load_eth_files(
     source = str(paths[0]) if len(paths) == 1 else str(Path(paths[0]).parent)
     try:
         s = tracks_to_scenes(
-            pd.concat(tables, ignore_index=True), source,
-            columns={"scene": "scene", "track": "ped_id", "time": "frame"}, time_scale=1.0 / ETH_UCY_FPS,
-            dt=dt, past=H, future=T, stride=stride, agents=max_agents, group_by="scene", who="load_eth_ucy",
+            pd.concat(tables, ignore_index=True),
+            source,
+            columns={"scene": "scene", "track": "ped_id", "time": "frame"},
+            time_scale=1.0 / ETH_UCY_FPS,
+            dt=dt,
+            past=H,
+            future=T,
+            stride=stride,
+            agents=max_agents,
+            group_by="scene",
+            who="load_eth_ucy",
         )
     except ValueError as e:
         raise ValueError(str(e).replace("load_tracks:", "load_eth_ucy:", 1)) from None

@@ -69,7 +69,9 @@ def _frame_rate(path: Path) -> float:
     meta = _csv(path, ("frameRate",))
     rate = pd.to_numeric(meta["frameRate"], errors="coerce").to_numpy(float)
     if len(rate) == 0 or not np.isfinite(rate[0]) or rate[0] <= 0:
-        raise ValueError(f"load_ika: {path}: column 'frameRate' must hold a positive number, got {meta['frameRate'].tolist()}")
+        raise ValueError(
+            f"load_ika: {path}: column 'frameRate' must hold a positive number, got {meta['frameRate'].tolist()}"
+        )
     return float(rate[0])
 
 
@@ -79,17 +81,26 @@ def _recording(directory: Path, name: str) -> tuple[pd.DataFrame, float]:
     meta_file = directory / f"{name}_tracksMeta.csv"
     meta = _csv(meta_file, ("trackId", "class"))
     if meta["trackId"].duplicated().any():
-        raise ValueError(f"load_ika: {meta_file}: duplicate trackId {meta['trackId'][meta['trackId'].duplicated()].iloc[0]}")
+        raise ValueError(
+            f"load_ika: {meta_file}: duplicate trackId {meta['trackId'][meta['trackId'].duplicated()].iloc[0]}"
+        )
     classes = meta.set_index("trackId")["class"]
     cls = tracks["trackId"].map(classes)
     if cls.isna().any():
         missing = tracks["trackId"][cls.isna()].iloc[0]
         raise ValueError(f"load_ika: {meta_file}: no class for trackId {missing} of {tracks_file}")
-    table = pd.DataFrame({
-        "recording": tracks["recordingId"] if "recordingId" in tracks.columns else int(name),
-        "track": tracks["trackId"], "frame": tracks["frame"], "x": tracks["xCenter"], "y": tracks["yCenter"],
-        "type": cls.astype(str), "_file": str(tracks_file), "_line": np.arange(len(tracks)) + 2,
-    })
+    table = pd.DataFrame(
+        {
+            "recording": tracks["recordingId"] if "recordingId" in tracks.columns else int(name),
+            "track": tracks["trackId"],
+            "frame": tracks["frame"],
+            "x": tracks["xCenter"],
+            "y": tracks["yCenter"],
+            "type": cls.astype(str),
+            "_file": str(tracks_file),
+            "_line": np.arange(len(tracks)) + 2,
+        }
+    )
     return table, _frame_rate(directory / f"{name}_recordingMeta.csv")
 
 
@@ -137,14 +148,32 @@ def load_ika(
         names = [_recording_name(d, r) for r in recording]
     tables, rates = zip(*(_recording(d, n) for n in names))
     if max(rates) - min(rates) > 1e-9 * max(rates):
-        raise ValueError(f"load_ika: {d}: recordings {names} have different frame rates {list(rates)}; load them one by one")
+        raise ValueError(
+            f"load_ika: {d}: recordings {names} have different frame rates {list(rates)}; load them one by one"
+        )
     source = str(d / f"{names[0]}_tracks.csv") if len(names) == 1 else str(d)
     try:
         scenes = tracks_to_scenes(
-            pd.concat(tables, ignore_index=True), source,
-            columns={"scene": "recording", "track": "track", "time": "frame", "x": "x", "y": "y", "type": "type"},
-            time_scale=1.0 / rates[0], dt=dt, past=past, future=future, stride=stride, agents=agents,
-            target_types=target_types, min_speed=min_speed, group_by=group_by, who="load_ika",
+            pd.concat(tables, ignore_index=True),
+            source,
+            columns={
+                "scene": "recording",
+                "track": "track",
+                "time": "frame",
+                "x": "x",
+                "y": "y",
+                "type": "type",
+            },
+            time_scale=1.0 / rates[0],
+            dt=dt,
+            past=past,
+            future=future,
+            stride=stride,
+            agents=agents,
+            target_types=target_types,
+            min_speed=min_speed,
+            group_by=group_by,
+            who="load_ika",
         )
     except ValueError as e:
         raise ValueError(str(e).replace("load_tracks:", "load_ika:", 1)) from None

@@ -80,7 +80,9 @@ def _read_npz(file: Path, keys: tuple[str, ...], who: str = "load_lgap") -> dict
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
         raise ValueError(f"{who}: {file}: unreadable npz file ({type(e).__name__}: {e})") from None
     if missing:
-        raise ValueError(f"{who}: {file}: missing array(s) {missing}; the file holds {present}, expected {list(keys)}")
+        raise ValueError(
+            f"{who}: {file}: missing array(s) {missing}; the file holds {present}, expected {list(keys)}"
+        )
     bad = [k for k, v in arrays.items() if not isinstance(v, np.ndarray)]
     if bad:
         raise ValueError(f"{who}: {file}: member(s) {bad} are not numpy arrays (no .npy header)")

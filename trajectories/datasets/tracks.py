@@ -91,8 +91,16 @@ class _Options:
 
 
 def _options(
-    dt: Any, past: Any, future: Any, stride: Any, agents: Any, target_types: Any, min_speed: Any,
-    group_by: Any, time_scale: float = 1.0, who: str = "load_tracks",
+    dt: Any,
+    past: Any,
+    future: Any,
+    stride: Any,
+    agents: Any,
+    target_types: Any,
+    min_speed: Any,
+    group_by: Any,
+    time_scale: float = 1.0,
+    who: str = "load_tracks",
 ) -> _Options:
     def count(name: str, value: Any, low: int) -> int:
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -107,8 +115,9 @@ def _options(
         except (TypeError, ValueError):
             raise ValueError(f"{who}: {name} must be a number, got {value!r}") from None
         if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-            raise ValueError(f"{who}: {name} must be a finite number {'>=' if allow_zero else '>'} 0, "
-                             f"got {value!r}")
+            raise ValueError(
+                f"{who}: {name} must be a finite number {'>=' if allow_zero else '>'} 0, got {value!r}"
+            )
         return v
 
     if group_by not in GROUP_BY:
@@ -121,10 +130,15 @@ def _options(
         if not types:
             raise ValueError(f"{who}: target_types is empty; pass None to keep every type")
     return _Options(
-        dt=positive("dt", dt), past=count("past", past, 2), future=count("future", future, 1),
-        stride=count("stride", stride, 1), agents=count("agents", agents, 1), target_types=types,
+        dt=positive("dt", dt),
+        past=count("past", past, 2),
+        future=count("future", future, 1),
+        stride=count("stride", stride, 1),
+        agents=count("agents", agents, 1),
+        target_types=types,
         min_speed=positive("min_speed", min_speed, allow_zero=True),
-        group_by="scene" if group_by == "recording" else group_by, time_scale=float(time_scale),
+        group_by="scene" if group_by == "recording" else group_by,
+        time_scale=float(time_scale),
     )
 
 
@@ -198,8 +212,10 @@ def _ids(df: pd.DataFrame, col: str | None, name: str, source: str) -> pd.Series
     missing = ids.isna().to_numpy()
     if missing.any():
         i = int(np.argmax(missing))
-        raise ValueError(f"load_tracks: {source}: column {col!r} (the {name!r} column) has a missing value "
-                         f"at {_row_name(df, i)}")
+        raise ValueError(
+            f"load_tracks: {source}: column {col!r} (the {name!r} column) has a missing value "
+            f"at {_row_name(df, i)}"
+        )
     return ids
 
 
@@ -244,7 +260,9 @@ def _prepare(df: pd.DataFrame, columns: Mapping[str, str] | None, source: str) -
     """Check the table and sort it; special columns ``_target``, ``_ego`` (bool per row, constant
     per track) and ``_observed`` (bool per row) come from the named schemas, ``_line`` gives file lines."""
     if not isinstance(df, pd.DataFrame):
-        raise ValueError(f"load_tracks: expected a DataFrame, a CSV or a parquet path, got {type(df).__name__}")
+        raise ValueError(
+            f"load_tracks: expected a DataFrame, a CSV or a parquet path, got {type(df).__name__}"
+        )
     if len(df) == 0:
         raise ValueError(f"load_tracks: {source}: the table has no rows")
     cols = _column_map(df, columns, source)
@@ -284,10 +302,19 @@ def _prepare(df: pd.DataFrame, columns: Mapping[str, str] | None, source: str) -
         t_obs = pd.Series(np.where(obs, time, -np.inf)).groupby(scene_code).max().to_numpy()
         anchor[np.isfinite(t_obs)] = t_obs[np.isfinite(t_obs)]
     return _Table(
-        source=source, time=time[order], xy=xy[order], track=track_code[order], track_scene=track_scene,
-        track_type=track_type, track_names=[str(v) for v in track.to_numpy()[rows_first]],
-        scene_names=[str(s) for s in scene_uniques], scene_values=_scene_values(scene_uniques),
-        type_names=[str(t) for t in type_names], target_ok=target_ok, ego_track=ego, anchor=anchor,
+        source=source,
+        time=time[order],
+        xy=xy[order],
+        track=track_code[order],
+        track_scene=track_scene,
+        track_type=track_type,
+        track_names=[str(v) for v in track.to_numpy()[rows_first]],
+        scene_names=[str(s) for s in scene_uniques],
+        scene_values=_scene_values(scene_uniques),
+        type_names=[str(t) for t in type_names],
+        target_ok=target_ok,
+        ego_track=ego,
+        anchor=anchor,
         extra={"columns": cols},
     )
 
@@ -328,8 +355,15 @@ class _Grid:
         return np.where((k >= lo) & (k <= hi), rows, len(self.k))
 
 
-def _grid(t: np.ndarray, xy: np.ndarray, local: np.ndarray, tracks: np.ndarray, step: float,
-          t0: float, native: float) -> _Grid:
+def _grid(
+    t: np.ndarray,
+    xy: np.ndarray,
+    local: np.ndarray,
+    tracks: np.ndarray,
+    step: float,
+    t0: float,
+    native: float,
+) -> _Grid:
     """Resample one scene's rows (sorted by local track, then time) onto ``t0 + k step``."""
     u = (t - t0) / step
     r = np.round(u)
@@ -358,8 +392,17 @@ def _grid(t: np.ndarray, xy: np.ndarray, local: np.ndarray, tracks: np.ndarray, 
     pos[~valid] = np.nan
     same = local[1:] == local[:-1]
     gaps = int(((np.diff(t) > GAP_STEPS * native) & same).sum())
-    return _Grid(tracks=tracks, kf=kf, kl=kl, off=off, k=k, owner=owner,
-                 pos=np.vstack([pos, [[np.nan, np.nan]]]), valid=np.append(valid, False), gaps=gaps)
+    return _Grid(
+        tracks=tracks,
+        kf=kf,
+        kl=kl,
+        off=off,
+        k=k,
+        owner=owner,
+        pos=np.vstack([pos, [[np.nan, np.nan]]]),
+        valid=np.append(valid, False),
+        gaps=gaps,
+    )
 
 
 # ---------------------------------------------------------------------------------- windows
@@ -471,8 +514,16 @@ def _agents(g: _Grid, p: np.ndarray, ego: int, opts: _Options) -> np.ndarray:
     return out
 
 
-def _scene_windows(table: _Table, scene: int, rows: slice, step: float, native: float,
-                   opts: _Options, dt: float, counts: _Counts) -> dict[str, np.ndarray] | None:
+def _scene_windows(
+    table: _Table,
+    scene: int,
+    rows: slice,
+    step: float,
+    native: float,
+    opts: _Options,
+    dt: float,
+    counts: _Counts,
+) -> dict[str, np.ndarray] | None:
     tracks = np.unique(table.track[rows])
     local = np.searchsorted(tracks, table.track[rows])
     t = table.time[rows]
@@ -505,12 +556,16 @@ def _scene_windows(table: _Table, scene: int, rows: slice, step: float, native: 
         origins.append(origin)
     window32 = np.concatenate(windows)
     return {
-        "window": window32, "origin": np.concatenate(origins), "track": tracks[g.owner[p]],
-        "k_last": g.k[p] + opts.past - 1, "t0": np.full(len(p), t0),
+        "window": window32,
+        "origin": np.concatenate(origins),
+        "track": tracks[g.owner[p]],
+        "k_last": g.k[p] + opts.past - 1,
+        "t0": np.full(len(p), t0),
         "agent_type": np.append(table.track_type[tracks], -1)[agents],
         "agent_track": np.append(tracks, -1)[agents],
         "n_agents": np.isfinite(window32[:, :, opts.past - 1, 0]).sum(axis=1),
-        "has_ego": np.full(len(p), ego_local >= 0), "scene": np.full(len(p), scene),
+        "has_ego": np.full(len(p), ego_local >= 0),
+        "scene": np.full(len(p), scene),
     }
 
 
@@ -518,8 +573,9 @@ def _resolve_dt(table: _Table, opts: _Options) -> tuple[float, np.ndarray, float
     """(dt in seconds, per-scene original step in table units, the typical original step in seconds)."""
     native = _native_steps(table)
     if not np.isfinite(native).any():
-        raise ValueError(f"load_tracks: {table.source}: no track has two time stamps; cannot tell the "
-                         "original time step")
+        raise ValueError(
+            f"load_tracks: {table.source}: no track has two time stamps; cannot tell the original time step"
+        )
     typical = float(np.nanmedian(native))
     native = np.where(np.isfinite(native), native, typical)
     if opts.dt is not None:
@@ -537,6 +593,11 @@ def _resolve_dt(table: _Table, opts: _Options) -> tuple[float, np.ndarray, float
 
 
 def _windows_from_table(table: _Table, opts: _Options, meta: dict[str, Any] | None = None) -> Scenes:
+    if opts.target_types is not None and not table.type_names:
+        raise ValueError(
+            f"load_tracks: {table.source}: target_types {sorted(opts.target_types)} given but the "
+            "table has no type column; map one with columns={'type': '<column>'}"
+        )
     dt, native, native_dt = _resolve_dt(table, opts)
     step = dt / opts.time_scale
     counts = _Counts()
@@ -546,24 +607,37 @@ def _windows_from_table(table: _Table, opts: _Options, meta: dict[str, Any] | No
         raise AssertionError("tracks must be numbered scene by scene")
     parts = []
     for s in range(len(table.scene_names)):
-        part = _scene_windows(table, s, slice(bounds[s], bounds[s + 1]), step, float(native[s]), opts, dt, counts)
+        part = _scene_windows(
+            table, s, slice(bounds[s], bounds[s + 1]), step, float(native[s]), opts, dt, counts
+        )
         if part is not None:
             parts.append(part)
     if not parts:
-        raise ValueError(f"load_tracks: {table.source}: no window found at dt = {dt:g} s: {counts.describe(opts)}")
+        raise ValueError(
+            f"load_tracks: {table.source}: no window found at dt = {dt:g} s: {counts.describe(opts)}"
+        )
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return _to_scenes(table, cat, opts, dt, native_dt, counts, meta or {})
 
 
-def _to_scenes(table: _Table, cat: dict[str, np.ndarray], opts: _Options, dt: float, native_dt: float,
-               counts: _Counts, meta: dict[str, Any]) -> Scenes:
+def _to_scenes(
+    table: _Table,
+    cat: dict[str, np.ndarray],
+    opts: _Options,
+    dt: float,
+    native_dt: float,
+    counts: _Counts,
+    meta: dict[str, Any],
+) -> Scenes:
     window = cat["window"]
     B, A = window.shape[:2]
     group = table.scene_values[cat["scene"]] if opts.group_by == "scene" else cat["track"]
     time_s = (cat["t0"] + cat["k_last"] * (dt / opts.time_scale)) * opts.time_scale
     has_ego = bool(cat["has_ego"].any())
-    names = ("target",) + (("ego",) if has_ego and A >= 2 else ()) + tuple(
-        f"neighbour{i}" for i in range(1, A - (1 if has_ego and A >= 2 else 0))
+    names = (
+        ("target",)
+        + (("ego",) if has_ego and A >= 2 else ())
+        + tuple(f"neighbour{i}" for i in range(1, A - (1 if has_ego and A >= 2 else 0)))
     )
     info = {
         "origin": torch.from_numpy(cat["origin"].astype(np.float64)),
@@ -575,19 +649,35 @@ def _to_scenes(table: _Table, cat: dict[str, np.ndarray], opts: _Options, dt: fl
         "agent_track": torch.from_numpy(cat["agent_track"].astype(np.int64)),
     }
     out_meta = {
-        "source": "tracks", "table": table.source, "columns": table.extra.get("columns", {}),
-        "dt": dt, "native_dt": native_dt, "frame_rate": float(f"{1.0 / native_dt:.9g}"),
-        "past": opts.past, "future": opts.future, "stride": opts.stride, "agents": opts.agents,
-        "target_types": sorted(opts.target_types) if opts.target_types else None, "min_speed": opts.min_speed,
-        "group_by": opts.group_by, "scene_names": table.scene_names, "track_names": table.track_names,
-        "type_names": table.type_names, "counts": _counts_dict(counts),
+        "source": "tracks",
+        "table": table.source,
+        "columns": table.extra.get("columns", {}),
+        "dt": dt,
+        "native_dt": native_dt,
+        "frame_rate": float(f"{1.0 / native_dt:.9g}"),
+        "past": opts.past,
+        "future": opts.future,
+        "stride": opts.stride,
+        "agents": opts.agents,
+        "target_types": sorted(opts.target_types) if opts.target_types else None,
+        "min_speed": opts.min_speed,
+        "group_by": opts.group_by,
+        "scene_names": table.scene_names,
+        "track_names": table.track_names,
+        "type_names": table.type_names,
+        "counts": _counts_dict(counts),
     }
     out_meta.update(meta)
     return Scenes(
         past=torch.from_numpy(np.ascontiguousarray(window[:, :, : opts.past])),
         future=torch.from_numpy(np.ascontiguousarray(window[:, :, opts.past :])),
-        dt=dt, target=0, ego=1 if has_ego and A >= 2 else None, scene_id=torch.arange(B),
-        group_id=torch.from_numpy(np.asarray(group, dtype=np.int64)), agent_names=names, info=info,
+        dt=dt,
+        target=0,
+        ego=1 if has_ego and A >= 2 else None,
+        scene_id=torch.arange(B),
+        group_id=torch.from_numpy(np.asarray(group, dtype=np.int64)),
+        agent_names=names,
+        info=info,
         meta=out_meta,
     )
 
@@ -597,10 +687,21 @@ def _counts_dict(counts: _Counts) -> dict[str, int]:
 
 
 def tracks_to_scenes(
-    df: pd.DataFrame, source: str, *, columns: Mapping[str, str] | None = None, time_scale: float = 1.0,
-    dt: float | None = None, past: int = 12, future: int = 18, stride: int = 1, agents: int = 2,
-    target_types: Iterable[str] | str | None = None, min_speed: float | None = None, group_by: str = "track",
-    meta: dict[str, Any] | None = None, who: str = "load_tracks",
+    df: pd.DataFrame,
+    source: str,
+    *,
+    columns: Mapping[str, str] | None = None,
+    time_scale: float = 1.0,
+    dt: float | None = None,
+    past: int = 12,
+    future: int = 18,
+    stride: int = 1,
+    agents: int = 2,
+    target_types: Iterable[str] | str | None = None,
+    min_speed: float | None = None,
+    group_by: str = "track",
+    meta: dict[str, Any] | None = None,
+    who: str = "load_tracks",
 ) -> Scenes:
     """:func:`load_tracks` on a DataFrame whose time column counts units of ``time_scale`` seconds
     (the named schemas' entry point; ``source`` names the table in messages)."""
@@ -668,9 +769,21 @@ def load_tracks(
     if frame_rate is not None:
         fr = float(frame_rate)
         if not np.isfinite(fr) or fr <= 0:
-            raise ValueError(f"load_tracks: frame_rate must be a positive number of frames per second, got {frame_rate!r}")
+            raise ValueError(
+                f"load_tracks: frame_rate must be a positive number of frames per second, got {frame_rate!r}"
+            )
         scale = 1.0 / fr
     return tracks_to_scenes(
-        df, name, columns=columns, time_scale=scale, dt=dt, past=past, future=future, stride=stride,
-        agents=agents, target_types=target_types, min_speed=min_speed, group_by=group_by,
+        df,
+        name,
+        columns=columns,
+        time_scale=scale,
+        dt=dt,
+        past=past,
+        future=future,
+        stride=stride,
+        agents=agents,
+        target_types=target_types,
+        min_speed=min_speed,
+        group_by=group_by,
     )
