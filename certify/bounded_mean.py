@@ -149,7 +149,7 @@ def bounded_mean_certificate(
     spec.check_memory(scenes.B, T_pred, "bounded-mean")
     z = spec.draw(predictor, scenes, torch.Generator().manual_seed(int(seed))).double().cpu().numpy()  # [B, n, T, 2]
     B, _, T, _ = z.shape
-    if (B, T) != a.shape[:2]:
+    if a.shape[:2] != (B, T):
         raise ValueError(f"{where}: predictor returned T={T} steps, expected T={a.shape[1]}")
     q = 2 * T
     zc = np.clip(z, a[:, None], b[:, None])

@@ -165,7 +165,7 @@ class Projection(LinearDenoiser):
         return {"name": self.name, "degree": self.degree}
 
     def _matrix64(self, H: int, dt: float) -> np.ndarray:
-        if H < self.degree + 1:
+        if self.degree + 1 > H:
             raise ValueError(f"Projection(degree={self.degree}): needs H >= {self.degree + 1} observed steps, got H={H}")
         t = np.linspace(-1.0, 1.0, H) if H > 1 else np.zeros(1)
         q, _ = np.linalg.qr(np.vander(t, self.degree + 1, increasing=True))
@@ -231,7 +231,7 @@ class KalmanSmoother(LinearDenoiser):
             raise ValueError("KalmanSmoother: the measurement std sigma is not set; pass sigma=... or attach the "
                              "smoother to a SmoothedPredictor / certificate, which sets it from the noise")
         m = 2 if self.model == "cv" else 3
-        if H < m:
+        if m > H:
             raise ValueError(f"KalmanSmoother(model={self.model!r}): needs H >= {m} observed steps, got H={H}")
         F, Q = _kalman_model(self.model, dt, self.q)
         C = np.zeros((H, m * H))
@@ -285,7 +285,7 @@ class SavitzkyGolay(LinearDenoiser):
 
     def _matrix64(self, H: int, dt: float) -> np.ndarray:
         w, half = self.window, self.window // 2
-        if H < w:
+        if w > H:
             raise ValueError(f"SavitzkyGolay(window={w}): needs H >= {w} observed steps, got H={H}")
         M = np.zeros((H, H))
         coeffs = signal.savgol_coeffs(w, self.order, use="dot")

@@ -349,7 +349,7 @@ class SmoothedPredictor(Predictor):
         """Combine raw draws [B, n, K, T, 2] into k trajectories [B, k, T, 2] (``self.aggregate``)."""
         B, n, K = draws.shape[:3]
         if self.aggregate == "index_mean":
-            if K != k:
+            if k != K:
                 raise ValueError(f"SmoothedPredictor: index_mean needs K={k} samples per draw, got {K}")
             return draws.mean(dim=1)
         pooled = draws.reshape(B, n * K, *draws.shape[3:])
