@@ -31,6 +31,7 @@ random stream is seeded with :func:`trajcert.seeds.derive_seed` from ``seed``.
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import math
 import time
@@ -187,7 +188,7 @@ class CheckRecord:
 
         checks = {}
         for m, c in rec["checks"].items():
-            arrays = {k: np.asarray(c[k]) for k in _CHECK_ARRAYS}
+            arrays: dict[str, Any] = {k: np.asarray(c[k]) for k in _CHECK_ARRAYS}
             arrays["covered"], arrays["inside"] = arrays["covered"].astype(bool), arrays["inside"].astype(bool)
             arrays["radius_index"] = arrays["radius_index"].astype(np.int64)
             for k in ("rho_adv", "empirical_ade", "certified_ade"):
@@ -339,16 +340,17 @@ def _attack_plan(cfg: Mapping[str, Any], s: _Setup, progress: bool) -> list[tupl
     smoothed = SmoothedPredictor(s.model, s.noise, n=at["smoothed_n"])
     plan: list[tuple[str, str, Callable[[], Any]]] = []
     for d in at["d_max"]:
-        plan.append((f"transfer d_max={d:g}", "transfer", lambda d=d: ControlActionAttack(
-            s.model, d, iterations=at["transfer_iterations"], k=at["transfer_k"], region=at["region"],
-            seed=derive_seed(seed, "transfer", d), progress=progress).run(s.scenes)))
-        plan.append((f"adaptive d_max={d:g}", "adaptive", lambda d=d: ControlActionAttack(
-            smoothed, d, iterations=at["adaptive_iterations"], k=at["adaptive_k"], eot_draws=at["eot_draws"],
-            region=at["region"], seed=derive_seed(seed, "adaptive", d), progress=progress).run(s.scenes)))
+        transfer = ControlActionAttack(s.model, d, iterations=at["transfer_iterations"], k=at["transfer_k"],
+                                       region=at["region"], seed=derive_seed(seed, "transfer", d), progress=progress)
+        adaptive = ControlActionAttack(smoothed, d, iterations=at["adaptive_iterations"], k=at["adaptive_k"],
+                                       eot_draws=at["eot_draws"], region=at["region"],
+                                       seed=derive_seed(seed, "adaptive", d), progress=progress)
+        plan.append((f"transfer d_max={d:g}", "transfer", functools.partial(transfer.run, s.scenes)))
+        plan.append((f"adaptive d_max={d:g}", "adaptive", functools.partial(adaptive.run, s.scenes)))
     for r in at["pgd_radii"]:
-        plan.append((f"PGD rho={r:g}", "PGD", lambda r=r: WhitenedL2PGD(
-            smoothed, s.noise, r * (1 - 1e-4), steps=at["pgd_steps"], eot_draws=at["eot_draws"], k=at["adaptive_k"],
-            seed=derive_seed(seed, "pgd", r)).run(s.scenes)))
+        pgd = WhitenedL2PGD(smoothed, s.noise, r * (1 - 1e-4), steps=at["pgd_steps"], eot_draws=at["eot_draws"],
+                            k=at["adaptive_k"], seed=derive_seed(seed, "pgd", r))
+        plan.append((f"PGD rho={r:g}", "PGD", functools.partial(pgd.run, s.scenes)))
     return plan
 
 
@@ -512,7 +514,7 @@ def _curve_panel(ax: Any, method: str, certs: Mapping[str, Any], cert_ade: Mappi
     from trajcert.report.figures import plot_certified_ade_curve
 
     attacked = [c for c in checks if not c.label.startswith("clean")]
-    pts = []
+    pts: list[dict[str, Any]] = []
     for kind in ("transfer", "adaptive", "PGD"):  # one scatter per kind of attack (all its budgets together)
         sel = [c for c in attacked if c.label.startswith(kind)]
         if sel:
@@ -604,7 +606,6 @@ def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: 
     """Run the certified study described by a resolved config (:func:`load_study_config`) into
     ``out_dir`` through the run store (see the module docstring); ``figure`` overrides
     ``report.figure`` (relative paths: inside ``out_dir``)."""
-    from certify.certificate import Certificate  # noqa: F401 (import early: fail before any work)
     from trajcert.store import RunDir, dumps, fingerprint, scenes_hash, staged
 
     cfg = config.validate(SCHEMA, dict(cfg))
