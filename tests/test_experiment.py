@@ -186,6 +186,13 @@ def test_bad_config_keys_give_clear_errors(tmp_path: Path, capsys: pytest.Captur
         "'seeed'": {"seeed": 1},
         "smoothing.noise_initial_state": {"smoothing": {"noise_initial_state": "no"}},
         "grid.d_max": {"grid": {"d_max": []}},
+        # config-time probes (issue 10): no attack without iterations, no truncated counts, no inf/NaN
+        "attack.iterations": {"attack": {"iterations": 0}},
+        "smoothing.n": {"smoothing": {"n": 2.5}},
+        "grid.sigma[0]": {"grid": {"sigma": [math.inf]}},
+        "grid.d_max[1]": {"grid": {"d_max": [0.0, math.nan]}},
+        "adaptive.step_scale": {"adaptive": {"step_scale": math.inf}},
+        "training.lr": {"training": {"lr": math.nan}},
     }
     for key, raw in cases.items():
         with pytest.raises(ExperimentError, match=re.escape(key)):
