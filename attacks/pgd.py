@@ -309,8 +309,21 @@ class WhitenedGeometry:
             u = torch.where((final & ~still)[:, None, None], shrunk, u)
             resets |= final & ~still & (factor == 0.0)
             final = final & still
+        u = self._snap(u)
         _, final = self.check(u)
         return u, violated, resets, final
+
+    def _snap(self, u: Tensor) -> Tensor:
+        """Shrink by a few ulps the scenes whose stored perturbation's whitened norm rounds above rho,
+        so that an attack at a grid radius is covered by that radius (the check is exact there)."""
+        for factor in (1 - 1e-12, 1 - 1e-9, 1 - 1e-7, 1 - 1e-6, 1 - 1e-5, 1 - 1e-4):
+            with torch.no_grad():
+                stored = self.past_of(u).to(self.dtype)
+                over = self.noise.whitened_norm(self.clean64, stored.double()) > self.rho
+            if not bool(over.any()):
+                break
+            u = torch.where(over[:, None, None], u * factor, u)
+        return u
 
     def feasibility(self, violated: Tensor, resets: Tensor, final: Tensor) -> Feasibility:
         zeros = torch.zeros(violated.shape[0], dtype=torch.long)

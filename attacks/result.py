@@ -112,7 +112,8 @@ def attack_norms(
     ``noise`` (or, when None, ``predictor.noise`` of a smoothed predictor) gives ``||delta||_w``;
     without either both are None. The projected norm ``||P delta|| / sigma`` needs the smoothed
     predictor's ``denoiser`` and ``smoothing.projected_whitened_norm``; it is None without a
-    denoiser, or where that function refuses the denoiser (ValueError: not a linear projection).
+    denoiser, or where the statement does not apply (a nonlinear denoiser, a non-position noise:
+    that function returns NaN, or refuses with a ValueError).
     """
     noise = getattr(predictor, "noise", None) if noise is None else noise
     if noise is None:
@@ -129,6 +130,8 @@ def attack_norms(
                 projected = fn(noise, c64, past, denoiser).detach().cpu().double()
             except ValueError:  # not a linear denoiser: only the plain norm applies
                 projected = None
+            if projected is not None and not bool(torch.isfinite(projected).any()):
+                projected = None  # NaN: the statement does not apply (nonlinear denoiser, control noise)
     return whitened, projected
 
 

@@ -167,8 +167,12 @@ class StatisticPGD(WhitenedL2PGD):
         first ranks the 2q coordinate-sides by their first-order reach ``e_j(x) + rho ||grad e_j||``
         (one EOT estimate and q gradients at the clean input), then runs m targeted PGDs per scene
         in one batch, each pushing one coordinate past one edge (the objective ``e_j`` of that side),
-        and keeps per scene the iterate with the best score over all of them. None: one PGD on the
+        keeping each one's best iterate; the m candidates of a scene are then scored with the same
+        draws and the best is kept. None: one PGD on the
         joint objective ``loss``. (``loss="deviation"`` is always joint.)
+    rank_draws : int or None
+        Draws of the exact statistic at the clean input that the ranking of the targets uses
+        (default ``4 * select_draws``; the ranking is only as good as this estimate).
     realistic_d_max : float or None
         Also ``||delta_t|| <= realistic_d_max`` metres per step, first two points fixed (position
         noise; exact projection, :mod:`attacks.projection`).
@@ -202,6 +206,7 @@ class StatisticPGD(WhitenedL2PGD):
         select_draws: int = 256,
         select_every: int = 1,
         targets: int | None = 3,
+        rank_draws: int | None = None,
         realistic_d_max: float | None = None,
         seed: int = 0,
     ) -> None:
@@ -267,6 +272,9 @@ class StatisticPGD(WhitenedL2PGD):
         self.select_draws = check_count(select_draws, "select_draws", owner, 1)
         self.select_every = check_count(select_every, "select_every", owner, 0)
         self.targets = None if targets is None else check_count(targets, "targets", owner, 1)
+        self.rank_draws = (
+            4 * self.select_draws if rank_draws is None else check_count(rank_draws, "rank_draws", owner, 1)
+        )
 
     @classmethod
     def from_certificate(
@@ -324,13 +332,16 @@ class StatisticPGD(WhitenedL2PGD):
         draws = self.predictor.draws(scenes, n=n, k=self.k, generator=generator)  # [B, n, K, T, 2]
         return draws.mean(dim=2) if self.summary == "mean" else draws[:, :, 0]
 
-    def statistic_of(self, z: Tensor, exact: bool) -> Tensor:
-        """The certified statistic [B, T, 2] of summaries ``z [B, n, T, 2]``: the exact estimate
-        (order statistic ``ceil(p n)``, clipped mean) or the smooth surrogate (Harrell-Davis)."""
+    def statistic_of(self, z: Tensor, exact: bool, rows: Tensor | None = None) -> Tensor:
+        """The certified statistic [N, T, 2] of summaries ``z [N, n, T, 2]``: the exact estimate
+        (order statistic ``ceil(p n)``, clipped mean) or the smooth surrogate (Harrell-Davis).
+        ``rows`` [N]: the attacked scene of each row (default: row b is scene b), for the clip range."""
         if self.statistic == "percentile":
             return order_quantile(z, self.p) if exact else soft_quantile(z, self.p)
-        a, b = (v.to(z.dtype).to(z.device)[:, None] for v in self.clip)  # type: ignore[union-attr]
-        return torch.minimum(torch.maximum(z, a), b).mean(dim=1)
+        a, b = (v.to(z.dtype).to(z.device) for v in self.clip)  # type: ignore[union-attr]
+        if rows is not None:
+            a, b = a[rows], b[rows]
+        return torch.minimum(torch.maximum(z, a[:, None]), b[:, None]).mean(dim=1)
 
     def _boxes(self, clean: Scenes, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         if self.lower.shape[0] != clean.B:
@@ -371,11 +382,17 @@ class StatisticPGD(WhitenedL2PGD):
             return self.statistic_of(self.summaries(clean, self.select_draws, gen), exact=True).double()
 
     def score(
-        self, clean: Scenes, geo: WhitenedGeometry, center: Tensor, box: tuple[Tensor, Tensor] | None = None
+        self,
+        clean: Scenes,
+        geo: WhitenedGeometry,
+        center: Tensor,
+        box: tuple[Tensor, Tensor] | None = None,
+        rows: Tensor | None = None,
     ) -> Callable[[Tensor], Tensor]:
         """Selection score ``u -> [B]``: the exact objective of the statistic re-estimated from
         ``select_draws`` draws, the same random numbers for every call (``-inf`` for a scene whose
-        whole box is infinite). ``box`` defaults to the attack's box (for ``clean``'s B scenes)."""
+        whole box is infinite). ``box`` defaults to the attack's box (for ``clean``'s B scenes);
+        ``rows`` as in :meth:`statistic_of` for a replicated batch."""
         lo, hi = self._boxes(clean, torch.float64) if box is None else box
         attackable = (torch.isfinite(lo) & torch.isfinite(hi)).flatten(1).any(dim=1)
         gen = torch.Generator().manual_seed(self.seed + 2)
@@ -384,7 +401,9 @@ class StatisticPGD(WhitenedL2PGD):
             gen.manual_seed(self.seed + 2)
             sc = clean.with_target_past(geo.past_of(u.detach()).to(clean.past.dtype))
             with torch.no_grad():
-                h = self.statistic_of(self.summaries(sc, self.select_draws, gen), exact=True).double()
+                h = self.statistic_of(
+                    self.summaries(sc, self.select_draws, gen), exact=True, rows=rows
+                ).double()
             if self.loss_name == "deviation":
                 return deviation(h, center)
             e = normalised_excursion(h, lo, hi).flatten(1).max(dim=1).values
@@ -395,16 +414,12 @@ class StatisticPGD(WhitenedL2PGD):
     def target_reach(self, clean: Scenes, geo: WhitenedGeometry, gen: torch.Generator) -> Tensor:
         """First-order reach [B, 2q] of each coordinate-side at the clean input: ``e_j + rho ||grad_u e_j||``
         (upper sides first, then lower; ``-inf`` where the box is infinite). ``e_j`` from the exact
-        statistic of ``select_draws`` draws, the gradients (q = 2T of them) from the surrogate
+        statistic of ``rank_draws`` draws, the gradients (q = 2T of them) from the surrogate
         statistic of ``eot_draws`` draws."""
         lo, hi = (v.flatten(1) for v in self._boxes(clean, torch.float64))
         sel = torch.Generator().manual_seed(self.seed + 4)
         with torch.no_grad():
-            h = (
-                self.statistic_of(self.summaries(clean, self.select_draws, sel), exact=True)
-                .double()
-                .flatten(1)
-            )
+            h = self.statistic_of(self.summaries(clean, self.rank_draws, sel), exact=True).double().flatten(1)
         u = torch.zeros((clean.B, clean.H, 2), dtype=torch.float64, device=clean.device, requires_grad=True)
         sc = clean.with_target_past(geo.past_of(u).to(clean.past.dtype))
         hs = (
@@ -460,10 +475,13 @@ class StatisticPGD(WhitenedL2PGD):
         q = lo[0].numel()
         side, coord = picked // q, picked % q
         rows = torch.arange(B * m, device=clean.device)
+        scene_of = torch.arange(B, device=clean.device).repeat_interleave(m)
 
         def targeted(u: Tensor) -> Tensor:
             sc = rep.with_target_past(geo_r.past_of(u).to(rep.past.dtype))
-            h = self.statistic_of(self.summaries(sc, self.eot_draws, gen), exact=False).double()
+            h = self.statistic_of(
+                self.summaries(sc, self.eot_draws, gen), exact=False, rows=scene_of
+            ).double()
             hj = h.flatten(1)[rows, coord]
             loj, hij = lo.flatten(1)[rows, coord], hi.flatten(1)[rows, coord]
             half = (hij - loj) / 2
@@ -478,16 +496,18 @@ class StatisticPGD(WhitenedL2PGD):
             geo_r.rho,
             mask=geo_r.mask,
             project=geo_r.project,
-            score_fn=self.score(rep, geo_r, center_r, (lo, hi)),
+            score_fn=self.score(rep, geo_r, center_r, (lo, hi), rows=scene_of),
             **common,
         )
-        score = out.score.view(B, m)
+        # the m candidates of each scene compared with the same draws (the B-scene scorer, one call
+        # per candidate): rows of the replicated batch saw different noise, so their own scores
+        # would favour the luckiest row rather than the best one
+        us = out.u.view(B, m, H, 2)
+        final = self.score(clean, geo, center)
+        score = torch.stack([final(us[:, i]) for i in range(m)], dim=1)  # [B, m]
         best = score.argmax(dim=1)  # ties: the first (the highest reach)
         b = torch.arange(B, device=clean.device)
         hist = out.history.view(-1, B, m)[:, b.cpu(), best.cpu()]
         return PGDOutput(
-            out.u.view(B, m, H, 2)[b, best],
-            score[b, best],
-            hist,
-            out.best_iteration.view(B, m)[b.cpu(), best.cpu()],
+            us[b, best], score[b, best], hist, out.best_iteration.view(B, m)[b.cpu(), best.cpu()]
         )
