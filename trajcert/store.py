@@ -169,14 +169,14 @@ def file_hash(path: str | os.PathLike) -> str:
     p = Path(path)
     if p.is_dir():
         h = hashlib.sha256()
-        for f in sorted(q for q in p.rglob("*") if q.is_file()):
-            h.update(f.relative_to(p).as_posix().encode() + b"\0" + file_hash(f).encode() + b"\n")
+        for q in sorted(q for q in p.rglob("*") if q.is_file()):
+            h.update(q.relative_to(p).as_posix().encode() + b"\0" + file_hash(q).encode() + b"\n")
         return h.hexdigest()
     if not p.is_file():
         raise UsageError(f"file_hash: {p} is not a file or folder")
     h = hashlib.sha256()
-    with open(p, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
+    with open(p, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
 

@@ -279,6 +279,7 @@ def _model_and_split(args: argparse.Namespace) -> tuple[Any, str, int, str]:
     from trajectories.training import load_checkpoint
 
     extra: dict[str, Any] = {}
+    model: Any
     if args.model == "cv":
         model = ConstantVelocity()
     else:
@@ -319,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
     options = _options(args)
     model, data, split_seed, split = _model_and_split(args)
     try:
-        train, test = default_data(data, seed=split_seed, split=split)
+        train, test = default_data(data, seed=split_seed, split=split)  # type: ignore[arg-type]
     except (ValueError, FileNotFoundError) as err:
         raise UsageError(f"--data {data}: {err}") from None
     scenes = test if args.split == "test" else train
