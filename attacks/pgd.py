@@ -262,6 +262,8 @@ class WhitenedGeometry:
                     f"{owner}: realistic_d_max needs position noise (delta = sigma * u, so the per-step "
                     f"bound is a cone in the attack's coordinates), got {noise!r}"
                 )
+            if float(noise.sigma) <= 0:
+                raise ValueError(f"{owner}: realistic_d_max needs a nonzero noise, got {noise!r}")
             if H < 3:
                 raise ValueError(f"{owner}: realistic_d_max fixes the first two points; needs H >= 3, got {H}")
             self.d_u = realistic_d_max / float(noise.sigma)  # the per-step bound in whitened units

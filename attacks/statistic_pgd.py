@@ -289,6 +289,14 @@ class StatisticPGD(WhitenedL2PGD):
         """
         method = certificate.method
         params = dict(certificate.params)
+        noise = kwargs.get("noise", getattr(predictor, "noise", None))
+        name, sigma = type(noise).__name__, float(getattr(noise, "sigma", math.nan))
+        if name != certificate.noise or not math.isclose(sigma, float(certificate.sigma), rel_tol=1e-12):
+            raise ValueError(
+                f"StatisticPGD.from_certificate: the certificate was computed under {certificate.noise}"
+                f"(sigma={certificate.sigma:g}), the attack's noise is {name}(sigma={sigma:g}); the radius "
+                f"must be taken under the same noise"
+            )
         lo, hi = certificate.box(radius_index)
         opts: dict[str, Any] = {
             "summary": params.get("summary", "mean"),

@@ -275,6 +275,9 @@ def test_bad_inputs_are_refused() -> None:
         StatisticPGD(sm, 0.5, hi + 1, hi)
     with pytest.raises(ValueError, match="B=3"):
         StatisticPGD(sm, 0.5, lo, hi, steps=1).run(_scenes(2))
+    other = SmoothedPredictor(CV, PositionNoise(0.5), n=5, chunk_size=CHUNK, k=1)
+    with pytest.raises(ValueError, match="same noise"):
+        StatisticPGD.from_certificate(other, cert, 1)
     alpha_trim = dataclasses.replace(cert, method="alpha-trimming")
     with pytest.raises(ValueError, match="not supported"):
         StatisticPGD.from_certificate(sm, alpha_trim, 0)
