@@ -27,6 +27,7 @@ feasibility check, the optional realistic per-step bound) is :class:`attacks.pgd
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from functools import lru_cache
@@ -296,6 +297,17 @@ class StatisticPGD(WhitenedL2PGD):
                 f"StatisticPGD.from_certificate: the certificate was computed under {certificate.noise}"
                 f"(sigma={certificate.sigma:g}), the attack's noise is {name}(sigma={sigma:g}); the radius "
                 f"must be taken under the same noise"
+            )
+        from smoothing import describe_denoiser
+
+        have, want = (
+            describe_denoiser(getattr(predictor, "denoiser", None)),
+            getattr(certificate, "denoiser", None),
+        )
+        if json.dumps(have, sort_keys=True, default=str) != json.dumps(want, sort_keys=True, default=str):
+            raise ValueError(
+                f"StatisticPGD.from_certificate: the certificate's draws went through denoiser {want!r}, the "
+                f"predictor's through {have!r}; attack the smoothed predictor the certificate is about"
             )
         lo, hi = certificate.box(radius_index)
         opts: dict[str, Any] = {

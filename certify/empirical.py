@@ -51,6 +51,7 @@ over the certified deviation bound of the box (DESIGN 6.4), with per-radius medi
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -81,6 +82,7 @@ __all__ = [
     "REESTIMATE_FACTOR",
     "EmpiricalCheck",
     "Tightness",
+    "certificate_denoiser",
     "compare_attack",
     "radius_indices",
     "reestimate_seed",
@@ -129,11 +131,49 @@ def radius_indices(radii: Sequence[float] | np.ndarray, rho: Sequence[float] | n
     return np.where(ok, order[np.minimum(pos, r.size - 1)], -1).astype(np.int64)
 
 
+def _same_description(a: Any, b: Any) -> bool:
+    return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+
+
+def certificate_denoiser(certificate: Certificate, noise: object, denoiser: Any = None, where: str = "") -> Any:
+    """The denoiser the certificate's draws went through, for re-estimating its statistic.
+
+    ``denoiser`` given: it must match the certificate's recorded description (ValueError
+    otherwise: a re-estimate through another denoiser is a different statistic). Not given: rebuilt
+    from the description (:func:`smoothing.denoiser_from_config`); a learned denoiser without a
+    checkpoint path, or one whose rebuilt weights differ, must be passed explicitly.
+    """
+    from smoothing import bind_denoiser, denoiser_from_config, describe_denoiser
+
+    want = certificate.denoiser
+    where = where or "certificate_denoiser"
+    if denoiser is not None:
+        d = bind_denoiser(denoiser, noise)
+        if want is None or not _same_description(describe_denoiser(d), want):
+            raise ValueError(
+                f"{where}: the certificate's draws went through denoiser {want!r}, got {describe_denoiser(d)!r}"
+            )
+        return d
+    if want is None:
+        return None
+    try:
+        d = denoiser_from_config(dict(want), noise)
+    except (ValueError, KeyError, TypeError, OSError) as err:
+        raise ValueError(f"{where}: cannot rebuild the certificate's denoiser {want!r} ({err}); pass denoiser=") from None
+    if not _same_description(describe_denoiser(d), want):
+        raise ValueError(
+            f"{where}: the certificate's denoiser {want!r} cannot be rebuilt from its description "
+            f"(got {describe_denoiser(d)!r}); pass denoiser="
+        )
+    return d
+
+
 def _summaries(
     certificate: Certificate, predictor: Predictor, scenes: Scenes, noise: object, n: int, seed: int,
-    chunk_size: int | None, summaries: Tensor | None, where: str,
+    chunk_size: int | None, summaries: Tensor | None, where: str, denoiser: Any = None,
 ) -> Tensor:
-    """The re-estimation summaries [B, n, T, 2] (drawn, or ``summaries`` checked)."""
+    """The re-estimation summaries [B, n, T, 2] (drawn through the certificate's denoiser, or
+    ``summaries`` checked)."""
     params = certificate.params
     summary = params.get("summary", "mean")
     k = int(params.get("k", 20 if summary == "mean" else 1))
@@ -159,7 +199,7 @@ def _summaries(
     generator = torch.Generator().manual_seed(int(seed))
     return sample_summaries(
         predictor, scenes, noise, int(n), k=k, summary=summary, generator=generator, chunk_size=chunk_size,
-        where=where,
+        where=where, denoiser=certificate_denoiser(certificate, noise, denoiser, where),
     )  # [B, n, T, 2]
 
 
@@ -191,8 +231,12 @@ def smoothed_statistic(
     seed: int = 0,
     chunk_size: int | None = None,
     summaries: Tensor | None = None,
+    denoiser: Any = None,
 ) -> np.ndarray:
     """Re-estimate, with ``n`` fresh draws, the smoothed output the certificate is about, [B, T, 2].
+
+    The draws go through the certificate's denoiser (:func:`certificate_denoiser`; ``denoiser``
+    must match it where given).
 
     The draws are the certificate's own summaries ``z_i = S(f(x + eps_i))`` (its ``summary`` and
     ``k``), from a ``torch.Generator`` seeded with ``seed`` — or ``summaries`` [B, n, T, 2] drawn
@@ -208,7 +252,8 @@ def smoothed_statistic(
     """
     if certificate.method not in ("percentile", "bounded-mean", "alpha-trimming"):
         raise ValueError(f"smoothed_statistic: unknown certificate method {certificate.method!r}")
-    z = _summaries(certificate, predictor, scenes, noise, n, seed, chunk_size, summaries, "smoothed_statistic")
+    z = _summaries(certificate, predictor, scenes, noise, n, seed, chunk_size, summaries, "smoothed_statistic",
+                   denoiser)
     return _statistic(certificate, z)
 
 
@@ -449,6 +494,7 @@ def compare_attack(
     rule: str = "ci",
     ci_alpha: float = DEFAULT_CI_ALPHA,
     mean_interval: str = "clt",
+    denoiser: Any = None,
 ) -> EmpiricalCheck:
     """Check one attack against a certificate computed on ``clean`` with the same noise model.
 
@@ -465,6 +511,8 @@ def compare_attack(
     re-estimated statistic (:func:`statistic_interval` at ``ci_alpha``, the clipped mean's with
     ``mean_interval``) lies entirely outside the box in some coordinate; ``rule="point"`` compares
     the point estimate. Alpha-trimming always uses the point rule (its certified output is one run).
+    The draws go through the certificate's denoiser (:func:`certificate_denoiser`: rebuilt from
+    its description, or ``denoiser``, which must match it).
     """
     if rule not in CHECK_RULES:
         raise ValueError(f"compare_attack: rule must be one of {CHECK_RULES}, got {rule!r}")
@@ -510,7 +558,7 @@ def compare_attack(
     with torch.no_grad():
         z = _summaries(certificate, predictor, attacked, noise, n_re,
                        reestimate_seed(certificate) if seed is None else int(seed), chunk_size, summaries,
-                       "compare_attack")
+                       "compare_attack", denoiser)
     stat = _statistic(certificate, z)  # [B, T, 2]
     point_inside = boxes.contains(stat, 0) & covered
     low = high = None
@@ -608,6 +656,7 @@ def tightness(
     n_reestimate: int | None = None,
     seed: int | None = None,
     chunk_size: int | None = None,
+    denoiser: Any = None,
 ) -> Tightness:
     """Tightness ratio of a percentile or bounded-mean certificate against attacks, per grid radius.
 
@@ -617,7 +666,8 @@ def tightness(
     is at most ``radii[r]`` (others are left out for that scene). Each re-estimate uses
     ``n_reestimate`` draws (default ``REESTIMATE_FACTOR * n``) from a generator seeded with
     ``seed`` (default :func:`reestimate_seed`), the same seed at the clean input (common random
-    numbers). Returns a :class:`Tightness`; a ratio near 1 says the bound is what an attacker
+    numbers), through the certificate's denoiser (:func:`certificate_denoiser`). Returns a
+    :class:`Tightness`; a ratio near 1 says the bound is what an attacker
     reaches, a ratio r says the bound is at most 1 / r times too loose for these attacks.
     """
     if certificate.method not in ("percentile", "bounded-mean"):
@@ -633,11 +683,12 @@ def tightness(
     seed = reestimate_seed(certificate) if seed is None else int(seed)
     clean = clean.detach()
     clean64 = dataclasses.replace(clean, past=clean.past.double(), future=clean.future.double())
+    denoiser = certificate_denoiser(certificate, noise, denoiser, "tightness")
 
     def stat_at(past: Tensor) -> np.ndarray:
         sc = clean.with_target_past(past.to(clean.past.dtype))
         with torch.no_grad():
-            z = _summaries(certificate, predictor, sc, noise, n_re, seed, chunk_size, None, "tightness")
+            z = _summaries(certificate, predictor, sc, noise, n_re, seed, chunk_size, None, "tightness", denoiser)
         return _statistic(certificate, z)
 
     reference = stat_at(clean.target_past)

@@ -454,3 +454,32 @@ def test_tightness_leaves_out_attacks_beyond_the_radius_and_checks_input() -> No
         tightness(_certificate("alpha-trimming", scenes, [0.0]), CV, NOISE, scenes, {0: [scenes.target_past]})
     with pytest.raises(ValueError, match=r"\[B=6, H=6, 2\]"):
         tightness(cert, CV, NOISE, scenes, {1: [scenes.target_past[:, 1:]]})
+
+
+def test_the_reestimate_goes_through_the_certificates_denoiser() -> None:
+    """A perturbation in the null space of the degree-1 projection does not move the denoised
+    statistic: the re-estimate (same seed) equals the clean one only when it uses the denoiser."""
+    from certify.empirical import smoothed_statistic
+    from smoothing import Projection
+
+    scenes = _scenes(5)
+    cert = percentile_certificate(CV, scenes, NOISE, [0.0, 0.5], n=400, alpha=0.1, k=1, band="dkw",
+                                  chunk_size=CHUNK, denoiser=Projection(1))
+    assert cert.denoiser is not None
+    t = torch.arange(H, dtype=torch.float64)
+    q = (t - t.mean()) ** 2
+    basis = torch.stack([torch.ones(H, dtype=torch.float64), t], dim=1)
+    q = q - basis @ torch.linalg.lstsq(basis, q[:, None]).solution[:, 0]  # orthogonal to 1 and t
+    past = scenes.target_past.double().clone()
+    past[..., 0] += 0.12 * q / q.norm()  # whitened norm 0.48, within the grid radius 0.5
+    kw = {"seed": 3, "chunk_size": CHUNK}
+    clean = smoothed_statistic(cert, CV, scenes, NOISE, 300, **kw)
+    moved = smoothed_statistic(cert, CV, scenes.with_target_past(past.float()), NOISE, 300, **kw)
+    np.testing.assert_allclose(moved, clean, atol=1e-5)
+    plain = dataclasses.replace(cert, denoiser=None)  # the mutation: the check without the denoiser
+    assert np.abs(smoothed_statistic(plain, CV, scenes.with_target_past(past.float()), NOISE, 300, **kw)
+                  - clean).max() > 0.02
+    check = compare_attack(cert, CV, NOISE, scenes, past.float(), n_reestimate=300, chunk_size=CHUNK)
+    assert check.covered.all()
+    with pytest.raises(ValueError, match="denoiser"):
+        compare_attack(cert, CV, NOISE, scenes, past.float(), n_reestimate=300, denoiser=Projection(2))

@@ -244,7 +244,20 @@ def test_realistic_variant_stays_in_the_cone() -> None:
 def test_a_denoiser_flows_through_and_both_norms_are_reported() -> None:
     B = 8
     scenes = _scenes(B)
-    cert = _percentile(scenes)
+    cert = percentile_certificate(
+        CV,
+        scenes,
+        NOISE,
+        [0.0, 0.5],
+        n=400,
+        alpha=ALPHA,
+        k=1,
+        band="dkw",
+        chunk_size=CHUNK,
+        denoiser=Projection(1),
+    )
+    with pytest.raises(ValueError, match="denoiser"):
+        StatisticPGD.from_certificate(_smoothed(), cert, 1)  # the certificate is about the denoised smoother
     sm = _smoothed(denoiser=Projection(1))
     res = StatisticPGD.from_certificate(sm, cert, 1, steps=4, eot_draws=16, select_draws=100).run(scenes)
     assert res.whitened is not None and res.projected is not None
