@@ -13,6 +13,13 @@ settings; an existing ``--out`` is replaced only with ``--force``; ``--out -`` s
 output. ``--seed`` fixes every draw (the same seed gives a byte-identical file). The held-out split is the
 one the model was trained with: by default the data set, split and seed recorded in the
 checkpoint (``trajcert train``), overridable with ``--data``, ``--split-seed``.
+
+Your own data and model: ``--data PATH`` reads a track table, an Argoverse 2 / inD / DUT / ETH file or
+folder (format detected, or ``--format``; ``--dt``, ``--past``, ``--future``, ``--columns``, ...),
+split by group; ``--model MODULE:FACTORY`` imports and runs your Python module (an explicit opt-in).
+A model whose horizon differs from the data's future length is refused (exit status 2).
+``--denoiser projection:1`` (``kalman:cv``, ``savgol:7:2``, a learned denoiser's directory)
+certifies the denoised smoother ``S(f(D(x + eps)))``; the denoiser is part of the fingerprint.
 """
 
 from __future__ import annotations
@@ -82,36 +89,10 @@ def _nonnegative(name: str, strict: bool = False):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("model and data")
-    g.add_argument(
-        "--model",
-        required=True,
-        help="checkpoint directory (trajcert train --out DIR), or 'cv' for constant velocity",
-    )
-    g.add_argument(
-        "--data",
-        default=None,
-        help="synthetic | lgap | eth:<scene> (default: the checkpoint's, else synthetic)",
-    )
-    g.add_argument(
-        "--split-seed",
-        type=int,
-        default=None,
-        help="seed of the held-out split (and of the synthetic data); default: the checkpoint's "
-        "training seed, else 0",
-    )
-    g.add_argument(
-        "--split",
-        default="test",
-        choices=["test", "train"],
-        help="which side of the held-out split to certify (default %(default)s)",
-    )
-    g.add_argument(
-        "--max-scenes",
-        type=_positive_int("--max-scenes"),
-        default=None,
-        help="certify only the first N scenes of the split",
-    )
+    from trajcert.cli.denoiser_args import add_denoiser_argument
+    from trajcert.cli.inputs import add_input_arguments
+
+    add_input_arguments(parser, what="certify")
     g = parser.add_argument_group("certificate")
     g.add_argument(
         "--method",
@@ -126,6 +107,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="pos",
         help="pos: PositionNoise(sigma); ctrl: ControlNoise(sigma, order=2) (default %(default)s)",
     )
+    add_denoiser_argument(g)
     g.add_argument(
         "--sigma",
         type=_nonnegative("--sigma", strict=True),
@@ -258,49 +240,6 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
     return opts
 
 
-def _model_identity(name: str, model: Any) -> dict[str, Any]:
-    """The model's part of the run fingerprint: the checkpoint files' SHA-256, or the built-in's config."""
-    from trajcert.store import file_hash
-    from trajectories.training import CONFIG_FILE, MODEL_FILE
-
-    if name == "cv":
-        return {"builtin": "cv", "config": model.config()}
-    directory = Path(name)
-    return {
-        "model_sha256": file_hash(directory / MODEL_FILE),
-        "config_sha256": file_hash(directory / CONFIG_FILE),
-    }
-
-
-def _model_and_split(args: argparse.Namespace) -> tuple[Any, str, int, str]:
-    """(model in eval mode, data name, split seed, split kind) — the checkpoint's unless overridden."""
-    from trajcert.store import UsageError
-    from trajectories.predictors import ConstantVelocity
-    from trajectories.training import load_checkpoint
-
-    extra: dict[str, Any] = {}
-    model: Any
-    if args.model == "cv":
-        model = ConstantVelocity()
-    else:
-        try:
-            model, spec = load_checkpoint(args.model)
-        except ValueError as err:
-            raise UsageError(f"--model {args.model}: {err}") from None
-        extra = spec.get("extra", {}) or {}
-    data = args.data or extra.get("data") or "synthetic"
-    if args.data and extra.get("data") and args.data != extra["data"]:
-        print(
-            f"trajcert certify: note: the model was trained on {extra['data']!r}, "
-            f"certifying on {args.data!r}",
-            file=sys.stderr,
-        )
-    split_seed = args.split_seed if args.split_seed is not None else int(extra.get("seed", 0))
-    split = extra.get("split", "group") if data == extra.get("data") else "group"
-    model.eval()
-    return model, data, split_seed, split
-
-
 def run(args: argparse.Namespace) -> int:
     import warnings
 
@@ -308,9 +247,10 @@ def run(args: argparse.Namespace) -> int:
 
     from certify.certificate import CertificateWarning
     from smoothing import noise_from_name
-    from trajcert.store import UsageError, scenes_hash
+    from trajcert.cli.denoiser_args import make_denoiser
+    from trajcert.cli.inputs import load_inputs
+    from trajcert.store import UsageError
     from trajcert.studies.certify_run import certify_to_jsonl
-    from trajectories.datasets import default_data
 
     if args.resume and args.force:
         raise UsageError("--resume and --force: give one (continue the run in --out, or replace it)")
@@ -318,25 +258,13 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     options = _options(args)
-    model, data, split_seed, split = _model_and_split(args)
-    try:
-        train, test = default_data(data, seed=split_seed, split=split)  # type: ignore[arg-type]
-    except (ValueError, FileNotFoundError) as err:
-        raise UsageError(f"--data {data}: {err}") from None
-    scenes = test if args.split == "test" else train
-    identity = {
-        "model": _model_identity(args.model, model),
-        "data": {
-            "name": data,
-            "split": split,
-            "split_seed": split_seed,
-            "side": args.split,
-            "scenes_sha256": scenes_hash(scenes),
-        },
-    }
-    if args.max_scenes is not None:
-        scenes = scenes[: args.max_scenes]
+    inputs = load_inputs(args, "certify")
+    model, scenes, identity = inputs.model, inputs.scenes, inputs.identity
+    data, split_seed = inputs.data, inputs.split_seed
     noise = noise_from_name(args.noise, args.sigma)
+    denoiser = make_denoiser(args.denoiser, noise)
+    if denoiser is not None:
+        options["denoiser"] = denoiser
     n_abstain_all = n_abstain_any = count = 0
     needed: list[float] = []
     runs = certify_to_jsonl(

@@ -37,6 +37,7 @@ __all__ = [
     "METHODS",
     "certificate_method",
     "certify_to_jsonl",
+    "denoiser_identity",
     "done_scene_ids",
     "make_certificate",
     "run_fingerprint",
@@ -81,7 +82,8 @@ def make_certificate(
     ``summary``; bounded-mean ``confidence``, ``v_max``, ``k``, ``summary``; alpha-trim ``n0``
     (default ``max(10, n // 10)``), ``eps_y`` (default 1.0 m), ``trim`` (0.1), ``n_deploy`` (100),
     ``P`` (0.9), ``k``, ``summary`` — for alpha-trimming ``n`` is the estimation count n_tr and
-    ``alpha`` is beta. Every option may also be ``chunk_size``.
+    ``alpha`` is beta. Every option may also be ``chunk_size`` and ``denoiser`` (denoised smoothing:
+    a module, a spec such as ``"projection:1"``, or None).
     """
     opts = dict(options or {})
     kind = certificate_method(method)
@@ -185,23 +187,40 @@ def run_fingerprint(
     the identities of the model and the data. ``identity`` may give ``model`` (e.g. the checkpoint's
     :func:`~trajcert.store.file_hash`) and ``data`` (name, split, hash of the split); by default the
     model is identified by its class, config and state-dict hash and the data by
-    :func:`~trajcert.store.scenes_hash` of ``scenes``."""
+    :func:`~trajcert.store.scenes_hash` of ``scenes``. A denoiser in ``options`` is recorded under
+    the top-level key ``denoiser`` (:func:`denoiser_identity`); without one the key is absent, so the
+    fingerprints of runs without a denoiser are those of before denoisers existed."""
     ident = dict(identity or {})
-    return fingerprint(
-        {
-            "command": "certify",
-            "method": certificate_method(method),
-            "noise": _noise_identity(noise),
-            "n": int(n),
-            "alpha": float(alpha),
-            "seed": int(seed),
-            "seeding": "per-scene generator seed = scene_seed(seed, scene_id)",
-            "radii": [float(r) for r in radii],
-            "options": {k: _identity(v) for k, v in (options or {}).items()},
-            "model": ident.get("model") or _model_identity(predictor),
-            "data": ident.get("data") or {"scenes_sha256": scenes_hash(scenes)},
-        }
-    )
+    opts = dict(options or {})
+    denoiser = opts.pop("denoiser", None)
+    settings: dict[str, Any] = {
+        "command": "certify",
+        "method": certificate_method(method),
+        "noise": _noise_identity(noise),
+        "n": int(n),
+        "alpha": float(alpha),
+        "seed": int(seed),
+        "seeding": "per-scene generator seed = scene_seed(seed, scene_id)",
+        "radii": [float(r) for r in radii],
+        "options": {k: _identity(v) for k, v in opts.items()},
+        "model": ident.get("model") or _model_identity(predictor),
+        "data": ident.get("data") or {"scenes_sha256": scenes_hash(scenes)},
+    }
+    if denoiser is not None:  # absent without one: the fingerprints of runs without a denoiser are unchanged
+        settings["denoiser"] = denoiser_identity(denoiser, noise)
+    return fingerprint(settings)
+
+
+def denoiser_identity(denoiser: Any, noise: object = None) -> dict[str, Any] | None:
+    """A denoiser's part of a fingerprint (a module, a spec such as ``"projection:1"`` or a config
+    dict, bound to ``noise``): :func:`smoothing.describe_denoiser` without a checkpoint's path (a
+    learned denoiser is identified by its architecture and the SHA-256 of its weights)."""
+    from smoothing import bind_denoiser, describe_denoiser
+
+    description = describe_denoiser(bind_denoiser(denoiser, noise))
+    if description is None:
+        return None
+    return {k: encode(v) for k, v in description.items() if k != "path"}
 
 
 def certify_to_jsonl(
