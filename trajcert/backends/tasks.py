@@ -1,0 +1,105 @@
+"""Task functions (module level, so that Ray workers import them by name) and their shared inputs.
+
+:func:`certify_task` certifies a few scenes of a certify run. Each scene is certified alone with
+the generator seed ``scene_seed(seed, scene_id)`` (:mod:`trajcert.studies.certify_run`), so its
+certificate — and its line in the run file — does not depend on which task, worker or machine
+computed it, nor on how the scenes were grouped into tasks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = ["CertifyShared", "SceneResult", "certify_scene", "certify_task", "scene_tasks"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CertifyShared:
+    """What every certify task reads (put in the object store once): the method, the predictor,
+    the scenes (B scenes; a task names rows of them), the noise and the settings."""
+
+    method: str
+    predictor: Any
+    scenes: Any
+    noise: Any
+    radii: tuple[float, ...]
+    n: int
+    alpha: float
+    seed: int
+    options: dict[str, Any] | None
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneResult:
+    """One certified scene: its row in the run's scenes, its scene_id, its certificate (B = 1) and
+    the warnings it raised as ``(category, message)`` (re-issued by the driver)."""
+
+    row: int
+    scene_id: int
+    certificate: Any
+    warnings: tuple[tuple[type[Warning], str], ...]
+
+
+def certify_scene(shared: CertifyShared, row: int, scene_id: int, device: str = "cpu") -> SceneResult:
+    """Certify row ``row`` (scene ``scene_id``) of ``shared.scenes`` alone with the generator seed
+    ``scene_seed(shared.seed, scene_id)``; the certificate carries ``scene_id``, the run's seed and
+    the seeding rule. A ValueError (e.g. non-finite predictions) is re-raised naming the row and
+    scene_id. On ``device="cuda"`` the model and the scene are moved there first (results are then
+    not byte-identical to a CPU run)."""
+    from trajcert.studies.certify_run import make_certificate, scene_seed
+
+    predictor, scene = shared.predictor, shared.scenes[row]
+    if device != "cpu":
+        if hasattr(predictor, "to"):
+            predictor = predictor.to(device)
+        scene = scene.to(device)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            cert = make_certificate(
+                shared.method,
+                predictor,
+                scene,
+                shared.noise,
+                radii=list(shared.radii),
+                n=shared.n,
+                alpha=shared.alpha,
+                seed=scene_seed(shared.seed, scene_id),
+                options=shared.options,
+            )
+        except ValueError as err:
+            raise ValueError(f"certify: scene {row} (scene_id {scene_id}): {err}") from err
+    cert.scene_id = np.asarray([scene_id], dtype=np.int64)
+    cert.seed = int(shared.seed)  # the run's seed; the scene's generator is scene_seed(seed, id)
+    cert.params = {**cert.params, "seeding": "per-scene generator seed = scene_seed(seed, scene_id)"}
+    return SceneResult(row, scene_id, cert, tuple((w.category, str(w.message)) for w in caught))
+
+
+def certify_task(shared: CertifyShared, payload: Sequence[tuple[int, int]]) -> list[SceneResult]:
+    """Certify the ``(row, scene_id)`` pairs of one task, in order (:func:`certify_scene`)."""
+    from trajcert.backends.ray_backend import task_device
+
+    device = task_device()
+    return [certify_scene(shared, int(row), int(sid), device) for row, sid in payload]
+
+
+def scene_tasks(rows_and_ids: Sequence[tuple[int, int]], scenes_per_task: int) -> list[Any]:
+    """Tasks of ``scenes_per_task`` consecutive ``(row, scene_id)`` pairs (items: the scene ids)."""
+    from trajcert.backends.base import Task
+
+    if isinstance(scenes_per_task, bool) or not isinstance(scenes_per_task, int) or scenes_per_task < 1:
+        raise ValueError(f"--scenes-per-task: expected an integer >= 1, got {scenes_per_task!r}")
+    pairs = [(int(r), int(s)) for r, s in rows_and_ids]
+    return [
+        Task(
+            task_id=k,
+            items=tuple(s for _, s in pairs[i : i + scenes_per_task]),
+            payload=pairs[i : i + scenes_per_task],
+        )
+        for k, i in enumerate(range(0, len(pairs), scenes_per_task))
+    ]
