@@ -165,8 +165,8 @@ def a_max_from_data(scenes: Scenes, low: float = 5.0, high: float = 95.0, agents
         seq = torch.cat([scenes.past, scenes.future], dim=2).flatten(0, 1)  # [B*A, L, 2]
     seq = seq.double()
     _, v = Unicycle().headings_and_speeds(seq, scenes.dt)  # NaN where a step is missing
-    acc = torch.diff(v, dim=-1) / scenes.dt
-    acc = acc.numpy() if acc.device.type == "cpu" else acc.cpu().numpy()
+    acc_t = torch.diff(v, dim=-1) / scenes.dt
+    acc = acc_t.detach().cpu().numpy()
     finite = np.isfinite(acc)
     has = finite.any(axis=1)
     if not has.any():

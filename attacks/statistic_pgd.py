@@ -41,6 +41,7 @@ from torch import Tensor
 from attacks.checks import check_count, check_finite_positive
 from attacks.eot import is_smoothed
 from attacks.pgd import PGDOutput, WhitenedGeometry, WhitenedL2PGD, pgd
+from smoothing import describe_denoiser
 from trajectories.scene import Scenes
 
 __all__ = [
@@ -166,11 +167,10 @@ class StatisticPGD(WhitenedL2PGD):
         Maximising a maximum over coordinates is a non-concave problem whose gradient ascent
         follows whichever coordinate leads at the start. With ``targets = m`` (default 3) the attack
         first ranks the 2q coordinate-sides by their first-order reach ``e_j(x) + rho ||grad e_j||``
-        (one EOT estimate and q gradients at the clean input), then runs m targeted PGDs per scene
+        at the clean input (``e_j`` from ``rank_draws`` draws, q gradients of one EOT estimate), then runs m targeted PGDs per scene
         in one batch, each pushing one coordinate past one edge (the objective ``e_j`` of that side),
         keeping each one's best iterate; the m candidates of a scene are then scored with the same
-        draws and the best is kept. None: one PGD on the
-        joint objective ``loss``. (``loss="deviation"`` is always joint.)
+        draws and the best is kept. None: one PGD on the joint objective ``loss``. (``loss="deviation"`` is always joint.)
     rank_draws : int or None
         Draws of the exact statistic at the clean input that the ranking of the targets uses
         (default ``4 * select_draws``; the ranking is only as good as this estimate).
@@ -298,8 +298,6 @@ class StatisticPGD(WhitenedL2PGD):
                 f"(sigma={certificate.sigma:g}), the attack's noise is {name}(sigma={sigma:g}); the radius "
                 f"must be taken under the same noise"
             )
-        from smoothing import describe_denoiser
-
         have, want = (
             describe_denoiser(getattr(predictor, "denoiser", None)),
             getattr(certificate, "denoiser", None),
@@ -462,7 +460,7 @@ class StatisticPGD(WhitenedL2PGD):
 
     def _search(self, clean: Scenes, geo: WhitenedGeometry, gen: torch.Generator) -> PGDOutput:
         center = self.clean_statistic(clean)
-        common = {
+        common: dict[str, Any] = {
             "steps": self.steps,
             "step_size": self.step_size,
             "restarts": self.restarts,

@@ -405,7 +405,7 @@ class EmpiricalCheck:
             "ci_confidence": confidence,
             "expected_inside_rate": self.expected_inside_rate,
             "violations": int((cov & ~self.inside).sum()),
-            "point_violations": int((cov & ~self.point_inside).sum()),
+            "point_violations": int((cov & ~np.asarray(self.point_inside, dtype=bool)).sum()),
             "rule": self.rule,
             "ci_alpha": float(self.ci_alpha),
             "n_reestimate": int(self.n_reestimate),
@@ -482,7 +482,7 @@ def _selected_boxes(certificate: Certificate, rho: np.ndarray) -> tuple[np.ndarr
 def compare_attack(
     certificate: Certificate,
     predictor: Predictor,
-    noise: object,
+    noise: Any,
     clean: Scenes,
     attacked_past: Tensor,
     *,
@@ -531,18 +531,18 @@ def compare_attack(
         )
     if certificate.scene_id is not None and clean.scene_id is not None:
         ids = clean.scene_id.cpu().numpy()
-        bad = np.flatnonzero(ids != certificate.scene_id)
-        if bad.size:
-            b = int(bad[0])
+        mismatch = np.flatnonzero(ids != certificate.scene_id)
+        if mismatch.size:
+            b = int(mismatch[0])
             raise ValueError(
                 f"compare_attack: scene {b} has scene_id {int(ids[b])}, the certificate's scene {b} has "
                 f"scene_id {int(certificate.scene_id[b])}; pass the scenes the certificate was computed on"
             )
     _check_noise(certificate, noise)
     attacked_past = attacked_past.detach()
-    bad = ~torch.isfinite(attacked_past).flatten(1).all(dim=1)
-    if bool(bad.any()):
-        raise ValueError(f"compare_attack: attacked_past of scene {int(bad.nonzero()[0, 0])} is not finite")
+    nonfinite = ~torch.isfinite(attacked_past).flatten(1).all(dim=1)
+    if bool(nonfinite.any()):
+        raise ValueError(f"compare_attack: attacked_past of scene {int(nonfinite.nonzero()[0, 0])} is not finite")
     clean = clean.detach()
     clean64 = dataclasses.replace(clean, past=clean.past.double(), future=clean.future.double())
     rho = noise.whitened_norm(clean64, attacked_past.double()).detach().cpu().double().numpy()  # [B]
@@ -649,7 +649,7 @@ class Tightness:
 def tightness(
     certificate: Certificate,
     predictor: Predictor,
-    noise: object,
+    noise: Any,
     clean: Scenes,
     attacks: dict[int, Sequence[Tensor]],
     *,
