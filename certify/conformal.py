@@ -440,6 +440,7 @@ class RobustConformal:
         self.weights_: np.ndarray | None = None
         self.m = 0
         self.n_dropped = 0
+        self.calibration_certificate: Certificate | None = None
 
     def _certificate(self, scenes: Scenes, radii: Sequence[float] | np.ndarray, seed: int) -> Certificate:
         return percentile_certificate(self.predictor, scenes, self.noise, radii, self.n, self.alpha_c,
@@ -451,6 +452,7 @@ class RobustConformal:
             check_disjoint(scenes, held_out_from)
         self.predictor = predictor
         cert0 = self._certificate(scenes, [0.0], self.seed)
+        self.calibration_certificate = cert0  # its centres: the smoothed medians (split conformal reuses them)
         y = _future(scenes.target_future, cert0.B, cert0.T, "RobustConformal.fit")
         self.weights_ = step_weights(self.weights, cert0.T, scenes.dt)
         lo, hi = cert0.box(0)

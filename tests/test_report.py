@@ -19,7 +19,7 @@ from trajectories.scene import Scenes
 
 NS = "{http://www.w3.org/1999/xhtml}"
 MALICIOUS = "name = \"</pre><script>alert('x')</script><img src=https://evil.example/x.png>\" # & <b>"
-SECTIONS = ("configuration", "gate", "summary", "figures", "worst-scenes", "versions")
+SECTIONS = ("findings", "gate", "summary", "figures", "worst-scenes", "glossary", "configuration", "versions")
 
 
 def _scenes(B: int = 3, H: int = 8, T: int = 6) -> Scenes:
@@ -82,6 +82,9 @@ def _render(parts, tmp_path, **overrides):
             {"title": "scene 0 <worst>", "figure": figs["scene"], "details": {"ade": float(err[0])}}
         ],
         captions={"scene": "a scene <with> tube", "from_file": "loaded from a PNG file"},
+        findings=["Smoothing is worse than no smoothing <here>.", "The proxy is no better than chance."],
+        glossary={"rho": "a whitened radius", "<term>": "escaped & shown"},
+        extra_configs={"model <training> config": '{"epochs": 8}'},
         seed=123,
         date="2024-01-02T03:04:05+00:00",
     )
@@ -140,10 +143,10 @@ def test_gate_table_and_tables(parts, rendered):
     rows = gate.findall(f".//{NS}tbody/{NS}tr")
     assert len(rows) == 2
     cells = [[("".join(td.itertext()), td.get("class")) for td in row] for row in rows]
-    assert cells[0][0][0] == "certified_ade_at_rho_0.5" and cells[0][1][0] == "<="
-    assert cells[0][2][0] == "2" and cells[0][3][0] == "1.25"
-    assert cells[0][4] == ("PASS", "pass") and cells[1][4] == ("FAIL", "fail")
-    assert cells[1][5][0] == "share of scenes without a certificate <b>"
+    assert cells[0][0][0] == "certified_ade_at_rho_0.5"
+    assert cells[0][1] == ("measured 1.25, required <= 2: PASS", "pass")
+    assert cells[1][1] == ("measured 0.4, required <= 0.1: FAIL", "fail")
+    assert cells[1][2][0] == "share of scenes without a certificate <b>"
     # overall verdict
     verdict = [s for s in tree.iter(f"{NS}span") if "verdict" in (s.get("class") or "")]
     assert len(verdict) == 1 and verdict[0].text.startswith("FAIL") and "fail" in verdict[0].get("class")
@@ -212,3 +215,21 @@ def test_software_versions_and_figure_helpers(parts, tmp_path):
     with pytest.raises(ValueError, match="captions for unknown figures"):
         report.render_report({}, {}, captions={"nope": "x"})
     assert isinstance(fig, Figure)
+
+
+def test_verdict_and_findings_come_first_configuration_last(rendered):
+    tree = html5lib.HTMLParser(strict=True, namespaceHTMLElements=True).parse(rendered)
+    order = [el.get("id") for el in tree.iter(f"{NS}section")]
+    assert order == list(SECTIONS)
+    body = tree.find(f".//{NS}body")
+    seen = [el for el in body.iter() if el.get("id") in ("findings", "configuration")
+            or "verdict" in (el.get("class") or "")]
+    assert [el.get("id") or "verdict" for el in seen] == ["findings", "verdict", "configuration"]
+    items = ["".join(li.itertext()) for li in tree.find(f".//{NS}section[@id='findings']").iter(f"{NS}li")]
+    assert items == ["Smoothing is worse than no smoothing <here>.", "The proxy is no better than chance."]
+    glossary = tree.find(f".//{NS}section[@id='glossary']")
+    assert [dt.text for dt in glossary.iter(f"{NS}dt")] == ["rho", "<term>"]
+    assert [dd.text for dd in glossary.iter(f"{NS}dd")] == ["a whitened radius", "escaped & shown"]
+    config = tree.find(f".//{NS}section[@id='configuration']")
+    assert [h.text for h in config.iter(f"{NS}h3")] == ["model <training> config"]
+    assert [pre.text for pre in config.iter(f"{NS}pre")][1] == '{"epochs": 8}'

@@ -6,11 +6,13 @@ base64 PNG ``data:`` URI and no script, stylesheet, font or image fetched from a
 names, table cells, captions) is HTML-escaped, so a config value such as ``<script>`` shows as
 text. Sections, each with a stable ``id``:
 
-``configuration``  the exact configuration used, verbatim
-``gate``           the deployment gate: name, comparison, threshold, measured value, PASS/FAIL
+``findings``       the verdict and the findings in plain words (first: what a reader needs)
+``gate``           the deployment gate, one row per threshold: "measured 3.26, required <= 1: FAIL"
 ``summary``        the headline numbers (key -> value) and the summary tables
 ``figures``        the figures with captions
 ``worst-scenes``   the worst scenes, each with its details and scene plot
+``glossary``       every term the report uses, explained
+``configuration``  the configuration actually used, verbatim (at the end: it is reference material)
 ``versions``       the software versions (:func:`software_versions`)
 
 and a footer with the date and the seed (pass ``date`` explicitly for a byte-identical report).
@@ -32,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from matplotlib.figure import Figure
+
+from trajcert.report.findings import gate_row_text
 
 __all__ = [
     "GATE_KEYS",
@@ -68,6 +72,9 @@ td.num { text-align: right; font-variant-numeric: tabular-nums; }
 figure { margin: 1em 0 2em 0; }
 figure img { max-width: 100%; height: auto; border: 1px solid #ddd; }
 figcaption { font-size: 90%; color: #444; margin-top: .3em; }
+ul.findings li { margin-bottom: .4em; }
+dl.glossary dt { font-weight: bold; margin-top: .4em; }
+dl.glossary dd { margin-left: 1.5em; }
 footer { margin-top: 3em; border-top: 1px solid #bbb; padding-top: .5em; font-size: 85%; color: #555; }
 """.strip()
 
@@ -206,6 +213,14 @@ def _kv_table(mapping: Mapping[str, Any]) -> str:
     return f"<table>\n<tbody>\n{body}\n</tbody>\n</table>"
 
 
+def _number(x: Any) -> float:
+    """A gate value as a float (NaN where it is not a number)."""
+    try:
+        return float(_plain(x))
+    except (TypeError, ValueError):
+        return math.nan
+
+
 def _gate_entry(item: Any, i: int) -> dict[str, Any]:
     if isinstance(item, Mapping):
         missing = [k for k in GATE_KEYS if k not in item]
@@ -233,6 +248,50 @@ def software_versions() -> dict[str, str]:
     return out
 
 
+# ---------------------------------------------------------------------------------- sections
+def _findings_section(gates: list[dict[str, Any]], findings: Sequence[str]) -> list[str]:
+    out = ['<section id="findings">', "<h2>Verdict and findings</h2>"]
+    if gates:
+        ok = all(g["passed"] for g in gates)
+        n_fail = sum(not g["passed"] for g in gates)
+        verdict = "PASS" if ok else f"FAIL ({n_fail} of {len(gates)} thresholds)"
+        out.append(f'<p>Deployment gate: <span class="verdict {"pass" if ok else "fail"}">{_e(verdict)}</span></p>')
+    if findings:
+        out += ['<ul class="findings">', *(f"<li>{_e(sentence)}</li>" for sentence in findings), "</ul>"]
+    elif not gates:
+        out.append("<p><em>No verdict and no findings given.</em></p>")
+    return [*out, "</section>"]
+
+
+def _gate_section(gates: list[dict[str, Any]]) -> list[str]:
+    out = ['<section id="gate">', "<h2>Deployment gate</h2>"]
+    if not gates:
+        return [*out, "<p><em>No thresholds configured.</em></p>", "</section>"]
+    out += ["<table>", "<thead><tr><th>threshold</th><th>result</th><th>description</th></tr></thead>", "<tbody>"]
+    for g in gates:
+        cls = "pass" if g["passed"] else "fail"
+        text = gate_row_text(_number(g["value"]), str(g["comparison"]), _number(g["threshold"]), g["passed"])
+        out.append(f'<tr><td>{_e(g["name"])}</td><td class="{cls}">{_e(text)}</td><td>{_e(g["description"])}</td></tr>')
+    return [*out, "</tbody>", "</table>", "</section>"]
+
+
+def _glossary_section(glossary: Mapping[str, str] | None) -> list[str]:
+    out = ['<section id="glossary">', "<h2>Glossary</h2>"]
+    if glossary:
+        out += ['<dl class="glossary">', *(f"<dt>{_e(t)}</dt><dd>{_e(d)}</dd>" for t, d in glossary.items()), "</dl>"]
+    else:
+        out.append("<p><em>No glossary given.</em></p>")
+    return [*out, "</section>"]
+
+
+def _config_section(config_text: str, extra_configs: Mapping[str, str] | None) -> list[str]:
+    out = ['<section id="configuration">', "<h2>Configuration</h2>", "<p>The exact configuration of this run:</p>",
+           f'<pre class="config">{_e(config_text) if config_text else "(none given)"}</pre>']
+    for name, text in (extra_configs or {}).items():
+        out += [f"<h3>{_e(name)}</h3>", f'<pre class="config">{_e(text)}</pre>']
+    return [*out, "</section>"]
+
+
 # ---------------------------------------------------------------------------------- document
 def render_report(
     summary: Mapping[str, Any],
@@ -247,6 +306,9 @@ def render_report(
     captions: Mapping[str, str] | None = None,
     seed: int | None = None,
     date: str | _dt.datetime | None = None,
+    findings: Sequence[str] = (),
+    glossary: Mapping[str, str] | None = None,
+    extra_configs: Mapping[str, str] | None = None,
 ) -> str:
     """One self-contained HTML5 document (a ``str``); see the module docstring for its sections.
 
@@ -265,6 +327,10 @@ def render_report(
     captions : figure name -> caption (default: the name).
     seed : the audit's seed, stated in the footer.
     date : shown in the footer; default now (UTC, ISO 8601). Fix it to make the output reproducible.
+    findings : plain-words sentences (e.g. :mod:`trajcert.report.findings`), listed right after the verdict.
+    glossary : term -> definition, shown as a definition list.
+    extra_configs : title -> text of further configurations actually used (e.g. a loaded model's own
+        training configuration), shown verbatim after ``config_text``.
     """
     if not isinstance(summary, Mapping):
         raise ValueError(f"report: summary: expected a dict of key -> value, got {type(summary).__name__}")
@@ -295,47 +361,20 @@ def render_report(
     add("</head>")
     add("<body>")
     add(f"<h1>{_e(title)}</h1>")
-    if gates:
-        ok = all(g["passed"] for g in gates)
-        n_fail = sum(not g["passed"] for g in gates)
-        verdict = "PASS" if ok else f"FAIL ({n_fail} of {len(gates)} thresholds)"
-        add(f'<p>Deployment gate: <span class="verdict {"pass" if ok else "fail"}">{_e(verdict)}</span></p>')
     sections = [
-        ("configuration", "Configuration"),
+        ("findings", "Verdict and findings"),
         ("gate", "Deployment gate"),
         ("summary", "Summary"),
         ("figures", "Figures"),
         ("worst-scenes", "Worst scenes"),
+        ("glossary", "Glossary"),
+        ("configuration", "Configuration"),
         ("versions", "Software versions"),
     ]
     add("<nav>" + "".join(f'<a href="#{sid}">{_e(name)}</a>' for sid, name in sections) + "</nav>")
 
-    add('<section id="configuration">')
-    add("<h2>Configuration</h2>")
-    add("<p>The exact configuration of this run:</p>")
-    add(f'<pre class="config">{_e(config_text) if config_text else "(none given)"}</pre>')
-    add("</section>")
-
-    add('<section id="gate">')
-    add("<h2>Deployment gate</h2>")
-    if gates:
-        add("<table>")
-        add(
-            "<thead><tr><th>threshold</th><th>comparison</th><th>threshold value</th>"
-            "<th>measured value</th><th>verdict</th><th>description</th></tr></thead>"
-        )
-        add("<tbody>")
-        for g in gates:
-            cls, word = ("pass", "PASS") if g["passed"] else ("fail", "FAIL")
-            add(
-                f"<tr><td>{_e(g['name'])}</td><td>{_e(g['comparison'])}</td>{_cell(g['threshold'])}"
-                f'{_cell(g["value"])}<td class="{cls}">{word}</td><td>{_e(g["description"])}</td></tr>'
-            )
-        add("</tbody>")
-        add("</table>")
-    else:
-        add("<p><em>No thresholds configured.</em></p>")
-    add("</section>")
+    parts += _findings_section(gates, findings)
+    parts += _gate_section(gates)
 
     add('<section id="summary">')
     add("<h2>Summary</h2>")
@@ -379,6 +418,9 @@ def render_report(
             add("</figure>")
         add("</div>")
     add("</section>")
+
+    parts += _glossary_section(glossary)
+    parts += _config_section(config_text, extra_configs)
 
     add('<section id="versions">')
     add("<h2>Software versions</h2>")

@@ -1,0 +1,269 @@
+"""What the audit derives from its measurements for a planner and a safety engineer (issue 12).
+
+Pure functions of the audit's records (:mod:`trajcert.studies.audit_records`) and, where a model
+is needed, of explicitly passed predictors and scenes:
+
+* :func:`worst_attack_comparison` — per scene the worst ADE over the transfer and adaptive attacks
+  at one d_max (the smoothed model), paired against the unsmoothed model under its own attack at
+  the same d_max: mean paired difference and its standard error over scenes;
+* :func:`strongest_attack` — the attack whose re-estimated ADE comes closest to the certified ADE
+  bound (median ratio over the scenes its whitened norm is covered on): the certificate's tightness;
+* :func:`collision_summary` — ABD / FBD and the certified collision status against the ego's
+  recorded future (:func:`certify.tubes.collision_status`), rates per radius;
+* :func:`conformal_split` / :func:`calibrate_conformal` / :func:`conformal_summary` — split
+  conformal regions and the robust tube (:mod:`certify.conformal`) calibrated on held-out scenes
+  of other groups than the audited ones, and their coverage of the true future clean and under
+  each attack within the radius grid;
+* :func:`proxy_evaluation` — the variance proxy evaluated with :func:`certify.uncertainty.evaluate_proxy`
+  on at least 100 smoothing draws per scene, clean against the adaptive attack.
+
+Coverage standard errors are binomial at the stated level, ``sqrt(L (1 - L) / n)``: the spread a
+coverage share of n scenes has when the guarantee holds with equality.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from certify.certificate import Certificate
+from trajcert.studies.audit_records import AuditData, SettingRecord
+from trajectories.scene import Scenes
+
+__all__ = [
+    "ConformalCalibration",
+    "PairedComparison",
+    "StrongestAttack",
+    "calibrate_conformal",
+    "collision_summary",
+    "conformal_split",
+    "conformal_summary",
+    "coverage_se",
+    "ego_future",
+    "proxy_evaluation",
+    "strongest_attack",
+    "worst_attack_comparison",
+]
+
+
+# ------------------------------------------------------------------------------ smoothing vs none
+@dataclass(frozen=True)
+class PairedComparison:
+    """Worst-of-attacks ADE with smoothing against without, paired over scenes (metres).
+
+    ``diff = mean(worst_smoothed - none)`` over the ``n`` scenes where both are finite, ``se`` its
+    standard error (std / sqrt(n), ddof = 1; NaN for n < 2); ``excess_low = diff - 2 se``: the
+    smallest excess the data allow at about 97.7% one-sided confidence (the default gate requires
+    it <= 0, i.e. no evidence that smoothing is worse)."""
+
+    setting: str
+    d_max: float
+    attacks: tuple[str, ...]
+    mean_smoothed: float
+    mean_none: float
+    diff: float
+    se: float
+    n: int
+
+    @property
+    def excess_low(self) -> float:
+        return self.diff - 2.0 * self.se if math.isfinite(self.se) else math.nan
+
+
+def worst_attack_comparison(data: AuditData, setting: str, d_max: float) -> PairedComparison:
+    """Per scene the worst (largest) ADE of ``setting`` over its transfer and adaptive attacks at
+    ``d_max``, against the unsmoothed base model under its own control-action attack at ``d_max``."""
+    s = data.settings[setting]
+    d = float(d_max)
+    if d not in data.base_transfer:
+        raise ValueError(f"worst_attack_comparison: no attack at d_max={d:g}; the audit has "
+                         f"{sorted(data.base_transfer)}")
+    attacks = [s.attack("transfer", d), s.attack("adaptive", d)]
+    stacked = np.stack([a.ade for a in attacks])  # [2, B]
+    finite = np.isfinite(stacked).all(axis=0) & np.isfinite(data.base_transfer[d])
+    worst = stacked.max(axis=0)[finite]
+    none = data.base_transfer[d][finite]
+    diff = worst - none
+    n = int(diff.size)
+    se = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+    return PairedComparison(setting=setting, d_max=d, attacks=tuple(a.label for a in attacks),
+                            mean_smoothed=float(worst.mean()) if n else math.nan,
+                            mean_none=float(none.mean()) if n else math.nan,
+                            diff=float(diff.mean()) if n else math.nan, se=se, n=n)
+
+
+# ------------------------------------------------------------------------------ tightness
+@dataclass(frozen=True)
+class StrongestAttack:
+    """The attack closest to the certified ADE bound: ``median_ratio`` of empirical ADE to the
+    certified ADE bound at the covering radius over its ``n_covered`` covered scenes."""
+
+    label: str
+    median_ratio: float
+    median_empirical: float
+    median_certified: float
+    n_covered: int
+    n_scenes: int
+
+
+def strongest_attack(s: SettingRecord) -> StrongestAttack:
+    """The attack of ``s`` with the largest median empirical / certified ADE ratio (NaN fields when no
+    attack is covered by the radius grid on any scene)."""
+    best: StrongestAttack | None = None
+    n_scenes = int(s.clean_ade.size)
+    for a in s.attacks.values():
+        c = a.check
+        ok = c.covered & np.isfinite(c.certified_ade) & (c.certified_ade > 0) & np.isfinite(c.empirical_ade)
+        if not ok.any():
+            continue
+        ratio = float(np.median(c.empirical_ade[ok] / c.certified_ade[ok]))
+        if best is None or ratio > best.median_ratio:
+            best = StrongestAttack(a.label, ratio, float(np.median(c.empirical_ade[ok])),
+                                   float(np.median(c.certified_ade[ok])), int(ok.sum()), n_scenes)
+    return best or StrongestAttack("none", math.nan, math.nan, math.nan, 0, n_scenes)
+
+
+# ------------------------------------------------------------------------------ tubes
+def ego_future(scenes: Scenes) -> np.ndarray:
+    """The ego's recorded future [B, T, 2] (metres; NaN where missing)."""
+    if scenes.ego is None:
+        raise ValueError("ego_future: the scenes name no ego agent (Scenes.ego is None); pass a plan instead")
+    fut = scenes.future.detach().double().cpu().numpy()  # [B, A, T, 2]
+    idx = torch.as_tensor(scenes.ego).reshape(-1).expand(scenes.B).cpu().numpy()
+    return fut[np.arange(scenes.B), idx]
+
+
+def collision_summary(certificate: Certificate, ego: np.ndarray, r_ego: float, r_tar: float) -> dict[str, Any]:
+    """Tube sizes and certified collision status against the ego's future ``ego`` [B, T, 2].
+
+    Returns ``{"status": [B, R] strings, "rates": certify.tubes.collision_rates(...) keyed by rho,
+    "abd_median": [R], "fbd_median": [R]}`` (metres; medians over scenes, inf where most abstain).
+    """
+    from certify.tubes import box_sizes, collision_rates, collision_status
+
+    status = collision_status(certificate, ego, r_ego, r_tar)
+    abd, fbd = box_sizes(certificate)
+    return {"status": status, "rates": collision_rates(status, certificate.radii),
+            "abd_median": np.median(abd, axis=0), "fbd_median": np.median(fbd, axis=0)}
+
+
+# ------------------------------------------------------------------------------ conformal
+def conformal_split(test: Scenes, seed: int) -> tuple[Scenes, Scenes]:
+    """``(calibration, rest)`` of the held-out scenes: a quarter of their groups (at least one) for
+    calibration when there are at least two groups (no group on both sides), else a seeded split of
+    the scenes in halves (all of them held out from training: ETH/UCY's one test file)."""
+    from certify.conformal import calibration_split
+
+    groups = None if test.group_id is None else np.unique(test.group_id.cpu().numpy())
+    if groups is not None and groups.size >= 2:
+        return calibration_split(test, by="group", seed=seed)
+    return calibration_split(test, by="scene", seed=seed)
+
+
+@dataclass
+class ConformalCalibration:
+    """The fitted clean split-conformal quantile ``tau`` and robust ``tau_robust`` of one setting,
+    with the step weights ``weights`` [T] (``t dt``), on ``m`` calibration scenes."""
+
+    alpha: float
+    alpha_c: float
+    tau: float
+    tau_robust: float
+    weights: np.ndarray
+    m: int
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    robust_scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def level(self) -> float:
+        return 1.0 - self.alpha - 2.0 * self.alpha_c
+
+
+def calibrate_conformal(model: Any, noise: Any, calibration: Scenes, *, alpha: float, alpha_c: float, n: int,
+                        k: int, band: str, seed: int) -> ConformalCalibration:
+    """Calibrate split conformal (around the smoothed median: the percentile certificate's centre at
+    radius 0) and the robust tube (:class:`certify.conformal.RobustConformal`) on ``calibration``.
+
+    The percentile certificates use ``n`` draws of ``k``-sample means at level ``alpha_c`` with the
+    ``band``, the same estimator as the audit's certificates, so that the audited scenes' centres
+    and boxes are exchangeable with the calibration scenes'."""
+    from certify.conformal import RobustConformal, SplitConformal
+
+    rc = RobustConformal(noise, n, alpha, alpha_c, "time", summary="mean", band=band, k=k, seed=seed)  # type: ignore[arg-type]
+    rc.fit(model, calibration)
+    cert0 = rc.calibration_certificate
+    assert cert0 is not None  # set by fit
+    sc = SplitConformal(alpha).fit_predictions(cert0.center, calibration.target_future, calibration.dt)
+    assert rc.weights_ is not None and rc.scores is not None and sc.scores is not None
+    return ConformalCalibration(alpha=alpha, alpha_c=alpha_c, tau=sc.tau, tau_robust=rc.tau,
+                                weights=rc.weights_.copy(), m=rc.m, scores=sc.scores.copy(),
+                                robust_scores=rc.scores.copy())
+
+
+def coverage_se(level: float, n: int) -> float:
+    """Binomial standard error of a coverage share of n scenes at the stated level (NaN for n = 0)."""
+    return math.sqrt(level * (1.0 - level) / n) if n > 0 else math.nan
+
+
+def _robust_tube(cal: ConformalCalibration, certificate: Certificate) -> Any:
+    from certify.conformal import RobustTube
+
+    return RobustTube(certificate, cal.tau_robust, cal.weights, cal.alpha, cal.alpha_c, cal.robust_scores)
+
+
+def conformal_summary(cal: ConformalCalibration, clean: Certificate, future: np.ndarray,
+                      attacked: dict[str, tuple[Certificate, np.ndarray]]) -> dict[str, Any]:
+    """Coverage of the true ``future`` [B, T, 2] by the clean split-conformal region (centred on the
+    clean certificate's centre) and by the robust tube under each attack.
+
+    ``attacked[label] = (percentile certificate at the attacked inputs [B, R], radius_index [B])``
+    with the grid radius covering each scene's ``||delta||_w`` (-1: beyond the grid, left out).
+    Returns ``{"clean": (coverage, s.e., n), "robust": {label: (coverage, s.e., n)},
+    "clean_mean_radius": m, "robust_mean_radius": m}`` (s.e. binomial at the stated level)."""
+    from certify.conformal import ConformalRegion
+
+    region = ConformalRegion(clean.center, cal.tau * cal.weights, cal.alpha)
+    covered = region.covers(future)
+    n = int(covered.size)
+    out: dict[str, Any] = {"clean": (float(covered.mean()) if n else math.nan, coverage_se(1 - cal.alpha, n), n),
+                           "robust": {}, "clean_mean_radius": float(np.mean(region.radii))}
+    sizes = []
+    for label, (cert, idx) in attacked.items():
+        tube = _robust_tube(cal, cert)
+        cov = tube.covers(future)  # [B, R]
+        ok = idx >= 0
+        hit = cov[np.flatnonzero(ok), idx[ok]]
+        m = int(ok.sum())
+        out["robust"][label] = (float(hit.mean()) if m else math.nan, coverage_se(cal.level, m), m)
+        if m:
+            sizes.append(tube.sizes()["mean_radius"][np.flatnonzero(ok), idx[ok]])
+    finite = np.concatenate(sizes) if sizes else np.zeros(0)
+    finite = finite[np.isfinite(finite)]
+    out["robust_mean_radius"] = float(np.mean(finite)) if finite.size else math.nan
+    return out
+
+
+# ------------------------------------------------------------------------------ variance proxy
+def proxy_evaluation(smoothed: Any, clean: Scenes, attacked_past: np.ndarray, *, n_draws: int, k: int,
+                     seed: int) -> Any:
+    """:func:`certify.uncertainty.evaluate_proxy` on ``n_draws`` smoothing draws (>= 100) of the clean
+    scenes and of the same scenes with the attacked target pasts [B, H, 2]; None for fewer than 3
+    scenes (no rank correlation is defined)."""
+    from certify.uncertainty import evaluate_proxy
+    from trajcert.seeds import generator
+    from trajectories.metrics import ade
+
+    if clean.B < 3:
+        return None
+    attacked = clean.with_target_past(torch.as_tensor(attacked_past, dtype=clean.past.dtype))
+    with torch.no_grad():
+        dc = smoothed.draws(clean, n=n_draws, k=k, generator=generator(seed))  # [B, n, k, T, 2]
+        da = smoothed.draws(attacked, n=n_draws, k=k, generator=generator(seed))
+    truth = clean.target_future
+    err_c = ade(dc.mean(dim=(1, 2))[:, None], truth).double().numpy()
+    err_a = ade(da.mean(dim=(1, 2))[:, None], truth).double().numpy()
+    return evaluate_proxy(dc, da, truth, err_c, err_a, seed=seed)
