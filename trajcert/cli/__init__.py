@@ -37,6 +37,7 @@ COMMANDS: dict[str, str] = {
     "train": "train a base predictor (optionally with smoothing noise) and evaluate it on the held-out split",
     "experiment": "run the seed study's experiment grid (smoothing x sigma x applied x d_max)",
     "certify": "compute per-scene certificates and write them as JSON lines",
+    "attack": "attack each scene (control-action, PGD, statistic PGD) and write the perturbations as JSON lines",
     "audit": "audit a model before deployment: attacks, certificates, gate verdicts, HTML report",
     "study": "run a configured study (the certified L-GAP study: certificates against attacks)",
     "data": "inspect data: what a file or folder would load (scenes, agents, dt, speeds, gaps, types)",

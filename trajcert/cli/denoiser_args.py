@@ -19,7 +19,13 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-__all__ = ["DENOISER_HELP", "add_denoiser_argument", "denoiser_identity", "make_denoiser", "parse_denoiser_spec"]
+__all__ = [
+    "DENOISER_HELP",
+    "add_denoiser_argument",
+    "denoiser_identity",
+    "make_denoiser",
+    "parse_denoiser_spec",
+]
 
 DENOISER_HELP = (
     "denoiser between the smoothing noise and the model (denoised smoothing): none (default), "

@@ -1,0 +1,266 @@
+"""Every per-scene entry point takes the user's data (``--data PATH``), model (``--model MODULE:FACTORY``)
+and denoiser (``--denoiser``), records them in the output's fingerprint, and refuses a model whose
+horizon differs from the data's.
+
+The data is a CSV track table written here from known constant-velocity tracks (under other column
+names, mapped with ``--columns``); the user's model is a constant-velocity module in a Python file
+written here (imported through ``--model MODULE:FACTORY``), so every loaded window can be checked
+through the model: it predicts these tracks exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from certify import read_jsonl
+from trajcert.cli import main
+
+DT, PAST, FUTURE = 0.1, 8, 6
+LOADING = [
+    "--dt",
+    str(DT),
+    "--past",
+    str(PAST),
+    "--future",
+    str(FUTURE),
+    "--stride",
+    "10",
+    "--columns",
+    "track=id,time=t,x=px,y=py",
+]
+USER_MODULE = "trajcert_test_user_models"
+
+USER_CODE = '''
+import torch
+
+
+class UserCV(torch.nn.Module):
+    """Constant velocity written by a user: pasts [B, H, 2] -> futures [B, T, 2]."""
+
+    def __init__(self, horizon):
+        super().__init__()
+        self.horizon = int(horizon)
+
+    def forward(self, past):
+        v = past[:, -1] - past[:, -2]
+        steps = torch.arange(1, self.horizon + 1, dtype=past.dtype, device=past.device)
+        return past[:, -1:, :] + steps[None, :, None] * v[:, None, :]
+
+
+def make(horizon):
+    return UserCV(horizon)
+
+
+def make_short():
+    return UserCV(3)
+'''
+
+
+def write_tracks(path: Path, n_tracks: int = 6, steps: int = 40) -> Path:
+    """A CSV of ``n_tracks`` constant-velocity tracks (columns id, t, px, py), ``steps`` rows each at DT."""
+    rows = ["id,t,px,py"]
+    for i in range(n_tracks):
+        x0, y0, vx, vy = 10.0 * i, 3.0 * i, 1.0 + 0.2 * i, 0.5 - 0.1 * i
+        for s in range(steps):
+            t = s * DT
+            rows.append(f"{i},{t:.3f},{x0 + vx * t:.6f},{y0 + vy * t:.6f}")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+@pytest.fixture
+def tracks(tmp_path: Path) -> Path:
+    return write_tracks(tmp_path / "tracks.csv")
+
+
+@pytest.fixture
+def user_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    """``MODULE`` of a user's model file on sys.path (removed again after the test)."""
+    folder = tmp_path / "usercode"
+    folder.mkdir()
+    (folder / f"{USER_MODULE}.py").write_text(USER_CODE)
+    monkeypatch.syspath_prepend(str(folder))
+    monkeypatch.delitem(sys.modules, USER_MODULE, raising=False)
+    return USER_MODULE
+
+
+def _loaded_test_split(tracks: Path):
+    """The held-out side of the CSV, loaded and split as the commands do (split seed 0)."""
+    import argparse
+
+    from trajcert.cli.data_args import add_data_arguments, scenes_from_args
+
+    parser = argparse.ArgumentParser()
+    add_data_arguments(parser)
+    return scenes_from_args(parser.parse_args(["--data", str(tracks), *LOADING]), seed=0)[1]
+
+
+def _header(path: Path) -> dict:
+    return json.loads(path.read_text().splitlines()[0])["fingerprint"]
+
+
+def _certify(out: Path, data: Path, model: str, *extra: str) -> int:
+    return main(
+        [
+            "certify",
+            "--model",
+            model,
+            "--data",
+            str(data),
+            *LOADING,
+            "--n",
+            "60",
+            "--radii",
+            "0",
+            "0.5",
+            "--sigma",
+            "0.05",
+            "--max-scenes",
+            "2",
+            "--quiet",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
+
+
+def _attack(out: Path, data: Path, model: str, *extra: str) -> int:
+    return main(
+        [
+            "attack",
+            "--model",
+            model,
+            "--data",
+            str(data),
+            *LOADING,
+            "--attack",
+            "control-action",
+            "--d-max",
+            "0.2",
+            "--iterations",
+            "3",
+            "--k",
+            "2",
+            "--eval-k",
+            "2",
+            "--max-scenes",
+            "2",
+            "--quiet",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
+
+
+ENTRY_POINTS = {"certify": _certify, "attack": _attack}
+
+
+@pytest.mark.parametrize("command", sorted(ENTRY_POINTS))
+def test_user_data_and_user_model_run_and_are_in_the_fingerprint(
+    command: str, tmp_path: Path, tracks: Path, user_model: str
+) -> None:
+    out = tmp_path / f"{command}.jsonl"
+    assert ENTRY_POINTS[command](out, tracks, f"{user_model}:make") == 0
+    fp = _header(out)
+    assert fp["data"]["name"] == str(tracks) and fp["data"]["format"] == "tracks"
+    assert fp["data"]["loading"]["past"] == PAST and fp["data"]["loading"]["future"] == FUTURE
+    assert fp["data"]["loading"]["columns"] == {"track": "id", "time": "t", "x": "px", "y": "py"}
+    assert fp["model"]["factory"] == f"{user_model}:make" and len(fp["model"]["config"]) >= 0
+    assert "denoiser" not in fp  # no denoiser: no key (the fingerprints of older runs are unchanged)
+    lines = [json.loads(x) for x in out.read_text().splitlines()[1:]]
+    assert len(lines) == 2
+    if command == "attack":
+        # the user's constant-velocity model predicts the loaded constant-velocity windows exactly,
+        # so the windows are the tracks written above (in scene-local coordinates)
+        assert all(r["ade_before"] < 1e-3 for r in lines)
+        assert all(r["ade_after"] > r["ade_before"] for r in lines)
+        assert all(len(r["perturbed_past"]) == PAST for r in lines)
+    else:
+        cert = read_jsonl(out)
+        assert cert.lower.shape == (2, 2, FUTURE, 2)
+        # the smoothed statistic of the user's constant velocity on exact constant-velocity tracks is
+        # centred on the true future of the windows loaded here in the same way (sigma 5 cm)
+        test = _loaded_test_split(tracks)
+        rows = [test.scene_id.tolist().index(i) for i in cert.scene_id.tolist()]
+        truth = test.target_future[rows].double().numpy()
+        # step t + 1 ahead: x_H + e_H + (t + 1)(v + e_H - e_{H-1}), std sigma sqrt((t + 2)^2 + (t + 1)^2); the
+        # sample median of 60 draws has standard error sqrt(pi / 2) std / sqrt(60): allow 4 of them
+        t = np.arange(FUTURE)[None, :, None]
+        se = 0.05 * np.sqrt((t + 2.0) ** 2 + (t + 1.0) ** 2) * np.sqrt(np.pi / 2) / np.sqrt(60)
+        assert np.all(np.abs(cert.center - truth) < 4 * se)
+        assert np.abs(cert.center - truth).max() > 0  # smoothed: not the clean prediction itself
+
+
+@pytest.mark.parametrize("command", sorted(ENTRY_POINTS))
+def test_denoiser_is_in_the_fingerprint_and_resume_with_another_is_refused(
+    command: str, tmp_path: Path, tracks: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / f"{command}.jsonl"
+    extra = ["--smoothing", "pos", "--sigma", "0.05", "--n", "4"] if command == "attack" else []
+    assert ENTRY_POINTS[command](out, tracks, "cv", *extra, "--denoiser", "projection:1") == 0
+    assert _header(out)["denoiser"] == {"name": "projection", "degree": 1}
+    if command == "certify":
+        assert read_jsonl(out).denoiser == {"name": "projection", "degree": 1}
+    else:
+        recs = [json.loads(x) for x in out.read_text().splitlines()[1:]]
+        # a linear denoiser under position noise: the projected norm, never above the plain whitened norm
+        assert all(0 <= r["projected_norm"] <= r["whitened_norm"] + 1e-9 for r in recs)
+    before = out.read_bytes()
+    capsys.readouterr()
+    assert ENTRY_POINTS[command](out, tracks, "cv", *extra, "--denoiser", "projection:2", "--resume") == 2
+    err = capsys.readouterr().err
+    assert "other settings" in err and "denoiser.degree: 1 -> 2" in err
+    assert ENTRY_POINTS[command](out, tracks, "cv", *extra, "--resume") == 2
+    assert "denoiser" in capsys.readouterr().err  # no denoiser now: the key differs
+    assert out.read_bytes() == before
+
+
+@pytest.mark.parametrize("command", sorted(ENTRY_POINTS))
+def test_a_model_with_another_horizon_is_refused_naming_both(
+    command: str, tmp_path: Path, tracks: Path, user_model: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / f"{command}.jsonl"
+    assert ENTRY_POINTS[command](out, tracks, f"{user_model}:make_short") == 2
+    err = capsys.readouterr().err
+    assert f"predicts 3 future steps but the data has T={FUTURE}" in err and "Traceback" not in err
+    assert not out.exists()
+    # a checkpoint of a built-in model trained for another horizon, on the built-in data
+    from trajectories.predictors import ConstantVelocity
+    from trajectories.training import save_checkpoint
+
+    ckpt = save_checkpoint(ConstantVelocity(horizon=5), tmp_path / "ckpt", extra={"data": "synthetic"})
+    run = ["--model", str(ckpt), "--max-scenes", "1", "--quiet", "--out", str(out)]
+    args = ["--attack", "control-action", "--d-max", "0.2"] if command == "attack" else ["--n", "20"]
+    assert main([command, *run, *args]) == 2
+    assert "predicts 5 future steps but the data has T=12" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", sorted(ENTRY_POINTS))
+def test_bad_denoiser_and_unknown_model_are_usage_errors(
+    command: str, tmp_path: Path, tracks: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / f"{command}.jsonl"
+    with pytest.raises(SystemExit) as exc:
+        ENTRY_POINTS[command](out, tracks, "cv", "--denoiser", "projection:x")
+    assert exc.value.code == 2 and "bad denoiser 'projection:x'" in capsys.readouterr().err
+    assert ENTRY_POINTS[command](out, tracks, "nomodule_here_xyz:make") == 2
+    assert "cannot import module 'nomodule_here_xyz'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_help_says_that_module_factory_runs_user_code(capsys: pytest.CaptureFixture[str]) -> None:
+    for command in ENTRY_POINTS:
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert (
+            "RUNS ITS CODE" in text and "--denoiser" in text and "--data PATH" in text and "--columns" in text
+        )
