@@ -75,6 +75,14 @@ def _fn_name(fn: TaskFn) -> tuple[str, str]:
     return module, name
 
 
+def _default_node_ip(address: str | None) -> str | None:
+    """127.0.0.1 for a Ray started here or a cluster on this machine's loopback; else Ray's choice."""
+    if address is None:
+        return "127.0.0.1"
+    host = address.split("://")[-1].rsplit(":", 1)[0]
+    return "127.0.0.1" if host in ("127.0.0.1", "localhost") else None
+
+
 class RayBackend:
     """Tasks on Ray: a local Ray (``address=None``: started here with ``num_cpus`` CPUs, on
     127.0.0.1) or an existing cluster (``address="HOST:PORT"`` or ``"auto"``).
@@ -112,9 +120,7 @@ class RayBackend:
         self.num_cpus = num_cpus
         self.cpus_per_task = float(cpus_per_task)
         self.gpus_per_task = gpus_per_task
-        self.node_ip_address = (
-            node_ip_address if node_ip_address is not None else ("127.0.0.1" if address is None else None)
-        )
+        self.node_ip_address = node_ip_address if node_ip_address is not None else _default_node_ip(address)
         self.init_kwargs = dict(init_kwargs or {})
         self._started = False
 
@@ -124,7 +130,8 @@ class RayBackend:
 
         if not ray.is_initialized():
             os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-            kwargs: dict[str, Any] = {"address": self.address, "ignore_reinit_error": True}
+            # "local": always a new Ray here (never one found in /tmp/ray or RAY_ADDRESS)
+            kwargs: dict[str, Any] = {"address": self.address or "local", "ignore_reinit_error": True}
             if self.address is None:
                 kwargs.update(num_cpus=self.num_cpus, include_dashboard=False)
             if self.node_ip_address is not None:

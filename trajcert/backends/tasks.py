@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CertifyShared", "SceneResult", "certify_scene", "certify_task", "scene_tasks"]
+__all__ = ["CertifyShared", "SceneResult", "certify_scene", "certify_task", "probe_task", "scene_tasks"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,3 +103,22 @@ def scene_tasks(rows_and_ids: Sequence[tuple[int, int]], scenes_per_task: int) -
         )
         for k, i in enumerate(range(0, len(pairs), scenes_per_task))
     ]
+
+
+def probe_task(shared: Any, payload: Any) -> dict[str, Any]:
+    """What a worker sees (a diagnostic task): torch's thread count, ``OMP_WAIT_POLICY``, the
+    task's device, the process id, and ``payload`` echoed back."""
+    import os
+
+    import torch
+
+    from trajcert.backends.ray_backend import task_device
+
+    return {
+        "threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "device": task_device(),
+        "pid": os.getpid(),
+        "payload": payload,
+        "shared": shared,
+    }

@@ -1,0 +1,178 @@
+"""The Ray backend end to end: a local Ray (``ray.init(num_cpus=2)``) and a two-node cluster of two
+``ray start`` processes on 127.0.0.1 (one CPU each), certifying 16 scenes byte-identically to the
+serial backend; a worker node killed mid-run loses no scene; a killed driver resumes to the same bytes.
+
+Marked ``ray``: they start Ray only inside a loopback-only network namespace (``.ci/run``:
+``unshare -n sh -c 'ip link set lo up; python -m pytest -q -m ray'``) and skip anywhere else
+(tests/ray_cluster.py). Token authentication stays on, with a throwaway token (``RAY_AUTH_MODE=token``).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from ray_cluster import loopback_reason, ray_env, start_cluster
+
+REASON = loopback_reason()
+pytestmark = [pytest.mark.ray, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
+
+ray = pytest.importorskip("ray", reason='Ray is not installed (pip install -e ".[ray]")')
+
+from smoothing import noise_from_name  # noqa: E402
+from trajcert.backends import RayBackend, Task, TaskFailure, raise_failures  # noqa: E402
+from trajcert.backends.tasks import CertifyShared, certify_task, probe_task, scene_tasks  # noqa: E402
+from trajcert.studies.certify_run import certify_to_jsonl  # noqa: E402
+from trajectories.datasets import default_data  # noqa: E402
+from trajectories.predictors import ConstantVelocity  # noqa: E402
+
+N_SCENES, N = 16, 20000  # ~0.4 s per scene: long enough to kill a node or the driver mid-run
+KW = dict(radii=[0.0, 0.5], n=N, alpha=0.05, seed=7, progress=False, identity={"model": {"builtin": "cv"}})
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _scenes():
+    return default_data("synthetic", seed=0)[1][:N_SCENES]
+
+
+def _certify(out: Path, backend=None, **extra):
+    noise = noise_from_name("pos", 0.25)
+    return list(
+        certify_to_jsonl(
+            "percentile", ConstantVelocity(), _scenes(), noise, out, backend=backend, **{**KW, **extra}
+        )
+    )
+
+
+@pytest.fixture(scope="module")
+def serial_bytes(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    out = tmp_path_factory.mktemp("serial") / "serial.jsonl"
+    _certify(out)
+    return out.read_bytes()
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory: pytest.TempPathFactory):
+    with start_cluster(tmp_path_factory.mktemp("cluster")) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def on_cluster(cluster):
+    backend = RayBackend(address=cluster.address)
+    assert backend.node_ip_address == "127.0.0.1"
+    backend.slots()  # connects
+    cluster.wait_cpus(ray, 2)
+    yield backend
+    backend.close()
+
+
+def test_local_ray_is_byte_identical_puts_the_model_once_and_bounds_the_work(
+    serial_bytes: bytes, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ray_env()
+    puts, waits = [], []
+    real_put, real_wait = ray.put, ray.wait
+    monkeypatch.setattr(
+        ray, "put", lambda value, **kw: puts.append(type(value).__name__) or real_put(value, **kw)
+    )
+    monkeypatch.setattr(ray, "wait", lambda refs, **kw: waits.append(len(refs)) or real_wait(refs, **kw))
+    with RayBackend(num_cpus=2) as backend:
+        out = tmp_path / "local.jsonl"
+        certs = _certify(out, backend, scenes_per_task=3, max_in_flight=2)
+        assert len(certs) == N_SCENES and out.read_bytes() == serial_bytes
+        assert puts == ["CertifyShared"]  # the model, scenes and settings: once for all 6 tasks
+        assert waits and max(waits) <= 2  # never more than max_in_flight unfinished
+        probes = list(
+            backend.map_tasks(
+                probe_task, [Task(i, (i,), i) for i in range(6)], shared="s", ordered=True, max_in_flight=3
+            )
+        )
+    assert [tid for tid, _ in probes] == list(range(6))  # ordered=True: in task order
+    for _, p in probes:
+        assert p["threads"] == 1 and p["omp_wait_policy"] == "PASSIVE" and p["device"] == "cpu"
+        assert p["shared"] == "s" and p["pid"] != os.getpid()
+    assert not ray.is_initialized()  # the backend shut down the Ray it started
+
+
+def test_two_node_cluster_is_byte_identical(
+    serial_bytes: bytes, on_cluster: RayBackend, tmp_path: Path
+) -> None:
+    nodes = [n for n in ray.nodes() if n["Alive"]]
+    assert len(nodes) == 2 and all(n["NodeManagerAddress"] == "127.0.0.1" for n in nodes)
+    out = tmp_path / "cluster.jsonl"
+    _certify(out, on_cluster, scenes_per_task=2)
+    assert out.read_bytes() == serial_bytes
+
+
+def test_a_failing_task_is_reported_with_its_scene_ids_and_the_rest_kept(on_cluster: RayBackend) -> None:
+    scenes = _scenes()
+    ids = [int(i) for i in scenes.scene_id.tolist()]
+    shared = CertifyShared(
+        "percentile", ConstantVelocity(), scenes, noise_from_name("pos", 0.25), (0.0,), 50, 0.05, 7, None
+    )
+    tasks = scene_tasks([(0, ids[0]), (1, ids[1]), (99, 12345)], 2)  # row 99 does not exist
+    results = dict(on_cluster.map_tasks(certify_task, tasks, shared=shared, retries=1))
+    assert [r.scene_id for r in results[0]] == ids[:2]
+    failure = results[1]
+    assert isinstance(failure, TaskFailure) and failure.items == (12345,) and failure.attempts == 1
+    assert failure.error_type == "IndexError"  # raised by the task itself: reported, not retried
+    with pytest.raises(RuntimeError, match=r"covering 1 item\(s\) \(12345\)"):
+        raise_failures([failure], "certify")
+
+
+DRIVER = """
+import sys
+sys.path.insert(0, {tests!r})
+import torch
+torch.set_num_threads(1)
+from test_ray import _certify
+from trajcert.backends import RayBackend
+_certify(__import__("pathlib").Path(sys.argv[1]), RayBackend(address=sys.argv[2]), scenes_per_task=1)
+"""
+
+
+def test_a_killed_driver_resumes_to_the_same_bytes(
+    serial_bytes: bytes, cluster, on_cluster: RayBackend, tmp_path: Path
+) -> None:
+    out = tmp_path / "driver.jsonl"
+    script = tmp_path / "driver.py"
+    script.write_text(DRIVER.format(tests=str(REPO / "tests")))
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(out), cluster.address], cwd=REPO, env={**os.environ, **cluster.env}
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if out.exists() and len(out.read_bytes().splitlines()) >= 1 + 4:  # header + 4 scenes
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the driver finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    lines = out.read_bytes().splitlines()
+    assert 5 <= len(lines) < 1 + N_SCENES  # interrupted part-way
+    certs = _certify(out, on_cluster, resume=True, scenes_per_task=3)
+    assert 0 < len(certs) <= N_SCENES - 4  # only the missing scenes were certified again
+    assert out.read_bytes() == serial_bytes
+
+
+def test_killing_a_worker_node_mid_run_loses_no_scene(
+    serial_bytes: bytes, cluster, on_cluster: RayBackend, tmp_path: Path
+) -> None:
+    killed: list[int] = []
+
+    def kill_once(scene_id: int, cert) -> None:
+        if not killed:  # both nodes busy, more tasks queued: kill the worker node now
+            killed.append(scene_id)
+            cluster.kill_worker()
+
+    out = tmp_path / "killed.jsonl"
+    certs = _certify(out, on_cluster, scenes_per_task=1, on_scene=kill_once, retries=3)
+    assert killed and len(certs) == N_SCENES
+    assert cluster.nodes[1].poll() is not None  # the worker node is gone: its tasks ran on the head
+    assert out.read_bytes() == serial_bytes
