@@ -264,3 +264,33 @@ def test_help_says_that_module_factory_runs_user_code(capsys: pytest.CaptureFixt
         assert (
             "RUNS ITS CODE" in text and "--denoiser" in text and "--data PATH" in text and "--columns" in text
         )
+
+
+def test_a_learned_denoiser_is_identified_by_its_weights_not_its_path(tmp_path: Path, tracks: Path) -> None:
+    import shutil
+
+    import torch
+
+    from smoothing import LearnedDenoiser
+
+    torch.manual_seed(0)
+    denoiser = LearnedDenoiser(H=PAST, dt=DT, hidden=8, layers=1)
+    with torch.no_grad():  # not the identity: the last layer starts at zero
+        for p in denoiser.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    denoiser.save(tmp_path / "den")
+    shutil.copytree(tmp_path / "den", tmp_path / "moved")
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    assert _certify(a, tracks, "cv", "--denoiser", str(tmp_path / "den")) == 0
+    fp = _header(a)["denoiser"]
+    assert fp["name"] == "learned" and fp["weights_sha256"] == denoiser.weights_sha256() and "path" not in fp
+    assert _certify(b, tracks, "cv", "--denoiser", str(tmp_path / "moved")) == 0
+    assert _header(a) == _header(b)  # the same weights elsewhere: the same run
+    before = a.read_bytes()
+    assert _certify(a, tracks, "cv", "--denoiser", str(tmp_path / "moved"), "--resume") == 0
+    assert a.read_bytes() == before  # continued (nothing left to do), not refused
+    records = read_jsonl(a)
+    assert records.denoiser["weights_sha256"] == denoiser.weights_sha256()
+    denoiser.net[0].bias.data += 0.1
+    denoiser.save(tmp_path / "other")
+    assert _certify(a, tracks, "cv", "--denoiser", str(tmp_path / "other"), "--resume") == 2
