@@ -23,6 +23,7 @@ from typing import Any
 
 from trajcert.cli.data_args import _is_builtin, add_data_arguments, loading_options, scenes_from_args
 from trajcert.cli.model_args import add_model_argument, load_model, parse_factory
+from trajcert.studies.inputs import model_identity
 
 __all__ = ["Inputs", "add_input_arguments", "load_inputs", "model_identity"]
 
@@ -101,32 +102,6 @@ def _checkpoint_extra(spec: str) -> dict[str, Any]:
         return {}  # load_model names the problem
     extra = config.get("extra") if isinstance(config, dict) else None
     return extra if isinstance(extra, dict) else {}
-
-
-def model_identity(spec: str, model: Any, weights: str | Path | None = None) -> dict[str, Any]:
-    """The model's part of a run fingerprint: a checkpoint's files' SHA-256, a built-in model's config,
-    or a ``MODULE:FACTORY`` model's spec, class, config and the SHA-256 of its parameters (and of
-    ``--weights``)."""
-    from trajcert.store import array_hash, encode, file_hash
-    from trajectories.training import CONFIG_FILE, MODEL_FILE
-
-    path = Path(spec)
-    if path.is_dir():
-        return {"model_sha256": file_hash(path / MODEL_FILE), "config_sha256": file_hash(path / CONFIG_FILE)}
-    if parse_factory(spec) is None:
-        return {"builtin": spec, "config": encode(model.config())}
-    out: dict[str, Any] = {"factory": spec, "class": type(model).__name__}
-    config = getattr(model, "config", None)
-    if callable(config):
-        try:
-            out["config"] = encode(config())
-        except TypeError:
-            out["config"] = repr(sorted(config()))
-    items = sorted(model.state_dict().items()) if hasattr(model, "state_dict") else []
-    out["state_sha256"] = array_hash(*[v for _, v in items]) if items else None
-    if weights is not None:
-        out["weights_sha256"] = file_hash(weights)
-    return out
 
 
 def _check_model_spec(spec: str) -> None:

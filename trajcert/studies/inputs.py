@@ -1,0 +1,117 @@
+"""The user's data, model and denoiser as configured studies name them (experiment grid, audit).
+
+* :func:`is_builtin_data` / :func:`load_data_source`: a data set by built-in name (``synthetic``,
+  ``lgap``, ``eth:<scene>``: :func:`trajectories.datasets.default_data`) or by path (a file or
+  folder in any format of :func:`trajectories.datasets.load_path`, with its loading options),
+  split by group into ``(train, test)``;
+* :func:`model_identity`: a model's part of a run fingerprint (a checkpoint's file hashes, a
+  built-in's config, a ``MODULE:FACTORY`` model's spec, config and parameter hash);
+* :func:`denoiser_tag`: a short, path-safe tag of a ``--denoiser`` spec for cache folders and
+  setting names; :func:`check_denoiser_spec`: a spec's syntax, checked at config time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+__all__ = ["check_denoiser_spec", "denoiser_tag", "is_builtin_data", "load_data_source", "model_identity"]
+
+
+def is_builtin_data(name: str) -> bool:
+    """True for ``synthetic``, ``lgap`` and ``eth:<scene>`` unless a file or folder of that name exists."""
+    builtin = name in ("synthetic", "lgap") or (name.startswith("eth:") and len(name) > 4)
+    return builtin and not Path(name).exists()
+
+
+def load_data_source(
+    name: str,
+    *,
+    seed: int = 0,
+    split: str = "group",
+    loading: Mapping[str, Any] | None = None,
+    n_synthetic: int | None = None,
+    n_test: int | None = None,
+) -> tuple[Any, Any]:
+    """``(train, test)`` Scenes of a built-in data set or of a path.
+
+    A built-in name goes to :func:`trajectories.datasets.default_data` (``loading`` must then be
+    empty); a path to :func:`trajectories.datasets.load_path` with ``loading`` (``format``, ``dt``,
+    ``past``, ``future``, ``columns``, ...), then :func:`trajectories.datasets.split_by_group`
+    (``n_test`` groups held out, default a quarter, drawn with ``seed``); ``split="none"`` gives the
+    same scenes twice. ValueError / FileNotFoundError naming the data for anything else.
+    """
+    from trajectories.datasets import default_data, load_path, split_by_group
+
+    opts = {k: v for k, v in dict(loading or {}).items() if v is not None}
+    if is_builtin_data(name):
+        if opts:
+            raise ValueError(
+                f"data {name!r}: loading options {sorted(opts)} apply to files, not to built-in data sets"
+            )
+        kwargs: dict[str, Any] = {} if n_synthetic is None else {"n_synthetic": n_synthetic}
+        return default_data(name, seed=seed, split=split, **kwargs)  # type: ignore[arg-type]
+    fmt = opts.pop("format", None)
+    scenes = load_path(name, format=None if fmt in (None, "auto") else fmt, **opts)
+    if split == "none":
+        return scenes, scenes
+    groups = scenes.group_id.unique() if scenes.group_id is not None else []
+    if len(groups) < 2:
+        raise ValueError(
+            f"data {name}: {len(groups)} group(s); a held-out split needs at least 2 (group by track, or more "
+            "recordings)"
+        )
+    return split_by_group(scenes, n_test=n_test, seed=seed)
+
+
+def model_identity(spec: str, model: Any, weights: str | Path | None = None) -> dict[str, Any]:
+    """The model's part of a run fingerprint: a checkpoint's files' SHA-256 (``model_sha256``,
+    ``config_sha256``), a built-in model's config, or a ``MODULE:FACTORY`` model's spec, class,
+    config and the SHA-256 of its parameters (and of ``weights``)."""
+    from trajcert.store import array_hash, encode, file_hash
+    from trajectories.training import CONFIG_FILE, MODEL_FILE
+
+    path = Path(spec)
+    if path.is_dir():
+        return {"model_sha256": file_hash(path / MODEL_FILE), "config_sha256": file_hash(path / CONFIG_FILE)}
+    if ":" not in spec:
+        return {"builtin": spec, "config": encode(model.config())}
+    out: dict[str, Any] = {"factory": spec, "class": type(model).__name__}
+    config = getattr(model, "config", None)
+    if callable(config):
+        try:
+            out["config"] = encode(config())
+        except TypeError:
+            out["config"] = repr(sorted(config()))
+    items = sorted(model.state_dict().items()) if hasattr(model, "state_dict") else []
+    out["state_sha256"] = array_hash(*[v for _, v in items]) if items else None
+    if weights is not None:
+        out["weights_sha256"] = file_hash(weights)
+    return out
+
+
+def check_denoiser_spec(spec: str, where: str = "denoiser") -> str:
+    """``spec`` if :func:`smoothing.denoiser_from_spec` accepts it, else ValueError naming ``where``."""
+    from smoothing import denoiser_from_spec
+
+    if not isinstance(spec, str):
+        raise ValueError(f"{where}: expected a denoiser spec string such as 'projection:1', got {spec!r}")
+    try:
+        denoiser_from_spec(spec)
+    except (ValueError, OSError) as err:
+        raise ValueError(f"{where}: {str(err).replace('denoiser_from_spec: ', '')}") from None
+    return spec.strip()
+
+
+def denoiser_tag(spec: str | None) -> str:
+    """``"none"``, ``"projection1"``, ``"kalman-cv"``, ``"savgol-7-2"``; a learned denoiser's path:
+    ``"learned-<8 hex digits of its path>"`` (folder- and table-safe)."""
+    if spec is None or spec.strip().lower() == "none":
+        return "none"
+    text = spec.strip()
+    head = text.split(":")[0].lower()
+    if head in ("projection", "kalman", "savgol"):
+        return "-".join(p for p in text.lower().split(":") if p).replace("projection-", "projection")
+    return "learned-" + hashlib.sha256(text.encode()).hexdigest()[:8]
