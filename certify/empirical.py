@@ -429,6 +429,7 @@ class EmpiricalCheck:
                 "radius_index": int(self.radius_index[b]),
                 "covered": bool(self.covered[b]),
                 "inside": bool(self.inside[b]),
+                "point_inside": bool(np.asarray(self.point_inside)[b]),
                 "empirical_ade": float(self.empirical_ade[b]),
                 "certified_ade": float(self.certified_ade[b]),
             }
