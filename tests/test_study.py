@@ -92,6 +92,7 @@ def test_the_builtin_config_is_the_schema_default_and_round_trips(tmp_path: Path
     ("[certificate]\nn = 20.5\n", "certificate.n"),
     ("[attack]\ntransfer_iterations = 0\n", "attack.transfer_iterations"),
     ("[attak]\nd_max = [1.0]\n", "'attak'"),
+    ('study = "nope"\n', "config key 'study': expected one of"),
 ])
 def test_bad_study_configs_are_refused_naming_the_key(text: str, key: str, tmp_path: Path,
                                                       capsys: pytest.CaptureFixture) -> None:

@@ -2,54 +2,84 @@
 
     trajcert study --config lgap-certified --out runs/lgap-certified --figure docs/figures/lgap_certified_ade.png
 
-``--config``: a built-in study (``trajcert/configs/study/``: lgap-certified) or a TOML file merged
-key by key onto the study's defaults. See :mod:`trajcert.studies.certified` for the stages and the
-files written to ``--out``.
+``--config``: a built-in study (``trajcert/configs/study/<name>.toml``) or a TOML file; its ``study``
+key names the kind of study (:data:`STUDIES`; default ``certified``), whose schema the file is merged
+onto key by key. See :mod:`trajcert.studies.certified` for the certified study's stages and files.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import inspect
 import sys
+from typing import Any
 
 HELP = "run a configured study (the certified L-GAP study: certificates against attacks)"
+
+#: the config's ``study`` key -> (module, config loader, runner); a runner takes
+#: ``(cfg, out, *, resume, force, progress, log)`` and returns an outcome with ``out_dir``
+STUDIES: dict[str, tuple[str, str, str]] = {
+    "certified": ("trajcert.studies.certified", "load_study_config", "run_certified_study"),
+    "denoised": ("trajcert.studies.denoised", "load_denoised_config", "run_denoised_study"),
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, metavar="NAME|FILE.toml",
-                        help="a built-in study (lgap-certified) or a TOML file merged onto its defaults")
+                        help="a built-in study (lgap-certified, ...) or a TOML file merged onto its defaults")
     parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/<config name>)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out (only with the same settings; missing: start fresh)")
     parser.add_argument("--force", action="store_true", help="replace the run in --out (only the files it wrote)")
     parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
-    parser.add_argument("--checkpoint", default=None, metavar="DIR", help="override model.checkpoint")
+    parser.add_argument("--checkpoint", default=None, metavar="DIR",
+                        help="override model.checkpoint (the certified study)")
     parser.add_argument("--figure", default=None, metavar="PATH.png",
                         help="where the figure goes (default report.figure, relative to --out)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
 
 
-def run(args: argparse.Namespace) -> int:
-    from trajcert.studies.certified import run_certified_study, study_from_name
+def study_kind(source: str) -> str:
+    """The ``study`` key of a study config (``certified`` when absent); ConfigError for an unknown kind."""
+    from trajcert import config
 
-    overrides: dict = {}
+    kind = config.read_toml(source, "study").get("study", "certified")
+    if kind not in STUDIES:
+        raise config.ConfigError(f"config key 'study': expected one of {sorted(STUDIES)}, got {kind!r}")
+    return str(kind)
+
+
+def run(args: argparse.Namespace) -> int:
+    kind = study_kind(args.config)  # ConfigError (a ValueError): exit status 2
+    module_name, load_name, run_name = STUDIES[kind]
+    module = importlib.import_module(module_name)
+    overrides: dict[str, Any] = {}
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.checkpoint is not None:
         overrides["model.checkpoint"] = args.checkpoint
-    cfg = study_from_name(args.config, overrides)  # ConfigError (a ValueError): exit status 2
+    cfg = getattr(module, load_name)(args.config, overrides)
     if args.threads is not None:
         if args.threads < 1:
             raise ValueError(f"--threads: expected an integer >= 1, got {args.threads}")
         import torch
 
         torch.set_num_threads(args.threads)
+    runner = getattr(module, run_name)
+    kwargs: dict[str, Any] = {"resume": args.resume, "force": args.force, "progress": not args.quiet,
+                              "log": (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))}
+    if args.figure is not None:
+        if "figure" not in inspect.signature(runner).parameters:
+            raise ValueError(f"--figure: the {kind} study sets its figure in the config (report.figure)")
+        kwargs["figure"] = args.figure
     out = args.out if args.out is not None else f"runs/{cfg['name']}"
-    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    outcome = run_certified_study(cfg, out, resume=args.resume, force=args.force, figure=args.figure,
-                                  progress=not args.quiet, log=log)
-    done = ", ".join(f"{k} {v}" for k, v in outcome.computed.items())
-    print(f"wrote {outcome.out_dir}/results.json, checks.csv, table.md and {outcome.figure} "
-          f"in {outcome.results['timings']['total_s']} s (computed: {done})")
+    outcome = runner(cfg, out, **kwargs)
+    computed = getattr(outcome, "computed", None)
+    done = f" (computed: {', '.join(f'{k} {v}' for k, v in computed.items())})" if computed else ""
+    seconds = getattr(outcome, "results", {}).get("timings", {}).get("total_s")
+    figure = getattr(outcome, "figure", None)
+    print(f"wrote {outcome.out_dir}" + (f" and {figure}" if figure else "")
+          + (f" in {seconds} s" if seconds is not None else "") + done)
     return 0

@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from trajcert import config
-from trajcert.config import ConfigError, Float, Int, List, Str, Table
+from trajcert.config import Float, Int, List, Str, Table
 from trajcert.seeds import derive_seed, generator
 
 __all__ = [
@@ -652,11 +652,3 @@ def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: 
                 render_figure(cfg, certs, cert_ade, checks, desc, tmp)
     return StudyOutcome(out_dir=Path(out_dir), results=results, figure=target, computed=counts["computed"],
                         resumed=counts["resumed"])
-
-
-def study_from_name(source: str | Path, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The resolved config of ``--config`` for ``trajcert study`` (the study kind from its ``study`` key)."""
-    cfg = load_study_config(source, overrides)
-    if cfg["study"] != "certified":  # pragma: no cover - the schema allows only "certified" today
-        raise ConfigError(f"config key 'study': unknown study {cfg['study']!r}")
-    return cfg
