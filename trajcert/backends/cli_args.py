@@ -1,0 +1,71 @@
+"""The command-line options that pick a backend: ``--backend serial|ray``, ``--address ADDR`` and
+``--scenes-per-task K`` (or ``--cells-per-task``), shared by the commands that run tasks."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from trajcert.backends import BACKENDS, Backend, make_backend
+
+__all__ = ["add_backend_arguments", "backend_from_args", "per_task"]
+
+
+def _positive(name: str):
+    def parse(value: str) -> int:
+        try:
+            v = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {value!r}") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {value!r}")
+        return v
+
+    return parse
+
+
+def add_backend_arguments(parser: Any, unit: str = "scenes") -> None:
+    """Add ``--backend``, ``--address`` and ``--<unit>-per-task`` to ``parser`` (or an argument group)."""
+    parser.add_argument(
+        "--backend",
+        choices=list(BACKENDS),
+        default=None,
+        help="where the tasks run: serial (this process) or ray (a local Ray, or the cluster at "
+        '--address; needs pip install -e ".[ray]"); the same output either way (default serial)',
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        metavar="ADDR",
+        help="the Ray cluster's address (HOST:PORT, or auto on a cluster node); default: start a local "
+        "Ray on this machine's CPUs (docs/scale-out.md)",
+    )
+    parser.add_argument(
+        f"--{unit}-per-task",
+        dest="per_task",
+        type=_positive(f"--{unit}-per-task"),
+        default=None,
+        help=f"{unit} per task (default 1); changes the grouping of the work, never a result",
+    )
+
+
+def backend_from_args(args: argparse.Namespace, config: dict[str, Any] | None = None) -> Backend:
+    """The backend the options ask for (a config's ``backend`` / ``address`` keys where the command
+    line gives none); ``--threads N`` makes each Ray task reserve N CPUs (and use N torch threads).
+    :class:`trajcert.store.UsageError` for ``ray`` without Ray installed, or an address without ray."""
+    cfg = config or {}
+    name = getattr(args, "backend", None) or cfg.get("backend") or "serial"
+    address = getattr(args, "address", None) or cfg.get("address") or None
+    options: dict[str, Any] = {}
+    threads = getattr(args, "threads", None)
+    if name == "ray" and threads:
+        options["cpus_per_task"] = float(threads)
+    return make_backend(name, address, **options)
+
+
+def per_task(
+    args: argparse.Namespace, config: dict[str, Any] | None = None, key: str = "scenes_per_task"
+) -> int:
+    """``--<unit>-per-task``, else the config's ``key``, else 1."""
+    value = getattr(args, "per_task", None) or (config or {}).get(key) or 1
+    return int(value)
