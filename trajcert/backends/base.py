@@ -92,6 +92,10 @@ class Backend(Protocol):
 
     def close(self) -> None: ...
 
+    def __enter__(self) -> Backend: ...
+
+    def __exit__(self, *exc: object) -> None: ...
+
 
 def split_tasks(
     items: Sequence[Any], size: int, payload: Callable[[list[Any]], Any] | None = None

@@ -43,6 +43,7 @@ def add_backend_arguments(parser: Any, unit: str = "scenes") -> None:
     parser.add_argument(
         f"--{unit}-per-task",
         dest="per_task",
+        metavar="K",
         type=_positive(f"--{unit}-per-task"),
         default=None,
         help=f"{unit} per task (default 1); changes the grouping of the work, never a result",

@@ -13,13 +13,16 @@ __all__ = ["SerialBackend"]
 class SerialBackend:
     """Runs ``fn(shared, payload)`` for each task in order, in this process and its torch threads.
 
-    An exception raised by a task (other than KeyboardInterrupt / SystemExit) is reported as a
-    :class:`TaskFailure` (with the exception) and the remaining tasks still run; there are no
-    workers to lose, so ``retries`` and ``max_in_flight`` have nothing to bound. Results always
-    come in task order.
+    ``fail_fast`` (default, today's behaviour): an exception raised by a task propagates at once
+    (work already yielded is kept). ``fail_fast=False``: it is reported as a :class:`TaskFailure`
+    (with the exception) and the remaining tasks still run, as on Ray. There are no workers to
+    lose, so ``retries`` and ``max_in_flight`` have nothing to bound. Results come in task order.
     """
 
     name = "serial"
+
+    def __init__(self, fail_fast: bool = True) -> None:
+        self.fail_fast = fail_fast
 
     def map_tasks(
         self,
@@ -42,6 +45,8 @@ class SerialBackend:
                 try:
                     result: Any = fn(shared, task.payload)
                 except Exception as err:  # reported with the task's items; the rest still run
+                    if self.fail_fast:
+                        raise
                     failed += 1
                     result = TaskFailure(task.task_id, task.items, type(err).__name__, str(err), 1, err)
                 bar.update(1)

@@ -15,7 +15,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CertifyShared", "SceneResult", "certify_scene", "certify_task", "probe_task", "scene_tasks"]
+__all__ = [
+    "AuditShared",
+    "CertifyShared",
+    "SceneResult",
+    "audit_chunk_task",
+    "certify_scene",
+    "certify_task",
+    "probe_task",
+    "scene_tasks",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,3 +131,27 @@ def probe_task(shared: Any, payload: Any) -> dict[str, Any]:
         "payload": payload,
         "shared": shared,
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class AuditShared:
+    """What every audit task reads: the model, the audited scenes, the validated config and the
+    chunk size (scenes per chunk; ``report.chunk_scenes``)."""
+
+    model: Any
+    scenes: Any
+    config: dict[str, Any]
+    chunk_scenes: int
+
+
+def audit_chunk_task(shared: AuditShared, payload: Sequence[int]) -> list[dict[str, Any]]:
+    """The chunk records of the audit chunks ``payload`` (chunk indices), in order: attacks and
+    certificates of scenes ``[i * chunk_scenes, (i + 1) * chunk_scenes)``, every random stream
+    seeded from the run's seed and the chunk's first scene id (:mod:`trajcert.studies.audit`)."""
+    from trajcert.studies.audit import _process_chunk
+
+    size = shared.chunk_scenes
+    return [
+        _process_chunk(shared.model, shared.scenes[i * size : (i + 1) * size], shared.config, int(i))
+        for i in payload
+    ]

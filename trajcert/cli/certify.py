@@ -20,6 +20,9 @@ split by group; ``--model MODULE:FACTORY`` imports and runs your Python module (
 A model whose horizon differs from the data's future length is refused (exit status 2).
 ``--denoiser projection:1`` (``kalman:cv``, ``savgol:7:2``, a learned denoiser's directory)
 certifies the denoised smoother ``S(f(D(x + eps)))``; the denoiser is part of the fingerprint.
+``--backend ray [--address HOST:PORT] [--scenes-per-task K]`` computes the scenes as Ray tasks (a
+local Ray, or an existing cluster; docs/scale-out.md); this process still writes ``--out``, and the
+file is byte-identical to the serial run's.
 """
 
 from __future__ import annotations
@@ -89,6 +92,7 @@ def _nonnegative(name: str, strict: bool = False):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from trajcert.backends.cli_args import add_backend_arguments
     from trajcert.cli.denoiser_args import add_denoiser_argument
     from trajcert.cli.inputs import add_input_arguments
 
@@ -221,7 +225,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="noisy scenes per base-model call (default: the smoother's per-device default)",
     )
-    g.add_argument("--threads", type=_positive_int("--threads"), default=None, help="torch CPU threads")
+    g.add_argument(
+        "--threads",
+        type=_positive_int("--threads"),
+        default=None,
+        help="torch CPU threads (with --backend ray: CPUs and threads of each task)",
+    )
+    add_backend_arguments(g, "scenes")
     g.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
 
 
@@ -247,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
 
     from certify.certificate import CertificateWarning
     from smoothing import noise_from_name
+    from trajcert.backends.cli_args import backend_from_args, per_task
     from trajcert.cli.denoiser_args import make_denoiser
     from trajcert.cli.inputs import load_inputs
     from trajcert.store import UsageError
@@ -256,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--resume and --force: give one (continue the run in --out, or replace it)")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    backend = backend_from_args(args)  # before loading anything: --backend ray without Ray is exit 2
     torch.manual_seed(args.seed)
     options = _options(args)
     inputs = load_inputs(args, "certify")
@@ -282,8 +294,10 @@ def run(args: argparse.Namespace) -> int:
         force=args.force,
         identity=identity,
         progress=not args.quiet,
+        backend=backend,
+        scenes_per_task=per_task(args),
     )
-    with warnings.catch_warnings():
+    with backend, warnings.catch_warnings():
         warnings.simplefilter("always", CertificateWarning)
         for cert in runs:  # bad input or a model returning NaN: ValueError, exit status 2
             count += 1

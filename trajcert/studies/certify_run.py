@@ -11,15 +11,14 @@ as soon as its scene is done.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from tqdm.auto import tqdm
-
 from certify.certificate import Certificate, noise_description
+from trajcert.backends import Backend, SerialBackend, TaskFailure, raise_failures
+from trajcert.backends.runs import certify_into
+from trajcert.backends.tasks import CertifyShared
 from trajcert.store import (
     JsonlRun,
     RunMismatchError,
@@ -240,6 +239,10 @@ def certify_to_jsonl(
     identity: Mapping[str, Any] | None = None,
     progress: bool = True,
     on_scene: Callable[[int, Certificate], None] | None = None,
+    backend: Backend | None = None,
+    scenes_per_task: int = 1,
+    max_in_flight: int | None = None,
+    retries: int = 3,
 ) -> Iterator[Certificate]:
     """Certify each scene of ``scenes`` and append its line to the run file ``out``; yields certificates.
 
@@ -257,6 +260,14 @@ def certify_to_jsonl(
     resume). A lock refuses a second concurrent run on ``out``. Once the iterator is exhausted the
     file is put in the order of ``scenes``, so an interrupted and resumed run writes the same bytes
     as an uninterrupted one.
+
+    ``backend`` (:mod:`trajcert.backends`; default :class:`~trajcert.backends.SerialBackend`)
+    computes the scenes in tasks of ``scenes_per_task`` scenes, at most ``max_in_flight`` at a
+    time; this process is the only writer of ``out`` and appends each task's lines as it finishes,
+    so every backend and task size gives the same bytes. A task that fails (after ``retries``
+    resubmissions for a lost worker or node) is reported once the others are written: ValueError
+    (bad input, e.g. non-finite predictions) or RuntimeError, naming the scene ids; ``--resume``
+    then redoes only those.
 
     Warnings of the certificates (e.g. :class:`~certify.certificate.CertificateWarning` for an
     abstention, with the n that would be needed) are re-issued once per distinct message. A model
@@ -291,69 +302,25 @@ def certify_to_jsonl(
                     ["scene_id"],
                 )
         done = {int(r["scene_id"]) for r in run.records}
-        todo = [b for b, sid in enumerate(ids) if sid not in done]
-        seen: set[str] = set()
-        bar = tqdm(
-            total=len(ids),
-            initial=len(ids) - len(todo),
+        todo = [(b, sid) for b, sid in enumerate(ids) if sid not in done]
+        shared = CertifyShared(method, predictor, scenes, noise, tuple(radii), n, alpha, seed, options)
+        failures: list[TaskFailure] = []
+        results = certify_into(
+            run,
+            backend if backend is not None else SerialBackend(),
+            shared,
+            todo,
+            scenes_per_task=scenes_per_task,
+            max_in_flight=max_in_flight,
+            retries=retries,
+            failures=failures,
+            progress=progress,
             desc=f"certify ({method})",
-            disable=not progress,
-            unit="scene",
+            done=len(ids) - len(todo),
         )
-        try:
-            for b in todo:
-                cert = _certify_one(
-                    method, predictor, scenes, noise, b, ids[b], radii, n, alpha, seed, options, seen
-                )
-                for rec in cert.records():
-                    run.append(rec)
-                bar.update(1)
-                if on_scene is not None:
-                    on_scene(ids[b], cert)
-                yield cert
-        finally:
-            bar.close()
+        for cert in results:
+            if on_scene is not None:
+                on_scene(int(cert.scene_id[0]), cert)
+            yield cert
         run.reorder(lambda r: int(r["scene_id"]), ids)
-
-
-def _certify_one(
-    method: str,
-    predictor: Predictor,
-    scenes: Scenes,
-    noise: object,
-    b: int,
-    scene_id: int,
-    radii: list[float],
-    n: int,
-    alpha: float,
-    seed: int,
-    options: dict[str, Any] | None,
-    seen: set[str],
-) -> Certificate:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            cert = make_certificate(
-                method,
-                predictor,
-                scenes[b],
-                noise,
-                radii=radii,
-                n=n,
-                alpha=alpha,
-                seed=scene_seed(seed, scene_id),
-                options=options,
-            )
-        except ValueError as err:
-            raise ValueError(f"certify: scene {b} (scene_id {scene_id}): {err}") from err
-    for w in caught:
-        text = str(w.message)
-        if text not in seen:
-            seen.add(text)
-            warnings.warn(
-                f"scene_id {scene_id} (and possibly later scenes): {text}", w.category, stacklevel=3
-            )
-    cert.scene_id = np.asarray([scene_id], dtype=np.int64)
-    cert.seed = int(seed)  # the run's seed; the scene's generator is scene_seed(seed, id)
-    cert.params = {**cert.params, "seeding": "per-scene generator seed = scene_seed(seed, scene_id)"}
-    return cert
+        raise_failures(failures, f"certify {out}")

@@ -1,0 +1,201 @@
+"""The execution backends without Ray: task splitting, the serial backend, failures, make_backend,
+and certify runs through a backend (byte-identical to the plain serial run whatever the task size).
+
+The Ray backend itself is tested in tests/test_ray.py (marked ``ray``: loopback-only namespace)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from certify.jsonio import seal
+from smoothing import noise_from_name
+from trajcert.backends import (
+    RAY_EXTRA_HINT,
+    RayBackend,
+    SerialBackend,
+    Task,
+    TaskFailure,
+    make_backend,
+    raise_failures,
+    split_tasks,
+)
+from trajcert.backends.tasks import CertifyShared, certify_task, scene_tasks
+from trajcert.store import UsageError
+from trajcert.studies.certify_run import certify_to_jsonl
+from trajectories.datasets import default_data
+from trajectories.predictors import ConstantVelocity
+
+RADII = [0.0, 0.5]
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return default_data("synthetic", seed=0)[1][:7]
+
+
+def _half(shared: int, x: int) -> float:
+    if x == 3:
+        raise ValueError(f"item {x} is bad")
+    if x == 5:
+        raise KeyError("a bug")
+    return x / shared
+
+
+class NaNOn(ConstantVelocity):
+    """Constant velocity, but non-finite predictions for the scenes in ``bad``."""
+
+    def __init__(self, bad: set[int]) -> None:
+        super().__init__()
+        self.bad = bad
+
+    def sample(self, scenes, k, generator=None):
+        out = super().sample(scenes, k, generator)
+        mask = torch.tensor([int(s) in self.bad for s in scenes.scene_id.tolist()])
+        out[mask] = float("nan")
+        return out
+
+
+def test_split_tasks_covers_every_item_once_in_order() -> None:
+    items = list(range(11))
+    for size in (1, 3, 4, 11, 20):
+        tasks = split_tasks(items, size)
+        assert [t.task_id for t in tasks] == list(range(len(tasks)))
+        assert [i for t in tasks for i in t.payload] == items
+        assert all(len(t.items) == size for t in tasks[:-1]) and 1 <= len(tasks[-1].items) <= size
+    assert split_tasks([], 3) == []
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="items per task"):
+            split_tasks(items, bad)  # type: ignore[arg-type]
+
+
+def test_scene_tasks_name_their_scene_ids() -> None:
+    pairs = [(0, 10), (1, 11), (2, 12), (3, 13), (4, 14)]
+    tasks = scene_tasks(pairs, 2)
+    assert [t.items for t in tasks] == [(10, 11), (12, 13), (14,)]
+    assert [p for t in tasks for p in t.payload] == pairs
+    with pytest.raises(ValueError, match="--scenes-per-task"):
+        scene_tasks(pairs, 0)
+
+
+def test_serial_backend_reports_failures_with_their_items_and_runs_the_rest() -> None:
+    tasks = [Task(task_id=f"t{x}", items=(x,), payload=x) for x in range(7)]
+    out = list(SerialBackend(fail_fast=False).map_tasks(_half, tasks, shared=2))
+    with pytest.raises(ValueError, match="item 3 is bad"):  # the default: stop at the first error
+        list(SerialBackend().map_tasks(_half, tasks, shared=2))
+    assert [tid for tid, _ in out] == [f"t{x}" for x in range(7)]  # in order, every task
+    good = {tid: r for tid, r in out if not isinstance(r, TaskFailure)}
+    assert good == {f"t{x}": x / 2 for x in (0, 1, 2, 4, 6)}
+    bad = [r for _, r in out if isinstance(r, TaskFailure)]
+    assert [(f.items, f.error_type) for f in bad] == [((3,), "ValueError"), ((5,), "KeyError")]
+    assert "item 3 is bad" in bad[0].describe() and "t3" in bad[0].describe()
+    with pytest.raises(
+        RuntimeError, match=r"2 task\(s\) failed.*\(3, 5\)"
+    ):  # a bug among them: not bad input
+        raise_failures(bad, "test")
+    with pytest.raises(ValueError, match=r"1 task\(s\) failed.*item 3 is bad"):
+        raise_failures(bad[:1], "test")
+    raise_failures([], "test")  # nothing failed: no error
+
+
+def test_make_backend_names_and_errors(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert isinstance(make_backend("serial"), SerialBackend)
+    with pytest.raises(UsageError, match="expected one of serial, ray"):
+        make_backend("dask")
+    with pytest.raises(UsageError, match="--address.*--backend ray"):
+        make_backend("serial", address="10.0.0.1:6379")
+    monkeypatch.setattr("trajcert.backends.ray_available", lambda: False)
+    with pytest.raises(UsageError, match=r'Ray is not installed.*pip install -e "\.\[ray\]"'):
+        make_backend("ray")
+    assert 'pip install -e ".[ray]"' in RAY_EXTRA_HINT
+
+
+def test_ray_backend_checks_its_arguments_before_starting_anything() -> None:
+    with pytest.raises(ValueError, match="num_cpus"):
+        RayBackend(address="127.0.0.1:1", num_cpus=2)
+    with pytest.raises(ValueError, match="cpus_per_task"):
+        RayBackend(cpus_per_task=0)
+    backend = RayBackend(num_cpus=1)
+    assert backend.node_ip_address == "127.0.0.1"  # a Ray started here binds to loopback
+    tasks = [Task(0, (0,), 0)]
+    with pytest.raises(ValueError, match="module-level function"):
+        next(backend.map_tasks(lambda shared, x: x, tasks))
+    assert not backend._started
+
+
+def test_certify_task_gives_the_lines_of_the_serial_run(scenes, tmp_path: Path) -> None:
+    noise = noise_from_name("pos", 0.25)
+    out = tmp_path / "serial.jsonl"
+    list(
+        certify_to_jsonl(
+            "percentile",
+            ConstantVelocity(),
+            scenes,
+            noise,
+            out,
+            radii=RADII,
+            n=50,
+            alpha=0.05,
+            seed=4,
+            progress=False,
+        )
+    )
+    lines = out.read_text().splitlines()[1:]
+    ids = scenes.scene_id.tolist()
+    shared = CertifyShared("percentile", ConstantVelocity(), scenes, noise, tuple(RADII), 50, 0.05, 4, None)
+    payload = [(b, ids[b]) for b in (5, 2, 0)]  # any grouping, any order: each scene's own seed
+    got = {r.scene_id: [seal(rec) for rec in r.certificate.records()] for r in certify_task(shared, payload)}
+    for b in (5, 2, 0):
+        assert "".join(got[ids[b]]) == lines[b] + "\n"
+
+
+@pytest.mark.parametrize("scenes_per_task", [1, 3, 7])
+def test_certify_through_the_serial_backend_is_byte_identical(
+    scenes, tmp_path: Path, scenes_per_task: int
+) -> None:
+    noise = noise_from_name("pos", 0.25)
+    kw = dict(radii=RADII, n=50, alpha=0.05, seed=4, progress=False)
+    plain, tasks = tmp_path / "plain.jsonl", tmp_path / "tasks.jsonl"
+    list(certify_to_jsonl("percentile", ConstantVelocity(), scenes, noise, plain, **kw))
+    certs = list(
+        certify_to_jsonl(
+            "percentile",
+            ConstantVelocity(),
+            scenes,
+            noise,
+            tasks,
+            backend=SerialBackend(),
+            scenes_per_task=scenes_per_task,
+            **kw,
+        )
+    )
+    assert len(certs) == scenes.B
+    assert tasks.read_bytes() == plain.read_bytes()
+
+
+def test_a_failed_task_names_its_scenes_keeps_the_rest_and_resumes(scenes, tmp_path: Path) -> None:
+    noise = noise_from_name("pos", 0.25)
+    ids = scenes.scene_id.tolist()
+    kw = dict(radii=RADII, n=50, alpha=0.05, seed=4, progress=False, identity={"model": {"name": "cv"}})
+    reference, out = tmp_path / "ref.jsonl", tmp_path / "out.jsonl"
+    list(certify_to_jsonl("percentile", ConstantVelocity(), scenes, noise, reference, **kw))
+    with pytest.raises(ValueError, match=rf"1 task\(s\) failed.*\({ids[2]}, {ids[3]}\).*non-finite"):
+        list(
+            certify_to_jsonl(
+                "percentile",
+                NaNOn({ids[3]}),
+                scenes,
+                noise,
+                out,
+                scenes_per_task=2,
+                backend=SerialBackend(fail_fast=False),
+                **kw,
+            )
+        )
+    kept = [json.loads(x)["scene_id"] for x in out.read_text().splitlines()[1:]]
+    assert kept == [i for i in ids if i not in (ids[2], ids[3])]  # every other scene, in scene order
+    list(certify_to_jsonl("percentile", ConstantVelocity(), scenes, noise, out, resume=True, **kw))
+    assert out.read_bytes() == reference.read_bytes()
