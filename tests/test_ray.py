@@ -27,6 +27,7 @@ ray = pytest.importorskip("ray", reason='Ray is not installed (pip install -e ".
 from smoothing import noise_from_name  # noqa: E402
 from trajcert.backends import RayBackend, Task, TaskFailure, raise_failures  # noqa: E402
 from trajcert.backends.tasks import CertifyShared, certify_task, probe_task, scene_tasks  # noqa: E402
+from trajcert.cli import main  # noqa: E402
 from trajcert.studies.certify_run import certify_to_jsonl  # noqa: E402
 from trajectories.datasets import default_data  # noqa: E402
 from trajectories.predictors import ConstantVelocity  # noqa: E402
@@ -126,25 +127,33 @@ def test_a_failing_task_is_reported_with_its_scene_ids_and_the_rest_kept(on_clus
         raise_failures([failure], "certify")
 
 
-DRIVER = """
-import sys
-sys.path.insert(0, {tests!r})
-import torch
-torch.set_num_threads(1)
-from test_ray import _certify
-from trajcert.backends import RayBackend
-_certify(__import__("pathlib").Path(sys.argv[1]), RayBackend(address=sys.argv[2]), scenes_per_task=1)
-"""
+CLI = [
+    "certify",
+    "--model",
+    "cv",
+    "--max-scenes",
+    str(N_SCENES),
+    "--n",
+    str(N),
+    "--radii",
+    "0",
+    "0.5",
+    "--seed",
+    "7",
+    "--quiet",
+]
 
 
-def test_a_killed_driver_resumes_to_the_same_bytes(
-    serial_bytes: bytes, cluster, on_cluster: RayBackend, tmp_path: Path
+def test_a_killed_cli_driver_resumes_to_the_same_bytes(
+    cluster, on_cluster: RayBackend, tmp_path: Path
 ) -> None:
-    out = tmp_path / "driver.jsonl"
-    script = tmp_path / "driver.py"
-    script.write_text(DRIVER.format(tests=str(REPO / "tests")))
+    serial, out = tmp_path / "serial.jsonl", tmp_path / "driver.jsonl"
+    assert main([*CLI, "--out", str(serial)]) == 0
+    ray_args = ["--backend", "ray", "--address", cluster.address]
     proc = subprocess.Popen(
-        [sys.executable, str(script), str(out), cluster.address], cwd=REPO, env={**os.environ, **cluster.env}
+        [sys.executable, "-m", "trajcert", *CLI, "--out", str(out), *ray_args],
+        cwd=REPO,
+        env={**os.environ, **cluster.env},
     )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
@@ -154,11 +163,10 @@ def test_a_killed_driver_resumes_to_the_same_bytes(
     assert proc.poll() is None, "the driver finished before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
-    lines = out.read_bytes().splitlines()
-    assert 5 <= len(lines) < 1 + N_SCENES  # interrupted part-way
-    certs = _certify(out, on_cluster, resume=True, scenes_per_task=3)
-    assert 0 < len(certs) <= N_SCENES - 4  # only the missing scenes were certified again
-    assert out.read_bytes() == serial_bytes
+    assert 5 <= len(out.read_bytes().splitlines()) < 1 + N_SCENES  # interrupted part-way
+    assert main([*CLI, "--out", str(out), *ray_args]) == 2  # neither --resume nor --force: refused
+    assert main([*CLI, "--out", str(out), "--resume", "--scenes-per-task", "3", *ray_args]) == 0
+    assert out.read_bytes() == serial.read_bytes()
 
 
 def test_killing_a_worker_node_mid_run_loses_no_scene(
