@@ -42,6 +42,8 @@ worst_scenes = 1
 """
 
 PASSING_GATE = """
+[gate_options]
+replace = true
 [[gate]]
 name = "abstention at rho 0.25"
 metric = "abstention_rate"
@@ -77,8 +79,9 @@ def test_gate_passes_and_report_is_complete(tmp_path: Path, capsys: pytest.Captu
     code = main(["audit", "--config", str(_config(tmp_path, PASSING_GATE)), "--out", str(out), "--quiet"])
     assert code == 0
     assert "[PASS] abstention at rho 0.25" in capsys.readouterr().out
-    for name in ("report.html", "summary.json", "certificates.jsonl", "config.toml", "certified_ade.png",
-                 "certified_accuracy.png", "ade_vs_dmax.png", "variance_vs_error.png", "variance_roc.png"):
+    for name in ("report.html", "summary.json", "certificates.jsonl", "config.toml", "certified_ade_pos-0.25.png",
+                 "certified_accuracy_pos-0.25.png", "ade_vs_dmax.png", "variance_vs_error_pos-0.25.png",
+                 "variance_roc_pos-0.25.png"):
         assert (out / name).exists(), name
     text = (out / "report.html").read_text()
     html5lib.HTMLParser(strict=True).parse(text)

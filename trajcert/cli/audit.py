@@ -64,9 +64,11 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         log=log,
     )
+    from trajcert.report.findings import gate_row_text
+
     for g in outcome.gate:
         verdict = "PASS" if g["passed"] else "FAIL"
-        print(f"[{verdict}] {g['name']}: {g['value']:.4g} {g['comparison']} {g['threshold']:g}")
+        print(f"[{verdict}] {g['name']}: {gate_row_text(g['value'], g['comparison'], g['threshold'], g['passed'])}")
     print(
         f"report: {outcome.out_dir / 'report.html'} (gate {'PASS' if outcome.passed else 'FAIL'}; "
         f"{outcome.computed_chunks} chunk(s) computed, {outcome.resumed_chunks} resumed)"

@@ -17,7 +17,16 @@ double-integrator control noise with a noisy initial state, full rank):
 * PGD: the whitened-L2 PGD on the smoothed model at the certificate radius ``pgd_radius``;
 * a percentile (or bounded-mean / alpha-trimming) certificate per scene over the radius grid, and
   for every attack whether the re-estimated smoothed output lies inside it (certify.empirical);
-* the variance proxy u(x) (DESIGN 7) on clean and attacked inputs.
+* the variance proxy u(x) (DESIGN 7) on clean and attacked inputs;
+* a percentile certificate at the inputs of the transfer and adaptive attacks at the largest d_max
+  and of the PGD (the robust conformal tube R(x') of DESIGN 6.7 is built on them).
+
+The report stage (:mod:`trajcert.studies.audit_derive`) adds, from these records: the paired
+worst-of-attacks comparison with no smoothing, the certificate's tightness against the strongest
+attack, the certified tubes and collision checks against the ego's recorded future, split-conformal
+and robust-tube coverage of the true future (calibrated on held-out scenes of other groups than the
+audited ones, :func:`trajcert.studies.audit_guarantees.conformal_split`), the variance proxy on
+``proxy.n_draws`` >= 100 draws, and the findings in plain words that open the report.
 """
 
 from __future__ import annotations
@@ -38,8 +47,8 @@ from certify.certificate import Certificate
 from certify.empirical import compare_attack
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import RunDir, dumps, encode, file_hash, fingerprint, scenes_hash
-from trajcert.studies.audit_config import setting_name, to_toml
-from trajcert.studies.audit_records import AttackRecord, AuditData, GateRow, SettingRecord
+from trajcert.studies.audit_config import METRIC_TEXT, gate_entries, setting_name, to_toml
+from trajcert.studies.audit_records import AttackRecord, AuditData, GateRow
 from trajcert.studies.certify_run import make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
 from trajectories.predictors.base import Predictor
@@ -157,6 +166,25 @@ def _certificate_options(ce: dict[str, Any]) -> dict[str, Any]:
     return opts
 
 
+def _robust_records(model: Predictor, chunk: Scenes, noise: Any, cfg: dict[str, Any], name: str, first: int,
+                    results: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """Percentile certificates (the audit's n, alpha, band, k; all scenes of the chunk at once) at the
+    attacked inputs of ``results`` (label -> AttackResult), keyed ``transfer:<d>``, ``adaptive:<d>``,
+    ``pgd``: the boxes B(x', rho) of the robust conformal tube. Their draws are seeded apart from
+    the attacks' and the clean certificates'."""
+    ce = cfg["certificate"]
+    d_top = max(cfg["attack"]["d_max"])
+    out = {}
+    for kind, res in results.items():
+        label = "pgd" if kind == "pgd" else f"{kind}:{d_top:g}"
+        cert = make_certificate("percentile", model, res.scenes.detach(), noise, radii=ce["radii"], n=ce["n"],
+                                alpha=ce["alpha"], seed=derive_seed(cfg["seed"], "robust", first, name, label),
+                                options={"k": ce["k"], "band": ce["band"]})
+        cert.seed = cfg["seed"]
+        out[label] = cert.records()
+    return out
+
+
 def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: int) -> dict[str, Any]:
     from attacks import WhitenedL2PGD
 
@@ -197,10 +225,14 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
             s_rec["certificate"] = cert.records()
             s_rec["certified_ade"] = _f(cert.certified_ade(chunk.target_future.double().numpy()))
             attacks: dict[str, Any] = {}
+            d_top = max(at["d_max"])
+            adaptive_top: Any = None
             for d in at["d_max"]:
                 for kind in ("transfer", "adaptive"):
                     res = transfer[d] if kind == "transfer" else _attack(
                         smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True)
+                    if kind == "adaptive" and d == d_top:
+                        adaptive_top = res
                     err, u = _predict(smoothed, res.scenes, k, predict_seed)
                     check = compare_attack(cert, model, noise, chunk, res.scenes.target_past,
                                            label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"], seed=check_seed)
@@ -215,6 +247,8 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
             attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
                               "check": _check_record(check), "past": None, "ran": _ran(pgd)}
             s_rec["attacks"] = attacks
+            s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first,
+                                              {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd})
             rec["settings"][name] = s_rec
     return rec
 
@@ -248,12 +282,22 @@ def _metric(data: AuditData, cfg: dict[str, Any], g: dict[str, Any]) -> float:
     raise ValueError(f"gate: unknown metric {metric!r}")
 
 
-def evaluate_gate(data: AuditData, cfg: dict[str, Any]) -> list[GateRow]:
-    """One :class:`GateRow` per gate entry (NaN never passes), plus a failing row when an attack ran
-    no optimisation step (``attack.iterations`` or ``attack.pgd_steps`` 0): it measured nothing."""
+def evaluate_gate(data: AuditData, cfg: dict[str, Any], derived: dict[str, Any] | None = None) -> list[GateRow]:
+    """One :class:`GateRow` per entry of the gate (:func:`trajcert.studies.audit_config.gate_entries`:
+    the default gate and the user's entries; NaN never passes), plus a failing row when an attack ran
+    no optimisation step (``attack.iterations`` or ``attack.pgd_steps`` 0): it measured nothing.
+    ``derived`` (:func:`trajcert.studies.audit_derive.derive`) holds what the conformal, collision and
+    variance-proxy metrics rest on; without it those metrics are NaN (and fail)."""
+    from trajcert.studies.audit_derive import DERIVED_METRICS, gate_metric
+
     results = []
-    for g in cfg.get("gate", []):
-        value = _metric(data, cfg, g)
+    for g in gate_entries(cfg):
+        if g["metric"] in DERIVED_METRICS:
+            value = gate_metric(data, derived, cfg, g)
+        elif g["metric"] == "auroc" and derived is not None and derived[g["setting"]].proxy is not None:
+            value = float(derived[g["setting"]].proxy.auroc.auroc)  # u from proxy.n_draws draws
+        else:
+            value = _metric(data, cfg, g)
         if "max" in g:
             comparison, threshold, passed = "<=", float(g["max"]), value <= g["max"]
         else:
@@ -261,7 +305,7 @@ def evaluate_gate(data: AuditData, cfg: dict[str, Any]) -> list[GateRow]:
         desc = ", ".join(f"{k}={g[k]}" for k in ("setting", "radius", "attack", "d_max") if k in g)
         results.append(GateRow(name=g["name"], metric=g["metric"], comparison=comparison, threshold=threshold,
                                value=value, passed=bool(passed and not math.isnan(value)),
-                               description=f"{g['metric']} ({desc})"
+                               description=f"{METRIC_TEXT[g['metric']]} ({desc})"
                                + (" — not measurable" if math.isnan(value) else "")))
     if data.attacks_not_run:  # an attack that ran no step measured nothing: never read it as robustness
         results.append(GateRow(name="every attack ran at least one optimisation step", metric="attacks_ran",
@@ -319,23 +363,11 @@ def _check_row(name: str, a: AttackRecord) -> dict[str, Any]:
             "median certified ADE (m)": float(np.median(c.certified_ade[c.covered])) if c.n_covered else math.nan}
 
 
-def _variance_row(s: SettingRecord, d_top: float) -> dict[str, Any]:
-    from certify.uncertainty import auroc_attacked_vs_clean, spearman_with_error
-
-    adv = s.attack("adaptive", d_top)
-    finite = np.isfinite(s.clean_u) & np.isfinite(s.clean_ade)
-    rho_s = float(spearman_with_error(s.clean_u, s.clean_ade).statistic) if finite.sum() >= 3 else math.nan
-    return {"setting": s.name, "Spearman(u, ADE) clean": rho_s,
-            f"AUROC adaptive d_max={d_top:g}": auroc_attacked_vs_clean(s.clean_u, adv.u).auroc,
-            "mean u clean": _mean(s.clean_u), "mean u attacked": _mean(adv.u)}
-
-
 def _summaries(data: AuditData, cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, list]]:
     radii = cfg["certificate"]["radii"]
     summary: dict[str, Any] = {"audited scenes": len(data.scene_ids), "base clean ADE (m)": _mean(data.base_clean),
                                "attack feasibility violations": data.violations}
-    cert_rows, check_rows, var_rows = [], [], []
-    d_top = max(cfg["attack"]["d_max"])
+    cert_rows, check_rows = [], []
     for name, s in data.settings.items():
         row: dict[str, Any] = {"setting": name}
         for j, r in enumerate(radii):
@@ -343,11 +375,9 @@ def _summaries(data: AuditData, cfg: dict[str, Any]) -> tuple[dict[str, Any], di
             row[f"rho={r:g}: abstain"] = float(s.certificate.abstain[:, j].mean())
         cert_rows.append(row)
         check_rows += [_check_row(name, a) for a in s.attacks.values()]
-        var_rows.append(_variance_row(s, d_top))
     tables = {"ADE (mean over samples) versus d_max": _study_rows(data, cfg),
               "Certified ADE bound over the radius grid": cert_rows,
-              "Certified versus empirical (inside-the-certificate rate)": check_rows,
-              "Variance proxy": var_rows}
+              "Certified versus empirical (inside-the-certificate rate)": check_rows}
     return summary, tables
 
 
@@ -369,71 +399,88 @@ def _ade_rows(data: AuditData, cfg: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def _worst_scenes(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor,
+def _worst_scenes(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor, derived: dict[str, Any],
                   figs: dict[str, Any]) -> list[dict[str, Any]]:
-    """The scenes with the highest adaptive attacked ADE at the largest budget, drawn one by one."""
-    from trajcert.report import figures as plots
+    """Per setting, the scenes with the highest adaptive attacked ADE at the largest budget, each drawn
+    with its certified tube, the ego's future, the attacked past and the smoothed prediction at the
+    clean and at the attacked input (:func:`trajcert.studies.audit_derive.worst_scene_figure`)."""
+    from trajcert.studies.audit_derive import finding_radius_index, worst_scene_figure
+    from trajcert.studies.audit_guarantees import ego_future
 
     radii = np.asarray(cfg["certificate"]["radii"], dtype=np.float64)
-    first = next(iter(data.settings))
-    s = data.settings[first]
-    adv = s.attack("adaptive", max(cfg["attack"]["d_max"]))
-    order = np.argsort(-np.nan_to_num(adv.ade, nan=-np.inf), kind="stable")[: cfg["report"]["worst_scenes"]]
+    d_top = max(cfg["attack"]["d_max"])
+    r_idx = finding_radius_index(cfg)
+    assert test.scene_id is not None  # run_audit numbers the scenes
     pos = {int(i): j for j, i in enumerate(test.scene_id.tolist())}
-    kind, sigma = first.split("-")
-    smoothed = _smoothed(model, make_noise(kind, float(sigma)), cfg["smoothing"]["n_eval"])
-    r_idx = min(int(np.searchsorted(radii, cfg["attack"]["pgd_radius"])), len(radii) - 1)
-    records = s.certificate.records()
+    ego = ego_future(test) if test.ego is not None else None
     worst = []
-    for j in order:
-        sid = int(data.scene_ids[j])
-        one = test[pos[sid]]
-        with torch.no_grad():
-            g = generator(scene_seed(cfg["seed"], sid))
-            base_pred = model.sample(one, cfg["smoothing"]["k"], generator=g)[0]
-            sm_pred = smoothed.sample(one, cfg["smoothing"]["k"], generator=g)[0]
+    for name, s in data.settings.items():
+        adv = s.attack("adaptive", d_top)
         assert adv.past is not None  # adaptive attacks keep their pasts
-        fig = plots.plot_scene(one, 0, base_pred=base_pred, smoothed_pred=sm_pred,
-                               attacked_past=torch.as_tensor(adv.past[j]),
-                               certificate=Certificate.from_records([records[j]]), radius_index=r_idx,
-                               title=f"scene {sid}")
-        worst.append({"title": f"scene {sid}", "figure": fig, "details": {
-            "adaptive attacked ADE (m)": float(adv.ade[j]), "clean smoothed ADE (m)": float(s.clean_ade[j]),
-            "||delta||_w": float(adv.check.rho_adv[j]), f"certified ADE at rho={radii[r_idx]:g}":
-            float(s.certified_ade[j, r_idx])}})
-        figs[f"scene_{sid}"] = fig
+        order = np.argsort(-np.nan_to_num(adv.ade, nan=-np.inf), kind="stable")[: cfg["report"]["worst_scenes"]]
+        kind, sigma = name.split("-")
+        smoothed = _smoothed(model, make_noise(kind, float(sigma)), cfg["smoothing"]["n_eval"])
+        records = s.certificate.records()
+        status = derived[name].collision.get("status")
+        for j in order:
+            sid = int(data.scene_ids[j])
+            one = test[pos[sid]]
+            attacked = one.with_target_past(torch.as_tensor(adv.past[j], dtype=one.past.dtype)[None])
+            with torch.no_grad():
+                g = generator(scene_seed(cfg["seed"], sid))
+                clean_pred = smoothed.sample(one, cfg["smoothing"]["k"], generator=g)[0]
+                attacked_pred = smoothed.sample(attacked, cfg["smoothing"]["k"], generator=g)[0]
+            title = f"{name}: scene {sid}"
+            fig = worst_scene_figure(one, Certificate.from_records([records[j]]), r_idx, attacked_past=adv.past[j],
+                                     attacked_pred=attacked_pred, clean_pred=clean_pred,
+                                     ego=None if ego is None else ego[j:j + 1], r_ego=cfg["tubes"]["r_ego"],
+                                     status=None if status is None else status[j:j + 1], title=title)
+            worst.append({"title": title, "figure": fig, "details": {
+                "setting": name, f"adaptive attacked ADE at d_max={d_top:g} (m)": float(adv.ade[j]),
+                "clean smoothed ADE (m)": float(s.clean_ade[j]), "||delta||_w of the attack": float(adv.check.rho_adv[j]),
+                f"certified ADE bound at rho={radii[r_idx]:g} (m)": float(s.certified_ade[j, r_idx]),
+                f"collision status at rho={radii[r_idx]:g}": "not checked" if status is None else str(status[j, r_idx])}})
+            figs[f"scene_{name}_{sid}"] = fig
     return worst
 
 
-def _figures(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor) -> tuple[dict, dict, list]:
+def _figures(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor,
+             derived: dict[str, Any]) -> tuple[dict, dict, list]:
+    """Every setting's figures (certified ADE curve, certified accuracy, variance proxy against the
+    error and its ROC), the ADE-versus-d_max lines of all settings, and the worst scenes."""
     from trajcert.report import figures as plots
 
     radii = np.asarray(cfg["certificate"]["radii"], dtype=np.float64)
-    first = next(iter(data.settings))
-    s = data.settings[first]
-    cert: Certificate = s.certificate
     figs: dict[str, Any] = {}
     caps: dict[str, str] = {}
     d_top = max(cfg["attack"]["d_max"])
-    shown = [a for a in s.attacks.values() if a.kind in ("adaptive", "pgd")] + [s.attack("transfer", d_top)]
-    points = [{"whitened_norm": a.check.rho_adv, "ade": a.check.empirical_ade, "label": a.label} for a in shown]
-    figs["certified_ade"] = plots.plot_certified_ade_curve(radii, s.certified_ade, attack_points=points,
-                                                           radii_m=cert.radii_m, title=f"Certified ADE bound ({first})")
-    caps["certified_ade"] = (f"Certified ADE bound over the whitened radius ({first}; median and interquartile band "
-                             "over scenes) with the empirical ADE of each attack at its whitened norm. Points right "
-                             "of the grid are beyond any certified radius.")
-    figs["certified_accuracy"] = plots.plot_certified_accuracy(radii, s.certified_ade, abstain=cert.abstain,
-                                                               radii_m=cert.radii_m)
-    caps["certified_accuracy"] = "Share of scenes whose certified ADE bound is below each tolerance."
     figs["ade_vs_dmax"] = plots.plot_ade_vs_dmax(_ade_rows(data, cfg), split_by="protocol")
-    caps["ade_vs_dmax"] = "ADE under the control-action attack, transferred from the base model and adaptive."
-    adv = s.attack("adaptive", d_top)
-    figs["variance_vs_error"] = plots.plot_variance_vs_error(s.clean_u, s.clean_ade, attacked_u=adv.u,
-                                                             attacked_err=adv.ade)
-    caps["variance_vs_error"] = f"Variance proxy u(x) against the smoothed ADE ({first}), clean and adaptive d_max={d_top:g}."
-    figs["variance_roc"] = plots.plot_variance_roc(s.clean_u, adv.u)
-    caps["variance_roc"] = "ROC of the variance proxy for telling attacked from clean inputs."
-    worst = _worst_scenes(data, cfg, test, model, figs)
+    caps["ade_vs_dmax"] = ("ADE under the control-action attack, transferred from the base model and adaptive, for "
+                           "every setting and without smoothing ('none').")
+    for name, s in data.settings.items():
+        cert: Certificate = s.certificate
+        shown = [a for a in s.attacks.values() if a.kind in ("adaptive", "pgd")] + [s.attack("transfer", d_top)]
+        points = [{"whitened_norm": a.check.rho_adv, "ade": a.check.empirical_ade, "label": a.label} for a in shown]
+        figs[f"certified_ade_{name}"] = plots.plot_certified_ade_curve(
+            radii, s.certified_ade, attack_points=points, radii_m=cert.radii_m, title=f"Certified ADE bound ({name})")
+        caps[f"certified_ade_{name}"] = (
+            f"Certified ADE bound over the whitened radius ({name}; median and interquartile band over scenes) with "
+            "the empirical ADE of each attack at its whitened norm. Points right of the grid are beyond any "
+            "certified radius.")
+        figs[f"certified_accuracy_{name}"] = plots.plot_certified_accuracy(radii, s.certified_ade, abstain=cert.abstain,
+                                                                          radii_m=cert.radii_m)
+        caps[f"certified_accuracy_{name}"] = f"Share of scenes whose certified ADE bound is below each tolerance ({name})."
+        adv = s.attack("adaptive", d_top)
+        proxy = derived[name].proxy
+        u_clean, u_adv = (s.clean_u, adv.u) if proxy is None else (proxy.u_clean, proxy.u_attacked)
+        draws = cfg["smoothing"]["n_eval"] if proxy is None else proxy.n_draws
+        figs[f"variance_vs_error_{name}"] = plots.plot_variance_vs_error(u_clean, s.clean_ade, attacked_u=u_adv,
+                                                                         attacked_err=adv.ade)
+        caps[f"variance_vs_error_{name}"] = (f"Variance proxy u(x) from {draws} draws against the smoothed ADE "
+                                            f"({name}), clean and adaptive d_max={d_top:g}.")
+        figs[f"variance_roc_{name}"] = plots.plot_variance_roc(u_clean, u_adv)
+        caps[f"variance_roc_{name}"] = f"ROC of the variance proxy for telling attacked from clean inputs ({name})."
+    worst = _worst_scenes(data, cfg, test, model, derived, figs)
     return figs, caps, worst
 
 
@@ -463,20 +510,48 @@ def run_audit(
     """
     out = Path(out_dir)
     config_text = to_toml(cfg)
-    train, test = _data(cfg)
-    test = test[: cfg["data"]["max_scenes"]]
-    if test.scene_id is None:
+    train, held_out = _data(cfg)
+    if held_out.scene_id is None:
         import dataclasses
 
-        test = dataclasses.replace(test, scene_id=torch.arange(test.B))
+        held_out = dataclasses.replace(held_out, scene_id=torch.arange(held_out.B))
+    test, calibration = audited_and_calibration(held_out, cfg)
     loaded = None if model_dir is None else prepare_model(cfg, train, model_dir, progress=progress, log=log)
-    fp = audit_fingerprint(cfg, model_dir, train, test)
+    fp = audit_fingerprint(cfg, model_dir, train, test, calibration)
     with RunDir(out, fp, kind="audit", resume=resume, force=force, outputs=AUDIT_OUTPUTS) as run:
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
         model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
         model.eval()
         done, computed, resumed = _chunks(run, model, test, cfg, progress, stop_after)
-        return _report(run, done, model, model_desc, test, cfg, config_text, computed, resumed, progress)
+        used = _configs_used(cfg, model_dir)
+        return _report(run, done, model, model_desc, test, calibration, cfg, used, computed, resumed, progress)
+
+
+def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scenes, Scenes | None]:
+    """``(audited, calibration)``: the held-out scenes split by group
+    (:func:`trajcert.studies.audit_guarantees.conformal_split`, seeded by the audit's seed); the first
+    ``data.max_scenes`` of the one part are audited, the first ``conformal.calibration_scenes`` of the
+    other calibrate the conformal regions (None when fewer than 2 scenes remain for it)."""
+    from trajcert.studies.audit_guarantees import conformal_split
+
+    if held_out.B < 3:
+        return held_out[: cfg["data"]["max_scenes"]], None
+    calibration, rest = conformal_split(held_out, derive_seed(cfg["seed"], "calibration-split"))
+    calibration = calibration[: cfg["conformal"]["calibration_scenes"]]
+    return rest[: cfg["data"]["max_scenes"]], (calibration if calibration.B >= 2 else None)
+
+
+def _configs_used(cfg: dict[str, Any], model_dir: str | Path | None) -> tuple[str, dict[str, str]]:
+    """The configuration text shown in the report and further configurations actually used: with a
+    loaded model, its own training configuration (``config.json``) instead of the ``[model]`` section."""
+    from trajectories.training import CONFIG_FILE
+
+    if model_dir is None:
+        return to_toml(cfg), {}
+    shown = to_toml({k: v for k, v in cfg.items() if k != "model"})
+    own = (Path(model_dir) / CONFIG_FILE).read_text(encoding="utf-8")
+    return shown, {f"The loaded model's own training configuration ({Path(model_dir) / CONFIG_FILE}; the audit "
+                   "config's [model] section was not used)": own}
 
 
 #: what an audit writes (besides the figures); a folder holding any of them without a manifest is
@@ -486,10 +561,10 @@ AUDIT_OUTPUTS = ("report.html", "summary.json", "certificates.jsonl", "config.to
 
 
 def audit_fingerprint(cfg: dict[str, Any], model_dir: str | Path | None, train: Scenes,
-                      test: Scenes) -> dict[str, Any]:
+                      test: Scenes, calibration: Scenes | None = None) -> dict[str, Any]:
     """The audit's run fingerprint: the whole validated config (but the model cache folder), the
     model (its checkpoint files' SHA-256, or "trained on the fly" from the config) and the data
-    (name, split, hashes of the training and the audited scenes)."""
+    (name, split, hashes of the training, the audited and the conformal calibration scenes)."""
     from trajectories.training import CONFIG_FILE, MODEL_FILE
 
     config = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k != "cache_dir"}}
@@ -500,6 +575,8 @@ def audit_fingerprint(cfg: dict[str, Any], model_dir: str | Path | None, train: 
                  "config_sha256": file_hash(Path(model_dir) / CONFIG_FILE)}
     data = {"name": cfg["data"]["name"], "split": cfg["data"]["split"], "train_sha256": scenes_hash(train),
             "audited_sha256": scenes_hash(test)}
+    if calibration is not None:
+        data["calibration_sha256"] = scenes_hash(calibration)
     return fingerprint({"command": "audit", "config": config, "model": model, "data": data})
 
 
@@ -529,40 +606,68 @@ def _chunks(run: RunDir, model: Predictor, test: Scenes, cfg: dict[str, Any], pr
 
 
 def _report(run: RunDir, done: dict[int, dict[str, Any]], model: Predictor, model_desc: str, test: Scenes,
-            cfg: dict[str, Any], config_text: str, computed: int, resumed: int, progress: bool) -> AuditOutcome:
-    """Gate, summary, figures and report from the chunk records, each file written atomically."""
+            calibration: Scenes | None, cfg: dict[str, Any], used: tuple[str, dict[str, str]], computed: int,
+            resumed: int, progress: bool) -> AuditOutcome:
+    """Derived results, gate, findings, summary, figures and report from the chunk records, each file
+    written atomically; figures an earlier report of this run wrote and this one did not are removed
+    (only files the run's manifest lists)."""
     import io
 
+    from trajcert.report.glossary import glossary
     from trajcert.report.html import figure_to_png_bytes, write_report
+    from trajcert.studies.audit_derive import audit_findings, derive, derived_tables
 
     out = run.path
     chunks = [done[i] for i in sorted(done)]
     data = AuditData.from_chunks(chunks)
-    gate = evaluate_gate(data, cfg)
-    summary, tables = _summaries(data, cfg)
-    # the cache path is left out of the report so that reruns and resumed runs match byte for byte
-    summary["model"] = model_desc.split(", cached at")[0]
-    summary["data"] = f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes)"
-    summary["certificate"] = (f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "
-                              f"alpha={cfg['certificate']['alpha']}, band={cfg['certificate']['band']}")
-    summary["gate verdict"] = "PASS" if all(g.passed for g in gate) else "FAIL"
-    with tqdm(total=3, desc="audit: report", disable=not progress) as bar:
-        figs, caps, worst = _figures(data, cfg, test, model)
+    with tqdm(total=4, desc="audit: report", disable=not progress) as bar:
+        derived = derive(data, chunks, cfg, model, test, calibration)
         bar.update(1)
+        gate = evaluate_gate(data, cfg, derived)
+        findings = audit_findings(data, derived, cfg, gate, gate_entries(cfg))
+        if cfg["data"]["split"] == "none":
+            findings.append("Caution: data.split = 'none' evaluates on the training data; the conformal calibration "
+                            "scenes were seen in training, so the coverage statements do not hold.")
+        summary, tables = _summaries(data, cfg)
+        tables.update(derived_tables(derived, cfg, {n: s.certificate for n, s in data.settings.items()}))
+        # the cache path is left out of the report so that reruns and resumed runs match byte for byte
+        summary["model"] = model_desc.split(", cached at")[0]
+        summary["data"] = (f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes of "
+                           f"groups not used for calibration)")
+        summary["conformal calibration scenes"] = 0 if calibration is None else calibration.B
+        summary["certificate"] = (f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "
+                                  f"alpha={cfg['certificate']['alpha']}, band={cfg['certificate']['band']}")
+        summary["gate verdict"] = "PASS" if all(g.passed for g in gate) else "FAIL"
+        figs, caps, worst = _figures(data, cfg, test, model, derived)
+        bar.update(1)
+        written = set()
         for name, fig in figs.items():
             run.write_bytes(f"{name}.png", figure_to_png_bytes(fig, dpi=110))
+            written.add(f"{name}.png")
+        _remove_stale_figures(run, written)
         bar.update(1)
         certs = io.StringIO()
         for s in data.settings.values():
             s.certificate.to_jsonl(certs)
         run.write_text("certificates.jsonl", certs.getvalue())
-        run.write_text("summary.json", dumps({"summary": summary, "gate": gate, "tables": tables}, indent=2) + "\n")
+        run.write_text("summary.json", dumps({"findings": findings, "summary": summary, "gate": gate,
+                                              "tables": tables}, indent=2) + "\n")
+        config_text, extra_configs = used
         with run.staged("report.html") as tmp:
             write_report(tmp, summary, {k: v for k, v in figs.items() if not k.startswith("scene_")},
                          title="trajcert audit report", config_text=config_text, gate_results=gate, tables=tables,
-                         worst_scenes=worst, captions=caps, seed=cfg["seed"], date="not recorded (reproducible report)")
+                         worst_scenes=worst, captions=caps, seed=cfg["seed"], date="not recorded (reproducible report)",
+                         findings=findings, glossary=glossary(data.settings), extra_configs=extra_configs)
         bar.update(1)
     import matplotlib.pyplot as plt
 
     plt.close("all")
     return AuditOutcome(summary=summary, gate=gate, out_dir=out, computed_chunks=computed, resumed_chunks=resumed)
+
+
+def _remove_stale_figures(run: RunDir, written: set[str]) -> None:
+    """Delete the PNG figures this run's manifest lists (an earlier report of the same run wrote them)
+    that this report did not write; files the manifest does not list are never touched."""
+    for name in sorted(run.files):
+        if name.endswith(".png") and "/" not in name and name not in written:
+            (run.path / name).unlink(missing_ok=True)

@@ -1,8 +1,11 @@
 """Audit configuration: a declared schema (:mod:`trajcert.config`) whose defaults are the built-in
 ``trajcert/configs/audit/default.toml``, plus user overrides.
 
-A user config (TOML) is merged key by key onto the defaults; ``[[gate]]`` entries replace the
-default gate as a whole. Unknown sections or keys, wrong types and out-of-range values are a
+A user config (TOML) is merged key by key onto the defaults. The deployment gate is the default
+gate ``[[default_gate]]`` (documented in the default config and in docs/audit.md) plus the user's
+``[[gate]]`` entries, which *add* to it; ``[gate_options] replace = true`` drops the defaults so that
+only the user's entries count (:func:`gate_entries`; an example: examples/gate.toml). TOML cannot
+hold a key ``gate.replace`` next to the array ``[[gate]]``, hence the separate table. Unknown sections or keys, wrong types and out-of-range values are a
 :class:`~trajcert.config.ConfigError` (a ValueError) naming the dotted key and what was expected.
 Checked here at config time rather than mid-run: finite radii, sigmas and PGD radius; a non-empty
 gate with finite thresholds; gate entries that refer to settings, radii and budgets of the run;
@@ -16,12 +19,14 @@ from pathlib import Path
 from typing import Any
 
 from trajcert import config
-from trajcert.config import ConfigError, Float, Int, List, Str, Table, TableList
+from trajcert.config import OPTIONAL, Bool, ConfigError, Float, Int, List, Str, Table, TableList
 
 __all__ = [
     "GATE_METRICS",
+    "METRIC_TEXT",
     "SCHEMA",
     "default_audit_config",
+    "gate_entries",
     "load_audit_config",
     "setting_name",
     "to_toml",
@@ -30,12 +35,36 @@ __all__ = [
 
 GATE_METRICS = (
     "certified_ade_median",
+    "certified_ade_ratio",
     "abstention_rate",
     "attacked_ade_mean",
     "attacked_ade_max",
+    "worst_attack_excess",
     "inside_rate",
+    "conformal_coverage_shortfall",
+    "robust_coverage_shortfall",
+    "collision_free_rate",
     "auroc",
 )
+#: what each gate metric measures, in words (the gate rows' descriptions)
+METRIC_TEXT = {
+    "certified_ade_median": "median over scenes of the certified ADE bound (m) at the radius",
+    "certified_ade_ratio": "median certified ADE bound at the radius divided by the smoothed model's mean clean ADE",
+    "abstention_rate": "share of scenes without a finite certificate at the radius",
+    "attacked_ade_mean": "mean ADE (m) under the attack",
+    "attacked_ade_max": "largest ADE (m) of any scene under the attack",
+    "worst_attack_excess": "paired difference of the per-scene worst-attack ADE, smoothed minus no smoothing (m), "
+                           "minus 2 standard errors: above 0 means smoothing is worse with ~97.7% confidence",
+    "inside_rate": "share of covered attacks whose re-estimated output stays inside the certified box",
+    "conformal_coverage_shortfall": "how many standard errors the clean split-conformal coverage lies below "
+                                    "1 - alpha (negative: above)",
+    "robust_coverage_shortfall": "largest over the attacks within the radius grid of how many standard errors the "
+                                 "robust tube's coverage lies below 1 - alpha - 2 alpha_c",
+    "collision_free_rate": "share of scenes certified collision-free against the ego's recorded future at the radius",
+    "auroc": "AUROC of the variance proxy for telling adaptively attacked from clean inputs",
+}
+_NEEDS_RADIUS = ("certified_ade_median", "certified_ade_ratio", "abstention_rate", "collision_free_rate")
+_NEEDS_D_MAX = ("attacked_ade_mean", "attacked_ade_max", "worst_attack_excess", "auroc")
 CERTIFICATE_METHODS = ("percentile", "bounded-mean", "alpha-trim")
 
 
@@ -63,15 +92,22 @@ _GATE = Table(fields={
     "min": Float(),
 })
 
+#: The default deployment gate (each threshold's meaning: docs/audit.md and the default config).
 _DEFAULT_GATE = [
-    {"name": "certified ADE bound at rho = 0.5 (median)", "metric": "certified_ade_median", "setting": "pos-0.25",
-     "radius": 0.5, "max": 6.0},
+    {"name": "certified ADE bound at rho = 0.5 (0.125 m) at most twice the clean ADE", "metric": "certified_ade_ratio",
+     "setting": "pos-0.25", "radius": 0.5, "max": 2.0},
     {"name": "abstention rate at rho = 0.5", "metric": "abstention_rate", "setting": "pos-0.25", "radius": 0.5,
      "max": 0.1},
-    {"name": "worst adaptive attacked ADE at d_max = 1 m", "metric": "attacked_ade_max", "setting": "pos-0.25",
-     "attack": "adaptive", "d_max": 1.0, "max": 15.0},
+    {"name": "smoothing not worse than no smoothing under the worst attack at d_max = 1 m (paired)",
+     "metric": "worst_attack_excess", "setting": "pos-0.25", "d_max": 1.0, "max": 0.0},
     {"name": "inside-the-certificate rate (PGD at the certified radius)", "metric": "inside_rate",
      "setting": "pos-0.25", "attack": "pgd", "min": 0.9},
+    {"name": "clean conformal coverage >= 1 - alpha - 3 s.e.", "metric": "conformal_coverage_shortfall",
+     "setting": "pos-0.25", "max": 3.0},
+    {"name": "robust conformal coverage under attack >= 1 - alpha - 2 alpha_c - 3 s.e.",
+     "metric": "robust_coverage_shortfall", "setting": "pos-0.25", "max": 3.0},
+    {"name": "certified collision-free rate at rho = 0.5 (0.125 m)", "metric": "collision_free_rate",
+     "setting": "pos-0.25", "radius": 0.5, "min": 0.8},
 ]
 
 #: The audit's config schema; its defaults are ``trajcert/configs/audit/default.toml`` (a test checks).
@@ -119,7 +155,22 @@ SCHEMA = Table(fields={
         "worst_scenes": Int(3, lo=0),
         "chunk_scenes": Int(6, lo=1),
     }),
-    "gate": TableList(item=_GATE, default=_DEFAULT_GATE),
+    "tubes": Table(fields={
+        "r_ego": Float(1.0, lo=0.0, doc="metres, the ego's disc footprint"),
+        "r_tar": Float(1.0, lo=0.0, doc="metres, the target's disc footprint"),
+    }),
+    "conformal": Table(fields={
+        "alpha": Float(0.1, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+        "calibration_scenes": Int(48, lo=2),
+    }),
+    "proxy": Table(fields={
+        "n_draws": Int(100, lo=100),
+    }),
+    "gate_options": Table(fields={
+        "replace": Bool(False),
+    }),
+    "default_gate": TableList(item=_GATE, default=_DEFAULT_GATE, min_len=0),
+    "gate": TableList(item=_GATE, default=OPTIONAL),
 })
 
 
@@ -139,15 +190,18 @@ def _check_gate_entry(g: dict[str, Any], where: str, cfg: dict[str, Any], settin
     if ("max" in g) == ("min" in g):
         raise _fail(where, "give exactly one of 'max' or 'min'")
     attacked = metric.startswith("attacked")
+    if metric in ("conformal_coverage_shortfall", "robust_coverage_shortfall") and cfg["conformal"]["alpha"] + \
+            2 * cfg["certificate"]["alpha"] >= 1:
+        raise _fail(f"{where}.metric", "the robust tube's level 1 - conformal.alpha - 2 certificate.alpha must be > 0")
     setting = g.get("setting")
     if setting is None or (setting not in settings and not (setting == "base" and attacked)):
         raise _fail(f"{where}.setting", f"{setting!r}; expected one of {sorted(settings)}"
                     + (" or 'base'" if attacked else ""))
     radii = cfg["certificate"]["radii"]
-    if metric in ("certified_ade_median", "abstention_rate") and g.get("radius") not in radii:
+    if metric in _NEEDS_RADIUS and g.get("radius") not in radii:
         raise _fail(f"{where}.radius", f"{g.get('radius')!r}; expected one of certificate.radii {radii}")
     d_max = cfg["attack"]["d_max"]
-    if metric in ("attacked_ade_mean", "attacked_ade_max", "auroc") and g.get("d_max") not in d_max:
+    if metric in _NEEDS_D_MAX and g.get("d_max") not in d_max:
         raise _fail(f"{where}.d_max", f"{g.get('d_max')!r}; expected one of attack.d_max {d_max}")
     if attacked and g.get("attack") not in ("transfer", "adaptive"):
         raise _fail(f"{where}.attack", f"{g.get('attack')!r}; expected 'transfer' or 'adaptive'")
@@ -159,9 +213,26 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
     config (every key present, gate entries named)."""
     out = config.validate(SCHEMA, cfg)
     settings = {setting_name(n, s) for n in out["smoothing"]["noises"] for s in out["smoothing"]["sigmas"]}
-    for i, g in enumerate(out["gate"]):
-        _check_gate_entry(g, f"gate[{i}]", out, settings)
+    replace = out["gate_options"]["replace"]
+    for key in ("gate",) if replace else ("default_gate", "gate"):
+        for i, g in enumerate(out.get(key, [])):
+            try:
+                _check_gate_entry(g, f"{key}[{i}]", out, settings)
+            except ConfigError as err:
+                if key == "default_gate":  # the run's settings or grid do not have what the default gate names
+                    raise ConfigError(f"{err} (the default gate; give your own [[gate]] entries with "
+                                      "[gate_options] replace = true, or [[default_gate]] entries)") from None
+                raise
+    if not gate_entries(out):
+        raise _fail("gate", "no threshold: gate_options.replace = true needs at least one [[gate]] entry")
     return out
+
+
+def gate_entries(cfg: dict[str, Any]) -> list[dict[str, Any]]:
+    """The deployment gate of a resolved config: ``default_gate`` (unless ``gate_options.replace``)
+    followed by the user's ``gate`` entries."""
+    user = list(cfg.get("gate", []))
+    return user if cfg["gate_options"]["replace"] else [*cfg["default_gate"], *user]
 
 
 def load_audit_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
