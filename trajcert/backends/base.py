@@ -13,7 +13,7 @@ writes them into the run store.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Hashable, Iterator, Sequence
+from collections.abc import Callable, Generator, Hashable, Sequence
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
 __all__ = [
@@ -88,7 +88,7 @@ class Backend(Protocol):
         progress: bool = False,
         desc: str = "tasks",
         initial: int = 0,
-    ) -> Iterator[tuple[Hashable, Any]]: ...
+    ) -> Generator[tuple[Hashable, Any], None, None]: ...
 
     def close(self) -> None: ...
 

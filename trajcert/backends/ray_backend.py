@@ -26,7 +26,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import os
-from collections.abc import Hashable, Iterator, Sequence
+from collections.abc import Generator, Hashable, Sequence
 from typing import Any
 
 from trajcert.backends.base import Task, TaskFailure, TaskFn, progress_bar, show_counts
@@ -165,7 +165,7 @@ class RayBackend:
         progress: bool = False,
         desc: str = "tasks",
         initial: int = 0,
-    ) -> Iterator[tuple[Hashable, Any]]:
+    ) -> Generator[tuple[Hashable, Any], None, None]:
         """Yield ``(task_id, result | TaskFailure)`` for every task (the :class:`Backend` protocol)."""
         name = _fn_name(fn)
         if retries < 0:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Iterator, Sequence
+from collections.abc import Generator, Hashable, Sequence
 from typing import Any
 
 from trajcert.backends.base import Task, TaskFailure, TaskFn, progress_bar, show_counts
@@ -36,7 +36,7 @@ class SerialBackend:
         progress: bool = False,
         desc: str = "tasks",
         initial: int = 0,
-    ) -> Iterator[tuple[Hashable, Any]]:
+    ) -> Generator[tuple[Hashable, Any], None, None]:
         bar = progress_bar(initial + len(tasks), desc=desc, enabled=progress, initial=initial)
         failed = 0
         try:
