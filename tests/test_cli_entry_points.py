@@ -159,6 +159,48 @@ def _attack(out: Path, data: Path, model: str, *extra: str) -> int:
     )
 
 
+EXPERIMENT_CONFIG = """
+name = "entry-points"
+[data]
+max_test_scenes = 2
+[grid]
+protocols = ["transfer"]
+smoothing = ["none", "pos"]
+sigma = [0.05]
+applied = ["eval"]
+d_max = [0.0, 0.2]
+[smoothing]
+n = 2
+[attack]
+iterations = 2
+k = 2
+[eval]
+k = 6
+"""
+
+
+def _experiment(out: Path, data: Path, model: str, *extra: str) -> int:
+    """The grid on the user's data and model; ``out`` names the results file inside the run folder."""
+    config = out.parent / "experiment.toml"
+    config.write_text(EXPERIMENT_CONFIG)
+    return main(
+        [
+            "experiment",
+            "--config",
+            str(config),
+            "--out",
+            str(out.parent / "run"),
+            "--no-progress",
+            "--data",
+            str(data),
+            *LOADING,
+            "--model",
+            model,
+            *extra,
+        ]
+    )
+
+
 ENTRY_POINTS = {"certify": _certify, "attack": _attack}
 
 
@@ -294,3 +336,44 @@ def test_a_learned_denoiser_is_identified_by_its_weights_not_its_path(tmp_path: 
     denoiser.net[0].bias.data += 0.1
     denoiser.save(tmp_path / "other")
     assert _certify(a, tracks, "cv", "--denoiser", str(tmp_path / "other"), "--resume") == 2
+
+
+def _manifest(run: Path) -> dict:
+    return json.loads((run / "manifest.jsonl").read_text().splitlines()[0])["fingerprint"]
+
+
+def test_experiment_takes_user_data_model_and_a_denoiser_axis(
+    tmp_path: Path, tracks: Path, user_model: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from trajcert.studies.grid import read_results
+
+    spec = f"{user_model}:make"
+    assert _experiment(tmp_path / "x", tracks, spec, "--denoiser", "none", "projection:1") == 0
+    run = tmp_path / "run"
+    fp = _manifest(run)
+    assert fp["config"]["data"]["name"] == str(tracks) and fp["config"]["data"]["loading"]["future"] == FUTURE
+    assert fp["config"]["grid"]["denoiser"] == ["none", "projection:1"]
+    assert fp["models"][spec]["factory"] == spec
+    rows = read_results(run / "results.csv")
+    denoised = [r for r in rows if r.get("denoiser") == "projection:1"]
+    plain = [r for r in rows if r["smoothing"] == "pos" and "denoiser" not in r]
+    assert len(denoised) == len(plain) == 2 and len(rows) == 6  # side by side: none, pos, pos + projection
+    # the user's constant velocity predicts the exact tracks: clean ADE 0 unsmoothed; the projection
+    # denoiser removes most of the smoothing noise's effect on the velocity (shared draws, paired)
+    clean = {(r["smoothing"], r.get("denoiser")): r["ade"] for r in rows if r["d_max"] == 0}
+    assert clean["none", None] < 1e-4
+    assert clean["pos", "projection:1"] < clean["pos", None]
+    table = (run / "table_transfer.md").read_text()
+    assert "| denoiser |" in table and "projection:1" in table
+    capsys.readouterr()
+    assert _experiment(tmp_path / "x", tracks, spec, "--denoiser", "none", "kalman:cv", "--resume") == 2
+    assert "grid.denoiser" in capsys.readouterr().err
+
+
+def test_experiment_refuses_a_model_with_another_horizon(
+    tmp_path: Path, tracks: Path, user_model: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert _experiment(tmp_path / "x", tracks, f"{user_model}:make_short") == 2
+    err = capsys.readouterr().err
+    assert f"predicts 3 future steps but the data has T={FUTURE}" in err and "Traceback" not in err
+    assert not (tmp_path / "run" / "manifest.jsonl").exists()  # refused before the run folder is made

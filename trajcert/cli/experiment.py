@@ -7,6 +7,15 @@
 An existing run in ``--out`` is continued only with ``--resume`` (same config and data) and
 replaced only with ``--force``.
 
+Your own data, models and denoisers (each overrides the config)::
+
+    trajcert experiment --config smoke --out runs/mine --data tracks.csv --columns x=px,y=py --future 12 \
+        --model runs/my-cvae mymodels:make --denoiser none projection:1 kalman:cv
+
+``--data PATH`` sets ``data.name`` and ``data.loading``; ``--model`` sets ``models.names`` (registered
+names are trained; a checkpoint folder or ``MODULE:FACTORY``, which imports and runs your module, is
+used as it is); ``--denoiser`` sets the ``grid.denoiser`` axis (denoised and plain rows side by side).
+
 See :mod:`trajcert.studies.grid` for the protocol and the files written to ``--out``.
 """
 
@@ -18,6 +27,10 @@ HELP = "run the seed study's experiment grid (smoothing x sigma x applied x d_ma
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from trajcert.cli.data_args import add_data_arguments
+    from trajcert.cli.denoiser_args import DENOISER_HELP, parse_denoiser_spec
+    from trajcert.cli.model_args import MODEL_HELP
+
     parser.add_argument(
         "--config",
         required=True,
@@ -51,6 +64,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--device", default=None, help="override the config's torch device (cpu, cuda)")
     parser.add_argument(
+        "--model",
+        nargs="+",
+        default=None,
+        metavar="SPEC",
+        help="override models.names: registered names (cvae, multimodal; trained here) or, used as "
+        "they are, " + MODEL_HELP,
+    )
+    parser.add_argument(
+        "--denoiser",
+        nargs="+",
+        type=parse_denoiser_spec,
+        default=None,
+        metavar="NAME[:ARGS]",
+        help="override grid.denoiser (one row per denoiser in every smoothed setting): " + DENOISER_HELP,
+    )
+    add_data_arguments(parser)
+    for action in parser._actions:
+        if action.dest == "data":
+            action.help = "override data.name: " + (action.help or "")
+    parser.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -58,9 +91,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _loading_given(args: argparse.Namespace) -> list:
+    from trajcert.cli.data_args import loading_options
+
+    return list(loading_options(args).values()) + ([args.format] if args.format != "auto" else [])
+
+
 def run(args: argparse.Namespace) -> int:
     from trajcert.store import UsageError
-    from trajcert.studies.grid import Experiment, load_config
+    from trajcert.studies.grid import Experiment, load_config, resolve_config
 
     overrides = {}
     if args.split is not None:
@@ -69,9 +108,25 @@ def run(args: argparse.Namespace) -> int:
         overrides["data.max_test_scenes"] = args.max_scenes
     if args.device is not None:
         overrides["device"] = args.device
+    if args.denoiser is not None:
+        overrides["grid.denoiser"] = list(args.denoiser)
+    if args.data is not None:
+        from trajcert.cli.data_args import loading_options
+
+        loading = loading_options(args)
+        if args.format != "auto":
+            loading["format"] = args.format
+        overrides["data.name"] = args.data
+        overrides["data.loading"] = loading
+    elif any(v is not None for v in _loading_given(args)):
+        raise UsageError("the loading options (--dt, --past, --columns, ...) need --data PATH")
     if args.resume and args.force:
         raise UsageError("--resume and --force: give one (continue the run in --out, or replace it)")
     config = load_config(args.config, overrides)  # ExperimentError (a ValueError): exit status 2
+    if args.model is not None:  # models.names replaced; the constructor tables of the names kept
+        models = config["models"]
+        config["models"] = {"names": list(args.model), **{n: models[n] for n in args.model if n in models}}
+        config = resolve_config(config)
     with Experiment(
         config, args.out, resume=args.resume, force=args.force, progress=args.progress
     ) as experiment:

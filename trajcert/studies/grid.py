@@ -1,7 +1,7 @@
 """The seed study's experiment grid as one reproducible, resumable run (issue 4, item 5).
 
-Grid: smoothing {none, pos, ctrl} x sigma x applied {eval, train & eval} x d_max, for each base
-model (CVAE, MultiModal), under two attack protocols:
+Grid: smoothing {none, pos, ctrl} x sigma x applied {eval, train & eval} x denoiser x d_max, for
+each base model (CVAE, MultiModal), under two attack protocols:
 
 * ``transfer`` (the study's protocol): the control-action attack
   (:class:`attacks.ControlActionAttack`) is computed on the *unsmoothed* base model (trained
@@ -11,6 +11,20 @@ model (CVAE, MultiModal), under two attack protocols:
   its step sizes ``lr_a`` and ``lr_kappa`` (``attack.options`` or the attack's defaults)
   multiplied by ``adaptive.step_scale`` (default 1: the study's steps, which barely move a
   smoothed model).
+
+The ``grid.denoiser`` axis (default ``["none"]``) lists denoiser specs (``smoothing.denoiser_from_spec``:
+``projection:1``, ``kalman:cv``, ``savgol:7:2``, a learned denoiser's folder) applied inside every smoothed
+setting, ``SmoothedPredictor(model, noise, n, denoiser=...)`` (denoised smoothing, DESIGN 4.1; a
+"train & eval" row trains through the same noise and denoiser), so denoised and non-denoised rows sit
+side by side in the tables and share their evaluation draws (common random numbers). Without a
+denoiser the rows, keys, files and the run's fingerprint are those of before the axis existed.
+
+Own data and models: ``data.name`` may be a file or folder (:func:`trajectories.datasets.load_path`,
+with ``data.loading``: ``format``, ``dt``, ``past``, ``future``, ``columns``, ...), split by group;
+``models.names`` may hold, besides registered predictor names (trained here), a checkpoint folder or
+``MODULE:FACTORY`` (imports and runs that module: an explicit opt-in), used as the base model as it
+is (no training, so no "train & eval" rows). A model whose horizon differs from the data's future
+length is refused.
 
 ``d_max = 0`` is the clean input (no attack is run). Each cell reports, on the (attacked) test
 scenes, the ADE of the evaluated predictor (mean over the K = ``eval.k`` samples and the observed
@@ -102,7 +116,12 @@ AGGREGATES = ("index_mean", "pool", "mean", "median", "trimmed")
 
 
 def _data_name(v: str) -> bool:
-    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4)
+    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4) or Path(v).exists()
+
+
+#: keys of ``data.loading`` (the options of :func:`trajectories.datasets.load_path`)
+LOADING_KEYS = ("format", "dt", "past", "future", "stride", "agents", "target_types", "min_speed", "group_by",
+                "columns", "frame_rate", "recording")
 
 
 def _count(default: int, lo: int = 0) -> Int:
@@ -120,7 +139,8 @@ SCHEMA = Table(fields={
     "seed": _count(0),
     "device": Str("cpu", what="a torch device string such as 'cpu' or 'cuda'"),
     "data": Table(fields={
-        "name": Str("synthetic", test=_data_name, what="'synthetic', 'lgap' or 'eth:<scene>'"),
+        "name": Str("synthetic", test=_data_name, what="'synthetic', 'lgap', 'eth:<scene>' or a data file or folder"),
+        "loading": FreeTable(doc="a data file or folder: load_path options (format, dt, past, future, columns, ...)"),
         "split": Str("group", choices=("group", "none")),
         "split_seed": _count(0),  # default_data's seed: which 4 of the 16 subjects are held out
         "n_synthetic": _count(1024, 1),
@@ -143,6 +163,8 @@ SCHEMA = Table(fields={
         "sigma": List([0.25, 0.5, 1.0], item=_positive(0.5), doc="metres"),
         "applied": List(list(APPLIED), item=Str(choices=APPLIED)),
         "d_max": List([0.0, 0.25, 0.5, 1.0], item=Float(lo=0.0), doc="metres"),
+        "denoiser": List(["none"], item=Str(what="a denoiser spec: none, projection:1, kalman:cv, savgol:7:2 or a path"),
+                         doc="denoisers inside every smoothed setting"),
     }),
     "smoothing": Table(fields={
         "n": _count(20, 1),
@@ -211,10 +233,29 @@ def resolve_config(raw: dict) -> dict:
                               f"[models.<name>] table for a name in models.names {names}")
     for name in names:
         if name not in REGISTRY:
+            if is_pretrained(name):
+                if out["models"].get(name):
+                    raise ExperimentError(f"config key 'models.{name}': a checkpoint or MODULE:FACTORY model takes no "
+                                          "constructor arguments here")
+                if "train_eval" in out["grid"]["applied"]:
+                    raise ExperimentError(f"config key 'grid.applied': 'train_eval' trains each model with noise, but "
+                                          f"{name!r} is a checkpoint or MODULE:FACTORY model used as it is; use "
+                                          "applied = [\"eval\"]")
+                continue
             raise ExperimentError(f"config key 'models.names': unknown predictor {name!r}; "
-                                  f"expected one of {sorted(REGISTRY)}")
+                                  f"expected one of {sorted(REGISTRY)}, a checkpoint folder or MODULE:FACTORY")
         out["models"][name] = kwargs = out["models"].get(name, {})
         _check_kwargs(REGISTRY[name].__init__, kwargs, f"models.{name}", set())
+    from trajcert.studies.inputs import check_denoiser_spec, denoiser_tag
+
+    for i, spec in enumerate(out["grid"]["denoiser"]):
+        check_denoiser_spec(spec, f"config key 'grid.denoiser[{i}]'")
+    tags = [denoiser_tag(spec) for spec in out["grid"]["denoiser"]]
+    if len(set(tags)) != len(tags):
+        raise ExperimentError(f"config key 'grid.denoiser': a denoiser is listed twice ({out['grid']['denoiser']})")
+    unknown = sorted(set(out["data"]["loading"]) - set(LOADING_KEYS))
+    if unknown:
+        raise ExperimentError(f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}")
     from attacks import ControlActionAttack
 
     _check_kwargs(ControlActionAttack.__init__, out["attack"]["options"], "attack.options",
@@ -227,6 +268,25 @@ def resolve_config(raw: dict) -> dict:
             _count(0).check(epochs, key)
         except ConfigError as exc:
             raise ExperimentError(str(exc)) from None
+    return out
+
+
+def is_pretrained(name: str) -> bool:
+    """A ``models.names`` entry used as it is: a checkpoint folder or ``MODULE:FACTORY``."""
+    from trajcert.cli.model_args import parse_factory
+
+    return Path(name).is_dir() or parse_factory(name) is not None
+
+
+def fingerprint_config(cfg: dict) -> dict:
+    """The config as it enters the run's fingerprint and ``config.toml``: keys added after a run was
+    made are left out while they hold their defaults (``grid.denoiser = ["none"]``, an empty
+    ``data.loading``), so runs without a denoiser or a data path keep their fingerprints."""
+    out = {**cfg, "grid": dict(cfg["grid"]), "data": dict(cfg["data"])}
+    if out["grid"].get("denoiser") == ["none"]:
+        del out["grid"]["denoiser"]
+    if not out["data"].get("loading"):
+        out["data"].pop("loading", None)
     return out
 
 
@@ -257,20 +317,37 @@ class Setting:
     smoothing: str
     sigma: float | None = None
     applied: str | None = None
+    #: denoiser spec inside the smoothing (``"none"``: plain smoothing)
+    denoiser: str = "none"
 
     @property
-    def tag(self) -> str:
-        """Short identifier used in cache paths: ``none``, ``pos-0.5-eval``, ..."""
+    def noise_tag(self) -> str:
+        """The tag without the denoiser: ``none``, ``pos-0.5-eval``, ... (shared evaluation draws)."""
         if self.smoothing == "none":
             return "none"
         return f"{self.smoothing}-{self.sigma:g}-{self.applied}"
 
     @property
+    def denoised(self) -> bool:
+        return self.smoothing != "none" and self.denoiser != "none"
+
+    @property
+    def tag(self) -> str:
+        """Short identifier used in cache paths: ``none``, ``pos-0.5-eval``, ``pos-0.5-eval+projection1``."""
+        from trajcert.studies.inputs import denoiser_tag
+
+        return f"{self.noise_tag}+{denoiser_tag(self.denoiser)}" if self.denoised else self.noise_tag
+
+    @property
     def train_tag(self) -> str:
-        """Which trained model the row uses: ``base`` or ``<smoothing>-<sigma>`` (noisy-trained)."""
+        """Which trained model the row uses: ``base`` or ``<smoothing>-<sigma>`` (noisy-trained), with
+        ``+<denoiser>`` when trained through a denoiser."""
         if self.smoothing == "none" or self.applied == "eval":
             return "base"
-        return f"{self.smoothing}-{self.sigma:g}"
+        from trajcert.studies.inputs import denoiser_tag
+
+        tag = f"{self.smoothing}-{self.sigma:g}"
+        return f"{tag}+{denoiser_tag(self.denoiser)}" if self.denoised else tag
 
     def labels(self) -> tuple[str, str, str]:
         """(smoothing, sigma, applied) as printed in the tables."""
@@ -292,7 +369,8 @@ class Cell:
     @property
     def key(self) -> tuple[str, str, str, str, str, str]:
         s = self.setting
-        return (self.protocol, self.model, s.smoothing, _fmt_opt(s.sigma), s.applied or "", repr(float(self.d_max)))
+        key = (self.protocol, self.model, s.smoothing, _fmt_opt(s.sigma), s.applied or "", repr(float(self.d_max)))
+        return (*key, s.denoiser) if s.denoised else key  # type: ignore[return-value]
 
     @property
     def attacked_tag(self) -> str:
@@ -307,7 +385,7 @@ def _fmt_opt(x: float | None) -> str:
 
 
 def settings(config: dict) -> list[Setting]:
-    """The table rows in the study's order: none, then pos/ctrl x sigma x applied."""
+    """The table rows in the study's order: none, then pos/ctrl x sigma x applied x denoiser."""
     grid = config["grid"]
     rows: list[Setting] = []
     for smoothing in grid["smoothing"]:
@@ -316,7 +394,8 @@ def settings(config: dict) -> list[Setting]:
             continue
         for sigma in grid["sigma"]:
             for applied in grid["applied"]:
-                rows.append(Setting(smoothing, float(sigma), applied))
+                for denoiser in grid.get("denoiser", ["none"]):
+                    rows.append(Setting(smoothing, float(sigma), applied, denoiser))
     return rows
 
 
@@ -362,10 +441,15 @@ class CellResult:
     n_scenes: int
     eval_k: int
     seconds: float
+    denoiser: str = "none"
 
     def as_row(self) -> dict[str, Any]:
-        """The record as a dict with the keys :data:`RESULT_FIELDS` (in that order)."""
-        return asdict(self)
+        """The record as a dict with the keys :data:`RESULT_FIELDS` (in that order), and ``denoiser``
+        last for a denoised row (absent otherwise: the rows of runs without a denoiser are unchanged)."""
+        row = asdict(self)
+        if row["denoiser"] == "none":
+            del row["denoiser"]
+        return row
 
     @classmethod
     def from_row(cls, row: dict[str, Any]) -> CellResult:
@@ -373,8 +457,10 @@ class CellResult:
         return cls(**row)
 
 
-#: the fields of a result row, in file order (:class:`CellResult`)
-RESULT_FIELDS = [f.name for f in fields(CellResult)]
+#: the fields of a result row, in file order (:class:`CellResult`); a run with a denoiser axis adds
+#: the column ``denoiser`` (:data:`DENOISED_FIELDS`)
+RESULT_FIELDS = [f.name for f in fields(CellResult) if f.name != "denoiser"]
+DENOISED_FIELDS = [*RESULT_FIELDS, "denoiser"]
 _FLOAT_FIELDS = {"sigma", "d_max", "ade", "min_ade_6", "fde", "attack_ade", "max_displacement_mean",
                  "max_displacement_max", "seconds"}
 _INT_FIELDS = {"n_violated", "n_reset", "n_infeasible", "n_scenes", "eval_k"}
@@ -382,8 +468,9 @@ _INT_FIELDS = {"n_violated", "n_reset", "n_infeasible", "n_scenes", "eval_k"}
 
 def _row_key(row: dict) -> tuple[str, ...]:
     sigma = "" if row["sigma"] in ("", None) else repr(float(row["sigma"]))
-    return (row["protocol"], row["model"], row["smoothing"], sigma, row["applied"] or "",
-            repr(float(row["d_max"])))
+    key = (row["protocol"], row["model"], row["smoothing"], sigma, row["applied"] or "", repr(float(row["d_max"])))
+    denoiser = row.get("denoiser") or "none"
+    return (*key, denoiser) if denoiser != "none" and row["smoothing"] != "none" else key
 
 
 def read_results(path: str | os.PathLike) -> list[dict]:
@@ -396,15 +483,19 @@ def read_results(path: str | os.PathLike) -> list[dict]:
     if not path.exists():
         return []
     lines = path.read_text().splitlines(keepends=True)
-    if not lines or lines[0].strip() != ",".join(RESULT_FIELDS):
-        raise ExperimentError(f"{path}: unexpected header; expected {','.join(RESULT_FIELDS)}")
+    names = {",".join(RESULT_FIELDS): RESULT_FIELDS, ",".join(DENOISED_FIELDS): DENOISED_FIELDS}
+    if not lines or lines[0].strip() not in names:
+        raise ExperimentError(f"{path}: unexpected header; expected {','.join(RESULT_FIELDS)} (and ',denoiser')")
+    header = names[lines[0].strip()]
     rows = []
     for number, line in enumerate(lines[1:], start=2):
         values = next(csv.reader([line]), [])
-        if not line.endswith("\n") or len(values) != len(RESULT_FIELDS):
-            raise ExperimentError(f"{path}, line {number}: expected {len(RESULT_FIELDS)} fields and a newline; "
+        if not line.endswith("\n") or len(values) != len(header):
+            raise ExperimentError(f"{path}, line {number}: expected {len(header)} fields and a newline; "
                                   "the file was changed (rerun the experiment with --resume to rewrite it)")
-        row = dict(zip(RESULT_FIELDS, values))
+        row: dict[str, Any] = dict(zip(header, values))
+        if row.get("denoiser") == "none":
+            del row["denoiser"]
         try:
             for k in _FLOAT_FIELDS:
                 row[k] = None if row[k] == "" else float(row[k])
@@ -417,15 +508,17 @@ def read_results(path: str | os.PathLike) -> list[dict]:
 
 
 def results_csv(rows: list[dict]) -> str:
-    """The text of ``results.csv``: the header and one line per row."""
-    return ",".join(RESULT_FIELDS) + "\n" + "".join(_format_csv_row(r) for r in rows)
+    """The text of ``results.csv``: the header and one line per row (the column ``denoiser`` only
+    when a row has one)."""
+    header = DENOISED_FIELDS if any(r.get("denoiser", "none") != "none" for r in rows) else RESULT_FIELDS
+    return ",".join(header) + "\n" + "".join(_format_csv_row(r, header) for r in rows)
 
 
-def _format_csv_row(row: dict) -> str:
+def _format_csv_row(row: dict, header: list[str]) -> str:
     buf = io.StringIO()
     values = []
-    for k in RESULT_FIELDS:
-        v = row[k]
+    for k in header:
+        v = row.get(k, "none") if k == "denoiser" else row[k]
         values.append("" if v is None else (repr(float(v)) if k in _FLOAT_FIELDS else str(v)))
     csv.writer(buf, lineterminator="\n").writerow(values)
     return buf.getvalue()
@@ -484,24 +577,32 @@ def render_table(rows: list[dict], config: dict, protocol: str, fmt: str = "md",
                f"of {data['name']} {split}) under the control-action attack with budget d_max (m); "
                f"{what}. d_max = 0 is the clean ADE. Smoothing with n={config['smoothing']['n']} draws "
                f"({config['smoothing']['aggregate']}). Bold: lowest per column.")
+    denoised = any(s.denoised for s in table_rows)  # a denoiser column only where the grid has one
+
+    def labels(s: Setting) -> list[str]:
+        return [*s.labels(), (s.denoiser if s.denoised else "–")] if denoised else list(s.labels())
+
+    n_labels = 4 if denoised else 3
     if fmt == "md":
-        head = ["smoothing", "σ (m)", "applied"] + [f"{_model_label(m)} d={d:g}" for m, d in columns]
+        head = ["smoothing", "σ (m)", "applied"] + (["denoiser"] if denoised else []) \
+            + [f"{_model_label(m)} d={d:g}" for m, d in columns]
         lines = [f"_{caption}_", "", "| " + " | ".join(head) + " |",
-                 "|" + "|".join([":--"] * 3 + ["--:"] * len(columns)) + "|"]
+                 "|" + "|".join([":--"] * n_labels + ["--:"] * len(columns)) + "|"]
         for i, s in enumerate(table_rows):
-            lines.append("| " + " | ".join(list(s.labels()) + [cell(i, j) for j in range(len(columns))]) + " |")
+            lines.append("| " + " | ".join(labels(s) + [cell(i, j) for j in range(len(columns))]) + " |")
         return "\n".join(lines) + "\n"
-    spec = "lll" + "|" + "|".join("r" * len(d_maxes) for _ in models)
+    spec = "l" * n_labels + "|" + "|".join("r" * len(d_maxes) for _ in models)
     lines = ["% generated by trajcert experiment (needs \\usepackage{booktabs})", "\\begin{table}[t]", "\\centering",
              f"\\caption{{{_tex_escape(caption)}}}", f"\\label{{tab:{protocol}}}",
              f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
-             " & & & " + " & ".join(f"\\multicolumn{{{len(d_maxes)}}}{{c}}{{{_model_label(m)}}}"
-                                    for m in models) + " \\\\",
-             "smoothing & $\\sigma$ (m) & applied & " + " & ".join(f"{d:g}" for _, d in columns) + " \\\\",
+             " & " * n_labels + " & ".join(f"\\multicolumn{{{len(d_maxes)}}}{{c}}{{{_model_label(m)}}}"
+                                          for m in models) + " \\\\",
+             "smoothing & $\\sigma$ (m) & applied & " + ("denoiser & " if denoised else "")
+             + " & ".join(f"{d:g}" for _, d in columns) + " \\\\",
              "\\midrule"]
     for i, s in enumerate(table_rows):
-        labels = [_tex_escape(x.replace("–", "--")) for x in s.labels()]
-        lines.append(" & ".join(labels + [cell(i, j) for j in range(len(columns))]) + " \\\\")
+        texts = [_tex_escape(x.replace("–", "--")) for x in labels(s)]
+        lines.append(" & ".join(texts + [cell(i, j) for j in range(len(columns))]) + " \\\\")
     lines += ["\\bottomrule", "\\end{tabular}", "\\end{table}"]
     return "\n".join(lines) + "\n"
 
@@ -562,12 +663,18 @@ class Experiment:
                 )
         train, test, self._all = _load_data(self.config)
         self._data = (train, test)
-        fp = {"command": "experiment", "config": self.config,
-              "data": {"train_sha256": scenes_hash(train), "test_sha256": scenes_hash(test)}}
+        fp: dict[str, Any] = {"command": "experiment", "config": fingerprint_config(self.config),
+                              "data": {"train_sha256": scenes_hash(train), "test_sha256": scenes_hash(test)}}
+        pretrained = {name: self.model(name, "base") for name in self.config["models"]["names"]
+                      if name not in _registry()}
+        if pretrained:  # checkpoint folders and users' factories: identified by their files and parameters
+            from trajcert.studies.inputs import model_identity
+
+            fp["models"] = {name: model_identity(name, m) for name, m in pretrained.items()}
         self.run_dir = RunDir(self.out, fp, kind="experiment", resume=resume, force=force,
                               outputs=EXPERIMENT_OUTPUTS)
         try:
-            self.run_dir.write_text("config.toml", dump_toml(self.config))
+            self.run_dir.write_text("config.toml", dump_toml(fingerprint_config(self.config)))
             self.results = self.run_dir.jsonl("results.jsonl", kind="experiment-results")
         except BaseException:
             self.run_dir.abort()
@@ -631,11 +738,31 @@ class Experiment:
                                    noise_initial_state=self.config["smoothing"]["noise_initial_state"])
         raise ValueError(f"no noise for smoothing {smoothing!r}")
 
+    def _pretrained(self, name: str) -> Any:
+        """A checkpoint folder or ``MODULE:FACTORY`` model as it is (horizon checked against the data)."""
+        from trajcert.cli.model_args import load_model
+
+        _, test = self.data
+        try:
+            model, _ = load_model(name, scenes=test)
+        except ValueError as err:
+            text = str(err)
+            raise ExperimentError(text if text.startswith("--model") else f"models.names {name!r}: {text}") from None
+        return model
+
     def model(self, name: str, train_tag: str) -> Any:
-        """The trained base model ``name``: ``train_tag`` ``base`` or ``<pos|ctrl>-<sigma>`` (noisy)."""
+        """The trained base model ``name``: ``train_tag`` ``base`` or ``<pos|ctrl>-<sigma>`` (noisy),
+        ``+<denoiser>`` when trained through a denoiser; a checkpoint or ``MODULE:FACTORY`` model is
+        loaded as it is."""
         key = (name, train_tag)
         if key in self._models:
             return self._models[key]
+        if name not in _registry():
+            model = self._pretrained(name).to(self.device).eval()
+            for p in model.parameters():
+                p.requires_grad_(False)
+            self._models[key] = model
+            return model
         from trajectories import training
 
         directory = self.out / "models" / f"{name}-{train_tag}"
@@ -645,12 +772,17 @@ class Experiment:
         else:
             tcfg = self.config["training"]
             noise = None
-            if train_tag != "base":
-                smoothing, sigma = train_tag.split("-", 1)
-                noise = self._noise(smoothing, float(sigma))
-            seed = derive_seed(tcfg["seed"], "train", name)  # same init and batches for every noise
-            model = training.build_model(name, seed=seed, **self.config["models"][name])
             train, _ = self.data
+            if train_tag != "base":
+                smoothing, sigma = train_tag.split("+", 1)[0].split("-", 1)
+                noise = self._noise(smoothing, float(sigma))
+                denoiser = self._denoiser_of_tag(train_tag, noise)
+                if denoiser is not None:  # trained through the same noise and denoiser as it is evaluated
+                    from smoothing import DenoisedNoise
+
+                    noise = DenoisedNoise(noise, denoiser)
+            seed = derive_seed(tcfg["seed"], "train", name)  # same init and batches for every noise
+            model = training.build_model(name, seed=seed, scenes=train, **self.config["models"][name])
             start = time.perf_counter()
             epochs = tcfg["epochs_by_model"].get(name, tcfg["epochs"])
             history = training.train(model, train.to(self.device) if self.device.type != "cpu" else train,
@@ -672,17 +804,30 @@ class Experiment:
         self._models[key] = model
         return model
 
+    def _denoiser_of_tag(self, train_tag: str, noise: Any) -> Any:
+        """The denoiser (bound to ``noise``) of a train tag ``<smoothing>-<sigma>+<denoiser tag>``, or None."""
+        if "+" not in train_tag:
+            return None
+        from smoothing import denoiser_from_spec
+        from trajcert.studies.inputs import denoiser_tag
+
+        wanted = train_tag.split("+", 1)[1]
+        spec = next(d for d in self.config["grid"]["denoiser"] if denoiser_tag(d) == wanted)
+        return denoiser_from_spec(spec, noise)
+
     def predictor(self, name: str, setting: Setting, n: int | None = None) -> Any:
-        """The evaluated predictor of a row: the base model, or it smoothed with ``n`` draws."""
+        """The evaluated predictor of a row: the base model, or it smoothed with ``n`` draws (through
+        the row's denoiser, if any)."""
         model = self.model(name, setting.train_tag)
         if setting.smoothing == "none":
             return model
-        from smoothing import SmoothedPredictor
+        from smoothing import SmoothedPredictor, denoiser_from_spec
 
         scfg = self.config["smoothing"]
-        return SmoothedPredictor(model, self._noise(setting.smoothing, setting.sigma),
-                                 n=n or scfg["n"], aggregate=scfg["aggregate"], trim=scfg["trim"],
-                                 chunk_size=scfg["chunk_size"] or None)
+        noise = self._noise(setting.smoothing, setting.sigma)
+        denoiser = denoiser_from_spec(setting.denoiser, noise) if setting.denoised else None
+        return SmoothedPredictor(model, noise, n=n or scfg["n"], aggregate=scfg["aggregate"], trim=scfg["trim"],
+                                 chunk_size=scfg["chunk_size"] or None, denoiser=denoiser)
 
     # ------------------------------------------------------------------ attacks
     def attack(self, name: str, attacked: Setting, d_max: float) -> dict[str, np.ndarray]:
@@ -778,7 +923,8 @@ class Experiment:
         scenes, _ = self.attacked_scenes(cell)
         ecfg = self.config["eval"]
         predictor = self.predictor(cell.model, cell.setting)
-        gen = generator(derive_seed(ecfg["seed"], "eval", cell.model, cell.setting.tag))
+        # the denoised rows share the draws of their plain row (noise_tag): paired side by side
+        gen = generator(derive_seed(ecfg["seed"], "eval", cell.model, cell.setting.noise_tag))
         out: dict[str, list[Tensor]] = {"ade": [], "min_ade_6": [], "fde": []}
         with torch.no_grad():
             for s in range(0, scenes.B, ecfg["batch_size"]):
@@ -797,6 +943,8 @@ class Experiment:
         row: dict[str, Any] = {"protocol": cell.protocol, "model": cell.model, "smoothing": cell.setting.smoothing,
                                "sigma": cell.setting.sigma, "applied": cell.setting.applied or "",
                                "d_max": cell.d_max}
+        if cell.setting.denoised:
+            row["denoiser"] = cell.setting.denoiser
         scenes, att = self.attacked_scenes(cell)
         if att is not None:
             row.update(attack_ade=float(np.nanmean(att["attack_ade"])),
@@ -875,16 +1023,25 @@ def _load_data(config: dict) -> tuple[Any, Any, Any]:
     seeded subsets of ``max_train_scenes`` / ``max_test_scenes`` (0 = all). ``all``: every scene
     before splitting and subsetting (for data-derived attack limits).
     """
-    from trajectories import datasets
+    from trajcert.studies.inputs import load_data_source
     from trajectories.scene import Scenes
 
     d = config["data"]
-    train, test = datasets.default_data(d["name"], seed=d["split_seed"], n_synthetic=d["n_synthetic"],
-                                        split=d["split"])
+    try:
+        train, test = load_data_source(d["name"], seed=d["split_seed"], split=d["split"],
+                                       loading=d.get("loading"), n_synthetic=d["n_synthetic"])
+    except (ValueError, FileNotFoundError) as err:
+        raise ExperimentError(f"config key 'data.name' {d['name']!r}: {err}") from None
     everything = train if d["split"] == "none" else Scenes.cat([train, test])
     train = _subset(train, d["max_train_scenes"], derive_seed(d["subset_seed"], "train"))
     test = _subset(test, d["max_test_scenes"], derive_seed(d["subset_seed"], "test"))
     return train, test, everything
+
+
+def _registry() -> dict[str, Any]:
+    from trajectories.predictors import REGISTRY
+
+    return REGISTRY
 
 
 def _subset(scenes: Any, m: int, seed: int) -> Any:
