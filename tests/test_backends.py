@@ -199,3 +199,51 @@ def test_a_failed_task_names_its_scenes_keeps_the_rest_and_resumes(scenes, tmp_p
     assert kept == [i for i in ids if i not in (ids[2], ids[3])]  # every other scene, in scene order
     list(certify_to_jsonl("percentile", ConstantVelocity(), scenes, noise, out, resume=True, **kw))
     assert out.read_bytes() == reference.read_bytes()
+
+
+def test_backend_options_from_the_command_line_and_a_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    import argparse
+
+    from trajcert.backends.cli_args import add_backend_arguments, backend_from_args, per_task
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--threads", type=int, default=None)
+    add_backend_arguments(parser, "cells")
+    args = parser.parse_args([])
+    assert isinstance(backend_from_args(args), SerialBackend) and per_task(args) == 1
+    assert per_task(args, {"cells_per_task": 3}, key="cells_per_task") == 3
+    assert (
+        per_task(parser.parse_args(["--cells-per-task", "5"]), {"cells_per_task": 3}, "cells_per_task") == 5
+    )
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--cells-per-task", "0"])
+    with pytest.raises(UsageError, match="--backend ray"):  # an address needs the ray backend
+        backend_from_args(parser.parse_args(["--address", "10.1.2.3:6379"]))
+    ray = backend_from_args(
+        parser.parse_args(["--threads", "4"]), {"backend": "ray", "address": "10.1.2.3:6379"}
+    )
+    assert isinstance(ray, RayBackend) and ray.address == "10.1.2.3:6379" and ray.cpus_per_task == 4.0
+    assert ray.node_ip_address is None  # a remote cluster: Ray picks the interface that reaches it
+    local = backend_from_args(parser.parse_args(["--backend", "ray", "--address", "127.0.0.1:6379"]))
+    assert isinstance(local, RayBackend) and local.node_ip_address == "127.0.0.1"
+    monkeypatch.setattr("trajcert.backends.ray_available", lambda: False)
+    with pytest.raises(UsageError, match=r"pip install -e \"\.\[ray\]\""):
+        backend_from_args(parser.parse_args(["--backend", "ray"]))
+
+
+def test_certify_cli_backend_options(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from trajcert.cli import main
+
+    base = ["certify", "--model", "cv", "--n", "40", "--radii", "0", "0.5", "--max-scenes", "5", "--quiet"]
+    plain, tasks = tmp_path / "plain.jsonl", tmp_path / "tasks.jsonl"
+    assert main([*base, "--out", str(plain)]) == 0
+    assert main([*base, "--out", str(tasks), "--backend", "serial", "--scenes-per-task", "2"]) == 0
+    assert tasks.read_bytes() == plain.read_bytes()
+    monkeypatch.setattr("trajcert.backends.ray_available", lambda: False)
+    capsys.readouterr()
+    assert main([*base, "--out", str(tmp_path / "ray.jsonl"), "--backend", "ray"]) == 2
+    err = capsys.readouterr().err
+    assert 'Ray is not installed; install the optional extra: pip install -e ".[ray]"' in err
+    assert "Traceback" not in err and not (tmp_path / "ray.jsonl").exists()
