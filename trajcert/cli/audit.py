@@ -19,8 +19,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="TOML file merged onto the built-in default (trajcert/configs/audit/default.toml)",
     )
-    parser.add_argument("--data", default=None, help="synthetic | lgap | eth:<scene> (overrides the config)")
-    parser.add_argument("--model", default=None, help="checkpoint directory; default: train and cache a CVAE")
+    from trajcert.cli.data_args import add_data_arguments
+    from trajcert.cli.denoiser_args import DENOISER_HELP, parse_denoiser_spec
+    from trajcert.cli.model_args import MODEL_HELP
+
+    add_data_arguments(parser)
+    for action in parser._actions:
+        if action.dest == "data":
+            action.help = "override data.name: " + (action.help or "")
+    parser.add_argument("--model", default=None, metavar="SPEC",
+                        help="default: train the config's [model] on the fly and cache it; else " + MODEL_HELP)
+    parser.add_argument("--denoiser", nargs="+", type=parse_denoiser_spec, default=None, metavar="NAME[:ARGS]",
+                        help="override smoothing.denoisers (one setting '<noise>-<sigma>+<denoiser>' per denoiser; "
+                             "give none too to keep the plain settings the default gate names): " + DENOISER_HELP)
     parser.add_argument("--out", default="audit-report", help="output folder (default audit-report/)")
     parser.add_argument("--max-scenes", type=int, default=None, help="audit the first N held-out scenes")
     parser.add_argument("--seed", type=int, default=None)
@@ -36,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="replace the audit in --out (deletes only the files that audit wrote)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    from trajcert.backends.cli_args import add_backend_arguments
+
+    add_backend_arguments(parser, "chunks")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,8 +58,18 @@ def run(args: argparse.Namespace) -> int:
     from trajcert.studies.audit_config import load_audit_config
 
     overrides: dict = {}
+    from trajcert.cli.data_args import loading_options
+
+    loading = loading_options(args)
+    if args.format != "auto":
+        loading["format"] = args.format
     if args.data is not None:
         overrides.setdefault("data", {})["name"] = args.data
+        overrides["data"]["loading"] = loading
+    elif loading:
+        raise UsageError("the loading options (--dt, --past, --columns, ...) need --data PATH")
+    if args.denoiser is not None:
+        overrides.setdefault("smoothing", {})["denoisers"] = list(args.denoiser)
     if args.max_scenes is not None:
         overrides.setdefault("data", {})["max_scenes"] = args.max_scenes
     if args.seed is not None:
@@ -53,17 +77,23 @@ def run(args: argparse.Namespace) -> int:
     if args.resume and args.force:
         raise UsageError("--resume and --force: give one (continue the audit in --out, or replace it)")
     cfg = load_audit_config(args.config, overrides)  # ValueError naming the key: exit status 2
+    from trajcert.backends.cli_args import backend_from_args, per_task
+
+    backend = backend_from_args(args)  # --backend ray without Ray: exit status 2
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     # Ctrl-C: exit status 130 (trajcert.cli.main); finished chunks stay in OUT/work for --resume
-    outcome = run_audit(
-        cfg,
-        args.out,
-        model_dir=args.model,
-        resume=args.resume,
-        force=args.force,
-        progress=not args.quiet,
-        log=log,
-    )
+    with backend:  # a Ray started for the audit is stopped after it
+        outcome = run_audit(
+            cfg,
+            args.out,
+            model_dir=args.model,
+            resume=args.resume,
+            force=args.force,
+            progress=not args.quiet,
+            log=log,
+            backend=backend,
+            chunks_per_task=per_task(args),
+        )
     from trajcert.report.findings import gate_row_text
 
     for g in outcome.gate:

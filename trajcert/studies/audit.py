@@ -495,6 +495,8 @@ def run_audit(
     progress: bool = True,
     log: Callable[[str], None] = print,
     stop_after: int | None = None,
+    backend: Any = None,
+    chunks_per_task: int = 1,
 ) -> AuditOutcome:
     """Run the audit described by a validated config (see :mod:`trajcert.studies.audit_config`).
 
@@ -507,6 +509,9 @@ def run_audit(
     ``resume`` or ``force``; ``force`` deletes only the files the earlier audit wrote.
     ``config.toml`` is written only after the fingerprint was checked. ``stop_after`` (tests):
     raise KeyboardInterrupt after that many newly computed chunks, as a Ctrl-C would.
+    ``backend`` (:mod:`trajcert.backends`; default serial) computes the chunks in tasks of
+    ``chunks_per_task`` chunks; this process alone writes the run folder, and ``work/chunks.jsonl``
+    ends in chunk order, so every backend gives the same files.
     """
     out = Path(out_dir)
     config_text = to_toml(cfg)
@@ -522,7 +527,7 @@ def run_audit(
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
         model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
         model.eval()
-        done, computed, resumed = _chunks(run, model, test, cfg, progress, stop_after)
+        done, computed, resumed = _chunks(run, model, test, cfg, progress, stop_after, backend, chunks_per_task)
         used = _configs_used(cfg, model_dir)
         return _report(run, done, model, model_desc, test, calibration, cfg, used, computed, resumed, progress)
 
@@ -581,27 +586,44 @@ def audit_fingerprint(cfg: dict[str, Any], model_dir: str | Path | None, train: 
 
 
 def _chunks(run: RunDir, model: Predictor, test: Scenes, cfg: dict[str, Any], progress: bool,
-            stop_after: int | None) -> tuple[dict[int, dict[str, Any]], int, int]:
-    """Compute the chunks missing from ``work/chunks.jsonl``; (chunk index -> record, computed, resumed)."""
+            stop_after: int | None, backend: Any = None,
+            chunks_per_task: int = 1) -> tuple[dict[int, dict[str, Any]], int, int]:
+    """Compute the chunks missing from ``work/chunks.jsonl`` on ``backend`` (default serial), in tasks
+    of ``chunks_per_task`` chunks; (chunk index -> record, computed, resumed). Records are appended
+    as tasks finish and the file is put in chunk order at the end; failed tasks are reported (naming
+    their chunks) after the others are written."""
+    import dataclasses
+
+    from trajcert.backends import SerialBackend, TaskFailure, raise_failures, split_tasks
+    from trajcert.backends.tasks import AuditShared, audit_chunk_task
+
     size = cfg["report"]["chunk_scenes"]
     starts = list(range(0, test.B, size))
     computed = 0
     with run.jsonl("work/chunks.jsonl", kind="audit-chunks") as chunks:
         done: dict[int, dict[str, Any]] = {int(r["chunk"]): r for r in chunks.records}
         resumed = len(done)
-        bar = tqdm(total=len(starts), initial=resumed, desc="audit: attacks + certificates", unit="chunk",
-                   disable=not progress)
-        for index, start in enumerate(starts):
-            if index in done:
-                continue
-            chunks.append(_process_chunk(model, test[start:start + size], cfg, index))
-            done[index] = chunks.records[-1]  # as read back on resume: one representation
-            computed += 1
-            bar.update(1)
-            if stop_after is not None and computed >= stop_after:
-                bar.close()
-                raise KeyboardInterrupt(f"stop_after={stop_after} chunks (test hook)")
-        bar.close()
+        tasks = split_tasks([i for i in range(len(starts)) if i not in done], chunks_per_task)
+        failures: list[TaskFailure] = []
+        results = (backend or SerialBackend()).map_tasks(
+            audit_chunk_task, tasks, shared=AuditShared(model, test, cfg, size), progress=progress,
+            desc="audit: attacks + certificates", initial=-(-resumed // chunks_per_task))
+        try:
+            for _, result in results:
+                if isinstance(result, TaskFailure):
+                    failures.append(result)
+                    continue
+                for record in result:
+                    chunks.append(record)
+                    done[int(record["chunk"])] = chunks.records[-1]  # as read back on resume: one representation
+                    computed += 1
+                if stop_after is not None and computed >= stop_after:
+                    raise KeyboardInterrupt(f"stop_after={stop_after} chunks (test hook)")
+        finally:
+            results.close()  # a Ctrl-C: the progress bar closes and unfinished tasks are cancelled
+        chunks.reorder(lambda r: int(r["chunk"]), list(range(len(starts))))
+        raise_failures([dataclasses.replace(f, items=tuple(f"chunk {i} (scenes from row {starts[i]})" for i in f.items))
+                        for f in failures], f"audit {run.path}")
     return {i: done[i] for i in range(len(starts))}, computed, resumed
 
 
