@@ -47,7 +47,7 @@ from certify.certificate import Certificate
 from certify.empirical import compare_attack
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import RunDir, dumps, encode, file_hash, fingerprint, scenes_hash
-from trajcert.studies.audit_config import METRIC_TEXT, gate_entries, setting_name, to_toml
+from trajcert.studies.audit_config import METRIC_TEXT, fingerprint_config, gate_entries, settings_of, to_toml
 from trajcert.studies.audit_records import AttackRecord, AuditData, GateRow
 from trajcert.studies.certify_run import make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
@@ -66,10 +66,33 @@ def make_noise(kind: str, sigma: float) -> Any:
 
 
 def _data(cfg: dict[str, Any]) -> tuple[Scenes, Scenes]:
-    from trajectories.datasets import default_data
+    """``(train, held-out)``: a built-in data set, or a file or folder with ``data.loading`` split by group."""
+    from trajcert.studies.inputs import load_data_source
 
     d = cfg["data"]
-    return default_data(d["name"], seed=cfg["seed"], n_synthetic=d["n_synthetic"], split=d["split"])
+    try:
+        return load_data_source(d["name"], seed=cfg["seed"], split=d["split"], loading=d.get("loading"),
+                                n_synthetic=d["n_synthetic"])
+    except (ValueError, FileNotFoundError) as err:
+        raise ValueError(f"config key 'data.name' {d['name']!r}: {err}") from None
+
+
+def setting_noise_and_denoiser(cfg: dict[str, Any], name: str) -> tuple[Any, Any]:
+    """The noise and the denoiser (None without one) of the smoothing setting ``name`` of ``cfg``."""
+    from smoothing import denoiser_from_spec
+
+    kind, sigma, spec = settings_of(cfg)[name]
+    noise = make_noise(kind, sigma)
+    return noise, denoiser_from_spec(spec, noise)
+
+
+def setting_noise_and_model(cfg: dict[str, Any], name: str, model: Predictor) -> tuple[Any, Predictor]:
+    """The noise of setting ``name`` and ``model`` behind its denoiser (``model`` itself without one):
+    smoothing that model under the noise is the setting's denoised smoother ``S(f(D(x + eps)))``."""
+    from trajcert.studies.inputs import DenoisedBase
+
+    noise, denoiser = setting_noise_and_denoiser(cfg, name)
+    return noise, (model if denoiser is None else DenoisedBase(model, denoiser))
 
 
 def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | None,
@@ -78,9 +101,14 @@ def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | No
     from trajectories.training import build_model, load_checkpoint, save_checkpoint
     from trajectories.training import train as train_model
 
-    if model_dir is not None:
+    if model_dir is not None and Path(model_dir).is_dir():
         model, _ = load_checkpoint(model_dir)
         return model.eval(), f"loaded from {model_dir}"
+    if model_dir is not None:  # a built-in model or MODULE:FACTORY (imports and runs the user's module)
+        from trajcert.cli.model_args import load_model
+
+        model, _ = load_model(str(model_dir), scenes=train)
+        return model.eval(), f"{model_dir} (used as it is)"
     m = cfg["model"]
     if m["name"] == "cv":
         from trajectories.predictors import ConstantVelocity
@@ -94,7 +122,7 @@ def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | No
         model, _ = load_checkpoint(cache)
         return model.eval(), f"{m['name']} trained on the fly ({m['epochs']} epochs), cached at {cache}"
     log(f"training {m['name']} on {train.B} scenes for {m['epochs']} epochs (cached at {cache})")
-    model = build_model(m["name"], seed=cfg["seed"])
+    model = build_model(m["name"], seed=cfg["seed"], scenes=train)  # its horizon: the data's
     train_model(model, train, epochs=m["epochs"], batch_size=m["batch_size"], lr=m["lr"], seed=cfg["seed"],
                 progress=progress)
     save_checkpoint(model, cache, extra={"audit_key": json.loads(key)})
@@ -102,10 +130,10 @@ def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | No
 
 
 # ------------------------------------------------------------------------------------ chunk work
-def _smoothed(model: Predictor, noise: Any, n: int) -> Any:
+def _smoothed(model: Predictor, noise: Any, n: int, denoiser: Any = None) -> Any:
     from smoothing import SmoothedPredictor
 
-    return SmoothedPredictor(model, noise, n=n, aggregate="index_mean")
+    return SmoothedPredictor(model, noise, n=n, aggregate="index_mean", denoiser=denoiser)
 
 
 @torch.no_grad()
@@ -167,7 +195,7 @@ def _certificate_options(ce: dict[str, Any]) -> dict[str, Any]:
 
 
 def _robust_records(model: Predictor, chunk: Scenes, noise: Any, cfg: dict[str, Any], name: str, first: int,
-                    results: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+                    results: dict[str, Any], denoiser: Any = None) -> dict[str, list[dict[str, Any]]]:
     """Percentile certificates (the audit's n, alpha, band, k; all scenes of the chunk at once) at the
     attacked inputs of ``results`` (label -> AttackResult), keyed ``transfer:<d>``, ``adaptive:<d>``,
     ``pgd``: the boxes B(x', rho) of the robust conformal tube. Their draws are seeded apart from
@@ -179,7 +207,8 @@ def _robust_records(model: Predictor, chunk: Scenes, noise: Any, cfg: dict[str, 
         label = "pgd" if kind == "pgd" else f"{kind}:{d_top:g}"
         cert = make_certificate("percentile", model, res.scenes.detach(), noise, radii=ce["radii"], n=ce["n"],
                                 alpha=ce["alpha"], seed=derive_seed(cfg["seed"], "robust", first, name, label),
-                                options={"k": ce["k"], "band": ce["band"]})
+                                options={"k": ce["k"], "band": ce["band"],
+                                         **({"denoiser": denoiser} if denoiser is not None else {})})
         cert.seed = cfg["seed"]
         out[label] = cert.records()
     return out
@@ -204,52 +233,53 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
         rec["base"]["transfer"][str(d)] = {
             "ade": _f(err), "max_displacement": _f(res.max_displacement),
             "feasible_violations": int(res.feasibility.n_final_violations), "ran": _ran(res)}
-    for noise_kind in sm["noises"]:
-        for sigma in sm["sigmas"]:
-            name = setting_name(noise_kind, sigma)
-            noise = make_noise(noise_kind, sigma)
-            smoothed = _smoothed(model, noise, sm["n_eval"])
-            s_rec: dict[str, Any] = {}
-            predict_seed = derive_seed(base, "predict", first, name)  # common random numbers per setting
-            check_seed = derive_seed(base, "reestimate", first, name)
-            clean_err, clean_u = _predict(smoothed, chunk, k, predict_seed)
-            s_rec["clean"] = {"ade": _f(clean_err), "u": _f(clean_u)}
-            certs = []
-            for b in range(chunk.B):
-                opts = _certificate_options(ce)
-                cert = make_certificate(ce["method"], model, chunk[b], noise, radii=ce["radii"], n=ce["n"],
-                                        alpha=ce["alpha"], seed=scene_seed(cfg["seed"], ids[b]), options=opts)
-                cert.seed = cfg["seed"]
-                certs.append(cert)
-            cert = Certificate.cat(certs)
-            s_rec["certificate"] = cert.records()
-            s_rec["certified_ade"] = _f(cert.certified_ade(chunk.target_future.double().numpy()))
-            attacks: dict[str, Any] = {}
-            d_top = max(at["d_max"])
-            adaptive_top: Any = None
-            for d in at["d_max"]:
-                for kind in ("transfer", "adaptive"):
-                    res = transfer[d] if kind == "transfer" else _attack(
-                        smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True)
-                    if kind == "adaptive" and d == d_top:
-                        adaptive_top = res
-                    err, u = _predict(smoothed, res.scenes, k, predict_seed)
-                    check = compare_attack(cert, model, noise, chunk, res.scenes.target_past,
-                                           label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"], seed=check_seed)
-                    attacks[f"{kind}:{d:g}"] = {
-                        "kind": kind, "d_max": d, "ade": _f(err), "u": _f(u), "check": _check_record(check),
-                        "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None, "ran": _ran(res)}
-            pgd = WhitenedL2PGD(smoothed, noise, at["pgd_radius"], steps=at["pgd_steps"], eot_draws=at["eot_draws"],
-                                seed=derive_seed(base, "pgd", first, name), k=k).run(chunk)
-            err, u = _predict(smoothed, pgd.scenes, k, predict_seed)
-            check = compare_attack(cert, model, noise, chunk, pgd.scenes.target_past,
-                                   label=f"pgd rho={at['pgd_radius']:g}", n_reestimate=ce["n_check"], seed=check_seed)
-            attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
-                              "check": _check_record(check), "past": None, "ran": _ran(pgd)}
-            s_rec["attacks"] = attacks
-            s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first,
-                                              {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd})
-            rec["settings"][name] = s_rec
+    for name in settings_of(cfg):  # noise x sigma x denoiser
+        noise, denoiser = setting_noise_and_denoiser(cfg, name)
+        smoothed = _smoothed(model, noise, sm["n_eval"], denoiser)
+        s_rec: dict[str, Any] = {}
+        predict_seed = derive_seed(base, "predict", first, name)  # common random numbers per setting
+        check_seed = derive_seed(base, "reestimate", first, name)
+        clean_err, clean_u = _predict(smoothed, chunk, k, predict_seed)
+        s_rec["clean"] = {"ade": _f(clean_err), "u": _f(clean_u)}
+        certs = []
+        for b in range(chunk.B):
+            opts = _certificate_options(ce)
+            if denoiser is not None:
+                opts["denoiser"] = denoiser
+            cert = make_certificate(ce["method"], model, chunk[b], noise, radii=ce["radii"], n=ce["n"],
+                                    alpha=ce["alpha"], seed=scene_seed(cfg["seed"], ids[b]), options=opts)
+            cert.seed = cfg["seed"]
+            certs.append(cert)
+        cert = Certificate.cat(certs)
+        s_rec["certificate"] = cert.records()
+        s_rec["certified_ade"] = _f(cert.certified_ade(chunk.target_future.double().numpy()))
+        attacks: dict[str, Any] = {}
+        d_top = max(at["d_max"])
+        adaptive_top: Any = None
+        for d in at["d_max"]:
+            for kind in ("transfer", "adaptive"):
+                res = transfer[d] if kind == "transfer" else _attack(
+                    smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True)
+                if kind == "adaptive" and d == d_top:
+                    adaptive_top = res
+                err, u = _predict(smoothed, res.scenes, k, predict_seed)
+                check = compare_attack(cert, model, noise, chunk, res.scenes.target_past,
+                                       label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"], seed=check_seed)
+                attacks[f"{kind}:{d:g}"] = {
+                    "kind": kind, "d_max": d, "ade": _f(err), "u": _f(u), "check": _check_record(check),
+                    "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None, "ran": _ran(res)}
+        pgd = WhitenedL2PGD(smoothed, noise, at["pgd_radius"], steps=at["pgd_steps"], eot_draws=at["eot_draws"],
+                            seed=derive_seed(base, "pgd", first, name), k=k).run(chunk)
+        err, u = _predict(smoothed, pgd.scenes, k, predict_seed)
+        check = compare_attack(cert, model, noise, chunk, pgd.scenes.target_past,
+                               label=f"pgd rho={at['pgd_radius']:g}", n_reestimate=ce["n_check"], seed=check_seed)
+        attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
+                          "check": _check_record(check), "past": None, "ran": _ran(pgd)}
+        s_rec["attacks"] = attacks
+        s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first,
+                                          {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd},
+                                          denoiser)
+        rec["settings"][name] = s_rec
     return rec
 
 
@@ -389,7 +419,9 @@ def _ade_rows(data: AuditData, cfg: dict[str, Any]) -> list[dict[str, Any]]:
             rows.append({"model": "base", "protocol": protocol, "smoothing": "none", "sigma": None, "applied": "eval",
                          "d_max": float(d), "ade": _mean(v)})
     for name, st in data.settings.items():
-        kind, sigma = name.split("-")
+        kind, sigma, spec = settings_of(cfg)[name]
+        if spec.strip().lower() != "none":  # a denoised setting: its own line
+            kind = f"{kind}{name[name.index('+'):]}"
         for protocol in ("transfer", "adaptive"):
             rows.append({"model": "base", "protocol": protocol, "smoothing": kind, "sigma": float(sigma),
                          "applied": "eval", "d_max": 0.0, "ade": _mean(st.clean_ade)})
@@ -418,8 +450,8 @@ def _worst_scenes(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Pre
         adv = s.attack("adaptive", d_top)
         assert adv.past is not None  # adaptive attacks keep their pasts
         order = np.argsort(-np.nan_to_num(adv.ade, nan=-np.inf), kind="stable")[: cfg["report"]["worst_scenes"]]
-        kind, sigma = name.split("-")
-        smoothed = _smoothed(model, make_noise(kind, float(sigma)), cfg["smoothing"]["n_eval"])
+        noise, denoiser = setting_noise_and_denoiser(cfg, name)
+        smoothed = _smoothed(model, noise, cfg["smoothing"]["n_eval"], denoiser)
         records = s.certificate.records()
         status = derived[name].collision.get("status")
         for j in order:
@@ -514,7 +546,7 @@ def run_audit(
     ends in chunk order, so every backend gives the same files.
     """
     out = Path(out_dir)
-    config_text = to_toml(cfg)
+    config_text = to_toml(fingerprint_config(cfg))
     train, held_out = _data(cfg)
     if held_out.scene_id is None:
         import dataclasses
@@ -522,7 +554,11 @@ def run_audit(
         held_out = dataclasses.replace(held_out, scene_id=torch.arange(held_out.B))
     test, calibration = audited_and_calibration(held_out, cfg)
     loaded = None if model_dir is None else prepare_model(cfg, train, model_dir, progress=progress, log=log)
-    fp = audit_fingerprint(cfg, model_dir, train, test, calibration)
+    if loaded is not None:  # refused before the run folder is touched: never truncated
+        from trajectories.predictors import check_horizon
+
+        check_horizon(loaded[0], test, f"--model {model_dir}")
+    fp = audit_fingerprint(cfg, model_dir, train, test, calibration, None if loaded is None else loaded[0])
     with RunDir(out, fp, kind="audit", resume=resume, force=force, outputs=AUDIT_OUTPUTS) as run:
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
         model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
@@ -551,9 +587,12 @@ def _configs_used(cfg: dict[str, Any], model_dir: str | Path | None) -> tuple[st
     loaded model, its own training configuration (``config.json``) instead of the ``[model]`` section."""
     from trajectories.training import CONFIG_FILE
 
+    cfg = fingerprint_config(cfg)
     if model_dir is None:
         return to_toml(cfg), {}
     shown = to_toml({k: v for k, v in cfg.items() if k != "model"})
+    if not Path(model_dir).is_dir():
+        return shown, {}
     own = (Path(model_dir) / CONFIG_FILE).read_text(encoding="utf-8")
     return shown, {f"The loaded model's own training configuration ({Path(model_dir) / CONFIG_FILE}; the audit "
                    "config's [model] section was not used)": own}
@@ -566,15 +605,19 @@ AUDIT_OUTPUTS = ("report.html", "summary.json", "certificates.jsonl", "config.to
 
 
 def audit_fingerprint(cfg: dict[str, Any], model_dir: str | Path | None, train: Scenes,
-                      test: Scenes, calibration: Scenes | None = None) -> dict[str, Any]:
+                      test: Scenes, calibration: Scenes | None = None, model_obj: Any = None) -> dict[str, Any]:
     """The audit's run fingerprint: the whole validated config (but the model cache folder), the
     model (its checkpoint files' SHA-256, or "trained on the fly" from the config) and the data
     (name, split, hashes of the training, the audited and the conformal calibration scenes)."""
     from trajectories.training import CONFIG_FILE, MODEL_FILE
 
-    config = {**cfg, "model": {k: v for k, v in cfg["model"].items() if k != "cache_dir"}}
+    config = {**fingerprint_config(cfg), "model": {k: v for k, v in cfg["model"].items() if k != "cache_dir"}}
     if model_dir is None:
         model: dict[str, Any] = {"trained_on_the_fly": dict(config["model"])}
+    elif not Path(model_dir).is_dir():  # a built-in model or MODULE:FACTORY: its config and parameters
+        from trajcert.studies.inputs import model_identity
+
+        model = model_identity(str(model_dir), model_obj)
     else:
         model = {"model_sha256": file_hash(Path(model_dir) / MODEL_FILE),
                  "config_sha256": file_hash(Path(model_dir) / CONFIG_FILE)}

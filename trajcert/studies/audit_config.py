@@ -19,16 +19,18 @@ from pathlib import Path
 from typing import Any
 
 from trajcert import config
-from trajcert.config import OPTIONAL, Bool, ConfigError, Float, Int, List, Str, Table, TableList
+from trajcert.config import OPTIONAL, Bool, ConfigError, Float, FreeTable, Int, List, Str, Table, TableList
 
 __all__ = [
     "GATE_METRICS",
     "METRIC_TEXT",
     "SCHEMA",
     "default_audit_config",
+    "fingerprint_config",
     "gate_entries",
     "load_audit_config",
     "setting_name",
+    "settings_of",
     "to_toml",
     "validate",
 ]
@@ -68,13 +70,39 @@ _NEEDS_D_MAX = ("attacked_ade_mean", "attacked_ade_max", "worst_attack_excess", 
 CERTIFICATE_METHODS = ("percentile", "bounded-mean", "alpha-trim")
 
 
-def setting_name(noise: str, sigma: float) -> str:
-    """``"pos-0.25"``: the name of a smoothing setting."""
-    return f"{noise}-{float(sigma):g}"
+def setting_name(noise: str, sigma: float, denoiser: str | None = None) -> str:
+    """``"pos-0.25"``: the name of a smoothing setting; with a denoiser spec (not ``none``)
+    ``"pos-0.25+projection1"`` (:func:`trajcert.studies.inputs.denoiser_tag`)."""
+    name = f"{noise}-{float(sigma):g}"
+    if denoiser is None or denoiser.strip().lower() == "none":
+        return name
+    from trajcert.studies.inputs import denoiser_tag
+
+    return f"{name}+{denoiser_tag(denoiser)}"
+
+
+def settings_of(cfg: dict[str, Any]) -> dict[str, tuple[str, float, str]]:
+    """Every smoothing setting of a resolved config: name -> (noise, sigma, denoiser spec), in the
+    order noise x sigma x denoiser (``smoothing.denoisers``, default ``["none"]``)."""
+    sm = cfg["smoothing"]
+    return {setting_name(n, s, d): (n, float(s), d) for n in sm["noises"] for s in sm["sigmas"]
+            for d in sm.get("denoisers", ["none"])}
+
+
+def fingerprint_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The config as it enters a run's fingerprint and ``config.toml``: the keys added for own data and
+    denoisers are left out while they hold their defaults (``smoothing.denoisers = ["none"]``, an empty
+    ``data.loading``), so the fingerprints and files of audits without them are unchanged."""
+    out = {**cfg, "smoothing": dict(cfg["smoothing"]), "data": dict(cfg["data"])}
+    if out["smoothing"].get("denoisers") == ["none"]:
+        del out["smoothing"]["denoisers"]
+    if not out["data"].get("loading"):
+        out["data"].pop("loading", None)
+    return out
 
 
 def _data_name(v: str) -> bool:
-    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4)
+    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4) or Path(v).exists()
 
 
 def _positive(default: float, doc: str = "") -> Float:
@@ -114,7 +142,8 @@ _DEFAULT_GATE = [
 SCHEMA = Table(fields={
     "seed": Int(0, lo=0),
     "data": Table(fields={
-        "name": Str("synthetic", test=_data_name, what="'synthetic', 'lgap' or 'eth:<scene>'"),
+        "name": Str("synthetic", test=_data_name, what="'synthetic', 'lgap', 'eth:<scene>' or a data file or folder"),
+        "loading": FreeTable(doc="a data file or folder: load_path options (format, dt, past, future, columns, ...)"),
         "n_synthetic": Int(600, lo=32),
         "split": Str("group", choices=("group", "none")),
         "max_scenes": Int(24, lo=1),
@@ -129,6 +158,8 @@ SCHEMA = Table(fields={
     "smoothing": Table(fields={
         "noises": List(["pos", "ctrl"], item=Str(choices=("pos", "ctrl"))),
         "sigmas": List([0.25, 0.5], item=_positive(0.25, "metres")),
+        "denoisers": List(["none"], item=Str(what="a denoiser spec: none, projection:1, kalman:cv, savgol:7:2 or a path"),
+                          doc="denoisers inside every noise and sigma (setting '<noise>-<sigma>+<denoiser>')"),
         "n_eval": Int(20, lo=1),
         "k": Int(4, lo=1),
     }),
@@ -212,7 +243,19 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
     """Check a (merged) audit config against :data:`SCHEMA` and across keys; returns the resolved
     config (every key present, gate entries named)."""
     out = config.validate(SCHEMA, cfg)
-    settings = {setting_name(n, s) for n in out["smoothing"]["noises"] for s in out["smoothing"]["sigmas"]}
+    from trajcert.studies.inputs import check_denoiser_spec, denoiser_tag
+
+    denoisers = out["smoothing"]["denoisers"]
+    for i, spec in enumerate(denoisers):
+        check_denoiser_spec(spec, f"config key 'smoothing.denoisers[{i}]'")
+    if len({denoiser_tag(d) for d in denoisers}) != len(denoisers):
+        raise _fail("smoothing.denoisers", f"a denoiser is listed twice ({denoisers})")
+    from trajcert.studies.inputs import LOADING_KEYS
+
+    unknown = sorted(set(out["data"]["loading"]) - set(LOADING_KEYS))
+    if unknown:
+        raise ConfigError(f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}")
+    settings = set(settings_of(out))
     replace = out["gate_options"]["replace"]
     for key in ("gate",) if replace else ("default_gate", "gate"):
         for i, g in enumerate(out.get(key, [])):

@@ -83,7 +83,8 @@ def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, 
 
     ``audited``: the audited scenes in the order of ``data.scene_ids``; ``calibration``: held-out
     scenes of other groups (None: no conformal results)."""
-    from smoothing import SmoothedPredictor, noise_from_name
+    from smoothing import SmoothedPredictor
+    from trajcert.studies.audit import setting_noise_and_model
 
     ce, tubes = cfg["certificate"], cfg["tubes"]
     d_top = max(cfg["attack"]["d_max"])
@@ -91,8 +92,7 @@ def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, 
     ego = G.ego_future(audited) if audited.ego is not None else None
     out: dict[str, SettingDerived] = {}
     for name, s in data.settings.items():
-        kind, sigma = name.split("-")
-        noise = noise_from_name(kind, float(sigma))
+        noise, setting_model = setting_noise_and_model(cfg, name, model)  # behind the setting's denoiser, if any
         notes: list[str] = []
         comparisons = {float(d): G.worst_attack_comparison(data, name, d) for d in cfg["attack"]["d_max"]}
         collision = G.collision_summary(s.certificate, ego, tubes["r_ego"], tubes["r_tar"]) if ego is not None else {}
@@ -102,7 +102,7 @@ def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, 
         if calibration is None or calibration.B < 2:
             notes.append("too few held-out calibration scenes of other groups: no conformal regions")
         else:
-            cal = G.calibrate_conformal(model, noise, calibration, alpha=cfg["conformal"]["alpha"],
+            cal = G.calibrate_conformal(setting_model, noise, calibration, alpha=cfg["conformal"]["alpha"],
                                         alpha_c=ce["alpha"], n=ce["n"], k=ce["k"], band=ce["band"],
                                         seed=derive_seed(cfg["seed"], "conformal", name))
             robust = _robust_certificates(chunks, name)
@@ -117,7 +117,7 @@ def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, 
         proxy = None
         adv = s.attack("adaptive", d_top)
         if adv.past is not None and audited.B >= 3:
-            smoothed = SmoothedPredictor(model, noise, n=cfg["smoothing"]["n_eval"], aggregate="index_mean")
+            smoothed = SmoothedPredictor(setting_model, noise, n=cfg["smoothing"]["n_eval"], aggregate="index_mean")
             proxy = G.proxy_evaluation(smoothed, audited, adv.past, n_draws=cfg["proxy"]["n_draws"],
                                        k=cfg["smoothing"]["k"], seed=derive_seed(cfg["seed"], "proxy", name))
         else:

@@ -78,6 +78,7 @@ from trajcert import config
 from trajcert.config import Bool, ConfigError, Float, FreeTable, Int, List, OneOf, Str, Table
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import RunDir, encode, scenes_hash
+from trajcert.studies.inputs import LOADING_KEYS as _LOADING_KEYS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -120,8 +121,7 @@ def _data_name(v: str) -> bool:
 
 
 #: keys of ``data.loading`` (the options of :func:`trajectories.datasets.load_path`)
-LOADING_KEYS = ("format", "dt", "past", "future", "stride", "agents", "target_types", "min_speed", "group_by",
-                "columns", "frame_rate", "recording")
+LOADING_KEYS = _LOADING_KEYS
 
 
 def _count(default: int, lo: int = 0) -> Int:

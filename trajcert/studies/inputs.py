@@ -17,7 +17,34 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["check_denoiser_spec", "denoiser_tag", "is_builtin_data", "load_data_source", "model_identity"]
+from trajectories.predictors.base import Predictor
+
+__all__ = [
+    "LOADING_KEYS",
+    "DenoisedBase",
+    "check_denoiser_spec",
+    "denoiser_tag",
+    "is_builtin_data",
+    "load_data_source",
+    "model_identity",
+]
+
+
+#: keys of a config's ``data.loading`` (the options of :func:`trajectories.datasets.load_path`)
+LOADING_KEYS = (
+    "format",
+    "dt",
+    "past",
+    "future",
+    "stride",
+    "agents",
+    "target_types",
+    "min_speed",
+    "group_by",
+    "columns",
+    "frame_rate",
+    "recording",
+)
 
 
 def is_builtin_data(name: str) -> bool:
@@ -115,3 +142,32 @@ def denoiser_tag(spec: str | None) -> str:
     if head in ("projection", "kalman", "savgol"):
         return "-".join(p for p in text.lower().split(":") if p).replace("projection-", "projection")
     return "learned-" + hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
+class DenoisedBase(Predictor):
+    """``f(D(x))``: a base predictor behind a denoiser of the target's past (DESIGN 4.1).
+
+    Smoothing it, ``S(g(x + eps))`` with ``g = f o D``, is exactly the denoised smoother
+    ``S(f(D(x + eps)))``, so code that smooths a base model (conformal calibration, the variance
+    proxy) smooths the denoised one when given this. ``sample(scenes, k, generator)`` replaces the
+    target past ``[B, H, 2]`` by ``D(past, dt)`` and returns the base's ``[B, k, T, 2]``; horizon
+    and config are the base's (the config adds the denoiser's description). Differentiable
+    through both.
+    """
+
+    name = "denoised-base"
+
+    def __init__(self, base: Any, denoiser: Any) -> None:
+        super().__init__()
+        self.base, self.denoiser = base, denoiser
+        self.horizon = getattr(base, "horizon", None)
+
+    def sample(self, scenes: Any, k: int, generator: Any = None) -> Any:
+        past = self.denoiser(scenes.target_past, scenes.dt)
+        return self.base.sample(scenes.with_target_past(past), k, generator=generator)
+
+    def config(self) -> dict[str, Any]:
+        from smoothing import describe_denoiser
+
+        base = self.base.config() if callable(getattr(self.base, "config", None)) else {}
+        return {"base": base, "denoiser": describe_denoiser(self.denoiser)}
