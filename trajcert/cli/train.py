@@ -13,6 +13,12 @@ and the validation metrics, written as training goes) and ``DIR/metrics.json``, 
 (mean over the k samples), minADE_k and FDE on the test split. The model's horizon is the
 training data's number of future steps unless ``--horizon`` names it.
 
+Denoised smoothing (``docs/denoising.md``): ``--smoothing pos --sigma 0.05 --denoiser projection:2``
+trains the model *through* the denoiser (each noisy training batch is denoised before the model sees
+it); ``--train-denoiser stability|reconstruction --base DIR --smoothing pos --sigma 0.25`` instead
+trains a learned denoiser for the checkpoint ``DIR`` on the training split and writes it to
+``--out`` (``denoiser.pt`` + ``denoiser.json``, loaded by ``--denoiser OUT`` in every command).
+
 ``--model MODULE:FACTORY`` trains (if it has parameters) and evaluates your own model; that
 imports and runs your module (see :mod:`trajcert.cli.model_args`). Bad arguments exit with
 code 2 and a one-line message.
@@ -134,6 +140,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "ctrl = ControlNoise(sigma, order=2)")
     parser.add_argument("--sigma", type=_number(positive=True), default=None,
                         help="smoothing noise level in metres (required with --smoothing)")
+    parser.add_argument("--denoiser", default=None, metavar="SPEC",
+                        help="train the model through this denoiser (needs --smoothing): none, projection:D, "
+                        "kalman:cv|ca[:Q], savgol:W:O or a learned-denoiser folder")
+    parser.add_argument("--train-denoiser", choices=("reconstruction", "stability"), default=None,
+                        help="train a learned denoiser (written to --out) instead of a model; needs --smoothing "
+                        "and, for the stability loss, --base")
+    parser.add_argument("--base", type=Path, default=None, metavar="DIR",
+                        help="with --train-denoiser: the frozen base model's checkpoint")
     parser.add_argument("--k", type=_integer(1), default=6, help="samples per scene for evaluation (default 6)")
     parser.add_argument("--model-config", type=_json_object, default={},
                         help='JSON object of model constructor (or factory) arguments, e.g. \'{"hidden": 32}\'')
@@ -206,6 +220,47 @@ def make_model(args: argparse.Namespace, train_scenes: Any) -> Any:
     return model
 
 
+def _train_denoiser(args: argparse.Namespace, noise: Any, train_scenes: Any, test_scenes: Any) -> int:
+    """``--train-denoiser``: a LearnedDenoiser for the base checkpoint ``--base`` (frozen), on the
+    training split; reports its reconstruction error on the test split against the noisy input's."""
+    import torch
+
+    from smoothing import train_denoiser
+    from trajectories.training import load_checkpoint
+
+    if args.base is None:
+        if args.train_denoiser == "stability":
+            raise ValueError("--train-denoiser stability needs --base DIR (the frozen base model)")
+        base = None
+    else:
+        if not (args.base / "model.pt").is_file():
+            raise ValueError(f"--base {args.base}: no model.pt there (a checkpoint folder of trajcert train)")
+        base = load_checkpoint(args.base)[0].eval()
+    epochs = 20 if args.epochs is None else args.epochs
+    if args.max_train is not None and args.max_train < train_scenes.B:
+        g = torch.Generator().manual_seed(args.seed)
+        train_scenes = train_scenes[torch.randperm(train_scenes.B, generator=g)[: args.max_train]]
+    start = time.perf_counter()
+    den = train_denoiser(base, train_scenes, noise, loss=args.train_denoiser, epochs=epochs, lr=args.lr,
+                         seed=args.seed, batch_size=args.batch_size, k=args.k if args.train_denoiser == "stability" else 1)
+    seconds = time.perf_counter() - start
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(args.seed)
+        noisy = noise(test_scenes, g).target_past
+        clean = test_scenes.target_past
+        err_noisy = float((noisy - clean).norm(dim=-1).mean())
+        err_den = float((den(noisy, test_scenes.dt) - clean).norm(dim=-1).mean())
+    weights = den.save(args.out)
+    metrics = {"denoiser": den.describe(), "loss": args.train_denoiser, "base": None if args.base is None else str(args.base),
+               "noise": noise.config(), "epochs": epochs, "train_time_s": round(seconds, 2), "seed": args.seed,
+               "test_mean_error_noisy": err_noisy, "test_mean_error_denoised": err_den}
+    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    print(f"learned denoiser ({args.train_denoiser} loss, {epochs} epochs in {seconds:.1f} s): mean per-point error "
+          f"on the test pasts {err_noisy:.3f} m noisy -> {err_den:.3f} m denoised")
+    print(f"wrote {weights} and {args.out / 'metrics.json'}")
+    return 0
+
+
 def _evaluate_line(args: argparse.Namespace, result: dict[str, Any], n_test: int) -> str:
     return (f"{args.model} on {args.data} (test split, {n_test} scenes, k={args.k}): "
             f"ADE {result['ade']:.4f} m  minADE_{args.k} {result['min_ade']:.4f} m  FDE {result['fde']:.4f} m")
@@ -220,7 +275,15 @@ def run(args: argparse.Namespace) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     noise = make_noise(args.smoothing, args.sigma)
+    if (args.denoiser is not None or args.train_denoiser is not None) and noise is None:
+        raise ValueError("--denoiser / --train-denoiser need training noise: --smoothing pos|ctrl --sigma S")
     train_scenes, test_scenes = load_data(args.data, args.split, args.seed)
+    if args.train_denoiser is not None:
+        return _train_denoiser(args, noise, train_scenes, test_scenes)
+    if args.denoiser is not None:
+        from smoothing import DenoisedNoise, denoiser_from_spec
+
+        noise = DenoisedNoise(noise, denoiser_from_spec(args.denoiser, noise))
     if args.max_train is not None and args.max_train < train_scenes.B:
         g = torch.Generator().manual_seed(args.seed)
         train_scenes = train_scenes[torch.randperm(train_scenes.B, generator=g)[: args.max_train]]
@@ -253,6 +316,7 @@ def run(args: argparse.Namespace) -> int:
         "ade": result["ade"], f"min_ade_{args.k}": result["min_ade"], "fde": result["fde"],
         f"min_fde_{args.k}": result["min_fde"], "n_nonfinite": result["n_nonfinite"],
         "nonfinite_scenes": result["nonfinite_scenes"], "smoothing": None if noise is None else noise.config(),
+        "denoiser": args.denoiser,
         "final_train_loss": history["train_loss"][-1] if history["train_loss"] else None,
     }
     wrote = [args.out / "metrics.json"]
