@@ -377,3 +377,97 @@ def test_experiment_refuses_a_model_with_another_horizon(
     err = capsys.readouterr().err
     assert f"predicts 3 future steps but the data has T={FUTURE}" in err and "Traceback" not in err
     assert not (tmp_path / "run" / "manifest.jsonl").exists()  # refused before the run folder is made
+
+
+AUDIT_CONFIG = """
+[data]
+max_scenes = 4
+[smoothing]
+noises = ["pos"]
+sigmas = [0.25]
+n_eval = 4
+[attack]
+d_max = [0.5]
+iterations = 2
+k = 4
+eot_draws = 2
+pgd_radius = 0.25
+pgd_steps = 2
+[certificate]
+n = 120
+radii = [0.0, 0.25]
+[conformal]
+calibration_scenes = 6
+[proxy]
+n_draws = 100
+[report]
+chunk_scenes = 2
+worst_scenes = 1
+[gate_options]
+replace = true
+[[gate]]
+name = "abstention at rho 0.25"
+metric = "abstention_rate"
+setting = "pos-0.25"
+radius = 0.25
+max = 0.5
+"""
+
+
+def _audit(tmp_path: Path, data: Path, model: str, *extra: str) -> int:
+    config = tmp_path / "audit.toml"
+    config.write_text(AUDIT_CONFIG)
+    return main(
+        [
+            "audit",
+            "--config",
+            str(config),
+            "--out",
+            str(tmp_path / "audit"),
+            "--quiet",
+            "--data",
+            str(data),
+            *LOADING,
+            "--model",
+            model,
+            *extra,
+        ]
+    )
+
+
+def test_audit_takes_user_data_model_and_denoisers(
+    tmp_path: Path, user_model: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    tracks = write_tracks(tmp_path / "tracks12.csv", n_tracks=12)
+    spec = f"{user_model}:make"
+    assert _audit(tmp_path, tracks, spec, "--denoiser", "none", "projection:1") == 0
+    out = tmp_path / "audit"
+    fp = _manifest(out)
+    assert fp["config"]["smoothing"]["denoisers"] == ["none", "projection:1"]
+    assert fp["config"]["data"]["name"] == str(tracks) and fp["config"]["data"]["loading"]["past"] == PAST
+    assert fp["model"]["factory"] == spec
+    certs = [json.loads(x) for x in (out / "certificates.jsonl").read_text().splitlines()]
+    denoisers = {json.dumps(c.get("denoiser")) for c in certs if "denoiser" in c}
+    assert json.dumps({"name": "projection", "degree": 1}) in denoisers and "null" in denoisers
+    summary = json.loads((out / "summary.json").read_text())
+    bounds = {
+        r["setting"]: r["rho=0: median bound (m)"]
+        for r in summary["tables"]["Certified ADE bound over the radius grid"]
+    }
+    # the user's constant velocity on exact constant-velocity tracks: the degree-1 projection removes
+    # the noise's effect on the extrapolated velocity, so the denoised certificate is much tighter
+    assert set(bounds) == {"pos-0.25", "pos-0.25+projection1"}
+    assert bounds["pos-0.25+projection1"] < 0.5 * bounds["pos-0.25"]
+    capsys.readouterr()
+    assert _audit(tmp_path, tracks, spec, "--denoiser", "none", "kalman:cv", "--resume") == 2
+    assert "smoothing.denoisers" in capsys.readouterr().err
+
+
+def test_audit_refuses_a_model_with_another_horizon(
+    tmp_path: Path, user_model: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    tracks = write_tracks(tmp_path / "tracks12.csv", n_tracks=12)
+    assert _audit(tmp_path, tracks, f"{user_model}:make_short") == 2
+    err = capsys.readouterr().err
+    assert f"predicts 3 future steps but the data has T={FUTURE}" in err and "Traceback" not in err
+    assert not (tmp_path / "audit").exists()

@@ -116,7 +116,11 @@ GLOSSARY: dict[str, str] = {
 
 
 def setting_description(name: str) -> str:
-    """A setting name in words: ``"pos-0.25"`` -> "position noise ... with sigma = 0.25 m"."""
+    """A setting name in words: ``"pos-0.25"`` -> "position noise ... with sigma = 0.25 m"; a denoised
+    setting ``"pos-0.25+projection1"`` adds its denoiser."""
+    plain, plus, denoiser = name.partition("+")
+    if plus:
+        return setting_description(plain)[:-1] + f", through the denoiser {denoiser} (denoised smoothing)."
     kind, _, sigma = name.partition("-")
     if kind not in NOISE_KINDS or not sigma:
         raise ValueError(f"setting_description: expected '<noise>-<sigma>' with noise in {sorted(NOISE_KINDS)}, "
