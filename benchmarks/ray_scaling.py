@@ -46,6 +46,7 @@ SCALING_TARGET = 1.7
 GRID_TRAIN_S, GRID_ATTACK_S, GRID_EVAL_S, GRID_SCENES, GRID_MODELS = 360.0, 2220.0, 120.0, 64, 14
 GRID_ATTACK_KEYS = 78  # (model, attacked setting, d_max > 0): 2 x 3 transfer + 2 x 12 x 3 adaptive
 HELD_OUT = 247
+PROBE_TASKS = 400
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -80,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     if not Path("/work/shared/data").is_dir():
         print("ray_scaling: skipped: /work/shared/data (the L-GAP data) is absent")
         return 0
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the CLI: before torch is imported
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if "RAY_AUTH_MODE" not in os.environ:  # token authentication with a throwaway token (docs/scale-out.md)
         import secrets
@@ -143,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     serial = certify(tmp / "serial.jsonl", SerialBackend(), threads=args.cpus)
     print(f"  serial backend, {args.cpus} torch threads:      {serial:8.1f} s")
     timings: dict[int, float] = {}
+    probe_s = 0.0
     for cpus in (args.cpus, 1):
         with RayBackend(num_cpus=cpus) as backend:
             start = time.perf_counter()
@@ -150,6 +153,11 @@ def main(argv: list[str] | None = None) -> int:
             certify(tmp / f"warm{cpus}.jsonl", backend, warm_up=True)  # workers import the certify code
             started = time.perf_counter() - start
             timings[cpus] = certify(tmp / f"ray{cpus}.jsonl", backend)
+            if cpus == args.cpus:  # Ray's own cost per task: empty tasks through the same machinery
+                probes = [Task(i, (i,), i) for i in range(PROBE_TASKS)]
+                t0 = time.perf_counter()
+                list(backend.map_tasks(probe_task, probes, shared="x"))
+                probe_s = (time.perf_counter() - t0) * cpus / PROBE_TASKS  # CPU-seconds per task
         same = (tmp / f"ray{cpus}.jsonl").read_bytes() == (tmp / "serial.jsonl").read_bytes()
         print(
             f"  ray backend, {cpus} CPU(s) (1 thread per task): {timings[cpus]:8.1f} s   "
@@ -170,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     # ---------------------------------------------------------------- projection
     tasks = math.ceil(scenes.B / args.scenes_per_task)
     per_task = timings[1] / tasks  # one CPU: the measured cost of one task, Ray's overhead included
-    overhead_per_task = max(0.0, (timings[args.cpus] - serial) * args.cpus / tasks)  # CPU-seconds
+    overhead_per_task = probe_s  # CPU-seconds per task, measured with empty tasks
     scale = HELD_OUT / GRID_SCENES
     work = (GRID_ATTACK_S + GRID_EVAL_S) * scale  # CPU-seconds, linear in the scenes
     grid_tasks = GRID_ATTACK_KEYS * math.ceil(HELD_OUT / 8)  # tasks of 8 scenes
@@ -178,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"projected wall time of the full paper-lgap grid on all {HELD_OUT} held-out scenes "
         f"(measured here: {per_task:.2f} s per certify task on 1 CPU, Ray's overhead "
-        f"{overhead_per_task:.3f} CPU-s per task):"
+        f"{overhead_per_task * 1000:.1f} CPU-ms per task, from {PROBE_TASKS} empty tasks):"
     )
     for cpus in (8, 32, 128):
         t = math.ceil(GRID_MODELS / cpus) * train_task + (work + grid_tasks * overhead_per_task) / min(

@@ -26,7 +26,12 @@ ray = pytest.importorskip("ray", reason='Ray is not installed (pip install -e ".
 
 from smoothing import noise_from_name  # noqa: E402
 from trajcert.backends import RayBackend, Task, TaskFailure, raise_failures  # noqa: E402
-from trajcert.backends.tasks import CertifyShared, certify_task, probe_task, scene_tasks  # noqa: E402
+from trajcert.backends.tasks import (  # noqa: E402
+    CertifyShared,
+    certify_task,
+    probe_task,
+    scene_tasks,
+)
 from trajcert.cli import main  # noqa: E402
 from trajcert.studies.certify_run import certify_to_jsonl  # noqa: E402
 from trajectories.datasets import default_data  # noqa: E402
@@ -167,6 +172,26 @@ def test_a_killed_cli_driver_resumes_to_the_same_bytes(
     assert main([*CLI, "--out", str(out), *ray_args]) == 2  # neither --resume nor --force: refused
     assert main([*CLI, "--out", str(out), "--resume", "--scenes-per-task", "3", *ray_args]) == 0
     assert out.read_bytes() == serial.read_bytes()
+
+
+def test_a_small_audit_on_the_cluster_writes_the_serial_files(
+    cluster, on_cluster: RayBackend, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """tests/test_audit.py's TINY audit (6 scenes in chunks of 2: attacks, certificates, gate, report)
+    with --backend ray --address: every file the serial audit writes, byte for byte."""
+    from test_audit import TINY
+
+    config = tmp_path / "audit.toml"
+    config.write_text(TINY)
+    monkeypatch.chdir(tmp_path)
+    base = ["audit", "--config", str(config), "--quiet"]
+    serial, on_ray = tmp_path / "serial", tmp_path / "ray"
+    assert main([*base, "--out", str(serial)]) in (0, 1)
+    assert main([*base, "--out", str(on_ray), "--backend", "ray", "--address", cluster.address]) in (0, 1)
+    names = ["report.html", "summary.json", "certificates.jsonl", "work/chunks.jsonl", "manifest.jsonl"]
+    assert len((serial / "work" / "chunks.jsonl").read_text().splitlines()) == 1 + 3
+    for name in names:
+        assert (on_ray / name).read_bytes() == (serial / name).read_bytes(), name
 
 
 def test_killing_a_worker_node_mid_run_loses_no_scene(
