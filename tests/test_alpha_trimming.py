@@ -16,6 +16,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from helpers import failure_limit, straight_line_scenes
 from scipy import optimize, stats
 
 from certify import (
@@ -33,14 +34,8 @@ SIGMA = 0.25
 L = 100.0
 
 
-def _scenes(B: int, H: int = 8, T: int = 1, dt: float = 0.1) -> Scenes:
-    t = torch.arange(H, dtype=torch.float32) * dt
-    past = torch.stack([1.0 + 3.0 * t, -2.0 + 1.0 * t], dim=-1).expand(B, 1, H, 2).clone()
-    return Scenes(past=past, future=torch.zeros(B, 1, T, 2), dt=dt, target=0, scene_id=torch.arange(B))
 
 
-def _limit(alpha: float, reps: int) -> float:
-    return alpha + 3 * math.sqrt(alpha * (1 - alpha) / reps)
 
 
 class Jump(Predictor):
@@ -108,7 +103,7 @@ def test_trimming_removes_up_to_k_outliers_of_a_box() -> None:
 def test_closed_form_constant_velocity() -> None:
     """k_A / n_tr matches the Gaussian box probability; p_A, rho, rho_f match the formulas by hand."""
     n0, n_tr, beta, eps, trim, n_dep, P = 51, 40_000, 0.05, 2.0, 0.1, 20, 0.9
-    sc, cv = _scenes(2), ConstantVelocity()
+    sc, cv = straight_line_scenes(2), ConstantVelocity()
     cert = alpha_trimming_certificate(cv, sc, PositionNoise(SIGMA), n0, n_tr, beta, eps, trim, n_dep, P,
                                       radii=[0.0, 0.1, 5.0], seed=3)
     m = cv.sample(sc, 1)[:, 0].double().numpy()  # [B, 1, 2]
@@ -137,7 +132,7 @@ def test_closed_form_constant_velocity() -> None:
 
 
 def _jump_setup(reps: int, p_inside: float) -> tuple[Scenes, Jump]:
-    sc = _scenes(reps)
+    sc = straight_line_scenes(reps)
     x_last = float(sc.target_past[0, -1, 0])
     return sc, Jump(x_last + SIGMA * stats.norm.ppf(p_inside))
 
@@ -161,11 +156,11 @@ def test_coverage_and_the_mixed_rounding_variant() -> None:
     rho = cert.per_scene["radius"]
     assert np.mean(rho > 0) > 0.9  # the certificate is informative here
     fails = (rho > 0) & (prob_in_box(np.maximum(rho, 0), k) < P - 1e-12)
-    assert fails.mean() <= _limit(beta, reps)
+    assert fails.mean() <= failure_limit(beta, reps)
     # the base-model radius: P[z(x + delta) in A] >= P
     rho_f = cert.per_scene["radius_base"]
     fails_f = (rho_f > 0) & (stats.norm.cdf(stats.norm.ppf(p) - np.maximum(rho_f, 0)) < P - 1e-12)
-    assert fails_f.mean() <= _limit(beta, reps)
+    assert fails_f.mean() <= failure_limit(beta, reps)
     # sensitivity: q* from k = ceil(trim n) = 2 while the smoother trims floor(trim n) = 1
     q_wrong = stats.beta.ppf(P, n_dep - 2, 3)
     rho_wrong = stats.norm.ppf(p_A_lo) - stats.norm.ppf(q_wrong)
@@ -204,7 +199,7 @@ def test_deployment_smoother_at_the_worst_perturbation() -> None:
 
 
 def test_too_few_estimation_draws_abstain_with_the_needed_n_and_a_warning() -> None:
-    sc, cv, noise = _scenes(2), ConstantVelocity(), PositionNoise(SIGMA)
+    sc, cv, noise = straight_line_scenes(2), ConstantVelocity(), PositionNoise(SIGMA)
     kw = dict(n0=5, beta=0.2, eps_y=50.0, trim=0.1, n_deploy=20, P=0.9)  # the box holds every draw
     with pytest.warns(CertificateWarning, match="more estimation draws"):
         cert = alpha_trimming_certificate(cv, sc, noise, n_tr=5, **kw)
@@ -233,7 +228,7 @@ def test_draws_needed() -> None:
 
 
 def test_bad_input() -> None:
-    sc, cv, noise = _scenes(3), ConstantVelocity(), PositionNoise(SIGMA)
+    sc, cv, noise = straight_line_scenes(3), ConstantVelocity(), PositionNoise(SIGMA)
     kw = dict(n0=5, n_tr=50, beta=0.1, eps_y=1.0, trim=0.1, n_deploy=20, P=0.9)
     for trim in (0.5, 0.7, -0.1):
         with pytest.raises(ValueError, match="trim"):

@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers import failure_limit, straight_line_scenes
 from scipy import stats
 
 from certify import bounded_mean_certificate, default_output_box
@@ -25,10 +26,6 @@ from trajectories.scene import Scenes
 SIGMA = 0.25
 
 
-def _scenes(B: int, H: int = 8, T: int = 1, dt: float = 0.1) -> Scenes:
-    t = torch.arange(H, dtype=torch.float32) * dt
-    past = torch.stack([1.0 + 3.0 * t, -2.0 + 1.0 * t], dim=-1).expand(B, 1, H, 2).clone()
-    return Scenes(past=past, future=torch.zeros(B, 1, T, 2), dt=dt, target=0, scene_id=torch.arange(B))
 
 
 def _row_norms(T: int) -> np.ndarray:
@@ -36,8 +33,6 @@ def _row_norms(T: int) -> np.ndarray:
     return np.sqrt((1 + t) ** 2 + t**2)
 
 
-def _limit(alpha: float, reps: int) -> float:
-    return alpha + 3 * math.sqrt(alpha * (1 - alpha) / reps)
 
 
 def clipped_gaussian_mean(m: np.ndarray, s: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -72,7 +67,7 @@ class NaNFor(Predictor):
 
 
 def test_default_box() -> None:
-    sc = _scenes(2, T=3)
+    sc = straight_line_scenes(2, T=3)
     a, b = default_output_box(sc, 3, v_max=10.0, margin=0.5)
     last = sc.target_past[:, -1].double().numpy()
     half = 10.0 * np.arange(1, 4) * 0.1 + 0.5
@@ -86,7 +81,7 @@ def test_default_box() -> None:
 def test_closed_form_constant_velocity() -> None:
     """The boxes are the hand formula on the clipped sample mean, which matches E clip(z) in closed form."""
     T, n, alpha, radii = 12, 100_000, 0.05, np.array([0.0, 0.5, 1.0])
-    sc, cv = _scenes(1, T=T), ConstantVelocity()
+    sc, cv = straight_line_scenes(1, T=T), ConstantVelocity()
     cert = bounded_mean_certificate(cv, sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, summary="sample", seed=4)
     a, b = default_output_box(sc, T)  # v_max = 20 m/s, no margin
     m = cv.sample(sc, 1)[:, 0].double().numpy()
@@ -110,7 +105,7 @@ def test_closed_form_constant_velocity() -> None:
 @pytest.mark.parametrize("confidence", ["hoeffding", "bernstein"])
 def test_coverage_threshold_model_where_the_bound_is_tight(confidence: str) -> None:
     reps, n, alpha, radii = 800, 300, 0.2, np.array([0.3, 1.0])
-    sc = _scenes(reps)
+    sc = straight_line_scenes(reps)
     last = sc.target_past[0, -1].double().numpy()
     G = np.array([0.3, 0.6])  # P(noisy last coordinate > c_d)
     model = Threshold(tuple(last + SIGMA * stats.norm.ppf(1 - G)))
@@ -120,7 +115,7 @@ def test_coverage_threshold_model_where_the_bound_is_tight(confidence: str) -> N
     lo_true = stats.norm.cdf(stats.norm.ppf(G)[None, :] - radii[:, None])[None, :, None]  # [1, R, 1, 2]
     hi_true = stats.norm.cdf(stats.norm.ppf(G)[None, :] + radii[:, None])[None, :, None]
     fails = ((cert.lower > lo_true) | (cert.upper < hi_true)).reshape(reps, -1).any(axis=1)
-    assert fails.mean() <= _limit(alpha, reps)
+    assert fails.mean() <= failure_limit(alpha, reps)
     # sensitivity: the same Phi-transform without the confidence interval fails far more often
     a, b = np.zeros_like(cert.center), np.ones_like(cert.center)
     naive_lo, naive_hi = lipschitz_interval(cert.center, cert.center, a, b, radii)
@@ -132,7 +127,7 @@ def test_coverage_constant_velocity_worst_perturbation_and_pgd() -> None:
     from attacks import OutputCoordinate, WhitenedL2PGD
 
     reps, n, alpha, rho, T = 400, 200, 0.2, 0.75, 2
-    sc, cv, noise = _scenes(reps, T=T), ConstantVelocity(), PositionNoise(SIGMA)
+    sc, cv, noise = straight_line_scenes(reps, T=T), ConstantVelocity(), PositionNoise(SIGMA)
     a, b = default_output_box(sc, T, v_max=5.0)  # tight enough to clip now and then
     cert = bounded_mean_certificate(cv, sc, noise, [rho], n=n, alpha=alpha, box=(a, b), summary="sample", seed=2)
     m = cv.sample(sc, 1)[:, 0].double().numpy()
@@ -140,7 +135,7 @@ def test_coverage_constant_velocity_worst_perturbation_and_pgd() -> None:
     lo_true = clipped_gaussian_mean(m - rho * s, s, a, b)  # the analytic worst perturbations
     hi_true = clipped_gaussian_mean(m + rho * s, s, a, b)
     fails = ((cert.lower[:, 0] > lo_true) | (cert.upper[:, 0] < hi_true)).reshape(reps, -1).any(axis=1)
-    assert fails.mean() <= _limit(alpha, reps)
+    assert fails.mean() <= failure_limit(alpha, reps)
     outside = np.zeros(reps, dtype=bool)
     for dim in (0, 1):
         for sign in (1.0, -1.0):
@@ -149,11 +144,11 @@ def test_coverage_constant_velocity_worst_perturbation_and_pgd() -> None:
             m_att = cv.sample(res.scenes, 1)[:, 0].double().numpy()
             g_att = clipped_gaussian_mean(m_att, s, a, b)  # the smoothed clipped mean at x + delta
             outside |= ~cert.contains(g_att, 0)
-    assert outside.mean() <= _limit(alpha, reps)
+    assert outside.mean() <= failure_limit(alpha, reps)
 
 
 def test_bernstein_is_tighter_for_concentrated_outputs() -> None:
-    sc, cv = _scenes(1, T=2), ConstantVelocity()
+    sc, cv = straight_line_scenes(1, T=2), ConstantVelocity()
     kw = dict(n=20_000, alpha=0.05, summary="sample", seed=1, box=default_output_box(sc, 2, v_max=200.0))
     hoef = bounded_mean_certificate(cv, sc, PositionNoise(SIGMA), [0.0], confidence="hoeffding", **kw)
     bern = bounded_mean_certificate(cv, sc, PositionNoise(SIGMA), [0.0], confidence="bernstein", **kw)
@@ -161,7 +156,7 @@ def test_bernstein_is_tighter_for_concentrated_outputs() -> None:
 
 
 def test_bad_input() -> None:
-    sc, cv, noise = _scenes(3), ConstantVelocity(), PositionNoise(SIGMA)
+    sc, cv, noise = straight_line_scenes(3), ConstantVelocity(), PositionNoise(SIGMA)
     for alpha in (0.0, 1.0, 1.2):
         with pytest.raises(ValueError, match="alpha"):
             bounded_mean_certificate(cv, sc, noise, [0.5], n=50, alpha=alpha)

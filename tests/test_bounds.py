@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import failure_limit
 from scipy import stats
 from statsmodels.stats.proportion import proportion_confint
 
@@ -21,11 +22,6 @@ from certify.bounds import (
     empirical_bernstein_halfwidth,
     hoeffding_halfwidth,
 )
-
-
-def _limit(alpha: float, reps: int) -> float:
-    return alpha + 3 * math.sqrt(alpha * (1 - alpha) / reps)
-
 
 # ------------------------------------------------------------------ Clopper-Pearson
 
@@ -131,8 +127,8 @@ def test_hoeffding_and_bernstein_coverage(dist: str) -> None:
     mean = x.mean(axis=1)
     h = hoeffding_halfwidth(n, 1.0, delta)
     eb = empirical_bernstein_halfwidth(n, x.var(axis=1, ddof=1), 1.0, delta)
-    assert np.mean(np.abs(mean - mu) > h) <= _limit(delta, reps)
-    assert np.mean(np.abs(mean - mu) > eb) <= _limit(delta, reps)
+    assert np.mean(np.abs(mean - mu) > h) <= failure_limit(delta, reps)
+    assert np.mean(np.abs(mean - mu) > eb) <= failure_limit(delta, reps)
     if dist == "beta":
         assert np.median(eb) < h
 
@@ -143,7 +139,7 @@ def test_dkw_band_coverage() -> None:
     u = np.sort(rng.random((reps, n)), axis=1)
     i = np.arange(1, n + 1)
     sup = np.maximum(i / n - u, u - (i - 1) / n).max(axis=1)  # sup |F_n - F| for uniform F
-    assert np.mean(sup > dkw_epsilon(n, delta)) <= _limit(delta, reps)
+    assert np.mean(sup > dkw_epsilon(n, delta)) <= failure_limit(delta, reps)
 
 
 # ------------------------------------------------------------------ order-statistic indices
@@ -179,8 +175,8 @@ def test_order_statistic_bounds_cover_the_percentile(kind: str) -> None:
     padded = np.concatenate([np.full((reps, 1), -np.inf), zs, np.full((reps, 1), np.inf)], axis=1)
     k_u, k_l = int(binomial_upper_index(n, p, a)), int(binomial_lower_index(n, p, a))
     assert 1 <= k_l <= k_u <= n
-    assert np.mean(padded[:, k_u] < h_p) <= _limit(a, reps)
-    assert np.mean(padded[:, k_l] > h_p) <= _limit(a, reps)
+    assert np.mean(padded[:, k_u] < h_p) <= failure_limit(a, reps)
+    assert np.mean(padded[:, k_l] > h_p) <= failure_limit(a, reps)
     if kind == "continuous":  # and the bounds are not vacuous: one step inwards fails too often
         assert np.mean(padded[:, k_u - 1] < h_p) > a
         assert np.mean(padded[:, k_l + 1] > h_p) > a

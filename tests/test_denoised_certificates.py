@@ -27,6 +27,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from helpers import failure_limit, straight_line_scenes
 
 from certify import (
     CertificateWarning,
@@ -59,12 +60,8 @@ CHUNK = 8192
 
 
 def _scenes(B: int) -> Scenes:
-    """B copies of one straight-line scene (target at (3, 1) m/s); future = the CV prediction + 0.3 m."""
-    t = torch.arange(H, dtype=torch.float32) * DT
-    past = torch.stack([1.0 + 3.0 * t, -2.0 + 1.0 * t], dim=-1).expand(B, 1, H, 2).clone()
-    steps = torch.arange(1, T + 1, dtype=torch.float32) * DT
-    fut = past[:, :, -1:, :] + steps[None, None, :, None] * torch.tensor([3.0, 1.0]) + 0.3
-    return Scenes(past=past, future=fut, dt=DT, target=0, scene_id=torch.arange(B))
+    """B copies of the straight-line scene; future = the constant-velocity prediction + 0.3 m."""
+    return straight_line_scenes(B, H=H, T=T, dt=DT, future="cv+0.3")
 
 
 def _W() -> np.ndarray:
@@ -97,8 +94,6 @@ def _fails(lower: np.ndarray, upper: np.ndarray, lo: np.ndarray, hi: np.ndarray)
     return bad.reshape(bad.shape[0], -1).any(axis=1)
 
 
-def _limit(alpha: float, reps: int) -> float:
-    return alpha + 3 * math.sqrt(alpha * (1 - alpha) / reps)
 
 
 def _feed_clean_input(monkeypatch) -> None:
@@ -145,7 +140,7 @@ def test_coverage_with_a_linear_denoiser(method: str, name: str) -> None:
     assert cert.denoiser == describe_denoiser(den)
     m, shift = _clean_output(sc, den), _worst_shift(den, rho)
     fails = _fails(cert.lower, cert.upper, m - shift, m + shift)
-    assert fails.mean() <= _limit(0.2, reps)
+    assert fails.mean() <= failure_limit(0.2, reps)
     if method == "percentile":  # the denoiser is what makes these boxes small: the plain ones are wider
         plain = _linear_certificate(method, sc, None, rho, seed=11)
         assert np.median(cert.upper - cert.lower) < 0.7 * np.median(plain.upper - plain.lower)
@@ -157,7 +152,7 @@ def test_coverage_with_a_denoiser_under_control_noise() -> None:
     sc, den = _scenes(reps), Projection(1)
     cert = _linear_certificate("percentile", sc, den, rho, seed=8, noise=noise)
     m, shift = _clean_output(sc, den), _worst_shift(den, rho, noise)
-    assert _fails(cert.lower, cert.upper, m - shift, m + shift).mean() <= _limit(0.2, reps)
+    assert _fails(cert.lower, cert.upper, m - shift, m + shift).mean() <= failure_limit(0.2, reps)
     assert "P_row" not in cert.statement  # the projected norm is a position-noise statement
 
 
@@ -245,7 +240,7 @@ def test_coverage_with_the_learned_denoiser(method: str, learned: LearnedDenoise
     sc = _scenes(reps)
     cert = _learned_certificate(method, learned, sc, rho)
     assert cert.denoiser["name"] == "learned" and cert.denoiser["weights_sha256"] == learned.weights_sha256()
-    assert _leaves(cert, learned, sc, rho).mean() <= _limit(0.2, reps)
+    assert _leaves(cert, learned, sc, rho).mean() <= failure_limit(0.2, reps)
 
 
 def test_mutation_learned_denoiser_fed_the_clean_input_fails(learned: LearnedDenoiser, monkeypatch) -> None:

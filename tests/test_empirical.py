@@ -20,6 +20,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers import coverage_floor, straight_line_scenes
 from statsmodels.stats.proportion import proportion_confint
 
 from certify import alpha_trimming_certificate, bounded_mean_certificate, percentile_certificate
@@ -43,13 +44,8 @@ H, T = 6, 3
 
 
 def _scenes(B: int) -> Scenes:
-    """B copies of one straight-line scene (target at (3, 1) m/s); future = the CV prediction + 0.3 m."""
-    dt = 0.1
-    t = torch.arange(H, dtype=torch.float32) * dt
-    past = torch.stack([1.0 + 3.0 * t, -2.0 + 1.0 * t], dim=-1).expand(B, 1, H, 2).clone()
-    steps = torch.arange(1, T + 1, dtype=torch.float32) * dt
-    fut = past[:, :, -1:, :] + steps[None, None, :, None] * torch.tensor([3.0, 1.0]) + 0.3
-    return Scenes(past=past, future=fut, dt=dt, target=0, scene_id=torch.arange(B))
+    """B copies of the straight-line scene; future = the constant-velocity prediction + 0.3 m."""
+    return straight_line_scenes(B, H=H, T=T, dt=0.1, future="cv+0.3")
 
 
 def _worst_attack(scenes: Scenes, rho: float, step: int = T, axis: int = 0) -> torch.Tensor:
@@ -60,11 +56,6 @@ def _worst_attack(scenes: Scenes, rho: float, step: int = T, axis: int = 0) -> t
     past[:, -1, axis] += rho * SIGMA * w[0]
     past[:, -2, axis] += rho * SIGMA * w[1]
     return past
-
-
-def _limit(rate: float, reps: int) -> float:
-    """Smallest acceptable inside rate: rate - 3 standard errors."""
-    return rate - 3 * math.sqrt(rate * (1 - rate) / reps)
 
 
 CV = ConstantVelocity()
@@ -127,7 +118,7 @@ def test_worst_case_attack_within_the_radius_is_covered_and_inside_at_the_expect
         assert check.expected_inside_rate == pytest.approx(0.9 * 0.9)
     rate, _, _, n_cov = check.inside_rate()
     assert n_cov == int(check.covered.sum())
-    assert rate >= _limit(check.expected_inside_rate, n_cov), check.summary()
+    assert rate >= coverage_floor(check.expected_inside_rate, n_cov), check.summary()
     # the bound holds wherever the output is inside the box
     both = check.covered & check.inside
     assert (check.empirical_ade[both] <= check.certified_ade[both] + 1e-9).all()

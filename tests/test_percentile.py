@@ -16,6 +16,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from helpers import failure_limit, straight_line_scenes
 from scipy import stats
 
 from certify import CertificateWarning, percentile_certificate, read_jsonl
@@ -27,12 +28,6 @@ from trajectories.scene import Scenes
 SIGMA = 0.25
 
 
-def _scenes(B: int, H: int = 8, T: int = 1, dt: float = 0.1) -> Scenes:
-    """B copies of one straight-line scene: the target moves at (3, 1) m/s."""
-    t = torch.arange(H, dtype=torch.float32) * dt
-    past = torch.stack([1.0 + 3.0 * t, -2.0 + 1.0 * t], dim=-1)  # [H, 2]
-    past = past.expand(B, 1, H, 2).clone()
-    return Scenes(past=past, future=torch.zeros(B, 1, T, 2), dt=dt, target=0, scene_id=torch.arange(B))
 
 
 def _row_norms(T: int) -> np.ndarray:
@@ -40,8 +35,6 @@ def _row_norms(T: int) -> np.ndarray:
     return np.sqrt((1 + t) ** 2 + t**2)  # [T]
 
 
-def _limit(alpha: float, reps: int) -> float:
-    return alpha + 3 * math.sqrt(alpha * (1 - alpha) / reps)
 
 
 def _fails(lower: np.ndarray, upper: np.ndarray, truth_lo: np.ndarray, truth_hi: np.ndarray) -> np.ndarray:
@@ -92,7 +85,7 @@ def test_minimum_draws_is_the_smallest_n_with_finite_bounds(band: str) -> None:
     for rho, a in ((0.5, 0.01), (1.5, 0.001), (0.0, 0.2)):
         need = int(minimum_draws(rho, a, band=band))
         k_l, k_u = order_statistic_indices(need, rho, a, band=band)
-        assert 1 <= k_l and k_u <= need
+        assert k_l >= 1 and k_u <= need
         if need > 1:
             k_l, k_u = order_statistic_indices(need - 1, rho, a, band=band)
             assert k_l == 0 or k_u == need
@@ -100,7 +93,7 @@ def test_minimum_draws_is_the_smallest_n_with_finite_bounds(band: str) -> None:
 
 
 def test_bad_input_is_rejected() -> None:
-    sc, cv, noise = _scenes(2), ConstantVelocity(), PositionNoise(SIGMA)
+    sc, cv, noise = straight_line_scenes(2), ConstantVelocity(), PositionNoise(SIGMA)
     for alpha in (0.0, 1.0, -0.5, 2.0):
         with pytest.raises(ValueError, match="alpha"):
             percentile_certificate(cv, sc, noise, [0.5], n=100, alpha=alpha)
@@ -117,7 +110,7 @@ def test_bad_input_is_rejected() -> None:
 
 
 def test_nan_model_names_the_scene() -> None:
-    sc = _scenes(3)
+    sc = straight_line_scenes(3)
     past = sc.past.clone()
     past[1, 0, :, 0] += 1000.0
     sc = sc.with_target_past(past[:, 0])
@@ -126,7 +119,7 @@ def test_nan_model_names_the_scene() -> None:
 
 
 def test_too_few_draws_abstain_with_the_needed_n_and_a_warning(tmp_path) -> None:
-    sc, cv = _scenes(2, T=3), ConstantVelocity()
+    sc, cv = straight_line_scenes(2, T=3), ConstantVelocity()
     with pytest.warns(CertificateWarning, match="n >= "):
         cert = percentile_certificate(cv, sc, PositionNoise(SIGMA), [0.25, 2.0], n=60, alpha=0.1, k=1)
     assert not cert.abstain[:, 0].any() and cert.abstain[:, 1].all()
@@ -154,7 +147,7 @@ def test_too_few_draws_abstain_with_the_needed_n_and_a_warning(tmp_path) -> None
 def test_half_width_equals_row_norm_times_sigma_rho_for_large_n() -> None:
     """||W_j|| sigma rho within Monte Carlo error (plus the known finite-n order-statistic offset)."""
     T, n, alpha, radii = 12, 200_000, 0.1, np.array([0.5, 1.0])
-    sc = _scenes(1, T=T)
+    sc = straight_line_scenes(1, T=T)
     cert = percentile_certificate(ConstantVelocity(), sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha,
                                   summary="sample", seed=3)
     scale = (SIGMA * _row_norms(T))[:, None]  # [T, 1]: std of z_j
@@ -178,13 +171,13 @@ def test_half_width_equals_row_norm_times_sigma_rho_for_large_n() -> None:
 @pytest.mark.parametrize("band", ["binomial", "dkw"])
 def test_coverage_position_noise(band: str) -> None:
     reps, n, alpha, radii = 600, 200, 0.2, np.array([0.25, 0.75])
-    sc, cv = _scenes(reps), ConstantVelocity()
+    sc, cv = straight_line_scenes(reps), ConstantVelocity()
     cert = percentile_certificate(cv, sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, band=band,
                                   summary="sample", seed=11)
     m = cv.sample(sc, 1)[:, 0].double().numpy()[:, None]  # [B, 1, T, 2]
     shift = (radii[:, None, None] * SIGMA * _row_norms(1)[None, :, None])[None]  # [1, R, T, 1]
     fails = _fails(cert.lower, cert.upper, m - shift, m + shift)
-    assert fails.mean() <= _limit(alpha, reps)
+    assert fails.mean() <= failure_limit(alpha, reps)
     if band == "binomial":
         # sensitivity: the same draws without the union bound (a = alpha per bound) fail far more often
         z_l, z_u = order_statistic_indices(n, radii, alpha)
@@ -193,7 +186,7 @@ def test_coverage_position_noise(band: str) -> None:
         np.testing.assert_array_equal(zs[:, int(cert.params["k_upper"][0]) - 1], cert.upper[:, 0])
         naive_lo = np.stack([zs[:, k - 1] for k in z_l], axis=1)
         naive_hi = np.stack([zs[:, k - 1] for k in z_u], axis=1)
-        assert _fails(naive_lo, naive_hi, m - shift, m + shift).mean() > _limit(alpha, reps)
+        assert _fails(naive_lo, naive_hi, m - shift, m + shift).mean() > failure_limit(alpha, reps)
 
 
 def _redraw(sc: Scenes, n: int, seed: int) -> np.ndarray:
@@ -207,7 +200,7 @@ def _redraw(sc: Scenes, n: int, seed: int) -> np.ndarray:
 def test_coverage_with_base_sampling_and_p_other_than_median() -> None:
     """summary="mean" of K base samples (the model's own randomness is part of the draws), p = 0.7."""
     reps, n, alpha, radii, p, K, spread = 600, 150, 0.2, np.array([0.5]), 0.7, 4, 2.0
-    sc, dt = _scenes(reps), 0.1
+    sc, dt = straight_line_scenes(reps), 0.1
     cv = ConstantVelocity(spread=spread)
     cert = percentile_certificate(cv, sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, p=p, k=K, seed=5)
     m = ConstantVelocity().sample(sc, 1)[:, 0].double().numpy()[:, None]
@@ -215,13 +208,13 @@ def test_coverage_with_base_sampling_and_p_other_than_median() -> None:
     total = np.sqrt(w**2 + (spread * dt) ** 2 / K)  # plus the mean of K base samples
     h = m + (total * stats.norm.ppf(p))[None, None, :, None]
     shift = (radii * w)[None, :, None, None]
-    assert _fails(cert.lower, cert.upper, h - shift, h + shift).mean() <= _limit(alpha, reps)
+    assert _fails(cert.lower, cert.upper, h - shift, h + shift).mean() <= failure_limit(alpha, reps)
 
 
 def test_coverage_control_noise() -> None:
     """Under control noise the worst shift of a linear model is rho * (std of z_j under the noise)."""
     reps, n, alpha, radii = 600, 200, 0.2, np.array([0.5])
-    sc, cv = _scenes(reps), ConstantVelocity()
+    sc, cv = straight_line_scenes(reps), ConstantVelocity()
     noise = ControlNoise(SIGMA, order=1, noise_initial_state=True)
     cert = percentile_certificate(cv, sc, noise, radii, n=n, alpha=alpha, summary="sample", seed=8)
     assert cert.radii_m is None and cert.noise == "ControlNoise"
@@ -238,7 +231,7 @@ def test_coverage_control_noise() -> None:
     std = torch.linalg.vector_norm(jac, dim=1).numpy().reshape(1, 2)  # [T, 2]
     m = cv.sample(sc, 1)[:, 0].double().numpy()[:, None]
     shift = radii[None, :, None, None] * std[None, None]
-    assert _fails(cert.lower, cert.upper, m - shift, m + shift).mean() <= _limit(alpha, reps)
+    assert _fails(cert.lower, cert.upper, m - shift, m + shift).mean() <= failure_limit(alpha, reps)
 
 
 # ------------------------------------------------------------------ adversarial checks
@@ -262,7 +255,7 @@ def _worst_perturbations(sc: Scenes, rho: float) -> list[torch.Tensor]:
 
 def test_analytic_worst_perturbation_stays_in_the_box() -> None:
     reps, n, alpha, rho = 600, 200, 0.2, 0.75
-    sc, cv, noise = _scenes(reps, T=2), ConstantVelocity(), PositionNoise(SIGMA)
+    sc, cv, noise = straight_line_scenes(reps, T=2), ConstantVelocity(), PositionNoise(SIGMA)
     cert = percentile_certificate(cv, sc, noise, [rho], n=n, alpha=alpha, summary="sample", seed=21)
     outside = np.zeros(reps, dtype=bool)
     for delta in _worst_perturbations(sc, rho):
@@ -271,7 +264,7 @@ def test_analytic_worst_perturbation_stays_in_the_box() -> None:
         np.testing.assert_allclose(wn, rho, rtol=1e-4)
         h = cv.sample(attacked, 1)[:, 0].double().numpy()  # the smoothed median at x + delta (exact)
         outside |= ~cert.contains(h, 0)
-    assert outside.mean() <= _limit(alpha, reps)
+    assert outside.mean() <= failure_limit(alpha, reps)
 
 
 def test_whitened_l2_pgd_never_leaves_the_box_more_often_than_alpha() -> None:
@@ -279,7 +272,7 @@ def test_whitened_l2_pgd_never_leaves_the_box_more_often_than_alpha() -> None:
     from attacks import OutputCoordinate, WhitenedL2PGD
 
     reps, n, alpha, rho = 400, 200, 0.2, 0.75
-    sc, cv, noise = _scenes(reps), ConstantVelocity(), PositionNoise(SIGMA)
+    sc, cv, noise = straight_line_scenes(reps), ConstantVelocity(), PositionNoise(SIGMA)
     cert = percentile_certificate(cv, sc, noise, [rho], n=n, alpha=alpha, summary="sample", seed=31)
     m = cv.sample(sc, 1)[:, 0].double().numpy()
     outside = np.zeros(reps, dtype=bool)
@@ -293,4 +286,4 @@ def test_whitened_l2_pgd_never_leaves_the_box_more_often_than_alpha() -> None:
             # PGD gets close to the analytic worst case (its random start leaves a few per cent)
             assert np.all(reached >= 0.95 * rho * SIGMA * _row_norms(1)[0])
             outside |= ~cert.contains(h, 0)
-    assert outside.mean() <= _limit(alpha, reps)
+    assert outside.mean() <= failure_limit(alpha, reps)
