@@ -70,7 +70,8 @@ from trajectories.metrics import ade
 from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
-__all__ = ["REGIONS", "STUDY_LR_A", "STUDY_LR_KAPPA", "ControlActionAttack", "Polyline", "a_max_from_data", "polyline_distance"]
+__all__ = ["REGIONS", "STUDY_LR_A", "STUDY_LR_KAPPA", "ControlActionAttack", "Polyline", "a_max_from_data",
+           "A_MAX_WINDOW", "polyline_distance"]
 
 REGIONS = ("polyline", "displacement")
 #: The study's step sizes (the defaults): acceleration (m/s^2) and curvature (1/m) per step.
@@ -149,30 +150,85 @@ def polyline_distance(points: Tensor, polyline: Tensor, smooth: float = 0.0) -> 
     return Polyline(polyline).distance(points, smooth=smooth)
 
 
-def a_max_from_data(scenes: Scenes, low: float = 5.0, high: float = 95.0, agents: str = "target") -> float:
+#: Savitzky-Golay window (seconds) of :func:`a_max_from_data`: accelerations of positions jittering
+#: by sigma_j metres get a noise std of about 0.07 sigma_j / dt^2 (11 steps of 0.1 s, quadratic fit:
+#: 0.2 m/s^2 for 3 cm) instead of sqrt(6) sigma_j / dt^2 (7 m/s^2) for the raw second differences.
+A_MAX_WINDOW = 1.0
+#: Speed (m/s) below which the smoothed heading is ill-defined: the acceleration's magnitude counts.
+_A_MAX_STANDING = 0.1
+
+
+def _runs(ok: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of the runs of True in a 1-d bool array."""
+    edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def _smoothed_accelerations(seq: np.ndarray, dt: float, window: float) -> np.ndarray:
+    """Tangential accelerations [N, L] (m/s^2, NaN where not computed) of positions ``seq [N, L, 2]``
+    from a Savitzky-Golay fit (quadratic, ``window`` seconds, the odd number of steps nearest to it,
+    at least 5 and at most the run length) over every run of finite steps of at least 5 steps:
+    ``a . v / |v|`` with the fit's velocity v and acceleration a, ``|a|`` where ``|v|`` < 0.1 m/s."""
+    from scipy.signal import savgol_filter
+
+    N, L, _ = seq.shape
+    out = np.full((N, L), np.nan)
+    ok = np.isfinite(seq).all(axis=-1)
+    want = max(5, int(round(window / dt)) | 1)
+
+    def fit(x: np.ndarray, w: int) -> np.ndarray:  # x [n, l, 2] -> [n, l]
+        v = savgol_filter(x, w, 2, deriv=1, delta=dt, axis=1)
+        a = savgol_filter(x, w, 2, deriv=2, delta=dt, axis=1)
+        speed = np.linalg.norm(v, axis=-1)
+        tangential = (a * v).sum(-1) / np.where(speed > 0, speed, 1.0)
+        return np.where(speed >= _A_MAX_STANDING, tangential, np.linalg.norm(a, axis=-1))
+
+    full = ok.all(axis=1)
+    if full.any() and L >= 5:
+        out[full] = fit(seq[full], min(want, L if L % 2 else L - 1))
+    for i in np.flatnonzero(~full):
+        for a, b in _runs(ok[i]):
+            if b - a >= 5:
+                n = b - a
+                out[i, a:b] = fit(seq[i : i + 1, a:b], min(want, n if n % 2 else n - 1))[0]
+    return out
+
+
+def a_max_from_data(
+    scenes: Scenes, low: float = 5.0, high: float = 95.0, agents: str = "target", window: float | None = A_MAX_WINDOW
+) -> float:
     """Acceleration limit from data: ``max(|P_low(per-agent minima)|, |P_high(per-agent maxima)|)``.
 
-    Accelerations are the unicycle's tangential accelerations (:class:`Unicycle`, signed speed) of
-    each agent's observed past followed by its observed future (missing steps are left out).
-    ``agents="target"`` uses the target of every scene (the agent the attack perturbs), ``"all"``
-    every agent. Returns m/s^2.
+    Accelerations are tangential accelerations (m/s^2) of each agent's observed past followed by
+    its observed future (missing steps are left out). ``window`` (seconds, default
+    :data:`A_MAX_WINDOW`): of positions smoothed first, by a quadratic Savitzky-Golay fit over
+    about ``window`` seconds of every run of >= 5 finite steps (``scipy.signal.savgol_filter``),
+    so that a few cm of position jitter does not read as 8-23 m/s^2 (the fit is exact on
+    constant-acceleration motion); ``window=None``: the raw unicycle accelerations
+    ``(v_{t+1} - v_t) / dt`` (:class:`Unicycle`, signed speed), as before. ``agents="target"`` uses
+    the target of every scene (the agent the attack perturbs), ``"all"`` every agent. Use the
+    training split (``trajcert attack`` does); returns m/s^2.
     """
     if agents not in ("target", "all"):
         raise ValueError(f"a_max_from_data: expected agents 'target' or 'all', got {agents!r}")
+    if window is not None and not (isinstance(window, (int, float)) and math.isfinite(window) and window > 0):
+        raise ValueError(f"a_max_from_data: expected window > 0 (seconds) or None, got {window!r}")
     if agents == "target":
         seq = torch.cat([scenes.target_past, scenes.target_future], dim=1)  # [B, L, 2]
     else:
         seq = torch.cat([scenes.past, scenes.future], dim=2).flatten(0, 1)  # [B*A, L, 2]
-    seq = seq.double()
-    _, v = Unicycle().headings_and_speeds(seq, scenes.dt)  # NaN where a step is missing
-    acc_t = torch.diff(v, dim=-1) / scenes.dt
-    acc = acc_t.detach().cpu().numpy()
+    seq = seq.detach().double()
+    seq = seq - scenes.target_past.detach().double()[:, -1:, :].repeat_interleave(seq.shape[0] // scenes.B, dim=0)
+    if window is None:
+        _, v = Unicycle().headings_and_speeds(seq, scenes.dt)  # NaN where a step is missing
+        acc = (torch.diff(v, dim=-1) / scenes.dt).cpu().numpy()
+    else:
+        acc = _smoothed_accelerations(seq.cpu().numpy(), float(scenes.dt), float(window))
     finite = np.isfinite(acc)
     has = finite.any(axis=1)
     if not has.any():
-        raise ValueError(
-            "a_max_from_data: no agent has two consecutive observed speeds (need >= 3 finite steps)"
-        )
+        need = ">= 3 finite steps" if window is None else "a run of >= 5 finite steps"
+        raise ValueError(f"a_max_from_data: no agent has accelerations to measure (need {need})")
     acc = np.where(finite, acc, np.nan)[has]
     mins, maxs = np.nanmin(acc, axis=1), np.nanmax(acc, axis=1)
     return float(max(abs(np.percentile(mins, low)), abs(np.percentile(maxs, high))))

@@ -28,32 +28,55 @@ from certify.certificate import Certificate, CertificateWarning, DrawSpec, check
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["CLIP_WARNING_FRACTION", "DEFAULT_V_MAX", "bounded_mean_certificate", "default_output_box",
-           "lipschitz_interval"]
+__all__ = ["CLIP_WARNING_FRACTION", "DEFAULT_SPEED_FACTOR", "DEFAULT_V_MAX", "bounded_mean_certificate",
+           "default_output_box", "default_speed_limits", "lipschitz_interval"]
 
-#: Default speed bound (m/s) of the output range: 20 m/s = 72 km/h covers the urban driving of
-#: L-GAP (left turns at an intersection) and, with a wide margin, pedestrians (ETH/UCY).
+#: Floor of the default speed bound (m/s) of the output range: 20 m/s = 72 km/h covers the urban
+#: driving of L-GAP (left turns at an intersection) and, with a wide margin, pedestrians (ETH/UCY).
+#: Faster scenes get a per-scene bound from their observed speed (:func:`default_speed_limits`).
 DEFAULT_V_MAX = 20.0
+#: The per-scene default bound is at least this factor times the target's fastest observed speed.
+DEFAULT_SPEED_FACTOR = 1.5
 #: Largest share of the draws clipped in one coordinate before the certificate warns (and flags
 #: the scene in ``per_scene["clipped"]``) that its clipped mean is not the plain smoothed mean.
 CLIP_WARNING_FRACTION = 0.05
 
 
+def default_speed_limits(scenes: Scenes, floor: float = DEFAULT_V_MAX, factor: float = DEFAULT_SPEED_FACTOR) -> np.ndarray:
+    """Per-scene speed bound (m/s) of the default output box when no ``v_max`` is given, [B] float64:
+    ``max(floor, factor * the fastest per-step speed of the target's observed past)`` (clean input
+    only, so fixed before sampling). At 30 m/s this is 45 m/s, where the constant 20 m/s would clip
+    half the draws; prefer the training split's limit (``certify.calibration.data_defaults``)."""
+    p = scenes.target_past.detach().double().cpu()
+    p = p - p[:, -1:, :]
+    fastest = (torch.linalg.vector_norm(torch.diff(p, dim=1), dim=-1).amax(dim=1) / scenes.dt).numpy()
+    return np.maximum(float(floor), float(factor) * fastest)
+
+
 def default_output_box(
-    scenes: Scenes, T: int, v_max: float = DEFAULT_V_MAX, margin: float = 0.0
+    scenes: Scenes, T: int, v_max: float | np.ndarray | None = None, margin: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Output range fixed before sampling: ``p_0 -+ (v_max * t * dt + margin)``, t = 1..T.
 
     ``p_0`` is the target's last observed (clean) position, so the range depends on the clean
-    input only. Returns ``(a, b)``, each [B, T, 2] float64 (metres).
+    input only. ``v_max``: m/s, one number or one per scene [B]; None: :func:`default_speed_limits`.
+    Returns ``(a, b)``, each [B, T, 2] float64 (metres).
     """
-    if not v_max > 0 or not np.isfinite(v_max):
+    if v_max is None:
+        v = default_speed_limits(scenes)
+    else:
+        try:
+            v = np.broadcast_to(np.asarray(v_max, dtype=np.float64), (scenes.B,)).copy()
+        except (ValueError, TypeError):
+            raise ValueError(f"default_output_box: expected v_max > 0 (m/s), a number or [B={scenes.B}], "
+                             f"got {v_max!r}") from None
+    if not (np.all(v > 0) and np.all(np.isfinite(v))):
         raise ValueError(f"default_output_box: expected v_max > 0 (m/s), got {v_max!r}")
     if not margin >= 0 or not np.isfinite(margin):
         raise ValueError(f"default_output_box: expected margin >= 0 (metres), got {margin!r}")
     p0 = scenes.target_past[:, -1].detach().double().cpu().numpy()  # [B, 2]
-    half = v_max * np.arange(1, T + 1) * scenes.dt + margin  # [T]
-    return p0[:, None, :] - half[None, :, None], p0[:, None, :] + half[None, :, None]
+    half = v[:, None] * np.arange(1, T + 1)[None] * scenes.dt + margin  # [B, T]
+    return p0[:, None, :] - half[..., None], p0[:, None, :] + half[..., None]
 
 
 def lipschitz_interval(
@@ -97,7 +120,7 @@ def bounded_mean_certificate(
     n: int,
     alpha: float,
     box: tuple | None = None,
-    v_max: float = DEFAULT_V_MAX,
+    v_max: float | None = None,
     margin: float = 0.0,
     confidence: Literal["hoeffding", "bernstein"] = "hoeffding",
     summary: Literal["mean", "sample"] = "mean",
@@ -112,7 +135,9 @@ def bounded_mean_certificate(
     the ``denoiser``, DESIGN 4.1, identity for None; ``S`` as in
     :func:`certify.certificate.sample_summaries`, default k = 20 for ``summary="mean"``), clips
     each coordinate to ``[a_j, b_j]`` (``box=(a, b)`` broadcastable to [B, T, 2], or
-    :func:`default_output_box` with ``v_max`` and ``margin``), and bounds ``g_j(x) = E clip(z_j)``
+    :func:`default_output_box` with ``v_max`` and ``margin``; ``v_max=None``: per scene
+    :func:`default_speed_limits`, i.e. ``max(20 m/s, 1.5 x the target's fastest observed speed)``;
+    the commands pass the training split's ``certify.calibration.data_defaults(train).v_max``), and bounds ``g_j(x) = E clip(z_j)``
     by the clipped sample mean +- the Hoeffding (``(b_j - a_j) sqrt(ln(2q/alpha) / (2n))``) or
     empirical-Bernstein (``sqrt(2 V_j ln(4q/alpha) / n) + 7 (b_j - a_j) ln(4q/alpha) / (3(n-1))``)
     half-width, q = 2T.
@@ -127,7 +152,8 @@ def bounded_mean_certificate(
     the share of clipped coordinate values and ``per_scene["clip_fraction_max"]`` the largest
     share of clipped draws in any one coordinate; where that exceeds
     :data:`CLIP_WARNING_FRACTION` (``per_scene["clipped"]``) a :class:`CertificateWarning` says
-    that the certified clipped mean differs from the plain mean there.
+    that the certified clipped mean differs from the plain mean there; ``params`` reports the
+    largest such share over the batch (``clip_fraction_max``) and the number of flagged scenes.
 
     The boxes are always finite (at worst ``[a, b]``), so this method never abstains.
     ``center`` is the clipped sample mean.
@@ -143,8 +169,10 @@ def bounded_mean_certificate(
     # the output range is fixed before any draw
     T_pred = predictor.horizon_for(scenes)
     if box is None:
-        a, b = default_output_box(scenes, T_pred, v_max, margin)
+        v_scene = default_speed_limits(scenes) if v_max is None else np.full(scenes.B, float(v_max))
+        a, b = default_output_box(scenes, T_pred, v_scene, margin)
     else:
+        v_scene = np.full(scenes.B, np.nan)
         a, b = _box_arrays(box, scenes.B, T_pred)
     spec.check_memory(scenes.B, T_pred, "bounded-mean")
     z = spec.draw(predictor, scenes, torch.Generator().manual_seed(int(seed))).double().cpu().numpy()  # [B, n, T, 2]
@@ -180,11 +208,15 @@ def bounded_mean_certificate(
         center=mean, statement=statement,
         params={
             "confidence": confidence,
-            "v_max": None if box is not None else float(v_max),
+            "v_max": None if box is not None else (None if v_max is None else float(v_max)),
+            "v_max_source": "box given" if box is not None else ("given" if v_max is not None else
+                                                                 "per scene: default_speed_limits"),
             "margin": None if box is not None else float(margin),
             "box": "given" if box is not None else "default",
             "clip_warning_fraction": CLIP_WARNING_FRACTION,
+            "clip_fraction_max": float(clip_max.max()) if B else 0.0,
+            "clipped_scenes": int(heavy.sum()),
         },
-        per_scene={"box_lower": a, "box_upper": b, "g_low": g_low, "g_high": g_high, "clip_fraction": clip_fraction,
+        per_scene={"box_lower": a, "box_upper": b, "v_max": v_scene, "g_low": g_low, "g_high": g_high, "clip_fraction": clip_fraction,
                    "clip_fraction_max": clip_max, "clipped": heavy},
     )

@@ -33,19 +33,29 @@ from trajectories.dynamics import Integrator, Unicycle, wrap_angle
 from trajectories.scene import Scenes
 
 __all__ = [
+    "DEFAULT_MIN_REFERENCE_SPEED",
     "DEFAULT_REFERENCE_SPEED",
+    "OBSERVED",
     "ControlNoise",
     "Noise",
     "PositionNoise",
     "noise_from_config",
     "noise_from_name",
+    "observed_reference_speeds",
     "unicycle_last_position_std",
 ]
 
-#: Reference speed (m/s) at which the unicycle noise's heading and curvature stds are matched to
-#: position noise. L-GAP targets that move have a median past speed of 1.4 m/s (quartiles 0.8 and
-#: 3.0 m/s; 83 % of them are nearly standing, < 0.5 m/s); pedestrians walk at about 1.3 m/s.
+#: The seed study's fixed reference speed (m/s) of the unicycle noise (``reference_speed=2.0``
+#: reproduces it). L-GAP targets that move have a median past speed of 1.4 m/s (quartiles 0.8 and
+#: 3.0 m/s; 83 % of them are nearly standing, < 0.5 m/s); pedestrians walk at about 1.3 m/s. At
+#: 15 m/s it gives 11.5 m of lateral noise for sigma = 0.25 m, hence the per-scene default below.
 DEFAULT_REFERENCE_SPEED = 2.0
+#: The default reference-speed rule of the unicycle noise: per scene, from the observed speed
+#: (:meth:`ControlNoise.reference_speeds`).
+OBSERVED = "observed"
+#: Floor (m/s) of the per-scene observed reference speed: standing or jittering targets get this
+#: one (curvature and heading noise have no effect at v = 0 anyway).
+DEFAULT_MIN_REFERENCE_SPEED = 0.5
 
 #: Rounding tolerance factor: a zero-std coordinate counts as moved when its change exceeds this
 #: many units of the input dtype's machine epsilon times the propagated magnitude (see
@@ -168,7 +178,10 @@ class Noise:
         eps = max(torch.finfo(dtype).eps, torch.finfo(scenes.past.dtype).eps)
         x = scenes.target_past.double()
         xp = perturbed_past.double()
-        du = self.coord_delta(scenes, x, xp)
+        # delta relative to the clean past, in float64 and in scene-local coordinates (the noise
+        # coordinates are translation-covariant): exact for float32 inputs at city or UTM scale
+        origin = x[:, -1:, :].detach()
+        du = self.coord_delta(scenes, x - origin, xp - origin)
         s = self.stds(scenes).double()
         zero = s <= 0
         w = du / torch.where(zero, torch.ones_like(s), s)
@@ -242,8 +255,14 @@ class ControlNoise(Noise):
         Also noise the initial state (full rank; certificates need it). False reproduces the
         seed study (the first state is noise-free; the whitened norm of any perturbation that
         moves it is infinite).
-    reference_speed : float
+    reference_speed : float or "observed"
         Unicycle only: the speed (m/s) at which heading and curvature stds are position-matched.
+        ``"observed"`` (the default): per scene, the target's mean observed speed over its past,
+        floored at ``min_reference_speed`` (:func:`observed_reference_speeds`), so that the last
+        observed position's lateral std stays near sigma at any speed (highway included). A
+        number fixes it for every scene; ``reference_speed=2.0`` reproduces the seed study.
+    min_reference_speed : float
+        Unicycle with ``reference_speed="observed"``: the floor (m/s) of the per-scene speed.
 
     Coordinates ``u`` [B, H, 2] and their stds (H observed steps, time step dt):
 
@@ -259,7 +278,11 @@ class ControlNoise(Noise):
       ``std(a) = sigma sqrt(3) / (sqrt(H^3) dt^2)`` as for order 2,
       ``std(kappa) = std(a) / v_ref^2``, ``std(x_0) = std(y_0) = sigma / sqrt(H)``,
       ``std(v_1) = sigma / (sqrt(H) (H - 1) dt)``, ``std(theta_1) = std(v_1) / v_ref``, with
-      ``v_ref = reference_speed``. Derivation: linearised about straight motion at speed v, an
+      ``v_ref = reference_speed`` (per scene for ``"observed"``: the stds, and so the whitened
+      norm, are then those of the clean scene passed as ``scenes``; a perturbed input drawn
+      through :meth:`draw` gets the stds of its own observed speed — a certificate at x covers the
+      smoother whose noise is fixed at x's stds, so pass a fixed number where the smoother must not
+      depend on the input, e.g. the training split's ``certify.calibration.data_defaults``). Derivation: linearised about straight motion at speed v, an
       acceleration a_t moves the last position along the heading by ``dt^2 (H - 1 - t) a_t`` and a
       curvature kappa_t moves it sideways by ``v^2 dt^2 (H - 1 - t) kappa_t``, the same weights;
       a heading error theta_1 moves it sideways by ``v (H - 1) dt theta_1``. At ``v = v_ref`` the
@@ -279,24 +302,27 @@ class ControlNoise(Noise):
         sigma: float,
         order: int | str = 1,
         noise_initial_state: bool = True,
-        reference_speed: float = DEFAULT_REFERENCE_SPEED,
+        reference_speed: float | str = OBSERVED,
         allow_zero: bool = False,
+        min_reference_speed: float = DEFAULT_MIN_REFERENCE_SPEED,
     ) -> None:
         super().__init__(sigma, allow_zero)
         if order not in (1, 2, "unicycle") or isinstance(order, bool):
             raise ValueError(f"ControlNoise: expected order 1, 2 or 'unicycle', got {order!r}")
-        speed = float(reference_speed)
-        if not math.isfinite(speed) or speed <= 0:
-            raise ValueError(f"ControlNoise: expected reference_speed > 0 (m/s), got {reference_speed!r}")
+        self.reference_speed: float | str = _check_speed(reference_speed, "reference_speed", allow_observed=True)
+        self.min_reference_speed = float(_check_speed(min_reference_speed, "min_reference_speed"))
         self.order = order
         self.noise_initial_state = bool(noise_initial_state)
-        self.reference_speed = speed
         self._integrator = Integrator(order) if order in (1, 2) else None
         self._unicycle = Unicycle() if order == "unicycle" else None
         self._matrices: dict[tuple, tuple[Tensor, Tensor]] = {}
 
     def __repr__(self) -> str:
-        extra = f", reference_speed={self.reference_speed}" if self.order == "unicycle" else ""
+        extra = ""
+        if self.order == "unicycle":
+            extra = f", reference_speed={self.reference_speed!r}"
+            if self.reference_speed == OBSERVED:
+                extra += f", min_reference_speed={self.min_reference_speed}"
         return (f"ControlNoise(sigma={self.sigma}, order={self.order!r}, "
                 f"noise_initial_state={self.noise_initial_state}{extra})")
 
@@ -305,6 +331,8 @@ class ControlNoise(Noise):
                "noise_initial_state": self.noise_initial_state}
         if self.order == "unicycle":
             cfg["reference_speed"] = self.reference_speed
+            if self.reference_speed == OBSERVED:
+                cfg["min_reference_speed"] = self.min_reference_speed
         return cfg
 
     @property
@@ -317,8 +345,17 @@ class ControlNoise(Noise):
                              f"observed steps, got H={scenes.H}")
 
     # ------------------------------------------------------------------ stds
-    def component_stds(self, H: int, dt: float) -> Tensor:
-        """The per-component stds [H, 2] (float64) for H observed steps of dt seconds."""
+    def reference_speeds(self, scenes: Scenes) -> Tensor:
+        """Unicycle: the reference speed (m/s) of every scene, float64 [B] (the fixed
+        ``reference_speed``, or :func:`observed_reference_speeds` for ``"observed"``)."""
+        if self.reference_speed == OBSERVED:
+            return observed_reference_speeds(scenes, self.min_reference_speed)
+        return torch.full((scenes.B,), float(self.reference_speed), dtype=torch.float64, device=scenes.device)
+
+    def component_stds(self, H: int, dt: float, reference_speed: float | None = None) -> Tensor:
+        """The per-component stds [H, 2] (float64) for H observed steps of dt seconds (unicycle:
+        at ``reference_speed`` m/s, by default the fixed ``self.reference_speed``; required for
+        ``"observed"``, whose stds are per scene: :meth:`stds`)."""
         s, sq = self.sigma, math.sqrt(H)
         out = torch.zeros(H, 2, dtype=torch.float64)
         init = 1.0 if self.noise_initial_state else 0.0
@@ -333,7 +370,11 @@ class ControlNoise(Noise):
             out[1] = init * sigma_v1
             out[2:] = sigma_a
         else:  # unicycle: rows (x0, y0), (theta1, v1), (a_t, kappa_t)
-            v = self.reference_speed
+            v = self.reference_speed if reference_speed is None else reference_speed
+            if v == OBSERVED:
+                raise ValueError("ControlNoise.component_stds: reference_speed='observed' is per scene: "
+                                 "give a reference_speed (m/s) or use stds(scenes)")
+            v = float(_check_speed(v, "reference_speed"))
             out[1, 0] = init * sigma_v1 / v
             out[1, 1] = init * sigma_v1
             out[2:, 0] = sigma_a
@@ -341,9 +382,19 @@ class ControlNoise(Noise):
         return out
 
     def stds(self, scenes: Scenes) -> Tensor:
+        """Per-component stds [B, H, 2] (dtype of past); unicycle: at each scene's reference speed
+        (:meth:`reference_speeds`; constant w.r.t. ``scenes.past``, no gradient flows through it)."""
         self._check_scenes(scenes)
-        s = self.component_stds(scenes.H, scenes.dt).to(dtype=scenes.past.dtype, device=scenes.device)
-        return s.expand(scenes.B, -1, -1).clone()
+        dtype, device = scenes.past.dtype, scenes.device
+        if self.order != "unicycle":
+            s = self.component_stds(scenes.H, scenes.dt).to(dtype=dtype, device=device)
+            return s.expand(scenes.B, -1, -1).clone()
+        v = self.reference_speeds(scenes).to(device)  # [B] float64
+        base = self.component_stds(scenes.H, scenes.dt, 1.0).to(device)  # [H, 2] at 1 m/s
+        scale = torch.ones(scenes.B, scenes.H, 2, dtype=torch.float64, device=device)
+        scale[:, 1, 0] = 1.0 / v  # theta_1: std(v_1) / v_ref
+        scale[:, 2:, 1] = (1.0 / (v * v))[:, None]  # kappa_t: std(a) / v_ref^2
+        return (base[None] * scale).to(dtype)
 
     # ------------------------------------------------------------------ integrator matrices
     def matrices(self, H: int, dt: float, dtype: torch.dtype = torch.float64,
@@ -408,6 +459,31 @@ class ControlNoise(Noise):
         tol[..., 0, :] = _TOL_ULPS * eps * mag[..., 0, :]
         tol[..., 1, 1] = _TOL_ULPS * eps * mag[..., :2, :].sum(dim=(-1, -2)) / scenes.dt
         return tol
+
+
+def _check_speed(value: Any, name: str, allow_observed: bool = False) -> float | str:
+    if allow_observed and isinstance(value, str):
+        if value != OBSERVED:
+            raise ValueError(f"ControlNoise: expected {name} > 0 (m/s) or {OBSERVED!r}, got {value!r}")
+        return value
+    try:
+        speed = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"ControlNoise: expected {name} > 0 (m/s), got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(speed) or speed <= 0:
+        raise ValueError(f"ControlNoise: expected {name} > 0 (m/s), got {value!r}")
+    return speed
+
+
+def observed_reference_speeds(scenes: Scenes, floor: float = DEFAULT_MIN_REFERENCE_SPEED) -> Tensor:
+    """Per-scene reference speed (m/s) of the unicycle noise from the observed speed, float64 [B]:
+    the mean over the target's H - 1 observed steps of ``||p_t - p_{t-1}|| / dt`` (computed in
+    float64, detached), floored at ``floor`` m/s (> 0). Depends on the clean input only."""
+    floor = float(_check_speed(floor, "min_reference_speed"))
+    p = scenes.target_past.detach().double()  # [B, H, 2]
+    p = p - p[:, -1:, :]  # translation-invariant: exact at UTM scale too
+    speed = torch.linalg.vector_norm(torch.diff(p, dim=1), dim=-1).mean(dim=1) / float(scenes.dt)
+    return speed.clamp(min=floor)
 
 
 def unicycle_last_position_std(sigma: float, H: int, speed: float,
