@@ -194,6 +194,17 @@ def _certificate_options(ce: dict[str, Any]) -> dict[str, Any]:
     return opts
 
 
+def conformal_settings(cfg: dict[str, Any]) -> list[str]:
+    """The settings that get conformal regions (robust-tube certificates at the attacked inputs and a
+    calibration): those the gate names, or the first setting when it names none (the others are
+    compared with no smoothing, certified and attacked, but not calibrated, to keep the run short)."""
+    from trajcert.studies.audit_config import settings_of
+
+    names = settings_of(cfg)
+    named = [g["setting"] for g in gate_entries(cfg) if g.get("setting") in names]
+    return list(dict.fromkeys(named)) or [next(iter(names))]
+
+
 def _robust_records(model: Predictor, chunk: Scenes, noise: Any, cfg: dict[str, Any], name: str, first: int,
                     results: dict[str, Any], denoiser: Any = None) -> dict[str, list[dict[str, Any]]]:
     """Percentile certificates (the audit's n, alpha, band, k; all scenes of the chunk at once) at the
@@ -276,9 +287,10 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
         attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
                           "check": _check_record(check), "past": None, "ran": _ran(pgd)}
         s_rec["attacks"] = attacks
-        s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first,
-                                          {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd},
-                                          denoiser)
+        if name in conformal_settings(cfg):  # the robust tube's boxes: only for the settings the gate names
+            s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first,
+                                              {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd},
+                                              denoiser)
         rec["settings"][name] = s_rec
     return rec
 

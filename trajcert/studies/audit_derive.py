@@ -84,7 +84,7 @@ def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, 
     ``audited``: the audited scenes in the order of ``data.scene_ids``; ``calibration``: held-out
     scenes of other groups (None: no conformal results)."""
     from smoothing import SmoothedPredictor
-    from trajcert.studies.audit import setting_noise_and_model
+    from trajcert.studies.audit import conformal_settings, setting_noise_and_model
 
     ce, tubes = cfg["certificate"], cfg["tubes"]
     d_top = max(cfg["attack"]["d_max"])
@@ -99,7 +99,9 @@ def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, 
         if ego is None:
             notes.append("the scenes name no ego agent: no collision checks")
         cal = conformal = None
-        if calibration is None or calibration.B < 2:
+        if name not in conformal_settings(cfg):
+            pass  # conformal regions only for the settings the gate names (audit.conformal_settings)
+        elif calibration is None or calibration.B < 2:
             notes.append("too few held-out calibration scenes of other groups: no conformal regions")
         else:
             cal = G.calibrate_conformal(setting_model, noise, calibration, alpha=cfg["conformal"]["alpha"],
