@@ -19,9 +19,12 @@ __all__ = [
     "AuditShared",
     "CertifyShared",
     "SceneResult",
+    "GridShared",
     "audit_chunk_task",
     "certify_scene",
     "certify_task",
+    "grid_attack_task",
+    "grid_cell_task",
     "probe_task",
     "scene_tasks",
 ]
@@ -155,3 +158,63 @@ def audit_chunk_task(shared: AuditShared, payload: Sequence[int]) -> list[dict[s
         _process_chunk(shared.model, shared.scenes[i * size : (i + 1) * size], shared.config, int(i))
         for i in payload
     ]
+
+
+@dataclasses.dataclass(frozen=True)
+class GridShared:
+    """What every experiment-grid task reads: the resolved config, the trained models by
+    ``(name, train_tag)``, the evaluated test scenes, the attack's ``a_max`` (None where the config
+    fixes it) and the merged attack arrays by ``(model, attacked tag, d_max)``."""
+
+    config: dict[str, Any]
+    models: dict[tuple[str, str], Any]
+    test: Any
+    a_max: float | None
+    attacks: dict[tuple[str, str, float], Any]
+
+
+_GRID_VIEWS: dict[int, Any] = {}
+
+
+def _grid_view(shared: GridShared) -> Any:
+    """An :class:`trajcert.studies.grid.Experiment` without a run folder, its caches filled from
+    ``shared`` (models, attacks, data, a_max): it computes attack chunks and cells, never writes."""
+    import torch
+
+    from trajcert.studies.grid import Experiment
+
+    key = id(shared)
+    if key not in _GRID_VIEWS or _GRID_VIEWS[key][0] is not shared:
+        view = Experiment.__new__(Experiment)
+        view.config = shared.config
+        view.out = None  # type: ignore[assignment]
+        view.progress = False
+        view.device = torch.device(shared.config["device"])
+        view.stats = {}
+        view._models = dict(shared.models)
+        # writable copies: arrays from Ray's object store are read-only views
+        view._attacks = {k: {f: np.array(a) for f, a in v.items()} for k, v in shared.attacks.items()}
+        view._data = (None, shared.test)
+        view._a_max = shared.a_max
+        view.run_dir = None  # type: ignore[assignment]
+        _GRID_VIEWS.clear()  # one map at a time per worker
+        _GRID_VIEWS[key] = (shared, view)
+    return _GRID_VIEWS[key][1]
+
+
+def grid_attack_task(
+    shared: GridShared, payload: Sequence[tuple[str, Any, float, int]]
+) -> list[dict[str, Any]]:
+    """The attack arrays of the chunks ``(model, attacked setting, d_max, start)`` of ``payload``
+    (:meth:`trajcert.studies.grid.Experiment.attack_chunk`: seeded from the run's seed and the chunk)."""
+    view = _grid_view(shared)
+    return [
+        view.attack_chunk(name, attacked, float(d_max), int(start))
+        for name, attacked, d_max, start in payload
+    ]
+
+
+def grid_cell_task(shared: GridShared, payload: Sequence[Any]) -> list[dict[str, Any]]:
+    """The result rows of the grid cells ``payload`` (:meth:`~trajcert.studies.grid.Experiment.evaluate`)."""
+    view = _grid_view(shared)
+    return [view.evaluate(cell).as_row() for cell in payload]

@@ -89,6 +89,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=True,
         help="show tqdm progress bars (default on)",
     )
+    from trajcert.backends.cli_args import add_backend_arguments
+
+    add_backend_arguments(parser, "cells")
 
 
 def _loading_given(args: argparse.Namespace) -> list:
@@ -127,10 +130,16 @@ def run(args: argparse.Namespace) -> int:
         models = config["models"]
         config["models"] = {"names": list(args.model), **{n: models[n] for n in args.model if n in models}}
         config = resolve_config(config)
-    with Experiment(
-        config, args.out, resume=args.resume, force=args.force, progress=args.progress
-    ) as experiment:
-        stats = experiment.run()
+    from trajcert.backends.cli_args import backend_from_args, per_task
+
+    backend = backend_from_args(args)  # --backend ray without Ray: exit status 2
+    with (
+        backend,
+        Experiment(
+            config, args.out, resume=args.resume, force=args.force, progress=args.progress
+        ) as experiment,
+    ):
+        stats = experiment.run(backend=backend, cells_per_task=per_task(args))
     print(" ".join(f"{k}={v}" for k, v in stats.items()))
     for protocol in config["grid"]["protocols"]:
         print(f"\n## {protocol}\n")

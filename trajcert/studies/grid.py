@@ -838,9 +838,6 @@ class Experiment:
         key = (name, attacked.tag, float(d_max))
         if key in self._attacks:
             return self._attacks[key]
-        from attacks import ControlActionAttack
-        from attacks.control_action import STUDY_LR_A, STUDY_LR_KAPPA
-
         _, test = self.data
         acfg = self.config["attack"]
         directory = self.out / "attacks" / name / ("base" if attacked.smoothing == "none" else attacked.tag) \
@@ -863,30 +860,8 @@ class Experiment:
                     self.stats["attack_chunks_loaded"] += 1
                     continue
             if predictor is None:
-                if attacked.smoothing == "none":
-                    predictor = self.model(name, "base")
-                else:
-                    predictor = self.predictor(name, attacked, n=self.config["adaptive"]["n"])
-            options = dict(acfg["options"])
-            options.update(iterations=acfg["iterations"], k=acfg["k"])
-            if attacked.smoothing != "none":
-                adaptive = self.config["adaptive"]
-                options.update(eot_draws=adaptive["eot_draws"], k=adaptive["k"])
-                steps = {"lr_a": STUDY_LR_A, "lr_kappa": STUDY_LR_KAPPA}  # the attack's defaults
-                for lr, default in steps.items():  # adaptive.step_scale: larger steps on a smoothed model
-                    options[lr] = options.get(lr, default) * adaptive["step_scale"]
-            if "a_max" not in options:
-                options["a_max"] = self.a_max
-            seed = derive_seed(self.config["seed"], "attack", name, attacked.tag, float(d_max), start)
-            attack = ControlActionAttack(predictor, d_max, seed=seed, **options)
-            scenes = test[start:stop].to(self.device)
-            result = attack.run(scenes)
-            chunk = {
-                "target_past": result.scenes.target_past.detach().cpu().numpy(),
-                "attack_ade": result.ade.detach().cpu().numpy(),
-                "max_displacement": result.max_displacement.detach().cpu().numpy(),
-                **_feasibility_flags(result.feasibility, stop - start),
-            }
+                predictor = self.attacked_predictor(name, attacked)
+            chunk = self.attack_chunk(name, attacked, d_max, start, predictor)
             with self.run_dir.staged(str(path.relative_to(self.out))) as tmp:
                 np.savez(tmp, **chunk)
             chunks.append(chunk)
@@ -898,6 +873,45 @@ class Experiment:
                      f"in {time.perf_counter() - start_time:.1f} s")
         self._attacks[key] = merged
         return merged
+
+    def attacked_predictor(self, name: str, attacked: Setting) -> Any:
+        """What an attack on row ``attacked`` differentiates: the base model, or the smoothed one."""
+        if attacked.smoothing == "none":
+            return self.model(name, "base")
+        return self.predictor(name, attacked, n=self.config["adaptive"]["n"])
+
+    def attack_chunk(self, name: str, attacked: Setting, d_max: float, start: int,
+                     predictor: Any = None) -> dict[str, np.ndarray]:
+        """The attack's arrays for the chunk of test scenes starting at ``start`` (``attack.batch_size``
+        scenes), seeded from the run's seed and (model, attacked row, d_max, start) only, so that it is
+        the same whoever computes it (this process or a backend's worker)."""
+        from attacks import ControlActionAttack
+        from attacks.control_action import STUDY_LR_A, STUDY_LR_KAPPA
+
+        _, test = self.data
+        acfg = self.config["attack"]
+        stop = min(start + acfg["batch_size"], test.B)
+        if predictor is None:
+            predictor = self.attacked_predictor(name, attacked)
+        options = dict(acfg["options"])
+        options.update(iterations=acfg["iterations"], k=acfg["k"])
+        if attacked.smoothing != "none":
+            adaptive = self.config["adaptive"]
+            options.update(eot_draws=adaptive["eot_draws"], k=adaptive["k"])
+            steps = {"lr_a": STUDY_LR_A, "lr_kappa": STUDY_LR_KAPPA}  # the attack's defaults
+            for lr, default in steps.items():  # adaptive.step_scale: larger steps on a smoothed model
+                options[lr] = options.get(lr, default) * adaptive["step_scale"]
+        if "a_max" not in options:
+            options["a_max"] = self.a_max
+        seed = derive_seed(self.config["seed"], "attack", name, attacked.tag, float(d_max), start)
+        attack = ControlActionAttack(predictor, d_max, seed=seed, **options)
+        result = attack.run(test[start:stop].to(self.device))
+        return {
+            "target_past": result.scenes.target_past.detach().cpu().numpy(),
+            "attack_ade": result.ade.detach().cpu().numpy(),
+            "max_displacement": result.max_displacement.detach().cpu().numpy(),
+            **_feasibility_flags(result.feasibility, stop - start),
+        }
 
     # ------------------------------------------------------------------ one cell
     def attacked_scenes(self, cell: Cell) -> tuple[Any, dict[str, np.ndarray] | None]:
@@ -961,16 +975,20 @@ class Experiment:
         return CellResult.from_row(row)
 
     # ------------------------------------------------------------------ the loop
-    def run(self, max_cells: int | None = None) -> dict[str, int]:
+    def run(self, max_cells: int | None = None, backend: Any = None, cells_per_task: int = 1) -> dict[str, int]:
         """Compute every cell not yet in ``results.jsonl``; returns counters of what was done.
 
         ``max_cells``: stop after computing that many new cells (a deliberate interruption,
-        used by the tests; the run is resumable like a killed one).
+        used by the tests; the run is resumable like a killed one). ``backend``
+        (:mod:`trajcert.backends`; None or serial: this process) computes the missing attack chunks
+        and then the cells as tasks (``cells_per_task`` cells each): :meth:`run_tasks`.
         """
         done = {_row_key(r) for r in self.rows}
         todo = [c for c in cells(self.config) if c.key not in done]
         self.stats["cells_skipped"] = len(cells(self.config)) - len(todo)
         self.write_tables()
+        if backend is not None and getattr(backend, "name", "serial") != "serial":
+            return self.run_tasks(todo[:max_cells] if max_cells is not None else todo, backend, cells_per_task)
         bar = self._bar(todo, desc="cells", unit="cell")
         for cell in bar:
             if max_cells is not None and self.stats["cells_computed"] >= max_cells:
@@ -982,6 +1000,81 @@ class Experiment:
             self.log(f"cell {cell.protocol} {cell.model} {cell.setting.tag} d_max={cell.d_max:g}: "
                      f"ADE {row.ade:.4f} ({row.seconds:.1f} s)")
             self.write_tables()
+        self.log("stats " + " ".join(f"{k}={v}" for k, v in self.stats.items()))
+        return dict(self.stats)
+
+    def run_tasks(self, todo: list[Cell], backend: Any, cells_per_task: int = 1) -> dict[str, int]:
+        """Compute the cells ``todo`` on ``backend`` (this process stays the only writer of the folder).
+
+        1. The models the cells need are trained (or loaded) here, as in the serial run.
+        2. The missing attack chunks are tasks (one chunk each; the seeds of :meth:`attack_chunk`);
+           each is saved here as it comes back.
+        3. The cells are tasks of ``cells_per_task`` cells (the evaluation seeds of
+           :meth:`scene_metrics`); each row is appended as it comes back, and ``results.jsonl`` is put
+           in the grid's cell order at the end, so the rows are those of the serial run (but for the
+           measured ``seconds``). The models and the attacks reach the workers through the backend's
+           shared object (Ray: the object store), never through files.
+        A failed task is reported (naming its cells or chunks) after the others are written.
+        """
+        from trajcert.backends import TaskFailure, raise_failures, split_tasks
+        from trajcert.backends.tasks import GridShared, grid_attack_task, grid_cell_task
+
+        _, test = self.data
+        bs = self.config["attack"]["batch_size"]
+        attacks: dict[tuple[str, Setting, float], None] = {}
+        for cell in todo:
+            self.model(cell.model, cell.setting.train_tag)
+            if cell.d_max > 0:
+                attacked = cell.setting if cell.attacked_tag != "base" else Setting("none")
+                self.model(cell.model, attacked.train_tag if attacked.smoothing != "none" else "base")
+                attacks[(cell.model, attacked, float(cell.d_max))] = None
+        a_max = self.a_max if attacks and "a_max" not in self.config["attack"]["options"] else None
+        jobs = []
+        for name, attacked, d_max in attacks:
+            directory = self.out / "attacks" / name / ("base" if attacked.smoothing == "none" else attacked.tag) \
+                / f"d{d_max:g}"
+            for start in range(0, test.B, bs):
+                path = directory / f"{start:06d}.npz"
+                if path.exists():
+                    with np.load(path, allow_pickle=False) as z:
+                        if z["target_past"].shape[0] == min(start + bs, test.B) - start:
+                            continue
+                jobs.append((name, attacked, d_max, start, path))
+        failures: list[TaskFailure] = []
+        shared = GridShared(self.config, dict(self._models), test, a_max, {})
+        tasks = split_tasks([job[:4] for job in jobs], 1)
+        for task_id, result in backend.map_tasks(grid_attack_task, tasks, shared=shared, progress=self.progress,
+                                                 desc="attack chunks"):
+            if isinstance(result, TaskFailure):
+                failures.append(result)
+                continue
+            path = jobs[int(task_id)][4]  # type: ignore[call-overload]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with self.run_dir.staged(str(path.relative_to(self.out))) as tmp:
+                np.savez(tmp, **result[0])
+            self.stats["attack_chunks_computed"] += 1
+        raise_failures(failures, f"experiment {self.out}: attack chunks")
+        if jobs:
+            self.log(f"attacks: {len(jobs)} chunk(s) of <= {bs} scenes on {getattr(backend, 'name', backend)}")
+        merged = {key: self.attack(*key) for key in attacks}  # loaded from the files just written
+        shared = GridShared(self.config, dict(self._models), test, a_max, {(n, s.tag, d): v for (n, s, d), v
+                                                                          in merged.items()})
+        order = [c.key for c in cells(self.config)]
+        for _, result in backend.map_tasks(grid_cell_task, split_tasks(todo, cells_per_task), shared=shared,
+                                           progress=self.progress, desc="cells"):
+            if isinstance(result, TaskFailure):
+                failures.append(result)
+                continue
+            for row in result:
+                self.results.append(row)
+                self.rows.append(dict(self.results.records[-1]))  # as read back on resume
+                self.stats["cells_computed"] += 1
+                self.log(f"cell {row['protocol']} {row['model']} d_max={row['d_max']:g}: ADE {row['ade']:.4f} "
+                         f"({row['seconds']:.1f} s, on {getattr(backend, 'name', backend)})")
+        self.results.reorder(_row_key, order)
+        self.rows = [dict(r) for r in self.results.records]
+        self.write_tables()
+        raise_failures(failures, f"experiment {self.out}: cells")
         self.log("stats " + " ".join(f"{k}={v}" for k, v in self.stats.items()))
         return dict(self.stats)
 
@@ -1054,8 +1147,9 @@ def _subset(scenes: Any, m: int, seed: int) -> Any:
 
 def run_experiment(config: str | os.PathLike | dict, out: str | os.PathLike, *, resume: bool = True,
                    force: bool = False, progress: bool = True, overrides: dict[str, Any] | None = None,
-                   max_cells: int | None = None) -> dict[str, int]:
-    """Load ``config`` (name, file or dict; dotted ``overrides``) and run the grid into ``out``."""
+                   max_cells: int | None = None, backend: Any = None, cells_per_task: int = 1) -> dict[str, int]:
+    """Load ``config`` (name, file or dict; dotted ``overrides``) and run the grid into ``out`` (on
+    ``backend``, :meth:`Experiment.run`)."""
     cfg = load_config(config, overrides)
     with Experiment(cfg, out, resume=resume, force=force, progress=progress) as experiment:
-        return experiment.run(max_cells=max_cells)
+        return experiment.run(max_cells=max_cells, backend=backend, cells_per_task=cells_per_task)
