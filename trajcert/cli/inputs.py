@@ -104,6 +104,30 @@ def _checkpoint_extra(spec: str) -> dict[str, Any]:
     return extra if isinstance(extra, dict) else {}
 
 
+def _same_data_path(data: str, extra: dict[str, Any]) -> bool:
+    """Whether ``data`` is the file or folder a ``trajcert train`` checkpoint records (``data_path``)."""
+    recorded = extra.get("data_path")
+    return isinstance(recorded, str) and Path(data).exists() and Path(data).resolve() == Path(recorded)
+
+
+def _checkpoint_loading(ns: argparse.Namespace, args: argparse.Namespace, extra: dict[str, Any], command: str) -> None:
+    """On the checkpoint's own data: no loading option given -> the checkpoint's (``extra["loading"]``,
+    so that the held-out split is the one it was trained with); options that differ -> a note."""
+    recorded = dict(extra.get("loading") or {})
+    given = {k: v for k, v in sorted(loading_options(args).items())}
+    if getattr(args, "format", "auto") != "auto":
+        given["format"] = args.format
+    if not given:
+        for key, value in recorded.items():
+            setattr(ns, key, value)
+    elif given != recorded:
+        print(
+            f"trajcert {command}: note: the model was trained on {extra['data']!r} loaded with {recorded}, "
+            f"{command} loads it with {given}",
+            file=sys.stderr,
+        )
+
+
 def _check_model_spec(spec: str) -> None:
     from trajectories.predictors import REGISTRY
     from trajectories.training import MODEL_FILE
@@ -126,15 +150,20 @@ def load_inputs(args: argparse.Namespace, command: str) -> Inputs:
     _check_model_spec(spec)
     extra = _checkpoint_extra(spec)
     data = args.data or extra.get("data") or "synthetic"
-    if args.data and extra.get("data") and args.data != extra["data"]:
+    if not args.data and isinstance(extra.get("data_path"), str) and not Path(data).exists():
+        data = extra["data_path"]  # a relative path recorded from another working directory
+    same_path = _same_data_path(data, extra)
+    if args.data and extra.get("data") and args.data != extra["data"] and not same_path:
         print(
             f"trajcert {command}: note: the model was trained on {extra['data']!r}, {command} runs on {args.data!r}",
             file=sys.stderr,
         )
     split_seed = args.split_seed if args.split_seed is not None else int(extra.get("seed", 0))
-    split_kind = extra.get("split", "group") if data == extra.get("data") else "group"
+    split_kind = extra.get("split", "group") if data == extra.get("data") or same_path else "group"
     ns = copy.copy(args)
     ns.data, ns.split = data, split_kind
+    if same_path:
+        _checkpoint_loading(ns, args, extra, command)
     try:
         train, test = scenes_from_args(ns, seed=split_seed)
     except (ValueError, FileNotFoundError) as err:
@@ -154,7 +183,7 @@ def load_inputs(args: argparse.Namespace, command: str) -> Inputs:
     }
     if not (_is_builtin(data) and not Path(data).exists()):
         data_id["format"] = scenes.meta.get("format") if isinstance(scenes.meta, dict) else None
-        data_id["loading"] = {k: v for k, v in sorted(loading_options(args).items())}
+        data_id["loading"] = {k: v for k, v in sorted(loading_options(ns).items())}
     identity = {"model": model_identity(spec, model, getattr(args, "weights", None)), "data": data_id}
     n_total = int(scenes.B)
     if getattr(args, "max_scenes", None) is not None:

@@ -4,6 +4,17 @@ Example (the README's L-GAP table)::
 
     trajcert train --data lgap --model cvae --out runs/lgap-cvae
 
+Your own data: ``--data PATH`` (a track table, an Argoverse 2 / inD / DUT / ETH file or folder;
+:mod:`trajcert.cli.data_args`) with the loading options ``--dt``, ``--past``, ``--future``,
+``--target-types``, ``--columns``, ... (``trajcert data inspect PATH`` shows what they load), e.g.::
+
+    trajcert train --data ../shared/data/dut --target-types veh --model cvae --out runs/dut-cvae
+
+The model's horizon is the data's ``--future``; the held-out split is by group (a quarter of the
+groups, seeded with ``--seed``); the checkpoint records the data's identity (``extra["data"]`` as
+given, ``extra["data_path"]`` resolved, ``extra["format"]`` and ``extra["loading"]``, the loading
+options given) so that ``certify``, ``attack`` and ``audit`` can load the same split and check it.
+
 carves a validation split from the training groups (``--val-fraction``, whole subjects), keeps
 the epoch with the best validation ``--select`` metric (optionally stopping early after
 ``--patience`` epochs without improvement) and writes ``DIR/model.pt`` + ``DIR/config.json``
@@ -35,6 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from trajcert.cli.data_args import _is_builtin, add_data_arguments, loading_options, scenes_from_args
 from trajcert.cli.model_args import load_factory, parse_factory
 
 HELP = "train a base predictor (optionally with smoothing noise) and evaluate it on the held-out split"
@@ -45,12 +57,6 @@ MODELS = ("cv", "cvae", "multimodal")
 #: epochs used for a MODULE:FACTORY model when --epochs is not given
 DEFAULT_USER_EPOCHS = 30
 SELECT = ("ade", "min_ade", "fde", "min_fde")
-
-
-def _data_name(value: str) -> str:
-    if value in ("synthetic", "lgap") or (value.startswith("eth:") and len(value) > 4):
-        return value
-    raise argparse.ArgumentTypeError(f"expected synthetic, lgap or eth:<scene>, got {value!r}")
 
 
 def _model_name(value: str) -> str:
@@ -101,8 +107,6 @@ def _number(positive: bool, below_one: bool = False) -> Any:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", type=_data_name, default="synthetic",
-                        help="synthetic (built-in gap-acceptance generator), lgap, or eth:<scene> (default synthetic)")
     parser.add_argument("--model", type=_model_name, default="cvae", metavar="MODEL",
                         help=f"base predictor: {', '.join(MODELS)} (default cvae), or MODULE:FACTORY, which "
                              "IMPORTS YOUR PYTHON MODULE and RUNS ITS CODE (an explicit opt-in: use only code you "
@@ -155,6 +159,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-train", type=_integer(1), default=None,
                         help="use at most this many training scenes (a seeded random subset; for quick runs)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_data_arguments(parser, default="synthetic")  # --data PATH|synthetic|lgap|eth:<scene> + loading options
 
 
 def make_noise(kind: str, sigma: float | None) -> Any:
@@ -170,12 +175,37 @@ def make_noise(kind: str, sigma: float | None) -> Any:
     return noise_from_name(kind, sigma)
 
 
-def load_data(name: str, split: str, seed: int) -> tuple[Any, Any]:
-    """(train, test) Scenes from :func:`trajectories.datasets.default_data` (``split="none"``:
-    the same scenes for both)."""
-    from trajectories.datasets import default_data
+def is_path_data(args: argparse.Namespace) -> bool:
+    """Whether ``args.data`` names a file or folder (else a built-in data set)."""
+    return not (_is_builtin(str(args.data)) and not Path(str(args.data)).exists())
 
-    return default_data(name, seed=seed, split=split)
+
+def load_data(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(train, test) Scenes of ``args.data``: a built-in name through
+    :func:`trajectories.datasets.default_data`, a path through :func:`trajcert.cli.data_args.scenes_from_args`
+    (split by group, seeded with ``args.seed``); ``args.split == "none"``: the same scenes for both.
+    Raises ValueError naming ``--data`` for a missing path or a bad table."""
+    if is_path_data(args) and not Path(str(args.data)).exists():
+        raise ValueError(f"--data {args.data}: no such file or folder (expected a path or one of synthetic, "
+                         "lgap, eth:<scene>)")
+    try:
+        return scenes_from_args(args, seed=args.seed)
+    except FileNotFoundError as err:
+        raise ValueError(f"--data {args.data}: {err}") from None
+
+
+def data_identity(args: argparse.Namespace, scenes: Any) -> dict[str, Any]:
+    """What a checkpoint records about the data beside ``data`` (the name or path as given): for a
+    path, ``data_path`` (resolved), ``format`` (as loaded) and ``loading`` (the loading options
+    given, sorted by name), ``dt``, ``past`` and ``future`` (as loaded); {} for a built-in data set."""
+    if not is_path_data(args):
+        return {}
+    fmt = scenes.meta.get("format") if isinstance(scenes.meta, dict) else None
+    loading = {k: v for k, v in sorted(loading_options(args).items())}
+    if args.format != "auto":
+        loading["format"] = args.format
+    return {"data_path": str(Path(str(args.data)).resolve()), "format": fmt, "loading": loading,
+            "dt": float(scenes.dt), "past": int(scenes.H), "future": int(scenes.T)}
 
 
 def check_model_config(name: str, config: dict[str, Any]) -> None:
@@ -277,7 +307,7 @@ def run(args: argparse.Namespace) -> int:
     noise = make_noise(args.smoothing, args.sigma)
     if (args.denoiser is not None or args.train_denoiser is not None) and noise is None:
         raise ValueError("--denoiser / --train-denoiser need training noise: --smoothing pos|ctrl --sigma S")
-    train_scenes, test_scenes = load_data(args.data, args.split, args.seed)
+    train_scenes, test_scenes = load_data(args)
     if args.train_denoiser is not None:
         return _train_denoiser(args, noise, train_scenes, test_scenes)
     if args.denoiser is not None:
@@ -319,9 +349,12 @@ def run(args: argparse.Namespace) -> int:
         "denoiser": args.denoiser,
         "final_train_loss": history["train_loss"][-1] if history["train_loss"] else None,
     }
+    if is_path_data(args):
+        metrics["data_identity"] = data_identity(args, test_scenes)
     wrote = [args.out / "metrics.json"]
     if not user or model.trainable:
-        extra = {"data": args.data, "split": args.split, "seed": args.seed, "epochs": trained,
+        extra = {"data": args.data, **data_identity(args, test_scenes), "split": args.split, "seed": args.seed,
+                 "epochs": trained,
                  "best_epoch": history["best_epoch"], "select": history["select"], "noise": metrics["smoothing"],
                  "metrics": {k: metrics[k] for k in ("ade", f"min_ade_{args.k}", "fde")}}
         if user:
