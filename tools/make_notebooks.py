@@ -114,12 +114,14 @@ out = Path(tempfile.mkdtemp()) / "audit-report"
 outcome = run_audit(cfg, out, progress=False, log=lambda m: None)
 for g in outcome.gate:
     print("PASS" if g["passed"] else "FAIL", g["name"], round(g["value"], 3))"""),
-    figure_cell("""from IPython.display import Image, display
-for name in ("certified_ade", "certified_accuracy", "ade_vs_dmax", "variance_vs_error", "variance_roc"):
-    display(Image(filename=str(out / f"{name}.png")))"""),
     new_code_cell("""import json
 summary = json.loads((out / "summary.json").read_text())
-summary["tables"]["Variance proxy"]"""),
+print("\\n\\n".join(summary["findings"]))  # the report opens with these sentences"""),
+    figure_cell("""from IPython.display import Image, display
+for name in ("certified_ade_pos-0.25", "certified_accuracy_pos-0.25", "ade_vs_dmax", "variance_vs_error_pos-0.25",
+             "variance_roc_pos-0.25"):
+    display(Image(filename=str(out / f"{name}.png")))"""),
+    new_code_cell("""next(rows for title, rows in summary["tables"].items() if title.startswith("Variance proxy"))"""),
 ]
 
 for name, cells in (("01_quickstart", quickstart), ("02_study_experiment", study), ("03_audit", audit)):
