@@ -71,7 +71,7 @@ from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
 __all__ = ["REGIONS", "STUDY_LR_A", "STUDY_LR_KAPPA", "ControlActionAttack", "Polyline", "a_max_from_data",
-           "A_MAX_WINDOW", "polyline_distance"]
+           "A_MAX_WINDOW", "data_accelerations", "polyline_distance"]
 
 REGIONS = ("polyline", "displacement")
 #: The study's step sizes (the defaults): acceleration (m/s^2) and curvature (1/m) per step.
@@ -194,24 +194,20 @@ def _smoothed_accelerations(seq: np.ndarray, dt: float, window: float) -> np.nda
     return out
 
 
-def a_max_from_data(
-    scenes: Scenes, low: float = 5.0, high: float = 95.0, agents: str = "target", window: float | None = A_MAX_WINDOW
-) -> float:
-    """Acceleration limit from data: ``max(|P_low(per-agent minima)|, |P_high(per-agent maxima)|)``.
+def data_accelerations(scenes: Scenes, agents: str = "target", window: float | None = A_MAX_WINDOW) -> np.ndarray:
+    """Tangential accelerations (m/s^2) of each agent's observed past followed by its observed
+    future, ``[N, L']`` float64 with NaN where not measured (N = B targets or B * A agents).
 
-    Accelerations are tangential accelerations (m/s^2) of each agent's observed past followed by
-    its observed future (missing steps are left out). ``window`` (seconds, default
-    :data:`A_MAX_WINDOW`): of positions smoothed first, by a quadratic Savitzky-Golay fit over
-    about ``window`` seconds of every run of >= 5 finite steps (``scipy.signal.savgol_filter``),
-    so that a few cm of position jitter does not read as 8-23 m/s^2 (the fit is exact on
-    constant-acceleration motion); ``window=None``: the raw unicycle accelerations
-    ``(v_{t+1} - v_t) / dt`` (:class:`Unicycle`, signed speed), as before. ``agents="target"`` uses
-    the target of every scene (the agent the attack perturbs), ``"all"`` every agent. Use the
-    training split (``trajcert attack`` does); returns m/s^2.
+    ``window`` (seconds): of positions smoothed first, by a quadratic Savitzky-Golay fit over about
+    ``window`` seconds of every run of >= 5 finite steps (``scipy.signal.savgol_filter``; exact
+    on constant-acceleration motion), L' = H + T; ``None``: the raw unicycle accelerations
+    ``(v_{t+1} - v_t) / dt`` (:class:`Unicycle`, signed speed), L' = H + T - 2. Computed in float64
+    relative to the target's last observed position (exact at UTM scale).
     """
     if agents not in ("target", "all"):
         raise ValueError(f"a_max_from_data: expected agents 'target' or 'all', got {agents!r}")
-    if window is not None and not (isinstance(window, (int, float)) and math.isfinite(window) and window > 0):
+    if window is not None and (isinstance(window, bool) or not isinstance(window, (int, float))
+                               or not math.isfinite(window) or window <= 0):
         raise ValueError(f"a_max_from_data: expected window > 0 (seconds) or None, got {window!r}")
     if agents == "target":
         seq = torch.cat([scenes.target_past, scenes.target_future], dim=1)  # [B, L, 2]
@@ -221,9 +217,22 @@ def a_max_from_data(
     seq = seq - scenes.target_past.detach().double()[:, -1:, :].repeat_interleave(seq.shape[0] // scenes.B, dim=0)
     if window is None:
         _, v = Unicycle().headings_and_speeds(seq, scenes.dt)  # NaN where a step is missing
-        acc = (torch.diff(v, dim=-1) / scenes.dt).cpu().numpy()
-    else:
-        acc = _smoothed_accelerations(seq.cpu().numpy(), float(scenes.dt), float(window))
+        return (torch.diff(v, dim=-1) / scenes.dt).cpu().numpy()
+    return _smoothed_accelerations(seq.cpu().numpy(), float(scenes.dt), float(window))
+
+
+def a_max_from_data(
+    scenes: Scenes, low: float = 5.0, high: float = 95.0, agents: str = "target", window: float | None = A_MAX_WINDOW
+) -> float:
+    """Acceleration limit from data: ``max(|P_low(per-agent minima)|, |P_high(per-agent maxima)|)``.
+
+    Accelerations of :func:`data_accelerations`: by default (``window`` =
+    :data:`A_MAX_WINDOW` s) of positions smoothed first by a Savitzky-Golay fit, so that a few cm of
+    position jitter does not read as 8-23 m/s^2; ``window=None``: the raw unicycle accelerations,
+    as before. ``agents="target"`` uses the target of every scene (the agent the attack perturbs),
+    ``"all"`` every agent. Use the training split (``trajcert attack`` does); returns m/s^2.
+    """
+    acc = data_accelerations(scenes, agents, window)
     finite = np.isfinite(acc)
     has = finite.any(axis=1)
     if not has.any():

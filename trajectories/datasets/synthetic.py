@@ -1,18 +1,21 @@
-"""Synthetic left-turn gap acceptance: trajcert's built-in default data (see :func:`gap_acceptance`)."""
+"""Synthetic data: left-turn gap acceptance, trajcert's built-in default (see :func:`gap_acceptance`), and
+highway driving at a chosen speed (:func:`highway`, :func:`highway_tracks`) for defaults that depend on speed."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import pandas as pd
 import torch
 
 from trajectories.dynamics import Unicycle
 from trajectories.scene import Scenes
 
-__all__ = ["GapAcceptanceParams", "gap_acceptance", "gap_acceptance_statistics"]
+__all__ = ["GapAcceptanceParams", "gap_acceptance", "gap_acceptance_statistics", "highway", "highway_tracks"]
 
 
 @dataclass(frozen=True)
@@ -96,7 +99,7 @@ def gap_acceptance(
     n: int,
     seed: int = 0,
     params: GapAcceptanceParams | None = None,
-    **overrides: object,
+    **overrides: Any,
 ) -> Scenes:
     """n synthetic left-turn gap-acceptance scenes, laid out like L-GAP (deterministic per seed).
 
@@ -310,7 +313,7 @@ def gap_acceptance_statistics(scenes: Scenes, lane_y: float = -1.75) -> dict[str
     """
     past = scenes.past.detach().double().cpu().numpy()
     fut = scenes.future.detach().double().cpu().numpy()
-    tgt = scenes.target.cpu().numpy()
+    tgt = scenes.target_index.cpu().numpy()
     rows = np.arange(scenes.B)
     tp, tf = past[rows, tgt], fut[rows, tgt]  # [B, H, 2], [B, T, 2]
     speed = np.linalg.norm(np.diff(tp, axis=1), axis=-1) / scenes.dt  # [B, H-1]
@@ -327,7 +330,131 @@ def gap_acceptance_statistics(scenes: Scenes, lane_y: float = -1.75) -> dict[str
     out["crossing_share"] = float((np.nan_to_num(tf[..., 1], nan=np.inf) < lane_y).any(1).mean())
     if scenes.info is not None and "accepted" in scenes.info:
         out["accepted_share"] = float(scenes.info["accepted"].float().mean())
-    if scenes.ego is not None:
+    if isinstance(scenes.ego, torch.Tensor):  # validated: a [B] tensor or None
         ep = past[rows, scenes.ego.cpu().numpy()]
         out["ego_speed_p50"] = float(np.median(np.linalg.norm(np.diff(ep, axis=1), axis=-1) / scenes.dt))
     return out
+
+
+LANE_WIDTH = 3.5  # metres
+
+
+def _highway_paths(rng: np.random.Generator, n: int, times: np.ndarray, speed: float, speed_std: float,
+                   accel: float, lane_change: float, lanes: int) -> np.ndarray:
+    """n vehicle paths [n, len(times), 2] (float64, metres) along +x: speed ~ N(speed, speed_std)
+    (at least speed / 2), constant acceleration ~ U(-accel, accel), a lane among ``lanes``, and
+    with probability ``lane_change`` a smooth (half-cosine) lane change of 4-6 s to a neighbouring lane."""
+    v0 = np.maximum(rng.normal(speed, speed_std, n), 0.5 * speed)
+    a = rng.uniform(-accel, accel, n)
+    lane = rng.integers(0, lanes, n)
+    t = times[None, :]
+    x = v0[:, None] * t + 0.5 * a[:, None] * t * t
+    changes = rng.uniform(size=n) < lane_change
+    direction = np.where(lane == 0, 1, np.where(lane == lanes - 1, -1, rng.choice([-1, 1], n)))
+    duration = rng.uniform(4.0, 6.0, n)
+    start = rng.uniform(times[0] - 3.0, times[-1] - 1.0, n)
+    phase = np.clip((t - start[:, None]) / duration[:, None], 0.0, 1.0)
+    y = LANE_WIDTH * (lane[:, None] + np.where(changes, direction, 0)[:, None] * 0.5 * (1 - np.cos(np.pi * phase)))
+    return np.stack([x, y], axis=-1)
+
+
+def highway(
+    n: int,
+    speed: float = 30.0,
+    seed: int = 0,
+    *,
+    H: int = 12,
+    T: int = 18,
+    dt: float = 0.1,
+    speed_std: float = 1.0,
+    accel: float = 1.0,
+    lane_change: float = 0.3,
+    lanes: int = 3,
+    jitter: float = 0.0,
+    origin: tuple[float, float] = (0.0, 0.0),
+    dtype: torch.dtype = torch.float32,
+) -> Scenes:
+    """n synthetic highway scenes at about ``speed`` m/s (deterministic per seed).
+
+    Agents ``("tar", "ego")`` (``target = 0``, ``ego = 1``), ``past [n, 2, H, 2]``, ``future
+    [n, 2, T, 2]`` (no NaN) in metres, time step ``dt`` s, the target's last observed step at time
+    0 near x = 0 (plus ``origin``, for world coordinates at city or UTM scale, built in float64
+    before the conversion to ``dtype``). Both vehicles drive along +x in lanes 3.5 m wide:
+    speed ~ N(speed, speed_std) (at least speed / 2), a constant acceleration ~ U(-accel, accel)
+    m/s^2, and with probability ``lane_change`` a half-cosine lane change of 4-6 s; the ego is
+    U(-40, 40) m ahead or behind. ``jitter``: std (m) of i.i.d. Gaussian noise on every position
+    (tracking noise). ``group_id``: 16 synthetic recordings; ``info["speed"]`` [n]: the target's
+    mean speed over the window (m/s). Randomness from ``numpy.random.default_rng(seed)``.
+    """
+    for name, value in (("n", n), ("H", H), ("T", T)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < (3 if name == "H" else 1):
+            raise ValueError(f"highway: expected {name} an integer >= {3 if name == 'H' else 1}, got {value!r}")
+    for name, value in (("speed", speed), ("dt", dt)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"highway: expected {name} > 0, got {value!r}")
+    for name, value in (("speed_std", speed_std), ("accel", accel), ("jitter", jitter)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"highway: expected {name} >= 0, got {value!r}")
+    rng = np.random.default_rng(seed)
+    times = (np.arange(H + T) - (H - 1)) * dt  # t = 0 at the last observed step
+    tar = _highway_paths(rng, n, times, speed, speed_std, accel, lane_change, lanes)
+    ego = _highway_paths(rng, n, times, speed, speed_std, accel, lane_change, lanes)
+    ego[..., 0] += rng.uniform(-40.0, 40.0, n)[:, None] - ego[:, H - 1 : H, 0]
+    tar[..., 0] -= tar[:, H - 1 : H, 0]
+    paths = np.stack([tar, ego], axis=1)  # [n, 2, H + T, 2]
+    if jitter > 0:
+        paths = paths + jitter * rng.standard_normal(paths.shape)
+    paths = paths + np.asarray(origin, dtype=np.float64)
+    mean_speed = np.linalg.norm(np.diff(tar, axis=1), axis=-1).mean(axis=1) / dt
+    t = torch.from_numpy(paths).to(dtype)
+    return Scenes(
+        past=t[:, :, :H], future=t[:, :, H:], dt=float(dt), target=0, ego=1,
+        scene_id=torch.arange(n), group_id=torch.from_numpy(rng.integers(0, 16, n)),
+        agent_names=("tar", "ego"), info={"speed": torch.from_numpy(mean_speed)},
+        meta={"source": "synthetic_highway", "seed": seed, "speed": float(speed)},
+    )
+
+
+def highway_tracks(
+    n_tracks: int,
+    speed: float = 30.0,
+    seed: int = 0,
+    *,
+    duration: float = 6.0,
+    dt: float = 0.1,
+    recordings: int = 4,
+    jitter: float = 0.0,
+    origin: tuple[float, float] = (0.0, 0.0),
+    **options: float,
+) -> pd.DataFrame:
+    """A track table of synthetic highway vehicles for :func:`trajectories.datasets.load_tracks`.
+
+    Columns ``scene, track, time, x, y, type`` (``type = "car"``), one row per vehicle and time
+    step ``dt`` over ``duration`` seconds, positions in float64 metres plus ``origin`` (e.g. UTM
+    offsets: ``origin=(3.5e5, 5.6e6)``). The ``n_tracks`` vehicles (paths of :func:`highway`: speed
+    ~ N(speed, speed_std), acceleration, lane changes; ``options`` pass ``speed_std``, ``accel``,
+    ``lane_change``) are spread over ``recordings`` scenes, each starting U(0, 150) m along the
+    road. ``jitter``: std (m) of Gaussian tracking noise.
+    """
+    if isinstance(n_tracks, bool) or not isinstance(n_tracks, int) or n_tracks < 1:
+        raise ValueError(f"highway_tracks: expected n_tracks an integer >= 1, got {n_tracks!r}")
+    if not (isinstance(duration, (int, float)) and duration > 2 * dt > 0):
+        raise ValueError(f"highway_tracks: expected duration > 2 dt > 0 seconds, got duration={duration!r}, dt={dt!r}")
+    rng = np.random.default_rng(seed)
+    times = np.arange(int(round(duration / dt)) + 1) * dt
+    paths = _highway_paths(rng, n_tracks, times, speed, float(options.get("speed_std", 1.0)),
+                           float(options.get("accel", 1.0)), float(options.get("lane_change", 0.3)),
+                           int(options.get("lanes", 3)))
+    paths[..., 0] += rng.uniform(0.0, 150.0, n_tracks)[:, None]
+    if jitter > 0:
+        paths = paths + jitter * rng.standard_normal(paths.shape)
+    paths = paths + np.asarray(origin, dtype=np.float64)
+    L = len(times)
+    return pd.DataFrame({
+        "scene": np.repeat(np.arange(n_tracks) % recordings, L),
+        "track": np.repeat(np.arange(n_tracks), L),
+        "time": np.tile(times, n_tracks),
+        "x": paths[..., 0].reshape(-1),
+        "y": paths[..., 1].reshape(-1),
+        "type": "car",
+    })
