@@ -88,7 +88,7 @@ class Integrator:
     def matrix(self, H: int, dt: float, dtype: torch.dtype = torch.float64) -> Tensor:
         """Phi [H, H] with ``X[:, d] = Phi @ U[:, d]``, ``U = concat(initial_state, controls)``."""
         dt = _check_dt(dt, "Integrator.matrix")
-        if H < self.order + 1:
+        if self.order + 1 > H:
             raise ValueError(f"Integrator.matrix: expected H >= {self.order + 1}, got {H}")
         t = torch.arange(H, dtype=dtype)
         s = torch.arange(H, dtype=dtype)

@@ -50,9 +50,8 @@ def _as_long(value: Any, batch: int, field_name: str) -> Tensor:
         t = t.expand(batch).clone()
     if t.dim() != 1 or t.shape[0] != batch:
         raise _bad(field_name, f"expected shape [B={batch}] or a scalar, got {tuple(t.shape)}")
-    if t.is_floating_point():
-        if not torch.all(t == t.round()):
-            raise _bad(field_name, "expected integer indices")
+    if t.is_floating_point() and not torch.all(t == t.round()):
+        raise _bad(field_name, "expected integer indices")
     return t.long()
 
 
@@ -100,6 +99,20 @@ class Scenes:
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
+        B, A, H = self._check_positions()
+        self._check_dt()
+        self._check_indices(B, A)
+        self._check_info(B)
+        self._check_agent_names(A)
+        tp = self.target_past
+        finite = torch.isfinite(tp).all(dim=-1).all(dim=-1)
+        if not bool(finite.all()):
+            i = int((~finite).nonzero()[0, 0])
+            raise _bad("past", f"target's observed past [H={H}, 2] has non-finite values", scene=i)
+        _warn_if_far(tp)
+
+    def _check_positions(self) -> tuple[int, int, int]:
+        """Coerce ``past`` and ``future`` to tensors and check their shapes; returns (B, A, H)."""
         if not isinstance(self.past, Tensor):
             self.past = torch.as_tensor(self.past, dtype=torch.float32)
         if not isinstance(self.future, Tensor):
@@ -117,6 +130,9 @@ class Scenes:
             raise _bad("past", f"expected at least H=2 observed steps, got shape {tuple(self.past.shape)}")
         if not self.past.is_floating_point() or not self.future.is_floating_point():
             raise _bad("past", "expected floating point positions")
+        return B, A, H
+
+    def _check_dt(self) -> None:
         try:
             dt = float(self.dt)
         except (TypeError, ValueError):
@@ -124,36 +140,39 @@ class Scenes:
         if not (dt > 0) or dt != dt or dt == float("inf"):
             raise _bad("dt", f"expected a positive finite number of seconds, got {self.dt!r}")
         self.dt = dt
-        self.target = _as_long(self.target, B, "target").to(self.past.device)
-        bad = (self.target < 0) | (self.target >= A)
+
+    def _agent_index(self, value: Any, B: int, A: int, field_name: str) -> Tensor:
+        """``value`` (a [B] tensor or a scalar) as [B] long on ``past``'s device, each in [0, A)."""
+        index = _as_long(value, B, field_name).to(self.past.device)
+        bad = (index < 0) | (index >= A)
         if bad.any():
             i = int(bad.nonzero()[0, 0])
-            raise _bad("target", f"index {int(self.target[i])} out of range [0, {A})", scene=i)
+            raise _bad(field_name, f"index {int(index[i])} out of range [0, {A})", scene=i)
+        return index
+
+    def _check_indices(self, B: int, A: int) -> None:
+        self.target = self._agent_index(self.target, B, A, "target")
         if self.ego is not None:
-            self.ego = _as_long(self.ego, B, "ego").to(self.past.device)
-            bad = (self.ego < 0) | (self.ego >= A)
-            if bad.any():
-                i = int(bad.nonzero()[0, 0])
-                raise _bad("ego", f"index {int(self.ego[i])} out of range [0, {A})", scene=i)
-        for name in ("scene_id", "group_id"):
-            value = getattr(self, name)
-            if value is not None:
-                setattr(self, name, _as_long(value, B, name))
-        if self.info is not None:
-            self.info = {k: torch.as_tensor(v) for k, v in self.info.items()}
-            for k, v in self.info.items():
-                if v.dim() == 0 or v.shape[0] != B:
-                    raise _bad("info", f"label {k!r}: expected shape [B={B}, ...], got {tuple(v.shape)}")
-        if self.agent_names is not None:
-            self.agent_names = tuple(self.agent_names)
-            if len(self.agent_names) != A:
-                raise _bad("agent_names", f"expected {A} names (one per agent), got {len(self.agent_names)}")
-        tp = self.target_past
-        finite = torch.isfinite(tp).all(dim=-1).all(dim=-1)
-        if not bool(finite.all()):
-            i = int((~finite).nonzero()[0, 0])
-            raise _bad("past", f"target's observed past [H={H}, 2] has non-finite values", scene=i)
-        _warn_if_far(tp)
+            self.ego = self._agent_index(self.ego, B, A, "ego")
+        if self.scene_id is not None:
+            self.scene_id = _as_long(self.scene_id, B, "scene_id")
+        if self.group_id is not None:
+            self.group_id = _as_long(self.group_id, B, "group_id")
+
+    def _check_info(self, B: int) -> None:
+        if self.info is None:
+            return
+        self.info = {k: torch.as_tensor(v) for k, v in self.info.items()}
+        for k, v in self.info.items():
+            if v.dim() == 0 or v.shape[0] != B:
+                raise _bad("info", f"label {k!r}: expected shape [B={B}, ...], got {tuple(v.shape)}")
+
+    def _check_agent_names(self, A: int) -> None:
+        if self.agent_names is None:
+            return
+        self.agent_names = tuple(self.agent_names)
+        if len(self.agent_names) != A:
+            raise _bad("agent_names", f"expected {A} names (one per agent), got {len(self.agent_names)}")
 
     # ------------------------------------------------------------------ shapes
     @property
@@ -185,14 +204,22 @@ class Scenes:
         return torch.arange(self.B, device=self.past.device)
 
     @property
+    def target_index(self) -> Tensor:
+        """[B] long: ``target`` as a tensor (``__post_init__`` turns an int into one; an int assigned
+        later is broadcast here the same way)."""
+        if isinstance(self.target, Tensor):
+            return self.target
+        return _as_long(self.target, self.B, "target").to(self.past.device)
+
+    @property
     def target_past(self) -> Tensor:
         """The target's observed positions, [B, H, 2] (differentiable view of ``past``)."""
-        return self.past[self._rows, self.target]
+        return self.past[self._rows, self.target_index]
 
     @property
     def target_future(self) -> Tensor:
         """The target's future positions, [B, T, 2], NaN where missing."""
-        return self.future[self._rows, self.target]
+        return self.future[self._rows, self.target_index]
 
     @property
     def future_mask(self) -> Tensor:
@@ -259,7 +286,7 @@ class Scenes:
             raise _bad("past", f"replacement target past: expected shape [B={self.B}, H={self.H}, 2], "
                        f"got {tuple(target_past.shape)}")
         past = self.past.clone().to(target_past.dtype)
-        past = past.index_put((self._rows, self.target), target_past)
+        past = past.index_put((self._rows, self.target_index), target_past)
         return dataclasses.replace(self, past=past)
 
     def with_target_future(self, target_future: Tensor) -> Scenes:
@@ -268,7 +295,7 @@ class Scenes:
             raise _bad("future", f"replacement target future: expected shape [B={self.B}, T={self.T}, 2], "
                        f"got {tuple(target_future.shape)}")
         future = self.future.clone().to(target_future.dtype)
-        future = future.index_put((self._rows, self.target), target_future)
+        future = future.index_put((self._rows, self.target_index), target_future)
         return dataclasses.replace(self, future=future)
 
     def detach(self) -> Scenes:
@@ -286,15 +313,15 @@ class Scenes:
                     f"Scenes.cat: batch {i} has (A, H, T, dt) = {(b.A, b.H, b.T, b.dt)}, "
                     f"expected {(first.A, first.H, first.T, first.dt)}"
                 )
-        changes = {}
+        changes: dict[str, Any] = {}
         for name in first._batched_fields():
             values = [getattr(b, name) for b in batches]
             if all(v is not None for v in values):
                 changes[name] = torch.cat(values, dim=0)
             else:
                 changes[name] = None
-        infos = [b.info for b in batches]
-        if all(i is not None for i in infos) and all(set(i) == set(infos[0]) for i in infos):
+        infos = [b.info for b in batches if b.info is not None]
+        if len(infos) == len(batches) and all(set(i) == set(infos[0]) for i in infos):
             changes["info"] = {k: torch.cat([i[k] for i in infos], dim=0) for k in infos[0]}
         else:
             changes["info"] = None

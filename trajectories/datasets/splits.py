@@ -90,7 +90,7 @@ def train_val_split(scenes: Scenes, val_fraction: float = 0.1, seed: int = 0) ->
     target = val_fraction * scenes.B
     g = scenes.group_id.cpu().numpy() if scenes.group_id is not None else None
     groups, counts = np.unique(g, return_counts=True) if g is not None else (np.zeros(0), np.zeros(0))
-    if len(groups) >= 2:
+    if g is not None and len(groups) >= 2:
         val_groups, n_val = [], 0
         for i in rng.permutation(len(groups)):
             if n_val + counts[i] <= target:

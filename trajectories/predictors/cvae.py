@@ -8,7 +8,7 @@ decoder whose outputs are controls of a dynamics model, so every sample is dynam
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypedDict
 
 import torch
 from torch import Tensor, nn
@@ -17,7 +17,17 @@ from trajectories.predictors import features as feat
 from trajectories.predictors.base import Predictor, register
 from trajectories.scene import Scenes
 
-__all__ = ["CVAE"]
+__all__ = ["CVAE", "Encoding"]
+
+
+class Encoding(TypedDict):
+    """What :meth:`CVAE.encode` returns: the target frame, the initial state ``theta0 [B]``,
+    ``v0 [B]`` and the context ``c [B, hidden]``."""
+
+    frame: feat.TargetFrame
+    theta0: Tensor
+    v0: Tensor
+    c: Tensor
 
 
 class NeighbourEncoder(nn.Module):
@@ -76,6 +86,7 @@ class CVAE(Predictor):
     """
 
     name = "cvae"
+    horizon: int
 
     def __init__(
         self,
@@ -142,7 +153,7 @@ class CVAE(Predictor):
     def _dtype(self) -> torch.dtype:
         return self.prior.weight.dtype
 
-    def encode(self, scenes: Scenes) -> dict[str, Tensor | feat.TargetFrame]:
+    def encode(self, scenes: Scenes) -> Encoding:
         """Frame, initial state (theta0, v0 [B]) and context ``c [B, hidden]``."""
         frame = feat.target_frame(scenes, v_min=self.v_min)
         theta0, v0 = feat.initial_state(scenes, frame, v_min=self.v_min)
@@ -193,7 +204,7 @@ class CVAE(Predictor):
         z = self.prior(enc["c"]).argmax(dim=-1, keepdim=True)
         return self._to_world(enc, z, scenes.dt)
 
-    def _to_world(self, enc: dict, z: Tensor, dt: float) -> Tensor:
+    def _to_world(self, enc: Encoding, z: Tensor, dt: float) -> Tensor:
         local = self.decode(enc["c"], z, enc["theta0"], enc["v0"], dt)
         return enc["frame"].positions_to_world(local)
 

@@ -187,7 +187,7 @@ def other_agents(scenes: Scenes) -> Tensor:
     """Indices ``[B, A-1]`` of every agent but the target, in their original order."""
     B, A = scenes.B, scenes.A
     idx = torch.arange(A, device=scenes.device).expand(B, A)
-    keep = idx != scenes.target[:, None]
+    keep = idx != scenes.target_index[:, None]
     return idx[keep].view(B, A - 1)
 
 
@@ -220,7 +220,7 @@ def agent_features(scenes: Scenes, frame: TargetFrame, agents: Tensor | None = N
     pos = torch.where(observed[..., None], pos, zero)
     rel = torch.where(observed[..., None], rel, zero)
     speed = torch.sqrt((v * v).sum(dim=-1, keepdim=True) + 1e-12)
-    is_target = (agents == scenes.target[:, None]).to(pos.dtype)[:, :, None, None].expand_as(speed)
+    is_target = (agents == scenes.target_index[:, None]).to(pos.dtype)[:, :, None, None].expand_as(speed)
     mask = observed.to(pos.dtype)[..., None]
     feats = torch.cat(
         [scaled(pos, POS_SCALE), scaled(v, VEL_SCALE), scaled(rel, POS_SCALE), scaled(speed, VEL_SCALE), is_target, mask],

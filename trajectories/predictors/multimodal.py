@@ -45,6 +45,7 @@ class MultiModal(Predictor):
     """
 
     name = "multimodal"
+    horizon: int
 
     def __init__(
         self,
@@ -113,7 +114,7 @@ class MultiModal(Predictor):
         B, A, H, Fa = x.shape
         _, h = self.encoder(x.to(dtype).reshape(B * A, H, Fa))
         tokens = h[-1].view(B, A, self.hidden)
-        is_target = torch.arange(A, device=x.device)[None] == scenes.target[:, None]  # [B, A]
+        is_target = torch.arange(A, device=x.device)[None] == scenes.target_index[:, None]  # [B, A]
         _, ht = self.target_encoder(feat.target_features(scenes, frame).to(dtype))
         # the target's token: its detailed history encoding (derived velocities, accelerations)
         tokens = torch.where(is_target[..., None], ht[-1][:, None].expand(-1, A, -1), tokens)
