@@ -348,6 +348,8 @@ radii = [0.0, 0.25, 0.5]
 [report]
 chunk_scenes = 1
 worst_scenes = 1
+[gate_options]
+replace = true
 [[gate]]
 name = "abstention at rho 0.25"
 metric = "abstention_rate"
