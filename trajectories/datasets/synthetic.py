@@ -389,12 +389,12 @@ def highway(
     for name, value in (("n", n), ("H", H), ("T", T)):
         if isinstance(value, bool) or not isinstance(value, int) or value < (3 if name == "H" else 1):
             raise ValueError(f"highway: expected {name} an integer >= {3 if name == 'H' else 1}, got {value!r}")
-    for name, value in (("speed", speed), ("dt", dt)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ValueError(f"highway: expected {name} > 0, got {value!r}")
-    for name, value in (("speed_std", speed_std), ("accel", accel), ("jitter", jitter)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-            raise ValueError(f"highway: expected {name} >= 0, got {value!r}")
+    for name, number in (("speed", speed), ("dt", dt)):
+        if not (isinstance(number, (int, float)) and math.isfinite(number) and number > 0):
+            raise ValueError(f"highway: expected {name} > 0, got {number!r}")
+    for name, number in (("speed_std", speed_std), ("accel", accel), ("jitter", jitter)):
+        if not (isinstance(number, (int, float)) and math.isfinite(number) and number >= 0):
+            raise ValueError(f"highway: expected {name} >= 0, got {number!r}")
     rng = np.random.default_rng(seed)
     times = (np.arange(H + T) - (H - 1)) * dt  # t = 0 at the last observed step
     tar = _highway_paths(rng, n, times, speed, speed_std, accel, lane_change, lanes)
