@@ -227,7 +227,10 @@ def _gate_entry(item: Any, i: int) -> dict[str, Any]:
         get = item.get
     else:
         missing = [k for k in GATE_KEYS if not hasattr(item, k)]
-        get = lambda k, default=None: getattr(item, k, default)
+
+        def get(k: str, default: Any = None) -> Any:
+            return getattr(item, k, default)
+
     if missing:
         raise ValueError(f"report: gate_results[{i}]: missing {missing}; expected {list(GATE_KEYS)}")
     entry = {k: get(k) for k in GATE_KEYS}
