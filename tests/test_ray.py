@@ -9,6 +9,7 @@ Marked ``ray``: they start Ray only inside a loopback-only network namespace (``
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -192,6 +193,42 @@ def test_a_small_audit_on_the_cluster_writes_the_serial_files(
     assert len((serial / "work" / "chunks.jsonl").read_text().splitlines()) == 1 + 3
     for name in names:
         assert (on_ray / name).read_bytes() == (serial / name).read_bytes(), name
+
+
+def _rows(folder: Path) -> list[dict]:
+    """results.jsonl's rows without the measured wall time (``seconds``) and the line checksum over it."""
+    lines = (folder / "results.jsonl").read_text().splitlines()[1:]
+    return [{k: v for k, v in json.loads(x).items() if k not in ("seconds", "crc32")} for x in lines]
+
+
+def _key(row: dict) -> tuple:
+    return tuple(row[k] for k in ("protocol", "model", "smoothing", "sigma", "applied", "d_max"))
+
+
+def test_the_smoke_grid_on_the_cluster_gives_the_serial_rows(
+    cluster, on_cluster: RayBackend, tmp_path: Path
+) -> None:
+    serial, on_ray = tmp_path / "serial", tmp_path / "ray"
+    base = ["experiment", "--config", "smoke", "--no-progress"]
+    assert main([*base, "--out", str(serial)]) == 0
+    ray_args = ["--backend", "ray", "--address", cluster.address, "--cells-per-task", "3"]
+    assert main([*base, "--out", str(on_ray), *ray_args]) == 0
+    rows, got = _rows(serial), _rows(on_ray)
+    assert len(rows) == 40 and [_key(r) for r in got] == [_key(r) for r in rows]  # every cell, grid order
+    for a, b in zip(rows, got):
+        # Exact but for float32 rounding of the evaluation metrics: a serial run resumed in a fresh
+        # process differs from an uninterrupted one in the same last bits (e.g. one min_ade_6 by 5e-9
+        # relative), which the evaluation inherits from the model code, not from the backend.
+        assert {k: v for k, v in a.items() if not isinstance(v, float)} == {
+            k: v for k, v in b.items() if not isinstance(v, float)
+        }
+        assert all(b[k] == pytest.approx(v, rel=1e-6, abs=1e-9) for k, v in a.items() if isinstance(v, float))
+    for name in ("table_transfer.md", "table_adaptive.tex", "config.toml"):
+        assert (on_ray / name).read_bytes() == (serial / name).read_bytes(), name
+    attacks = sorted(p.relative_to(serial) for p in (serial / "attacks").rglob("*.npz"))
+    assert attacks and attacks == sorted(p.relative_to(on_ray) for p in (on_ray / "attacks").rglob("*.npz"))
+    for rel in attacks:
+        assert (on_ray / rel).read_bytes() == (serial / rel).read_bytes(), rel
 
 
 def test_killing_a_worker_node_mid_run_loses_no_scene(
