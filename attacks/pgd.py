@@ -278,12 +278,24 @@ class WhitenedGeometry:
             return project_l2_ball(u, self.rho, self.mask)
         return project_realistic(u, self.rho, self.d_u, fixed=2)
 
+    def store(self, exact: Tensor) -> Tensor:
+        """The perturbed past ``exact`` [B, H, 2] (float64) in the scene dtype, each coordinate rounded
+        towards the clean past (never away from it: ``|stored - x| <= |exact - x|`` per coordinate,
+        so the rounding of world coordinates, e.g. 1e-4 m in float32 at 1.4 km, cannot push a
+        position-noise perturbation out of its ball)."""
+        stored = exact.to(self.dtype)
+        if self.dtype == torch.float64:
+            return stored
+        clean = self.clean.target_past.detach().to(self.dtype)
+        away = (stored.double() - self.x64).abs() > (exact - self.x64).abs()
+        return torch.where(away, torch.nextafter(stored, clean), stored)
+
     def check(self, u: Tensor) -> tuple[Tensor, Tensor]:
         """Stored (scene dtype) perturbed past and whether it violates a constraint, up to its rounding."""
         rho = self.rho
         with torch.no_grad():
             exact = self.past_of(u)
-            stored = exact.to(self.dtype)
+            stored = self.store(exact)
             wn = self.noise.whitened_norm(self.clean64, stored.double())
             # rounding to the scene dtype moves the point by err: ||delta||_w <= rho + ||err||_w
             w_err = self.noise.whitened_norm(self.clean64, self.x64 + (stored.double() - exact))
@@ -318,9 +330,10 @@ class WhitenedGeometry:
     def _snap(self, u: Tensor) -> Tensor:
         """Shrink by a few ulps the scenes whose stored perturbation's whitened norm rounds above rho,
         so that an attack at a grid radius is covered by that radius (the check is exact there)."""
-        for factor in (1 - 1e-12, 1 - 1e-9, 1 - 1e-7, 1 - 1e-6, 1 - 1e-5, 1 - 1e-4):
+        factors = (1 - 1e-12, 1 - 1e-9, 1 - 1e-7, 1 - 1e-6, 1 - 1e-5, 1 - 1e-4, 1 - 1e-3, 0.99, 0.9, 0.5, 0.0)
+        for factor in factors:  # ends inside: at factor 0 the stored past is the clean one
             with torch.no_grad():
-                stored = self.past_of(u).to(self.dtype)
+                stored = self.store(self.past_of(u))
                 over = self.noise.whitened_norm(self.clean64, stored.double()) > self.rho
             if not bool(over.any()):
                 break
