@@ -9,7 +9,15 @@ import pytest
 import torch
 from scipy import stats
 
-from certify.calibration import box_from_summaries, calibrate_box, speed_limit_from_data, target_speeds
+from certify.calibration import (
+    box_from_summaries,
+    calibrate_box,
+    calibrate_speed_limit,
+    calibrated_box,
+    needed_speeds,
+    speed_limit_from_data,
+    target_speeds,
+)
 from smoothing import PositionNoise
 from trajectories.predictors import ConstantVelocity
 from trajectories.scene import Scenes
@@ -105,3 +113,29 @@ def test_calibrate_box_on_a_constant_velocity_model() -> None:
     assert torch.all((cover - 0.95).abs() < 3 * math.sqrt(0.95 * 0.05 / 8000) + 0.02), cover
     with pytest.raises(ValueError, match="n must be"):
         calibrate_box(model, scenes, noise, 0.95, n=1)
+
+
+def test_needed_speeds_is_the_box_speed_each_draw_needs() -> None:
+    scenes = _straight([1.0, 2.0])
+    p0 = scenes.target_past[:, -1].double()
+    t = torch.arange(1, 9, dtype=torch.float64)[:, None] * scenes.dt
+    z = torch.stack([p0[0] + t * torch.tensor([3.0, -4.0]), p0[1] + t * torch.tensor([0.5, 0.25])])[:, None]
+    np.testing.assert_allclose(needed_speeds(z, scenes), [[4.0], [0.5]], rtol=1e-6)
+    far = z.clone()
+    far[0, 0, 2, 0] += 1.0  # one step 1 m further out: needs (1.2 + 1) / 0.3 m/s
+    assert needed_speeds(far, scenes)[0, 0] == pytest.approx((0.9 + 1.0) / 0.3, rel=1e-6)
+    with pytest.raises(ValueError, match="z"):
+        needed_speeds(z[0], scenes)
+
+
+def test_calibrate_speed_limit_covers_the_noisy_predictions() -> None:
+    scenes = _straight([1.0, 3.3, 2.0])
+    model, noise = ConstantVelocity(), PositionNoise(0.01)
+    g = torch.Generator().manual_seed(2)
+    v = calibrate_speed_limit(model, scenes, noise, 0.999, n=300, generator=g)
+    # the CV velocity of noisy pasts: 3.3 m/s + N(0, (sqrt(2) 0.01 / 0.1)^2) per axis, then rounded up
+    assert v == 4.0
+    loud = calibrate_speed_limit(model, scenes, PositionNoise(0.1), 0.999, n=300, generator=g)
+    assert loud >= 5.0  # 3.3 + 3 * 1.41 m/s
+    box = calibrated_box(model, scenes, PositionNoise(0.01), 0.99, n=200, generator=g)
+    assert box.eps_y.shape == (8,) and box.inside >= 0.95 and box.n_scenes == 3

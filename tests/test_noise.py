@@ -316,7 +316,8 @@ def test_bad_arguments_raise():
 
 
 @pytest.mark.parametrize("noise", [PositionNoise(0.2), ControlNoise(0.3, 2, noise_initial_state=False),
-                                   ControlNoise(0.1, "unicycle", reference_speed=3.0)], ids=repr)
+                                   ControlNoise(0.1, "unicycle", reference_speed=3.0),
+                                   ControlNoise(0.1, "unicycle", min_reference_speed=2.5)], ids=repr)
 def test_config_round_trip(noise):
     again = noise_from_config(noise.config())
     assert type(again) is type(noise) and again.config() == noise.config()
@@ -330,3 +331,24 @@ def test_integrator_matrices_match_foundation():
     assert torch.allclose(phi, explicit_phi(2, 12, 0.1), atol=1e-15)
     assert torch.allclose(phi, Integrator(2).matrix(12, 0.1))
     assert torch.allclose(inv @ phi, torch.eye(12, dtype=torch.float64), atol=1e-9)
+
+
+def test_unicycle_observed_reference_speed_matches_each_scene():
+    """Default rule: per scene, the mean observed speed (floored); at that speed the last position's
+    lateral std is the order-2 matching, 0.914 sigma for H = 12, for slow and fast targets alike."""
+    sigma, H = 0.05, 12
+    noise = ControlNoise(sigma, order="unicycle")
+    assert noise.reference_speed == "observed"
+    speeds = [1.5, 8.0, 25.0]
+    scenes = straight(speeds, H=H, heading=0.3)
+    assert torch.allclose(noise.reference_speeds(scenes), torch.tensor(speeds, dtype=torch.float64))
+    d = noisy_minus_clean(noise, scenes, N_DRAWS)[:, :, -1]  # [3, n, 2]
+    side = -d[..., 0] * math.sin(0.3) + d[..., 1] * math.cos(0.3)
+    for i in range(3):
+        assert side[i].std().item() == pytest.approx(0.914 * sigma, rel=0.05)
+    # the floor, and the stds of a fixed rule are the same for every scene
+    assert float(noise.reference_speeds(straight([0.0], H=H))[0]) == pytest.approx(0.5)
+    fixed = ControlNoise(sigma, order="unicycle", reference_speed=2.0).stds(scenes)
+    assert torch.equal(fixed[0], fixed[2])
+    with pytest.raises(ValueError, match="per scene"):
+        noise.component_stds(H, 0.1)
