@@ -153,6 +153,11 @@ def polyline_distance(points: Tensor, polyline: Tensor, smooth: float = 0.0) -> 
 #: Savitzky-Golay window (seconds) of :func:`a_max_from_data`: accelerations of positions jittering
 #: by sigma_j metres get a noise std of about 0.07 sigma_j / dt^2 (11 steps of 0.1 s, quadratic fit:
 #: 0.2 m/s^2 for 3 cm) instead of sqrt(6) sigma_j / dt^2 (7 m/s^2) for the raw second differences.
+#: The price: short acceleration bursts are smoothed. Measured (5th / 95th percentiles): synthetic
+#: gap acceptance without jitter 3.43 against the exact 4.18 m/s^2 (0.5 s: 4.01, 0.7 s: 3.79), L-GAP
+#: 3.78 against 5.66 raw, DUT vehicles 1.45 against 4.66 raw; on constant accelerations with 2 / 3 / 5 cm
+#: jitter 3.0 / 3.1 / 3.3 for a true 2.8 (0.7 s: 3.7 / 4.1 / 5.2; raw: 15 / 22 / 36).
+#: ``certify.calibration.data_defaults`` takes the 1st / 99th percentiles (4.20 on the synthetic data).
 A_MAX_WINDOW = 1.0
 #: Speed (m/s) below which the smoothed heading is ill-defined: the acceleration's magnitude counts.
 _A_MAX_STANDING = 0.1
