@@ -10,6 +10,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from conftest import SHARED_DATA
 
 from attacks import a_max_from_data
 from certify.alpha_trimming import alpha_trimming_certificate
@@ -17,6 +18,7 @@ from certify.bounded_mean import CLIP_WARNING_FRACTION, DEFAULT_V_MAX, bounded_m
 from certify.calibration import calibrated_box, data_defaults
 from certify.certificate import CertificateWarning
 from smoothing import ControlNoise, PositionNoise, unicycle_last_position_std
+from trajectories.datasets import gap_acceptance, load_dut
 from trajectories.datasets.synthetic import highway
 from trajectories.predictors import ConstantVelocity
 from trajectories.scene import Scenes
@@ -203,3 +205,32 @@ def test_data_defaults_warn_where_a_default_clips(train: Scenes) -> None:
     assert d.fractions["v_max_speeds"] > CLIP_WARNING_FRACTION
     with pytest.raises(ValueError, match="predictor and noise"):
         data_defaults(train, predictor=CV)
+
+
+# ---------------------------------------------------------------------- real and built-in data
+def test_a_max_on_clean_synthetic_data_is_close_to_the_raw_value() -> None:
+    """Without jitter the raw accelerations are exact (the generator integrates unicycle controls):
+    the 1 s fit smooths short bursts by less than 25 %; data_defaults' 1 / 99 percentiles are within
+    10 % of the raw 5 / 95 value."""
+    scenes = gap_acceptance(512, seed=0)
+    raw = a_max_from_data(scenes, window=None)
+    assert 0.75 * raw <= a_max_from_data(scenes) <= 1.05 * raw
+    assert data_defaults(scenes).a_max == pytest.approx(raw, rel=0.1)
+
+
+def test_dut_vehicle_defaults() -> None:
+    """Real campus tracks (23.98 frames/s resampled to 0.1 s): the smoothed a_max is far below the raw
+    second differences' and no default clips more than 5 % of the training values."""
+    if not (SHARED_DATA / "dut").is_dir():
+        pytest.skip(f"DUT data not found under {SHARED_DATA / 'dut'}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        scenes = load_dut(SHARED_DATA / "dut", target_types="veh", stride=5)
+    raw = a_max_from_data(scenes, 1, 99, window=None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CertificateWarning)
+        d = data_defaults(scenes, predictor=CV, noise=PositionNoise(SIGMA), max_scenes=32, n=100)
+    assert d.a_max < 0.6 * raw and 0.5 < d.a_max < 6.0
+    assert max(d.fractions.values()) <= CLIP_WARNING_FRACTION
+    speeds = torch.diff(torch.cat([scenes.target_past, scenes.target_future], 1).double(), dim=1).norm(dim=-1)
+    assert d.v_max >= float(speeds[torch.isfinite(speeds)].max()) / scenes.dt
