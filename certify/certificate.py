@@ -134,6 +134,13 @@ class DrawSpec:
         from smoothing import bind_denoiser
 
         w = self.where
+        if getattr(self.noise, "input_dependent", False):
+            raise ValueError(
+                f"{w}: {self.noise!r} reads its scale from the input it smooths (reference_speed='observed'), "
+                "so the noise at a perturbed input is not the noise at the clean one and no certificate "
+                "holds; give a fixed reference_speed in m/s (e.g. "
+                "certify.calibration.data_defaults(train).reference_speed_median)"
+            )
         if self.summary not in ("mean", "sample"):
             raise ValueError(f"{w}: summary must be 'mean' or 'sample', got {self.summary!r}")
         object.__setattr__(self, "n", check_count(self.n, "n", where=f"{w}: "))

@@ -344,6 +344,15 @@ class ControlNoise(Noise):
             raise ValueError(f"ControlNoise(order={self.order!r}): expected at least H={self.min_steps} "
                              f"observed steps, got H={scenes.H}")
 
+    @property
+    def input_dependent(self) -> bool:
+        """True when the noise's scale is read from the input it smooths (the unicycle with
+        ``reference_speed="observed"``): then the noise at a perturbed input differs from the noise
+        at the clean one, and no certificate holds for it (an attacker moves the observed speed too).
+        Certificates refuse such a noise: fix the reference speed with a number, e.g.
+        ``certify.calibration.data_defaults(train).reference_speed_median``."""
+        return self.order == "unicycle" and self.reference_speed == OBSERVED
+
     # ------------------------------------------------------------------ stds
     def reference_speeds(self, scenes: Scenes) -> Tensor:
         """Unicycle: the reference speed (m/s) of every scene, float64 [B] (the fixed

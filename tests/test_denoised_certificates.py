@@ -410,3 +410,27 @@ def test_non_integer_counts_are_refused_not_truncated() -> None:
     a = percentile_certificate(CV, sc, NOISE, [0.5], n=np.int64(50), alpha=0.1, k=1.0, chunk_size=64.0)
     b = percentile_certificate(CV, sc, NOISE, [0.5], n=50, alpha=0.1, k=1, chunk_size=64)
     np.testing.assert_array_equal(a.upper, b.upper)
+
+
+def test_a_noise_that_reads_its_scale_from_the_input_is_refused_by_every_certificate() -> None:
+    """The unicycle noise with reference_speed='observed' takes its scale from the (attackable)
+    observed speed: the noise at x + delta is not the noise at x, so no certificate may use it."""
+    from certify.alpha_trimming import alpha_trimming_certificate
+    from certify.bounded_mean import bounded_mean_certificate
+    from certify.percentile import percentile_certificate
+    from smoothing.noise import ControlNoise
+    from trajectories.predictors import ConstantVelocity
+
+    sc = _scenes(4)
+    observed = ControlNoise(0.25, "unicycle")
+    assert observed.input_dependent
+    for fn in (percentile_certificate, bounded_mean_certificate):
+        with pytest.raises(ValueError, match="reference_speed"):
+            fn(ConstantVelocity(), sc, observed, [0.0], n=50, alpha=0.1)
+    with pytest.raises(ValueError, match="reference_speed"):
+        alpha_trimming_certificate(ConstantVelocity(), sc, observed, n0=20, n_tr=50, beta=0.1, eps_y=1.0, trim=0.1,
+                                   n_deploy=20, P=0.9)
+    fixed = ControlNoise(0.25, "unicycle", reference_speed=2.0)
+    assert not fixed.input_dependent
+    cert = percentile_certificate(ConstantVelocity(), sc, fixed, [0.0], n=50, alpha=0.1)
+    assert cert.B == 4
