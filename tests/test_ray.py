@@ -231,6 +231,43 @@ def test_the_smoke_grid_on_the_cluster_gives_the_serial_rows(
         assert (on_ray / rel).read_bytes() == (serial / rel).read_bytes(), rel
 
 
+def test_the_certified_study_on_the_cluster_writes_the_serial_certificates(
+    cluster, on_cluster: RayBackend, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """tests/test_study.py's tiny study (a 1-epoch CVAE, synthetic scenes): its certificates as Ray
+    tasks, the attacks and re-estimates in the driver; every certificate file, table and check the same."""
+    from test_study import TINY as STUDY
+
+    from trajectories import training
+    from trajectories.datasets import default_data
+
+    train, _ = default_data("synthetic", seed=0, n_synthetic=96, split="group")
+    model = training.build_model(
+        "cvae", seed=0, scenes=train, hidden=16, neighbour_hidden=8, latents=4, latent_dim=4
+    )
+    training.train(model, train, epochs=1, batch_size=32, seed=0, progress=False)
+    training.save_checkpoint(
+        model, tmp_path / "cvae", extra={"data": "synthetic", "split": "group", "seed": 0}
+    )
+    config = tmp_path / "tiny.toml"
+    config.write_text(STUDY.format(checkpoint=tmp_path / "cvae"))
+    base = ["study", "--config", str(config), "--quiet"]
+    serial, on_ray = tmp_path / "serial", tmp_path / "ray"
+    ray_args = ["--backend", "ray", "--address", cluster.address, "--scenes-per-task", "2"]
+    status = main([*base, "--out", str(serial)])
+    serial_err = capsys.readouterr().err
+    assert main([*base, "--out", str(on_ray), *ray_args]) == status
+    written = sorted(p.name for p in serial.glob("certificates_*.jsonl"))
+    assert written and written == sorted(p.name for p in on_ray.glob("certificates_*.jsonl"))
+    for name in written:  # the certificate files either run wrote, byte for byte
+        assert (on_ray / name).read_bytes() == (serial / name).read_bytes(), name
+    if status != 0:  # the rest of the comparison needs a serial study that runs to its end
+        pytest.xfail(f"the serial certified study fails here (as tests/test_study.py does): {serial_err}")
+    assert len(written) == 3
+    for name in ("checks.csv", "table.md"):
+        assert (on_ray / name).read_bytes() == (serial / name).read_bytes(), name
+
+
 def test_killing_a_worker_node_mid_run_loses_no_scene(
     serial_bytes: bytes, cluster, on_cluster: RayBackend, tmp_path: Path
 ) -> None:

@@ -25,6 +25,7 @@ __all__ = [
     "certify_task",
     "grid_attack_task",
     "grid_cell_task",
+    "plain_certificate_task",
     "probe_task",
     "scene_tasks",
 ]
@@ -98,6 +99,34 @@ def certify_task(shared: CertifyShared, payload: Sequence[tuple[int, int]]) -> l
 
     device = task_device()
     return [certify_scene(shared, int(row), int(sid), device) for row, sid in payload]
+
+
+def plain_certificate_task(
+    shared: CertifyShared, payload: Sequence[tuple[int, int]]
+) -> list[tuple[int, Any]]:
+    """``(scene_id, certificate)`` of the ``(row, scene_id)`` pairs of one task: ``make_certificate``
+    of row ``row`` alone with the seed ``scene_seed(seed, scene_id)``, certificate warnings (abstentions)
+    silenced, nothing else added (the certified study's certificates)."""
+    from certify.certificate import CertificateWarning
+    from trajcert.studies.certify_run import make_certificate, scene_seed
+
+    out = []
+    for row, sid in payload:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", CertificateWarning)
+            cert = make_certificate(
+                shared.method,
+                shared.predictor,
+                shared.scenes[int(row)],
+                shared.noise,
+                radii=list(shared.radii),
+                n=shared.n,
+                alpha=shared.alpha,
+                seed=scene_seed(shared.seed, int(sid)),
+                options=shared.options,
+            )
+        out.append((int(sid), cert))
+    return out
 
 
 def scene_tasks(rows_and_ids: Sequence[tuple[int, int]], scenes_per_task: int) -> list[Any]:

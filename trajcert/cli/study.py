@@ -39,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the figure goes (default report.figure, relative to --out)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
+    from trajcert.backends.cli_args import add_backend_arguments
+
+    add_backend_arguments(parser, "scenes")
 
 
 def study_kind(source: str) -> str:
@@ -70,12 +73,23 @@ def run(args: argparse.Namespace) -> int:
     runner = getattr(module, run_name)
     kwargs: dict[str, Any] = {"resume": args.resume, "force": args.force, "progress": not args.quiet,
                               "log": (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))}
+    if args.backend is not None or args.address is not None or args.per_task is not None:
+        if "backend" not in inspect.signature(runner).parameters:
+            raise ValueError(f"--backend/--address/--scenes-per-task: the {kind} study runs in this process only")
+        from trajcert.backends.cli_args import backend_from_args, per_task
+
+        kwargs["backend"] = backend_from_args(args)  # --backend ray without Ray: exit status 2
+        kwargs["scenes_per_task"] = per_task(args)
     if args.figure is not None:
         if "figure" not in inspect.signature(runner).parameters:
             raise ValueError(f"--figure: the {kind} study sets its figure in the config (report.figure)")
         kwargs["figure"] = args.figure
     out = args.out if args.out is not None else f"runs/{cfg['name']}"
-    outcome = runner(cfg, out, **kwargs)
+    try:
+        outcome = runner(cfg, out, **kwargs)
+    finally:
+        if "backend" in kwargs:
+            kwargs["backend"].close()  # a Ray started for the study is stopped after it
     computed = getattr(outcome, "computed", None)
     done = f" (computed: {', '.join(f'{k} {v}' for k, v in computed.items())})" if computed else ""
     seconds = getattr(outcome, "results", {}).get("timings", {}).get("total_s")

@@ -299,12 +299,14 @@ def _bar(total: int, initial: int, desc: str, progress: bool) -> Any:
 
 
 def _certificates(run: Any, cfg: Mapping[str, Any], s: _Setup, opts: Mapping[str, Any], progress: bool,
-                  counts: dict[str, dict[str, int]]) -> dict[str, Any]:
-    """Per method, the Certificate of every scene (``certificates_<method>.jsonl``, one line per scene)."""
-    import warnings
-
-    from certify.certificate import Certificate, CertificateWarning
-    from trajcert.studies.certify_run import make_certificate, scene_seed
+                  counts: dict[str, dict[str, int]], backend: Any = None,
+                  scenes_per_task: int = 1) -> dict[str, Any]:
+    """Per method, the Certificate of every scene (``certificates_<method>.jsonl``, one line per scene),
+    computed on ``backend`` (default serial) in tasks of ``scenes_per_task`` scenes; lines are appended
+    as tasks finish and put in scene order, so every backend writes the same file."""
+    from certify.certificate import Certificate
+    from trajcert.backends import SerialBackend, TaskFailure, raise_failures
+    from trajcert.backends.tasks import CertifyShared, plain_certificate_task, scene_tasks
 
     ce = cfg["certificate"]
     ids = [int(i) for i in s.scenes.scene_id.tolist()]
@@ -313,18 +315,22 @@ def _certificates(run: Any, cfg: Mapping[str, Any], s: _Setup, opts: Mapping[str
         jl = run.jsonl(f"certificates_{method}.jsonl", kind=f"study-certificates-{method}")
         done = {int(r["scene_id"]) for r in jl.records}
         todo = [b for b, sid in enumerate(ids) if sid not in done]
-        bar = _bar(len(ids), len(ids) - len(todo), f"certify ({method})", progress)
-        for b in todo:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", CertificateWarning)  # abstentions are reported in the tables
-                cert = make_certificate(method, s.model, s.scenes[b], s.noise, radii=ce["radii"], n=ce["n"],
-                                        alpha=ce["alpha"], seed=scene_seed(cfg["seed"], ids[b]), options=opts[method])
-            cert.scene_id = np.asarray([ids[b]], dtype=np.int64)
-            cert.seed = int(cfg["seed"])
-            jl.append(cert.records()[0])
-            bar.update(1)
-        bar.close()
+        shared = CertifyShared(method, s.model, s.scenes, s.noise, tuple(ce["radii"]), ce["n"], ce["alpha"],
+                               int(cfg["seed"]), dict(opts[method]))
+        failures: list[TaskFailure] = []
+        results = (backend or SerialBackend()).map_tasks(
+            plain_certificate_task, scene_tasks([(b, ids[b]) for b in todo], scenes_per_task), shared=shared,
+            progress=progress, desc=f"certify ({method})", initial=-(-(len(ids) - len(todo)) // scenes_per_task))
+        for _, result in results:
+            if isinstance(result, TaskFailure):
+                failures.append(result)
+                continue
+            for sid, cert in result:
+                cert.scene_id = np.asarray([sid], dtype=np.int64)
+                cert.seed = int(cfg["seed"])
+                jl.append(cert.records()[0])
         jl.reorder(lambda r: int(r["scene_id"]), ids)
+        raise_failures(failures, f"study certificates ({method})")
         jl.close()
         certs[method] = Certificate.from_records(jl.records)
         counts["computed"][f"certificates_{method}"] = len(todo)
@@ -602,10 +608,13 @@ def _figure_path(cfg: Mapping[str, Any], out_dir: str | Path, figure: str | Path
 
 def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: bool = False, force: bool = False,
                         figure: str | Path | None = None, progress: bool = True,
-                        log: Callable[[str], None] = print) -> StudyOutcome:
+                        log: Callable[[str], None] = print, backend: Any = None,
+                        scenes_per_task: int = 1) -> StudyOutcome:
     """Run the certified study described by a resolved config (:func:`load_study_config`) into
     ``out_dir`` through the run store (see the module docstring); ``figure`` overrides
-    ``report.figure`` (relative paths: inside ``out_dir``)."""
+    ``report.figure`` (relative paths: inside ``out_dir``). ``backend`` (:mod:`trajcert.backends`;
+    default serial) computes the certificates in tasks of ``scenes_per_task`` scenes (the attacks
+    and re-estimates run here)."""
     from trajcert.store import RunDir, dumps, fingerprint, scenes_hash, staged
 
     cfg = config.validate(SCHEMA, dict(cfg))
@@ -627,7 +636,7 @@ def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: 
     with RunDir(out_dir, fp, kind="study-certified", resume=resume, force=force, outputs=outputs) as run:
         timings = {}
         t0 = time.perf_counter()
-        certs = _certificates(run, cfg, s, _options(cfg, v_max, eps_y), progress, counts)
+        certs = _certificates(run, cfg, s, _options(cfg, v_max, eps_y), progress, counts, backend, scenes_per_task)
         timings["certificates_s"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         attacks = _attacks(run, cfg, s, progress, counts)
