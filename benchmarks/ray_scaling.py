@@ -10,6 +10,8 @@ Measured side by side in one run (inside a loopback-only network namespace, see 
   be faster than the cores it has; the point is that it costs almost nothing) and the task
   throughput scaling ``T(ray, 1 CPU) / T(ray, 2 CPUs)`` (target >= 1.7). Ray's start-up and the
   workers' first import of torch are one-off costs outside the timed maps (a warm-up map runs first).
+* The smoke grid (``trajcert experiment --config smoke``) the same three ways (its tiny models are
+  trained in the driver in every run; attack chunks and cells are the tasks).
 * The projected wall time of the full ``paper-lgap`` grid on all 247 held-out scenes for 8, 32 and
   128 CPUs, from the measured per-task costs (assumptions printed with the numbers).
 
@@ -96,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     from trajcert.backends import RayBackend, SerialBackend, Task
     from trajcert.backends.tasks import probe_task
     from trajcert.studies.certify_run import certify_to_jsonl
+    from trajcert.studies.grid import run_experiment
     from trajectories.datasets import default_data
     from trajectories.predictors import ConstantVelocity
 
@@ -142,8 +145,16 @@ def main(argv: list[str] | None = None) -> int:
             pass
         return time.perf_counter() - start
 
+    def grid(out: Path, backend=None) -> float:
+        start = time.perf_counter()
+        run_experiment("smoke", out, force=True, progress=False, backend=backend, cells_per_task=4)
+        return time.perf_counter() - start
+
     serial = certify(tmp / "serial.jsonl", SerialBackend(), threads=args.cpus)
     print(f"  serial backend, {args.cpus} torch threads:      {serial:8.1f} s")
+    grid(tmp / "grid-serial-warm")  # the grid's code, once, in this process (as the workers get below)
+    grid_serial = grid(tmp / "grid-serial")
+    grids: dict[int, float] = {}
     timings: dict[int, float] = {}
     probe_s = 0.0
     for cpus in (args.cpus, 1):
@@ -153,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
             certify(tmp / f"warm{cpus}.jsonl", backend, warm_up=True)  # workers import the certify code
             started = time.perf_counter() - start
             timings[cpus] = certify(tmp / f"ray{cpus}.jsonl", backend)
+            grid(tmp / f"grid-warm{cpus}", backend)  # the grid's task code, once, in every worker
+            grids[cpus] = grid(tmp / f"grid-ray{cpus}", backend)
             if cpus == args.cpus:  # Ray's own cost per task: empty tasks through the same machinery
                 probes = [Task(i, (i,), i) for i in range(PROBE_TASKS)]
                 t0 = time.perf_counter()
@@ -173,7 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         f"task throughput scaling 1 -> {args.cpus} CPUs = {scaling:.2f}x "
         f"(target >= {SCALING_TARGET}x): {'PASS' if scaling >= SCALING_TARGET else 'FAIL'}"
     )
-    print("smoke grid: not measured (trajcert experiment is not yet wired to the backends)")
+    print(
+        f"smoke grid (trajcert experiment --config smoke, 40 cells, 10 attack chunks, 6 tiny models trained in "
+        f"the driver, 4 cells per task): serial {grid_serial:.1f} s, ray {args.cpus} CPUs {grids[args.cpus]:.1f} s, "
+        f"ray 1 CPU {grids[1]:.1f} s; overhead ratio {grids[args.cpus] / grid_serial:.3f} "
+        f"(target <= {OVERHEAD_TARGET}), scaling 1 -> {args.cpus} CPUs {grids[1] / grids[args.cpus]:.2f}x"
+    )
 
     # ---------------------------------------------------------------- projection
     tasks = math.ceil(scenes.B / args.scenes_per_task)
