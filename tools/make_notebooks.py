@@ -267,6 +267,48 @@ rc = main(["certify", "--model", "my_module:make", "--data", str(DATA), *LOADING
 lines = [json.loads(line) for line in out.read_text().splitlines()]
 print("exit status", rc, "| data:", lines[0]["fingerprint"]["data"]["name"],
       "| scenes:", [line["scene_id"] for line in lines[1:]])"""),
+    new_markdown_cell("## An audit with a gate of your own\n\n"
+                      "`trajcert audit` takes the same `--data`, loading options and `--model MODULE:FACTORY`. "
+                      "Its default gate is written for L-GAP (sigma 0.25 m, collision checks against an ego "
+                      "agent, which DUT windows do not have), so here a small configuration replaces it with "
+                      "one threshold of our own (`[gate_options] replace = true`, see `docs/audit.md`)."),
+    new_code_cell("""config = workdir / "audit.toml"
+config.write_text(f\"\"\"
+[data]
+max_scenes = {4 if SMALL else 12}
+[smoothing]
+noises = ["pos"]
+sigmas = [0.1]
+n_eval = {4 if SMALL else 16}
+k = 3
+[attack]
+d_max = [0.25]
+iterations = {3 if SMALL else 20}
+eot_draws = 2
+pgd_steps = {2 if SMALL else 10}
+[certificate]
+n = {150 if SMALL else 1000}
+n_check = 50
+k = 3
+[conformal]
+calibration_scenes = 12
+[report]
+worst_scenes = 1
+chunk_scenes = 4
+[gate_options]
+replace = true
+[[gate]]
+name = "certified ADE bound at rho = 0.5 at most three times the clean ADE"
+metric = "certified_ade_ratio"
+setting = "pos-0.1"
+radius = 0.5
+max = 3.0
+\"\"\")
+report = workdir / "audit-report"
+rc = main(["audit", "--config", str(config), "--model", "my_module:make", "--data", str(DATA), *LOADING,
+           "--out", str(report), "--quiet"])
+print("exit status", rc, "(0: every threshold of the gate passed, 1: one failed)")
+print(json.loads((report / "summary.json").read_text())["findings"][0])"""),
 ]
 
 for name, cells in (("01_quickstart", quickstart), ("02_study_experiment", study), ("03_audit", audit),
