@@ -332,8 +332,12 @@ def _moving(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], Non
         t0 = time.time()
         attack = ControlActionAttack(base, d_max=dm, iterations=mv["iterations"], k=mv["k"],
                                      seed=derive_seed(cfg["seed"], "moving-attack", dm) % (2**31))
-        past = attack.run(scenes).scenes.target_past.detach()
+        result = attack.run(scenes)
+        past = result.scenes.target_past.detach()
         plain = noise.whitened_norm(scenes, past).double().numpy()
+        ade_seed = derive_seed(cfg["seed"], "moving-ade", dm)
+        clean_ade = _base_ade(base, scenes, mv["k"], ade_seed)
+        attacked_ade = _base_ade(base, result.scenes, mv["k"], ade_seed)
         proj = projected_whitened_norm(noise, scenes, past, den).double().numpy()
         idx = np.searchsorted(radii, plain - 1e-9, side="left")  # smallest grid radius >= the norm
         covered = np.zeros(scenes.B, dtype=bool)
@@ -345,6 +349,7 @@ def _moving(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], Non
         rec = {"d_max": dm, "scenes": int(scenes.B), "model": mv["model"], "noise": mv["noise"], "sigma": mv["sigma"],
                "train_sigma": mv["train_sigma"], "denoiser": s["denoiser"],
                "covered_rate": float(covered.mean()), "covered": int(covered.sum()),
+               "base_clean_ade": clean_ade, "base_attacked_ade": attacked_ade,
                "median_norm": float(np.median(plain)), "max_norm": float(plain.max()),
                "median_projected_norm": float(np.nanmedian(proj)) if np.isfinite(proj).any() else math.nan,
                "median_bound_at_norm": float(np.median(bound)) if covered.any() else math.inf,
@@ -468,10 +473,12 @@ def tables(cfg: Mapping[str, Any], n_scenes: int, rows: list[dict[str, Any]], mo
                   f"m/s): control-action attacks transferred from the unsmoothed base {m0['model']}, against its "
                   f"{m0['noise']} smoothing at sigma = {m0['sigma']:g} with {m0['denoiser']} (model trained through "
                   f"it at sigma {m0['train_sigma']:g}; percentile, n = {cfg['certificate']['n']}).", "",
-                  "| d_max | covered | median whitened norm | max | median projected norm | "
-                  "median bound at the attack's radius (covered) |", "|---:|---:|---:|---:|---:|---:|"]
+                  "| d_max | base ADE clean -> attacked | covered | median whitened norm | max | median projected norm | "
+                  "median bound at the attack's radius (covered) |", "|---:|---:|---:|---:|---:|---:|---:|"]
         for m in moving:
-            lines.append(f"| {m['d_max']:g} | {m['covered']}/{m['scenes']} ({m['covered_rate']:.0%}) | "
+            effect = (f"{m['base_clean_ade']:.3f} -> {m['base_attacked_ade']:.3f}" if "base_attacked_ade" in m
+                      else "-")
+            lines.append(f"| {m['d_max']:g} | {effect} | {m['covered']}/{m['scenes']} ({m['covered_rate']:.0%}) | "
                          f"{m['median_norm']:.2f} | {m['max_norm']:.2f} | {_fmt(m['median_projected_norm'])} | "
                          f"{_fmt(m['median_bound_covered'])} |")
     if tight:
