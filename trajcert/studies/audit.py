@@ -275,7 +275,7 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
                     adaptive_top = res
                 err, u = _predict(smoothed, res.scenes, k, predict_seed)
                 check = compare_attack(cert, model, noise, chunk, res.scenes.target_past,
-                                       label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"], seed=check_seed)
+                                       label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"] or ce["n"], seed=check_seed)
                 attacks[f"{kind}:{d:g}"] = {
                     "kind": kind, "d_max": d, "ade": _f(err), "u": _f(u), "check": _check_record(check),
                     "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None, "ran": _ran(res)}
@@ -283,7 +283,7 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
                             seed=derive_seed(base, "pgd", first, name), k=k).run(chunk)
         err, u = _predict(smoothed, pgd.scenes, k, predict_seed)
         check = compare_attack(cert, model, noise, chunk, pgd.scenes.target_past,
-                               label=f"pgd rho={at['pgd_radius']:g}", n_reestimate=ce["n_check"], seed=check_seed)
+                               label=f"pgd rho={at['pgd_radius']:g}", n_reestimate=ce["n_check"] or ce["n"], seed=check_seed)
         attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
                           "check": _check_record(check), "past": None, "ran": _ran(pgd)}
         s_rec["attacks"] = attacks

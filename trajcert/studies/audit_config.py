@@ -176,7 +176,7 @@ SCHEMA = Table(fields={
     "certificate": Table(fields={
         "method": Str("percentile", choices=CERTIFICATE_METHODS),
         "n": Int(500, lo=1),
-        "n_check": Int(200, lo=1),
+        "n_check": Int(0, lo=0, doc="re-estimation draws per attacked input (0: the certificate's n)"),
         "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
         "band": Str("dkw", choices=("binomial", "dkw")),
         "radii": List([0.0, 0.25, 0.5, 0.75, 1.0], item=Float(lo=0.0, doc="whitened radius"), increasing=True),
