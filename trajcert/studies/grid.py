@@ -1071,6 +1071,7 @@ class Experiment:
                 self.stats["cells_computed"] += 1
                 self.log(f"cell {row['protocol']} {row['model']} d_max={row['d_max']:g}: ADE {row['ade']:.4f} "
                          f"({row['seconds']:.1f} s, on {getattr(backend, 'name', backend)})")
+                self.write_tables()  # kept up to date as in the serial loop
         self.results.reorder(_row_key, order)
         self.rows = [dict(r) for r in self.results.records]
         self.write_tables()
