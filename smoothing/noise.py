@@ -340,7 +340,7 @@ class ControlNoise(Noise):
         return 2 if self.order == 1 else 3
 
     def _check_scenes(self, scenes: Scenes) -> None:
-        if scenes.H < self.min_steps:
+        if self.min_steps > scenes.H:
             raise ValueError(f"ControlNoise(order={self.order!r}): expected at least H={self.min_steps} "
                              f"observed steps, got H={scenes.H}")
 

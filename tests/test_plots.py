@@ -20,11 +20,11 @@ from matplotlib.patches import Rectangle
 from scipy.stats import mannwhitneyu
 
 from attacks import ControlActionAttack, WhitenedL2PGD
-from trajcert.report import figures as plots
 from certify.certificate import CertificateWarning
 from certify.percentile import percentile_certificate
 from certify.uncertainty import auroc_attacked_vs_clean, spearman_with_error, variance_proxy
 from smoothing import PositionNoise, SmoothedPredictor
+from trajcert.report import figures as plots
 from trajectories.datasets import gap_acceptance
 from trajectories.metrics import ade
 from trajectories.predictors.constant_velocity import ConstantVelocity

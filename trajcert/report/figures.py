@@ -179,6 +179,66 @@ def _box(certificate: Any, index: int, radius_index: int, T: int) -> tuple[np.nd
     return lo, hi, abstained, label
 
 
+def _draw_others(ax: Axes, past: np.ndarray, future: np.ndarray, tgt: int, names: Sequence[str]) -> None:
+    """Every agent but the target: past solid, future dotted, grey, named at its last position."""
+    labelled = False
+    for a in range(past.shape[0]):
+        if a == tgt:
+            continue
+        ax.plot(past[a, :, 0], past[a, :, 1], "-", color=OTHER_COLOR, lw=1.5,
+                label=None if labelled else "other agents (past / future)")
+        ax.plot(future[a, :, 0], future[a, :, 1], ":", color=OTHER_COLOR, lw=1.0)
+        if np.isfinite(past[a, -1]).all():
+            ax.annotate(names[a], past[a, -1], fontsize=8, color=OTHER_COLOR)
+        labelled = True
+
+
+def _draw_tube(ax: Axes, certificate: Any, index: int, radius_index: int, T: int) -> list[np.ndarray]:
+    """The certified boxes of one scene (one Rectangle per finite step), or the abstention as text;
+    returns the box corners for the view's extent ([] when it abstains)."""
+    lo, hi, abstained, tube_label = _box(certificate, index, radius_index, T)
+    if abstained:
+        ax.text(0.02, 0.02, f"abstained: {tube_label.replace('certified tube ', '')}",
+                transform=ax.transAxes, color=TUBE_COLOR, fontsize=8)
+        return []
+    labelled = False
+    for t in range(T):
+        if not (np.isfinite(lo[t]).all() and np.isfinite(hi[t]).all()):
+            continue
+        ax.add_patch(Rectangle(tuple(lo[t]), hi[t, 0] - lo[t, 0], hi[t, 1] - lo[t, 1], facecolor=TUBE_COLOR,
+                               edgecolor=TUBE_COLOR, alpha=0.18, lw=0.8, label=None if labelled else tube_label))
+        labelled = True
+    return [lo, hi]
+
+
+def _draw_prediction(ax: Axes, pred: Any, name: str, color: str, label: str, index: int, B: int,
+                     T: int) -> np.ndarray:
+    """K thin lines of one scene's predicted samples ([K, T, 2], [T, 2] or [B, K, T, 2]); returns
+    the points [K * T, 2] for the view's extent."""
+    p = _per_scene(pred, name, index, B, "[K, T, 2], [T, 2] or [B, K, T, 2]", 3)
+    if p.ndim == 2:
+        p = p[None]
+    if p.ndim != 3 or p.shape[1:] != (T, 2):
+        raise ValueError(
+            f"plots.plot_scene: {name}: expected shape [K, T={T}, 2] or [T={T}, 2], got {tuple(p.shape)}"
+        )
+    alpha = 1.0 if p.shape[0] == 1 else max(0.25, 1.0 / math.sqrt(p.shape[0]))
+    for k in range(p.shape[0]):
+        ax.plot(p[k, :, 0], p[k, :, 1], "-", color=color, lw=1.2, alpha=alpha, label=label if k == 0 else None)
+    return p.reshape(-1, 2)
+
+
+def _draw_attacked(ax: Axes, attacked_past: Any, index: int, B: int, H: int) -> np.ndarray:
+    """The attacked target past of one scene ([H, 2], [B, H, 2] or an AttackResult); returns it."""
+    if hasattr(attacked_past, "scenes") and isinstance(attacked_past.scenes, Scenes):
+        attacked_past = attacked_past.scenes.target_past
+    ap = _per_scene(attacked_past, "attacked_past", index, B, "[H, 2] or [B, H, 2]", 2)
+    if ap.shape != (H, 2):
+        raise ValueError(f"plots.plot_scene: attacked_past: expected shape [H={H}, 2], got {tuple(ap.shape)}")
+    ax.plot(ap[:, 0], ap[:, 1], "x--", color=ATTACK_COLOR, lw=1.2, ms=5, zorder=5, label="attacked past")
+    return ap
+
+
 def plot_scene(
     scenes: Scenes,
     index: int,
@@ -228,94 +288,23 @@ def plot_scene(
     H, T = s.H, s.T
 
     fig, ax = _new_axes(ax)
-    other_labelled = False
-    for a in range(s.A):
-        if a == tgt:
-            continue
-        label = None if other_labelled else "other agents (past / future)"
-        ax.plot(past[a, :, 0], past[a, :, 1], "-", color=OTHER_COLOR, lw=1.5, label=label)
-        ax.plot(future[a, :, 0], future[a, :, 1], ":", color=OTHER_COLOR, lw=1.0)
-        if np.isfinite(past[a, -1]).all():
-            ax.annotate(names[a], past[a, -1], fontsize=8, color=OTHER_COLOR)
-        other_labelled = True
-
+    _draw_others(ax, past, future, tgt, names)
+    extent = [past[tgt], future[tgt]]
     if certificate is not None:
-        lo, hi, abstained, tube_label = _box(certificate, index, radius_index, T)
-        if abstained:
-            ax.text(
-                0.02,
-                0.02,
-                f"abstained: {tube_label.replace('certified tube ', '')}",
-                transform=ax.transAxes,
-                color=TUBE_COLOR,
-                fontsize=8,
-            )
-        else:
-            labelled = False
-            for t in range(T):
-                if not (np.isfinite(lo[t]).all() and np.isfinite(hi[t]).all()):
-                    continue
-                ax.add_patch(
-                    Rectangle(
-                        tuple(lo[t]),
-                        hi[t, 0] - lo[t, 0],
-                        hi[t, 1] - lo[t, 1],
-                        facecolor=TUBE_COLOR,
-                        edgecolor=TUBE_COLOR,
-                        alpha=0.18,
-                        lw=0.8,
-                        label=None if labelled else tube_label,
-                    )
-                )
-                labelled = True
-
+        extent += _draw_tube(ax, certificate, index, radius_index, T)
     tp = past[tgt]
-    extent = [tp, future[tgt]]
-    if certificate is not None and not abstained:
-        extent += [lo, hi]
-    ax.plot(
-        tp[:, 0],
-        tp[:, 1],
-        "o-",
-        color=TARGET_COLOR,
-        lw=2.5,
-        ms=4,
-        zorder=4,
-        label=f"target past ({names[tgt]})",
-    )
+    ax.plot(tp[:, 0], tp[:, 1], "o-", color=TARGET_COLOR, lw=2.5, ms=4, zorder=4,
+            label=f"target past ({names[tgt]})")
     truth = future[tgt]
     ax.plot(truth[:, 0], truth[:, 1], "--", color=TRUTH_COLOR, lw=2.0, zorder=4, label="ground truth future")
-
     for pred, name, color, label in (
         (base_pred, "base_pred", BASE_COLOR, "base prediction"),
         (smoothed_pred, "smoothed_pred", SMOOTH_COLOR, "smoothed prediction"),
     ):
-        if pred is None:
-            continue
-        p = _per_scene(pred, name, index, B, "[K, T, 2], [T, 2] or [B, K, T, 2]", 3)
-        if p.ndim == 2:
-            p = p[None]
-        if p.ndim != 3 or p.shape[1:] != (T, 2):
-            raise ValueError(
-                f"plots.plot_scene: {name}: expected shape [K, T={T}, 2] or [T={T}, 2], got {tuple(p.shape)}"
-            )
-        extent.append(p.reshape(-1, 2))
-        alpha = 1.0 if p.shape[0] == 1 else max(0.25, 1.0 / math.sqrt(p.shape[0]))
-        for k in range(p.shape[0]):
-            ax.plot(
-                p[k, :, 0], p[k, :, 1], "-", color=color, lw=1.2, alpha=alpha, label=label if k == 0 else None
-            )
-
+        if pred is not None:
+            extent.append(_draw_prediction(ax, pred, name, color, label, index, B, T))
     if attacked_past is not None:
-        if hasattr(attacked_past, "scenes") and isinstance(attacked_past.scenes, Scenes):
-            attacked_past = attacked_past.scenes.target_past
-        ap = _per_scene(attacked_past, "attacked_past", index, B, "[H, 2] or [B, H, 2]", 2)
-        if ap.shape != (H, 2):
-            raise ValueError(
-                f"plots.plot_scene: attacked_past: expected shape [H={H}, 2], got {tuple(ap.shape)}"
-            )
-        ax.plot(ap[:, 0], ap[:, 1], "x--", color=ATTACK_COLOR, lw=1.2, ms=5, zorder=5, label="attacked past")
-        extent.append(ap)
+        extent.append(_draw_attacked(ax, attacked_past, index, B, H))
 
     ax.set_aspect("equal", adjustable="datalim")
     pts = np.concatenate([e.reshape(-1, 2) for e in extent])
@@ -402,7 +391,8 @@ def plot_certified_ade_curve(
     r, v = _radii_and_values(radii, certified_ade, "certified_ade")
     fig, ax = _new_axes(ax)
     q25, q50, q75 = _quantiles_with_inf(v, (0.25, 0.5, 0.75))
-    drawable = lambda x: np.where(np.isfinite(x), x, np.nan)
+    def drawable(x):
+        return np.where(np.isfinite(x), x, np.nan)
     # steps drawn "pre": on (rho_j-1, rho_j] the curve shows the bound certified at rho_j, which
     # covers every radius up to rho_j (straight lines would claim values nothing certifies)
     ax.fill_between(
