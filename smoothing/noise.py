@@ -424,6 +424,7 @@ class ControlNoise(Noise):
         if self._integrator is not None:
             initial, controls = self._integrator.inverse(past, scenes.dt)
             return torch.cat([initial, controls], dim=-2)
+        assert self._unicycle is not None  # order == "unicycle" (checked in __init__)
         initial, controls = self._unicycle.inverse(past, scenes.dt)
         return torch.cat([initial.reshape(*initial.shape[:-1], 2, 2), controls], dim=-2)
 
@@ -433,6 +434,7 @@ class ControlNoise(Noise):
             o = self.order
             return self._integrator.forward(u[..., :o, :], u[..., o:, :], scenes.dt)
         initial = u[..., :2, :].reshape(*u.shape[:-2], 4)
+        assert self._unicycle is not None  # order == "unicycle" (checked in __init__)
         return self._unicycle.forward(initial, u[..., 2:, :], scenes.dt)
 
     def apply(self, scenes: Scenes, past: Tensor, eps: Tensor) -> Tensor:
