@@ -152,8 +152,8 @@ def bounded_mean_certificate(
     the share of clipped coordinate values and ``per_scene["clip_fraction_max"]`` the largest
     share of clipped draws in any one coordinate; where that exceeds
     :data:`CLIP_WARNING_FRACTION` (``per_scene["clipped"]``) a :class:`CertificateWarning` says
-    that the certified clipped mean differs from the plain mean there; ``params`` reports the
-    largest such share over the batch (``clip_fraction_max``) and the number of flagged scenes.
+    that the certified clipped mean differs from the plain mean there (``params`` holds only
+    settings, the same for every scene, so that per-scene certificates concatenate).
 
     The boxes are always finite (at worst ``[a, b]``), so this method never abstains.
     ``center`` is the clipped sample mean.
@@ -214,8 +214,6 @@ def bounded_mean_certificate(
             "margin": None if box is not None else float(margin),
             "box": "given" if box is not None else "default",
             "clip_warning_fraction": CLIP_WARNING_FRACTION,
-            "clip_fraction_max": float(clip_max.max()) if B else 0.0,
-            "clipped_scenes": int(heavy.sum()),
         },
         per_scene={"box_lower": a, "box_upper": b, "v_max": v_scene, "g_low": g_low, "g_high": g_high, "clip_fraction": clip_fraction,
                    "clip_fraction_max": clip_max, "clipped": heavy},

@@ -133,7 +133,7 @@ def _bounded_mean(scenes: Scenes, **kwargs):
 def test_the_constant_20_m_s_does_not_clip_silently_at_30_m_s(test: Scenes) -> None:
     with pytest.warns(CertificateWarning, match="clipped"):
         cert = _bounded_mean(test, v_max=DEFAULT_V_MAX)
-    assert cert.params["clip_fraction_max"] > 0.4 and cert.params["clipped_scenes"] == test.B
+    assert cert.per_scene["clip_fraction_max"].max() > 0.4 and int(cert.per_scene["clipped"].sum()) == test.B
     assert np.all(cert.per_scene["clip_fraction_max"] > CLIP_WARNING_FRACTION)
 
 
@@ -144,7 +144,7 @@ def test_default_and_data_derived_boxes_do_not_clip_at_highway_speed(train: Scen
         defaults = data_defaults(train, predictor=CV, noise=PositionNoise(SIGMA))
         derived = _bounded_mean(test, v_max=defaults.v_max)
     for cert in (default, derived):
-        assert cert.params["clip_fraction_max"] <= CLIP_WARNING_FRACTION
+        assert cert.per_scene["clip_fraction_max"].max() <= CLIP_WARNING_FRACTION
         assert not cert.per_scene["clipped"].any()
     assert np.all(default.per_scene["v_max"] >= 1.5 * 27.0)
     assert defaults.v_max >= 30.0 and derived.params["v_max"] == defaults.v_max

@@ -44,7 +44,10 @@ def _measure(scenes: Scenes) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     pred = CV.sample(scenes, 1, generator=torch.Generator().manual_seed(0))
     out["ade"] = ade(pred, scenes.target_future).double().numpy()
-    for name, noise in (("position", NOISES["position"]), ("unicycle", NOISES["unicycle"])):
+    # certificates need a noise of fixed scale: the unicycle at a fixed reference speed (the observed
+    # one reads its scale from the input and is refused by every certificate)
+    fixed_unicycle = ControlNoise(SIGMA, "unicycle", reference_speed=10.0)
+    for name, noise in (("position", NOISES["position"]), ("unicycle", fixed_unicycle)):
         pc = percentile_certificate(CV, scenes, noise, [0.0, 0.5], n=300, alpha=0.05, summary="sample", seed=1)
         out[f"percentile-{name}"] = pc.certified_ade(scenes.target_future)
         with warnings.catch_warnings():
