@@ -70,8 +70,17 @@ from trajectories.metrics import ade
 from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
-__all__ = ["REGIONS", "STUDY_LR_A", "STUDY_LR_KAPPA", "ControlActionAttack", "Polyline", "a_max_from_data",
-           "A_MAX_WINDOW", "data_accelerations", "polyline_distance"]
+__all__ = [
+    "REGIONS",
+    "STUDY_LR_A",
+    "STUDY_LR_KAPPA",
+    "ControlActionAttack",
+    "Polyline",
+    "a_max_from_data",
+    "A_MAX_WINDOW",
+    "data_accelerations",
+    "polyline_distance",
+]
 
 REGIONS = ("polyline", "displacement")
 #: The study's step sizes (the defaults): acceleration (m/s^2) and curvature (1/m) per step.
@@ -116,8 +125,9 @@ class Polyline:
         self.a = a  # [B, S, 2]
         self.ab = b - a
         len2 = (self.ab * self.ab).sum(-1)
-        self.inv_len2 = torch.where(len2 > 0, 1.0 / torch.where(len2 > 0, len2, torch.ones_like(len2)),
-                                    torch.zeros_like(len2))  # [B, S]; 0 for degenerate segments
+        self.inv_len2 = torch.where(
+            len2 > 0, 1.0 / torch.where(len2 > 0, len2, torch.ones_like(len2)), torch.zeros_like(len2)
+        )  # [B, S]; 0 for degenerate segments
         self.seg_ok = seg_ok
 
     def distance(self, points: Tensor, rows: Tensor | None = None, smooth: float = 0.0) -> Tensor:
@@ -199,7 +209,9 @@ def _smoothed_accelerations(seq: np.ndarray, dt: float, window: float) -> np.nda
     return out
 
 
-def data_accelerations(scenes: Scenes, agents: str = "target", window: float | None = A_MAX_WINDOW) -> np.ndarray:
+def data_accelerations(
+    scenes: Scenes, agents: str = "target", window: float | None = A_MAX_WINDOW
+) -> np.ndarray:
     """Tangential accelerations (m/s^2) of each agent's observed past followed by its observed
     future, ``[N, L']`` float64 with NaN where not measured (N = B targets or B * A agents).
 
@@ -211,15 +223,21 @@ def data_accelerations(scenes: Scenes, agents: str = "target", window: float | N
     """
     if agents not in ("target", "all"):
         raise ValueError(f"a_max_from_data: expected agents 'target' or 'all', got {agents!r}")
-    if window is not None and (isinstance(window, bool) or not isinstance(window, (int, float))
-                               or not math.isfinite(window) or window <= 0):
+    if window is not None and (
+        isinstance(window, bool)
+        or not isinstance(window, (int, float))
+        or not math.isfinite(window)
+        or window <= 0
+    ):
         raise ValueError(f"a_max_from_data: expected window > 0 (seconds) or None, got {window!r}")
     if agents == "target":
         seq = torch.cat([scenes.target_past, scenes.target_future], dim=1)  # [B, L, 2]
     else:
         seq = torch.cat([scenes.past, scenes.future], dim=2).flatten(0, 1)  # [B*A, L, 2]
     seq = seq.detach().double()
-    seq = seq - scenes.target_past.detach().double()[:, -1:, :].repeat_interleave(seq.shape[0] // scenes.B, dim=0)
+    seq = seq - scenes.target_past.detach().double()[:, -1:, :].repeat_interleave(
+        seq.shape[0] // scenes.B, dim=0
+    )
     if window is None:
         _, v = Unicycle().headings_and_speeds(seq, scenes.dt)  # NaN where a step is missing
         return (torch.diff(v, dim=-1) / scenes.dt).cpu().numpy()
@@ -227,7 +245,11 @@ def data_accelerations(scenes: Scenes, agents: str = "target", window: float | N
 
 
 def a_max_from_data(
-    scenes: Scenes, low: float = 5.0, high: float = 95.0, agents: str = "target", window: float | None = A_MAX_WINDOW
+    scenes: Scenes,
+    low: float = 5.0,
+    high: float = 95.0,
+    agents: str = "target",
+    window: float | None = A_MAX_WINDOW,
 ) -> float:
     """Acceleration limit from data: ``max(|P_low(per-agent minima)|, |P_high(per-agent maxima)|)``.
 
@@ -273,7 +295,7 @@ class _Geometry:
         # points that count in the barrier and the check: the past, and the observed future if perturbed
         self.point_mask = torch.ones(self.seq.shape[:2], dtype=torch.bool, device=clean.device)
         if perturb_future:
-            self.point_mask[:, self.H:] = self.fmask
+            self.point_mask[:, self.H :] = self.fmask
         self.n_points = self.point_mask.sum(dim=1).to(torch.float64)
 
     @staticmethod
@@ -321,7 +343,7 @@ class _Geometry:
         dtype = self.clean.past.dtype
         out = self.clean.with_target_past(pos[:, : self.H].to(dtype))
         if self.perturb_future:
-            f = pos[:, self.H:]
+            f = pos[:, self.H :]
             f = torch.where(self.fmask[..., None], f, torch.full_like(f, math.nan))
             out = out.with_target_future(f.to(dtype))
         return out
@@ -446,14 +468,27 @@ class ControlActionAttack:
 
     def config(self) -> dict[str, Any]:
         return {
-            "d_max": self.d_max, "iterations": self.iterations, "k": self.k, "lr_kappa": self.lr_kappa,
-            "lr_a": self.lr_a, "decay": self.decay, "barrier_lambda": self.barrier_lambda,
-            "grad_clip_a": self.grad_clip_a, "grad_clip_kappa": self.grad_clip_kappa,
-            "delta_a_max": self.delta_a_max, "delta_kappa_max": self.delta_kappa_max, "a_max": self.a_max,
-            "kappa_max": self.kappa_max, "perturb_future": self.perturb_future, "eot_draws": self.eot_draws,
-            "eot_mode": self.eot_mode, "seed": self.seed, "max_retries": self.max_retries,
+            "d_max": self.d_max,
+            "iterations": self.iterations,
+            "k": self.k,
+            "lr_kappa": self.lr_kappa,
+            "lr_a": self.lr_a,
+            "decay": self.decay,
+            "barrier_lambda": self.barrier_lambda,
+            "grad_clip_a": self.grad_clip_a,
+            "grad_clip_kappa": self.grad_clip_kappa,
+            "delta_a_max": self.delta_a_max,
+            "delta_kappa_max": self.delta_kappa_max,
+            "a_max": self.a_max,
+            "kappa_max": self.kappa_max,
+            "perturb_future": self.perturb_future,
+            "eot_draws": self.eot_draws,
+            "eot_mode": self.eot_mode,
+            "seed": self.seed,
+            "max_retries": self.max_retries,
             "region": self.region,
-            "loss": self.loss.config(), "adaptive": is_smoothed(self.predictor),
+            "loss": self.loss.config(),
+            "adaptive": is_smoothed(self.predictor),
         }
 
     # ------------------------------------------------------------------ run
@@ -484,8 +519,15 @@ class ControlActionAttack:
         def objective(delta: Tensor, generator: torch.Generator = gen) -> tuple[Tensor, Tensor]:
             """Per-scene attack objective [B] and the minimised loss ``-objective + barrier`` [B]."""
             pos = geo.positions(delta)
-            obj = expected_loss(self.predictor, geo.scenes(pos), loss_fn, self.k, self.eot_draws, generator,
-                                mode=self.eot_mode).double()
+            obj = expected_loss(
+                self.predictor,
+                geo.scenes(pos),
+                loss_fn,
+                self.k,
+                self.eot_draws,
+                generator,
+                mode=self.eot_mode,
+            ).double()
             return obj, -obj + geo.barrier(pos)
 
         # The best iterate per scene: the largest objective, scored for every iterate with the same
@@ -525,8 +567,9 @@ class ControlActionAttack:
             consider(m, d)
             _, total = objective(d)
             finite = torch.isfinite(total)
-            (grad,) = torch.autograd.grad(torch.where(finite, total, torch.zeros_like(total)).sum(), d,
-                                          allow_unused=True)
+            (grad,) = torch.autograd.grad(
+                torch.where(finite, total, torch.zeros_like(total)).sum(), d, allow_unused=True
+            )
             grad = torch.zeros_like(d) if grad is None else grad
             history[m] = total.detach().cpu()
             good = finite & torch.isfinite(grad).flatten(1).all(dim=1)
@@ -543,7 +586,7 @@ class ControlActionAttack:
             step_ok = good & ~frozen
             g = torch.where(step_ok[:, None, None], grad, torch.zeros_like(grad))
             g = torch.maximum(torch.minimum(g, clip), -clip)
-            lr = lr0 * (self.decay ** m) * scale[:, None, None]
+            lr = lr0 * (self.decay**m) * scale[:, None, None]
             proposal = torch.minimum(torch.maximum(delta - lr * g, lo), hi)
             delta = self._backtrack(geo, delta, proposal, step_ok, backtracks)
 
@@ -575,16 +618,18 @@ class ControlActionAttack:
         final_violations = violations(delta)
         with torch.no_grad():
             attacked = geo.scenes(geo.positions(delta)).detach()
-        result = self._result(clean, attacked, delta, history, a_max, violated, retries, resets, backtracks,
-                              final_violations)
+        result = self._result(
+            clean, attacked, delta, history, a_max, violated, retries, resets, backtracks, final_violations
+        )
         result.iterations = iterations
         result.best_iteration = best_it.cpu()
         result.score = best_obj.cpu() if iterations > 0 else None
         result.whitened, result.projected = attack_norms(self.predictor, None, clean, attacked.target_past)
         return result
 
-    def _backtrack(self, geo: _Geometry, delta: Tensor, proposal: Tensor, active: Tensor,
-                   backtracks: Tensor) -> Tensor:
+    def _backtrack(
+        self, geo: _Geometry, delta: Tensor, proposal: Tensor, active: Tensor, backtracks: Tensor
+    ) -> Tensor:
         """Halve the step of each active scene whose proposal leaves the feasible set, at most
         ``max_retries`` times (then the scene stays at ``delta``, which is feasible)."""
         with torch.no_grad():
@@ -599,8 +644,19 @@ class ControlActionAttack:
                 ok[rows] = geo.feasible(geo.positions(proposal[rows], rows), rows=rows, strict=True)
             return torch.where((ok & active)[:, None, None], proposal, delta)
 
-    def _result(self, clean, attacked, control_delta, history, a_max, violated, retries, resets, backtracks,
-                final_violations):
+    def _result(
+        self,
+        clean,
+        attacked,
+        control_delta,
+        history,
+        a_max,
+        violated,
+        retries,
+        resets,
+        backtracks,
+        final_violations,
+    ):
         eval_gen = torch.Generator().manual_seed(self.seed + 1)
         with torch.no_grad():
             clean_ade = ade(self.predictor.sample(clean, self.k, generator=eval_gen), clean.target_future)
@@ -609,19 +665,34 @@ class ControlActionAttack:
         delta = attacked.target_past - clean.target_past
         future_delta = attacked.target_future - clean.target_future if self.perturb_future else None
         limits = {
-            "d_max": self.d_max, "a_max": a_max, "kappa_max": self.kappa_max,
-            "delta_a_max": self.delta_a_max, "delta_kappa_max": self.delta_kappa_max,
+            "d_max": self.d_max,
+            "a_max": a_max,
+            "kappa_max": self.kappa_max,
+            "delta_a_max": self.delta_a_max,
+            "delta_kappa_max": self.delta_kappa_max,
         }
         feas = Feasibility(
-            constraint=self.region, limits=limits, violated=violated.cpu(), retries=retries.cpu(),
-            resets=resets.cpu(), backtracks=backtracks.cpu(), final_violations=final_violations.cpu(),
+            constraint=self.region,
+            limits=limits,
+            violated=violated.cpu(),
+            retries=retries.cpu(),
+            resets=resets.cpu(),
+            backtracks=backtracks.cpu(),
+            final_violations=final_violations.cpu(),
         )
         params = self.config()
         params["a_max"] = a_max
         return AttackResult(
-            scenes=attacked, clean=clean, delta=delta, loss_history=history.to(clean.past.dtype),
-            ade=att_ade.detach(), clean_ade=clean_ade.detach(),
+            scenes=attacked,
+            clean=clean,
+            delta=delta,
+            loss_history=history.to(clean.past.dtype),
+            ade=att_ade.detach(),
+            clean_ade=clean_ade.detach(),
             max_displacement=torch.linalg.vector_norm(delta, dim=-1).max(dim=-1).values,
-            feasibility=feas, future_delta=future_delta, control_delta=control_delta.detach(),
-            method=self.method, params=params,
+            feasibility=feas,
+            future_delta=future_delta,
+            control_delta=control_delta.detach(),
+            method=self.method,
+            params=params,
         )

@@ -41,7 +41,15 @@ from trajectories.metrics import ade
 from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
-__all__ = ["PGDOutput", "WhitenedGeometry", "WhitenedL2PGD", "perturb_iterative", "pgd", "project_l2_ball", "random_in_ball"]
+__all__ = [
+    "PGDOutput",
+    "WhitenedGeometry",
+    "WhitenedL2PGD",
+    "perturb_iterative",
+    "pgd",
+    "project_l2_ball",
+    "random_in_ball",
+]
 
 
 def _per_scene(value: float | Tensor, B: int, like: Tensor) -> Tensor:
@@ -75,8 +83,11 @@ def project_l2_ball(u: Tensor, rho: float | Tensor, mask: Tensor | None = None) 
 
 
 def random_in_ball(
-    shape: tuple[int, ...], rho: float | Tensor, mask: Tensor | None = None,
-    generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64,
+    shape: tuple[int, ...],
+    rho: float | Tensor,
+    mask: Tensor | None = None,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float64,
 ) -> Tensor:
     """Uniform samples in the ball ``||v||_2 <= rho_b`` over the free coordinates, [B, ...]."""
     z = torch.randn(shape, generator=generator, dtype=dtype)
@@ -218,8 +229,9 @@ def pgd(
 
         if score_every:
             from_here |= consider(0, u0)
-        u, hist = perturb_iterative(u0, loss_fn, steps, eta, r, mask, project=project,
-                                    on_step=on_step if score_every else None)
+        u, hist = perturb_iterative(
+            u0, loss_fn, steps, eta, r, mask, project=project, on_step=on_step if score_every else None
+        )
         if not score_every:
             from_here |= consider(steps, u)
         best_hist[:, from_here] = hist[:, from_here].to(dtype)
@@ -237,8 +249,9 @@ class WhitenedGeometry:
     and shrinks (then resets) scenes that fail it (see :meth:`repair`).
     """
 
-    def __init__(self, noise: Any, clean: Scenes, rho: float | Tensor, realistic_d_max: float | None,
-                 owner: str) -> None:
+    def __init__(
+        self, noise: Any, clean: Scenes, rho: float | Tensor, realistic_d_max: float | None, owner: str
+    ) -> None:
         B, H = clean.B, clean.H
         self.noise, self.owner, self.dtype = noise, owner, clean.past.dtype
         self.clean = clean
@@ -265,7 +278,9 @@ class WhitenedGeometry:
             if float(noise.sigma) <= 0:
                 raise ValueError(f"{owner}: realistic_d_max needs a nonzero noise, got {noise!r}")
             if H < 3:
-                raise ValueError(f"{owner}: realistic_d_max fixes the first two points; needs H >= 3, got {H}")
+                raise ValueError(
+                    f"{owner}: realistic_d_max fixes the first two points; needs H >= 3, got {H}"
+                )
             self.d_u = realistic_d_max / float(noise.sigma)  # the per-step bound in whitened units
 
     def past_of(self, u: Tensor) -> Tensor:
@@ -347,8 +362,12 @@ class WhitenedGeometry:
             limits["d_max"] = float(self.d_max)
         return Feasibility(
             constraint="whitened_l2" if self.d_max is None else "whitened_l2+displacement",
-            limits=limits, violated=violated.cpu(), retries=zeros, resets=resets.cpu(),
-            backtracks=zeros.clone(), final_violations=final.cpu(),
+            limits=limits,
+            violated=violated.cpu(),
+            retries=zeros,
+            resets=resets.cpu(),
+            backtracks=zeros.clone(),
+            final_violations=final.cpu(),
         )
 
 
@@ -408,8 +427,11 @@ class WhitenedL2PGD:
         self.k = check_count(k, "k", owner, 1)
         if step_size is not None:
             step_size = check_finite_positive(step_size, "step_size", owner)
-        self.realistic_d_max = None if realistic_d_max is None else check_finite_positive(
-            realistic_d_max, "realistic_d_max", owner, unit="(metres)")
+        self.realistic_d_max = (
+            None
+            if realistic_d_max is None
+            else check_finite_positive(realistic_d_max, "realistic_d_max", owner, unit="(metres)")
+        )
         self.predictor, self.noise, self.rho = predictor, noise, rho
         self.step_size = step_size
         self.random_start = bool(random_start)
@@ -420,10 +442,18 @@ class WhitenedL2PGD:
     def config(self) -> dict[str, Any]:
         rho = self.rho.tolist() if isinstance(self.rho, Tensor) else float(self.rho)
         return {
-            "rho": rho, "steps": self.steps, "step_size": self.step_size, "restarts": self.restarts,
-            "random_start": self.random_start, "eot_draws": self.eot_draws,
-            "eot_mode": self.eot_mode, "seed": self.seed, "k": self.k,
-            "loss": self.loss.config(), "noise": repr(self.noise), "adaptive": is_smoothed(self.predictor),
+            "rho": rho,
+            "steps": self.steps,
+            "step_size": self.step_size,
+            "restarts": self.restarts,
+            "random_start": self.random_start,
+            "eot_draws": self.eot_draws,
+            "eot_mode": self.eot_mode,
+            "seed": self.seed,
+            "k": self.k,
+            "loss": self.loss.config(),
+            "noise": repr(self.noise),
+            "adaptive": is_smoothed(self.predictor),
             "realistic_d_max": self.realistic_d_max,
         }
 
@@ -433,7 +463,9 @@ class WhitenedL2PGD:
         with evaluation_mode(self.predictor):
             return self._run(scenes.detach())
 
-    def _objective(self, clean: Scenes, geo: WhitenedGeometry, gen: torch.Generator) -> Callable[[Tensor], Tensor]:
+    def _objective(
+        self, clean: Scenes, geo: WhitenedGeometry, gen: torch.Generator
+    ) -> Callable[[Tensor], Tensor]:
         """The per-scene objective ``u -> [B]`` to maximise (EOT over ``eot_draws`` draws)."""
         loss_fn = self.loss.prepare(self.predictor, clean, self.k, generator=gen)
 
@@ -445,9 +477,17 @@ class WhitenedL2PGD:
 
     def _search(self, clean: Scenes, geo: WhitenedGeometry, gen: torch.Generator) -> PGDOutput:
         return pgd(
-            self._objective(clean, geo, gen), (clean.B, clean.H, 2), geo.rho, steps=self.steps,
-            step_size=self.step_size, restarts=self.restarts, random_start=self.random_start,
-            mask=geo.mask, generator=gen, device=clean.device, project=geo.project,
+            self._objective(clean, geo, gen),
+            (clean.B, clean.H, 2),
+            geo.rho,
+            steps=self.steps,
+            step_size=self.step_size,
+            restarts=self.restarts,
+            random_start=self.random_start,
+            mask=geo.mask,
+            generator=gen,
+            device=clean.device,
+            project=geo.project,
         )
 
     def _run(self, clean: Scenes) -> AttackResult:
@@ -466,10 +506,20 @@ class WhitenedL2PGD:
         delta = attacked.target_past - clean.target_past
         whitened, projected = attack_norms(self.predictor, self.noise, clean, attacked.target_past)
         return AttackResult(
-            scenes=attacked, clean=clean, delta=delta, loss_history=out.history.to(clean.past.dtype),
-            ade=att_ade, clean_ade=clean_ade,
+            scenes=attacked,
+            clean=clean,
+            delta=delta,
+            loss_history=out.history.to(clean.past.dtype),
+            ade=att_ade,
+            clean_ade=clean_ade,
             max_displacement=torch.linalg.vector_norm(delta, dim=-1).max(dim=-1).values,
-            feasibility=geo.feasibility(violated, resets, final), future_delta=None, method=self.method,
-            params=self.config(), iterations=self.steps, best_iteration=best_it,
-            score=out.score.detach().cpu(), whitened=whitened, projected=projected,
+            feasibility=geo.feasibility(violated, resets, final),
+            future_delta=None,
+            method=self.method,
+            params=self.config(),
+            iterations=self.steps,
+            best_iteration=best_it,
+            score=out.score.detach().cpu(),
+            whitened=whitened,
+            projected=projected,
         )

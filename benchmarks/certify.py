@@ -77,7 +77,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--memory-n", type=int, default=100_000, help="draws of the memory measurement")
     p.add_argument("--skip-memory", action="store_true", help="only the timings")
     p.add_argument("--skip-timing", action="store_true", help="only the memory")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's, one per core)")
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's, one per core)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.add_argument("--memory-child", choices=["certificate", "floor"], default=None, help=argparse.SUPPRESS)
@@ -125,7 +127,9 @@ def timings(args: argparse.Namespace) -> dict:
     n, K = args.n, args.k
     g = torch.Generator().manual_seed(args.seed)
     expanded = noise.draw(scene, n, g)  # the n noisy copies, already expanded
-    blocks = [[expanded[a:b] for a, b in block] for block in _blocks(n, scene.B, args.chunk_size, scene.device, K)]
+    blocks = [
+        [expanded[a:b] for a, b in block] for block in _blocks(n, scene.B, args.chunk_size, scene.device, K)
+    ]
     pieces = [p for block in blocks for p in block]
     workers = default_workers(scene.device)
 
@@ -219,7 +223,9 @@ def memory_child(args: argparse.Namespace) -> None:
                 chunk_size=args.chunk_size,
             )
         else:  # the largest single base call of the certificate, for comparison
-            a, b = max(_chunks(n, scene.B, args.chunk_size, scene.device, args.k), key=lambda ab: ab[1] - ab[0])
+            a, b = max(
+                _chunks(n, scene.B, args.chunk_size, scene.device, args.k), key=lambda ab: ab[1] - ab[0]
+            )
             model.sample(noise.draw(scene, b - a, torch.Generator().manual_seed(0)), args.k)
         seconds = time.perf_counter() - t0
         peak = (

@@ -45,8 +45,9 @@ TARGETS = {"projection:1": 1.1, "kalman:cv": 1.1, "savgol:7:2": 1.1, "learned": 
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--checkpoint", default=str(ROOT / "runs" / "lgap-cvae"), help="trained CVAE checkpoint")
     p.add_argument("--data", default="auto", help="auto (L-GAP where present), lgap or synthetic")
     p.add_argument("--scenes", type=int, default=2, help="scenes certified per call")
@@ -72,20 +73,28 @@ def timings(args: argparse.Namespace) -> dict[str, float]:
     scenes = scenes[: args.scenes]
     noise = PositionNoise(args.sigma)
     learned = train_denoiser(model, scenes, noise, epochs=1, seed=args.seed)
-    denoisers = {"none": None, **{s: denoiser_from_spec(s, noise) for s in ("projection:1", "kalman:cv", "savgol:7:2")},
-                 "learned": learned}
-    print(f"model: {described}; data: {data}, {scenes.B} scenes; n = {args.n}, summary = sample (k = 1), "
-          f"threads = {torch.get_num_threads()}")
+    denoisers = {
+        "none": None,
+        **{s: denoiser_from_spec(s, noise) for s in ("projection:1", "kalman:cv", "savgol:7:2")},
+        "learned": learned,
+    }
+    print(
+        f"model: {described}; data: {data}, {scenes.B} scenes; n = {args.n}, summary = sample (k = 1), "
+        f"threads = {torch.get_num_threads()}"
+    )
 
     def run(d) -> float:
         t0 = time.perf_counter()
-        percentile_certificate(model, scenes, noise, [0.0, 0.5, 1.0], args.n, 0.05, summary="sample",
-                               seed=args.seed, denoiser=d)
+        percentile_certificate(
+            model, scenes, noise, [0.0, 0.5, 1.0], args.n, 0.05, summary="sample", seed=args.seed, denoiser=d
+        )
         return time.perf_counter() - t0
 
     with torch.no_grad():
         for d in denoisers.values():
-            percentile_certificate(model, scenes, noise, [0.5], 200, 0.05, summary="sample", denoiser=d)  # warm-up
+            percentile_certificate(
+                model, scenes, noise, [0.5], 200, 0.05, summary="sample", denoiser=d
+            )  # warm-up
         times: dict[str, list[float]] = {name: [] for name in denoisers}
         for _ in range(args.repeats):
             for name, d in denoisers.items():
@@ -98,9 +107,11 @@ def timings(args: argparse.Namespace) -> dict[str, float]:
         ratio, fastest = med[name] / med["none"], best[name] / best["none"]
         alone = 1.0 + own[name] / best["none"]
         verdict = "ok" if ratio <= TARGETS[name] else "ABOVE TARGET"
-        print(f"{name:>14}: median {med[name]:.3f} s, fastest {best[name]:.3f} s; ratio of medians {ratio:.3f}, "
-              f"of fastest {fastest:.3f}, 1 + denoiser alone / fastest plain {alone:.4f} "
-              f"(target <= {TARGETS[name]}) {verdict}")
+        print(
+            f"{name:>14}: median {med[name]:.3f} s, fastest {best[name]:.3f} s; ratio of medians {ratio:.3f}, "
+            f"of fastest {fastest:.3f}, 1 + denoiser alone / fastest plain {alone:.4f} "
+            f"(target <= {TARGETS[name]}) {verdict}"
+        )
     return med
 
 
@@ -118,7 +129,7 @@ def _denoiser_seconds(denoiser, scenes, args: argparse.Namespace) -> float:
     for _ in range(args.repeats):
         t0 = time.perf_counter()
         for start in range(0, rows.shape[0], chunk):
-            denoiser(rows[start:start + chunk], scenes.dt)
+            denoiser(rows[start : start + chunk], scenes.dt)
         out.append(time.perf_counter() - t0)
     return min(out)
 
@@ -144,8 +155,9 @@ def memory_child(args: argparse.Namespace) -> None:
         elif method == "bounded-mean":
             bounded_mean_certificate(cv, scene, noise, [0.0, 0.5], n, 0.05, summary="sample")
         else:
-            alpha_trimming_certificate(cv, scene, noise, n0=100, n_tr=n, beta=0.05, eps_y=1.0, trim=0.1,
-                                       n_deploy=100, P=0.9)
+            alpha_trimming_certificate(
+                cv, scene, noise, n0=100, n_tr=n, beta=0.05, eps_y=1.0, trim=0.1, n_deploy=100, P=0.9
+            )
 
     call(1000)  # warm-up
     before = status_kib("VmRSS")
@@ -159,11 +171,17 @@ def memory(args: argparse.Namespace) -> None:
     from certify.certificate import BYTES_PER_DRAW_VALUE
 
     for method in ("percentile", "bounded-mean", "alpha-trimming"):
-        out = subprocess.run([sys.executable, __file__, "--memory-child", method, "--memory-n", str(args.memory_n)],
-                             capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, __file__, "--memory-child", method, "--memory-n", str(args.memory_n)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         rec = json.loads(out.stdout.strip().splitlines()[-1])
-        print(f"{method:>15}: {rec['bytes_per_value']:.1f} bytes per summary value at n = {args.memory_n} "
-              f"(the memory check assumes {BYTES_PER_DRAW_VALUE[method]})")
+        print(
+            f"{method:>15}: {rec['bytes_per_value']:.1f} bytes per summary value at n = {args.memory_n} "
+            f"(the memory check assumes {BYTES_PER_DRAW_VALUE[method]})"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

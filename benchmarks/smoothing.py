@@ -61,26 +61,40 @@ from _common import load_model, test_scenes  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--checkpoint", default=str(ROOT / "runs" / "lgap-cvae"),
-                   help="trained CVAE checkpoint directory (an untrained CVAE() where absent)")
-    p.add_argument("--data", default="auto", choices=["auto", "lgap", "synthetic"],
-                   help="test scenes: auto = L-GAP where the real data is present, else synthetic")
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    p.add_argument(
+        "--checkpoint",
+        default=str(ROOT / "runs" / "lgap-cvae"),
+        help="trained CVAE checkpoint directory (an untrained CVAE() where absent)",
+    )
+    p.add_argument(
+        "--data",
+        default="auto",
+        choices=["auto", "lgap", "synthetic"],
+        help="test scenes: auto = L-GAP where the real data is present, else synthetic",
+    )
     p.add_argument("--scenes", type=int, default=256, help="B, scenes per batch")
     p.add_argument("--n", type=int, default=20, help="noise draws per scene")
     p.add_argument("--k", type=int, default=6, help="samples per draw (K)")
     p.add_argument("--sigma", type=float, default=0.2, help="position noise std in metres")
     p.add_argument("--repeats", type=int, default=7, help="timed rounds (median reported)")
-    p.add_argument("--chunk-size", type=int, default=None,
-                   help="scenes per base call (default: the wrapper's)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="chunks at once (default: the wrapper's, smoothing.default_workers)")
+    p.add_argument(
+        "--chunk-size", type=int, default=None, help="scenes per base call (default: the wrapper's)"
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="chunks at once (default: the wrapper's, smoothing.default_workers)",
+    )
     p.add_argument("--memory-n", type=int, default=1000, help="draws per scene of the memory comparison")
     p.add_argument("--memory-scenes", type=int, default=32, help="B of the memory comparison")
     p.add_argument("--skip-memory", action="store_true", help="only the timings")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads (default: torch's, one per core)")
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's, one per core)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.add_argument("--memory-child", type=str, default=None, help=argparse.SUPPRESS)
@@ -136,7 +150,7 @@ def timings(args: argparse.Namespace) -> dict:
 
     expanded = noise.draw(scenes, n, g)
     chunk, workers = sp.chunk_size_for(scenes.device, K), sp.workers_for(scenes.device)
-    pieces = [expanded[start:start + chunk] for start in range(0, expanded.B, chunk)]
+    pieces = [expanded[start : start + chunk] for start in range(0, expanded.B, chunk)]
 
     def floor():
         return model.sample(expanded, K, generator=g)
@@ -156,8 +170,13 @@ def timings(args: argparse.Namespace) -> dict:
         finally:
             torch.set_num_threads(threads)
 
-    fns = {"batched": batched, "batched_sequential": batched_sequential, "loop": loop, "floor": floor,
-           "chunked_floor": chunked_floor}
+    fns = {
+        "batched": batched,
+        "batched_sequential": batched_sequential,
+        "loop": loop,
+        "floor": floor,
+        "chunked_floor": chunked_floor,
+    }
     if threads > 1:
         fns["loop_1_thread"] = loop_one_thread
     runs: dict[str, list[float]] = {key: [] for key in fns}
@@ -172,9 +191,19 @@ def timings(args: argparse.Namespace) -> dict:
     loop_med = min(med["loop"], med.get("loop_1_thread", math.inf))
     loop_best = min(best["loop"], best.get("loop_1_thread", math.inf))
     return {
-        "model": model_name, "data": data_name, "B": scenes.B, "n": n, "K": K, "sigma": args.sigma,
-        "chunk_size": chunk, "workers": workers, "threads": threads, "repeats": args.repeats,
-        "seconds": med, "best_seconds": best, "all_seconds": runs,
+        "model": model_name,
+        "data": data_name,
+        "B": scenes.B,
+        "n": n,
+        "K": K,
+        "sigma": args.sigma,
+        "chunk_size": chunk,
+        "workers": workers,
+        "threads": threads,
+        "repeats": args.repeats,
+        "seconds": med,
+        "best_seconds": best,
+        "all_seconds": runs,
         "best_batched_over_floor": best["batched"] / best["floor"],
         "best_batched_over_chunked_floor": best["batched"] / best["chunked_floor"],
         "best_loop_over_batched": loop_best / best["batched"],
@@ -193,8 +222,9 @@ def memory_child(args: argparse.Namespace) -> None:
     from smoothing import PositionNoise, SmoothedPredictor
 
     chunk = None if args.memory_child == "default" else int(args.memory_child)
-    sp = SmoothedPredictor(model, PositionNoise(args.sigma), n=args.memory_n, chunk_size=chunk,
-                           workers=args.workers)
+    sp = SmoothedPredictor(
+        model, PositionNoise(args.sigma), n=args.memory_n, chunk_size=chunk, workers=args.workers
+    )
     g = torch.Generator().manual_seed(args.seed)
     with torch.no_grad():
         sp.draws(scenes[:2], n=2, k=args.k, generator=g)  # warm-up: libraries, allocator
@@ -206,11 +236,23 @@ def memory_child(args: argparse.Namespace) -> None:
         t0 = time.perf_counter()
         out = sp.draws(scenes, k=args.k, generator=g)
         seconds = time.perf_counter() - t0
-        peak = _hwm_kib() if method.startswith("VmHWM") else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"chunk_size": sp.chunk_size_for(scenes.device, args.k), "B": B, "n": args.memory_n,
-                      "workers": sp.workers_for(scenes.device),
-                      "peak_growth_mib": (peak - before) / 1024, "method": method,
-                      "output_mib": out.numel() * out.element_size() / 2**20, "seconds": seconds}))
+        peak = (
+            _hwm_kib() if method.startswith("VmHWM") else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        )
+    print(
+        json.dumps(
+            {
+                "chunk_size": sp.chunk_size_for(scenes.device, args.k),
+                "B": B,
+                "n": args.memory_n,
+                "workers": sp.workers_for(scenes.device),
+                "peak_growth_mib": (peak - before) / 1024,
+                "method": method,
+                "output_mib": out.numel() * out.element_size() / 2**20,
+                "seconds": seconds,
+            }
+        )
+    )
 
 
 def _status_kib(key: str) -> int:
@@ -238,10 +280,28 @@ def memory(args: argparse.Namespace) -> list[dict]:
         configs.append((args.scenes, "default"))
     results = []
     for B, chunk in configs:
-        cmd = [sys.executable, __file__, "--memory-child", chunk, "--checkpoint", args.checkpoint,
-               "--data", args.data, "--scenes", str(args.scenes), "--k", str(args.k),
-               "--sigma", str(args.sigma), "--memory-n", str(args.memory_n),
-               "--seed", str(args.seed), "--memory-scenes", str(B)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--memory-child",
+            chunk,
+            "--checkpoint",
+            args.checkpoint,
+            "--data",
+            args.data,
+            "--scenes",
+            str(args.scenes),
+            "--k",
+            str(args.k),
+            "--sigma",
+            str(args.sigma),
+            "--memory-n",
+            str(args.memory_n),
+            "--seed",
+            str(args.seed),
+            "--memory-scenes",
+            str(B),
+        ]
         cmd += [] if args.threads is None else ["--threads", str(args.threads)]
         cmd += [] if args.workers is None else ["--workers", str(args.workers)]
         proc = subprocess.run(cmd, check=False, capture_output=True, text=True, env=os.environ)
@@ -262,9 +322,11 @@ def main(argv: list[str] | None = None) -> int:
     t = timings(args)
     s, b = t["seconds"], t["best_seconds"]
     print(f"smoothing benchmark: {t['model']}, {t['data']}")
-    print(f"B = {t['B']} scenes, n = {t['n']} draws, K = {t['K']} samples, "
-          f"position noise sigma = {t['sigma']} m, chunk_size = {t['chunk_size']}, workers = {t['workers']}, "
-          f"{t['threads']} torch thread(s), median of {t['repeats']} rounds, no_grad")
+    print(
+        f"B = {t['B']} scenes, n = {t['n']} draws, K = {t['K']} samples, "
+        f"position noise sigma = {t['sigma']} m, chunk_size = {t['chunk_size']}, workers = {t['workers']}, "
+        f"{t['threads']} torch thread(s), median of {t['repeats']} rounds, no_grad"
+    )
     calls = f"calls of <= {t['chunk_size']}"
     rows = [
         ("batched", f"batched wrapper (B*n = {t['B'] * t['n']} scenes, {calls}, {t['workers']} at a time)"),
@@ -280,22 +342,28 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(f"  {label:<72} {s[key] * 1e3:9.1f} ms {b[key] * 1e3:9.1f} ms")
     for kind, prefix in (("medians", ""), ("minima: least disturbed by other load", "best_")):
-        print(f"  batched / floor = {t[prefix + 'batched_over_floor']:.3f} (target <= 1.25)   "
-              f"batched / chunked floor = {t[prefix + 'batched_over_chunked_floor']:.3f}   "
-              f"loop (faster setting) / batched = {t[prefix + 'loop_over_batched']:.3f} (target > 1)   "
-              f"one at a time / batched = {t[prefix + 'sequential_over_batched']:.3f}   [{kind}]")
+        print(
+            f"  batched / floor = {t[prefix + 'batched_over_floor']:.3f} (target <= 1.25)   "
+            f"batched / chunked floor = {t[prefix + 'batched_over_chunked_floor']:.3f}   "
+            f"loop (faster setting) / batched = {t[prefix + 'loop_over_batched']:.3f} (target > 1)   "
+            f"one at a time / batched = {t[prefix + 'sequential_over_batched']:.3f}   [{kind}]"
+        )
     result = {"timing": t}
     if not args.skip_memory:
         mem = memory(args)
         result["memory"] = mem
-        print(f"peak memory of draws(), n = {args.memory_n} draws, K = {args.k} "
-              f"(fresh subprocess each, {mem[0]['method']}):")
+        print(
+            f"peak memory of draws(), n = {args.memory_n} draws, K = {args.k} "
+            f"(fresh subprocess each, {mem[0]['method']}):"
+        )
         for m in mem:
             label = "unchunked" if m["chunk_size"] >= m["B"] * m["n"] else "chunked"
-            print(f"  B = {m['B']:>4}, {label:<9} (chunk_size = {m['chunk_size']:>7}, "
-                  f"workers = {m['workers']}): "
-                  f"{m['peak_growth_mib']:8.0f} MiB, of which output {m['output_mib']:6.0f} MiB "
-                  f"({m['seconds']:.1f} s)")
+            print(
+                f"  B = {m['B']:>4}, {label:<9} (chunk_size = {m['chunk_size']:>7}, "
+                f"workers = {m['workers']}): "
+                f"{m['peak_growth_mib']:8.0f} MiB, of which output {m['output_mib']:6.0f} MiB "
+                f"({m['seconds']:.1f} s)"
+            )
         ratio = mem[1]["peak_growth_mib"] / max(mem[0]["peak_growth_mib"], 1e-9)
         print(f"  unchunked / chunked at B = {mem[0]['B']}: {ratio:.1f}")
     if args.json:

@@ -55,7 +55,9 @@ def check_trim(trim: float, where: str) -> float:
     except (TypeError, ValueError):
         raise ValueError(f"{where}: expected trim in [0, 0.5), got {trim!r}") from None
     if not 0.0 <= t < 0.5:
-        raise ValueError(f"{where}: expected trim in [0, 0.5) (the share trimmed from each tail), got {trim!r}")
+        raise ValueError(
+            f"{where}: expected trim in [0, 0.5) (the share trimmed from each tail), got {trim!r}"
+        )
     return t
 
 
@@ -100,7 +102,9 @@ def deployment_output(
     denoiser=denoiser).sample(scenes, 1)``).
     """
     where = "deployment_output"
-    spec = DrawSpec.for_certificate(noise, n_deploy, summary, k, chunk_size, denoiser, where, n_name="n_deploy")
+    spec = DrawSpec.for_certificate(
+        noise, n_deploy, summary, k, chunk_size, denoiser, where, n_name="n_deploy"
+    )
     trim = check_trim(trim, where)
     spec.check_memory(scenes.B, predictor.horizon_for(scenes), "alpha-trimming")
     return trimmed_mean(spec.draw(predictor, scenes, generator), trim, dim=1)
@@ -251,8 +255,11 @@ def alpha_trimming_certificate(
         else:
             why = f"radius {radii_arr[r]:g} exceeds the certified radius {rho[b]:.4g}: {base}"
         need = n_needed[b, r]
-        why += (f"; about n_tr >= {need:g} needed at the same in-box fraction" if math.isfinite(need)
-                else "; no n_tr suffices at this in-box fraction (enlarge eps_y or lower P)")
+        why += (
+            f"; about n_tr >= {need:g} needed at the same in-box fraction"
+            if math.isfinite(need)
+            else "; no n_tr suffices at this in-box fraction (enlarge eps_y or lower P)"
+        )
         reasons[b][r] = why
     by_n = int(np.isfinite(n_needed[abstain]).sum())
     uncertified = int((rho <= 0).sum())
@@ -261,7 +268,8 @@ def alpha_trimming_certificate(
             f"{where}: {uncertified} of {B} scenes have no certified radius; {int(abstain.sum())} of {B * R} "
             f"scene/radius pairs abstain, {by_n} of them could be certified with more estimation draws "
             f"(see Certificate.n_needed and reasons)",
-            CertificateWarning, stacklevel=2,
+            CertificateWarning,
+            stacklevel=2,
         )
 
     statement = (
@@ -272,8 +280,19 @@ def alpha_trimming_certificate(
         f"A = [lower, upper] with probability >= {P:g} over its own draws."
     )
     return make_certificate(
-        "alpha-trimming", estimation, scenes, alpha=beta, seed=seed, radii=radii_arr, lower=lower, upper=upper,
-        center=centre, statement=statement, abstain=abstain, reasons=reasons, n_needed=n_needed,
+        "alpha-trimming",
+        estimation,
+        scenes,
+        alpha=beta,
+        seed=seed,
+        radii=radii_arr,
+        lower=lower,
+        upper=upper,
+        center=centre,
+        statement=statement,
+        abstain=abstain,
+        reasons=reasons,
+        n_needed=n_needed,
         params={
             "n0": n0,
             "n_tr": n_tr,

@@ -28,8 +28,15 @@ from certify.certificate import Certificate, CertificateWarning, DrawSpec, check
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["CLIP_WARNING_FRACTION", "DEFAULT_SPEED_FACTOR", "DEFAULT_V_MAX", "bounded_mean_certificate",
-           "default_output_box", "default_speed_limits", "lipschitz_interval"]
+__all__ = [
+    "CLIP_WARNING_FRACTION",
+    "DEFAULT_SPEED_FACTOR",
+    "DEFAULT_V_MAX",
+    "bounded_mean_certificate",
+    "default_output_box",
+    "default_speed_limits",
+    "lipschitz_interval",
+]
 
 #: Floor of the default speed bound (m/s) of the output range: 20 m/s = 72 km/h covers the urban
 #: driving of L-GAP (left turns at an intersection) and, with a wide margin, pedestrians (ETH/UCY).
@@ -42,7 +49,9 @@ DEFAULT_SPEED_FACTOR = 1.5
 CLIP_WARNING_FRACTION = 0.05
 
 
-def default_speed_limits(scenes: Scenes, floor: float = DEFAULT_V_MAX, factor: float = DEFAULT_SPEED_FACTOR) -> np.ndarray:
+def default_speed_limits(
+    scenes: Scenes, floor: float = DEFAULT_V_MAX, factor: float = DEFAULT_SPEED_FACTOR
+) -> np.ndarray:
     """Per-scene speed bound (m/s) of the default output box when no ``v_max`` is given, [B] float64:
     ``max(floor, factor * the fastest per-step speed of the target's observed past)`` (clean input
     only, so fixed before sampling). At 30 m/s this is 45 m/s, where the constant 20 m/s would clip
@@ -68,8 +77,9 @@ def default_output_box(
         try:
             v = np.broadcast_to(np.asarray(v_max, dtype=np.float64), (scenes.B,)).copy()
         except (ValueError, TypeError):
-            raise ValueError(f"default_output_box: expected v_max > 0 (m/s), a number or [B={scenes.B}], "
-                             f"got {v_max!r}") from None
+            raise ValueError(
+                f"default_output_box: expected v_max > 0 (m/s), a number or [B={scenes.B}], got {v_max!r}"
+            ) from None
     if not (np.all(v > 0) and np.all(np.isfinite(v))):
         raise ValueError(f"default_output_box: expected v_max > 0 (m/s), got {v_max!r}")
     if not margin >= 0 or not np.isfinite(margin):
@@ -159,8 +169,9 @@ def bounded_mean_certificate(
     ``center`` is the clipped sample mean.
     """
     where = "bounded_mean_certificate"
-    spec = DrawSpec.for_certificate(noise, n, summary, k, chunk_size, denoiser, where,
-                                    n_minimum=2 if confidence == "bernstein" else 1)
+    spec = DrawSpec.for_certificate(
+        noise, n, summary, k, chunk_size, denoiser, where, n_minimum=2 if confidence == "bernstein" else 1
+    )
     n = spec.n
     alpha = check_probability(alpha, "alpha", where=f"{where}: ")
     if confidence not in ("hoeffding", "bernstein"):
@@ -175,7 +186,9 @@ def bounded_mean_certificate(
         v_scene = np.full(scenes.B, np.nan)
         a, b = _box_arrays(box, scenes.B, T_pred)
     spec.check_memory(scenes.B, T_pred, "bounded-mean")
-    z = spec.draw(predictor, scenes, torch.Generator().manual_seed(int(seed))).double().cpu().numpy()  # [B, n, T, 2]
+    z = (
+        spec.draw(predictor, scenes, torch.Generator().manual_seed(int(seed))).double().cpu().numpy()
+    )  # [B, n, T, 2]
     B, _, T, _ = z.shape
     if a.shape[:2] != (B, T):
         raise ValueError(f"{where}: predictor returned T={T} steps, expected T={a.shape[1]}")
@@ -198,23 +211,44 @@ def bounded_mean_certificate(
             f"{where}: {int(heavy.sum())} of {B} scenes have more than {CLIP_WARNING_FRACTION:.0%} of their n={n} "
             f"draws clipped to the output box in some coordinate (scene {worst}: {clip_max[worst]:.1%}); the "
             "certified clipped mean differs from the plain smoothed mean there (widen the box: v_max, margin)",
-            CertificateWarning, stacklevel=2,
+            CertificateWarning,
+            stacklevel=2,
         )
 
     statement = spec.grid_statement(
-        alpha, T, f"the clipped smoothed mean E_eps clip({spec.summary_text()}, a, b) ({confidence} confidence)")
+        alpha,
+        T,
+        f"the clipped smoothed mean E_eps clip({spec.summary_text()}, a, b) ({confidence} confidence)",
+    )
     return make_certificate(
-        "bounded-mean", spec, scenes, alpha=alpha, seed=seed, radii=radii_arr, lower=lower, upper=upper,
-        center=mean, statement=statement,
+        "bounded-mean",
+        spec,
+        scenes,
+        alpha=alpha,
+        seed=seed,
+        radii=radii_arr,
+        lower=lower,
+        upper=upper,
+        center=mean,
+        statement=statement,
         params={
             "confidence": confidence,
             "v_max": None if box is not None else (None if v_max is None else float(v_max)),
-            "v_max_source": "box given" if box is not None else ("given" if v_max is not None else
-                                                                 "per scene: default_speed_limits"),
+            "v_max_source": "box given"
+            if box is not None
+            else ("given" if v_max is not None else "per scene: default_speed_limits"),
             "margin": None if box is not None else float(margin),
             "box": "given" if box is not None else "default",
             "clip_warning_fraction": CLIP_WARNING_FRACTION,
         },
-        per_scene={"box_lower": a, "box_upper": b, "v_max": v_scene, "g_low": g_low, "g_high": g_high, "clip_fraction": clip_fraction,
-                   "clip_fraction_max": clip_max, "clipped": heavy},
+        per_scene={
+            "box_lower": a,
+            "box_upper": b,
+            "v_max": v_scene,
+            "g_low": g_low,
+            "g_high": g_high,
+            "clip_fraction": clip_fraction,
+            "clip_fraction_max": clip_max,
+            "clipped": heavy,
+        },
     )

@@ -38,8 +38,18 @@ from smoothing.noise import DEFAULT_MIN_REFERENCE_SPEED, OBSERVED, observed_refe
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["BoxCalibration", "DataDefaults", "box_from_summaries", "calibrate_box", "calibrate_speed_limit",
-           "calibrated_box", "data_defaults", "needed_speeds", "speed_limit_from_data", "target_speeds"]
+__all__ = [
+    "BoxCalibration",
+    "DataDefaults",
+    "box_from_summaries",
+    "calibrate_box",
+    "calibrate_speed_limit",
+    "calibrated_box",
+    "data_defaults",
+    "needed_speeds",
+    "speed_limit_from_data",
+    "target_speeds",
+]
 
 
 def _check_quantile(q: float, name: str, where: str) -> float:
@@ -56,20 +66,27 @@ def target_speeds(scenes: Scenes) -> Tensor:
     return v[torch.isfinite(v)]
 
 
-def speed_limit_from_data(scenes: Scenes, quantile: float = 1.0, margin: float = 0.0, step: float = 1.0) -> float:
+def speed_limit_from_data(
+    scenes: Scenes, quantile: float = 1.0, margin: float = 0.0, step: float = 1.0
+) -> float:
     """A speed limit (m/s) for the bounded mean's output box, from the targets of ``scenes``.
 
-    The ``quantile`` (default 1: the fastest) of the per-step target speeds over the past and future
-    of ``scenes`` (:func:`target_speeds`), plus ``margin`` (m/s), rounded up to a multiple of
-    ``step`` (m/s; 0: not rounded; within a relative 1e-6 of a multiple, the float32 error of the
-positions, counts as that multiple). Use scenes that are not certified (the training split), so that
-    the box is fixed before and independently of the certification draws. ValueError when no
-    finite speed exists or an argument is out of range.
+        The ``quantile`` (default 1: the fastest) of the per-step target speeds over the past and future
+        of ``scenes`` (:func:`target_speeds`), plus ``margin`` (m/s), rounded up to a multiple of
+        ``step`` (m/s; 0: not rounded; within a relative 1e-6 of a multiple, the float32 error of the
+    positions, counts as that multiple). Use scenes that are not certified (the training split), so that
+        the box is fixed before and independently of the certification draws. ValueError when no
+        finite speed exists or an argument is out of range.
     """
     where = "speed_limit_from_data"
     q = _check_quantile(quantile, "quantile", where)
     for name, value in (("margin", margin), ("step", step)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not math.isfinite(value)
+            or value < 0
+        ):
             raise ValueError(f"{where}: {name} must be a finite number >= 0 (m/s), got {value!r}")
     v = target_speeds(scenes)
     if v.numel() == 0:
@@ -77,8 +94,10 @@ positions, counts as that multiple). Use scenes that are not certified (the trai
     limit = float(torch.quantile(v, q)) + float(margin)
     limit = _round_up(limit, step)
     if limit <= 0:
-        raise ValueError(f"{where}: the targets of the {scenes.B} scenes do not move (speed limit {limit:g} m/s); "
-                         "give a margin > 0")
+        raise ValueError(
+            f"{where}: the targets of the {scenes.B} scenes do not move (speed limit {limit:g} m/s); "
+            "give a margin > 0"
+        )
     return float(limit)
 
 
@@ -122,8 +141,14 @@ class BoxCalibration:
     n_scenes: int
 
     def to_dict(self) -> dict[str, Any]:
-        return {"eps_y": [float(e) for e in self.eps_y], "inside": self.inside, "quantile": self.quantile,
-                "n": self.n, "k": self.k, "n_scenes": self.n_scenes}
+        return {
+            "eps_y": [float(e) for e in self.eps_y],
+            "inside": self.inside,
+            "quantile": self.quantile,
+            "n": self.n,
+            "k": self.k,
+            "n_scenes": self.n_scenes,
+        }
 
 
 def calibrated_box(
@@ -148,15 +173,28 @@ def calibrated_box(
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 2:
         raise ValueError(f"calibrate_box: n must be an integer >= 2 draws per scene, got {n!r}")
-    z = sample_summaries(predictor, scenes, noise, n, k=k, summary="sample" if k == 1 else "mean",
-                         generator=generator, where="calibrate_box")
+    z = sample_summaries(
+        predictor,
+        scenes,
+        noise,
+        n,
+        k=k,
+        summary="sample" if k == 1 else "mean",
+        generator=generator,
+        where="calibrate_box",
+    )
     eps, inside = box_from_summaries(z, quantile)
     if warn and 1.0 - inside > CLIP_WARNING_FRACTION:
         warnings.warn(
             f"calibrate_box: {1.0 - inside:.1%} of the {scenes.B} x {n} calibration draws leave the box "
             f"(quantile {quantile} per step) at some step: alpha-trimming trims them and abstains more often "
-            "(raise the quantile)", CertificateWarning, stacklevel=2)
-    return BoxCalibration(eps_y=eps, inside=inside, quantile=float(quantile), n=n, k=int(k), n_scenes=scenes.B)
+            "(raise the quantile)",
+            CertificateWarning,
+            stacklevel=2,
+        )
+    return BoxCalibration(
+        eps_y=eps, inside=inside, quantile=float(quantile), n=n, k=int(k), n_scenes=scenes.B
+    )
 
 
 def calibrate_box(
@@ -207,8 +245,16 @@ def calibrate_speed_limit(
     q = _check_quantile(quantile, "quantile", "calibrate_speed_limit")
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"calibrate_speed_limit: n must be an integer >= 1 draws per scene, got {n!r}")
-    z = sample_summaries(predictor, scenes, noise, n, k=k, summary="sample" if k == 1 else "mean",
-                         generator=generator, where="calibrate_speed_limit")
+    z = sample_summaries(
+        predictor,
+        scenes,
+        noise,
+        n,
+        k=k,
+        summary="sample" if k == 1 else "mean",
+        generator=generator,
+        where="calibrate_speed_limit",
+    )
     v = float(np.quantile(needed_speeds(z, scenes), q))
     return _round_up(v, step) if v > 0 else float(step or 1.0)
 
@@ -319,8 +365,11 @@ def data_defaults(
     fractions["a_max_steps"] = float((np.abs(acc) > a_max).mean()) if acc.size else 0.0
     ref = observed_reference_speeds(train, DEFAULT_MIN_REFERENCE_SPEED)
     v_max, eps_y = v_data, None
-    settings: dict[str, Any] = {"speed_quantile": float(speed_quantile), "seed": int(seed),
-                                "a_max_percentiles": [float(a) for a in a_max_percentiles]}
+    settings: dict[str, Any] = {
+        "speed_quantile": float(speed_quantile),
+        "seed": int(seed),
+        "a_max_percentiles": [float(a) for a in a_max_percentiles],
+    }
     if predictor is not None:
         g = torch.Generator().manual_seed(int(seed))
         rows = torch.randperm(train.B, generator=g)[:max_scenes].sort().values
@@ -333,17 +382,31 @@ def data_defaults(
         eps, inside = box_from_summaries(z, box_quantile)
         eps_y = tuple(float(e) for e in eps)
         fractions["box_outside"] = 1.0 - inside
-        settings.update(draw_quantile=float(draw_quantile), box_quantile=float(box_quantile), n=int(n),
-                        calibration_scenes=int(sub.B))
+        settings.update(
+            draw_quantile=float(draw_quantile),
+            box_quantile=float(box_quantile),
+            n=int(n),
+            calibration_scenes=int(sub.B),
+        )
     fractions["v_max_speeds"] = float((speeds > v_max).double().mean())
     out = DataDefaults(
-        v_max=float(v_max), a_max=float(a_max), reference_speed=OBSERVED,
-        min_reference_speed=DEFAULT_MIN_REFERENCE_SPEED, reference_speed_median=float(ref.median()),
-        eps_y=eps_y, fractions=fractions, n_scenes=train.B, settings=settings,
+        v_max=float(v_max),
+        a_max=float(a_max),
+        reference_speed=OBSERVED,
+        min_reference_speed=DEFAULT_MIN_REFERENCE_SPEED,
+        reference_speed_median=float(ref.median()),
+        eps_y=eps_y,
+        fractions=fractions,
+        n_scenes=train.B,
+        settings=settings,
     )
     heavy = {k: v for k, v in fractions.items() if v > CLIP_WARNING_FRACTION}
     if warn and heavy:
         listed = ", ".join(f"{k} {v:.1%}" for k, v in heavy.items())
-        warnings.warn(f"{where}: defaults clip more than {CLIP_WARNING_FRACTION:.0%} of the training split's "
-                      f"values ({listed}); override them", CertificateWarning, stacklevel=2)
+        warnings.warn(
+            f"{where}: defaults clip more than {CLIP_WARNING_FRACTION:.0%} of the training split's "
+            f"values ({listed}); override them",
+            CertificateWarning,
+            stacklevel=2,
+        )
     return out

@@ -148,7 +148,9 @@ class DrawSpec:
         if self.summary == "sample" and self.k != 1:
             raise ValueError(f"{w}: summary='sample' uses one base sample per draw (k=1), got k={self.k}")
         if self.chunk_size is not None:
-            chunk = check_count(self.chunk_size, "chunk_size (noisy scenes per base-model call)", where=f"{w}: ")
+            chunk = check_count(
+                self.chunk_size, "chunk_size (noisy scenes per base-model call)", where=f"{w}: "
+            )
             object.__setattr__(self, "chunk_size", chunk)
         try:
             object.__setattr__(self, "denoiser", bind_denoiser(self.denoiser, self.noise))
@@ -156,8 +158,19 @@ class DrawSpec:
             raise ValueError(f"{w}: denoiser: {err}") from None
 
     @classmethod
-    def for_certificate(cls, noise: Any, n: int, summary: Summary, k: int | None, chunk_size: int | None,
-                        denoiser: Any, where: str, *, n_name: str = "n", n_minimum: int = 1) -> DrawSpec:
+    def for_certificate(
+        cls,
+        noise: Any,
+        n: int,
+        summary: Summary,
+        k: int | None,
+        chunk_size: int | None,
+        denoiser: Any,
+        where: str,
+        *,
+        n_name: str = "n",
+        n_minimum: int = 1,
+    ) -> DrawSpec:
         """The draws of a certificate method: k defaults to 20 for ``summary="mean"`` and 1 for
         ``"sample"``; ``n`` (called ``n_name`` in errors) must be an integer >= ``n_minimum``."""
         from certify.bounds import check_count
@@ -189,8 +202,10 @@ class DrawSpec:
         name, sigma, _ = noise_description(self.noise)
         text = f"||delta||_w <= {radius} under {name}(sigma={sigma:g})"
         if isinstance(self.denoiser, LinearDenoiser) and isinstance(self.noise, PositionNoise):
-            text += (" (equally for every delta with ||P_row(D) delta||_2 / sigma <= the same radius, "
-                     "smoothing.projected_whitened_norm: D is linear)")
+            text += (
+                " (equally for every delta with ||P_row(D) delta||_2 / sigma <= the same radius, "
+                "smoothing.projected_whitened_norm: D is linear)"
+            )
         return text
 
     def grid_statement(self, alpha: float, T: int, claim: str) -> str:
@@ -289,8 +304,16 @@ def draw_plan(
     return max(1, min(BLOCK_CHUNKS * chunk // B, n)), chunk
 
 
-def _draw_blocks(smoother: Any, scenes: Scenes, n: int, block: int, k: int, summary: str,
-                 generator: torch.Generator | None, where: str) -> Tensor:
+def _draw_blocks(
+    smoother: Any,
+    scenes: Scenes,
+    n: int,
+    block: int,
+    k: int,
+    summary: str,
+    generator: torch.Generator | None,
+    where: str,
+) -> Tensor:
     out: list[Tensor] = []
     done = 0
     while done < n:
@@ -331,7 +354,19 @@ def _decode_params(value: Any) -> Any:
     return jsonio.decode(value)
 
 
-_HEADER = ("method", "noise", "sigma", "n", "alpha", "seed", "statement", "radii", "radii_m", "params", "denoiser")
+_HEADER = (
+    "method",
+    "noise",
+    "sigma",
+    "n",
+    "alpha",
+    "seed",
+    "statement",
+    "radii",
+    "radii_m",
+    "params",
+    "denoiser",
+)
 
 
 @dataclass
@@ -412,7 +447,9 @@ class Certificate:
         if self.lower.ndim != 4 or self.lower.shape[1] != R or self.lower.shape[-1] != 2:
             raise ValueError(f"Certificate.lower: expected shape [B, R={R}, T, 2], got {self.lower.shape}")
         if self.upper.shape != self.lower.shape:
-            raise ValueError(f"Certificate.upper: expected shape {self.lower.shape} like lower, got {self.upper.shape}")
+            raise ValueError(
+                f"Certificate.upper: expected shape {self.lower.shape} like lower, got {self.upper.shape}"
+            )
         B, _, T, _ = self.lower.shape
         self.abstain = np.asarray(self.abstain, dtype=bool).reshape(B, R)
         self.n_needed = np.asarray(self.n_needed, dtype=np.float64).reshape(B, R)
@@ -496,7 +533,9 @@ class Certificate:
         """[B] bool: ``points`` [B, T, 2] lie in the box at ``radii[radius_index]`` at every finite step."""
         y = np.asarray(points.detach().cpu() if isinstance(points, Tensor) else points, dtype=np.float64)
         if y.shape != (self.B, self.T, 2):
-            raise ValueError(f"Certificate.contains: expected points [B={self.B}, T={self.T}, 2], got {y.shape}")
+            raise ValueError(
+                f"Certificate.contains: expected points [B={self.B}, T={self.T}, 2], got {y.shape}"
+            )
         lo, hi = self.box(radius_index)
         finite = np.isfinite(y)
         inside = (lo <= y) & (y <= hi)

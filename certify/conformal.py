@@ -127,7 +127,9 @@ def calibration_split(
     if by != "scene":
         raise ValueError(f"calibration_split: by must be 'group' or 'scene', got {by!r}")
     if not 0.0 < fraction < 1.0 or scenes.B < 2:
-        raise ValueError(f"calibration_split: expected 0 < fraction < 1 and B >= 2, got {fraction}, B={scenes.B}")
+        raise ValueError(
+            f"calibration_split: expected 0 < fraction < 1 and B >= 2, got {fraction}, B={scenes.B}"
+        )
     perm = np.random.default_rng(seed).permutation(scenes.B)
     m = min(max(1, round(fraction * scenes.B)), scenes.B - 1)
     cal, test = np.sort(perm[:m]), np.sort(perm[m:])
@@ -141,8 +143,10 @@ def check_disjoint(calibration: Scenes, other: Scenes, what: str = "training") -
         if a is not None and b is not None:
             both = np.intersect1d(a.cpu().numpy(), b.cpu().numpy())
             if both.size:
-                raise ValueError(f"calibration scenes share {name} {both[:5].tolist()} with the {what} scenes; "
-                                 f"the calibration split must be held out")
+                raise ValueError(
+                    f"calibration scenes share {name} {both[:5].tolist()} with the {what} scenes; "
+                    f"the calibration split must be held out"
+                )
             return
 
 
@@ -160,10 +164,14 @@ def point_prediction(predictor: PointPredictor, scenes: Scenes, k: int = 1, seed
     elif callable(predictor):
         arr = _np(predictor(scenes), "point_prediction")
     else:
-        raise ValueError(f"point_prediction: expected a Predictor or a callable, got {type(predictor).__name__}")
+        raise ValueError(
+            f"point_prediction: expected a Predictor or a callable, got {type(predictor).__name__}"
+        )
     if arr.shape != (scenes.B, scenes.T, 2) or not np.isfinite(arr).all():
-        raise ValueError(f"point_prediction: expected finite predictions [B={scenes.B}, T={scenes.T}, 2], "
-                         f"got shape {arr.shape}")
+        raise ValueError(
+            f"point_prediction: expected finite predictions [B={scenes.B}, T={scenes.T}, 2], "
+            f"got shape {arr.shape}"
+        )
     return arr
 
 
@@ -254,7 +262,9 @@ class SplitConformal:
         self.n_dropped = 0
         self.last_region: ConformalRegion | None = None
 
-    def fit(self, predictor: PointPredictor, scenes: Scenes, *, held_out_from: Scenes | None = None) -> SplitConformal:
+    def fit(
+        self, predictor: PointPredictor, scenes: Scenes, *, held_out_from: Scenes | None = None
+    ) -> SplitConformal:
         """Calibrate on the calibration ``scenes`` (point predictions from ``predictor``).
 
         ``held_out_from``: the training scenes, checked to share no group with ``scenes``.
@@ -265,11 +275,15 @@ class SplitConformal:
         points = point_prediction(predictor, scenes, self.k, self.seed)
         return self.fit_predictions(points, scenes.target_future, scenes.dt)
 
-    def fit_predictions(self, points: np.ndarray | Tensor, future: np.ndarray | Tensor, dt: float) -> SplitConformal:
+    def fit_predictions(
+        self, points: np.ndarray | Tensor, future: np.ndarray | Tensor, dt: float
+    ) -> SplitConformal:
         """Calibrate on given point predictions ``points`` [m, T, 2] and futures [m, T, 2] (NaN = missing)."""
         m_x = _np(points, "SplitConformal.fit: points")
         if m_x.ndim != 3 or m_x.shape[-1] != 2:
-            raise ValueError(f"SplitConformal.fit: expected point predictions [m, T, 2], got shape {m_x.shape}")
+            raise ValueError(
+                f"SplitConformal.fit: expected point predictions [m, T, 2], got shape {m_x.shape}"
+            )
         y = _future(future, m_x.shape[0], m_x.shape[1], "SplitConformal.fit")
         self.weights_ = step_weights(self.weights, m_x.shape[1], dt)
         s = _scores(np.linalg.norm(y - m_x, axis=-1), self.weights_, "SplitConformal.fit")
@@ -291,12 +305,18 @@ class SplitConformal:
         w = self._check_fitted("region")
         if isinstance(scenes, Scenes):
             if self.predictor is None:
-                raise ValueError("SplitConformal.region: fitted on predictions; pass point predictions [B, T, 2]")
-            centres = point_prediction(self.predictor, scenes, self.k, self.seed + 1 if seed is None else seed)
+                raise ValueError(
+                    "SplitConformal.region: fitted on predictions; pass point predictions [B, T, 2]"
+                )
+            centres = point_prediction(
+                self.predictor, scenes, self.k, self.seed + 1 if seed is None else seed
+            )
         else:
             centres = _np(scenes, "SplitConformal.region")
         if centres.ndim != 3 or centres.shape[1:] != (w.size, 2):
-            raise ValueError(f"SplitConformal.region: expected centres [B, T={w.size}, 2], got {centres.shape}")
+            raise ValueError(
+                f"SplitConformal.region: expected centres [B, T={w.size}, 2], got {centres.shape}"
+            )
         statement = (
             f"With probability >= {1 - self.alpha:g} over the m={self.m} calibration scenes and a test scene "
             f"exchangeable with them, the target's future lies within tau w_t (tau={self.tau:.4g}, w = "
@@ -306,7 +326,9 @@ class SplitConformal:
         self.last_region = ConformalRegion(centres, self.tau * w, self.alpha, statement)
         return self.last_region
 
-    def covers(self, future: np.ndarray | Tensor | Scenes, region: ConformalRegion | None = None) -> np.ndarray:
+    def covers(
+        self, future: np.ndarray | Tensor | Scenes, region: ConformalRegion | None = None
+    ) -> np.ndarray:
         """[B] bool: ``future`` lies in ``region`` (default: the last :meth:`region` computed)."""
         reg = region if region is not None else self.last_region
         if reg is None:
@@ -383,17 +405,30 @@ class RobustTube:
         enclosing = diag + r
         area = 4 * half[..., 0] * half[..., 1] + 4 * (half[..., 0] + half[..., 1]) * r + np.pi * r**2
         abd, fbd = box_sizes(c)
-        return {"mean_radius": enclosing.mean(axis=-1), "final_radius": enclosing[..., -1],
-                "mean_area": area.mean(axis=-1), "abd": abd, "fbd": fbd}
+        return {
+            "mean_radius": enclosing.mean(axis=-1),
+            "final_radius": enclosing[..., -1],
+            "mean_area": area.mean(axis=-1),
+            "abd": abd,
+            "fbd": fbd,
+        }
 
-    def collision_status(self, ego_future: np.ndarray | Tensor, r_ego: float, r_tar: float,
-                         footprint: Literal["disc", "rectangle"] = "disc", **kwargs: Any) -> np.ndarray:
+    def collision_status(
+        self,
+        ego_future: np.ndarray | Tensor,
+        r_ego: float,
+        r_tar: float,
+        footprint: Literal["disc", "rectangle"] = "disc",
+        **kwargs: Any,
+    ) -> np.ndarray:
         """:func:`certify.tubes.collision_status` against the dilated boxes ([B, R] strings).
 
         ``"free"`` here is a statement about the *real road user*: with probability
         ``>= level`` (as above) its footprint at its true position keeps clear of the ego's at
         every observed step; ``"colliding"`` likewise says it overlaps at some step."""
-        return collision_status(self.certificate, ego_future, r_ego, r_tar, footprint, margin=self.margin, **kwargs)
+        return collision_status(
+            self.certificate, ego_future, r_ego, r_tar, footprint, margin=self.margin, **kwargs
+        )
 
 
 class RobustConformal:
@@ -432,7 +467,13 @@ class RobustConformal:
         if self.alpha + 2 * self.alpha_c >= 1:
             raise ValueError(f"RobustConformal: expected alpha + 2 alpha_c < 1, got {alpha} + 2 * {alpha_c}")
         self.noise, self.n, self.weights = noise, int(n), weights
-        self.cert_kwargs: dict[str, Any] = {"p": p, "summary": summary, "band": band, "k": k, "chunk_size": chunk_size}
+        self.cert_kwargs: dict[str, Any] = {
+            "p": p,
+            "summary": summary,
+            "band": band,
+            "k": k,
+            "chunk_size": chunk_size,
+        }
         self.seed = int(seed)
         self.predictor: Any = None
         self.scores: np.ndarray | None = None
@@ -443,8 +484,9 @@ class RobustConformal:
         self.calibration_certificate: Certificate | None = None
 
     def _certificate(self, scenes: Scenes, radii: Sequence[float] | np.ndarray, seed: int) -> Certificate:
-        return percentile_certificate(self.predictor, scenes, self.noise, radii, self.n, self.alpha_c,
-                                      seed=seed, **self.cert_kwargs)
+        return percentile_certificate(
+            self.predictor, scenes, self.noise, radii, self.n, self.alpha_c, seed=seed, **self.cert_kwargs
+        )
 
     def fit(self, predictor: Any, scenes: Scenes, *, held_out_from: Scenes | None = None) -> RobustConformal:
         """Calibrate on held-out ``scenes`` (``held_out_from``: training scenes, checked disjoint by group)."""
@@ -452,7 +494,9 @@ class RobustConformal:
             check_disjoint(scenes, held_out_from)
         self.predictor = predictor
         cert0 = self._certificate(scenes, [0.0], self.seed)
-        self.calibration_certificate = cert0  # its centres: the smoothed medians (split conformal reuses them)
+        self.calibration_certificate = (
+            cert0  # its centres: the smoothed medians (split conformal reuses them)
+        )
         y = _future(scenes.target_future, cert0.B, cert0.T, "RobustConformal.fit")
         self.weights_ = step_weights(self.weights, cert0.T, scenes.dt)
         lo, hi = cert0.box(0)
@@ -464,15 +508,19 @@ class RobustConformal:
         self.tau = conformal_quantile(self.scores, self.alpha)
         return self
 
-    def tube(self, scenes: Scenes, radii: Sequence[float] | np.ndarray, seed: int | None = None) -> RobustTube:
+    def tube(
+        self, scenes: Scenes, radii: Sequence[float] | np.ndarray, seed: int | None = None
+    ) -> RobustTube:
         """The robust tube at the observed ``scenes`` (x' = x + delta) for every whitened radius in ``radii``
         (certificate seed: ``seed``, default the calibration seed + 1)."""
         if self.weights_ is None or self.scores is None:
             raise ValueError("RobustConformal.tube: call fit(...) first")
         cert = self._certificate(scenes, radii, self.seed + 1 if seed is None else int(seed))
         if self.weights_.size != cert.T:
-            raise ValueError(f"RobustConformal.tube: expected T={self.weights_.size} future steps like the "
-                             f"calibration, got {cert.T}")
+            raise ValueError(
+                f"RobustConformal.tube: expected T={self.weights_.size} future steps like the "
+                f"calibration, got {cert.T}"
+            )
         level = 1 - self.alpha - 2 * self.alpha_c
         metres = "" if cert.radii_m is None else f" ({', '.join(f'{r:g}' for r in cert.radii_m)} m)"
         statement = (
@@ -483,8 +531,16 @@ class RobustConformal:
             f"the target's true future lies within tau w_t (tau={self.tau:.4g}) of the percentile box "
             f"B_t(x + delta, rho) at every observed step t."
         )
-        return RobustTube(cert, self.tau, self.weights_.copy(), self.alpha, self.alpha_c, self.scores.copy(),
-                          statement, {"n": self.n, "m": self.m, "seed": self.seed, **self.cert_kwargs})
+        return RobustTube(
+            cert,
+            self.tau,
+            self.weights_.copy(),
+            self.alpha,
+            self.alpha_c,
+            self.scores.copy(),
+            statement,
+            {"n": self.n, "m": self.m, "seed": self.seed, **self.cert_kwargs},
+        )
 
 
 def robust_tube(
@@ -532,14 +588,17 @@ def size_table(region: ConformalRegion, tube: RobustTube) -> list[dict[str, floa
     robust = tube.sizes()
     rows = []
     for j, rho in enumerate(tube.radii):
-        rows.append({
-            "rho": float(rho),
-            "rho_m": float(tube.certificate.radii_m[j]) if tube.certificate.radii_m is not None else math.nan,
-            "clean_mean_radius": float(np.mean(clean["mean_radius"])),
-            "clean_final_radius": float(np.mean(clean["final_radius"])),
-            "robust_mean_radius": float(np.mean(robust["mean_radius"][:, j])),
-            "robust_final_radius": float(np.mean(robust["final_radius"][:, j])),
-            "robust_abd": float(np.mean(robust["abd"][:, j])),
-        })
+        rows.append(
+            {
+                "rho": float(rho),
+                "rho_m": float(tube.certificate.radii_m[j])
+                if tube.certificate.radii_m is not None
+                else math.nan,
+                "clean_mean_radius": float(np.mean(clean["mean_radius"])),
+                "clean_final_radius": float(np.mean(clean["final_radius"])),
+                "robust_mean_radius": float(np.mean(robust["mean_radius"][:, j])),
+                "robust_final_radius": float(np.mean(robust["final_radius"][:, j])),
+                "robust_abd": float(np.mean(robust["abd"][:, j])),
+            }
+        )
     return rows
-

@@ -135,7 +135,9 @@ def _same_description(a: Any, b: Any) -> bool:
     return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
 
 
-def certificate_denoiser(certificate: Certificate, noise: object, denoiser: Any = None, where: str = "") -> Any:
+def certificate_denoiser(
+    certificate: Certificate, noise: object, denoiser: Any = None, where: str = ""
+) -> Any:
     """The denoiser the certificate's draws went through, for re-estimating its statistic.
 
     ``denoiser`` given: it must match the certificate's recorded description (ValueError
@@ -159,7 +161,9 @@ def certificate_denoiser(certificate: Certificate, noise: object, denoiser: Any 
     try:
         d = denoiser_from_config(dict(want), noise)
     except (ValueError, KeyError, TypeError, OSError) as err:
-        raise ValueError(f"{where}: cannot rebuild the certificate's denoiser {want!r} ({err}); pass denoiser=") from None
+        raise ValueError(
+            f"{where}: cannot rebuild the certificate's denoiser {want!r} ({err}); pass denoiser="
+        ) from None
     if not _same_description(describe_denoiser(d), want):
         raise ValueError(
             f"{where}: the certificate's denoiser {want!r} cannot be rebuilt from its description "
@@ -169,8 +173,16 @@ def certificate_denoiser(certificate: Certificate, noise: object, denoiser: Any 
 
 
 def _summaries(
-    certificate: Certificate, predictor: Predictor, scenes: Scenes, noise: object, n: int, seed: int,
-    chunk_size: int | None, summaries: Tensor | None, where: str, denoiser: Any = None,
+    certificate: Certificate,
+    predictor: Predictor,
+    scenes: Scenes,
+    noise: object,
+    n: int,
+    seed: int,
+    chunk_size: int | None,
+    summaries: Tensor | None,
+    where: str,
+    denoiser: Any = None,
 ) -> Tensor:
     """The re-estimation summaries [B, n, T, 2] (drawn through the certificate's denoiser, or
     ``summaries`` checked)."""
@@ -183,8 +195,7 @@ def _summaries(
         z = torch.as_tensor(summaries).detach()
         if z.dim() != 4 or z.shape[0] != scenes.B or z.shape[-1] != 2 or z.shape[2] != certificate.T:
             raise ValueError(
-                f"{where}: expected summaries [B={scenes.B}, n, T={certificate.T}, 2], "
-                f"got {tuple(z.shape)}"
+                f"{where}: expected summaries [B={scenes.B}, n, T={certificate.T}, 2], got {tuple(z.shape)}"
             )
         if certificate.method == "alpha-trimming" and z.shape[1] != n:
             raise ValueError(
@@ -198,8 +209,16 @@ def _summaries(
         raise ValueError(f"{where}: expected n >= 1 re-estimation draws, got {n!r}")
     generator = torch.Generator().manual_seed(int(seed))
     return sample_summaries(
-        predictor, scenes, noise, int(n), k=k, summary=summary, generator=generator, chunk_size=chunk_size,
-        where=where, denoiser=certificate_denoiser(certificate, noise, denoiser, where),
+        predictor,
+        scenes,
+        noise,
+        int(n),
+        k=k,
+        summary=summary,
+        generator=generator,
+        chunk_size=chunk_size,
+        where=where,
+        denoiser=certificate_denoiser(certificate, noise, denoiser, where),
     )  # [B, n, T, 2]
 
 
@@ -252,13 +271,16 @@ def smoothed_statistic(
     """
     if certificate.method not in ("percentile", "bounded-mean", "alpha-trimming"):
         raise ValueError(f"smoothed_statistic: unknown certificate method {certificate.method!r}")
-    z = _summaries(certificate, predictor, scenes, noise, n, seed, chunk_size, summaries, "smoothed_statistic",
-                   denoiser)
+    z = _summaries(
+        certificate, predictor, scenes, noise, n, seed, chunk_size, summaries, "smoothed_statistic", denoiser
+    )
     return _statistic(certificate, z)
 
 
 def statistic_interval(
-    certificate: Certificate, z: Tensor | np.ndarray, ci_alpha: float = DEFAULT_CI_ALPHA,
+    certificate: Certificate,
+    z: Tensor | np.ndarray,
+    ci_alpha: float = DEFAULT_CI_ALPHA,
     mean_interval: str = "clt",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Confidence interval ``(low, high)`` [B, T, 2] of the certified statistic from summaries ``z`` [B, n, T, 2].
@@ -290,7 +312,9 @@ def statistic_interval(
         return low, high
     if certificate.method == "bounded-mean":
         if mean_interval not in MEAN_INTERVALS:
-            raise ValueError(f"statistic_interval: mean_interval must be one of {MEAN_INTERVALS}, got {mean_interval!r}")
+            raise ValueError(
+                f"statistic_interval: mean_interval must be one of {MEAN_INTERVALS}, got {mean_interval!r}"
+            )
         a = np.asarray(certificate.per_scene["box_lower"], dtype=np.float64)
         b = np.asarray(certificate.per_scene["box_upper"], dtype=np.float64)
         zc = np.clip(zt.numpy(), a[:, None], b[:, None])
@@ -520,7 +544,9 @@ def compare_attack(
     if not 0 < ci_alpha < 1:
         raise ValueError(f"compare_attack: expected ci_alpha in (0, 1), got {ci_alpha!r}")
     if mean_interval not in MEAN_INTERVALS:
-        raise ValueError(f"compare_attack: mean_interval must be one of {MEAN_INTERVALS}, got {mean_interval!r}")
+        raise ValueError(
+            f"compare_attack: mean_interval must be one of {MEAN_INTERVALS}, got {mean_interval!r}"
+        )
     if certificate.B != clean.B:
         raise ValueError(
             f"compare_attack: certificate has B={certificate.B} scenes, clean scenes B={clean.B}"
@@ -543,7 +569,9 @@ def compare_attack(
     attacked_past = attacked_past.detach()
     nonfinite = ~torch.isfinite(attacked_past).flatten(1).all(dim=1)
     if bool(nonfinite.any()):
-        raise ValueError(f"compare_attack: attacked_past of scene {int(nonfinite.nonzero()[0, 0])} is not finite")
+        raise ValueError(
+            f"compare_attack: attacked_past of scene {int(nonfinite.nonzero()[0, 0])} is not finite"
+        )
     clean = clean.detach()
     clean64 = dataclasses.replace(clean, past=clean.past.double(), future=clean.future.double())
     rho = noise.whitened_norm(clean64, attacked_past.double()).detach().cpu().double().numpy()  # [B]
@@ -557,9 +585,18 @@ def compare_attack(
         n_re = int(summaries.shape[1])
     attacked = clean.with_target_past(attacked_past.to(clean.past.dtype))
     with torch.no_grad():
-        z = _summaries(certificate, predictor, attacked, noise, n_re,
-                       reestimate_seed(certificate) if seed is None else int(seed), chunk_size, summaries,
-                       "compare_attack", denoiser)
+        z = _summaries(
+            certificate,
+            predictor,
+            attacked,
+            noise,
+            n_re,
+            reestimate_seed(certificate) if seed is None else int(seed),
+            chunk_size,
+            summaries,
+            "compare_attack",
+            denoiser,
+        )
     stat = _statistic(certificate, z)  # [B, T, 2]
     point_inside = boxes.contains(stat, 0) & covered
     low = high = None
@@ -631,19 +668,22 @@ class Tightness:
         for j, rho in enumerate(self.radii):
             r = self.ratio[:, j]
             r = r[np.isfinite(r)]
-            out.append({
-                "rho": float(rho),
-                "radius_index": int(self.radius_index[j]),
-                "n_scenes": int(r.size),
-                "n_attacks": int(self.n_attacks[j]),
-                "ratio_median": float(np.median(r)) if r.size else math.nan,
-                "ratio_max": float(np.max(r)) if r.size else math.nan,
-                "deviation_median": float(np.nanmedian(self.deviation[:, j]))
-                if np.isfinite(self.deviation[:, j]).any() else math.nan,
-                "certified_median": float(np.median(self.certified[:, j])),
-                "n_reestimate": int(self.n_reestimate),
-                "method": self.method,
-            })
+            out.append(
+                {
+                    "rho": float(rho),
+                    "radius_index": int(self.radius_index[j]),
+                    "n_scenes": int(r.size),
+                    "n_attacks": int(self.n_attacks[j]),
+                    "ratio_median": float(np.median(r)) if r.size else math.nan,
+                    "ratio_max": float(np.max(r)) if r.size else math.nan,
+                    "deviation_median": float(np.nanmedian(self.deviation[:, j]))
+                    if np.isfinite(self.deviation[:, j]).any()
+                    else math.nan,
+                    "certified_median": float(np.median(self.certified[:, j])),
+                    "n_reestimate": int(self.n_reestimate),
+                    "method": self.method,
+                }
+            )
         return out
 
 
@@ -689,14 +729,18 @@ def tightness(
     def stat_at(past: Tensor) -> np.ndarray:
         sc = clean.with_target_past(past.to(clean.past.dtype))
         with torch.no_grad():
-            z = _summaries(certificate, predictor, sc, noise, n_re, seed, chunk_size, None, "tightness", denoiser)
+            z = _summaries(
+                certificate, predictor, sc, noise, n_re, seed, chunk_size, None, "tightness", denoiser
+            )
         return _statistic(certificate, z)
 
     reference = stat_at(clean.target_past)
     indices = sorted(int(r) for r in attacks)
     for r in indices:
         if not -certificate.R <= r < certificate.R:
-            raise ValueError(f"tightness: radius index {r} out of range for the grid of R={certificate.R} radii")
+            raise ValueError(
+                f"tightness: radius index {r} out of range for the grid of R={certificate.R} radii"
+            )
     certified_all = certificate.certified_deviation()  # [B, R]
     B, R2 = clean.B, len(indices)
     dev = np.full((B, R2), np.nan)
@@ -718,6 +762,12 @@ def tightness(
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(np.isfinite(certified) & (certified > 0), dev / certified, np.nan)
     return Tightness(
-        radii=certificate.radii[indices], radius_index=np.asarray(indices, dtype=np.int64), deviation=dev,
-        certified=certified, ratio=ratio, n_attacks=n_att, n_reestimate=n_re, method=certificate.method,
+        radii=certificate.radii[indices],
+        radius_index=np.asarray(indices, dtype=np.int64),
+        deviation=dev,
+        certified=certified,
+        ratio=ratio,
+        n_attacks=n_att,
+        n_reestimate=n_re,
+        method=certificate.method,
     )

@@ -209,15 +209,28 @@ def percentile_certificate(
         )
     if abstain_r.any():
         lines = "; ".join(reasons_r[r] for r in np.flatnonzero(abstain_r))
-        warnings.warn(f"{where}: abstaining at {int(abstain_r.sum())} of {R} radii: {lines}", CertificateWarning,
-                      stacklevel=2)
+        warnings.warn(
+            f"{where}: abstaining at {int(abstain_r.sum())} of {R} radii: {lines}",
+            CertificateWarning,
+            stacklevel=2,
+        )
     lower[:, abstain_r] = -np.inf
     upper[:, abstain_r] = np.inf
 
-    statement = spec.grid_statement(alpha, T, f"the {p:g}-th percentile of every coordinate of {spec.summary_text()}")
+    statement = spec.grid_statement(
+        alpha, T, f"the {p:g}-th percentile of every coordinate of {spec.summary_text()}"
+    )
     return make_certificate(
-        "percentile", spec, scenes, alpha=alpha, seed=seed, radii=radii_arr, lower=lower, upper=upper,
-        center=center, statement=statement,
+        "percentile",
+        spec,
+        scenes,
+        alpha=alpha,
+        seed=seed,
+        radii=radii_arr,
+        lower=lower,
+        upper=upper,
+        center=center,
+        statement=statement,
         abstain=np.broadcast_to(abstain_r, (B, R)).copy(),
         reasons=[list(reasons_r) for _ in range(B)],
         n_needed=np.broadcast_to(n_needed_r, (B, R)).copy(),

@@ -88,7 +88,9 @@ def box_sizes(certificate: Certificate) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --------------------------------------------------------------------------------- headings
-def headings_from_path(path: np.ndarray | Tensor, dt: float = 1.0, where: str = "headings_from_path") -> np.ndarray:
+def headings_from_path(
+    path: np.ndarray | Tensor, dt: float = 1.0, where: str = "headings_from_path"
+) -> np.ndarray:
     """Headings [B, T] in radians of paths ``path`` [B, T, 2] (NaN = missing step, skipped).
 
     Central differences over the observed steps (one-sided at the ends); where the speed is below
@@ -110,7 +112,9 @@ def headings_from_path(path: np.ndarray | Tensor, dt: float = 1.0, where: str = 
         speed = np.linalg.norm(grad, axis=-1) / dt
         moving = speed >= STANDING_SPEED
         if not moving.any():
-            raise ValueError(f"{where}: scene {b}'s path does not move; its heading is undefined, pass it explicitly")
+            raise ValueError(
+                f"{where}: scene {b}'s path does not move; its heading is undefined, pass it explicitly"
+            )
         head = np.arctan2(grad[:, 1], grad[:, 0])
         mv = np.flatnonzero(moving)
         nearest = mv[np.abs(np.arange(idx.size)[:, None] - mv[None]).argmin(axis=1)]
@@ -139,7 +143,9 @@ def _box_edges(half: np.ndarray) -> np.ndarray:
     """CCW edge vectors [..., 4, 2] of an axis-aligned box of half extents ``half`` [..., 2]."""
     w, h = 2 * half[..., 0], 2 * half[..., 1]
     z = np.zeros_like(w)
-    return np.stack([np.stack([z, h], -1), np.stack([-w, z], -1), np.stack([z, -h], -1), np.stack([w, z], -1)], -2)
+    return np.stack(
+        [np.stack([z, h], -1), np.stack([-w, z], -1), np.stack([z, -h], -1), np.stack([w, z], -1)], -2
+    )
 
 
 def _polygon(edges: np.ndarray) -> np.ndarray:
@@ -184,8 +190,10 @@ def _margin(margin: np.ndarray | float, B: int, R: int, T: int) -> np.ndarray:
     m = np.asarray(margin, dtype=np.float64)
     shapes = {0: (), 1: (T,), 2: (B, T), 3: (B, R, T)}
     if m.ndim not in shapes or m.shape != shapes[m.ndim]:
-        raise ValueError(f"collision_status: expected margin as a scalar, [T={T}], [B={B}, T={T}] or "
-                         f"[B={B}, R={R}, T={T}] metres, got shape {m.shape}")
+        raise ValueError(
+            f"collision_status: expected margin as a scalar, [T={T}], [B={B}, T={T}] or "
+            f"[B={B}, R={R}, T={T}] metres, got shape {m.shape}"
+        )
     if not (np.isfinite(m).all() and (m >= 0).all()):
         raise ValueError("collision_status: expected finite margins >= 0 (metres)")
     return np.broadcast_to(m[:, None] if m.ndim == 2 else m, (B, R, T))
@@ -214,7 +222,9 @@ def status_from_boxes(
     B, R, T, _ = lo.shape
     e = _array(ego_future, "collision_status: ego_future")
     if e.shape != (B, T, 2):
-        raise ValueError(f"collision_status: expected ego_future [B={B}, T={T}, 2] in metres, got shape {e.shape}")
+        raise ValueError(
+            f"collision_status: expected ego_future [B={B}, T={T}, 2] in metres, got shape {e.shape}"
+        )
     r = float(r_ego) + float(r_tar)
     m = _margin(margin, B, R, T)
     observed = np.isfinite(e).all(axis=-1)  # [B, T]
@@ -245,10 +255,14 @@ def status_from_boxes(
     if poly_edges:
         k_edges = np.concatenate(poly_edges, axis=-2)  # [B, R, T, E, 2], the footprints' sum K
         k_poly = _polygon(k_edges)
-        free_dist = _point_polygon_distance(e0 - centre, _polygon(np.concatenate([_box_edges(half), k_edges], -2)))
+        free_dist = _point_polygon_distance(
+            e0 - centre, _polygon(np.concatenate([_box_edges(half), k_edges], -2))
+        )
         signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
         corners = centre[..., None, :] + signs * half[..., None, :]  # [B, R, T, 4, 2]
-        far = np.stack([_point_polygon_distance(corners[..., i, :] - e0, k_poly) for i in range(4)], -1).max(-1)
+        far = np.stack([_point_polygon_distance(corners[..., i, :] - e0, k_poly) for i in range(4)], -1).max(
+            -1
+        )
     else:
         free_dist = np.sqrt((np.maximum(np.maximum(lo - e0, e0 - hi), 0.0) ** 2).sum(axis=-1))
         far = np.sqrt((np.maximum(np.abs(lo - e0), np.abs(hi - e0)) ** 2).sum(axis=-1))
@@ -318,7 +332,9 @@ def collision_status(
     B, T = certificate.B, certificate.T
     ego = _array(ego_future, "collision_status: ego_future")
     if ego.shape != (B, T, 2):
-        raise ValueError(f"collision_status: expected ego_future [B={B}, T={T}, 2] in metres, got shape {ego.shape}")
+        raise ValueError(
+            f"collision_status: expected ego_future [B={B}, T={T}, 2] in metres, got shape {ego.shape}"
+        )
     if footprint == "disc":
         if ego_size is not None or tar_size is not None:
             raise ValueError("collision_status: ego_size / tar_size apply to footprint='rectangle' only")
@@ -326,20 +342,40 @@ def collision_status(
     sizes = []
     for name, size in (("ego_size", ego_size), ("tar_size", tar_size)):
         if size is None or len(size) != 2 or not all(math.isfinite(float(s)) and float(s) >= 0 for s in size):
-            raise ValueError(f"collision_status: footprint='rectangle' needs {name}=(length, width) >= 0 metres, "
-                             f"got {size!r}")
+            raise ValueError(
+                f"collision_status: footprint='rectangle' needs {name}=(length, width) >= 0 metres, "
+                f"got {size!r}"
+            )
         sizes.append((float(size[0]), float(size[1])))
-    eh = headings_from_path(ego, dt, "collision_status: ego heading") if ego_heading is None else \
-        _heading(ego_heading, "ego_heading", B, T)
+    eh = (
+        headings_from_path(ego, dt, "collision_status: ego heading")
+        if ego_heading is None
+        else _heading(ego_heading, "ego_heading", B, T)
+    )
     if isinstance(tar_heading, str):
         if tar_heading not in ("any", "path"):
-            raise ValueError(f"collision_status: tar_heading must be 'any', 'path' or [B, T] radians, got {tar_heading!r}")
-        th = None if tar_heading == "any" else headings_from_path(certificate.center, dt,
-                                                                  "collision_status: target heading")
+            raise ValueError(
+                f"collision_status: tar_heading must be 'any', 'path' or [B, T] radians, got {tar_heading!r}"
+            )
+        th = (
+            None
+            if tar_heading == "any"
+            else headings_from_path(certificate.center, dt, "collision_status: target heading")
+        )
     else:
         th = _heading(tar_heading, "tar_heading", B, T)
-    return status_from_boxes(certificate.lower, certificate.upper, ego, r_ego, r_tar, margin=margin,
-                             ego_size=sizes[0], tar_size=sizes[1], ego_heading=eh, tar_heading=th)
+    return status_from_boxes(
+        certificate.lower,
+        certificate.upper,
+        ego,
+        r_ego,
+        r_tar,
+        margin=margin,
+        ego_size=sizes[0],
+        tar_size=sizes[1],
+        ego_heading=eh,
+        tar_heading=th,
+    )
 
 
 def collision_rates(

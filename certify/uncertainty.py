@@ -127,17 +127,25 @@ class AurocResult:
     @property
     def verdict(self) -> str:
         """One sentence on what the AUROC shows, stating the interval."""
-        head = f"AUROC {self.auroc:.2f} ({self.level:.0%} CI {self.ci_low:.2f} to {self.ci_high:.2f}, " \
-               f"{self.n_attacked} attacked vs {self.n_clean} clean)"
+        head = (
+            f"AUROC {self.auroc:.2f} ({self.level:.0%} CI {self.ci_low:.2f} to {self.ci_high:.2f}, "
+            f"{self.n_attacked} attacked vs {self.n_clean} clean)"
+        )
         if self.contains_chance:
-            return f"{head}: the variance proxy is no better than chance at telling attacked from clean inputs."
+            return (
+                f"{head}: the variance proxy is no better than chance at telling attacked from clean inputs."
+            )
         if self.ci_low > 0.5:
             return f"{head}: the variance proxy is better than chance at telling attacked from clean inputs."
-        return (f"{head}: worse than chance; u is lower on attacked inputs than on clean ones, so flagging "
-                f"high u does not detect these attacks.")
+        return (
+            f"{head}: worse than chance; u is lower on attacked inputs than on clean ones, so flagging "
+            f"high u does not detect these attacks."
+        )
 
 
-def delong_interval(u_clean: np.ndarray, u_attacked: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
+def delong_interval(
+    u_clean: np.ndarray, u_attacked: np.ndarray, level: float = 0.95
+) -> tuple[float, float, float]:
     """``(auroc, ci_low, ci_high)`` by DeLong's variance (independent samples; midranks for ties).
 
     ``Var = s10 / n_attacked + s01 / n_clean`` with the structural components
@@ -183,17 +191,23 @@ def auroc_attacked_vs_clean(
         raise ValueError(f"auroc_attacked_vs_clean: expected level in (0, 1), got {level!r}")
     if paired:
         if c.shape != a.shape:
-            raise ValueError(f"auroc_attacked_vs_clean: paired samples need the same shape [B], got {c.shape} "
-                             f"and {a.shape}")
+            raise ValueError(
+                f"auroc_attacked_vs_clean: paired samples need the same shape [B], got {c.shape} "
+                f"and {a.shape}"
+            )
         keep = np.isfinite(c) & np.isfinite(a)
         c, a = c[keep], a[keep]
     else:
         c, a = c[np.isfinite(c)], a[np.isfinite(a)]
     if c.size == 0 or a.size == 0:
-        raise ValueError(f"auroc_attacked_vs_clean: expected finite values in both samples, got {c.size} and {a.size}")
+        raise ValueError(
+            f"auroc_attacked_vs_clean: expected finite values in both samples, got {c.size} and {a.size}"
+        )
     method = ci_method or ("bootstrap" if paired else "delong")
     if method not in ("delong", "bootstrap"):
-        raise ValueError(f"auroc_attacked_vs_clean: ci_method must be 'delong' or 'bootstrap', got {ci_method!r}")
+        raise ValueError(
+            f"auroc_attacked_vs_clean: ci_method must be 'delong' or 'bootstrap', got {ci_method!r}"
+        )
     res = stats.mannwhitneyu(a, c, alternative="two-sided")
     auc = float(res.statistic) / (a.size * c.size)
     pvalue, test = float(res.pvalue), "mannwhitneyu"
@@ -204,11 +218,30 @@ def auroc_attacked_vs_clean(
     elif min(a.size, c.size) < 2 or np.all(np.concatenate([a, c]) == a[0]):
         lo = hi = auc  # nothing to resample
     else:
-        boot = stats.bootstrap((c, a), _auc_statistic, n_resamples=int(n_boot), paired=paired, vectorized=True,
-                               confidence_level=level, method="percentile", rng=np.random.default_rng(seed))
+        boot = stats.bootstrap(
+            (c, a),
+            _auc_statistic,
+            n_resamples=int(n_boot),
+            paired=paired,
+            vectorized=True,
+            confidence_level=level,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
         lo, hi = float(boot.confidence_interval.low), float(boot.confidence_interval.high)
-    return AurocResult(auc, float(res.statistic), pvalue, int(c.size), int(a.size), float(lo), float(hi),
-                       float(level), method, bool(paired), test)
+    return AurocResult(
+        auc,
+        float(res.statistic),
+        pvalue,
+        int(c.size),
+        int(a.size),
+        float(lo),
+        float(hi),
+        float(level),
+        method,
+        bool(paired),
+        test,
+    )
 
 
 def _wilcoxon_p(diff: np.ndarray) -> float:
@@ -252,8 +285,9 @@ def paired_wilcoxon(
     """
     c, a = _numpy(clean).reshape(-1), _numpy(attacked).reshape(-1)
     if c.shape != a.shape:
-        raise ValueError(f"paired_wilcoxon: expected clean and attacked of the same shape [B], got {c.shape} "
-                         f"and {a.shape}")
+        raise ValueError(
+            f"paired_wilcoxon: expected clean and attacked of the same shape [B], got {c.shape} and {a.shape}"
+        )
     keep = np.isfinite(c) & np.isfinite(a)
     if keep.sum() < 2:
         raise ValueError(f"paired_wilcoxon: expected at least 2 finite pairs, got {int(keep.sum())}")
@@ -263,8 +297,16 @@ def paired_wilcoxon(
         stat, p = float(res.statistic), float(res.pvalue)
     else:
         stat, p = 0.0, 1.0
-    return PairedTest(stat, p, int(d.size), int((d == 0).sum()), float(np.median(d)), float(d.mean()),
-                      float(d.std(ddof=1) / math.sqrt(d.size)), alternative)
+    return PairedTest(
+        stat,
+        p,
+        int(d.size),
+        int((d == 0).sum()),
+        float(np.median(d)),
+        float(d.mean()),
+        float(d.std(ddof=1) / math.sqrt(d.size)),
+        alternative,
+    )
 
 
 @dataclass(frozen=True)
@@ -290,8 +332,9 @@ class IntervalCoverage:
     source: str = ""
 
 
-def _coverage(inside: np.ndarray, observed: np.ndarray, lv: np.ndarray, method: str, samples: int,
-              source: str) -> IntervalCoverage:
+def _coverage(
+    inside: np.ndarray, observed: np.ndarray, lv: np.ndarray, method: str, samples: int, source: str
+) -> IntervalCoverage:
     """inside [L, B, T, 2], observed [B, T, 2] -> IntervalCoverage."""
     inside = inside & observed[None]
     count_b = observed.sum(axis=(1, 2))  # [B]
@@ -302,7 +345,9 @@ def _coverage(inside: np.ndarray, observed: np.ndarray, lv: np.ndarray, method: 
     coverage = inside.sum(axis=(1, 2, 3)) / max(total, 1) if total else np.full(lv.shape, np.nan)
     ok = per_scene[np.isfinite(per_scene[:, 0])]
     se = ok.std(axis=0, ddof=1) / math.sqrt(ok.shape[0]) if ok.shape[0] > 1 else np.full(lv.shape, np.nan)
-    return IntervalCoverage(lv, np.asarray(coverage, dtype=np.float64), per_scene, total, se, method, samples, source)
+    return IntervalCoverage(
+        lv, np.asarray(coverage, dtype=np.float64), per_scene, total, se, method, samples, source
+    )
 
 
 def _levels(levels: Sequence[float], where: str) -> np.ndarray:
@@ -335,7 +380,9 @@ def interval_coverage(
     zz = _summaries(z, "pool", "interval_coverage")  # [B, n*K, T, 2]
     y = _numpy(truth)
     if y.shape != (zz.shape[0],) + zz.shape[2:]:
-        raise ValueError(f"interval_coverage: expected truth [B={zz.shape[0]}, T={zz.shape[2]}, 2], got {y.shape}")
+        raise ValueError(
+            f"interval_coverage: expected truth [B={zz.shape[0]}, T={zz.shape[2]}, 2], got {y.shape}"
+        )
     lv = _levels(levels, "interval_coverage")
     if method == "quantile":
         lo = np.quantile(zz, (1 - lv) / 2, axis=1)  # [L, B, T, 2]
@@ -407,31 +454,58 @@ class ProxyEvaluation:
         """Plain sentences on what the numbers show, each stating the numbers it rests on."""
         out = [self.auroc.verdict]
         t = self.u_test
-        direction = "higher" if t.median_difference > 0 else "lower" if t.median_difference < 0 else "unchanged"
-        out.append(f"Paired over {t.n} scenes, u is {direction} on attacked inputs (median difference "
-                   f"{t.median_difference:.3g} m^2, Wilcoxon p = {t.pvalue:.3g}).")
+        direction = (
+            "higher" if t.median_difference > 0 else "lower" if t.median_difference < 0 else "unchanged"
+        )
+        out.append(
+            f"Paired over {t.n} scenes, u is {direction} on attacked inputs (median difference "
+            f"{t.median_difference:.3g} m^2, Wilcoxon p = {t.pvalue:.3g})."
+        )
         for name, res in (("clean", self.spearman_clean), ("attacked", self.spearman_attacked)):
-            out.append(f"Spearman correlation of u with the error on {name} inputs: {res.statistic:.2f} "
-                       f"(p = {res.pvalue:.3g}).")
+            out.append(
+                f"Spearman correlation of u with the error on {name} inputs: {res.statistic:.2f} "
+                f"(p = {res.pvalue:.3g})."
+            )
         for name, cov in (("clean", self.coverage_clean), ("attacked", self.coverage_attacked)):
-            parts = ", ".join(f"{lv:.0%} intervals cover {c:.1%} (s.e. {s:.1%})"
-                              for lv, c, s in zip(cov.levels, cov.coverage, cov.se))
-            out.append(f"Intervals from the {cov.samples} pooled base samples per scene, {name} inputs: {parts}.")
+            parts = ", ".join(
+                f"{lv:.0%} intervals cover {c:.1%} (s.e. {s:.1%})"
+                for lv, c, s in zip(cov.levels, cov.coverage, cov.se)
+            )
+            out.append(
+                f"Intervals from the {cov.samples} pooled base samples per scene, {name} inputs: {parts}."
+            )
         return out
 
     def to_dict(self) -> dict[str, Any]:
         a = self.auroc
         return {
-            "n_scenes": int(self.u_clean.size), "n_draws": self.n_draws,
-            "auroc": {"auroc": a.auroc, "ci": [a.ci_low, a.ci_high], "level": a.level, "ci_method": a.ci_method,
-                      "pvalue": a.pvalue, "test": a.test, "verdict": a.verdict},
-            "u_test": self.u_test.to_dict(), "error_test": self.error_test.to_dict(),
+            "n_scenes": int(self.u_clean.size),
+            "n_draws": self.n_draws,
+            "auroc": {
+                "auroc": a.auroc,
+                "ci": [a.ci_low, a.ci_high],
+                "level": a.level,
+                "ci_method": a.ci_method,
+                "pvalue": a.pvalue,
+                "test": a.test,
+                "verdict": a.verdict,
+            },
+            "u_test": self.u_test.to_dict(),
+            "error_test": self.error_test.to_dict(),
             "spearman_clean": [float(self.spearman_clean.statistic), float(self.spearman_clean.pvalue)],
-            "spearman_attacked": [float(self.spearman_attacked.statistic), float(self.spearman_attacked.pvalue)],
-            "coverage_clean": dict(zip([f"{lv:g}" for lv in self.coverage_clean.levels],
-                                       self.coverage_clean.coverage.tolist())),
-            "coverage_attacked": dict(zip([f"{lv:g}" for lv in self.coverage_attacked.levels],
-                                          self.coverage_attacked.coverage.tolist())),
+            "spearman_attacked": [
+                float(self.spearman_attacked.statistic),
+                float(self.spearman_attacked.pvalue),
+            ],
+            "coverage_clean": dict(
+                zip([f"{lv:g}" for lv in self.coverage_clean.levels], self.coverage_clean.coverage.tolist())
+            ),
+            "coverage_attacked": dict(
+                zip(
+                    [f"{lv:g}" for lv in self.coverage_attacked.levels],
+                    self.coverage_attacked.coverage.tolist(),
+                )
+            ),
             "findings": self.findings(),
         }
 
@@ -461,13 +535,19 @@ def evaluate_proxy(
     dc, da = _numpy(draws_clean), _numpy(draws_attacked)
     for name, d in (("draws_clean", dc), ("draws_attacked", da)):
         if d.ndim != 5:
-            raise ValueError(f"evaluate_proxy: expected {name} as raw draws [B, n, K, T, 2], got shape {d.shape}")
+            raise ValueError(
+                f"evaluate_proxy: expected {name} as raw draws [B, n, K, T, 2], got shape {d.shape}"
+            )
         if d.shape[1] < min_draws:
-            raise ValueError(f"evaluate_proxy: {name} has n={d.shape[1]} draws per scene; at least "
-                             f"{min_draws} are needed for u")
+            raise ValueError(
+                f"evaluate_proxy: {name} has n={d.shape[1]} draws per scene; at least "
+                f"{min_draws} are needed for u"
+            )
     if dc.shape[0] != da.shape[0]:
-        raise ValueError(f"evaluate_proxy: expected the same B scenes clean and attacked, got {dc.shape[0]} "
-                         f"and {da.shape[0]}")
+        raise ValueError(
+            f"evaluate_proxy: expected the same B scenes clean and attacked, got {dc.shape[0]} "
+            f"and {da.shape[0]}"
+        )
     u_c, u_a = variance_proxy(dc), variance_proxy(da)
     return ProxyEvaluation(
         u_clean=u_c,

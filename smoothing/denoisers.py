@@ -115,8 +115,9 @@ class LinearDenoiser(Denoiser):
         """The matrix [H, H] in float64 (subclasses)."""
         raise NotImplementedError
 
-    def matrix(self, H: int, dt: float, dtype: torch.dtype = torch.float64,
-               device: torch.device | str = "cpu") -> Tensor:
+    def matrix(
+        self, H: int, dt: float, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"
+    ) -> Tensor:
         """``M`` [H, H] for H observed steps of dt seconds (computed in float64, cached)."""
         owner = f"{type(self).__name__}.matrix"
         H = _check_int(H, "H", owner, 1)
@@ -166,7 +167,9 @@ class Projection(LinearDenoiser):
 
     def _matrix64(self, H: int, dt: float) -> np.ndarray:
         if self.degree + 1 > H:
-            raise ValueError(f"Projection(degree={self.degree}): needs H >= {self.degree + 1} observed steps, got H={H}")
+            raise ValueError(
+                f"Projection(degree={self.degree}): needs H >= {self.degree + 1} observed steps, got H={H}"
+            )
         t = np.linspace(-1.0, 1.0, H) if H > 1 else np.zeros(1)
         q, _ = np.linalg.qr(np.vander(t, self.degree + 1, increasing=True))
         return q @ q.T
@@ -179,9 +182,13 @@ def _kalman_model(model: str, dt: float, q: float) -> tuple[np.ndarray, np.ndarr
         Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
     else:
         F = np.array([[1.0, dt, dt**2 / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        Q = q * np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6],
-                          [dt**4 / 8, dt**3 / 3, dt**2 / 2],
-                          [dt**3 / 6, dt**2 / 2, dt]])
+        Q = q * np.array(
+            [
+                [dt**5 / 20, dt**4 / 8, dt**3 / 6],
+                [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+                [dt**3 / 6, dt**2 / 2, dt],
+            ]
+        )
     return F, Q
 
 
@@ -228,18 +235,22 @@ class KalmanSmoother(LinearDenoiser):
 
     def _matrix64(self, H: int, dt: float) -> np.ndarray:
         if self.sigma is None:
-            raise ValueError("KalmanSmoother: the measurement std sigma is not set; pass sigma=... or attach the "
-                             "smoother to a SmoothedPredictor / certificate, which sets it from the noise")
+            raise ValueError(
+                "KalmanSmoother: the measurement std sigma is not set; pass sigma=... or attach the "
+                "smoother to a SmoothedPredictor / certificate, which sets it from the noise"
+            )
         m = 2 if self.model == "cv" else 3
         if m > H:
-            raise ValueError(f"KalmanSmoother(model={self.model!r}): needs H >= {m} observed steps, got H={H}")
+            raise ValueError(
+                f"KalmanSmoother(model={self.model!r}): needs H >= {m} observed steps, got H={H}"
+            )
         F, Q = _kalman_model(self.model, dt, self.q)
         C = np.zeros((H, m * H))
         C[np.arange(H), m * np.arange(H)] = 1.0
         G = np.zeros((m * (H - 1), m * H))
         for t in range(1, H):
-            G[m * (t - 1):m * t, m * t:m * (t + 1)] = np.eye(m)
-            G[m * (t - 1):m * t, m * (t - 1):m * t] = -F
+            G[m * (t - 1) : m * t, m * t : m * (t + 1)] = np.eye(m)
+            G[m * (t - 1) : m * t, m * (t - 1) : m * t] = -F
         # whitened stacked system [C / sigma; L^-1 G] s = [y / sigma; 0] (Q = L L^T), solved by
         # least squares (QR), better conditioned than the normal equations for small q
         l_inv = sla.solve_triangular(np.linalg.cholesky(Q), np.eye(m), lower=True)
@@ -274,7 +285,9 @@ class SavitzkyGolay(LinearDenoiser):
         window = _check_int(window, "window", "SavitzkyGolay", 1)
         order = _check_int(order, "order", "SavitzkyGolay", 0)
         if window % 2 == 0 or order >= window:
-            raise ValueError(f"SavitzkyGolay: expected an odd window > order, got window={window}, order={order}")
+            raise ValueError(
+                f"SavitzkyGolay: expected an odd window > order, got window={window}, order={order}"
+            )
         self.window, self.order = window, order
 
     def __repr__(self) -> str:
@@ -290,12 +303,12 @@ class SavitzkyGolay(LinearDenoiser):
         M = np.zeros((H, H))
         coeffs = signal.savgol_coeffs(w, self.order, use="dot")
         for i in range(half, H - half):
-            M[i, i - half:i + half + 1] = coeffs
+            M[i, i - half : i + half + 1] = coeffs
         t = np.arange(w, dtype=np.float64) - half
         q, _ = np.linalg.qr(np.vander(t, self.order + 1, increasing=True))
         fit = q @ q.T  # the least-squares fit on one window [w, w]
         M[:half, :w] = fit[:half]
-        M[H - half:, H - w:] = fit[w - half:]
+        M[H - half :, H - w :] = fit[w - half :]
         return M
 
 
@@ -334,8 +347,10 @@ class LearnedDenoiser(Denoiser):
         self.source: str | None = None  # the checkpoint it was loaded from, if any
 
     def __repr__(self) -> str:
-        return (f"LearnedDenoiser(H={self.H}, dt={self.dt}, hidden={self.hidden}, layers={self.layers}, "
-                f"scale={self.scale:.4g})")
+        return (
+            f"LearnedDenoiser(H={self.H}, dt={self.dt}, hidden={self.hidden}, layers={self.layers}, "
+            f"scale={self.scale:.4g})"
+        )
 
     def architecture(self) -> dict[str, Any]:
         return {"H": self.H, "dt": self.dt, "hidden": self.hidden, "layers": self.layers, "scale": self.scale}
@@ -349,7 +364,11 @@ class LearnedDenoiser(Denoiser):
         return h.hexdigest()
 
     def describe(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"name": self.name, "config": self.architecture(), "weights_sha256": self.weights_sha256()}
+        out: dict[str, Any] = {
+            "name": self.name,
+            "config": self.architecture(),
+            "weights_sha256": self.weights_sha256(),
+        }
         if self.source is not None:
             out["path"] = self.source
         return out
@@ -385,8 +404,10 @@ def load_denoiser(path: str | Path, map_location: str | torch.device = "cpu") ->
     d = p if p.is_dir() else p.parent
     weights, cfg_file = d / WEIGHTS_FILE, d / CONFIG_FILE
     if not weights.is_file() or not cfg_file.is_file():
-        raise ValueError(f"load_denoiser: {path}: expected a directory with {WEIGHTS_FILE} and {CONFIG_FILE} "
-                         "(written by LearnedDenoiser.save)")
+        raise ValueError(
+            f"load_denoiser: {path}: expected a directory with {WEIGHTS_FILE} and {CONFIG_FILE} "
+            "(written by LearnedDenoiser.save)"
+        )
     try:
         cfg = json.loads(cfg_file.read_text(encoding="utf-8"))
         arch = dict(cfg["config"])
@@ -399,7 +420,9 @@ def load_denoiser(path: str | Path, map_location: str | torch.device = "cpu") ->
     try:
         model.load_state_dict(state)
     except (RuntimeError, KeyError) as err:
-        raise ValueError(f"load_denoiser: {weights}: weights do not fit the architecture {arch} ({err})") from None
+        raise ValueError(
+            f"load_denoiser: {weights}: weights do not fit the architecture {arch} ({err})"
+        ) from None
     expected = cfg.get("weights_sha256")
     if expected is not None and expected != model.weights_sha256():
         raise ValueError(f"load_denoiser: {weights}: the weights' hash differs from the one in {cfg_file}")
@@ -467,7 +490,7 @@ def train_denoiser(
             order = torch.randperm(scenes.B, generator=gen).to(scenes.device)
             total, count = 0.0, 0
             for start in range(0, scenes.B, batch_size):
-                batch = scenes[order[start:start + batch_size]]
+                batch = scenes[order[start : start + batch_size]]
                 noisy = noise(batch, gen).target_past
                 out = model(noisy, batch.dt)
                 if loss == "reconstruction":
@@ -475,9 +498,12 @@ def train_denoiser(
                 else:
                     s = int(torch.randint(2**62, (1,), generator=gen))
                     with torch.no_grad():
-                        ref = base.sample(batch, k, generator=torch.Generator(batch.device).manual_seed(s)).mean(1)
-                    pred = base.sample(batch.with_target_past(out), k,
-                                       generator=torch.Generator(batch.device).manual_seed(s)).mean(1)
+                        ref = base.sample(
+                            batch, k, generator=torch.Generator(batch.device).manual_seed(s)
+                        ).mean(1)
+                    pred = base.sample(
+                        batch.with_target_past(out), k, generator=torch.Generator(batch.device).manual_seed(s)
+                    ).mean(1)
                     value = ((pred - ref) ** 2).sum(dim=(1, 2)).mean()
                 opt.zero_grad()
                 value.backward()
@@ -519,17 +545,23 @@ def denoiser_from_config(config: dict[str, Any] | None, noise: Any = None) -> nn
     if name == "projection":
         return Projection(cfg["degree"])
     if name == "kalman":
-        return bind_denoiser(KalmanSmoother(cfg.get("model", "cv"), cfg.get("sigma"), cfg.get("q", 1.0)), noise)
+        return bind_denoiser(
+            KalmanSmoother(cfg.get("model", "cv"), cfg.get("sigma"), cfg.get("q", 1.0)), noise
+        )
     if name == "savgol":
         return SavitzkyGolay(cfg["window"], cfg["order"])
     if name == "learned":
         if cfg.get("path"):
             return load_denoiser(cfg["path"])
         return LearnedDenoiser(**cfg["config"])
-    raise ValueError(f"denoiser_from_config: unknown denoiser {name!r}; expected projection, kalman, savgol or learned")
+    raise ValueError(
+        f"denoiser_from_config: unknown denoiser {name!r}; expected projection, kalman, savgol or learned"
+    )
 
 
-_SPEC_HELP = "expected none, projection:D (D = 1, 2, 3), kalman:cv|ca[:Q], savgol:WINDOW:ORDER or a checkpoint path"
+_SPEC_HELP = (
+    "expected none, projection:D (D = 1, 2, 3), kalman:cv|ca[:Q], savgol:WINDOW:ORDER or a checkpoint path"
+)
 
 
 def _spec_ints(parts: list[str], spec: str) -> list[int]:
@@ -587,10 +619,14 @@ def bind_denoiser(denoiser: Any, noise: Any = None) -> nn.Module | None:
     if isinstance(denoiser, dict):
         return denoiser_from_config(denoiser, noise)
     if not isinstance(denoiser, nn.Module):
-        raise ValueError(f"expected a denoiser nn.Module called as denoiser(past, dt), got {type(denoiser).__name__}")
+        raise ValueError(
+            f"expected a denoiser nn.Module called as denoiser(past, dt), got {type(denoiser).__name__}"
+        )
     if isinstance(denoiser, KalmanSmoother) and denoiser.sigma is None and noise is not None:
         if float(noise.sigma) <= 0:
-            raise ValueError("KalmanSmoother: a zero noise gives no measurement std; pass sigma=... explicitly")
+            raise ValueError(
+                "KalmanSmoother: a zero noise gives no measurement std; pass sigma=... explicitly"
+            )
         return denoiser.with_sigma(float(noise.sigma))
     return denoiser
 
@@ -618,11 +654,13 @@ def projected_whitened_norm(noise: Any, scenes: Scenes, perturbed_past: Tensor, 
 
     denoiser = bind_denoiser(denoiser, noise)
     dtype = perturbed_past.dtype if perturbed_past.is_floating_point() else torch.float32
-    if (not isinstance(noise, PositionNoise) or noise.is_zero or not isinstance(denoiser, LinearDenoiser)):
+    if not isinstance(noise, PositionNoise) or noise.is_zero or not isinstance(denoiser, LinearDenoiser):
         return torch.full((scenes.B,), math.nan, dtype=dtype, device=perturbed_past.device)
     if perturbed_past.shape != (scenes.B, scenes.H, 2):
-        raise ValueError(f"projected_whitened_norm: perturbed_past: expected shape [B={scenes.B}, H={scenes.H}, 2], "
-                         f"got {tuple(perturbed_past.shape)}")
+        raise ValueError(
+            f"projected_whitened_norm: perturbed_past: expected shape [B={scenes.B}, H={scenes.H}, 2], "
+            f"got {tuple(perturbed_past.shape)}"
+        )
     delta = perturbed_past.double() - scenes.target_past.double()
     proj = torch.as_tensor(row_space_projector(denoiser.matrix(scenes.H, scenes.dt)), device=delta.device)
     out = torch.linalg.vector_norm(torch.matmul(proj, delta).flatten(1), dim=1) / noise.sigma

@@ -309,7 +309,9 @@ class ControlNoise(Noise):
         super().__init__(sigma, allow_zero)
         if order not in (1, 2, "unicycle") or isinstance(order, bool):
             raise ValueError(f"ControlNoise: expected order 1, 2 or 'unicycle', got {order!r}")
-        self.reference_speed: float | str = _check_speed(reference_speed, "reference_speed", allow_observed=True)
+        self.reference_speed: float | str = _check_speed(
+            reference_speed, "reference_speed", allow_observed=True
+        )
         self.min_reference_speed = float(_check_speed(min_reference_speed, "min_reference_speed"))
         self.order = order
         self.noise_initial_state = bool(noise_initial_state)
@@ -323,12 +325,18 @@ class ControlNoise(Noise):
             extra = f", reference_speed={self.reference_speed!r}"
             if self.reference_speed == OBSERVED:
                 extra += f", min_reference_speed={self.min_reference_speed}"
-        return (f"ControlNoise(sigma={self.sigma}, order={self.order!r}, "
-                f"noise_initial_state={self.noise_initial_state}{extra})")
+        return (
+            f"ControlNoise(sigma={self.sigma}, order={self.order!r}, "
+            f"noise_initial_state={self.noise_initial_state}{extra})"
+        )
 
     def config(self) -> dict[str, Any]:
-        cfg = {"kind": "control", "sigma": self.sigma, "order": self.order,
-               "noise_initial_state": self.noise_initial_state}
+        cfg = {
+            "kind": "control",
+            "sigma": self.sigma,
+            "order": self.order,
+            "noise_initial_state": self.noise_initial_state,
+        }
         if self.order == "unicycle":
             cfg["reference_speed"] = self.reference_speed
             if self.reference_speed == OBSERVED:
@@ -341,8 +349,10 @@ class ControlNoise(Noise):
 
     def _check_scenes(self, scenes: Scenes) -> None:
         if self.min_steps > scenes.H:
-            raise ValueError(f"ControlNoise(order={self.order!r}): expected at least H={self.min_steps} "
-                             f"observed steps, got H={scenes.H}")
+            raise ValueError(
+                f"ControlNoise(order={self.order!r}): expected at least H={self.min_steps} "
+                f"observed steps, got H={scenes.H}"
+            )
 
     @property
     def input_dependent(self) -> bool:
@@ -372,7 +382,7 @@ class ControlNoise(Noise):
             out[0] = init * s / sq
             out[1:] = s / (sq * dt)
             return out
-        sigma_a = s * math.sqrt(3.0) / (math.sqrt(H ** 3) * dt * dt)
+        sigma_a = s * math.sqrt(3.0) / (math.sqrt(H**3) * dt * dt)
         sigma_v1 = s / (sq * (H - 1) * dt)
         out[0] = init * s / sq
         if self.order == 2:
@@ -381,8 +391,10 @@ class ControlNoise(Noise):
         else:  # unicycle: rows (x0, y0), (theta1, v1), (a_t, kappa_t)
             v = self.reference_speed if reference_speed is None else reference_speed
             if v == OBSERVED:
-                raise ValueError("ControlNoise.component_stds: reference_speed='observed' is per scene: "
-                                 "give a reference_speed (m/s) or use stds(scenes)")
+                raise ValueError(
+                    "ControlNoise.component_stds: reference_speed='observed' is per scene: "
+                    "give a reference_speed (m/s) or use stds(scenes)"
+                )
             v = float(_check_speed(v, "reference_speed"))
             out[1, 0] = init * sigma_v1 / v
             out[1, 1] = init * sigma_v1
@@ -406,8 +418,9 @@ class ControlNoise(Noise):
         return (base[None] * scale).to(dtype)
 
     # ------------------------------------------------------------------ integrator matrices
-    def matrices(self, H: int, dt: float, dtype: torch.dtype = torch.float64,
-                 device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
+    def matrices(
+        self, H: int, dt: float, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"
+    ) -> tuple[Tensor, Tensor]:
         """Integrators only: ``(Phi, Phi^-1)`` [H, H] with ``x = Phi u`` per coordinate."""
         if self._integrator is None:
             raise ValueError("ControlNoise.matrices: the unicycle map is nonlinear (no matrix)")
@@ -497,18 +510,22 @@ def observed_reference_speeds(scenes: Scenes, floor: float = DEFAULT_MIN_REFEREN
     return speed.clamp(min=floor)
 
 
-def unicycle_last_position_std(sigma: float, H: int, speed: float,
-                               reference_speed: float = DEFAULT_REFERENCE_SPEED,
-                               noise_initial_state: bool = True) -> tuple[float, float]:
+def unicycle_last_position_std(
+    sigma: float,
+    H: int,
+    speed: float,
+    reference_speed: float = DEFAULT_REFERENCE_SPEED,
+    noise_initial_state: bool = True,
+) -> tuple[float, float]:
     """Linearised (longitudinal, lateral) std in metres of the last observed position under
     ``ControlNoise(sigma, "unicycle", noise_initial_state, reference_speed)`` for a vehicle
     driving straight at ``speed`` m/s (see :class:`ControlNoise`)."""
     w = (H - 2) * (H - 1) * (2 * H - 3) / 6.0
-    ctrl = 3.0 * w / H ** 3
+    ctrl = 3.0 * w / H**3
     init = 1.0 / H if noise_initial_state else 0.0
     r = speed / reference_speed
     longitudinal = sigma * math.sqrt(init + init + ctrl)
-    lateral = sigma * math.sqrt(init + init * r ** 2 + ctrl * r ** 4)
+    lateral = sigma * math.sqrt(init + init * r**2 + ctrl * r**4)
     return longitudinal, lateral
 
 

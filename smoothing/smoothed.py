@@ -237,15 +237,18 @@ class SmoothedPredictor(Predictor):
             base = build(base["name"], **base.get("config", {}))
         if not isinstance(base, Predictor):
             raise ValueError(  # noqa: TRY004 - the project's contract: bad input is a ValueError
-                f"SmoothedPredictor: expected a Predictor as base, got {type(base).__name__}")
+                f"SmoothedPredictor: expected a Predictor as base, got {type(base).__name__}"
+            )
         if isinstance(noise, dict):
             noise = noise_from_config(noise)
         if not isinstance(noise, Noise):
             raise ValueError(  # noqa: TRY004
-                f"SmoothedPredictor: expected a smoothing Noise, got {type(noise).__name__}")
+                f"SmoothedPredictor: expected a smoothing Noise, got {type(noise).__name__}"
+            )
         if aggregate not in AGGREGATES:
             raise ValueError(
-                f"SmoothedPredictor: unknown aggregate {aggregate!r}; expected one of {AGGREGATES}")
+                f"SmoothedPredictor: unknown aggregate {aggregate!r}; expected one of {AGGREGATES}"
+            )
         try:
             trim = float(trim)
         except (TypeError, ValueError):
@@ -263,9 +266,11 @@ class SmoothedPredictor(Predictor):
         self.denoiser = bind_denoiser(denoiser, noise)
 
     def __repr__(self) -> str:
-        return (f"SmoothedPredictor(base={type(self.base).__name__}, noise={self.noise!r}, n={self.n}, "
-                f"aggregate={self.aggregate!r}, trim={self.trim}, chunk_size={self.chunk_size}, "
-                f"workers={self.workers}, denoiser={self.denoiser!r})")
+        return (
+            f"SmoothedPredictor(base={type(self.base).__name__}, noise={self.noise!r}, n={self.n}, "
+            f"aggregate={self.aggregate!r}, trim={self.trim}, chunk_size={self.chunk_size}, "
+            f"workers={self.workers}, denoiser={self.denoiser!r})"
+        )
 
     def chunk_size_for(self, device: torch.device | str, k: int | None = None) -> int:
         """Scenes per base call for scenes on ``device`` and k samples per draw (default
@@ -304,8 +309,13 @@ class SmoothedPredictor(Predictor):
         return noisy_past if self.denoiser is None else self.denoiser(noisy_past, scenes.dt)
 
     # ------------------------------------------------------------------ draws
-    def draws(self, scenes: Scenes, n: int | None = None, k: int | None = None,
-              generator: torch.Generator | None = None) -> Tensor:
+    def draws(
+        self,
+        scenes: Scenes,
+        n: int | None = None,
+        k: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
         """Raw base outputs on n noisy copies of each scene, [B, n, K, T, 2] (K = k).
 
         Draw i of scene b is the base model's K samples on the i-th noisy copy of scene b (its
@@ -320,8 +330,12 @@ class SmoothedPredictor(Predictor):
         bounds = [(start, min(total, start + chunk)) for start in range(0, total, chunk)]
         single = len(bounds) == 1  # the base samples from `generator` itself
         if not single:  # one seeded generator per chunk: the same draws for every `workers`
-            seeds = torch.randint(2**62, (len(bounds),), generator=generator,
-                                  device=generator.device if generator is not None else "cpu").tolist()
+            seeds = torch.randint(
+                2**62,
+                (len(bounds),),
+                generator=generator,
+                device=generator.device if generator is not None else "cpu",
+            ).tolist()
         gen_device = generator.device if generator is not None else scenes.device
 
         def part(i: int) -> Tensor:  # chunk i: its noisy copies through the base model

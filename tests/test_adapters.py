@@ -25,8 +25,16 @@ from trajectories.predictors import (
 from trajectories.training import evaluate, save_checkpoint, train
 
 
-def moving_scenes(B: int = 8, A: int = 3, H: int = 8, T: int = 12, dt: float = 0.1, seed: int = 0,
-                  dtype: torch.dtype = torch.float32, accel: float = 1.0) -> Scenes:
+def moving_scenes(
+    B: int = 8,
+    A: int = 3,
+    H: int = 8,
+    T: int = 12,
+    dt: float = 0.1,
+    seed: int = 0,
+    dtype: torch.dtype = torch.float32,
+    accel: float = 1.0,
+) -> Scenes:
     """Agents on gently curving paths (acceleration scale ``accel``); agent 2 missing in scene 0."""
     g = torch.Generator().manual_seed(seed)
     t = torch.arange(H + T, dtype=torch.float64) * dt
@@ -38,8 +46,15 @@ def moving_scenes(B: int = 8, A: int = 3, H: int = 8, T: int = 12, dt: float = 0
     if A > 2:
         past[0, 2] = float("nan")
         future[0, 2] = float("nan")
-    return Scenes(past=past, future=future, dt=dt, target=1, ego=0, scene_id=torch.arange(B) + 100,
-                  group_id=torch.arange(B) % 4)
+    return Scenes(
+        past=past,
+        future=future,
+        dt=dt,
+        target=1,
+        ego=0,
+        scene_id=torch.arange(B) + 100,
+        group_id=torch.arange(B) % 4,
+    )
 
 
 def user_cv(past: torch.Tensor, dt: float) -> torch.Tensor:
@@ -95,7 +110,9 @@ def test_a_sampling_function_gets_k_and_the_generator():
     c = p.sample(s, 4, generator=torch.Generator().manual_seed(4))
     assert a.shape == (s.B, 4, 12, 2) and torch.equal(a, b) and not torch.equal(a, c)
     with pytest.raises(ValueError, match="must return k=4 samples"):
-        from_callable(lambda past, k, generator: user_cv(past, 0.1)[:, None].expand(-1, 2, -1, -1), 12).sample(s, 4)
+        from_callable(
+            lambda past, k, generator: user_cv(past, 0.1)[:, None].expand(-1, 2, -1, -1), 12
+        ).sample(s, 4)
 
 
 def test_wrong_shapes_and_bad_arguments_are_refused():
@@ -115,7 +132,9 @@ def test_wrong_shapes_and_bad_arguments_are_refused():
 def test_horizon_mismatch_is_refused_by_check_horizon_and_evaluate():
     p = from_callable(user_cv, 12)
     long = moving_scenes(T=18)
-    with pytest.raises(ValueError, match="where-it-is: the model 'callable' predicts 12 future steps but the data has T=18"):
+    with pytest.raises(
+        ValueError, match="where-it-is: the model 'callable' predicts 12 future steps but the data has T=18"
+    ):
         check_horizon(p, long, "where-it-is")
     with pytest.raises(ValueError, match="evaluate: .*predicts 12 future steps.*T=18"):
         evaluate(p, long)
@@ -212,7 +231,7 @@ def test_a_user_predictor_is_smoothed_attacked_and_certified_like_the_builtin():
 
 
 # ------------------------------------------------------------------------------------ MODULE:FACTORY
-USER_MODULE = '''
+USER_MODULE = """
 import torch
 from torch import nn
 
@@ -255,7 +274,7 @@ def gain(horizon, gain=0.5):
 
 
 not_callable = 3
-'''
+"""
 
 
 @pytest.fixture
@@ -280,7 +299,9 @@ def test_load_model_module_factory(user_module):
     cert = percentile_certificate(model, long, PositionNoise(0.1), radii=[0.25], n=100, alpha=0.05, k=1)
     assert cert.lower.shape == (long.B, 1, 18, 2) and torch.isfinite(torch.as_tensor(cert.upper)).all()
     # a fixed-horizon factory on data of another length is refused
-    with pytest.raises(ValueError, match=r"--model .*:make: the model .* predicts 12 future steps but the data has T=18"):
+    with pytest.raises(
+        ValueError, match=r"--model .*:make: the model .* predicts 12 future steps but the data has T=18"
+    ):
         load_model(f"{user_module}:make", scenes=long)
 
 
@@ -312,7 +333,9 @@ def test_factory_weights_round_trip_and_checkpoints_never_import_code(user_modul
     model, _ = load_model(f"{user_module}:gain", scenes=s, config={"gain": 0.8})
     assert float(model.module.gain.detach()) == pytest.approx(0.8)
     d = save_checkpoint(model, tmp_path / "trained", extra={"factory": f"{user_module}:gain"})
-    with pytest.raises(ValueError, match=f"weights of your own model {user_module}:gain; load them with --model"):
+    with pytest.raises(
+        ValueError, match=f"weights of your own model {user_module}:gain; load them with --model"
+    ):
         load_model(str(d))
     again, info = load_model(f"{user_module}:gain", scenes=s, weights=d)
     assert float(again.module.gain.detach()) == pytest.approx(0.8) and info["weights"] == str(d)

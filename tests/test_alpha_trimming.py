@@ -34,10 +34,6 @@ SIGMA = 0.25
 L = 100.0
 
 
-
-
-
-
 class Jump(Predictor):
     """x output: 0 if the noisy last observed x <= thr, else L; y output: 0."""
 
@@ -67,12 +63,19 @@ class NaNFor(Predictor):
 
 
 def test_required_base_probability_solves_the_binomial_equation() -> None:
-    for n, trim, P in ((10, 0.15, 0.9), (20, 0.1, 0.99), (100, 0.1, 0.5), (7, 0.0, 0.95), (1000, 0.29, 0.999)):
+    for n, trim, P in (
+        (10, 0.15, 0.9),
+        (20, 0.1, 0.99),
+        (100, 0.1, 0.5),
+        (7, 0.0, 0.95),
+        (1000, 0.29, 0.999),
+    ):
         k = math.floor(trim * n + 1e-9)
         q = required_base_probability(n, trim, P)
         assert stats.binom.cdf(k, n, 1 - q) == pytest.approx(P, abs=1e-9)
-        root = optimize.brentq(lambda x, k=k, n=n, P=P: stats.binom.cdf(k, n, 1 - x) - P, 1e-12, 1 - 1e-12,
-                               xtol=1e-14)
+        root = optimize.brentq(
+            lambda x, k=k, n=n, P=P: stats.binom.cdf(k, n, 1 - x) - P, 1e-12, 1 - 1e-12, xtol=1e-14
+        )
         assert q == pytest.approx(root, abs=1e-9)
     assert required_base_probability(7, 0.0, 0.95) == pytest.approx(0.95 ** (1 / 7))
     # k = floor(trim n): 0.15 * 10 trims 1 value per tail, so q* is the k = 1 value, not k = 2 (ceil)
@@ -104,8 +107,9 @@ def test_closed_form_constant_velocity() -> None:
     """k_A / n_tr matches the Gaussian box probability; p_A, rho, rho_f match the formulas by hand."""
     n0, n_tr, beta, eps, trim, n_dep, P = 51, 40_000, 0.05, 2.0, 0.1, 20, 0.9
     sc, cv = straight_line_scenes(2), ConstantVelocity()
-    cert = alpha_trimming_certificate(cv, sc, PositionNoise(SIGMA), n0, n_tr, beta, eps, trim, n_dep, P,
-                                      radii=[0.0, 0.1, 5.0], seed=3)
+    cert = alpha_trimming_certificate(
+        cv, sc, PositionNoise(SIGMA), n0, n_tr, beta, eps, trim, n_dep, P, radii=[0.0, 0.1, 5.0], seed=3
+    )
     m = cv.sample(sc, 1)[:, 0].double().numpy()  # [B, 1, 2]
     s = SIGMA * math.sqrt(5.0)  # row norm of CV at t = 1
     c = cert.center
@@ -116,8 +120,12 @@ def test_closed_form_constant_velocity() -> None:
     q_star = stats.beta.ppf(P, n_dep - 2, 3)  # k = floor(0.1 * 20) = 2
     np.testing.assert_allclose(cert.per_scene["p_A"], p_A, rtol=1e-12)
     assert cert.params["q_star"] == pytest.approx(q_star) and cert.params["k_trim"] == 2
-    np.testing.assert_allclose(cert.per_scene["radius"], stats.norm.ppf(p_A) - stats.norm.ppf(q_star), rtol=1e-10)
-    np.testing.assert_allclose(cert.per_scene["radius_base"], stats.norm.ppf(p_A) - stats.norm.ppf(P), rtol=1e-10)
+    np.testing.assert_allclose(
+        cert.per_scene["radius"], stats.norm.ppf(p_A) - stats.norm.ppf(q_star), rtol=1e-10
+    )
+    np.testing.assert_allclose(
+        cert.per_scene["radius_base"], stats.norm.ppf(p_A) - stats.norm.ppf(P), rtol=1e-10
+    )
     rho = cert.per_scene["radius"]
     assert np.all(rho > 0.1) and np.all(rho < 5.0)
     # the query grid: the box A up to the certified radius, an abstention beyond
@@ -220,8 +228,9 @@ def test_too_few_estimation_draws_abstain_with_the_needed_n_and_a_warning() -> N
 
 def test_draws_needed() -> None:
     target = np.array([0.9, 0.99])
-    np.testing.assert_array_equal(draws_needed(np.ones(2), target, 0.05),
-                                  np.ceil(np.log(0.05) / np.log(target)))
+    np.testing.assert_array_equal(
+        draws_needed(np.ones(2), target, 0.05), np.ceil(np.log(0.05) / np.log(target))
+    )
     assert np.isinf(draws_needed(np.array([0.8]), np.array([0.9]), 0.05)).all()
     n = draws_needed(np.array([0.95]), np.array([0.9]), 0.05)[0]
     assert stats.beta.ppf(0.05, math.floor(0.95 * n), n - math.floor(0.95 * n) + 1) >= 0.9

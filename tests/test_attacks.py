@@ -29,8 +29,13 @@ from trajectories.scene import Scenes
 H, T, DT = 12, 12, 0.1
 
 
-def make_scenes(B: int = 60, seed: int = 0, standing: float = 0.3, missing: bool = True,
-                dtype: torch.dtype = torch.float32) -> Scenes:
+def make_scenes(
+    B: int = 60,
+    seed: int = 0,
+    standing: float = 0.3,
+    missing: bool = True,
+    dtype: torch.dtype = torch.float32,
+) -> Scenes:
     """Target 0 drives curved paths (a fraction stands and jitters); agent 1 is a straight driver."""
     g = torch.Generator().manual_seed(seed)
     L = H + T
@@ -117,9 +122,20 @@ def test_every_returned_perturbation_is_feasible(region: str, perturb_future: bo
     """Aggressive settings on many scenes: 100 % satisfy d_max and the control limits."""
     sc = make_scenes(200, seed=1)
     d_max = 0.2
-    atk = ControlActionAttack(LinearPredictor(), d_max, iterations=12, k=4, lr_a=4.0, lr_kappa=0.5,
-                              decay=1.0, delta_a_max=5.0, delta_kappa_max=0.2, region=region,
-                              perturb_future=perturb_future, a_max=3.0)
+    atk = ControlActionAttack(
+        LinearPredictor(),
+        d_max,
+        iterations=12,
+        k=4,
+        lr_a=4.0,
+        lr_kappa=0.5,
+        decay=1.0,
+        delta_a_max=5.0,
+        delta_kappa_max=0.2,
+        region=region,
+        perturb_future=perturb_future,
+        a_max=3.0,
+    )
     res = atk.run(sc)
     assert res.feasibility.ok and res.feasibility.n_final_violations == 0
     assert res.delta.abs().max() > 0.5 * d_max  # the attack did move (and pushed against the bound)
@@ -250,8 +266,14 @@ def test_bad_arguments_raise() -> None:
     for bad in (math.inf, math.nan, -math.inf):  # inf: a flat barrier that reads like a robust model
         with pytest.raises(ValueError, match="d_max a finite number"):
             ControlActionAttack(ConstantVelocity(), bad)
-    for name, value in (("iterations", 2.5), ("eot_draws", 1.5), ("k", 3.0), ("max_retries", 1.2),
-                        ("iterations", True), ("k", 0)):
+    for name, value in (
+        ("iterations", 2.5),
+        ("eot_draws", 1.5),
+        ("k", 3.0),
+        ("max_retries", 1.2),
+        ("iterations", True),
+        ("k", 0),
+    ):
         with pytest.raises(ValueError, match=name):
             ControlActionAttack(ConstantVelocity(), 0.5, **{name: value})
     for name, value in (("steps", 2.5), ("eot_draws", 1.5), ("restarts", 1.0), ("k", 2.2)):
@@ -307,13 +329,17 @@ def test_attack_results_carry_the_whitened_norm() -> None:
     assert res.projected is None  # no denoiser
     assert ControlActionAttack(ConstantVelocity(), 0.3, iterations=2).run(sc).whitened is None
     pg = WhitenedL2PGD(ConstantVelocity(), noise, 0.7, steps=3, k=1).run(sc)
-    assert bool((pg.whitened <= 0.7 + 1e-4).all()) and pg.to_dict()["whitened_norm_max"] <= 0.7 + 1e-4  # float32
+    assert (
+        bool((pg.whitened <= 0.7 + 1e-4).all()) and pg.to_dict()["whitened_norm_max"] <= 0.7 + 1e-4
+    )  # float32
 
 
 def test_realistic_pgd_stays_in_the_ball_and_the_per_step_bound() -> None:
     sc = make_scenes(30, seed=14, standing=0.0)
     noise, rho, d_max = PositionNoise(0.3), 2.0, 0.1
-    res = WhitenedL2PGD(ConstantVelocity(spread=0.1), noise, rho, steps=12, k=4, realistic_d_max=d_max).run(sc)
+    res = WhitenedL2PGD(ConstantVelocity(spread=0.1), noise, rho, steps=12, k=4, realistic_d_max=d_max).run(
+        sc
+    )
     assert res.feasibility.ok and res.feasibility.constraint == "whitened_l2+displacement"
     assert bool((res.delta.norm(dim=-1) <= d_max + 1e-5).all())  # float32 positions of ~20 m
     assert bool((res.delta[:, :2] == 0).all())
@@ -334,7 +360,7 @@ def test_projection_is_exact() -> None:
     p = project_l2_ball(u, rho, mask)
     n = p.flatten(1).norm(dim=1)
     assert bool((n <= rho + 1e-6).all())
-    outside = (torch.where(mask, u, 0).flatten(1).norm(dim=1) > rho)
+    outside = torch.where(mask, u, 0).flatten(1).norm(dim=1) > rho
     assert torch.allclose(n[outside], rho[outside], atol=1e-9)
     assert bool((p[~mask] == 0).all())
     inside = random_in_ball((500, H, 2), rho, mask, generator=g)
@@ -342,8 +368,12 @@ def test_projection_is_exact() -> None:
     assert torch.equal(project_l2_ball(inside, rho, mask), inside)  # inside points are left unchanged
 
 
-NOISES = [PositionNoise(0.3), ControlNoise(0.3, order=1), ControlNoise(0.3, order=2),
-          ControlNoise(0.3, order=1, noise_initial_state=False)]
+NOISES = [
+    PositionNoise(0.3),
+    ControlNoise(0.3, order=1),
+    ControlNoise(0.3, order=2),
+    ControlNoise(0.3, order=1, noise_initial_state=False),
+]
 
 
 @pytest.mark.parametrize("noise", NOISES, ids=repr)
@@ -394,8 +424,15 @@ def test_eot_gradient_is_the_average_of_per_draw_gradients() -> None:
     grads = {}
     for mode in ("per_draw", "aggregate"):
         past = sc.target_past.clone().requires_grad_(True)
-        eot = expected_loss(smoothed, sc.with_target_past(past), loss, k=3, n=n,
-                            generator=torch.Generator().manual_seed(123), mode=mode)
+        eot = expected_loss(
+            smoothed,
+            sc.with_target_past(past),
+            loss,
+            k=3,
+            n=n,
+            generator=torch.Generator().manual_seed(123),
+            mode=mode,
+        )
         (grads[mode],) = torch.autograd.grad(eot.sum(), past)
     # the same draws (same generator seed), differentiated one at a time
     past2 = sc.target_past.clone().requires_grad_(True)
@@ -411,8 +448,10 @@ def test_eot_gradient_is_the_average_of_per_draw_gradients() -> None:
     assert torch.allclose(grads["aggregate"], g_agg, atol=1e-10)
     # for a loss linear in the prediction both modes coincide
     lin = OutputCoordinate(-1, 0, +1)
-    vals = [expected_loss(smoothed, sc, lin, k=3, n=n, generator=torch.Generator().manual_seed(7), mode=m)
-            for m in ("per_draw", "aggregate")]
+    vals = [
+        expected_loss(smoothed, sc, lin, k=3, n=n, generator=torch.Generator().manual_seed(7), mode=m)
+        for m in ("per_draw", "aggregate")
+    ]
     assert torch.allclose(vals[0], vals[1], atol=1e-10)
 
 

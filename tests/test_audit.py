@@ -58,7 +58,9 @@ attack = "pgd"
 min = 0.5
 """
 
-FAILING_GATE = PASSING_GATE + """
+FAILING_GATE = (
+    PASSING_GATE
+    + """
 [[gate]]
 name = "impossible certified ADE"
 metric = "certified_ade_median"
@@ -66,6 +68,7 @@ setting = "pos-0.25"
 radius = 0.25
 max = 0.001
 """
+)
 
 
 def _config(tmp_path: Path, gate: str, name: str = "audit.toml") -> Path:
@@ -79,9 +82,17 @@ def test_gate_passes_and_report_is_complete(tmp_path: Path, capsys: pytest.Captu
     code = main(["audit", "--config", str(_config(tmp_path, PASSING_GATE)), "--out", str(out), "--quiet"])
     assert code == 0
     assert "[PASS] abstention at rho 0.25" in capsys.readouterr().out
-    for name in ("report.html", "summary.json", "certificates.jsonl", "config.toml", "certified_ade_pos-0.25.png",
-                 "certified_accuracy_pos-0.25.png", "ade_vs_dmax.png", "variance_vs_error_pos-0.25.png",
-                 "variance_roc_pos-0.25.png"):
+    for name in (
+        "report.html",
+        "summary.json",
+        "certificates.jsonl",
+        "config.toml",
+        "certified_ade_pos-0.25.png",
+        "certified_accuracy_pos-0.25.png",
+        "ade_vs_dmax.png",
+        "variance_vs_error_pos-0.25.png",
+        "variance_roc_pos-0.25.png",
+    ):
         assert (out / name).exists(), name
     text = (out / "report.html").read_text()
     html5lib.HTMLParser(strict=True).parse(text)
@@ -110,7 +121,7 @@ def test_gate_failure_gives_nonzero_exit(tmp_path: Path, capsys: pytest.CaptureF
 
 
 def test_bad_gate_config_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    bad = PASSING_GATE.replace('radius = 0.25\nmax = 0.5', 'radius = 0.3\nmax = 0.5')
+    bad = PASSING_GATE.replace("radius = 0.25\nmax = 0.5", "radius = 0.3\nmax = 0.5")
     code = main(["audit", "--config", str(_config(tmp_path, bad)), "--out", str(tmp_path / "r"), "--quiet"])
     assert code == 2
     assert "gate[0].radius" in capsys.readouterr().err
@@ -123,8 +134,22 @@ def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path) -> None:
     interrupted = tmp_path / "interrupted"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "trajcert", "audit", "--config", str(config), "--out", str(interrupted), "--quiet"],
-        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "trajcert",
+            "audit",
+            "--config",
+            str(config),
+            "--out",
+            str(interrupted),
+            "--quiet",
+        ],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     chunks = interrupted / "work" / "chunks.jsonl"
     deadline = time.time() + 240
@@ -146,7 +171,10 @@ def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path) -> None:
     fresh = tmp_path / "fresh"
     assert main(["audit", "--config", str(config), "--out", str(fresh), "--quiet"]) == 0
     log = (interrupted / "work" / "chunks.jsonl").read_text().splitlines()
-    assert len(log) == 1 + 3 and log[:1 + n_done] == (fresh / "work" / "chunks.jsonl").read_text().splitlines()[:1 + n_done]
+    assert (
+        len(log) == 1 + 3
+        and log[: 1 + n_done] == (fresh / "work" / "chunks.jsonl").read_text().splitlines()[: 1 + n_done]
+    )
     assert (interrupted / "report.html").read_bytes() == (fresh / "report.html").read_bytes()
     assert (interrupted / "certificates.jsonl").read_bytes() == (fresh / "certificates.jsonl").read_bytes()
 
@@ -157,7 +185,8 @@ def test_default_toml_is_the_schema_default() -> None:
     from trajcert.studies.audit_config import SCHEMA
 
     assert config.validate(SCHEMA, config.read_toml("default", "audit")) == config.validate(
-        SCHEMA, config.defaults(SCHEMA))
+        SCHEMA, config.defaults(SCHEMA)
+    )
     assert load_audit_config() == config.load(SCHEMA, "default", command="audit")
 
 
@@ -176,7 +205,9 @@ PROBES = {
 
 
 @pytest.mark.parametrize("key", list(PROBES))
-def test_bad_values_are_refused_at_config_time(key: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_bad_values_are_refused_at_config_time(
+    key: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(PROBES[key])
     out = tmp_path / "r"
@@ -186,7 +217,9 @@ def test_bad_values_are_refused_at_config_time(key: str, tmp_path: Path, capsys:
     assert not (out / "work").exists()  # refused before any work
 
 
-def _tiny_run(tmp_path: Path, replace: dict[str, str] | None = None, gate: str = PASSING_GATE) -> tuple[int, dict]:
+def _tiny_run(
+    tmp_path: Path, replace: dict[str, str] | None = None, gate: str = PASSING_GATE
+) -> tuple[int, dict]:
     """A 2-scene audit of TINY with some of its lines replaced; (exit code, summary.json)."""
     text = TINY.replace("max_scenes = 6", "max_scenes = 2")
     for old, new in (replace or {}).items():
@@ -210,11 +243,15 @@ def test_alpha_trim_with_the_default_k_runs(tmp_path: Path) -> None:
     assert all(x["params"]["summary"] == "mean" and x["params"]["k"] == 4 for x in lines)
 
 
-def test_an_attack_that_ran_no_iteration_fails_the_gate(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_an_attack_that_ran_no_iteration_fails_the_gate(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     code, summary = _tiny_run(tmp_path / "normal")
     assert code == 0 and not any(g["metric"] == "attacks_ran" for g in summary["gate"])
-    for name, replace in (("iterations", {"iterations = 2": "iterations = 0"}),
-                          ("pgd", {"pgd_steps = 2": "pgd_steps = 0"})):
+    for name, replace in (
+        ("iterations", {"iterations = 2": "iterations = 0"}),
+        ("pgd", {"pgd_steps = 2": "pgd_steps = 0"}),
+    ):
         capsys.readouterr()
         code, summary = _tiny_run(tmp_path / name, replace)
         assert code == 1, name
@@ -231,20 +268,45 @@ def test_gate_rows_are_typed_records_that_read_like_dicts() -> None:
     from certify.jsonio import dumps
     from trajcert.studies.audit_records import AttackRecord, CheckRecord, GateRow
 
-    row = GateRow(name="n", metric="inside_rate", comparison=">=", threshold=0.9, value=_math.nan, passed=False,
-                  description="d")
+    row = GateRow(
+        name="n",
+        metric="inside_rate",
+        comparison=">=",
+        threshold=0.9,
+        value=_math.nan,
+        passed=False,
+        description="d",
+    )
     assert row["passed"] is False and row.threshold == 0.9 and dict(row)["metric"] == "inside_rate"
     assert list(row) == ["name", "metric", "comparison", "threshold", "value", "passed", "description"]
     assert json.loads(dumps(row))["value"] == "nan"
     with pytest.raises(KeyError):
         row["nope"]
-    check = CheckRecord.from_chunks([
-        {"rho_adv": [0.1, "inf"], "radius_index": [0, -1], "covered": [True, False], "inside": [True, False],
-         "empirical_ade": [1.0, 2.0], "certified_ade": [3.0, None]},
-        {"rho_adv": [0.2], "radius_index": [1], "covered": [True], "inside": [False], "empirical_ade": [1.5],
-         "certified_ade": [2.5]}])
+    check = CheckRecord.from_chunks(
+        [
+            {
+                "rho_adv": [0.1, "inf"],
+                "radius_index": [0, -1],
+                "covered": [True, False],
+                "inside": [True, False],
+                "empirical_ade": [1.0, 2.0],
+                "certified_ade": [3.0, None],
+            },
+            {
+                "rho_adv": [0.2],
+                "radius_index": [1],
+                "covered": [True],
+                "inside": [False],
+                "empirical_ade": [1.5],
+                "certified_ade": [2.5],
+            },
+        ]
+    )
     assert check.rho_adv.tolist() == [0.1, _math.inf, 0.2] and _math.isnan(check.certified_ade[1])
     assert check.n_covered == 2 and check.violations == 1 and check.inside_rate() == 0.5
     attack = AttackRecord(kind="transfer", d_max=0.5, ade=check.empirical_ade, u=check.rho_adv, check=check)
     assert attack.key == ("transfer", 0.5) and attack.label == "transfer:0.5"
-    assert AttackRecord(kind="pgd", d_max=None, ade=check.empirical_ade, u=check.rho_adv, check=check).label == "pgd"
+    assert (
+        AttackRecord(kind="pgd", d_max=None, ade=check.empirical_ade, u=check.rho_adv, check=check).label
+        == "pgd"
+    )

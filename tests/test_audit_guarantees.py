@@ -15,19 +15,41 @@ from trajcert.studies.audit_records import AttackRecord, AuditData, CheckRecord,
 from trajectories.scene import Scenes
 
 
-def certificate(B: int, R: int = 2, T: int = 3, half: float = 0.5, centre: np.ndarray | None = None) -> Certificate:
+def certificate(
+    B: int, R: int = 2, T: int = 3, half: float = 0.5, centre: np.ndarray | None = None
+) -> Certificate:
     c = np.zeros((B, T, 2)) if centre is None else centre
     widths = half * (1 + np.arange(R))[None, :, None, None]
-    return Certificate(method="percentile", noise="PositionNoise", sigma=0.25, n=100, alpha=0.05, seed=0,
-                       radii=np.linspace(0, 0.5, R), lower=c[:, None] - widths, upper=c[:, None] + widths,
-                       abstain=np.zeros((B, R), bool), reasons=[[""] * R for _ in range(B)],
-                       n_needed=np.full((B, R), np.nan), center=c, radii_m=np.linspace(0, 0.5, R) * 0.25)
+    return Certificate(
+        method="percentile",
+        noise="PositionNoise",
+        sigma=0.25,
+        n=100,
+        alpha=0.05,
+        seed=0,
+        radii=np.linspace(0, 0.5, R),
+        lower=c[:, None] - widths,
+        upper=c[:, None] + widths,
+        abstain=np.zeros((B, R), bool),
+        reasons=[[""] * R for _ in range(B)],
+        n_needed=np.full((B, R), np.nan),
+        center=c,
+        radii_m=np.linspace(0, 0.5, R) * 0.25,
+    )
 
 
-def check(B: int, empirical: np.ndarray, certified: np.ndarray, covered: np.ndarray | None = None) -> CheckRecord:
+def check(
+    B: int, empirical: np.ndarray, certified: np.ndarray, covered: np.ndarray | None = None
+) -> CheckRecord:
     cov = np.ones(B, bool) if covered is None else covered
-    return CheckRecord(rho_adv=np.full(B, 0.2), radius_index=np.where(cov, 1, -1), covered=cov,
-                       inside=cov.copy(), empirical_ade=empirical, certified_ade=np.where(cov, certified, np.nan))
+    return CheckRecord(
+        rho_adv=np.full(B, 0.2),
+        radius_index=np.where(cov, 1, -1),
+        covered=cov,
+        inside=cov.copy(),
+        empirical_ade=empirical,
+        certified_ade=np.where(cov, certified, np.nan),
+    )
 
 
 def audit_data(none: np.ndarray, transfer: np.ndarray, adaptive: np.ndarray, d: float = 1.0) -> AuditData:
@@ -37,14 +59,31 @@ def audit_data(none: np.ndarray, transfer: np.ndarray, adaptive: np.ndarray, d: 
     cert = certificate(B)
     certified = np.full(B, 4.0)
     attacks = {}
-    for kind, ade, ratio in (("transfer", transfer, 0.2), ("adaptive", adaptive, 0.6), ("pgd", transfer, 0.4)):
+    for kind, ade, ratio in (
+        ("transfer", transfer, 0.2),
+        ("adaptive", adaptive, 0.6),
+        ("pgd", transfer, 0.4),
+    ):
         dd = None if kind == "pgd" else d
-        attacks[(kind, dd)] = AttackRecord(kind=kind, d_max=dd, ade=ade, u=np.ones(B),
-                                           check=check(B, ratio * certified, certified))
-    s = SettingRecord(name="pos-0.25", clean_ade=transfer * 0.9, clean_u=np.ones(B), certificate=cert,
-                      certified_ade=np.full((B, 2), 4.0), attacks=attacks)
-    return AuditData(scene_ids=list(range(B)), base_clean=none * 0.5, base_transfer={d: none}, violations=0,
-                     attacks_not_run=[], settings={"pos-0.25": s})
+        attacks[(kind, dd)] = AttackRecord(
+            kind=kind, d_max=dd, ade=ade, u=np.ones(B), check=check(B, ratio * certified, certified)
+        )
+    s = SettingRecord(
+        name="pos-0.25",
+        clean_ade=transfer * 0.9,
+        clean_u=np.ones(B),
+        certificate=cert,
+        certified_ade=np.full((B, 2), 4.0),
+        attacks=attacks,
+    )
+    return AuditData(
+        scene_ids=list(range(B)),
+        base_clean=none * 0.5,
+        base_transfer={d: none},
+        violations=0,
+        attacks_not_run=[],
+        settings={"pos-0.25": s},
+    )
 
 
 def test_worst_attack_comparison_is_paired_per_scene() -> None:
@@ -104,8 +143,9 @@ def test_collision_summary_against_the_recorded_ego_future(ego_y: float, expecte
 
 def test_conformal_summary_counts_coverage_and_leaves_uncovered_attacks_out() -> None:
     B, T = 8, 3
-    cal = G.ConformalCalibration(alpha=0.1, alpha_c=0.05, tau=1.0, tau_robust=1.0,
-                                 weights=np.arange(1, T + 1) * 0.1, m=20)
+    cal = G.ConformalCalibration(
+        alpha=0.1, alpha_c=0.05, tau=1.0, tau_robust=1.0, weights=np.arange(1, T + 1) * 0.1, m=20
+    )
     future = np.zeros((B, T, 2))
     future[:, :, 0] = 0.05 * np.arange(B)[:, None]  # scene b is 0.05 b m from the centre at every step
     # clean region radii tau w_t = 0.1, 0.2, 0.3: scenes within 0.1 m are covered (b <= 2)

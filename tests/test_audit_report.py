@@ -60,7 +60,9 @@ max = 0.5
 """
 
 
-def _audit(tmp_path: Path, extra: str = "", args: tuple[str, ...] = (), name: str = "report") -> tuple[int, Path]:
+def _audit(
+    tmp_path: Path, extra: str = "", args: tuple[str, ...] = (), name: str = "report"
+) -> tuple[int, Path]:
     cfg = tmp_path / f"{name}.toml"
     cfg.write_text(TINY + extra)
     out = tmp_path / name
@@ -78,8 +80,13 @@ def test_user_gate_entries_add_to_the_default_gate_or_replace_it(tmp_path: Path)
     defaults = gate_entries(load_audit_config())
     assert len(defaults) >= 6
     metrics = {g["metric"] for g in defaults}
-    assert {"certified_ade_ratio", "worst_attack_excess", "robust_coverage_shortfall", "collision_free_rate",
-            "conformal_coverage_shortfall"} <= metrics
+    assert {
+        "certified_ade_ratio",
+        "worst_attack_excess",
+        "robust_coverage_shortfall",
+        "collision_free_rate",
+        "conformal_coverage_shortfall",
+    } <= metrics
     path = tmp_path / "g.toml"
     path.write_text(USER_GATE)
     added = gate_entries(load_audit_config(path))
@@ -108,12 +115,20 @@ def test_default_gate_run_reports_findings_first(default_gate_run: tuple[int, Pa
     assert findings[0].startswith(f"Verdict: {verdict}")
     failed = [g["name"] for g in gate if not g["passed"]]
     assert all(name in findings[0] for name in failed)
-    for start in ("Certified (pos-0.25", "Tightness (pos-0.25", "Smoothing against no smoothing (pos-0.25",
-                  "Certified collision checks (pos-0.25", "Conformal region for the real road user (pos-0.25",
-                  "Robust conformal tube (pos-0.25", "Variance proxy (pos-0.25"):
+    for start in (
+        "Certified (pos-0.25",
+        "Tightness (pos-0.25",
+        "Smoothing against no smoothing (pos-0.25",
+        "Certified collision checks (pos-0.25",
+        "Conformal region for the real road user (pos-0.25",
+        "Robust conformal tube (pos-0.25",
+        "Variance proxy (pos-0.25",
+    ):
         assert any(f.startswith(start) for f in findings), start
 
-    tree = html5lib.HTMLParser(strict=True, namespaceHTMLElements=True).parse((out / "report.html").read_text())
+    tree = html5lib.HTMLParser(strict=True, namespaceHTMLElements=True).parse(
+        (out / "report.html").read_text()
+    )
     sections = [s.get("id") for s in tree.iter(f"{NS}section")]
     assert sections.index("findings") == 0 and sections.index("configuration") == len(sections) - 2
     items = ["".join(li.itertext()) for li in tree.find(f".//{NS}section[@id='findings']").iter(f"{NS}li")]
@@ -135,8 +150,11 @@ def test_findings_state_the_numbers_of_the_tables(default_gate_run: tuple[int, P
     def sentence(start: str) -> str:
         return next(f for f in findings if f.startswith(start))
 
-    row = next(r for r in tables["Smoothing against no smoothing under the worst attack (paired over scenes)"]
-               if r["setting"] == "pos-0.25" and r["d_max (m)"] == 1.0)
+    row = next(
+        r
+        for r in tables["Smoothing against no smoothing under the worst attack (paired over scenes)"]
+        if r["setting"] == "pos-0.25" and r["d_max (m)"] == 1.0
+    )
     s = sentence("Smoothing against no smoothing (pos-0.25")
     for key in ("mean worst ADE smoothed (m)", "mean ADE no smoothing (m)", "s.e. (m)"):
         assert f"{num(row[key])} m" in s, key
@@ -146,17 +164,28 @@ def test_findings_state_the_numbers_of_the_tables(default_gate_run: tuple[int, P
     assert excess["value"] == pytest.approx(row["paired difference (m)"] - 2 * row["s.e. (m)"])
     assert excess["passed"] == (row["paired difference (m)"] - 2 * row["s.e. (m)"] <= 0)
 
-    cert_row = next(r for r in tables["Certified ADE bound over the radius grid"] if r["setting"] == "pos-0.25")
+    cert_row = next(
+        r for r in tables["Certified ADE bound over the radius grid"] if r["setting"] == "pos-0.25"
+    )
     assert f"{num(cert_row['rho=0.25: median bound (m)'])} m" in sentence("Certified (pos-0.25")
-    assert "||delta||_w <= 0.25" in sentence("Certified (pos-0.25") and "0.0625 m" in sentence("Certified (pos-0.25")
+    assert "||delta||_w <= 0.25" in sentence("Certified (pos-0.25") and "0.0625 m" in sentence(
+        "Certified (pos-0.25"
+    )
 
-    tube = next(r for r in tables["Certified tubes and collision checks against the ego's recorded future"]
-                if r["setting"] == "pos-0.25" and r["rho"] == 0.25)
+    tube = next(
+        r
+        for r in tables["Certified tubes and collision checks against the ego's recorded future"]
+        if r["setting"] == "pos-0.25" and r["rho"] == 0.25
+    )
     coll = sentence("Certified collision checks (pos-0.25")
     assert f"{100 * tube['certified collision-free']:.1f}".rstrip("0").rstrip(".") + "%" in coll
     assert gate["collision_free_rate"]["value"] == pytest.approx(tube["certified collision-free"])
 
-    conf = [r for r in tables["Conformal coverage of the true future, clean and under attack"] if r["setting"] == "pos-0.25"]
+    conf = [
+        r
+        for r in tables["Conformal coverage of the true future, clean and under attack"]
+        if r["setting"] == "pos-0.25"
+    ]
     clean = conf[0]
     assert f"{100 * clean['coverage']:.1f}".rstrip("0").rstrip(".") + "%" in sentence("Conformal region")
     shortfall = (clean["stated level"] - clean["coverage"]) / clean["s.e."]
@@ -183,8 +212,13 @@ def test_smoothing_worse_than_none_fails_the_default_gate() -> None:
     rng = np.random.default_rng(3)
     none = rng.uniform(0.1, 0.2, 24)  # the issue's case: 0.12 m without smoothing, 0.72 m and more with it
     data = audit_data(none, none + rng.normal(0.6, 0.05, 24), none + rng.normal(0.8, 0.05, 24))
-    cfg = load_audit_config(overrides={"attack": {"d_max": [1.0]}, "certificate": {"radii": [0.0, 0.5]},
-                                       "smoothing": {"noises": ["pos"], "sigmas": [0.25]}})
+    cfg = load_audit_config(
+        overrides={
+            "attack": {"d_max": [1.0]},
+            "certificate": {"radii": [0.0, 0.5]},
+            "smoothing": {"noises": ["pos"], "sigmas": [0.25]},
+        }
+    )
     rows = {g.metric: g for g in evaluate_gate(data, cfg)}
     row = rows["worst_attack_excess"]
     c = worst_attack_comparison(data, "pos-0.25", 1.0)
@@ -192,8 +226,10 @@ def test_smoothing_worse_than_none_fails_the_default_gate() -> None:
     assert row.comparison == "<=" and row.threshold == 0.0
     assert "smoothing is worse than no smoothing" in _comparison_sentence(c)
     # without derived results the conformal and collision metrics are not measurable: never a pass
-    assert all(not rows[m].passed and math.isnan(rows[m].value)
-               for m in ("collision_free_rate", "conformal_coverage_shortfall", "robust_coverage_shortfall"))
+    assert all(
+        not rows[m].passed and math.isnan(rows[m].value)
+        for m in ("collision_free_rate", "conformal_coverage_shortfall", "robust_coverage_shortfall")
+    )
     # the same scenes with smoothing better than none pass that threshold
     better = audit_data(none + 0.5, none + 0.1, none + 0.2)
     assert {g.metric: g for g in evaluate_gate(better, cfg)}["worst_attack_excess"].passed
@@ -207,9 +243,13 @@ def test_loaded_model_config_is_shown_and_stale_figures_removed(tmp_path: Path) 
     ckpt = save_checkpoint(ConstantVelocity(spread=0.37), tmp_path / "ckpt")
     code, out = _audit(tmp_path, "[gate_options]\nreplace = true\n" + USER_GATE, ("--model", str(ckpt)))
     assert code in (0, 1)
-    tree = html5lib.HTMLParser(strict=True, namespaceHTMLElements=True).parse((out / "report.html").read_text())
+    tree = html5lib.HTMLParser(strict=True, namespaceHTMLElements=True).parse(
+        (out / "report.html").read_text()
+    )
     pres = [pre.text for pre in tree.find(f".//{NS}section[@id='configuration']").iter(f"{NS}pre")]
-    assert "[model]" not in pres[0] and "[certificate]" in pres[0]  # the unused training defaults are not shown
+    assert (
+        "[model]" not in pres[0] and "[certificate]" in pres[0]
+    )  # the unused training defaults are not shown
     assert json.loads(pres[1])["config"]["spread"] == 0.37  # the loaded model's own configuration
 
     # an earlier report of this run wrote a figure this one does not; a user put a file of their own
@@ -220,10 +260,26 @@ def test_loaded_model_config_is_shown_and_stale_figures_removed(tmp_path: Path) 
         run.write_bytes("scene_pos-0.25_999999.png", (out / "ade_vs_dmax.png").read_bytes())
     (out / "my_notes.png").write_bytes(b"not the tool's")
     (out / "notes.txt").write_text("mine")
-    assert main(["audit", "--config", str(tmp_path / "report.toml"), "--out", str(out), "--quiet", "--resume",
-                 "--model", str(ckpt)]) == code
+    assert (
+        main(
+            [
+                "audit",
+                "--config",
+                str(tmp_path / "report.toml"),
+                "--out",
+                str(out),
+                "--quiet",
+                "--resume",
+                "--model",
+                str(ckpt),
+            ]
+        )
+        == code
+    )
     assert not (out / "scene_pos-0.25_999999.png").exists()
-    assert (out / "my_notes.png").read_bytes() == b"not the tool's" and (out / "notes.txt").read_text() == "mine"
+    assert (out / "my_notes.png").read_bytes() == b"not the tool's" and (
+        out / "notes.txt"
+    ).read_text() == "mine"
     assert (out / "ade_vs_dmax.png").exists()
 
 
@@ -231,7 +287,9 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shuti
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no headless Chromium installed (apt-get install -y chromium)")
-def test_report_in_a_real_browser_shows_the_verdict_before_the_configuration(default_gate_run, tmp_path) -> None:
+def test_report_in_a_real_browser_shows_the_verdict_before_the_configuration(
+    default_gate_run, tmp_path
+) -> None:
     """Headless Chromium renders the report: the verdict badge (PASS green / FAIL red) is on the first
     screen, the configuration's grey block is not (a report that opens with its configuration has
     rows of more than 90% grey there)."""
@@ -239,8 +297,16 @@ def test_report_in_a_real_browser_shows_the_verdict_before_the_configuration(def
 
     _, out = default_gate_run
     shot = tmp_path / "first_screen.png"
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--window-size=1200,900",
-           f"--screenshot={shot}", (out / "report.html").as_uri()]
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+        "--window-size=1200,900",
+        f"--screenshot={shot}",
+        (out / "report.html").as_uri(),
+    ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=120)
     img = imread(shot)[..., :3]  # [900, 1200, 3] in [0, 1]
     assert img.shape[:2] == (900, 1200)
@@ -249,9 +315,9 @@ def test_report_in_a_real_browser_shows_the_verdict_before_the_configuration(def
         return float((np.abs(region * 255 - np.asarray(rgb)) <= 3).all(axis=-1).mean())
 
     top = img[:300]
-    badge = max(share((0xd8, 0xf5, 0xd8), top), share((0xfb, 0xda, 0xda), top))  # .pass / .fail backgrounds
+    badge = max(share((0xD8, 0xF5, 0xD8), top), share((0xFB, 0xDA, 0xDA), top))  # .pass / .fail backgrounds
     assert badge > 1e-4, "no verdict badge on the first screen"
-    grey = (np.abs(img * 255 - 0xf5) <= 3).all(axis=-1)  # the configuration's <pre> background
+    grey = (np.abs(img * 255 - 0xF5) <= 3).all(axis=-1)  # the configuration's <pre> background
     assert grey.mean(axis=1).max() < 0.5, "the configuration block is on the first screen"
     text = (img.mean(axis=-1) < 0.5).mean()  # dark pixels: text of the findings
     assert text > 0.01

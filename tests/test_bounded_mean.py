@@ -26,20 +26,20 @@ from trajectories.scene import Scenes
 SIGMA = 0.25
 
 
-
-
 def _row_norms(T: int) -> np.ndarray:
     t = np.arange(1, T + 1)
     return np.sqrt((1 + t) ** 2 + t**2)
 
 
-
-
 def clipped_gaussian_mean(m: np.ndarray, s: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """E clip(N(m, s^2), a, b), by hand."""
     lo, hi = (a - m) / s, (b - m) / s
-    return (a * stats.norm.cdf(lo) + b * stats.norm.sf(hi) + m * (stats.norm.cdf(hi) - stats.norm.cdf(lo))
-            + s * (stats.norm.pdf(lo) - stats.norm.pdf(hi)))
+    return (
+        a * stats.norm.cdf(lo)
+        + b * stats.norm.sf(hi)
+        + m * (stats.norm.cdf(hi) - stats.norm.cdf(lo))
+        + s * (stats.norm.pdf(lo) - stats.norm.pdf(hi))
+    )
 
 
 class Threshold(Predictor):
@@ -82,7 +82,9 @@ def test_closed_form_constant_velocity() -> None:
     """The boxes are the hand formula on the clipped sample mean, which matches E clip(z) in closed form."""
     T, n, alpha, radii = 12, 100_000, 0.05, np.array([0.0, 0.5, 1.0])
     sc, cv = straight_line_scenes(1, T=T), ConstantVelocity()
-    cert = bounded_mean_certificate(cv, sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, summary="sample", seed=4)
+    cert = bounded_mean_certificate(
+        cv, sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, summary="sample", seed=4
+    )
     a, b = default_output_box(sc, T)  # v_max = 20 m/s, no margin
     m = cv.sample(sc, 1)[:, 0].double().numpy()
     s = (SIGMA * _row_norms(T))[None, :, None] * np.ones_like(m)
@@ -109,8 +111,18 @@ def test_coverage_threshold_model_where_the_bound_is_tight(confidence: str) -> N
     last = sc.target_past[0, -1].double().numpy()
     G = np.array([0.3, 0.6])  # P(noisy last coordinate > c_d)
     model = Threshold(tuple(last + SIGMA * stats.norm.ppf(1 - G)))
-    cert = bounded_mean_certificate(model, sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, box=(0.0, 1.0),
-                                    confidence=confidence, summary="sample", seed=9)
+    cert = bounded_mean_certificate(
+        model,
+        sc,
+        PositionNoise(SIGMA),
+        radii,
+        n=n,
+        alpha=alpha,
+        box=(0.0, 1.0),
+        confidence=confidence,
+        summary="sample",
+        seed=9,
+    )
     # the worst perturbation moves the last observed point by rho sigma: Phi^-1(G) +- rho exactly
     lo_true = stats.norm.cdf(stats.norm.ppf(G)[None, :] - radii[:, None])[None, :, None]  # [1, R, 1, 2]
     hi_true = stats.norm.cdf(stats.norm.ppf(G)[None, :] + radii[:, None])[None, :, None]
@@ -129,7 +141,9 @@ def test_coverage_constant_velocity_worst_perturbation_and_pgd() -> None:
     reps, n, alpha, rho, T = 400, 200, 0.2, 0.75, 2
     sc, cv, noise = straight_line_scenes(reps, T=T), ConstantVelocity(), PositionNoise(SIGMA)
     a, b = default_output_box(sc, T, v_max=5.0)  # tight enough to clip now and then
-    cert = bounded_mean_certificate(cv, sc, noise, [rho], n=n, alpha=alpha, box=(a, b), summary="sample", seed=2)
+    cert = bounded_mean_certificate(
+        cv, sc, noise, [rho], n=n, alpha=alpha, box=(a, b), summary="sample", seed=2
+    )
     m = cv.sample(sc, 1)[:, 0].double().numpy()
     s = (SIGMA * _row_norms(T))[None, :, None] * np.ones_like(m)
     lo_true = clipped_gaussian_mean(m - rho * s, s, a, b)  # the analytic worst perturbations
@@ -139,7 +153,9 @@ def test_coverage_constant_velocity_worst_perturbation_and_pgd() -> None:
     outside = np.zeros(reps, dtype=bool)
     for dim in (0, 1):
         for sign in (1.0, -1.0):
-            res = WhitenedL2PGD(cv, noise, rho, steps=20, loss=OutputCoordinate(T - 1, dim, sign), k=1).run(sc)
+            res = WhitenedL2PGD(cv, noise, rho, steps=20, loss=OutputCoordinate(T - 1, dim, sign), k=1).run(
+                sc
+            )
             assert bool((res.whitened_norm(noise) <= rho * (1 + 1e-5)).all())
             m_att = cv.sample(res.scenes, 1)[:, 0].double().numpy()
             g_att = clipped_gaussian_mean(m_att, s, a, b)  # the smoothed clipped mean at x + delta

@@ -50,7 +50,9 @@ def test_clopper_pearson_edges_are_exact() -> None:
             assert clopper_pearson(0, n, alpha, "lower").low == 0.0
             assert clopper_pearson(n, n, alpha, "upper").high == 1.0
             assert clopper_pearson(n, n, alpha, "lower").low == pytest.approx(alpha ** (1 / n), rel=1e-12)
-            assert clopper_pearson(0, n, alpha, "upper").high == pytest.approx(1 - alpha ** (1 / n), rel=1e-12)
+            assert clopper_pearson(0, n, alpha, "upper").high == pytest.approx(
+                1 - alpha ** (1 / n), rel=1e-12
+            )
     # vectorised over k and n (broadcast), scalars give floats
     ci = clopper_pearson(np.array([[0, 1], [2, 3]]), np.array([3, 4]), 0.1, "lower")
     assert ci.low.shape == (2, 2) and isinstance(clopper_pearson(1, 4, 0.1).low, float)
@@ -97,13 +99,17 @@ def test_clopper_pearson_rejects_bad_counts() -> None:
 def test_halfwidth_formulas() -> None:
     assert hoeffding_halfwidth(100, 2.0, 0.05) == pytest.approx(2.0 * math.sqrt(math.log(2 / 0.05) / 200))
     assert hoeffding_halfwidth(100, 2.0, 0.05, two_sided=False) == pytest.approx(
-        2.0 * math.sqrt(math.log(1 / 0.05) / 200))
+        2.0 * math.sqrt(math.log(1 / 0.05) / 200)
+    )
     L = math.log(4 / 0.05)
     assert empirical_bernstein_halfwidth(100, 0.3, 2.0, 0.05) == pytest.approx(
-        math.sqrt(2 * 0.3 * L / 100) + 7 * 2.0 * L / (3 * 99))
+        math.sqrt(2 * 0.3 * L / 100) + 7 * 2.0 * L / (3 * 99)
+    )
     assert dkw_epsilon(100, 0.05) == pytest.approx(math.sqrt(math.log(2 / 0.05) / 200))
-    np.testing.assert_allclose(hoeffding_halfwidth(10, np.array([1.0, 2.0]), 0.1),
-                               [hoeffding_halfwidth(10, 1.0, 0.1), hoeffding_halfwidth(10, 2.0, 0.1)])
+    np.testing.assert_allclose(
+        hoeffding_halfwidth(10, np.array([1.0, 2.0]), 0.1),
+        [hoeffding_halfwidth(10, 1.0, 0.1), hoeffding_halfwidth(10, 2.0, 0.1)],
+    )
     with pytest.raises(ValueError, match="n"):
         empirical_bernstein_halfwidth(1, 0.1, 1.0, 0.05)
     with pytest.raises(ValueError, match="delta"):

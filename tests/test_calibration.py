@@ -57,8 +57,13 @@ def test_speed_limit_ignores_missing_steps_and_refuses_bad_input() -> None:
     with pytest.raises(ValueError, match="do not move"):
         speed_limit_from_data(_straight([0.0, 0.0]))
     assert speed_limit_from_data(_straight([0.0, 0.0]), margin=0.5, step=0.0) == 0.5
-    for kwargs, what in (({"quantile": 0.0}, "quantile"), ({"quantile": 1.5}, "quantile"),
-                         ({"margin": -1.0}, "margin"), ({"step": math.inf}, "step"), ({"margin": math.nan}, "margin")):
+    for kwargs, what in (
+        ({"quantile": 0.0}, "quantile"),
+        ({"quantile": 1.5}, "quantile"),
+        ({"margin": -1.0}, "margin"),
+        ({"step": math.inf}, "step"),
+        ({"margin": math.nan}, "margin"),
+    ):
         with pytest.raises(ValueError, match=what):
             speed_limit_from_data(clean, **kwargs)
 

@@ -21,12 +21,28 @@ def _certificate(seed: int = 0, scene_ids=(10, 11)) -> Certificate:
     lower, upper = center[:, None] - half, center[:, None] + 0.5 * half
     lower[1, 1], upper[1, 1] = -np.inf, np.inf
     return Certificate(
-        method="percentile", noise="PositionNoise", sigma=0.25, n=100, alpha=0.01, seed=seed,
-        radii=np.array([0.5, 1.0]), radii_m=np.array([0.125, 0.25]), lower=lower, upper=upper,
-        abstain=np.array([[False, False], [False, True]]), reasons=[["", ""], ["", "n=100 too small; n >= 400 needed"]],
-        n_needed=np.array([[np.nan, np.nan], [np.nan, 400.0]]), center=center, scene_id=np.array(scene_ids),
-        statement="test statement", params={"p": 0.5, "band": "binomial", "k_upper": [60, 70], "cap": np.inf},
-        per_scene={"radius": np.array([0.3, -np.inf]), "k_A": np.array([5, 7]), "flag": np.array([True, False])},
+        method="percentile",
+        noise="PositionNoise",
+        sigma=0.25,
+        n=100,
+        alpha=0.01,
+        seed=seed,
+        radii=np.array([0.5, 1.0]),
+        radii_m=np.array([0.125, 0.25]),
+        lower=lower,
+        upper=upper,
+        abstain=np.array([[False, False], [False, True]]),
+        reasons=[["", ""], ["", "n=100 too small; n >= 400 needed"]],
+        n_needed=np.array([[np.nan, np.nan], [np.nan, 400.0]]),
+        center=center,
+        scene_id=np.array(scene_ids),
+        statement="test statement",
+        params={"p": 0.5, "band": "binomial", "k_upper": [60, 70], "cap": np.inf},
+        per_scene={
+            "radius": np.array([0.3, -np.inf]),
+            "k_A": np.array([5, 7]),
+            "flag": np.array([True, False]),
+        },
     )
 
 
@@ -36,7 +52,9 @@ def _brute_force_worst_ade(lo: np.ndarray, hi: np.ndarray, y: np.ndarray) -> flo
     for t in range(y.shape[0]):
         if not np.isfinite(y[t]).all():
             continue
-        corners = [np.array([cx, cy]) for cx, cy in itertools.product((lo[t, 0], hi[t, 0]), (lo[t, 1], hi[t, 1]))]
+        corners = [
+            np.array([cx, cy]) for cx, cy in itertools.product((lo[t, 0], hi[t, 0]), (lo[t, 1], hi[t, 1]))
+        ]
         dists.append(max(np.linalg.norm(c - y[t]) for c in corners))
     return float(np.mean(dists)) if dists else float("nan")
 
@@ -49,7 +67,9 @@ def test_certified_ade_and_deviation_match_the_brute_force_maximum() -> None:
     ade = cert.certified_ade(future)
     assert ade.shape == (2, 2)
     for b, r in ((0, 0), (0, 1), (1, 0)):
-        assert ade[b, r] == pytest.approx(_brute_force_worst_ade(cert.lower[b, r], cert.upper[b, r], future[b]))
+        assert ade[b, r] == pytest.approx(
+            _brute_force_worst_ade(cert.lower[b, r], cert.upper[b, r], future[b])
+        )
     assert np.isinf(ade[1, 1])  # abstention: no finite bound
     # the worst ADE of a box is attained, so any point inside has a smaller ADE
     inside = (cert.lower[0, 0] + cert.upper[0, 0]) / 2
@@ -57,7 +77,9 @@ def test_certified_ade_and_deviation_match_the_brute_force_maximum() -> None:
     assert np.linalg.norm(inside - future[0], axis=-1)[obs].mean() <= ade[0, 0]
     dev = cert.certified_deviation()
     for b, r in ((0, 0), (1, 0)):
-        assert dev[b, r] == pytest.approx(_brute_force_worst_ade(cert.lower[b, r], cert.upper[b, r], cert.center[b]))
+        assert dev[b, r] == pytest.approx(
+            _brute_force_worst_ade(cert.lower[b, r], cert.upper[b, r], cert.center[b])
+        )
     np.testing.assert_allclose(cert.certified_deviation(torch.as_tensor(future)), ade)
     future[1] = np.nan
     assert np.isnan(cert.certified_ade(future)[1]).all()
@@ -99,7 +121,13 @@ def test_jsonl_round_trip_with_infinities(tmp_path) -> None:
     for key, value in cert.per_scene.items():
         np.testing.assert_array_equal(back.per_scene[key], value)
     assert (back.method, back.noise, back.sigma, back.n, back.alpha, back.seed) == (
-        cert.method, cert.noise, cert.sigma, cert.n, cert.alpha, cert.seed)
+        cert.method,
+        cert.noise,
+        cert.sigma,
+        cert.n,
+        cert.alpha,
+        cert.seed,
+    )
     # appending scenes of a second run with the same settings, and an open file
     buf = io.StringIO()
     cert.to_jsonl(buf)
@@ -123,8 +151,22 @@ def test_records_with_different_settings_do_not_mix() -> None:
 
 def test_validation() -> None:
     cert = _certificate()
-    kw = {f: getattr(cert, f) for f in ("method", "noise", "sigma", "n", "alpha", "seed", "radii", "abstain",
-                                        "reasons", "n_needed", "center")}
+    kw = {
+        f: getattr(cert, f)
+        for f in (
+            "method",
+            "noise",
+            "sigma",
+            "n",
+            "alpha",
+            "seed",
+            "radii",
+            "abstain",
+            "reasons",
+            "n_needed",
+            "center",
+        )
+    }
     with pytest.raises(ValueError, match="scene 0"):
         Certificate(lower=cert.upper + 1, upper=cert.upper, **kw)
     with pytest.raises(ValueError, match="upper"):

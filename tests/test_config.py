@@ -29,25 +29,33 @@ from trajcert.config import (
     validate,
 )
 
-SCHEMA = Table(fields={
-    "seed": Int(0, lo=0),
-    "name": Str("run"),
-    "data": Table(fields={
-        "kind": Str("synthetic", choices=("synthetic", "lgap")),
-        "count": Int(10, lo=1),
-        "flag": Bool(True),
-        "order": OneOf(2, values=(1, 2, "unicycle")),
-    }),
-    "attack": Table(fields={
-        "radius": Float(0.5, lo=0.0),
-        "sigmas": List([0.25, 0.5], item=Float(lo=0.0, lo_open=True)),
-        "radii": List([0.0, 1.0], item=Float(lo=0.0), increasing=True),
-        "options": FreeTable(),
-        "nested": Table(fields={"depth": Int(1, lo=0)}),
-    }),
-    "gate": TableList(item=Table(fields={"metric": Str(), "max": Float(), "min": Float()}),
-                      default=[{"metric": "a", "max": 1.0}]),
-})
+SCHEMA = Table(
+    fields={
+        "seed": Int(0, lo=0),
+        "name": Str("run"),
+        "data": Table(
+            fields={
+                "kind": Str("synthetic", choices=("synthetic", "lgap")),
+                "count": Int(10, lo=1),
+                "flag": Bool(True),
+                "order": OneOf(2, values=(1, 2, "unicycle")),
+            }
+        ),
+        "attack": Table(
+            fields={
+                "radius": Float(0.5, lo=0.0),
+                "sigmas": List([0.25, 0.5], item=Float(lo=0.0, lo_open=True)),
+                "radii": List([0.0, 1.0], item=Float(lo=0.0), increasing=True),
+                "options": FreeTable(),
+                "nested": Table(fields={"depth": Int(1, lo=0)}),
+            }
+        ),
+        "gate": TableList(
+            item=Table(fields={"metric": Str(), "max": Float(), "min": Float()}),
+            default=[{"metric": "a", "max": 1.0}],
+        ),
+    }
+)
 
 
 def test_defaults_and_merge_key_by_key() -> None:
@@ -56,8 +64,11 @@ def test_defaults_and_merge_key_by_key() -> None:
     assert cfg["attack"]["nested"] == {"depth": 4} and cfg["attack"]["radius"] == 0.5
     assert cfg["gate"] == [{"metric": "a", "max": 1.0}]
     # lists, free tables and arrays of tables replace the default as a whole
-    cfg = load(SCHEMA, {"attack": {"sigmas": [1.0], "options": {"lr": 2}}, "gate": [{"metric": "b", "min": 0}]},
-               command="x")
+    cfg = load(
+        SCHEMA,
+        {"attack": {"sigmas": [1.0], "options": {"lr": 2}}, "gate": [{"metric": "b", "min": 0}]},
+        command="x",
+    )
     assert cfg["attack"]["sigmas"] == [1.0] and cfg["attack"]["options"] == {"lr": 2}
     assert cfg["gate"] == [{"metric": "b", "min": 0.0}]
     # dotted overrides apply last
@@ -69,7 +80,9 @@ def test_defaults_and_merge_key_by_key() -> None:
 
 
 BAD = {
-    "unknown config key 'data.cont'; expected one of ['count', 'flag', 'kind', 'order']": {"data": {"cont": 1}},
+    "unknown config key 'data.cont'; expected one of ['count', 'flag', 'kind', 'order']": {
+        "data": {"cont": 1}
+    },
     "unknown config key 'seeed'": {"seeed": 1},
     "unknown config key 'attack.nested.deep'": {"attack": {"nested": {"deep": 1}}},
     "config key 'data': expected a table": {"data": 3},
@@ -83,14 +96,18 @@ BAD = {
     "config key 'data.order'": {"data": {"order": True}},
     "config key 'attack.radius': expected a finite number >= 0, got inf": {"attack": {"radius": math.inf}},
     "config key 'attack.radius': expected a finite number >= 0, got nan": {"attack": {"radius": math.nan}},
-    "config key 'attack.sigmas[1]': expected a finite number > 0, got inf": {"attack": {"sigmas": [1, math.inf]}},
+    "config key 'attack.sigmas[1]': expected a finite number > 0, got inf": {
+        "attack": {"sigmas": [1, math.inf]}
+    },
     "config key 'attack.sigmas[0]': expected a finite number > 0, got 0": {"attack": {"sigmas": [0]}},
     "config key 'attack.sigmas': expected a list": {"attack": {"sigmas": []}},
     "config key 'attack.sigmas': expected distinct values": {"attack": {"sigmas": [0.5, 0.5]}},
     "config key 'attack.radii': expected strictly increasing values": {"attack": {"radii": [1.0, 0.0]}},
     "config key 'attack.options': expected a table": {"attack": {"options": 3}},
     "config key 'gate': expected an array of 1 or more tables": {"gate": []},
-    "config key 'gate[0].max': expected a finite number, got nan": {"gate": [{"metric": "a", "max": math.nan}]},
+    "config key 'gate[0].max': expected a finite number, got nan": {
+        "gate": [{"metric": "a", "max": math.nan}]
+    },
     "unknown config key 'gate[1].maxx'": {"gate": [{"metric": "a"}, {"maxx": 1}]},
 }
 
@@ -110,8 +127,15 @@ def test_config_error_is_a_value_error_and_merge_does_not_validate() -> None:
 
 
 def test_toml_round_trip(tmp_path: Path) -> None:
-    cfg = load(SCHEMA, {"name": 'quo"te\\s', "attack": {"options": {"a b": 1, "lr": 0.1}},
-                        "gate": [{"metric": "a", "max": 1.0}, {"metric": "b", "min": -2}]}, command="x")
+    cfg = load(
+        SCHEMA,
+        {
+            "name": 'quo"te\\s',
+            "attack": {"options": {"a b": 1, "lr": 0.1}},
+            "gate": [{"metric": "a", "max": 1.0}, {"metric": "b", "min": -2}],
+        },
+        command="x",
+    )
     text = dump_toml(cfg, comment="written by a test")
     assert text.startswith("# written by a test\n")
     path = tmp_path / "c.toml"

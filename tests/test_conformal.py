@@ -153,8 +153,11 @@ def test_robust_tube_covers_inputs_perturbed_within_rho(robust_setup: tuple[Robu
     direction = torch.zeros_like(held.target_past)
     direction[:, -1], direction[:, -2] = u / math.sqrt(2), -u / math.sqrt(2)
     attacked = held.with_target_past(held.target_past + rho * SIGMA * direction)
-    assert torch.allclose(noise.whitened_norm(held, attacked.target_past).double(),
-                          torch.full((held.B,), rho, dtype=torch.float64), atol=1e-4)
+    assert torch.allclose(
+        noise.whitened_norm(held, attacked.target_past).double(),
+        torch.full((held.B,), rho, dtype=torch.float64),
+        atol=1e-4,
+    )
     tube = rc.tube(attacked, [rho])
     cov = tube.covers(held)[:, 0]  # the true future of the clean scene
     assert cov.mean() >= _limit(tube.level, held.B, rc.m)
@@ -184,26 +187,48 @@ def test_robust_tube_under_whitened_pgd(robust_setup: tuple[RobustConformal, Sce
     assert status.shape == (held.B, 1) and set(status.ravel()) <= {"free", "colliding", "undecided"}
 
 
-def test_robust_calibration_scores_are_the_farthest_box_points(robust_setup: tuple[RobustConformal, Scenes]) -> None:
+def test_robust_calibration_scores_are_the_farthest_box_points(
+    robust_setup: tuple[RobustConformal, Scenes],
+) -> None:
     """s^_i = max_t max_{b in B0_t(x_i)} ||y_t - b|| / (t dt), recomputed from the radius-0 certificate."""
     from certify.percentile import percentile_certificate
 
     train, test = default_data("synthetic", seed=0)
     calibration, _ = calibration_split(Scenes.cat([train, test]), by="scene", seed=0, fraction=0.5)
     rc, _ = robust_setup
-    cert0 = percentile_certificate(ConstantVelocity(), calibration, PositionNoise(SIGMA), [0.0], N, ALPHA_C,
-                                   summary="sample", seed=5)
+    cert0 = percentile_certificate(
+        ConstantVelocity(), calibration, PositionNoise(SIGMA), [0.0], N, ALPHA_C, summary="sample", seed=5
+    )
     y = calibration.target_future.double().numpy()
     w = 0.1 * np.arange(1, calibration.T + 1)
-    corners = [np.stack([cert0.lower[:, 0, :, 0] if i else cert0.upper[:, 0, :, 0],
-                         cert0.lower[:, 0, :, 1] if j else cert0.upper[:, 0, :, 1]], -1) for i in (0, 1) for j in (0, 1)]
+    corners = [
+        np.stack(
+            [
+                cert0.lower[:, 0, :, 0] if i else cert0.upper[:, 0, :, 0],
+                cert0.lower[:, 0, :, 1] if j else cert0.upper[:, 0, :, 1],
+            ],
+            -1,
+        )
+        for i in (0, 1)
+        for j in (0, 1)
+    ]
     far = np.max([np.linalg.norm(c - y, axis=-1) for c in corners], axis=0)  # [m, T]
     np.testing.assert_allclose(rc.scores, (far / w).max(axis=1), rtol=1e-12)
     assert rc.tau == conformal_quantile(rc.scores, ALPHA)
     # the convenience function calibrates the same way (the draws depend on the batch, so refit on it)
     part = calibration[:100]
-    tube = robust_tube(ConstantVelocity(), part, calibration[:5], PositionNoise(SIGMA), [0.5],
-                       n=N, alpha=ALPHA, alpha_c=ALPHA_C, summary="sample", seed=5)
+    tube = robust_tube(
+        ConstantVelocity(),
+        part,
+        calibration[:5],
+        PositionNoise(SIGMA),
+        [0.5],
+        n=N,
+        alpha=ALPHA,
+        alpha_c=ALPHA_C,
+        summary="sample",
+        seed=5,
+    )
     same = RobustConformal(PositionNoise(SIGMA), N, ALPHA, ALPHA_C, summary="sample", seed=5)
     assert tube.tau == same.fit(ConstantVelocity(), part).tau and tube.certificate.B == 5
     with pytest.raises(ValueError, match="alpha"):
@@ -221,7 +246,9 @@ def test_lgap_coverage_clean_and_under_pgd(lgap_path) -> None:
     sc = SplitConformal(ALPHA).fit(ConstantVelocity(), calibration)
     assert sc.covers(test, sc.region(test)).mean() >= _limit(1 - ALPHA, test.B, sc.m)
     noise = PositionNoise(0.25)
-    rc = RobustConformal(noise, 200, ALPHA, 0.01, summary="sample", seed=1).fit(ConstantVelocity(), calibration)
+    rc = RobustConformal(noise, 200, ALPHA, 0.01, summary="sample", seed=1).fit(
+        ConstantVelocity(), calibration
+    )
     result = WhitenedL2PGD(ConstantVelocity(), noise, 1.0, steps=20, loss="ade_truth", k=1, seed=2).run(test)
     tube = rc.tube(result.scenes, [1.0])
     assert tube.covers(test)[:, 0].mean() >= _limit(tube.level, test.B, rc.m)

@@ -68,10 +68,12 @@ def test_observed_reference_speed_is_per_scene_and_keeps_the_whitened_norm_exact
     both = Scenes.cat([fast, slow])
     noise = ControlNoise(0.2, "unicycle")
     v = noise.reference_speeds(both)
-    expected = (torch.diff(both.target_past.double(), dim=1).norm(dim=-1).mean(1) / both.dt)
+    expected = torch.diff(both.target_past.double(), dim=1).norm(dim=-1).mean(1) / both.dt
     assert torch.allclose(v, expected) and bool((v[:3] > 25).all() and (v[3:] < 8).all())
     s = noise.stds(both).double()
-    assert torch.allclose(s[:, 2:, 1] * v[:, None] ** 2, s[0, 2:, 0].expand(6, -1))  # std(kappa) = std(a) / v^2
+    assert torch.allclose(
+        s[:, 2:, 1] * v[:, None] ** 2, s[0, 2:, 0].expand(6, -1)
+    )  # std(kappa) = std(a) / v^2
     # the whitened norm of the noise's own draw is ||eps / stds|| per scene, with the per-scene stds
     eps = noise.eps(both, 1, torch.Generator().manual_seed(5))
     x = noise.apply(both, both.target_past.double(), eps.double())
@@ -126,8 +128,9 @@ def test_a_max_from_data_handles_gaps_and_rejects_bad_windows() -> None:
 
 # ---------------------------------------------------------------------- the bounded mean's box
 def _bounded_mean(scenes: Scenes, **kwargs):
-    return bounded_mean_certificate(CV, scenes, PositionNoise(SIGMA), [0.0, 0.5], n=200, alpha=0.05,
-                                    summary="sample", seed=1, **kwargs)
+    return bounded_mean_certificate(
+        CV, scenes, PositionNoise(SIGMA), [0.0, 0.5], n=200, alpha=0.05, summary="sample", seed=1, **kwargs
+    )
 
 
 def test_the_constant_20_m_s_does_not_clip_silently_at_30_m_s(test: Scenes) -> None:
@@ -156,15 +159,27 @@ def test_default_and_data_derived_boxes_do_not_clip_at_highway_speed(train: Scen
 def _alpha_trim(scenes: Scenes, eps_y) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CertificateWarning)
-        cert = alpha_trimming_certificate(CV, scenes, PositionNoise(SIGMA), n0=50, n_tr=400, beta=0.05,
-                                          eps_y=eps_y, trim=0.1, n_deploy=100, P=0.9, seed=2)
+        cert = alpha_trimming_certificate(
+            CV,
+            scenes,
+            PositionNoise(SIGMA),
+            n0=50,
+            n_tr=400,
+            beta=0.05,
+            eps_y=eps_y,
+            trim=0.1,
+            n_deploy=100,
+            P=0.9,
+            seed=2,
+        )
     return cert.per_scene["radius"]
 
 
 def test_calibrated_box_does_not_abstain_on_every_highway_scene(train: Scenes, test: Scenes) -> None:
     assert (_alpha_trim(test, 1.0) <= 0).all()  # the old 1 m default abstains everywhere
-    box = calibrated_box(CV, train[:64], PositionNoise(SIGMA), 0.995, n=200,
-                         generator=torch.Generator().manual_seed(0))
+    box = calibrated_box(
+        CV, train[:64], PositionNoise(SIGMA), 0.995, n=200, generator=torch.Generator().manual_seed(0)
+    )
     assert box.inside >= 1 - CLIP_WARNING_FRACTION and box.eps_y.shape == (test.T,)
     radius = _alpha_trim(test, box.eps_y)
     assert (radius > 0).mean() >= 0.9
@@ -173,8 +188,9 @@ def test_calibrated_box_does_not_abstain_on_every_highway_scene(train: Scenes, t
 
 def test_calibrated_box_warns_when_it_clips(train: Scenes) -> None:
     with pytest.warns(CertificateWarning, match="leave the box"):
-        box = calibrated_box(CV, train[:16], PositionNoise(SIGMA), 0.6, n=100,
-                             generator=torch.Generator().manual_seed(0))
+        box = calibrated_box(
+            CV, train[:16], PositionNoise(SIGMA), 0.6, n=100, generator=torch.Generator().manual_seed(0)
+        )
     assert box.inside < 1 - CLIP_WARNING_FRACTION
 
 
@@ -184,7 +200,9 @@ def test_data_defaults_on_the_highway_clip_nothing_and_report(train: Scenes) -> 
         warnings.simplefilter("error", CertificateWarning)
         d = data_defaults(train)
         full = data_defaults(train, predictor=CV, noise=PositionNoise(SIGMA), seed=3)
-    speeds = torch.diff(torch.cat([train.target_past, train.target_future], 1).double(), dim=1).norm(dim=-1) / 0.1
+    speeds = (
+        torch.diff(torch.cat([train.target_past, train.target_future], 1).double(), dim=1).norm(dim=-1) / 0.1
+    )
     assert d.v_max == math.ceil(float(speeds.max()) - 1e-6) and d.v_max < 40
     assert 0.9 <= d.a_max <= 1.2  # the generator's accelerations are U(-1, 1) m/s^2
     assert d.reference_speed == "observed" and 28 < d.reference_speed_median < 32

@@ -94,12 +94,13 @@ def _fails(lower: np.ndarray, upper: np.ndarray, lo: np.ndarray, hi: np.ndarray)
     return bad.reshape(bad.shape[0], -1).any(axis=1)
 
 
-
-
 def _feed_clean_input(monkeypatch) -> None:
     """The mutation: a broken wrapper that gives the denoiser the clean past, not the noisy one."""
-    monkeypatch.setattr(SmoothedPredictor, "denoise",
-                        lambda self, scenes, noisy_past: self.denoiser(scenes.target_past, scenes.dt))
+    monkeypatch.setattr(
+        SmoothedPredictor,
+        "denoise",
+        lambda self, scenes, noisy_past: self.denoiser(scenes.target_past, scenes.dt),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -125,10 +126,30 @@ LINEAR = {"projection": Projection(1), "kalman": KalmanSmoother("cv", SIGMA, q=1
 
 def _linear_certificate(method: str, scenes: Scenes, denoiser, rho: float, seed: int, noise=NOISE):
     if method == "percentile":
-        return percentile_certificate(CV, scenes, noise, [rho], n=200, alpha=0.2, summary="sample", seed=seed,
-                                      chunk_size=CHUNK, denoiser=denoiser)
-    return bounded_mean_certificate(CV, scenes, noise, [rho], n=200, alpha=0.2, summary="sample", seed=seed,
-                                    chunk_size=CHUNK, denoiser=denoiser)
+        return percentile_certificate(
+            CV,
+            scenes,
+            noise,
+            [rho],
+            n=200,
+            alpha=0.2,
+            summary="sample",
+            seed=seed,
+            chunk_size=CHUNK,
+            denoiser=denoiser,
+        )
+    return bounded_mean_certificate(
+        CV,
+        scenes,
+        noise,
+        [rho],
+        n=200,
+        alpha=0.2,
+        summary="sample",
+        seed=seed,
+        chunk_size=CHUNK,
+        denoiser=denoiser,
+    )
 
 
 @pytest.mark.parametrize("method", ["percentile", "bounded-mean"])
@@ -179,14 +200,39 @@ def _worst_direction(denoiser, rho: float, scenes: Scenes, t: int = T - 1, axis:
 def test_alpha_trimming_with_a_linear_denoiser_inside_rate(name: str) -> None:
     reps, den = 300, LINEAR[name]
     sc = _scenes(reps)
-    cert = alpha_trimming_certificate(CV, sc, NOISE, n0=100, n_tr=400, beta=0.1, eps_y=0.8, trim=0.1, n_deploy=100,
-                                      P=0.9, seed=3, chunk_size=CHUNK, denoiser=den)
+    cert = alpha_trimming_certificate(
+        CV,
+        sc,
+        NOISE,
+        n0=100,
+        n_tr=400,
+        beta=0.1,
+        eps_y=0.8,
+        trim=0.1,
+        n_deploy=100,
+        P=0.9,
+        seed=3,
+        chunk_size=CHUNK,
+        denoiser=den,
+    )
     radius = cert.per_scene["radius"]
     assert np.median(radius) > 0.3 and cert.denoiser == describe_denoiser(den)
     unit = _worst_direction(den, 1.0, sc) / SIGMA  # whitened norm 1
-    attacked = sc.target_past.double() + unit * SIGMA * torch.as_tensor(np.maximum(radius, 0) * (1 - 1e-4))[:, None, None]
-    z = sample_summaries(CV, sc.with_target_past(attacked.float()), NOISE, 100, k=1, summary="sample",
-                         generator=torch.Generator().manual_seed(reestimate_seed(cert)), chunk_size=CHUNK, denoiser=den)
+    attacked = (
+        sc.target_past.double()
+        + unit * SIGMA * torch.as_tensor(np.maximum(radius, 0) * (1 - 1e-4))[:, None, None]
+    )
+    z = sample_summaries(
+        CV,
+        sc.with_target_past(attacked.float()),
+        NOISE,
+        100,
+        k=1,
+        summary="sample",
+        generator=torch.Generator().manual_seed(reestimate_seed(cert)),
+        chunk_size=CHUNK,
+        denoiser=den,
+    )
     check = compare_attack(cert, CV, NOISE, sc, attacked.float(), summaries=z)
     rate, _, _, n_cov = check.inside_rate()
     assert n_cov >= 0.9 * reps
@@ -210,11 +256,31 @@ def _eot_direction(denoiser, scenes: Scenes, draws: int = 2000) -> torch.Tensor:
 
 def _learned_certificate(method: str, denoiser, scenes: Scenes, rho: float):
     if method == "percentile":
-        cert = percentile_certificate(CV, scenes, NOISE, [rho], n=200, alpha=0.2, summary="sample", seed=5,
-                                      chunk_size=CHUNK, denoiser=denoiser)
+        cert = percentile_certificate(
+            CV,
+            scenes,
+            NOISE,
+            [rho],
+            n=200,
+            alpha=0.2,
+            summary="sample",
+            seed=5,
+            chunk_size=CHUNK,
+            denoiser=denoiser,
+        )
     else:
-        cert = bounded_mean_certificate(CV, scenes, NOISE, [rho], n=200, alpha=0.2, summary="sample", seed=5,
-                                        chunk_size=CHUNK, denoiser=denoiser)
+        cert = bounded_mean_certificate(
+            CV,
+            scenes,
+            NOISE,
+            [rho],
+            n=200,
+            alpha=0.2,
+            summary="sample",
+            seed=5,
+            chunk_size=CHUNK,
+            denoiser=denoiser,
+        )
     return cert
 
 
@@ -225,9 +291,17 @@ def _leaves(cert, denoiser, scenes: Scenes, rho: float, n_re: int = 4000) -> np.
     outside = np.zeros(scenes.B, dtype=bool)
     for sign in (1.0, -1.0):
         attacked = (scenes.target_past.double() + sign * rho * (1 - 1e-4) * SIGMA * direction).float()
-        z = sample_summaries(CV, scenes.with_target_past(attacked), NOISE, n_re, k=1, summary="sample",
-                             generator=torch.Generator().manual_seed(100 + int(sign)), chunk_size=CHUNK,
-                             denoiser=denoiser)
+        z = sample_summaries(
+            CV,
+            scenes.with_target_past(attacked),
+            NOISE,
+            n_re,
+            k=1,
+            summary="sample",
+            generator=torch.Generator().manual_seed(100 + int(sign)),
+            chunk_size=CHUNK,
+            denoiser=denoiser,
+        )
         check = compare_attack(cert, CV, NOISE, scenes, attacked, summaries=z)
         assert check.covered.all()
         outside |= ~check.inside
@@ -255,16 +329,39 @@ def test_mutation_learned_denoiser_fed_the_clean_input_fails(learned: LearnedDen
 def test_alpha_trimming_with_the_learned_denoiser_inside_rate(learned: LearnedDenoiser) -> None:
     reps = 300
     sc = _scenes(reps)
-    cert = alpha_trimming_certificate(CV, sc, NOISE, n0=100, n_tr=400, beta=0.1, eps_y=1.0, trim=0.1, n_deploy=100,
-                                      P=0.9, seed=4, chunk_size=CHUNK, denoiser=learned)
+    cert = alpha_trimming_certificate(
+        CV,
+        sc,
+        NOISE,
+        n0=100,
+        n_tr=400,
+        beta=0.1,
+        eps_y=1.0,
+        trim=0.1,
+        n_deploy=100,
+        P=0.9,
+        seed=4,
+        chunk_size=CHUNK,
+        denoiser=learned,
+    )
     radius = cert.per_scene["radius"]
     assert np.median(radius) > 0.2
     direction = _eot_direction(learned, sc)
-    attacked = sc.target_past.double() + direction * SIGMA * torch.as_tensor(
-        np.maximum(radius, 0) * (1 - 1e-4))[:, None, None]
-    z = sample_summaries(CV, sc.with_target_past(attacked.float()), NOISE, 100, k=1, summary="sample",
-                         generator=torch.Generator().manual_seed(reestimate_seed(cert)), chunk_size=CHUNK,
-                         denoiser=learned)
+    attacked = (
+        sc.target_past.double()
+        + direction * SIGMA * torch.as_tensor(np.maximum(radius, 0) * (1 - 1e-4))[:, None, None]
+    )
+    z = sample_summaries(
+        CV,
+        sc.with_target_past(attacked.float()),
+        NOISE,
+        100,
+        k=1,
+        summary="sample",
+        generator=torch.Generator().manual_seed(reestimate_seed(cert)),
+        chunk_size=CHUNK,
+        denoiser=learned,
+    )
     check = compare_attack(cert, CV, NOISE, sc, attacked.float(), summaries=z)
     rate, _, _, n_cov = check.inside_rate()
     expected = check.expected_inside_rate
@@ -280,14 +377,29 @@ def test_the_three_methods_draw_through_one_spec_with_the_denoiser() -> None:
     den = Projection(1)
     spec = DrawSpec(NOISE, 300, 1, "sample", CHUNK, den)
     z = spec.draw(CV, sc, torch.Generator().manual_seed(9)).double()
-    pc = percentile_certificate(CV, sc, NOISE, [0.0], n=300, alpha=0.1, summary="sample", seed=9, chunk_size=CHUNK,
-                                denoiser=den)
+    pc = percentile_certificate(
+        CV, sc, NOISE, [0.0], n=300, alpha=0.1, summary="sample", seed=9, chunk_size=CHUNK, denoiser=den
+    )
     np.testing.assert_allclose(pc.center, torch.kthvalue(z, 150, dim=1).values.numpy())
-    bm = bounded_mean_certificate(CV, sc, NOISE, [0.0], n=300, alpha=0.1, summary="sample", seed=9,
-                                  chunk_size=CHUNK, denoiser=den)
+    bm = bounded_mean_certificate(
+        CV, sc, NOISE, [0.0], n=300, alpha=0.1, summary="sample", seed=9, chunk_size=CHUNK, denoiser=den
+    )
     np.testing.assert_allclose(bm.center, z.mean(dim=1).numpy(), rtol=1e-6)
-    at = alpha_trimming_certificate(CV, sc, NOISE, n0=300, n_tr=50, beta=0.1, eps_y=1.0, trim=0.1, n_deploy=50,
-                                    P=0.9, seed=9, chunk_size=CHUNK, denoiser=den)
+    at = alpha_trimming_certificate(
+        CV,
+        sc,
+        NOISE,
+        n0=300,
+        n_tr=50,
+        beta=0.1,
+        eps_y=1.0,
+        trim=0.1,
+        n_deploy=50,
+        P=0.9,
+        seed=9,
+        chunk_size=CHUNK,
+        denoiser=den,
+    )
     np.testing.assert_allclose(at.center, median(z, dim=1).numpy())  # the selection draws come first
     for cert in (pc, bm, at):
         assert cert.denoiser == {"name": "projection", "degree": 1}
@@ -369,8 +481,9 @@ def test_memory_estimate_refuses_an_n_that_cannot_fit_before_drawing(monkeypatch
     calls = [
         lambda: percentile_certificate(_Exploding(), sc, NOISE, [0.5], n=n, alpha=0.1, k=1),
         lambda: bounded_mean_certificate(_Exploding(), sc, NOISE, [0.5], n=n, alpha=0.1, k=1),
-        lambda: alpha_trimming_certificate(_Exploding(), sc, NOISE, n0=100, n_tr=n, beta=0.1, eps_y=1.0, trim=0.1,
-                                           n_deploy=100, P=0.9),
+        lambda: alpha_trimming_certificate(
+            _Exploding(), sc, NOISE, n0=100, n_tr=n, beta=0.1, eps_y=1.0, trim=0.1, n_deploy=100, P=0.9
+        ),
         lambda: sample_summaries(_Exploding(), sc, NOISE, n),
     ]
     limit_gib = f"{memory_limit() / 2**30:.3g} GiB"
@@ -393,9 +506,15 @@ def test_non_integer_counts_are_refused_not_truncated() -> None:
     cases = [
         ("n", lambda: percentile_certificate(CV, sc, NOISE, [0.5], n=10.5, alpha=0.1, k=1)),
         ("k", lambda: percentile_certificate(CV, sc, NOISE, [0.5], n=10, alpha=0.1, k=2.7)),
-        ("chunk_size", lambda: percentile_certificate(CV, sc, NOISE, [0.5], n=50, alpha=0.1, k=1, chunk_size=2.7)),
+        (
+            "chunk_size",
+            lambda: percentile_certificate(CV, sc, NOISE, [0.5], n=50, alpha=0.1, k=1, chunk_size=2.7),
+        ),
         ("n", lambda: bounded_mean_certificate(CV, sc, NOISE, [0.5], n=10.5, alpha=0.1, k=1)),
-        ("chunk_size", lambda: bounded_mean_certificate(CV, sc, NOISE, [0.5], n=50, alpha=0.1, chunk_size=7.5)),
+        (
+            "chunk_size",
+            lambda: bounded_mean_certificate(CV, sc, NOISE, [0.5], n=50, alpha=0.1, chunk_size=7.5),
+        ),
         ("n0", lambda: alpha_trimming_certificate(CV, sc, NOISE, **{**at, "n0": 10.5})),
         ("n_tr", lambda: alpha_trimming_certificate(CV, sc, NOISE, **{**at, "n_tr": 2.7})),
         ("n_deploy", lambda: alpha_trimming_certificate(CV, sc, NOISE, **{**at, "n_deploy": 50.5})),
@@ -428,8 +547,18 @@ def test_a_noise_that_reads_its_scale_from_the_input_is_refused_by_every_certifi
         with pytest.raises(ValueError, match="reference_speed"):
             fn(ConstantVelocity(), sc, observed, [0.0], n=50, alpha=0.1)
     with pytest.raises(ValueError, match="reference_speed"):
-        alpha_trimming_certificate(ConstantVelocity(), sc, observed, n0=20, n_tr=50, beta=0.1, eps_y=1.0, trim=0.1,
-                                   n_deploy=20, P=0.9)
+        alpha_trimming_certificate(
+            ConstantVelocity(),
+            sc,
+            observed,
+            n0=20,
+            n_tr=50,
+            beta=0.1,
+            eps_y=1.0,
+            trim=0.1,
+            n_deploy=20,
+            P=0.9,
+        )
     fixed = ControlNoise(0.25, "unicycle", reference_speed=2.0)
     assert not fixed.input_dependent
     cert = percentile_certificate(ConstantVelocity(), sc, fixed, [0.0], n=50, alpha=0.1)

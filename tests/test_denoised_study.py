@@ -17,21 +17,44 @@ from trajectories.datasets import default_data
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("ckpt") / "cvae"
-    assert main(["train", "--data", "synthetic", "--model", "cvae", "--epochs", "2", "--out", str(out),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                "synthetic",
+                "--model",
+                "cvae",
+                "--epochs",
+                "2",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     return out
 
 
 def _config(checkpoint: Path) -> dict:
     return {
-        "name": "smoke", "data": {"name": "synthetic", "scenes_per_subject": 2},
+        "name": "smoke",
+        "data": {"name": "synthetic", "scenes_per_subject": 2},
         "model": [{"name": "cvae", "checkpoint": str(checkpoint), "epochs": 1}],
         "certificate": {"n": 100, "radii": [0.0, 0.5, 1.0], "base_k": 4},
-        "setting": [{"model": "cvae", "denoiser": "none"},
-                    {"model": "cvae", "denoiser": "projection:2", "train_sigma": 0.1, "tightness": True}],
+        "setting": [
+            {"model": "cvae", "denoiser": "none"},
+            {"model": "cvae", "denoiser": "projection:2", "train_sigma": 0.1, "tightness": True},
+        ],
         "moving": {"d_max": [0.25], "radii": [0.0, 0.5, 1.0], "iterations": 2, "k": 2, "train_sigma": 0.5},
-        "sweep": {"noises": ["pos"], "sigmas": [0.25, 0.5], "denoisers": ["none", "projection:1"],
-                  "radii": [0.0, 0.5], "n": 100},
+        "sweep": {
+            "noises": ["pos"],
+            "sigmas": [0.25, 0.5],
+            "denoisers": ["none", "projection:1"],
+            "radii": [0.0, 0.5],
+            "n": 100,
+        },
         "tightness": {"radii": [0.5], "steps": 2, "eot_draws": 4, "select_draws": 16, "targets": 1},
     }
 
@@ -60,7 +83,9 @@ def test_config_cross_checks_name_the_key(checkpoint: Path) -> None:
         load_denoised_config(cfg)
 
 
-def test_study_runs_resumes_to_the_same_bytes_and_the_denoiser_tightens(checkpoint: Path, tmp_path: Path) -> None:
+def test_study_runs_resumes_to_the_same_bytes_and_the_denoiser_tightens(
+    checkpoint: Path, tmp_path: Path
+) -> None:
     cfg = load_denoised_config(_config(checkpoint))
     out = tmp_path / "study"
     outcome = run_denoised_study(cfg, out, log=lambda m: None)
@@ -68,7 +93,9 @@ def test_study_runs_resumes_to_the_same_bytes_and_the_denoiser_tightens(checkpoi
     assert [r["denoiser"] for r in rows] == ["none", "projection:2"]
     # the projection removes most of the noise the model sees: a much tighter bound at rho = 1
     assert rows[1]["median_bound"][2] < rows[0]["median_bound"][2]
-    assert all(r["base_ade"] > 0 and r["ratio"] == pytest.approx(r["centre_ade"] / r["base_ade"]) for r in rows)
+    assert all(
+        r["base_ade"] > 0 and r["ratio"] == pytest.approx(r["centre_ade"] / r["base_ade"]) for r in rows
+    )
     assert (out / "models" / "cvae-pos0.1-projection2" / "model.pt").is_file()
     assert len(outcome.results["sweep"]) == 4 and (out / "sweep.png").stat().st_size > 1000
     t = outcome.results["tightness"][0]

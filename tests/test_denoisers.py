@@ -52,8 +52,15 @@ def _scenes(B: int, H: int = 12, T: int = 3, seed: int = 0) -> Scenes:
 
 
 def _linear() -> list:
-    return [Projection(1), Projection(2), Projection(3), KalmanSmoother("cv", SIGMA), KalmanSmoother("ca", SIGMA),
-            SavitzkyGolay(7, 2), SavitzkyGolay(5, 1)]
+    return [
+        Projection(1),
+        Projection(2),
+        Projection(3),
+        KalmanSmoother("cv", SIGMA),
+        KalmanSmoother("ca", SIGMA),
+        SavitzkyGolay(7, 2),
+        SavitzkyGolay(5, 1),
+    ]
 
 
 # ------------------------------------------------------------------ projection
@@ -93,15 +100,22 @@ def test_projection_bad_input() -> None:
 # ------------------------------------------------------------------ Kalman / RTS
 
 
-def _reference_rts(y: np.ndarray, model: str, dt: float, sigma: float, q: float, p0: float = 1e8) -> np.ndarray:
+def _reference_rts(
+    y: np.ndarray, model: str, dt: float, sigma: float, q: float, p0: float = 1e8
+) -> np.ndarray:
     """A straightforward sequential Kalman filter + Rauch-Tung-Striebel pass (near-diffuse prior)."""
     if model == "cv":
         F = np.array([[1, dt], [0, 1]], dtype=float)
         Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
     else:
         F = np.array([[1, dt, dt * dt / 2], [0, 1, dt], [0, 0, 1]], dtype=float)
-        Q = q * np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6], [dt**4 / 8, dt**3 / 3, dt**2 / 2],
-                          [dt**3 / 6, dt**2 / 2, dt]])
+        Q = q * np.array(
+            [
+                [dt**5 / 20, dt**4 / 8, dt**3 / 6],
+                [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+                [dt**3 / 6, dt**2 / 2, dt],
+            ]
+        )
     m, R = F.shape[0], sigma**2
     x, P = np.zeros(m), p0 * np.eye(m)
     xf, Pf, xp, Pp = [], [], [], []
@@ -141,7 +155,10 @@ def test_kalman_reproduces_its_model_and_tends_to_the_projection() -> None:
     H = 12
     t = np.arange(H) * DT
     line, parabola = 2 + 3 * t, 1 - t + 4 * t**2
-    cv, ca = KalmanSmoother("cv", SIGMA).matrix(H, DT).numpy(), KalmanSmoother("ca", SIGMA).matrix(H, DT).numpy()
+    cv, ca = (
+        KalmanSmoother("cv", SIGMA).matrix(H, DT).numpy(),
+        KalmanSmoother("ca", SIGMA).matrix(H, DT).numpy(),
+    )
     np.testing.assert_allclose(cv @ line, line, atol=1e-9)
     np.testing.assert_allclose(ca @ parabola, parabola, atol=1e-9)
     assert np.abs(cv @ parabola - parabola).max() > 1e-3
@@ -170,11 +187,15 @@ def test_kalman_sigma_comes_from_the_noise() -> None:
 # ------------------------------------------------------------------ Savitzky-Golay
 
 
-@pytest.mark.parametrize(("window", "order", "H"), [(7, 2, 12), (5, 1, 8), (5, 3, 12), (11, 2, 11), (3, 0, 6)])
+@pytest.mark.parametrize(
+    ("window", "order", "H"), [(7, 2, 12), (5, 1, 8), (5, 3, 12), (11, 2, 11), (3, 0, 6)]
+)
 def test_savgol_matches_scipy_interp_mode(window: int, order: int, H: int) -> None:
     x = torch.randn(6, H, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(window + H))
     out = SavitzkyGolay(window, order)(x, DT).numpy()
-    np.testing.assert_allclose(out, savgol_filter(x.numpy(), window, order, axis=1, mode="interp"), atol=1e-12)
+    np.testing.assert_allclose(
+        out, savgol_filter(x.numpy(), window, order, axis=1, mode="interp"), atol=1e-12
+    )
 
 
 def test_savgol_bad_input() -> None:
@@ -206,7 +227,7 @@ def test_every_denoiser_is_batched_keeps_dtype_and_device_and_is_differentiable(
         assert out.shape == x.shape and out.dtype == dtype and out.device == x.device
     full = den(x, DT)
     for i in range(x.shape[0]):  # batching: each row only depends on its own past
-        torch.testing.assert_close(den(x[i:i + 1], DT), full[i:i + 1], atol=1e-6, rtol=0)
+        torch.testing.assert_close(den(x[i : i + 1], DT), full[i : i + 1], atol=1e-6, rtol=0)
     xg = x[:2].clone().requires_grad_(True)
     exact = den if den.is_linear else copy.deepcopy(den).double()  # the learned one in float64 for gradcheck
     assert torch.autograd.gradcheck(lambda p: exact(p, DT), (xg,), eps=1e-6, atol=1e-4)
@@ -280,7 +301,9 @@ def test_train_denoiser_stability_loss_goes_through_the_frozen_base() -> None:
     base.train()
     noise = PositionNoise(SIGMA)
     logs: list[dict] = []
-    d = train_denoiser(base, train, noise, loss="stability", epochs=3, lr=1e-3, seed=0, hidden=16, log=logs.append)
+    d = train_denoiser(
+        base, train, noise, loss="stability", epochs=3, lr=1e-3, seed=0, hidden=16, log=logs.append
+    )
     assert [r["epoch"] for r in logs] == [0, 1, 2] and all(r["objective"] == "stability" for r in logs)
     assert all(torch.equal(before[k], v) for k, v in base.state_dict().items())  # the base is untouched
     assert base.training and all(p.requires_grad for p in base.parameters())  # flags restored
@@ -302,8 +325,20 @@ def test_specs_and_descriptions() -> None:
     assert denoiser_from_spec("kalman:ca:0.5", noise).q == 0.5
     s = denoiser_from_spec("savgol:7:2")
     assert isinstance(s, SavitzkyGolay) and (s.window, s.order) == (7, 2)
-    for bad in ("", "projection", "projection:4", "projection:x", "kalman", "kalman:xx", "kalman:cv:q",
-                "savgol:7", "savgol:6:2", "wiener:3", "/no/such/checkpoint", "none:1"):
+    for bad in (
+        "",
+        "projection",
+        "projection:4",
+        "projection:x",
+        "kalman",
+        "kalman:xx",
+        "kalman:cv:q",
+        "savgol:7",
+        "savgol:6:2",
+        "wiener:3",
+        "/no/such/checkpoint",
+        "none:1",
+    ):
         with pytest.raises(ValueError, match="denoiser|Projection|SavitzkyGolay"):
             denoiser_from_spec(bad, noise)
     for den in [None, *_linear(), _learned()]:
@@ -311,8 +346,10 @@ def test_specs_and_descriptions() -> None:
         assert json.loads(json.dumps(desc)) == desc
         back = denoiser_from_config(desc, noise)
         assert describe_denoiser(back) == desc or isinstance(den, LearnedDenoiser)
-    assert describe_denoiser(_learned())["weights_sha256"] != describe_denoiser(LearnedDenoiser(12, DT, 16))[
-        "weights_sha256"]
+    assert (
+        describe_denoiser(_learned())["weights_sha256"]
+        != describe_denoiser(LearnedDenoiser(12, DT, 16))["weights_sha256"]
+    )
 
 
 # ------------------------------------------------------------------ projected norm
@@ -332,19 +369,25 @@ def test_projected_norm_against_the_plain_norm_and_the_rank() -> None:
         torch.testing.assert_close(proj, torch.linalg.vector_norm((P @ delta).flatten(1), dim=1) / SIGMA)
         assert bool((proj < plain).all())
         inside = P @ delta  # in the row space: the norms agree
-        torch.testing.assert_close(projected_whitened_norm(noise, sc, sc.target_past + inside, Projection(degree)),
-                                   noise.whitened_norm(sc, sc.target_past + inside))
+        torch.testing.assert_close(
+            projected_whitened_norm(noise, sc, sc.target_past + inside, Projection(degree)),
+            noise.whitened_norm(sc, sc.target_past + inside),
+        )
         orth = delta - inside  # orthogonal to it: the projected norm is 0
-        assert float(projected_whitened_norm(noise, sc, sc.target_past + orth, Projection(degree)).max()) < 1e-12
+        assert (
+            float(projected_whitened_norm(noise, sc, sc.target_past + orth, Projection(degree)).max()) < 1e-12
+        )
     for full in (KalmanSmoother("cv", SIGMA), KalmanSmoother("ca", SIGMA)):  # full rank
         assert np.trace(row_space_projector(full.matrix(12, DT))) == pytest.approx(12)
         torch.testing.assert_close(projected_whitened_norm(noise, sc, sc.target_past + delta, full), plain)
     sg = SavitzkyGolay(7, 2)  # each end's rows evaluate one window's fit (rank 3): rank 10 of 12
     assert np.trace(row_space_projector(sg.matrix(12, DT))) == pytest.approx(10)
     assert bool((projected_whitened_norm(noise, sc, sc.target_past + delta, sg) < plain).all())
-    for nan in (projected_whitened_norm(noise, sc, sc.target_past + delta, None),
-                projected_whitened_norm(noise, sc, sc.target_past + delta, _learned()),
-                projected_whitened_norm(ControlNoise(SIGMA, order=2), sc, sc.target_past + delta, Projection(1))):
+    for nan in (
+        projected_whitened_norm(noise, sc, sc.target_past + delta, None),
+        projected_whitened_norm(noise, sc, sc.target_past + delta, _learned()),
+        projected_whitened_norm(ControlNoise(SIGMA, order=2), sc, sc.target_past + delta, Projection(1)),
+    ):
         assert nan.shape == (6,) and bool(torch.isnan(nan).all())
 
 
@@ -356,10 +399,22 @@ def test_the_draws_ignore_a_perturbation_outside_the_row_space() -> None:
     P = Projection(1).matrix(12, DT, dtype=torch.float32)
     delta = torch.randn(4, 12, 2, generator=torch.Generator().manual_seed(1)) * 2.0
     kw = {"k": 1, "summary": "sample", "denoiser": Projection(1)}
-    far = sample_summaries(ConstantVelocity(), sc.with_target_past(sc.target_past + delta), PositionNoise(SIGMA),
-                           50, generator=torch.Generator().manual_seed(3), **kw)
-    near = sample_summaries(ConstantVelocity(), sc.with_target_past(sc.target_past + P @ delta),
-                            PositionNoise(SIGMA), 50, generator=torch.Generator().manual_seed(3), **kw)
+    far = sample_summaries(
+        ConstantVelocity(),
+        sc.with_target_past(sc.target_past + delta),
+        PositionNoise(SIGMA),
+        50,
+        generator=torch.Generator().manual_seed(3),
+        **kw,
+    )
+    near = sample_summaries(
+        ConstantVelocity(),
+        sc.with_target_past(sc.target_past + P @ delta),
+        PositionNoise(SIGMA),
+        50,
+        generator=torch.Generator().manual_seed(3),
+        **kw,
+    )
     torch.testing.assert_close(far, near, atol=1e-4, rtol=0)
 
 
@@ -376,8 +431,9 @@ def test_smoothed_predictor_applies_the_denoiser_to_the_noisy_past() -> None:
         torch.testing.assert_close(sm.sample(sc, 1), expected)
     sm = SmoothedPredictor(cv, PositionNoise(SIGMA), n=200, denoiser="projection:1")
     y = sm.draws(sc, generator=torch.Generator().manual_seed(0), k=1)[:, :, 0]  # [B, n, T, 2]
-    plain = SmoothedPredictor(cv, PositionNoise(SIGMA), n=200).draws(sc, generator=torch.Generator().manual_seed(0),
-                                                                     k=1)[:, :, 0]
+    plain = SmoothedPredictor(cv, PositionNoise(SIGMA), n=200).draws(
+        sc, generator=torch.Generator().manual_seed(0), k=1
+    )[:, :, 0]
     assert float(y.std(dim=1).mean()) < 0.5 * float(plain.std(dim=1).mean())  # the denoiser removes noise
     # gradients flow through the denoiser to the past (adaptive attacks)
     past = sc.past.clone().requires_grad_(True)
@@ -404,7 +460,11 @@ def test_denoised_noise_for_noisy_training() -> None:
     torch.testing.assert_close(P @ out.target_past, out.target_past, atol=1e-4, rtol=0)  # a denoised past
     assert float((out.target_past - sc.target_past).abs().max()) > 1e-3  # and a noisy one
     torch.testing.assert_close(out.past[:, 1], sc.past[:, 1])  # other agents untouched
-    assert dn.config() == {"kind": "position", "sigma": SIGMA, "denoiser": {"name": "projection", "degree": 1}}
+    assert dn.config() == {
+        "kind": "position",
+        "sigma": SIGMA,
+        "denoiser": {"name": "projection", "degree": 1},
+    }
     learned = _learned()
     dl = DenoisedNoise(PositionNoise(SIGMA), learned)
     assert not dl(sc, torch.Generator().manual_seed(0)).past.requires_grad  # no gradient into the denoiser

@@ -368,11 +368,20 @@ def test_point_rule_reads_monte_carlo_noise_as_violations() -> None:
     ci = compare_attack(edge, CV, NOISE, scenes, scenes.target_past, rule="ci", ci_alpha=0.05, **kw)
     assert point.violations.mean() > 0.5  # any of the 2T coordinates above its edge
     assert ci.violations.mean() <= 0.05 + 3 * math.sqrt(0.05 * 0.95 / B)
-    assert point.rule == "point" and point.ci_alpha == 0.0 and point.expected_inside_rate == pytest.approx(0.9)
+    assert (
+        point.rule == "point" and point.ci_alpha == 0.0 and point.expected_inside_rate == pytest.approx(0.9)
+    )
 
 
-@pytest.mark.parametrize("method,interval", [("percentile", None), ("bounded-mean", "clt"),
-                                             ("bounded-mean", "hoeffding"), ("bounded-mean", "bernstein")])
+@pytest.mark.parametrize(
+    "method,interval",
+    [
+        ("percentile", None),
+        ("bounded-mean", "clt"),
+        ("bounded-mean", "hoeffding"),
+        ("bounded-mean", "bernstein"),
+    ],
+)
 def test_statistic_interval_covers_the_population_statistic(method: str, interval: str | None) -> None:
     """CV under position noise: the population median and (unclipped) mean are the clean output.
     With ci_alpha = 0.2 the intervals miss it in some coordinate at most 0.2 + 3 s.e. of the time."""
@@ -381,7 +390,9 @@ def test_statistic_interval_covers_the_population_statistic(method: str, interva
     B, ci_alpha = 400, 0.2
     scenes = _scenes(B)
     cert = _certificate(method, scenes, [0.0])
-    z = sample_summaries(CV, scenes, NOISE, 200, k=1, generator=torch.Generator().manual_seed(5), chunk_size=CHUNK)
+    z = sample_summaries(
+        CV, scenes, NOISE, 200, k=1, generator=torch.Generator().manual_seed(5), chunk_size=CHUNK
+    )
     low, high = statistic_interval(cert, z, ci_alpha, **({"mean_interval": interval} if interval else {}))
     truth = CV.sample(scenes, 1)[:, 0].double().numpy()
     miss = ((truth < low) | (truth > high)).reshape(B, -1).any(axis=1)
@@ -414,9 +425,11 @@ def test_tightness_ratio_of_the_worst_attack(method: str) -> None:
     scenes = _scenes(B)
     radii = [0.0, 0.5, 1.0]
     cert = _certificate(method, scenes, radii)
-    attacks = {1: [_worst_attack(scenes, 0.5 * (1 - 1e-4)).float(), scenes.target_past],
-               2: [_worst_attack(scenes, 1.0 - 1e-4).float()],
-               0: [scenes.target_past]}
+    attacks = {
+        1: [_worst_attack(scenes, 0.5 * (1 - 1e-4)).float(), scenes.target_past],
+        2: [_worst_attack(scenes, 1.0 - 1e-4).float()],
+        0: [scenes.target_past],
+    }
     t = tightness(cert, CV, NOISE, scenes, attacks, n_reestimate=2000, chunk_size=CHUNK)
     np.testing.assert_array_equal(t.radius_index, [0, 1, 2])
     assert (t.deviation[:, 0] == 0).all() and (t.ratio[:, 0] == 0).all()
@@ -454,8 +467,18 @@ def test_the_reestimate_goes_through_the_certificates_denoiser() -> None:
     from smoothing import Projection
 
     scenes = _scenes(5)
-    cert = percentile_certificate(CV, scenes, NOISE, [0.0, 0.5], n=400, alpha=0.1, k=1, band="dkw",
-                                  chunk_size=CHUNK, denoiser=Projection(1))
+    cert = percentile_certificate(
+        CV,
+        scenes,
+        NOISE,
+        [0.0, 0.5],
+        n=400,
+        alpha=0.1,
+        k=1,
+        band="dkw",
+        chunk_size=CHUNK,
+        denoiser=Projection(1),
+    )
     assert cert.denoiser is not None
     t = torch.arange(H, dtype=torch.float64)
     q = (t - t.mean()) ** 2
@@ -468,8 +491,12 @@ def test_the_reestimate_goes_through_the_certificates_denoiser() -> None:
     moved = smoothed_statistic(cert, CV, scenes.with_target_past(past.float()), NOISE, 300, **kw)
     np.testing.assert_allclose(moved, clean, atol=1e-5)
     plain = dataclasses.replace(cert, denoiser=None)  # the mutation: the check without the denoiser
-    assert np.abs(smoothed_statistic(plain, CV, scenes.with_target_past(past.float()), NOISE, 300, **kw)
-                  - clean).max() > 0.02
+    assert (
+        np.abs(
+            smoothed_statistic(plain, CV, scenes.with_target_past(past.float()), NOISE, 300, **kw) - clean
+        ).max()
+        > 0.02
+    )
     check = compare_attack(cert, CV, NOISE, scenes, past.float(), n_reestimate=300, chunk_size=CHUNK)
     assert check.covered.all()
     with pytest.raises(ValueError, match="denoiser"):

@@ -92,9 +92,26 @@ def test_smoke_writes_every_cell_and_four_tables(smoke: dict) -> None:
     # the resolved config is written and reads back to the same config
     assert load_config(out / "config.toml") == cfg
     # every row is a typed CellResult; the file format (its columns, in order) is unchanged
-    assert RESULT_FIELDS == ["protocol", "model", "smoothing", "sigma", "applied", "d_max", "ade", "min_ade_6", "fde",
-                             "attack_ade", "max_displacement_mean", "max_displacement_max", "n_violated", "n_reset",
-                             "n_infeasible", "n_scenes", "eval_k", "seconds"]
+    assert RESULT_FIELDS == [
+        "protocol",
+        "model",
+        "smoothing",
+        "sigma",
+        "applied",
+        "d_max",
+        "ade",
+        "min_ade_6",
+        "fde",
+        "attack_ade",
+        "max_displacement_mean",
+        "max_displacement_max",
+        "n_violated",
+        "n_reset",
+        "n_infeasible",
+        "n_scenes",
+        "eval_k",
+        "seconds",
+    ]
     for r in rows:
         assert CellResult.from_row(r).as_row() == r
 
@@ -107,8 +124,11 @@ def test_tables_bold_the_lowest_csv_value_per_column(smoke: dict, protocol: str)
     rows_cfg = settings(cfg)
     assert len(body) == len(rows_cfg)
     columns = [(m, d) for m in cfg["models"]["names"] for d in cfg["grid"]["d_max"]]
-    tex_body = [ln for ln in (out / f"table_{protocol}.tex").read_text().splitlines()
-                if ln.endswith("\\\\") and not ln.startswith((" &", "smoothing"))]
+    tex_body = [
+        ln
+        for ln in (out / f"table_{protocol}.tex").read_text().splitlines()
+        if ln.endswith("\\\\") and not ln.startswith((" &", "smoothing"))
+    ]
     assert len(tex_body) == len(rows_cfg)
     by_key = {experiment._row_key(r): r for r in rows}
     for j, (model, d) in enumerate(columns):
@@ -230,13 +250,29 @@ def test_paper_config_is_the_study_grid() -> None:
 
 
 def test_render_table_marks_ties_and_missing_cells() -> None:
-    cfg = load_config({"models": {"names": ["cv"]}, "grid": {"smoothing": ["none", "pos"], "sigma": [0.5],
-                                                             "applied": ["eval"], "d_max": [0.0, 1.0]}})
+    cfg = load_config(
+        {
+            "models": {"names": ["cv"]},
+            "grid": {"smoothing": ["none", "pos"], "sigma": [0.5], "applied": ["eval"], "d_max": [0.0, 1.0]},
+        }
+    )
     rows = []
-    for s, d, v in [(Setting("none"), 0.0, 1.0), (Setting("pos", 0.5, "eval"), 0.0, 1.0),
-                    (Setting("none"), 1.0, 2.5)]:
-        rows.append({"protocol": "transfer", "model": "cv", "smoothing": s.smoothing, "sigma": s.sigma,
-                     "applied": s.applied or "", "d_max": d, "ade": v})
+    for s, d, v in [
+        (Setting("none"), 0.0, 1.0),
+        (Setting("pos", 0.5, "eval"), 0.0, 1.0),
+        (Setting("none"), 1.0, 2.5),
+    ]:
+        rows.append(
+            {
+                "protocol": "transfer",
+                "model": "cv",
+                "smoothing": s.smoothing,
+                "sigma": s.sigma,
+                "applied": s.applied or "",
+                "d_max": d,
+                "ade": v,
+            }
+        )
     body = _md_cells(render_table(rows, cfg, "transfer", "md"))
     assert body[0][3:] == ["**1.000**", "**2.500**"]
     assert body[1][3:] == ["**1.000**", "–"]
@@ -248,16 +284,20 @@ def test_render_table_marks_ties_and_missing_cells() -> None:
 def _tiny_cv_config(**data: object) -> dict:
     """Constant velocity (nothing to train) on synthetic scenes: a fast check of the protocols."""
     return {
-        "name": "tiny", "data": {"name": "synthetic", "n_synthetic": 48, "max_test_scenes": 4, **data},
+        "name": "tiny",
+        "data": {"name": "synthetic", "n_synthetic": 48, "max_test_scenes": 4, **data},
         "models": {"names": ["cv"], "cv": {"spread": 0.5}},
         "grid": {"smoothing": ["none", "pos"], "sigma": [0.5], "applied": ["eval"], "d_max": [0.0, 0.5]},
-        "smoothing": {"n": 3}, "attack": {"iterations": 2, "k": 3}, "adaptive": {"n": 2, "eot_draws": 5, "k": 2},
+        "smoothing": {"n": 3},
+        "attack": {"iterations": 2, "k": 3},
+        "adaptive": {"n": 2, "eot_draws": 5, "k": 2},
         "eval": {"k": 6},
     }
 
 
-def test_transfer_attacks_the_base_model_and_adaptive_the_smoothed_one(tmp_path: Path,
-                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_transfer_attacks_the_base_model_and_adaptive_the_smoothed_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import attacks
     from smoothing import PositionNoise, SmoothedPredictor
     from trajectories.predictors import ConstantVelocity
@@ -289,8 +329,9 @@ def test_transfer_attacks_the_base_model_and_adaptive_the_smoothed_one(tmp_path:
     assert adaptive["attack_ade"] != transfer["attack_ade"]
 
 
-def test_adaptive_step_scale_multiplies_only_the_adaptive_attacks_steps(tmp_path: Path,
-                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+def test_adaptive_step_scale_multiplies_only_the_adaptive_attacks_steps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import attacks
 
     built = []
@@ -331,11 +372,20 @@ def test_worst_of_attacks_script_takes_the_per_scene_envelope(tmp_path: Path) ->
     cfg["adaptive"]["step_scale"] = 10.0
     run_experiment(cfg, tmp_path / "b", progress=False)
     out = tmp_path / "worst.json"
-    assert worst_of_attacks.main([str(tmp_path / "a"), str(tmp_path / "b"), "--d-max", "0.5", "--json", str(out)]) == 0
+    assert (
+        worst_of_attacks.main(
+            [str(tmp_path / "a"), str(tmp_path / "b"), "--d-max", "0.5", "--json", str(out)]
+        )
+        == 0
+    )
     rows = json.loads(out.read_text())
     assert [r["row"] for r in rows] == ["none", "pos-0.5-eval"]
     none, pos = rows
-    assert none["diff_vs_unsmoothed"] == 0 and set(pos["mean_ade"]) == {"a:transfer", "a:adaptive", "b:adaptive"}
+    assert none["diff_vs_unsmoothed"] == 0 and set(pos["mean_ade"]) == {
+        "a:transfer",
+        "a:adaptive",
+        "b:adaptive",
+    }
     assert pos["worst"] >= max(pos["mean_ade"].values()) - 1e-9
     assert sum(pos["worst_share"].values()) == pytest.approx(1.0)
     assert pos["se"] > 0
@@ -351,8 +401,9 @@ def test_split_none_evaluates_on_the_training_data(tmp_path: Path) -> None:
     train, test = ex.data
     full, _ = default_data("synthetic", seed=0, n_synthetic=48, split="none")
     assert train.B == test.B == full.B == 48
-    grouped = experiment.Experiment(load_config(_tiny_cv_config(max_test_scenes=0)), tmp_path / "g",
-                                    progress=False)
+    grouped = experiment.Experiment(
+        load_config(_tiny_cv_config(max_test_scenes=0)), tmp_path / "g", progress=False
+    )
     g_train, g_test = grouped.data
     assert g_train.B + g_test.B == 48
     assert not set(g_train.group_id.tolist()) & set(g_test.group_id.tolist())

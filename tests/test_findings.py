@@ -26,12 +26,26 @@ def has(text: str, value: float, rel: float = 5e-3) -> bool:
 
 
 def has_pct(text: str, share: float) -> bool:
-    return any(math.isclose(float(x), 100 * share, abs_tol=0.051) for x in re.findall(r"(\d+(?:\.\d+)?)%", text))
+    return any(
+        math.isclose(float(x), 100 * share, abs_tol=0.051) for x in re.findall(r"(\d+(?:\.\d+)?)%", text)
+    )
 
 
 # ----------------------------------------------------------------------------------- formatting
-@pytest.mark.parametrize("x, text", [(3.2614, "3.26"), (0.125, "0.125"), (1.0, "1"), (0.05, "0.05"), (123.4, "123"),
-                                     (0.0, "0"), (9.996, "10"), (-0.6512, "-0.651"), (2.5e-5, "2.5e-05")])
+@pytest.mark.parametrize(
+    "x, text",
+    [
+        (3.2614, "3.26"),
+        (0.125, "0.125"),
+        (1.0, "1"),
+        (0.05, "0.05"),
+        (123.4, "123"),
+        (0.0, "0"),
+        (9.996, "10"),
+        (-0.6512, "-0.651"),
+        (2.5e-5, "2.5e-05"),
+    ],
+)
 def test_num_three_significant_digits(x: float, text: str) -> None:
     assert F.num(x) == text
     assert F.num(x, "m") == f"{text} m"
@@ -78,27 +92,59 @@ def test_auroc_and_coverage_words() -> None:
 
 # ----------------------------------------------------------------------------------- sentences
 def test_certified_finding_states_probability_radius_in_metres_and_bound() -> None:
-    s = F.certified_finding(setting="pos-0.25", method="percentile", alpha=0.05, radius=0.5, radius_m=0.125,
-                            median_bound=3.1617, clean_ade=0.7204, abstain_rate=1 / 24, n_scenes=24)
+    s = F.certified_finding(
+        setting="pos-0.25",
+        method="percentile",
+        alpha=0.05,
+        radius=0.5,
+        radius_m=0.125,
+        median_bound=3.1617,
+        clean_ade=0.7204,
+        abstain_rate=1 / 24,
+        n_scenes=24,
+    )
     assert "pos-0.25" in s and "percentile" in s
     assert has_pct(s, 0.95) and has(s, 0.05)  # probability and alpha
     assert "||delta||_w <= 0.5" in s and "0.125 m" in s  # radius whitened and in metres
     assert "3.16 m" in s and "0.72 m" in s and has(s, 3.1617 / 0.7204)  # bound, clean ADE, their ratio
     assert has_pct(s, 1 / 24) and has(s, 24)
-    ctrl = F.certified_finding(setting="ctrl-0.5", method="percentile", alpha=0.01, radius=0.25, radius_m=None,
-                               median_bound=2.0, clean_ade=1.0, abstain_rate=0.0, n_scenes=10)
+    ctrl = F.certified_finding(
+        setting="ctrl-0.5",
+        method="percentile",
+        alpha=0.01,
+        radius=0.25,
+        radius_m=None,
+        median_bound=2.0,
+        clean_ade=1.0,
+        abstain_rate=0.0,
+        n_scenes=10,
+    )
     assert "no single value in metres" in ctrl and has_pct(ctrl, 0.99) and has(ctrl, 2.0)
 
 
 @pytest.mark.parametrize("ratio, word", [(0.92, "tight"), (0.61, "moderately tight"), (0.231, "loose")])
 def test_tightness_finding(ratio: float, word: str) -> None:
-    s = F.tightness_finding(setting="pos-0.25", attack="pgd", median_ratio=ratio, median_empirical=ratio * 3.0,
-                            median_certified=3.0, n_covered=20, n_scenes=24)
+    s = F.tightness_finding(
+        setting="pos-0.25",
+        attack="pgd",
+        median_ratio=ratio,
+        median_empirical=ratio * 3.0,
+        median_certified=3.0,
+        n_covered=20,
+        n_scenes=24,
+    )
     assert f"the bound is {word}," in s and "pgd" in s
     assert has(s, ratio) and has(s, ratio * 3.0) and has(s, 3.0) and has(s, 1 / ratio)
     assert has(s, 20) and has(s, 24)
-    none = F.tightness_finding(setting="pos-0.25", attack="pgd", median_ratio=math.nan, median_empirical=math.nan,
-                               median_certified=math.nan, n_covered=0, n_scenes=24)
+    none = F.tightness_finding(
+        setting="pos-0.25",
+        attack="pgd",
+        median_ratio=math.nan,
+        median_empirical=math.nan,
+        median_certified=math.nan,
+        n_covered=0,
+        n_scenes=24,
+    )
     assert "not measurable" in none
 
 
@@ -109,9 +155,16 @@ def test_smoothing_vs_none_finding_words_follow_the_paired_difference() -> None:
         smoothed = none + rng.normal(rng.uniform(-0.3, 0.3), 0.2, 30)
         d = smoothed - none
         diff, se = float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
-        s = F.smoothing_vs_none_finding(setting="pos-0.25", d_max=1.0, attacks=["transfer:1", "adaptive:1"],
-                                        mean_smoothed=float(smoothed.mean()), mean_none=float(none.mean()),
-                                        diff=diff, se=se, n_scenes=30)
+        s = F.smoothing_vs_none_finding(
+            setting="pos-0.25",
+            d_max=1.0,
+            attacks=["transfer:1", "adaptive:1"],
+            mean_smoothed=float(smoothed.mean()),
+            mean_none=float(none.mean()),
+            diff=diff,
+            se=se,
+            n_scenes=30,
+        )
         assert has(s, smoothed.mean()) and has(s, none.mean()) and has(s, diff) and has(s, se) and has(s, 30)
         verdict = "worse" if diff - 2 * se > 0 else "better" if diff + 2 * se < 0 else None
         if verdict is None:
@@ -123,59 +176,122 @@ def test_smoothing_vs_none_finding_words_follow_the_paired_difference() -> None:
 
 def test_the_issue_case_smoothing_worse_reads_worse() -> None:
     # clean 0.72 vs 0.12 m and worse at every budget: the finding must say so
-    s = F.smoothing_vs_none_finding(setting="pos-0.25", d_max=1.0, attacks=["transfer:1", "adaptive:1"],
-                                    mean_smoothed=0.95, mean_none=0.30, diff=0.65, se=0.05, n_scenes=24)
+    s = F.smoothing_vs_none_finding(
+        setting="pos-0.25",
+        d_max=1.0,
+        attacks=["transfer:1", "adaptive:1"],
+        mean_smoothed=0.95,
+        mean_none=0.30,
+        diff=0.65,
+        se=0.05,
+        n_scenes=24,
+    )
     assert "smoothing is worse than no smoothing" in s and "+0.65 m" in s and "0.05 m" in s
 
 
 def test_collision_finding() -> None:
-    s = F.collision_finding(setting="pos-0.25", radius=0.5, radius_m=0.125, free_rate=20 / 24,
-                            free_ci=(0.626, 0.953), colliding_rate=1 / 24, n_scenes=24, r_ego=1.0, r_tar=0.9,
-                            alpha=0.05)
+    s = F.collision_finding(
+        setting="pos-0.25",
+        radius=0.5,
+        radius_m=0.125,
+        free_rate=20 / 24,
+        free_ci=(0.626, 0.953),
+        colliding_rate=1 / 24,
+        n_scenes=24,
+        r_ego=1.0,
+        r_tar=0.9,
+        alpha=0.05,
+    )
     assert has_pct(s, 20 / 24) and has_pct(s, 0.626) and has_pct(s, 0.953) and has_pct(s, 1 / 24)
     assert has_pct(s, 1 - 20 / 24 - 1 / 24) and has_pct(s, 0.95)
     assert "1 m" in s and "0.9 m" in s and "0.125 m" in s and "not about the real road user" in s
 
 
 def test_conformal_findings() -> None:
-    s = F.conformal_finding(setting="pos-0.25", alpha=0.1, coverage=0.875, se=0.0675, n_test=24, n_calibration=40,
-                            mean_radius=1.234)
+    s = F.conformal_finding(
+        setting="pos-0.25",
+        alpha=0.1,
+        coverage=0.875,
+        se=0.0675,
+        n_test=24,
+        n_calibration=40,
+        mean_radius=1.234,
+    )
     assert has_pct(s, 0.875) and has_pct(s, 0.9) and has(s, 24) and has(s, 40) and "1.23 m" in s
     assert "within 3 standard errors below" in s
     cov = {"transfer:1": (0.95, 0.04, 20), "adaptive:1": (0.70, 0.05, 20), "pgd": (0.9, 0.06, 24)}
-    r = F.robust_conformal_finding(setting="pos-0.25", alpha=0.1, alpha_c=0.01, coverage=cov, mean_radius=2.5,
-                                   clean_mean_radius=1.2)
+    r = F.robust_conformal_finding(
+        setting="pos-0.25", alpha=0.1, alpha_c=0.01, coverage=cov, mean_radius=2.5, clean_mean_radius=1.2
+    )
     assert has_pct(r, 0.88) and has(r, 0.01) and "2.5 m" in r and "1.2 m" in r
     for label, (c, se, n) in cov.items():
         assert label in r and has_pct(r, c) and has_pct(r, se) and f"{n} scenes" in r
     assert "below the stated level by more than 3 standard errors under adaptive:1" in r  # 0.70 < 0.88 - 0.15
     assert "transfer:1 95% (s.e. 4%, 20 scenes; at or above)" in r
-    ok = F.robust_conformal_finding(setting="pos-0.25", alpha=0.1, alpha_c=0.01, coverage={"pgd": (0.9, 0.06, 24)},
-                                    mean_radius=2.5, clean_mean_radius=1.2)
+    ok = F.robust_conformal_finding(
+        setting="pos-0.25",
+        alpha=0.1,
+        alpha_c=0.01,
+        coverage={"pgd": (0.9, 0.06, 24)},
+        mean_radius=2.5,
+        clean_mean_radius=1.2,
+    )
     assert "no attack pushes the coverage more than 3 standard errors below" in ok
 
 
-@pytest.mark.parametrize("auc, lo, hi, word", [(0.43, 0.27, 0.59, "no better than chance"),
-                                               (0.81, 0.66, 0.93, "better than chance"),
-                                               (0.2, 0.08, 0.35, "worse than chance")])
+@pytest.mark.parametrize(
+    "auc, lo, hi, word",
+    [
+        (0.43, 0.27, 0.59, "no better than chance"),
+        (0.81, 0.66, 0.93, "better than chance"),
+        (0.2, 0.08, 0.35, "worse than chance"),
+    ],
+)
 def test_proxy_finding(auc: float, lo: float, hi: float, word: str) -> None:
-    s = F.proxy_finding(setting="pos-0.25", attack="adaptive:1", auroc=auc, ci_low=lo, ci_high=hi, n_scenes=24,
-                        n_draws=100)
+    s = F.proxy_finding(
+        setting="pos-0.25", attack="adaptive:1", auroc=auc, ci_low=lo, ci_high=hi, n_scenes=24, n_draws=100
+    )
     assert f": {word};" in s and has(s, auc) and has(s, lo) and has(s, hi) and has(s, 24) and has(s, 100)
 
 
 def test_verdict_finding() -> None:
-    assert F.verdict_finding(True, [], 5).startswith("Verdict: PASS") and has(F.verdict_finding(True, [], 5), 5)
+    assert F.verdict_finding(True, [], 5).startswith("Verdict: PASS") and has(
+        F.verdict_finding(True, [], 5), 5
+    )
     s = F.verdict_finding(False, ["a", "b"], 5)
     assert s.startswith("Verdict: FAIL") and "2 of 5" in s and s.endswith("a; b.")
 
 
 # ----------------------------------------------------------------------------------- glossary
 def test_glossary_has_every_term_the_report_uses() -> None:
-    needed = ["rho", "||delta||_w", "whitened norm", "sigma", "d_max", "ADE", "minADE", "certified ADE bound",
-              "covered", "inside rate", "tightness ratio", "ABD / FBD", "collision-free", "conformal coverage",
-              "alpha", "alpha_c", "transfer attack", "adaptive attack", "PGD attack", "certificate-aimed attack",
-              "s.e.", "paired difference", "AUROC", "variance proxy u", "verdict", "gate"]
+    needed = [
+        "rho",
+        "||delta||_w",
+        "whitened norm",
+        "sigma",
+        "d_max",
+        "ADE",
+        "minADE",
+        "certified ADE bound",
+        "covered",
+        "inside rate",
+        "tightness ratio",
+        "ABD / FBD",
+        "collision-free",
+        "conformal coverage",
+        "alpha",
+        "alpha_c",
+        "transfer attack",
+        "adaptive attack",
+        "PGD attack",
+        "certificate-aimed attack",
+        "s.e.",
+        "paired difference",
+        "AUROC",
+        "variance proxy u",
+        "verdict",
+        "gate",
+    ]
     assert not [t for t in needed if t not in GLOSSARY]
     assert all(len(v) > 20 for v in GLOSSARY.values())
     g = glossary(["pos-0.25", "ctrl-0.5"])

@@ -14,8 +14,9 @@ from trajectories.scene import Scenes
 N_DRAWS = 20000  # statistical tests: standard error of a std estimate = std / sqrt(2 (N - 1))
 
 
-def make_scenes(B: int = 3, H: int = 12, T: int = 12, dt: float = 0.1, dtype=torch.float64,
-                seed: int = 0) -> Scenes:
+def make_scenes(
+    B: int = 3, H: int = 12, T: int = 12, dt: float = 0.1, dtype=torch.float64, seed: int = 0
+) -> Scenes:
     """B scenes with agents [ego, tar]; the target moves smoothly with some curvature."""
     g = torch.Generator().manual_seed(seed)
     t = torch.arange(H + T, dtype=dtype) * dt
@@ -63,7 +64,7 @@ def explicit_stds(sigma: float, order: int, H: int, dt: float, initial: bool) ->
         s[1:] = sigma / (math.sqrt(H) * dt)
     else:
         s[1] = sigma / (math.sqrt(H) * (H - 1) * dt) if initial else 0.0
-        s[2:] = sigma * math.sqrt(3) / (math.sqrt(H ** 3) * dt * dt)
+        s[2:] = sigma * math.sqrt(3) / (math.sqrt(H**3) * dt * dt)
     return s
 
 
@@ -112,8 +113,8 @@ def test_control_noise_position_std_matches_exact_map(order, initial, H, dt):
     closed = {  # closed forms of the docstring
         (1, True): 1.0,
         (1, False): math.sqrt((H - 1) / H),
-        (2, True): math.sqrt(3 * (H - 2) * (H - 1) * (2 * H - 3) / 6 / H ** 3 + 2 / H),
-        (2, False): math.sqrt(3 * (H - 2) * (H - 1) * (2 * H - 3) / 6 / H ** 3),
+        (2, True): math.sqrt(3 * (H - 2) * (H - 1) * (2 * H - 3) / 6 / H**3 + 2 / H),
+        (2, False): math.sqrt(3 * (H - 2) * (H - 1) * (2 * H - 3) / 6 / H**3),
     }[(order, initial)]
     assert last == pytest.approx(closed * sigma, rel=1e-12)
     if initial or order == 1:  # the paper's matching: within 15 % of sigma
@@ -232,8 +233,11 @@ def test_zero_noise_only_when_allowed():
 
 
 # ---------------------------------------------------------------------- draws: layout, gradients, seeds
-@pytest.mark.parametrize("noise", [PositionNoise(0.2), ControlNoise(0.2, 1), ControlNoise(0.2, 2),
-                                   ControlNoise(0.2, "unicycle")], ids=repr)
+@pytest.mark.parametrize(
+    "noise",
+    [PositionNoise(0.2), ControlNoise(0.2, 1), ControlNoise(0.2, 2), ControlNoise(0.2, "unicycle")],
+    ids=repr,
+)
 def test_draw_layout_is_scene_major_and_only_target_past_noised(noise):
     scenes = make_scenes(B=3)
     scenes.scene_id = torch.tensor([10, 11, 12])
@@ -250,8 +254,11 @@ def test_draw_layout_is_scene_major_and_only_target_past_noised(noise):
     assert one.B == 3
 
 
-@pytest.mark.parametrize("noise", [PositionNoise(0.2), ControlNoise(0.2, 1), ControlNoise(0.2, 2),
-                                   ControlNoise(0.2, "unicycle")], ids=repr)
+@pytest.mark.parametrize(
+    "noise",
+    [PositionNoise(0.2), ControlNoise(0.2, 1), ControlNoise(0.2, 2), ControlNoise(0.2, "unicycle")],
+    ids=repr,
+)
 def test_draw_is_differentiable_and_seeded(noise):
     scenes = make_scenes(B=2)
     past = scenes.past.clone().requires_grad_(True)
@@ -315,9 +322,16 @@ def test_bad_arguments_raise():
         ControlNoise(0.1, 2).draw(short, 2)
 
 
-@pytest.mark.parametrize("noise", [PositionNoise(0.2), ControlNoise(0.3, 2, noise_initial_state=False),
-                                   ControlNoise(0.1, "unicycle", reference_speed=3.0),
-                                   ControlNoise(0.1, "unicycle", min_reference_speed=2.5)], ids=repr)
+@pytest.mark.parametrize(
+    "noise",
+    [
+        PositionNoise(0.2),
+        ControlNoise(0.3, 2, noise_initial_state=False),
+        ControlNoise(0.1, "unicycle", reference_speed=3.0),
+        ControlNoise(0.1, "unicycle", min_reference_speed=2.5),
+    ],
+    ids=repr,
+)
 def test_config_round_trip(noise):
     again = noise_from_config(noise.config())
     assert type(again) is type(noise) and again.config() == noise.config()

@@ -27,7 +27,9 @@ def figure_problems(nb: nbformat.NotebookNode) -> list[str]:
             continue
         outputs = cell.get("outputs", [])
         has_image = any("image/png" in o.get("data", {}) for o in outputs)
-        texts = [o.get("data", {}).get("text/plain", "") for o in outputs] + [o.get("text", "") for o in outputs]
+        texts = [o.get("data", {}).get("text/plain", "") for o in outputs] + [
+            o.get("text", "") for o in outputs
+        ]
         if any(FIGURE_REPR.search(t if isinstance(t, str) else "".join(t)) for t in texts) and not has_image:
             problems.append(f"cell {i}: a figure shown as its text repr, not as an image")
         if "figure" in cell.get("metadata", {}).get("tags", []) and not has_image:
@@ -42,9 +44,13 @@ def test_notebooks_exist() -> None:
 def test_figure_check_catches_a_figure_shown_as_text() -> None:
     nb = nbformat.v4.new_notebook()
     bad = nbformat.v4.new_code_cell("fig", metadata={"tags": ["figure"]})
-    bad.outputs = [nbformat.v4.new_output("execute_result", data={"text/plain": "<Figure size 640x480 with 1 Axes>"})]
+    bad.outputs = [
+        nbformat.v4.new_output("execute_result", data={"text/plain": "<Figure size 640x480 with 1 Axes>"})
+    ]
     good = nbformat.v4.new_code_cell("fig", metadata={"tags": ["figure"]})
-    good.outputs = [nbformat.v4.new_output("display_data", data={"image/png": "iVBOR", "text/plain": "<Figure>"})]
+    good.outputs = [
+        nbformat.v4.new_output("display_data", data={"image/png": "iVBOR", "text/plain": "<Figure>"})
+    ]
     nb.cells = [bad, good]
     problems = figure_problems(nb)
     assert len(problems) == 2 and all(p.startswith("cell 0") for p in problems)
@@ -52,13 +58,17 @@ def test_figure_check_catches_a_figure_shown_as_text() -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs_and_its_figures_render(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_notebook_runs_and_its_figures_render(
+    path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     nb = nbformat.read(path, as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "stored with outputs"
     assert any("figure" in c.get("metadata", {}).get("tags", []) for c in nb.cells), "no figure cell tagged"
     monkeypatch.setenv("TRAJCERT_NOTEBOOK_SMALL", "1")
     monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "2"))
-    client = NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
+    client = NotebookClient(
+        nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+    )
     client.execute()
     errors = [o for c in nb.cells for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert not errors

@@ -28,13 +28,9 @@ from trajectories.scene import Scenes
 SIGMA = 0.25
 
 
-
-
 def _row_norms(T: int) -> np.ndarray:
     t = np.arange(1, T + 1)
     return np.sqrt((1 + t) ** 2 + t**2)  # [T]
-
-
 
 
 def _fails(lower: np.ndarray, upper: np.ndarray, truth_lo: np.ndarray, truth_hi: np.ndarray) -> np.ndarray:
@@ -148,8 +144,9 @@ def test_half_width_equals_row_norm_times_sigma_rho_for_large_n() -> None:
     """||W_j|| sigma rho within Monte Carlo error (plus the known finite-n order-statistic offset)."""
     T, n, alpha, radii = 12, 200_000, 0.1, np.array([0.5, 1.0])
     sc = straight_line_scenes(1, T=T)
-    cert = percentile_certificate(ConstantVelocity(), sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha,
-                                  summary="sample", seed=3)
+    cert = percentile_certificate(
+        ConstantVelocity(), sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, summary="sample", seed=3
+    )
     scale = (SIGMA * _row_norms(T))[:, None]  # [T, 1]: std of z_j
     mean = ConstantVelocity().sample(sc, 1)[0, 0].double().numpy()  # [T, 2]
     k_l, k_u = np.asarray(cert.params["k_lower"]), np.asarray(cert.params["k_upper"])
@@ -172,8 +169,9 @@ def test_half_width_equals_row_norm_times_sigma_rho_for_large_n() -> None:
 def test_coverage_position_noise(band: str) -> None:
     reps, n, alpha, radii = 600, 200, 0.2, np.array([0.25, 0.75])
     sc, cv = straight_line_scenes(reps), ConstantVelocity()
-    cert = percentile_certificate(cv, sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, band=band,
-                                  summary="sample", seed=11)
+    cert = percentile_certificate(
+        cv, sc, PositionNoise(SIGMA), radii, n=n, alpha=alpha, band=band, summary="sample", seed=11
+    )
     m = cv.sample(sc, 1)[:, 0].double().numpy()[:, None]  # [B, 1, T, 2]
     shift = (radii[:, None, None] * SIGMA * _row_norms(1)[None, :, None])[None]  # [1, R, T, 1]
     fails = _fails(cert.lower, cert.upper, m - shift, m + shift)
@@ -193,8 +191,11 @@ def _redraw(sc: Scenes, n: int, seed: int) -> np.ndarray:
     from certify.certificate import sample_summaries
 
     g = torch.Generator().manual_seed(seed)
-    return sample_summaries(ConstantVelocity(), sc, PositionNoise(SIGMA), n, k=1, summary="sample",
-                            generator=g).double().numpy()
+    return (
+        sample_summaries(ConstantVelocity(), sc, PositionNoise(SIGMA), n, k=1, summary="sample", generator=g)
+        .double()
+        .numpy()
+    )
 
 
 def test_coverage_with_base_sampling_and_p_other_than_median() -> None:

@@ -166,7 +166,9 @@ def test_cvae_samples_are_iid_draws_from_the_prior(zoo):
         enc = model.encode(s)
         probs = torch.softmax(model.prior(enc["c"]), dim=-1)  # [B, Z]
         z = torch.arange(model.latents).expand(s.B, -1)
-        per_latent = enc["frame"].positions_to_world(model.decode(enc["c"], z, enc["theta0"], enc["v0"], s.dt))
+        per_latent = enc["frame"].positions_to_world(
+            model.decode(enc["c"], z, enc["theta0"], enc["v0"], s.dt)
+        )
     # every sample is one latent's decoding; identify which one
     dist = (out[:, :, None] - per_latent[:, None]).flatten(3).norm(dim=-1)  # [B, k, Z]
     best = dist.min(dim=-1)

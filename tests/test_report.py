@@ -222,8 +222,11 @@ def test_verdict_and_findings_come_first_configuration_last(rendered):
     order = [el.get("id") for el in tree.iter(f"{NS}section")]
     assert order == list(SECTIONS)
     body = tree.find(f".//{NS}body")
-    seen = [el for el in body.iter() if el.get("id") in ("findings", "configuration")
-            or "verdict" in (el.get("class") or "")]
+    seen = [
+        el
+        for el in body.iter()
+        if el.get("id") in ("findings", "configuration") or "verdict" in (el.get("class") or "")
+    ]
     assert [el.get("id") or "verdict" for el in seen] == ["findings", "verdict", "configuration"]
     items = ["".join(li.itertext()) for li in tree.find(f".//{NS}section[@id='findings']").iter(f"{NS}li")]
     assert items == ["Smoothing is worse than no smoothing <here>.", "The proxy is no better than chance."]

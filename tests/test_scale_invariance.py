@@ -27,8 +27,11 @@ CITY = (1.4e3, -9.0e2)
 REL = 1e-4
 SIGMA = 0.25
 CV = ConstantVelocity()
-NOISES = {"position": PositionNoise(SIGMA), "control-2": ControlNoise(SIGMA, 2),
-          "unicycle": ControlNoise(SIGMA, "unicycle")}
+NOISES = {
+    "position": PositionNoise(SIGMA),
+    "control-2": ControlNoise(SIGMA, 2),
+    "unicycle": ControlNoise(SIGMA, "unicycle"),
+}
 
 
 def _delta(scenes: Scenes) -> torch.Tensor:
@@ -36,7 +39,7 @@ def _delta(scenes: Scenes) -> torch.Tensor:
     points unmoved: a 5 cm lateral drift and a 2 cm longitudinal one."""
     H = scenes.H
     ramp = torch.clamp(torch.arange(H, dtype=torch.float64) - 1, min=0) / (H - 2)
-    return torch.stack([0.02 * ramp, 0.05 * ramp ** 2], -1).expand(scenes.B, -1, -1)
+    return torch.stack([0.02 * ramp, 0.05 * ramp**2], -1).expand(scenes.B, -1, -1)
 
 
 def _measure(scenes: Scenes) -> dict[str, np.ndarray]:
@@ -48,12 +51,15 @@ def _measure(scenes: Scenes) -> dict[str, np.ndarray]:
     # one reads its scale from the input and is refused by every certificate)
     fixed_unicycle = ControlNoise(SIGMA, "unicycle", reference_speed=10.0)
     for name, noise in (("position", NOISES["position"]), ("unicycle", fixed_unicycle)):
-        pc = percentile_certificate(CV, scenes, noise, [0.0, 0.5], n=300, alpha=0.05, summary="sample", seed=1)
+        pc = percentile_certificate(
+            CV, scenes, noise, [0.0, 0.5], n=300, alpha=0.05, summary="sample", seed=1
+        )
         out[f"percentile-{name}"] = pc.certified_ade(scenes.target_future)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # clipping warnings are compared through the bounds
-            bm = bounded_mean_certificate(CV, scenes, noise, [0.0, 0.5], n=300, alpha=0.05, summary="sample",
-                                          seed=1, v_max=45.0)
+            bm = bounded_mean_certificate(
+                CV, scenes, noise, [0.0, 0.5], n=300, alpha=0.05, summary="sample", seed=1, v_max=45.0
+            )
         out[f"bounded-mean-{name}"] = bm.certified_ade(scenes.target_future)
     perturbed = scenes.target_past.double() + _delta(scenes)
     for name, noise in NOISES.items():
@@ -84,8 +90,13 @@ def test_translation_to_utm_changes_nothing_through_load_tracks() -> None:
 # ---------------------------------------------------------------------- raw world coordinates in Scenes
 def _translated(scenes: Scenes, origin: tuple[float, float], dtype: torch.dtype) -> Scenes:
     o = torch.tensor(origin, dtype=torch.float64)
-    return Scenes(past=(scenes.past.double() + o).to(dtype), future=(scenes.future.double() + o).to(dtype),
-                  dt=scenes.dt, target=scenes.target, ego=scenes.ego)
+    return Scenes(
+        past=(scenes.past.double() + o).to(dtype),
+        future=(scenes.future.double() + o).to(dtype),
+        dt=scenes.dt,
+        target=scenes.target,
+        ego=scenes.ego,
+    )
 
 
 def test_raw_float64_world_coordinates_change_nothing() -> None:

@@ -24,11 +24,15 @@ def test_derive_seed_follows_its_documented_canonical_form() -> None:
 def test_derive_seed_is_the_same_in_other_processes_with_other_hash_seeds() -> None:
     parts = (3, "eval", "cvae", "pos-0.5-eval", 0.25, None, True, ("a", 1))
     here = derive_seed(*parts)
-    code = ("from trajcert.seeds import derive_seed; "
-            "print(derive_seed(3, 'eval', 'cvae', 'pos-0.5-eval', 0.25, None, True, ('a', 1)))")
+    code = (
+        "from trajcert.seeds import derive_seed; "
+        "print(derive_seed(3, 'eval', 'cvae', 'pos-0.5-eval', 0.25, None, True, ('a', 1)))"
+    )
     for hash_seed in ("1", "12345"):
         env = {**os.environ, "PYTHONHASHSEED": hash_seed}
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        )
         assert int(out.stdout) == here
 
 
@@ -44,7 +48,9 @@ def test_distinct_work_gets_distinct_seeds_in_range() -> None:
     # types are part of the identity; order matters; the old offsets' overlap is gone
     assert len({derive_seed(0, 1), derive_seed(0, 1.0), derive_seed(0, "1"), derive_seed(0, True)}) == 4
     assert derive_seed(0, "a", "b") != derive_seed(0, "b", "a")
-    assert derive_seed(1, "x") != derive_seed(0, "x") and derive_seed(0, ("a", "b")) != derive_seed(0, "a", "b")
+    assert derive_seed(1, "x") != derive_seed(0, "x") and derive_seed(0, ("a", "b")) != derive_seed(
+        0, "a", "b"
+    )
 
 
 def test_derived_seeds_look_uniform() -> None:

@@ -33,8 +33,9 @@ class Lookup(Predictor):
         return scenes.target_past.sum()
 
 
-def make_scenes(B: int = 4, H: int = 12, T: int = 12, dtype=torch.float64,
-                requires_grad: bool = False) -> Scenes:
+def make_scenes(
+    B: int = 4, H: int = 12, T: int = 12, dtype=torch.float64, requires_grad: bool = False
+) -> Scenes:
     g = torch.Generator().manual_seed(0)
     past = torch.cumsum(0.1 + 0.05 * torch.randn(B, 2, H, 2, generator=g, dtype=dtype), dim=2)
     past = past + 10 * torch.arange(B, dtype=dtype)[:, None, None, None]
@@ -51,8 +52,9 @@ def gen(seed: int = 0) -> torch.Generator:
 # ---------------------------------------------------------------------- the seed's aggregation
 def test_index_mean_on_hand_made_draws():
     # B = 1, n = 2 draws, K = 2 samples, T = 1
-    draws = torch.tensor([[[[[1.0, 2.0]], [[10.0, 20.0]]],
-                           [[[3.0, 6.0]], [[30.0, 60.0]]]]])  # [1, 2, 2, 1, 2]
+    draws = torch.tensor(
+        [[[[[1.0, 2.0]], [[10.0, 20.0]]], [[[3.0, 6.0]], [[30.0, 60.0]]]]]
+    )  # [1, 2, 2, 1, 2]
     sp = SmoothedPredictor(Lookup(), PositionNoise(0.1), n=2)
     out = sp.aggregate_draws(draws, 2)
     assert torch.equal(out, torch.tensor([[[[2.0, 4.0]], [[20.0, 40.0]]]]))
@@ -170,8 +172,9 @@ def test_chunked_equals_unchunked(chunk):
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-@pytest.mark.parametrize("noise", [PositionNoise(0.2), ControlNoise(0.2, 1), ControlNoise(0.2, "unicycle")],
-                         ids=repr)
+@pytest.mark.parametrize(
+    "noise", [PositionNoise(0.2), ControlNoise(0.2, 1), ControlNoise(0.2, "unicycle")], ids=repr
+)
 def test_gradients_flow_to_past(aggregate, noise):
     scenes = make_scenes(B=2, requires_grad=True)
     sp = SmoothedPredictor(ConstantVelocity(spread=0.2), noise, n=4, aggregate=aggregate, chunk_size=3)
@@ -220,15 +223,18 @@ def test_predictor_interface_config_and_loss():
     assert not torch.equal(got, Lookup().loss(scenes))
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    ({"n": 0}, "n >= 1"),
-    ({"n": 2.5}, "n >= 1"),
-    ({"trim": 0.5}, "trim"),
-    ({"trim": -0.1}, "trim"),
-    ({"trim": "x"}, "trim"),
-    ({"aggregate": "max"}, "unknown aggregate 'max'"),
-    ({"chunk_size": 0}, "chunk_size"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"n": 0}, "n >= 1"),
+        ({"n": 2.5}, "n >= 1"),
+        ({"trim": 0.5}, "trim"),
+        ({"trim": -0.1}, "trim"),
+        ({"trim": "x"}, "trim"),
+        ({"aggregate": "max"}, "unknown aggregate 'max'"),
+        ({"chunk_size": 0}, "chunk_size"),
+    ],
+)
 def test_bad_arguments_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         SmoothedPredictor(Lookup(), PositionNoise(0.1), **kwargs)

@@ -76,23 +76,33 @@ def test_workers_change_the_speed_never_the_draws(noise, chunk):
     torch.manual_seed(11)
     b = ref.draws(scenes, k=3)
     torch.manual_seed(11)
-    assert torch.equal(SmoothedPredictor(ConstantVelocity(spread=0.2), noise, n=n, chunk_size=chunk,
-                                         workers=3).draws(scenes, k=3), b)
+    assert torch.equal(
+        SmoothedPredictor(ConstantVelocity(spread=0.2), noise, n=n, chunk_size=chunk, workers=3).draws(
+            scenes, k=3
+        ),
+        b,
+    )
     assert not torch.equal(a, ref.draws(scenes, k=3, generator=gen(5)))
 
 
 def test_chunks_really_run_concurrently_and_at_most_workers_at_once():
     scenes, n = make_scenes(B=4), 6  # 24 noisy copies, chunks of 4: 6 calls
     base = Gated(barrier=threading.Barrier(2))
-    SmoothedPredictor(base, PositionNoise(0.2), n=n, chunk_size=4, workers=2).draws(scenes, k=2, generator=gen(0))
+    SmoothedPredictor(base, PositionNoise(0.2), n=n, chunk_size=4, workers=2).draws(
+        scenes, k=2, generator=gen(0)
+    )
     assert base.calls == 6 and base.most == 2 and len(base.threads) == 2
     # without the barrier and with 3 workers: never more than 3 in flight
     base = Gated()
-    SmoothedPredictor(base, PositionNoise(0.2), n=n, chunk_size=2, workers=3).draws(scenes, k=2, generator=gen(0))
+    SmoothedPredictor(base, PositionNoise(0.2), n=n, chunk_size=2, workers=3).draws(
+        scenes, k=2, generator=gen(0)
+    )
     assert base.calls == 12 and 1 <= base.most <= 3
     # workers = 1: every call in the caller's thread
     base = Gated()
-    SmoothedPredictor(base, PositionNoise(0.2), n=n, chunk_size=4, workers=1).draws(scenes, k=2, generator=gen(0))
+    SmoothedPredictor(base, PositionNoise(0.2), n=n, chunk_size=4, workers=1).draws(
+        scenes, k=2, generator=gen(0)
+    )
     assert base.threads == {threading.get_ident()} and base.most == 1
 
 
@@ -100,8 +110,9 @@ def test_gradients_through_concurrent_chunks_equal_the_sequential_ones():
     grads = []
     for workers in (1, 2):
         scenes = make_scenes(B=3, requires_grad=True)
-        sp = SmoothedPredictor(ConstantVelocity(spread=0.2), ControlNoise(0.2, 2), n=5, chunk_size=4,
-                               workers=workers)
+        sp = SmoothedPredictor(
+            ConstantVelocity(spread=0.2), ControlNoise(0.2, 2), n=5, chunk_size=4, workers=workers
+        )
         sp.sample(scenes, 2, gen(1)).square().sum().backward()
         grads.append(scenes.past.grad.clone())
     assert torch.equal(grads[0], grads[1])
@@ -165,8 +176,9 @@ def test_certificate_draws_do_not_depend_on_the_thread_count():
     try:
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            out.append(sample_summaries(model, scenes, PositionNoise(0.2), 300, k=2, generator=gen(3),
-                                        chunk_size=16))
+            out.append(
+                sample_summaries(model, scenes, PositionNoise(0.2), 300, k=2, generator=gen(3), chunk_size=16)
+            )
     finally:
         torch.set_num_threads(before)
     assert out[0].shape == (2, 300, 12, 2)

@@ -57,8 +57,9 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from trajectories.datasets import default_data
 
     train, _ = default_data("synthetic", seed=0, n_synthetic=96, split="group")
-    model = training.build_model("cvae", seed=0, scenes=train, hidden=16, neighbour_hidden=8, latents=4,
-                                 latent_dim=4)
+    model = training.build_model(
+        "cvae", seed=0, scenes=train, hidden=16, neighbour_hidden=8, latents=4, latent_dim=4
+    )
     training.train(model, train, epochs=1, batch_size=32, seed=0, progress=False)
     directory = tmp_path_factory.mktemp("ckpt") / "cvae"
     training.save_checkpoint(model, directory, extra={"data": "synthetic", "split": "group", "seed": 0})
@@ -79,23 +80,31 @@ def tiny(checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
 def test_the_builtin_config_is_the_schema_default_and_round_trips(tmp_path: Path) -> None:
     cfg = load_study_config("lgap-certified")
     assert cfg == config.load(SCHEMA, None, command="study")
-    assert cfg["certificate"]["n"] == 2000 and cfg["noise"]["sigma"] == 0.25 and cfg["data"]["scenes_per_subject"] == 15
+    assert (
+        cfg["certificate"]["n"] == 2000
+        and cfg["noise"]["sigma"] == 0.25
+        and cfg["data"]["scenes_per_subject"] == 15
+    )
     path = tmp_path / "c.toml"
     path.write_text(config.dump_toml(cfg))
     assert load_study_config(path) == cfg
 
 
-@pytest.mark.parametrize("text, key", [
-    ("[attack]\npgd_radii = [0.5, inf]\n", "attack.pgd_radii[1]"),
-    ("[noise]\nsigma = inf\n", "noise.sigma"),
-    ("[certificate]\nradii = []\n", "certificate.radii"),
-    ("[certificate]\nn = 20.5\n", "certificate.n"),
-    ("[attack]\ntransfer_iterations = 0\n", "attack.transfer_iterations"),
-    ("[attak]\nd_max = [1.0]\n", "'attak'"),
-    ('study = "nope"\n', "config key 'study': expected one of"),
-])
-def test_bad_study_configs_are_refused_naming_the_key(text: str, key: str, tmp_path: Path,
-                                                      capsys: pytest.CaptureFixture) -> None:
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[attack]\npgd_radii = [0.5, inf]\n", "attack.pgd_radii[1]"),
+        ("[noise]\nsigma = inf\n", "noise.sigma"),
+        ("[certificate]\nradii = []\n", "certificate.radii"),
+        ("[certificate]\nn = 20.5\n", "certificate.n"),
+        ("[attack]\ntransfer_iterations = 0\n", "attack.transfer_iterations"),
+        ("[attak]\nd_max = [1.0]\n", "'attak'"),
+        ('study = "nope"\n', "config key 'study': expected one of"),
+    ],
+)
+def test_bad_study_configs_are_refused_naming_the_key(
+    text: str, key: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(text)
     assert cli.main(["study", "--config", str(path), "--out", str(tmp_path / "o")]) == 2
@@ -106,11 +115,21 @@ def test_bad_study_configs_are_refused_naming_the_key(text: str, key: str, tmp_p
 
 def test_study_writes_every_stage_and_table(tiny: dict) -> None:
     out = tiny["out"]
-    for name in ("results.json", "checks.csv", "table.md", "attacks.jsonl", "checks.jsonl", "manifest.jsonl",
-                 "lgap_certified_ade.png", *(f"certificates_{m}.jsonl" for m in certified.METHODS)):
+    for name in (
+        "results.json",
+        "checks.csv",
+        "table.md",
+        "attacks.jsonl",
+        "checks.jsonl",
+        "manifest.jsonl",
+        "lgap_certified_ade.png",
+        *(f"certificates_{m}.jsonl" for m in certified.METHODS),
+    ):
         assert (out / name).is_file(), name
     results = loads((out / "results.json").read_text())
-    assert results["scenes"]["n"] == 4 and len(results["scenes"]["subjects"]) == 4  # one scene per held-out subject
+    assert (
+        results["scenes"]["n"] == 4 and len(results["scenes"]["subjects"]) == 4
+    )  # one scene per held-out subject
     assert results["fingerprint"]["model_sha256"] == results["model"]["sha256"]
     assert results["v_max"] >= 1 and float(results["v_max"]).is_integer()
     assert len(results["eps_y"]) == 12 and all(e > 0 for e in results["eps_y"])
@@ -133,8 +152,9 @@ def test_study_writes_every_stage_and_table(tiny: dict) -> None:
         assert sum(line.startswith(f"| {label} |") for line in table.splitlines()) == 3
 
 
-def test_rerun_refuses_resume_continues_and_force_replaces(tiny: dict, capsys: pytest.CaptureFixture,
-                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_rerun_refuses_resume_continues_and_force_replaces(
+    tiny: dict, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
     cfg, out = str(tiny["config"]), str(tiny["out"])
     table = (tiny["out"] / "table.md").read_text()
     capsys.readouterr()
@@ -152,13 +172,16 @@ def test_rerun_refuses_resume_continues_and_force_replaces(tiny: dict, capsys: p
     monkeypatch.setattr(attacks.ControlActionAttack, "run", forbidden)
     monkeypatch.setattr(attacks.WhitenedL2PGD, "run", forbidden)
     assert cli.main(["study", "--config", cfg, "--out", out, "--quiet", "--resume"]) == 0
-    assert "computed: certificates_percentile 0, certificates_bounded-mean 0, certificates_alpha-trim 0, " \
-           "attacks 0, checks 0" in capsys.readouterr().out
+    assert (
+        "computed: certificates_percentile 0, certificates_bounded-mean 0, certificates_alpha-trim 0, "
+        "attacks 0, checks 0" in capsys.readouterr().out
+    )
     assert (tiny["out"] / "table.md").read_text() == table
 
 
-def test_an_interrupted_study_resumes_to_the_same_results(tiny: dict, tmp_path: Path,
-                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+def test_an_interrupted_study_resumes_to_the_same_results(
+    tiny: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     out = tmp_path / "interrupted"
     original = certified._check_one
     calls = []
@@ -174,20 +197,35 @@ def test_an_interrupted_study_resumes_to_the_same_results(tiny: dict, tmp_path: 
     assert len((out / "checks.jsonl").read_text().splitlines()) == 2  # header + the clean check
     monkeypatch.setattr(certified, "_check_one", original)
     assert cli.main(["study", "--config", str(tiny["config"]), "--out", str(out), "--quiet", "--resume"]) == 0
-    for name in ("table.md", "checks.csv", "attacks.jsonl", "checks.jsonl",
-                 *(f"certificates_{m}.jsonl" for m in certified.METHODS)):
+    for name in (
+        "table.md",
+        "checks.csv",
+        "attacks.jsonl",
+        "checks.jsonl",
+        *(f"certificates_{m}.jsonl" for m in certified.METHODS),
+    ):
         assert (out / name).read_bytes() == (tiny["out"] / name).read_bytes(), name
     # --force starts over and (same seeds) writes the same results again
     assert cli.main(["study", "--config", str(tiny["config"]), "--out", str(out), "--quiet", "--force"]) == 0
     assert (out / "table.md").read_bytes() == (tiny["out"] / "table.md").read_bytes()
 
 
-def test_a_figure_outside_the_run_is_replaced_only_with_force(tiny: dict, tmp_path: Path,
-                                                              capsys: pytest.CaptureFixture) -> None:
+def test_a_figure_outside_the_run_is_replaced_only_with_force(
+    tiny: dict, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     figure = tmp_path / "docs" / "fig.png"
     figure.parent.mkdir()
     figure.write_bytes(b"not ours")
-    args = ["study", "--config", str(tiny["config"]), "--out", str(tmp_path / "o"), "--quiet", "--figure", str(figure)]
+    args = [
+        "study",
+        "--config",
+        str(tiny["config"]),
+        "--out",
+        str(tmp_path / "o"),
+        "--quiet",
+        "--figure",
+        str(figure),
+    ]
     assert cli.main(args) == 2
     assert "--force" in capsys.readouterr().err and figure.read_bytes() == b"not ours"
     assert not (tmp_path / "o").exists()  # refused before any work

@@ -35,8 +35,9 @@ def write_table(path: Path, seed: int = 0) -> pd.DataFrame:
             start = np.array([3.5e5 + 40.0 * rec, 5.6e6 + 10.0 * vid]) + rng.normal(0, 2.0, 2)
             xy = start + speed * t[:, None] * np.array([np.cos(heading), np.sin(heading)])
             for ti, (x, y) in zip(t, xy):
-                rows.append({"rec": f"r{rec}", "vid": vid, "t_s": round(float(ti), 6), "px": x, "py": y,
-                             "kind": kind})
+                rows.append(
+                    {"rec": f"r{rec}", "vid": vid, "t_s": round(float(ti), 6), "px": x, "py": y, "kind": kind}
+                )
     table = pd.DataFrame(rows)
     table.to_csv(path, index=False)
     return table
@@ -51,16 +52,41 @@ def table(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def train(table: Path, out: Path, *extra: str, model: str = "cv") -> int:
-    return main(["train", "--data", str(table), *LOADING, "--group-by", "scene", "--target-types", "car",
-                 "--model", model, "--out", str(out), "--no-progress", "--threads", "1", *extra])
+    return main(
+        [
+            "train",
+            "--data",
+            str(table),
+            *LOADING,
+            "--group-by",
+            "scene",
+            "--target-types",
+            "car",
+            "--model",
+            model,
+            "--out",
+            str(out),
+            "--no-progress",
+            "--threads",
+            "1",
+            *extra,
+        ]
+    )
 
 
 def test_cv_on_a_track_table_records_the_data_and_is_exact(table: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "cv"
     assert train(table, out) == 0
     metrics = json.loads((out / "metrics.json").read_text())
-    loaded = load_tracks(table, columns=dict(p.split("=") for p in COLUMNS.split(",")), dt=0.2, past=4,
-                         future=6, target_types=["car"], group_by="scene")
+    loaded = load_tracks(
+        table,
+        columns=dict(p.split("=") for p in COLUMNS.split(",")),
+        dt=0.2,
+        past=4,
+        future=6,
+        target_types=["car"],
+        group_by="scene",
+    )
     assert metrics["horizon"] == 6
     assert metrics["n_train"] + metrics["n_test"] == loaded.B  # every window on exactly one side
     assert 0 < metrics["n_test"] < loaded.B
@@ -71,8 +97,14 @@ def test_cv_on_a_track_table_records_the_data_and_is_exact(table: Path, tmp_path
     assert extra["data"] == str(table)
     assert extra["data_path"] == str(table.resolve())
     assert extra["format"] == "tracks"
-    assert extra["loading"] == {"columns": dict(p.split("=") for p in COLUMNS.split(",")), "dt": 0.2,
-                                "future": 6, "group_by": "scene", "past": 4, "target_types": ["car"]}
+    assert extra["loading"] == {
+        "columns": dict(p.split("=") for p in COLUMNS.split(",")),
+        "dt": 0.2,
+        "future": 6,
+        "group_by": "scene",
+        "past": 4,
+        "target_types": ["car"],
+    }
     assert (extra["dt"], extra["past"], extra["future"]) == (0.2, 4, 6)
     assert metrics["data_identity"]["loading"] == extra["loading"]
     assert f"cv on {table}" in capsys.readouterr().out
@@ -98,15 +130,37 @@ def test_a_horizon_other_than_the_data_is_refused(table: Path, tmp_path: Path, c
 
 
 def test_a_missing_path_is_a_usage_error(tmp_path: Path, capsys) -> None:
-    rc = main(["train", "--data", str(tmp_path / "nope.csv"), "--model", "cv", "--out", str(tmp_path / "o"),
-               "--no-progress"])
+    rc = main(
+        [
+            "train",
+            "--data",
+            str(tmp_path / "nope.csv"),
+            "--model",
+            "cv",
+            "--out",
+            str(tmp_path / "o"),
+            "--no-progress",
+        ]
+    )
     assert rc == 2
     assert "--data" in capsys.readouterr().err
 
 
 def test_loading_options_are_refused_for_builtin_data(tmp_path: Path, capsys) -> None:
-    rc = main(["train", "--data", "synthetic", "--future", "6", "--model", "cv", "--out", str(tmp_path / "o"),
-               "--no-progress"])
+    rc = main(
+        [
+            "train",
+            "--data",
+            "synthetic",
+            "--future",
+            "6",
+            "--model",
+            "cv",
+            "--out",
+            str(tmp_path / "o"),
+            "--no-progress",
+        ]
+    )
     assert rc == 2
     assert "loading options" in capsys.readouterr().err
 
@@ -126,8 +180,23 @@ def test_certify_on_the_checkpoint_loads_its_data_and_split(table: Path, tmp_pat
     ckpt = tmp_path / "cv"
     assert train(table, ckpt) == 0
     extra = json.loads((ckpt / "config.json").read_text())["extra"]
-    common = ["certify", "--model", str(ckpt), "--n", "60", "--radii", "0", "0.5", "--k", "1", "--max-scenes", "2",
-              "--quiet", "--threads", "1"]
+    common = [
+        "certify",
+        "--model",
+        str(ckpt),
+        "--n",
+        "60",
+        "--radii",
+        "0",
+        "0.5",
+        "--k",
+        "1",
+        "--max-scenes",
+        "2",
+        "--quiet",
+        "--threads",
+        "1",
+    ]
     # no --data: the checkpoint's data with its loading options (the defaults past 12 / future 18 would not fit)
     assert main([*common, "--out", str(tmp_path / "a.jsonl")]) == 0
     first = _fingerprint(tmp_path / "a.jsonl")["data"]
@@ -148,8 +217,22 @@ def test_certify_on_the_checkpoint_loads_its_data_and_split(table: Path, tmp_pat
 def test_certify_refuses_a_trained_model_on_another_future(table: Path, tmp_path: Path, capsys) -> None:
     ckpt = tmp_path / "cvae"
     assert train(table, ckpt, "--epochs", "1", model="cvae") == 0
-    common = ["certify", "--model", str(ckpt), "--n", "60", "--radii", "0", "--k", "1", "--max-scenes", "1",
-              "--quiet", "--threads", "1"]
+    common = [
+        "certify",
+        "--model",
+        str(ckpt),
+        "--n",
+        "60",
+        "--radii",
+        "0",
+        "--k",
+        "1",
+        "--max-scenes",
+        "1",
+        "--quiet",
+        "--threads",
+        "1",
+    ]
     assert main([*common, "--out", str(tmp_path / "a.jsonl")]) == 0  # its own data and options: fine
     capsys.readouterr()
     rc = main([*common, "--data", str(table), *LOADING[:-1], "5", "--out", str(tmp_path / "b.jsonl")])

@@ -36,8 +36,9 @@ def tiny_scenes(B: int = 24, H: int = 8, T: int = 12, seed: int = 0) -> Scenes:
     vel = torch.randn(B, 2, 1, 2, generator=g) * 2
     acc = torch.randn(B, 2, 1, 2, generator=g)
     path = start + vel * t[None, None, :, None] + 0.5 * acc * t[None, None, :, None] ** 2
-    return Scenes(past=path[:, :, :H], future=path[:, :, H:], dt=dt, target=1, ego=0,
-                  group_id=torch.arange(B) % 3)
+    return Scenes(
+        past=path[:, :, :H], future=path[:, :, H:], dt=dt, target=1, ego=0, group_id=torch.arange(B) % 3
+    )
 
 
 class Linear(Predictor):
@@ -67,8 +68,10 @@ class Linear(Predictor):
 @pytest.mark.parametrize("name", ["cvae", "multimodal"])
 def test_a_few_steps_reduce_the_loss(name):
     scenes = tiny_scenes(B=16)
-    small = {"cvae": {"hidden": 16, "neighbour_hidden": 8, "latents": 4},
-             "multimodal": {"hidden": 16, "heads": 2, "layers": 1}}[name]
+    small = {
+        "cvae": {"hidden": 16, "neighbour_hidden": 8, "latents": 4},
+        "multimodal": {"hidden": 16, "heads": 2, "layers": 1},
+    }[name]
     model = build_model(name, seed=0, **small)
     with torch.no_grad():
         before = float(model.loss(scenes))
@@ -107,8 +110,9 @@ def test_noise_is_applied_once_per_batch_with_a_generator(tmp_path):
         return batch.with_target_past(batch.target_past + 0.01 * eps)
 
     model = Linear()
-    history = train(model, scenes, scenes, epochs=2, batch_size=4, noise=noise, progress=False,
-                    log=tmp_path / "log.jsonl")
+    history = train(
+        model, scenes, scenes, epochs=2, batch_size=4, noise=noise, progress=False, log=tmp_path / "log.jsonl"
+    )
     assert [b for b, _ in calls] == [4, 4, 2] * 2  # one draw per batch, 3 batches per epoch
     assert all(isinstance(g, torch.Generator) for _, g in calls)
     assert len(model.seen) == 6
@@ -141,8 +145,11 @@ def test_evaluate_hand_computed():
 
 def test_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
-    for model in (CVAE(hidden=16, neighbour_hidden=8, latents=5), MultiModal(hidden=16, heads=2, layers=1),
-                  ConstantVelocity(spread=0.5)):
+    for model in (
+        CVAE(hidden=16, neighbour_hidden=8, latents=5),
+        MultiModal(hidden=16, heads=2, layers=1),
+        ConstantVelocity(spread=0.5),
+    ):
         with torch.no_grad():
             for p in model.parameters():
                 p.add_(torch.randn_like(p) * 0.1)
@@ -199,8 +206,24 @@ def test_checkpoint_errors_name_the_file(tmp_path):
 
 def test_cli_train_on_tiny_synthetic_data(tmp_path, capsys):
     out = tmp_path / "run"
-    rc = main(["train", "--data", "synthetic", "--model", "multimodal", "--epochs", "1", "--max-train", "64",
-               "--out", str(out), "--no-progress", "--model-config", '{"hidden": 16, "heads": 2, "layers": 1}'])
+    rc = main(
+        [
+            "train",
+            "--data",
+            "synthetic",
+            "--model",
+            "multimodal",
+            "--epochs",
+            "1",
+            "--max-train",
+            "64",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--model-config",
+            '{"hidden": 16, "heads": 2, "layers": 1}',
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert "ADE" in printed and "minADE_6" in printed and "FDE" in printed
@@ -219,17 +242,48 @@ def test_cli_train_on_tiny_synthetic_data(tmp_path, capsys):
 
 def test_cli_train_with_smoothing_records_the_noise(tmp_path):
     out = tmp_path / "pos"
-    rc = main(["train", "--data", "synthetic", "--model", "cvae", "--epochs", "1", "--max-train", "32",
-               "--smoothing", "pos", "--sigma", "0.1", "--out", str(out), "--no-progress",
-               "--model-config", '{"hidden": 16, "neighbour_hidden": 8, "latents": 4}'])
+    rc = main(
+        [
+            "train",
+            "--data",
+            "synthetic",
+            "--model",
+            "cvae",
+            "--epochs",
+            "1",
+            "--max-train",
+            "32",
+            "--smoothing",
+            "pos",
+            "--sigma",
+            "0.1",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--model-config",
+            '{"hidden": 16, "neighbour_hidden": 8, "latents": 4}',
+        ]
+    )
     assert rc == 0
     _, info = load_checkpoint(out)
     assert info["extra"]["noise"] == {"kind": "position", "sigma": 0.1}
 
 
 def test_cli_train_refuses_smoothing_without_sigma(tmp_path, capsys):
-    rc, _, err = run_cli(["train", "--data", "synthetic", "--model", "cv", "--smoothing", "ctrl",
-                          "--out", str(tmp_path / "x")], capsys)
+    rc, _, err = run_cli(
+        [
+            "train",
+            "--data",
+            "synthetic",
+            "--model",
+            "cv",
+            "--smoothing",
+            "ctrl",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capsys,
+    )
     assert rc == 2 and "--sigma" in err and "Traceback" not in err
 
 
@@ -272,8 +326,9 @@ def test_early_stopping_keeps_the_best_epochs_weights(tmp_path):
         weights[record["epoch"]] = model.w.detach().clone()
         records.append(record)
 
-    history = train(model, fit, val, epochs=30, batch_size=32, lr=0.1, grad_clip=None, progress=False, log=log,
-                    patience=3)
+    history = train(
+        model, fit, val, epochs=30, batch_size=32, lr=0.1, grad_clip=None, progress=False, log=log, patience=3
+    )
     vals = history["val_min_ade"]
     best = history["best_epoch"]
     assert best == 1 + vals.index(min(vals))
@@ -289,16 +344,26 @@ def test_early_stopping_keeps_the_best_epochs_weights(tmp_path):
     last = Linear()
     with torch.no_grad():
         last.w.fill_(-0.55)
-    train(last, fit, val, epochs=len(history["epoch"]), batch_size=32, lr=0.1, grad_clip=None, progress=False,
-          select=None)
+    train(
+        last,
+        fit,
+        val,
+        epochs=len(history["epoch"]),
+        batch_size=32,
+        lr=0.1,
+        grad_clip=None,
+        progress=False,
+        select=None,
+    )
     assert torch.equal(last.w.detach(), weights[history["epoch"][-1]])
 
 
 def test_val_fraction_carves_whole_groups_and_history_has_both_curves(tmp_path):
     scenes = tiny_scenes(B=24)  # group_id = index % 3: 3 groups of 8
     model = Linear()
-    history = train(model, scenes, epochs=3, batch_size=8, lr=0.01, progress=False, val_fraction=0.34,
-                    out_dir=tmp_path)
+    history = train(
+        model, scenes, epochs=3, batch_size=8, lr=0.01, progress=False, val_fraction=0.34, out_dir=tmp_path
+    )
     assert history["n_train"] == 16 and history["n_val"] == 8 and len(history["val_groups"]) == 1
     (val_group,) = history["val_groups"]
     val_pasts = scenes.target_past[scenes.group_id == val_group]
@@ -329,10 +394,14 @@ def test_build_model_takes_the_horizon_from_the_data_and_mismatches_are_refused(
     assert build_model("cvae", scenes=long, hidden=8, neighbour_hidden=4, latents=2).horizon == 18
     assert build_model("multimodal", scenes=long, hidden=8, heads=2, layers=1).horizon == 18
     assert build_model("cv", scenes=long).horizon is None  # follows any data
-    with pytest.raises(ValueError, match="build_model: the model 'cvae' predicts 12 future steps but the data has T=18"):
+    with pytest.raises(
+        ValueError, match="build_model: the model 'cvae' predicts 12 future steps but the data has T=18"
+    ):
         build_model("cvae", scenes=long, horizon=12)
     twelve = CVAE(hidden=8, neighbour_hidden=4, latents=2)  # the old default horizon
-    with pytest.raises(ValueError, match="evaluate: the model 'cvae' predicts 12 future steps but the data has T=18"):
+    with pytest.raises(
+        ValueError, match="evaluate: the model 'cvae' predicts 12 future steps but the data has T=18"
+    ):
         evaluate(twelve, long)  # the old code scored 12 of the 18 steps
     with pytest.raises(ValueError, match="train: .*predicts 12 future steps"):
         train(twelve, long, epochs=1, progress=False)
@@ -379,14 +448,17 @@ def test_evaluate_reports_scenes_with_non_finite_predictions(value):
 
 
 # ------------------------------------------------------------------------------------ CLI probes
-@pytest.mark.parametrize(("flag", "value", "message"), [
-    ("--max-train", "-700", "argument --max-train: expected an integer >= 1, got -700"),
-    ("--max-train", "0", "argument --max-train: expected an integer >= 1, got 0"),
-    ("--lr", "nan", "argument --lr: expected a finite number > 0, got nan"),
-    ("--lr", "-1", "argument --lr: expected a finite number > 0, got -1"),
-    ("--epochs", "-3", "argument --epochs: expected an integer >= 0, got -3"),
-    ("--val-fraction", "1.5", "argument --val-fraction: expected a finite number in [0, 1), got 1.5"),
-])
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--max-train", "-700", "argument --max-train: expected an integer >= 1, got -700"),
+        ("--max-train", "0", "argument --max-train: expected an integer >= 1, got 0"),
+        ("--lr", "nan", "argument --lr: expected a finite number > 0, got nan"),
+        ("--lr", "-1", "argument --lr: expected a finite number > 0, got -1"),
+        ("--epochs", "-3", "argument --epochs: expected an integer >= 0, got -3"),
+        ("--val-fraction", "1.5", "argument --val-fraction: expected a finite number in [0, 1), got 1.5"),
+    ],
+)
 def test_cli_train_refuses_bad_numbers(tmp_path, capsys, flag, value, message):
     out = tmp_path / "run"
     rc, _, err = run_cli(["train", "--model", "cv", "--out", str(out), "--no-progress", flag, value], capsys)
@@ -396,16 +468,44 @@ def test_cli_train_refuses_bad_numbers(tmp_path, capsys, flag, value, message):
 
 def test_cli_train_refuses_a_bad_model_config_key(tmp_path, capsys):
     out = tmp_path / "run"
-    rc, _, err = run_cli(["train", "--model", "cvae", "--epochs", "1", "--out", str(out), "--no-progress",
-                          "--model-config", '{"hidden": 16, "wings": 2}'], capsys)
+    rc, _, err = run_cli(
+        [
+            "train",
+            "--model",
+            "cvae",
+            "--epochs",
+            "1",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--model-config",
+            '{"hidden": 16, "wings": 2}',
+        ],
+        capsys,
+    )
     assert rc == 2 and "Traceback" not in err
     (line,) = [x for x in err.splitlines() if x.strip()]  # one line
     assert "--model-config: unknown key wings for the 'cvae' model; it takes horizon, hidden" in line
 
 
 def test_cli_train_refuses_a_horizon_that_differs_from_the_data(tmp_path, capsys):
-    rc, _, err = run_cli(["train", "--model", "multimodal", "--horizon", "8", "--epochs", "1", "--max-train", "16",
-                          "--out", str(tmp_path / "run"), "--no-progress"], capsys)
+    rc, _, err = run_cli(
+        [
+            "train",
+            "--model",
+            "multimodal",
+            "--horizon",
+            "8",
+            "--epochs",
+            "1",
+            "--max-train",
+            "16",
+            "--out",
+            str(tmp_path / "run"),
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert rc == 2 and "predicts 8 future steps but the data has T=12" in err and "Traceback" not in err
 
 
@@ -455,8 +555,23 @@ def test_cli_train_a_users_module_factory(tmp_path, monkeypatch, capsys):
     from trajcert.cli.model_args import load_model
 
     out = tmp_path / "user"
-    rc, printed, err = run_cli(["train", "--model", f"{module}:make", "--epochs", "3", "--max-train", "64",
-                                "--lr", "0.05", "--out", str(out), "--no-progress"], capsys)
+    rc, printed, err = run_cli(
+        [
+            "train",
+            "--model",
+            f"{module}:make",
+            "--epochs",
+            "3",
+            "--max-train",
+            "64",
+            "--lr",
+            "0.05",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["model"] == f"{module}:make" and metrics["epochs"] == 3 and math.isfinite(metrics["ade"])
@@ -467,15 +582,24 @@ def test_cli_train_a_users_module_factory(tmp_path, monkeypatch, capsys):
     assert float(model.module.gain.detach()) != 0.5  # the trained weights
     # a plain function: nothing to train, evaluated only (no checkpoint to write)
     plain = tmp_path / "plain"
-    rc, printed, err = run_cli(["train", "--model", f"{module}:plain", "--out", str(plain), "--no-progress"], capsys)
+    rc, printed, err = run_cli(
+        ["train", "--model", f"{module}:plain", "--out", str(plain), "--no-progress"], capsys
+    )
     assert rc == 0, err
-    assert json.loads((plain / "metrics.json").read_text())["epochs"] == 0 and not (plain / "model.pt").exists()
+    assert (
+        json.loads((plain / "metrics.json").read_text())["epochs"] == 0 and not (plain / "model.pt").exists()
+    )
     # a model that fails on some scenes: reported, and the metrics are NaN
-    rc, printed, err = run_cli(["train", "--model", f"{module}:broken", "--out", str(tmp_path / "broken"),
-                                "--no-progress"], capsys)
+    rc, printed, err = run_cli(
+        ["train", "--model", f"{module}:broken", "--out", str(tmp_path / "broken"), "--no-progress"], capsys
+    )
     metrics = json.loads((tmp_path / "broken" / "metrics.json").read_text())
-    assert rc == 0 and metrics["n_nonfinite"] > 0 and len(metrics["nonfinite_scenes"]) == metrics["n_nonfinite"]
-    assert math.isnan(metrics["ade"]) and f"{metrics['n_nonfinite']} of {metrics['n_test']} test scenes" in err
+    assert (
+        rc == 0 and metrics["n_nonfinite"] > 0 and len(metrics["nonfinite_scenes"]) == metrics["n_nonfinite"]
+    )
+    assert (
+        math.isnan(metrics["ade"]) and f"{metrics['n_nonfinite']} of {metrics['n_test']} test scenes" in err
+    )
 
 
 def test_refit_trains_again_on_every_scene_for_the_best_number_of_epochs():
@@ -484,8 +608,18 @@ def test_refit_trains_again_on_every_scene_for_the_best_number_of_epochs():
     model = Linear()
     with torch.no_grad():
         model.w.fill_(-0.55)
-    history = train(model, fit, val, epochs=12, batch_size=16, lr=0.1, grad_clip=None, progress=False,
-                    refit=True, log=records.append)
+    history = train(
+        model,
+        fit,
+        val,
+        epochs=12,
+        batch_size=16,
+        lr=0.1,
+        grad_clip=None,
+        progress=False,
+        refit=True,
+        log=records.append,
+    )
     best = history["best_epoch"]
     assert 2 <= best < 12 and history["refit"]["epochs"] == best and history["refit"]["n_train"] == 48
     assert [r["phase"] for r in records] == ["fit"] * 12 + ["refit"] * best
@@ -499,9 +633,24 @@ def test_refit_trains_again_on_every_scene_for_the_best_number_of_epochs():
 
 def test_cli_train_refit(tmp_path, capsys):
     out = tmp_path / "refit"
-    rc, printed, err = run_cli(["train", "--model", "multimodal", "--epochs", "2", "--max-train", "64", "--refit",
-                                "--out", str(out), "--no-progress", "--model-config",
-                                '{"hidden": 8, "heads": 2, "layers": 1}'], capsys)
+    rc, printed, err = run_cli(
+        [
+            "train",
+            "--model",
+            "multimodal",
+            "--epochs",
+            "2",
+            "--max-train",
+            "64",
+            "--refit",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--model-config",
+            '{"hidden": 8, "heads": 2, "layers": 1}',
+        ],
+        capsys,
+    )
     assert rc == 0, err
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["refit"] == metrics["best_epoch"] and "refitted on 64 scenes" in printed

@@ -18,9 +18,19 @@ def _cert(lower: np.ndarray, upper: np.ndarray, radii: list[float] | None = None
     B, R, T, _ = lower.shape
     radii = list(np.arange(R, dtype=float)) if radii is None else radii
     return Certificate(
-        method="test", noise="PositionNoise", sigma=1.0, n=1, alpha=0.05, seed=0, radii=np.asarray(radii),
-        lower=lower, upper=upper, abstain=~np.isfinite(lower).all(axis=(2, 3)), reasons=[[""] * R] * B,
-        n_needed=np.full((B, R), np.nan), center=_centre(lower[:, 0], upper[:, 0]),
+        method="test",
+        noise="PositionNoise",
+        sigma=1.0,
+        n=1,
+        alpha=0.05,
+        seed=0,
+        radii=np.asarray(radii),
+        lower=lower,
+        upper=upper,
+        abstain=~np.isfinite(lower).all(axis=(2, 3)),
+        reasons=[[""] * R] * B,
+        n_needed=np.full((B, R), np.nan),
+        center=_centre(lower[:, 0], upper[:, 0]),
     )
 
 
@@ -123,8 +133,12 @@ def test_rectangle_collision_known_answers() -> None:
     heading0 = np.zeros((1, T))
     kw = dict(ego_size=(4.0, 2.0), tar_size=(2.0, 1.0), ego_heading=heading0, tar_heading=heading0)
     # ego spans x in [-2, 2]; a target of half length 1 at x = 3.5 leaves a 0.5 m gap
-    for x, r, want in [(3.5, 0.0, "free"), (3.5, 0.499, "free"), (3.5, 0.5, "colliding"),
-                       (3.0, 0.0, "colliding")]:  # x = 3: the rectangles touch
+    for x, r, want in [
+        (3.5, 0.0, "free"),
+        (3.5, 0.499, "free"),
+        (3.5, 0.5, "colliding"),
+        (3.0, 0.0, "colliding"),
+    ]:  # x = 3: the rectangles touch
         pts = np.array([[[x, 0.0], [10.0, 0.0]]])
         got = collision_status(_point_cert(pts), ego, r, 0.0, "rectangle", **kw)[0, 0]
         assert got == want, (x, r, got)
@@ -171,9 +185,17 @@ def test_rectangle_with_any_target_heading_and_path_headings() -> None:
     assert collision_status(cert, ego, 0.0, 2.49, "rectangle", **kw)[0, 0] == "undecided"
 
 
-def _cvx_distance(c_lo: np.ndarray, c_hi: np.ndarray, e: np.ndarray, he: float, ht: float,
-                  ego_size: tuple[float, float], tar_size: tuple[float, float]) -> float:
+def _cvx_distance(
+    c_lo: np.ndarray,
+    c_hi: np.ndarray,
+    e: np.ndarray,
+    he: float,
+    ht: float,
+    ego_size: tuple[float, float],
+    tar_size: tuple[float, float],
+) -> float:
     """min over c in the box, target and ego rectangle points of the distance (cvxpy)."""
+
     def rot(h: float) -> np.ndarray:
         return np.array([[math.cos(h), -math.sin(h)], [math.sin(h), math.cos(h)]])
 
@@ -195,15 +217,28 @@ def test_rectangle_distances_match_a_convex_solver() -> None:
     ego = rng.uniform(-1, 1, size=(n, 1, 2))
     he, ht = rng.uniform(-math.pi, math.pi, size=(n, 1)), rng.uniform(-math.pi, math.pi, size=(n, 1))
     ego_size, tar_size = (4.5, 1.8), (4.0, 2.0)
-    want = np.array([_cvx_distance(lo[i, 0], hi[i, 0], ego[i, 0], he[i, 0], ht[i, 0], ego_size, tar_size)
-                     for i in range(n)])
+    want = np.array(
+        [
+            _cvx_distance(lo[i, 0], hi[i, 0], ego[i, 0], he[i, 0], ht[i, 0], ego_size, tar_size)
+            for i in range(n)
+        ]
+    )
     assert (want > 0.05).sum() > 5 and (want < 1e-6).sum() > 2  # both sides of the check are exercised
     for i in range(n):  # free exactly when the distance exceeds r_ego + r_tar
         for r in (want[i] - 1e-4, want[i] + 1e-4):
             if r < 0:
                 continue
-            got = status_from_boxes(lo[i:i + 1, None], hi[i:i + 1, None], ego[i:i + 1], r, 0.0, ego_size=ego_size,
-                                    tar_size=tar_size, ego_heading=he[i:i + 1], tar_heading=ht[i:i + 1])[0, 0]
+            got = status_from_boxes(
+                lo[i : i + 1, None],
+                hi[i : i + 1, None],
+                ego[i : i + 1],
+                r,
+                0.0,
+                ego_size=ego_size,
+                tar_size=tar_size,
+                ego_heading=he[i : i + 1],
+                tar_heading=ht[i : i + 1],
+            )[0, 0]
             assert (got == "free") == (r < want[i]), (i, r, want[i], got)
     # colliding: the farthest corner's distance against cvxpy at the 4 corners (the convex maximum)
     for i in range(n):
@@ -212,8 +247,17 @@ def test_rectangle_distances_match_a_convex_solver() -> None:
         for r in (far - 1e-4, far + 1e-4):
             if r < 0:
                 continue
-            got = status_from_boxes(lo[i:i + 1, None], hi[i:i + 1, None], ego[i:i + 1], r, 0.0, ego_size=ego_size,
-                                    tar_size=tar_size, ego_heading=he[i:i + 1], tar_heading=ht[i:i + 1])[0, 0]
+            got = status_from_boxes(
+                lo[i : i + 1, None],
+                hi[i : i + 1, None],
+                ego[i : i + 1],
+                r,
+                0.0,
+                ego_size=ego_size,
+                tar_size=tar_size,
+                ego_heading=he[i : i + 1],
+                tar_heading=ht[i : i + 1],
+            )[0, 0]
             assert (got == "colliding") == (r >= far), (i, r, far, got)
 
 
@@ -225,8 +269,17 @@ def test_zero_rectangles_equal_discs() -> None:
     ego = rng.uniform(-1, 1, size=(B, T, 2))
     cert = _cert(centres - half, centres + half)
     disc = collision_status(cert, ego, 1.0, 0.8)
-    rect = collision_status(cert, ego, 1.0, 0.8, "rectangle", ego_size=(0.0, 0.0), tar_size=(0.0, 0.0),
-                            ego_heading=0.0, tar_heading=0.0)
+    rect = collision_status(
+        cert,
+        ego,
+        1.0,
+        0.8,
+        "rectangle",
+        ego_size=(0.0, 0.0),
+        tar_size=(0.0, 0.0),
+        ego_heading=0.0,
+        tar_heading=0.0,
+    )
     np.testing.assert_array_equal(disc, rect)
     assert len(set(disc.ravel())) == 3  # all three outcomes occur
 
@@ -245,8 +298,9 @@ def test_plot_tube_draws_boxes_robust_region_and_ego() -> None:
     future[:, 1, :, 0] = H + np.arange(T)
     scenes = Scenes(past=past, future=future, dt=0.1, target=1, ego=0, scene_id=np.arange(B))
     centre = future[:, 1]
-    cert = _cert(np.stack([centre - 0.2, centre - 0.5], 1), np.stack([centre + 0.2, centre + 0.5], 1),
-                 radii=[0.0, 1.0])
+    cert = _cert(
+        np.stack([centre - 0.2, centre - 0.5], 1), np.stack([centre + 0.2, centre + 0.5], 1), radii=[0.0, 1.0]
+    )
     robust = RobustTube(cert, 0.5, np.array([0.1, 0.2, 0.3]), 0.1, 0.01, np.zeros(5))
     ego = np.stack([np.stack([np.zeros(T), 3.0 - np.arange(T)], -1)] * B)
     status = collision_status(cert, ego, 1.0, 1.0)

@@ -29,8 +29,9 @@ def test_variance_proxy_matches_the_definition_and_the_analytic_value() -> None:
     H, T, sigma, n = 8, 6, 0.3, 20_000
     past = torch.zeros(1, 1, H, 2)
     sc = Scenes(past=past, future=torch.zeros(1, 1, T, 2), dt=0.1)
-    d = SmoothedPredictor(ConstantVelocity(), PositionNoise(sigma), n=n).draws(sc, k=1,
-                                                                               generator=torch.Generator().manual_seed(1))
+    d = SmoothedPredictor(ConstantVelocity(), PositionNoise(sigma), n=n).draws(
+        sc, k=1, generator=torch.Generator().manual_seed(1)
+    )
     t = np.arange(1, T + 1)
     expected = 2 * sigma**2 * np.mean((1 + t) ** 2 + t**2)
     assert variance_proxy(d)[0] == pytest.approx(expected, rel=4 * math.sqrt(2 / (n - 1)))  # 4 sd of s^2
@@ -95,8 +96,14 @@ def test_gaussian_interval_coverage_is_calibrated_for_gaussian_draws() -> None:
 def test_proxy_from_certificate_draws() -> None:
     """The proxy works on the summaries the certificates use (sample_summaries)."""
     sc = Scenes(past=torch.zeros(2, 1, 8, 2), future=torch.zeros(2, 1, 4, 2), dt=0.1)
-    z = sample_summaries(ConstantVelocity(spread=1.0), sc, PositionNoise(0.2), 500, k=3,
-                         generator=torch.Generator().manual_seed(0))
+    z = sample_summaries(
+        ConstantVelocity(spread=1.0),
+        sc,
+        PositionNoise(0.2),
+        500,
+        k=3,
+        generator=torch.Generator().manual_seed(0),
+    )
     u = variance_proxy(z)
     assert u.shape == (2,) and np.all(u > 0)
 
@@ -125,7 +132,9 @@ def test_auroc_intervals_cover_the_true_auroc() -> None:
     """95% intervals (DeLong unpaired, bootstrap paired) contain the true AUROC in >= 95% - 3 s.e. of repeats."""
     rng = np.random.default_rng(5)
     reps, n, d = 300, 80, 0.6
-    true_auc = stats.norm.cdf(d / 2)  # u = s + e (var 2 each), attacked shifted by d: P(u_a > u_c') = Phi(d / 2)
+    true_auc = stats.norm.cdf(
+        d / 2
+    )  # u = s + e (var 2 each), attacked shifted by d: P(u_a > u_c') = Phi(d / 2)
     hits_delong = hits_boot = 0
     for i in range(reps):
         s = rng.normal(size=n)
@@ -165,7 +174,11 @@ def test_paired_wilcoxon_against_scipy_and_independent_tests() -> None:
     res = paired_wilcoxon(clean, attacked, alternative="greater")
     keep = np.isfinite(attacked)
     ref = stats.wilcoxon(attacked[keep] - clean[keep], alternative="greater")
-    assert res.n == 39 and res.pvalue == pytest.approx(ref.pvalue) and res.statistic == pytest.approx(ref.statistic)
+    assert (
+        res.n == 39
+        and res.pvalue == pytest.approx(ref.pvalue)
+        and res.statistic == pytest.approx(ref.statistic)
+    )
     assert res.pvalue < 1e-6 and stats.mannwhitneyu(attacked[keep], clean[keep]).pvalue > 0.05
     assert res.mean_difference == pytest.approx(np.mean(attacked[keep] - clean[keep]))
     assert paired_wilcoxon(clean, clean).pvalue == 1.0
@@ -173,12 +186,14 @@ def test_paired_wilcoxon_against_scipy_and_independent_tests() -> None:
         paired_wilcoxon(clean, attacked[:5])
 
 
-def _predictive_draws(rng: np.random.Generator, B: int, n: int, K: int, T: int) -> tuple[np.ndarray, np.ndarray]:
+def _predictive_draws(
+    rng: np.random.Generator, B: int, n: int, K: int, T: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Base samples = mean + input-noise effect (sd 0.3) + the model's own spread (sd 1): the pooled
     samples have the predictive law of the truth, the K-averaged summaries a much narrower one."""
     mu = rng.normal(size=(B, 1, 1, T, 2)) * 3
     draws = mu + 0.3 * rng.normal(size=(B, n, 1, T, 2)) + rng.normal(size=(B, n, K, T, 2))
-    truth = (mu[:, 0, 0] + 0.3 * rng.normal(size=(B, T, 2)) + rng.normal(size=(B, T, 2)))
+    truth = mu[:, 0, 0] + 0.3 * rng.normal(size=(B, T, 2)) + rng.normal(size=(B, T, 2))
     return draws, truth
 
 

@@ -41,12 +41,14 @@ import torch
 torch.manual_seed(0)"""
 
 quickstart = [
-    new_markdown_cell("# 01 — Quickstart: certify one scene and draw its certified tube\n\n"
-                      "We train a small CVAE on the built-in synthetic left-turn scenes, smooth it with "
-                      "position noise (sigma = 0.25 m) and compute a percentile-smoothing certificate "
-                      "(Chiang et al. 2020) for one held-out scene: a box per future step that contains "
-                      "the smoothed median prediction for *every* perturbation of the target's past "
-                      "within whitened radius rho, with probability >= 1 - alpha over the noise draws."),
+    new_markdown_cell(
+        "# 01 — Quickstart: certify one scene and draw its certified tube\n\n"
+        "We train a small CVAE on the built-in synthetic left-turn scenes, smooth it with "
+        "position noise (sigma = 0.25 m) and compute a percentile-smoothing certificate "
+        "(Chiang et al. 2020) for one held-out scene: a box per future step that contains "
+        "the smoothed median prediction for *every* perturbation of the target's past "
+        "within whitened radius rho, with probability >= 1 - alpha over the noise draws."
+    ),
     new_code_cell(SMALL),
     new_code_cell("""from trajectories.datasets import default_data
 from trajectories.predictors import CVAE
@@ -88,11 +90,13 @@ len(buf.getvalue())"""),
 ]
 
 study = [
-    new_markdown_cell("# 02 — The seed study's experiment grid\n\n"
-                      "`trajcert experiment` runs smoothing {none, pos, ctrl} x sigma x applied {eval, train & eval} "
-                      "x d_max for the CVAE and MultiModal models, with attacks transferred from the base "
-                      "model (the study's protocol) and adaptive attacks on each smoothed model. Here we run "
-                      "the `smoke` config (synthetic data, tiny models); `--config paper-lgap` is the real one."),
+    new_markdown_cell(
+        "# 02 — The seed study's experiment grid\n\n"
+        "`trajcert experiment` runs smoothing {none, pos, ctrl} x sigma x applied {eval, train & eval} "
+        "x d_max for the CVAE and MultiModal models, with attacks transferred from the base "
+        "model (the study's protocol) and adaptive attacks on each smoothed model. Here we run "
+        "the `smoke` config (synthetic data, tiny models); `--config paper-lgap` is the real one."
+    ),
     new_code_cell(SMALL),
     new_code_cell("""import tempfile
 from pathlib import Path
@@ -111,10 +115,12 @@ fig"""),
 ]
 
 audit = [
-    new_markdown_cell("# 03 — Auditing a model: certified versus empirical, and the variance proxy\n\n"
-                      "`trajcert audit` runs attacks (transfer and adaptive), certificates and the variance "
-                      "proxy, applies a deployment gate and writes `audit-report/report.html`. Here we call "
-                      "the same function from Python with a small configuration and look at its curves."),
+    new_markdown_cell(
+        "# 03 — Auditing a model: certified versus empirical, and the variance proxy\n\n"
+        "`trajcert audit` runs attacks (transfer and adaptive), certificates and the variance "
+        "proxy, applies a deployment gate and writes `audit-report/report.html`. Here we call "
+        "the same function from Python with a small configuration and look at its curves."
+    ),
     new_code_cell(SMALL),
     new_code_cell("""import tempfile
 from pathlib import Path
@@ -138,18 +144,22 @@ print("\\n\\n".join(summary["findings"]))  # the report opens with these sentenc
 for name in ("certified_ade_pos-0.25", "certified_accuracy_pos-0.25", "ade_vs_dmax", "variance_vs_error_pos-0.25",
              "variance_roc_pos-0.25"):
     display(Image(filename=str(out / f"{name}.png")))"""),
-    new_code_cell("""next(rows for title, rows in summary["tables"].items() if title.startswith("Variance proxy"))"""),
+    new_code_cell(
+        """next(rows for title, rows in summary["tables"].items() if title.startswith("Variance proxy"))"""
+    ),
 ]
 
 own = [
-    new_markdown_cell("# 04 — Your own data and your own model\n\n"
-                      "An auditor brings their own track table and their own predictor. Here: the DUT campus "
-                      "vehicles (drone video at 23.98 frames/s, resampled to 0.1 s; `../shared/data/dut`, see "
-                      "`docs/own-data.md`), and a predictor written as a plain torch function (no trajcert "
-                      "class), wrapped by `trajectories.predictors.from_callable`. We smooth it, attack it and "
-                      "certify it through the API, then run the same function through the CLI with "
-                      "`--model MODULE:FACTORY` (which imports and runs your module: an explicit opt-in). "
-                      "Without `../shared/data` the notebook uses a small generated track table instead."),
+    new_markdown_cell(
+        "# 04 — Your own data and your own model\n\n"
+        "An auditor brings their own track table and their own predictor. Here: the DUT campus "
+        "vehicles (drone video at 23.98 frames/s, resampled to 0.1 s; `../shared/data/dut`, see "
+        "`docs/own-data.md`), and a predictor written as a plain torch function (no trajcert "
+        "class), wrapped by `trajectories.predictors.from_callable`. We smooth it, attack it and "
+        "certify it through the API, then run the same function through the CLI with "
+        "`--model MODULE:FACTORY` (which imports and runs your module: an explicit opt-in). "
+        "Without `../shared/data` the notebook uses a small generated track table instead."
+    ),
     new_code_cell(SMALL),
     new_code_cell("""from pathlib import Path
 import tempfile
@@ -184,11 +194,13 @@ train, test = split_by_group(scenes, seed=0)              # held-out clips
 speed = (scenes.target_past[:, -1] - scenes.target_past[:, -2]).norm(dim=-1) / scenes.dt
 print(f"{scenes.B} windows, H = {scenes.H}, T = {scenes.T}, dt = {scenes.dt} s; "
       f"{train.B} train / {test.B} test; target speed median {speed.median():.2f} m/s, max {speed.max():.2f}")"""),
-    new_markdown_cell("## A predictor of your own\n\n"
-                      "Any function (or `torch.nn.Module`) from the targets' pasts `[B, H, 2]` (scene-local "
-                      "metres) to futures `[B, T, 2]` or `[B, K, T, 2]`. Asking for `dt` (a parameter of that "
-                      "name) gets the time step. Written with torch operations, gradients flow to the past, so "
-                      "the gradient attacks work on it."),
+    new_markdown_cell(
+        "## A predictor of your own\n\n"
+        "Any function (or `torch.nn.Module`) from the targets' pasts `[B, H, 2]` (scene-local "
+        "metres) to futures `[B, T, 2]` or `[B, K, T, 2]`. Asking for `dt` (a parameter of that "
+        "name) gets the time step. Written with torch operations, gradients flow to the past, so "
+        "the gradient attacks work on it."
+    ),
     new_code_cell("""import torch
 
 def my_predictor(past, dt, horizon=18):
@@ -205,14 +217,16 @@ from trajectories.training import evaluate
 
 model = from_callable(my_predictor, horizon=scenes.T, name="my_predictor")   # dt is passed (asked for)
 evaluate(model, test, k=3)"""),
-    new_markdown_cell("## Smooth, attack, certify (the API)\n\n"
-                      "Position noise sigma = 0.1 m on the target's past; the smoothed predictor averages the "
-                      "model over noise draws. The whitened-L2 PGD attacks the smoothed model itself (EOT "
-                      "over its draws) within whitened radius rho = 1 (0.1 m in L2 over the whole past); the "
-                      "percentile certificate bounds the smoothed median for every perturbation within each "
-                      "radius, with probability >= 1 - alpha over the noise draws. (The attack's ADE averages the "
-                      "errors of the three futures; the certificate bounds the median of their mean, the "
-                      "constant-velocity path, so the two numbers measure different things.)"),
+    new_markdown_cell(
+        "## Smooth, attack, certify (the API)\n\n"
+        "Position noise sigma = 0.1 m on the target's past; the smoothed predictor averages the "
+        "model over noise draws. The whitened-L2 PGD attacks the smoothed model itself (EOT "
+        "over its draws) within whitened radius rho = 1 (0.1 m in L2 over the whole past); the "
+        "percentile certificate bounds the smoothed median for every perturbation within each "
+        "radius, with probability >= 1 - alpha over the noise draws. (The attack's ADE averages the "
+        "errors of the three futures; the certificate bounds the median of their mean, the "
+        "constant-velocity path, so the two numbers measure different things.)"
+    ),
     new_code_cell("""from smoothing import PositionNoise, SmoothedPredictor
 from attacks import WhitenedL2PGD
 from certify.percentile import percentile_certificate
@@ -243,11 +257,13 @@ with torch.no_grad():
 fig = plots.plot_scene(batch, 0, base_pred=base_pred, smoothed_pred=smoothed_pred, attacked_past=result,
                        certificate=cert, radius_index=2, title="my_predictor, smoothed: tube at rho = 1, PGD attack")
 fig"""),
-    new_markdown_cell("## The same function through the CLI: `--model MODULE:FACTORY`\n\n"
-                      "`trajcert certify --model my_module:make --data PATH` **imports `my_module` and runs "
-                      "`make()`**: use it only with code you trust (it is never triggered by a data or "
-                      "checkpoint file). A factory with a `horizon` parameter gets the data's number of future "
-                      "steps; it returns a Predictor, a module or function with `.horizon`, or `(fn, horizon)`."),
+    new_markdown_cell(
+        "## The same function through the CLI: `--model MODULE:FACTORY`\n\n"
+        "`trajcert certify --model my_module:make --data PATH` **imports `my_module` and runs "
+        "`make()`**: use it only with code you trust (it is never triggered by a data or "
+        "checkpoint file). A factory with a `horizon` parameter gets the data's number of future "
+        "steps; it returns a Predictor, a module or function with `.horizon`, or `(fn, horizon)`."
+    ),
     new_code_cell("""import inspect, json, sys
 from trajcert.cli import main
 
@@ -267,11 +283,13 @@ rc = main(["certify", "--model", "my_module:make", "--data", str(DATA), *LOADING
 lines = [json.loads(line) for line in out.read_text().splitlines()]
 print("exit status", rc, "| data:", lines[0]["fingerprint"]["data"]["name"],
       "| scenes:", [line["scene_id"] for line in lines[1:]])"""),
-    new_markdown_cell("## An audit with a gate of your own\n\n"
-                      "`trajcert audit` takes the same `--data`, loading options and `--model MODULE:FACTORY`. "
-                      "Its default gate is written for L-GAP (sigma 0.25 m, collision checks against an ego "
-                      "agent, which DUT windows do not have), so here a small configuration replaces it with "
-                      "one threshold of our own (`[gate_options] replace = true`, see `docs/audit.md`)."),
+    new_markdown_cell(
+        "## An audit with a gate of your own\n\n"
+        "`trajcert audit` takes the same `--data`, loading options and `--model MODULE:FACTORY`. "
+        "Its default gate is written for L-GAP (sigma 0.25 m, collision checks against an ego "
+        "agent, which DUT windows do not have), so here a small configuration replaces it with "
+        "one threshold of our own (`[gate_options] replace = true`, see `docs/audit.md`)."
+    ),
     new_code_cell("""config = workdir / "audit.toml"
 config.write_text(f\"\"\"
 [data]
@@ -311,10 +329,16 @@ print("exit status", rc, "(0: every threshold of the gate passed, 1: one failed)
 print(json.loads((report / "summary.json").read_text())["findings"][0])"""),
 ]
 
-for name, cells in (("01_quickstart", quickstart), ("02_study_experiment", study), ("03_audit", audit),
-                    ("04_own_data_and_model", own)):
-    nb = new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3",
-                                                            "language": "python"}})
+for name, cells in (
+    ("01_quickstart", quickstart),
+    ("02_study_experiment", study),
+    ("03_audit", audit),
+    ("04_own_data_and_model", own),
+):
+    nb = new_notebook(
+        cells=cells,
+        metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}},
+    )
     keep_ids(nb, HERE / f"{name}.ipynb")
     nbformat.write(nb, HERE / f"{name}.ipynb")
     print("wrote", HERE / f"{name}.ipynb")

@@ -108,7 +108,9 @@ class Int(Key):
         return "an integer" if self.hi is None else f"an integer <= {self.hi}"
 
     def check(self, value: Any, where: str) -> int:
-        ok = _is_int(value) and (self.lo is None or value >= self.lo) and (self.hi is None or value <= self.hi)
+        ok = (
+            _is_int(value) and (self.lo is None or value >= self.lo) and (self.hi is None or value <= self.hi)
+        )
         if not ok:
             raise _fail(where, self.expected(), value)
         return int(value)
@@ -222,7 +224,9 @@ class List(Key):
         what = f"a list of {self.item.expected()}"
         if self.increasing:
             what = "an increasing " + what[2:]
-        return what + (f" ({self.min_len} or more)" if self.min_len > 1 else " (not empty)" if self.min_len else "")
+        return what + (
+            f" ({self.min_len} or more)" if self.min_len > 1 else " (not empty)" if self.min_len else ""
+        )
 
     def check(self, value: Any, where: str) -> list:
         if not isinstance(value, list) or len(value) < self.min_len:
@@ -293,8 +297,10 @@ class Table(Key):
         unknown = [k for k in value if k not in self.fields]
         if unknown:
             name = f"{where}.{unknown[0]}" if where else unknown[0]
-            raise ConfigError(f"unknown config key {name!r}; expected one of {sorted(self.fields)}"
-                              + (f" {self.extra_doc}" if self.extra_doc else ""))
+            raise ConfigError(
+                f"unknown config key {name!r}; expected one of {sorted(self.fields)}"
+                + (f" {self.extra_doc}" if self.extra_doc else "")
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -344,7 +350,9 @@ def merge(schema: Table, base: Mapping[str, Any], user: Mapping[str, Any], where
         if isinstance(key, Table):
             if not isinstance(value, Mapping):
                 raise _fail(sub, f"a table [{sub}]", value)
-            out[name] = merge(key, out.get(name, {}) if isinstance(out.get(name), Mapping) else {}, value, sub)
+            out[name] = merge(
+                key, out.get(name, {}) if isinstance(out.get(name), Mapping) else {}, value, sub
+            )
         else:
             out[name] = copy.deepcopy(value)
     return out
@@ -455,7 +463,9 @@ def _toml_value(v: Any, where: str) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x, f"{where}[{i}]") for i, x in enumerate(v)) + "]"
     if isinstance(v, Mapping):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x, f'{where}.{k}')}" for k, x in v.items()) + "}"
+        return (
+            "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x, f'{where}.{k}')}" for k, x in v.items()) + "}"
+        )
     raise ConfigError(f"{_name(where)}: cannot write {type(v).__name__} to TOML")
 
 

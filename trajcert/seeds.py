@@ -57,8 +57,11 @@ def derive_seed(base: int, *parts: Any) -> int:
     """
     if not isinstance(base, int) or isinstance(base, bool):
         raise ValueError(f"derive_seed: base must be an integer seed, got {base!r} ({type(base).__name__})")
-    key = json.dumps([_canonical(base, "base"), *(_canonical(p, f"part {i}") for i, p in enumerate(parts))],
-                     separators=(",", ":"), ensure_ascii=True)
+    key = json.dumps(
+        [_canonical(base, "base"), *(_canonical(p, f"part {i}") for i, p in enumerate(parts))],
+        separators=(",", ":"),
+        ensure_ascii=True,
+    )
     digest = hashlib.blake2b(key.encode("ascii"), digest_size=8).digest()
     return int.from_bytes(digest, "big") & MAX_SEED
 

@@ -165,9 +165,13 @@ class Unicycle:
     def forward(self, initial_state: Tensor, controls: Tensor, dt: float) -> Tensor:
         dt = _check_dt(dt, "Unicycle.forward")
         if initial_state.shape[-1] != 4:
-            raise ValueError(f"Unicycle.forward: expected initial_state [..., 4], got {tuple(initial_state.shape)}")
+            raise ValueError(
+                f"Unicycle.forward: expected initial_state [..., 4], got {tuple(initial_state.shape)}"
+            )
         if controls.shape[-1] != 2:
-            raise ValueError(f"Unicycle.forward: expected controls [..., H-2, 2], got {tuple(controls.shape)}")
+            raise ValueError(
+                f"Unicycle.forward: expected controls [..., H-2, 2], got {tuple(controls.shape)}"
+            )
         p0 = initial_state[..., :2]
         theta1 = initial_state[..., 2:3]
         v1 = initial_state[..., 3:4]
@@ -190,7 +194,9 @@ def _fill_headings(raw: Tensor, moving: Tensor) -> Tensor:
     src = torch.where(nxt < n, nxt, prv)
     src = src.clamp(min=0)
     filled = torch.gather(raw, -1, src)
-    return torch.where(src >= 0, filled, torch.zeros_like(filled)) * (moving.any(-1, keepdim=True)).to(raw.dtype)
+    return torch.where(src >= 0, filled, torch.zeros_like(filled)) * (moving.any(-1, keepdim=True)).to(
+        raw.dtype
+    )
 
 
 def _unflip(theta: Tensor, moving: Tensor) -> Tensor:

@@ -253,13 +253,16 @@ class Scenes:
                 changes[name] = value[index] if isinstance(index, slice) else value[index.to(value.device)]
         if self.info is not None:
             changes["info"] = {
-                k: v[index] if isinstance(index, slice) else v[index.to(v.device)] for k, v in self.info.items()
+                k: v[index] if isinstance(index, slice) else v[index.to(v.device)]
+                for k, v in self.info.items()
             }
         return dataclasses.replace(self, **changes)
 
     def to(self, device: torch.device | str) -> Scenes:
         """Move every tensor field to ``device``."""
-        changes = {n: getattr(self, n).to(device) for n in self._batched_fields() if getattr(self, n) is not None}
+        changes = {
+            n: getattr(self, n).to(device) for n in self._batched_fields() if getattr(self, n) is not None
+        }
         if self.info is not None:
             changes["info"] = {k: v.to(device) for k, v in self.info.items()}
         return dataclasses.replace(self, **changes)
@@ -283,8 +286,11 @@ class Scenes:
     def with_target_past(self, target_past: Tensor) -> Scenes:
         """A copy whose target past is ``target_past`` [B, H, 2]; differentiable w.r.t. it."""
         if target_past.shape != (self.B, self.H, 2):
-            raise _bad("past", f"replacement target past: expected shape [B={self.B}, H={self.H}, 2], "
-                       f"got {tuple(target_past.shape)}")
+            raise _bad(
+                "past",
+                f"replacement target past: expected shape [B={self.B}, H={self.H}, 2], "
+                f"got {tuple(target_past.shape)}",
+            )
         past = self.past.clone().to(target_past.dtype)
         past = past.index_put((self._rows, self.target_index), target_past)
         return dataclasses.replace(self, past=past)
@@ -292,8 +298,11 @@ class Scenes:
     def with_target_future(self, target_future: Tensor) -> Scenes:
         """A copy whose target future is ``target_future`` [B, T, 2]."""
         if target_future.shape != (self.B, self.T, 2):
-            raise _bad("future", f"replacement target future: expected shape [B={self.B}, T={self.T}, 2], "
-                       f"got {tuple(target_future.shape)}")
+            raise _bad(
+                "future",
+                f"replacement target future: expected shape [B={self.B}, T={self.T}, 2], "
+                f"got {tuple(target_future.shape)}",
+            )
         future = self.future.clone().to(target_future.dtype)
         future = future.index_put((self._rows, self.target_index), target_future)
         return dataclasses.replace(self, future=future)

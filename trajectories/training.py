@@ -34,8 +34,16 @@ from trajectories import metrics
 from trajectories.predictors.base import REGISTRY, Predictor, build, check_horizon
 from trajectories.scene import Scenes
 
-__all__ = ["HISTORY_FILE", "METRICS", "Noise", "build_model", "evaluate", "load_checkpoint", "save_checkpoint",
-           "train"]
+__all__ = [
+    "HISTORY_FILE",
+    "METRICS",
+    "Noise",
+    "build_model",
+    "evaluate",
+    "load_checkpoint",
+    "save_checkpoint",
+    "train",
+]
 
 #: ``noise(scenes, generator) -> Scenes``: same B, a noisy target past (e.g. ``smoothing.PositionNoise``)
 Noise = Callable[[Scenes, torch.Generator], Scenes]
@@ -119,16 +127,22 @@ def evaluate(
             batch = scenes[idx]
             pred = model.sample(batch, k, generator=generator)
             if tuple(pred.shape) != (batch.B, k, T, 2):
-                raise ValueError(f"evaluate: {model.name!r} returned {tuple(pred.shape)}, expected "
-                                 f"[B={batch.B}, k={k}, T={T}, 2]")
+                raise ValueError(
+                    f"evaluate: {model.name!r} returned {tuple(pred.shape)}, expected "
+                    f"[B={batch.B}, k={k}, T={T}, 2]"
+                )
             finite = torch.isfinite(pred).flatten(1).all(dim=1)  # [b]
             bad_ids += _scene_ids(batch, idx, (~finite).nonzero().flatten())
             truth = batch.target_future.to(pred.dtype)
             observed = torch.isfinite(truth).all(dim=-1).any(dim=-1)  # [b]
             count += int(observed.sum())
             ok = observed & finite
-            values = {"ade": metrics.ade(pred, truth), "min_ade": metrics.min_ade(pred, truth),
-                      "fde": metrics.fde(pred, truth), "min_fde": metrics.min_fde(pred, truth)}
+            values = {
+                "ade": metrics.ade(pred, truth),
+                "min_ade": metrics.min_ade(pred, truth),
+                "fde": metrics.fde(pred, truth),
+                "min_fde": metrics.min_fde(pred, truth),
+            }
             for name, v in values.items():
                 sums[name] += float(v[ok].sum())
     finally:
@@ -156,8 +170,15 @@ def _logger(log: Callable[[dict], Any] | str | Path | None) -> Callable[[dict], 
     return write
 
 
-def _check_arguments(epochs: Any, batch_size: Any, lr: Any, lr_schedule: str, select: str | None,
-                     patience: Any, val_fraction: Any) -> None:
+def _check_arguments(
+    epochs: Any,
+    batch_size: Any,
+    lr: Any,
+    lr_schedule: str,
+    select: str | None,
+    patience: Any,
+    val_fraction: Any,
+) -> None:
     if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 0 or batch_size < 1:
         raise ValueError(f"train: expected epochs >= 0 and batch_size >= 1, got {epochs}, {batch_size}")
     if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
@@ -172,8 +193,9 @@ def _check_arguments(epochs: Any, batch_size: Any, lr: Any, lr_schedule: str, se
         raise ValueError(f"train: expected val_fraction in [0, 1), got {val_fraction!r}")
 
 
-def _validation(train_scenes: Scenes, val_scenes: Scenes | None, val_fraction: float,
-                seed: int) -> tuple[Scenes, Scenes | None, list[int] | None]:
+def _validation(
+    train_scenes: Scenes, val_scenes: Scenes | None, val_fraction: float, seed: int
+) -> tuple[Scenes, Scenes | None, list[int] | None]:
     """(train, val, val groups): val carved from the training groups when ``val_fraction > 0``."""
     if val_fraction <= 0:
         return train_scenes, val_scenes, None
@@ -212,12 +234,16 @@ class _Best:
         elif history["epoch"]:
             history["best_epoch"] = history["epoch"][-1]
             if select is not None:
-                warnings.warn(f"train: no epoch had a finite validation {select}; keeping the last epoch",
-                              RuntimeWarning, stacklevel=3)
+                warnings.warn(
+                    f"train: no epoch had a finite validation {select}; keeping the last epoch",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
 
 
-def _check_validation(model: Predictor, val_scenes: Scenes | None, select: str | None,
-                      patience: int | None) -> None:
+def _check_validation(
+    model: Predictor, val_scenes: Scenes | None, select: str | None, patience: int | None
+) -> None:
     if val_scenes is not None:
         check_horizon(model, val_scenes, "train (validation split)")
     elif patience is not None:
@@ -234,18 +260,32 @@ def _progress_bar(progress: bool, total: int, name: str) -> Any:
     return tqdm(total=total, desc=f"train {name}", unit="batch", leave=False)
 
 
-def _optimiser(params: list[torch.nn.Parameter], lr: float, weight_decay: float, lr_schedule: str,
-               total_steps: int) -> tuple[torch.optim.Optimizer, Any]:
+def _optimiser(
+    params: list[torch.nn.Parameter], lr: float, weight_decay: float, lr_schedule: str, total_steps: int
+) -> tuple[torch.optim.Optimizer, Any]:
     opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
     scheduler = None
     if lr_schedule == "cosine":
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(total_steps, 1), eta_min=lr / 20)
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+            opt, T_max=max(total_steps, 1), eta_min=lr / 20
+        )
     return opt, scheduler
 
 
-def _epoch(model: Predictor, scenes: Scenes, batch_size: int, opt: torch.optim.Optimizer, scheduler: Any,
-           params: list[torch.nn.Parameter], grad_clip: float | None, noise: Noise | None, shuffle: torch.Generator,
-           noise_gen: torch.Generator, epoch: int, bar: Any) -> float:
+def _epoch(
+    model: Predictor,
+    scenes: Scenes,
+    batch_size: int,
+    opt: torch.optim.Optimizer,
+    scheduler: Any,
+    params: list[torch.nn.Parameter],
+    grad_clip: float | None,
+    noise: Noise | None,
+    shuffle: torch.Generator,
+    noise_gen: torch.Generator,
+    epoch: int,
+    bar: Any,
+) -> float:
     """One pass over ``scenes`` in seeded random batches; the mean training loss."""
     model.train()
     total, seen = 0.0, 0
@@ -271,8 +311,17 @@ def _epoch(model: Predictor, scenes: Scenes, batch_size: int, opt: torch.optim.O
     return total / max(seen, 1)
 
 
-_KEYS = ("epoch", "train_loss", "val_ade", "val_min_ade", "val_fde", "val_min_fde", "val_nonfinite", "best",
-         "time_s")
+_KEYS = (
+    "epoch",
+    "train_loss",
+    "val_ade",
+    "val_min_ade",
+    "val_fde",
+    "val_min_fde",
+    "val_nonfinite",
+    "best",
+    "time_s",
+)
 
 
 def train(
@@ -333,8 +382,9 @@ def train(
     ``val_groups`` (the carved split's groups); every record has ``"phase": "fit"``.
     """
     history: dict[str, Any] = {key: [] for key in _KEYS}
-    history.update(best_epoch=None, stopped_early=False, select=None, n_train=train_scenes.B, n_val=0,
-                   val_groups=None)
+    history.update(
+        best_epoch=None, stopped_early=False, select=None, n_train=train_scenes.B, n_val=0, val_groups=None
+    )
     if not model.trainable:
         return history
     _check_arguments(epochs, batch_size, lr, lr_schedule, select, patience, val_fraction)
@@ -346,8 +396,12 @@ def train(
     train_scenes, val_scenes, val_groups = _validation(train_scenes, val_scenes, val_fraction, seed)
     _check_validation(model, val_scenes, select, patience)
     select = select if val_scenes is not None else None
-    history.update(select=select, n_train=train_scenes.B, n_val=0 if val_scenes is None else val_scenes.B,
-                   val_groups=val_groups)
+    history.update(
+        select=select,
+        n_train=train_scenes.B,
+        n_val=0 if val_scenes is None else val_scenes.B,
+        val_groups=val_groups,
+    )
     write = _logger(Path(out_dir) / HISTORY_FILE if out_dir is not None else log)
     params = [p for p in model.parameters() if p.requires_grad]
     n_batches = math.ceil(train_scenes.B / batch_size)
@@ -361,12 +415,26 @@ def train(
         torch.manual_seed(seed)
         try:
             for epoch in range(1, epochs + 1):
-                loss = _epoch(model, train_scenes, batch_size, opt, scheduler, params, grad_clip, noise, shuffle,
-                              noise_gen, epoch, bar)
+                loss = _epoch(
+                    model,
+                    train_scenes,
+                    batch_size,
+                    opt,
+                    scheduler,
+                    params,
+                    grad_clip,
+                    noise,
+                    shuffle,
+                    noise_gen,
+                    epoch,
+                    bar,
+                )
                 record: dict[str, Any] = {"phase": "fit", "epoch": epoch, "train_loss": loss, "best": False}
                 if val_scenes is not None:
                     val = evaluate(model, val_scenes, k=val_k, generator=torch.Generator().manual_seed(seed))
-                    record.update({f"val_{name}": val[name] for name in METRICS}, val_nonfinite=val["n_nonfinite"])
+                    record.update(
+                        {f"val_{name}": val[name] for name in METRICS}, val_nonfinite=val["n_nonfinite"]
+                    )
                     record["best"] = select is not None and best.update(epoch, val[select])
                     if bar is not None:
                         bar.set_postfix(epoch=epoch, loss=f"{loss:.4f}", val_min_ade=f"{val['min_ade']:.3f}")
@@ -384,11 +452,27 @@ def train(
     best.restore(history, select)
     if initial is not None and select is not None and best.state is not None:
         model.load_state_dict(initial)
-        again = train(model, every_scene, None, epochs=int(history["best_epoch"]), batch_size=batch_size, lr=lr,
-                      weight_decay=weight_decay, grad_clip=grad_clip, noise=noise, seed=seed, progress=progress,
-                      log=lambda record: write({**record, "phase": "refit"}), lr_schedule=lr_schedule, select=None)
-        history["refit"] = {"epochs": len(again["epoch"]), "n_train": every_scene.B,
-                            "train_loss": again["train_loss"]}
+        again = train(
+            model,
+            every_scene,
+            None,
+            epochs=int(history["best_epoch"]),
+            batch_size=batch_size,
+            lr=lr,
+            weight_decay=weight_decay,
+            grad_clip=grad_clip,
+            noise=noise,
+            seed=seed,
+            progress=progress,
+            log=lambda record: write({**record, "phase": "refit"}),
+            lr_schedule=lr_schedule,
+            select=None,
+        )
+        history["refit"] = {
+            "epochs": len(again["epoch"]),
+            "n_train": every_scene.B,
+            "train_loss": again["train_loss"],
+        }
     return history
 
 
@@ -408,7 +492,9 @@ def save_checkpoint(model: Predictor, directory: str | Path, extra: dict | None 
     return directory
 
 
-def load_checkpoint(directory: str | Path, map_location: str | torch.device = "cpu") -> tuple[Predictor, dict]:
+def load_checkpoint(
+    directory: str | Path, map_location: str | torch.device = "cpu"
+) -> tuple[Predictor, dict]:
     """Rebuild a model saved by :func:`save_checkpoint`: ``(model in eval mode, config.json dict)``.
 
     Raises ``ValueError`` naming the file when either file is missing or corrupt, when the
@@ -431,13 +517,19 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
     try:
         model = build(name, **config)
     except (TypeError, ValueError) as err:
-        raise ValueError(f"load_checkpoint: config file {config_path} does not build a model: {err}") from None
+        raise ValueError(
+            f"load_checkpoint: config file {config_path} does not build a model: {err}"
+        ) from None
     try:
         state = torch.load(model_path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises many types for a damaged file
-        raise ValueError(f"load_checkpoint: corrupt model file {model_path}: {type(err).__name__}: {err}") from None
+        raise ValueError(
+            f"load_checkpoint: corrupt model file {model_path}: {type(err).__name__}: {err}"
+        ) from None
     if not isinstance(state, dict):
-        raise ValueError(f"load_checkpoint: model file {model_path} holds {type(state).__name__}, not a state dict")
+        raise ValueError(
+            f"load_checkpoint: model file {model_path} holds {type(state).__name__}, not a state dict"
+        )
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:

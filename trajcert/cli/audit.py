@@ -27,11 +27,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for action in parser._actions:
         if action.dest == "data":
             action.help = "override data.name: " + (action.help or "")
-    parser.add_argument("--model", default=None, metavar="SPEC",
-                        help="default: train the config's [model] on the fly and cache it; else " + MODEL_HELP)
-    parser.add_argument("--denoiser", nargs="+", type=parse_denoiser_spec, default=None, metavar="NAME[:ARGS]",
-                        help="override smoothing.denoisers (one setting '<noise>-<sigma>+<denoiser>' per denoiser; "
-                             "give none too to keep the plain settings the default gate names): " + DENOISER_HELP)
+    parser.add_argument(
+        "--model",
+        default=None,
+        metavar="SPEC",
+        help="default: train the config's [model] on the fly and cache it; else " + MODEL_HELP,
+    )
+    parser.add_argument(
+        "--denoiser",
+        nargs="+",
+        type=parse_denoiser_spec,
+        default=None,
+        metavar="NAME[:ARGS]",
+        help="override smoothing.denoisers (one setting '<noise>-<sigma>+<denoiser>' per denoiser; "
+        "give none too to keep the plain settings the default gate names): " + DENOISER_HELP,
+    )
     parser.add_argument("--out", default="audit-report", help="output folder (default audit-report/)")
     parser.add_argument("--max-scenes", type=int, default=None, help="audit the first N held-out scenes")
     parser.add_argument("--seed", type=int, default=None)
@@ -98,7 +108,9 @@ def run(args: argparse.Namespace) -> int:
 
     for g in outcome.gate:
         verdict = "PASS" if g["passed"] else "FAIL"
-        print(f"[{verdict}] {g['name']}: {gate_row_text(g['value'], g['comparison'], g['threshold'], g['passed'])}")
+        print(
+            f"[{verdict}] {g['name']}: {gate_row_text(g['value'], g['comparison'], g['threshold'], g['passed'])}"
+        )
     print(
         f"report: {outcome.out_dir / 'report.html'} (gate {'PASS' if outcome.passed else 'FAIL'}; "
         f"{outcome.computed_chunks} chunk(s) computed, {outcome.resumed_chunks} resumed)"

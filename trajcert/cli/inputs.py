@@ -110,7 +110,9 @@ def _same_data_path(data: str, extra: dict[str, Any]) -> bool:
     return isinstance(recorded, str) and Path(data).exists() and Path(data).resolve() == Path(recorded)
 
 
-def _checkpoint_loading(ns: argparse.Namespace, args: argparse.Namespace, extra: dict[str, Any], command: str) -> None:
+def _checkpoint_loading(
+    ns: argparse.Namespace, args: argparse.Namespace, extra: dict[str, Any], command: str
+) -> None:
     """On the checkpoint's own data: no loading option given -> the checkpoint's (``extra["loading"]``,
     so that the held-out split is the one it was trained with); options that differ -> a note."""
     recorded = dict(extra.get("loading") or {})

@@ -45,15 +45,26 @@ def parse_factory(spec: str) -> tuple[str, str] | None:
     return (match.group(1), match.group(2)) if match else None
 
 
-def add_model_argument(parser: argparse.ArgumentParser, *, required: bool = True, default: str | None = None,
-                       weights: bool = True) -> None:
+def add_model_argument(
+    parser: argparse.ArgumentParser,
+    *,
+    required: bool = True,
+    default: str | None = None,
+    weights: bool = True,
+) -> None:
     """Add ``--model SPEC`` (:data:`MODEL_HELP`) and, with ``weights``, ``--weights DIR`` to ``parser``."""
-    parser.add_argument("--model", required=required and default is None, default=default, metavar="SPEC",
-                        help=MODEL_HELP)
+    parser.add_argument(
+        "--model", required=required and default is None, default=default, metavar="SPEC", help=MODEL_HELP
+    )
     if weights:
-        parser.add_argument("--weights", type=Path, default=None, metavar="DIR",
-                            help="with --model MODULE:FACTORY: the trained weights (DIR/model.pt) that "
-                                 "trajcert train --model MODULE:FACTORY saved")
+        parser.add_argument(
+            "--weights",
+            type=Path,
+            default=None,
+            metavar="DIR",
+            help="with --model MODULE:FACTORY: the trained weights (DIR/model.pt) that "
+            "trajcert train --model MODULE:FACTORY saved",
+        )
 
 
 def load_factory(spec: str, *, horizon: int | None = None, config: dict[str, Any] | None = None) -> Any:
@@ -66,7 +77,9 @@ def load_factory(spec: str, *, horizon: int | None = None, config: dict[str, Any
     """
     parsed = parse_factory(spec)
     if parsed is None:
-        raise ValueError(f"--model {spec!r}: expected MODULE:FACTORY with dotted Python names, e.g. mymodels:make")
+        raise ValueError(
+            f"--model {spec!r}: expected MODULE:FACTORY with dotted Python names, e.g. mymodels:make"
+        )
     module_name, attribute = parsed
     cwd = os.getcwd()
     if cwd not in sys.path and "" not in sys.path:
@@ -74,21 +87,30 @@ def load_factory(spec: str, *, horizon: int | None = None, config: dict[str, Any
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
-        raise ValueError(f"--model {spec}: cannot import module {module_name!r} ({err}); it must be on the "
-                         f"Python path or in the current directory") from None
+        raise ValueError(
+            f"--model {spec}: cannot import module {module_name!r} ({err}); it must be on the "
+            f"Python path or in the current directory"
+        ) from None
     factory: Any = module
     for part in attribute.split("."):
         if not hasattr(factory, part):
             raise ValueError(f"--model {spec}: module {module_name!r} has no attribute {attribute!r}")
         factory = getattr(factory, part)
     if not callable(factory):
-        raise ValueError(f"--model {spec}: {attribute!r} is a {type(factory).__name__}, not a callable factory")
+        raise ValueError(
+            f"--model {spec}: {attribute!r} is a {type(factory).__name__}, not a callable factory"
+        )
     kwargs = dict(config or {})
     try:
         signature: inspect.Signature | None = inspect.signature(factory)
     except (TypeError, ValueError):
         signature = None
-    if horizon is not None and signature is not None and "horizon" in signature.parameters and "horizon" not in kwargs:
+    if (
+        horizon is not None
+        and signature is not None
+        and "horizon" in signature.parameters
+        and "horizon" not in kwargs
+    ):
         kwargs["horizon"] = int(horizon)
     if signature is not None:
         try:
@@ -123,13 +145,21 @@ def _load_builtin(spec: str) -> Any:
 
     model = build(spec)
     if model.trainable:
-        raise ValueError(f"--model {spec}: an untrained {spec!r} cannot be used; train it (trajcert train "
-                         f"--model {spec} --out DIR) and pass --model DIR")
+        raise ValueError(
+            f"--model {spec}: an untrained {spec!r} cannot be used; train it (trajcert train "
+            f"--model {spec} --out DIR) and pass --model DIR"
+        )
     return model
 
 
-def load_model(spec: str, *, scenes: Any = None, horizon: int | None = None, weights: str | os.PathLike | None = None,
-               config: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+def load_model(
+    spec: str,
+    *,
+    scenes: Any = None,
+    horizon: int | None = None,
+    weights: str | os.PathLike | None = None,
+    config: dict[str, Any] | None = None,
+) -> tuple[Any, dict[str, Any]]:
     """The predictor named by ``spec`` (see the module docstring), in eval mode, and a description.
 
     ``scenes``: the data the model is used on; its horizon is passed to a factory that asks for
@@ -153,8 +183,10 @@ def load_model(spec: str, *, scenes: Any = None, horizon: int | None = None, wei
 
         factory = _checkpoint_factory(path)
         if factory is not None:
-            raise ValueError(f"--model {spec}: these are weights of your own model {factory}; load them with "
-                             f"--model {factory} --weights {spec} (which imports and runs that module)")
+            raise ValueError(
+                f"--model {spec}: these are weights of your own model {factory}; load them with "
+                f"--model {factory} --weights {spec} (which imports and runs that module)"
+            )
         model, info = load_checkpoint(path)
         description = {"kind": "checkpoint", "spec": spec, "checkpoint": info}
     elif spec in REGISTRY:
@@ -168,7 +200,9 @@ def load_model(spec: str, *, scenes: Any = None, horizon: int | None = None, wei
             _load_weights(model, weights, spec)
         description = {"kind": "factory", "spec": spec, "weights": None if weights is None else str(weights)}
     else:
-        raise ValueError(f"--model {spec!r}: not a checkpoint directory, a built-in model (cv) or MODULE:FACTORY")
+        raise ValueError(
+            f"--model {spec!r}: not a checkpoint directory, a built-in model (cv) or MODULE:FACTORY"
+        )
     if scenes is not None:
         check_horizon(model, scenes, f"--model {spec}")
     model.eval()

@@ -26,17 +26,33 @@ STUDIES: dict[str, tuple[str, str, str]] = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, metavar="NAME|FILE.toml",
-                        help="a built-in study (lgap-certified, ...) or a TOML file merged onto its defaults")
-    parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/<config name>)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the run in --out (only with the same settings; missing: start fresh)")
-    parser.add_argument("--force", action="store_true", help="replace the run in --out (only the files it wrote)")
+    parser.add_argument(
+        "--config",
+        required=True,
+        metavar="NAME|FILE.toml",
+        help="a built-in study (lgap-certified, ...) or a TOML file merged onto its defaults",
+    )
+    parser.add_argument(
+        "--out", default=None, metavar="DIR", help="output folder (default runs/<config name>)"
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out (only with the same settings; missing: start fresh)",
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="replace the run in --out (only the files it wrote)"
+    )
     parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
-    parser.add_argument("--checkpoint", default=None, metavar="DIR",
-                        help="override model.checkpoint (the certified study)")
-    parser.add_argument("--figure", default=None, metavar="PATH.png",
-                        help="where the figure goes (default report.figure, relative to --out)")
+    parser.add_argument(
+        "--checkpoint", default=None, metavar="DIR", help="override model.checkpoint (the certified study)"
+    )
+    parser.add_argument(
+        "--figure",
+        default=None,
+        metavar="PATH.png",
+        help="where the figure goes (default report.figure, relative to --out)",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
     from trajcert.backends.cli_args import add_backend_arguments
@@ -71,11 +87,17 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     runner = getattr(module, run_name)
-    kwargs: dict[str, Any] = {"resume": args.resume, "force": args.force, "progress": not args.quiet,
-                              "log": (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))}
+    kwargs: dict[str, Any] = {
+        "resume": args.resume,
+        "force": args.force,
+        "progress": not args.quiet,
+        "log": (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr)),
+    }
     if args.backend is not None or args.address is not None or args.per_task is not None:
         if "backend" not in inspect.signature(runner).parameters:
-            raise ValueError(f"--backend/--address/--scenes-per-task: the {kind} study runs in this process only")
+            raise ValueError(
+                f"--backend/--address/--scenes-per-task: the {kind} study runs in this process only"
+            )
         from trajcert.backends.cli_args import backend_from_args, per_task
 
         kwargs["backend"] = backend_from_args(args)  # --backend ray without Ray: exit status 2
@@ -94,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
     done = f" (computed: {', '.join(f'{k} {v}' for k, v in computed.items())})" if computed else ""
     seconds = getattr(outcome, "results", {}).get("timings", {}).get("total_s")
     figure = getattr(outcome, "figure", None)
-    print(f"wrote {outcome.out_dir}" + (f" and {figure}" if figure else "")
-          + (f" in {seconds} s" if seconds is not None else "") + done)
+    print(
+        f"wrote {outcome.out_dir}"
+        + (f" and {figure}" if figure else "")
+        + (f" in {seconds} s" if seconds is not None else "")
+        + done
+    )
     return 0

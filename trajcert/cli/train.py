@@ -107,59 +107,133 @@ def _number(positive: bool, below_one: bool = False) -> Any:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", type=_model_name, default="cvae", metavar="MODEL",
-                        help=f"base predictor: {', '.join(MODELS)} (default cvae), or MODULE:FACTORY, which "
-                             "IMPORTS YOUR PYTHON MODULE and RUNS ITS CODE (an explicit opt-in: use only code you "
-                             "trust); FACTORY(**--model-config) returns a Predictor, a torch.nn.Module or a "
-                             "function of target pasts [B, H, 2] (see trajectories.predictors.from_callable)")
-    parser.add_argument("--out", type=Path, required=True, help="output directory (checkpoint, metrics, history)")
-    parser.add_argument("--epochs", type=_integer(0), default=None,
-                        help=f"maximum training epochs (default per model: {DEFAULT_EPOCHS}; "
-                             f"MODULE:FACTORY: {DEFAULT_USER_EPOCHS})")
+    parser.add_argument(
+        "--model",
+        type=_model_name,
+        default="cvae",
+        metavar="MODEL",
+        help=f"base predictor: {', '.join(MODELS)} (default cvae), or MODULE:FACTORY, which "
+        "IMPORTS YOUR PYTHON MODULE and RUNS ITS CODE (an explicit opt-in: use only code you "
+        "trust); FACTORY(**--model-config) returns a Predictor, a torch.nn.Module or a "
+        "function of target pasts [B, H, 2] (see trajectories.predictors.from_callable)",
+    )
+    parser.add_argument(
+        "--out", type=Path, required=True, help="output directory (checkpoint, metrics, history)"
+    )
+    parser.add_argument(
+        "--epochs",
+        type=_integer(0),
+        default=None,
+        help=f"maximum training epochs (default per model: {DEFAULT_EPOCHS}; "
+        f"MODULE:FACTORY: {DEFAULT_USER_EPOCHS})",
+    )
     parser.add_argument("--batch-size", type=_integer(1), default=64)
     parser.add_argument("--lr", type=_number(positive=True), default=1e-3, help="learning rate (finite, > 0)")
     parser.add_argument("--weight-decay", type=_number(positive=False), default=0.0)
-    parser.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine",
-                        help="learning-rate schedule (default cosine: decays to lr/20 over the run)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the splits, the initialisation and the training")
-    parser.add_argument("--split", choices=("group", "none"), default="group",
-                        help="group: hold out test groups (L-GAP subjects, ETH/UCY scene); none: train and "
-                             "evaluate on all data (the seed paper's protocol)")
-    parser.add_argument("--val-fraction", type=_number(positive=False, below_one=True), default=0.15,
-                        help="share of the training scenes held out by group as a validation split that selects "
-                             "the best epoch (default 0.15; 0: no validation, keep the last epoch)")
-    parser.add_argument("--select", choices=SELECT, default="min_ade",
-                        help="validation metric whose best epoch is kept (default min_ade, at --k samples)")
-    parser.add_argument("--patience", type=_integer(0), default=0,
-                        help="stop after this many epochs without a better validation metric (default 0: run "
-                             "every epoch and keep the best; early stopping also cuts the cosine schedule short: "
-                             "on L-GAP patience 20 stopped the CVAE at epoch 29 of 100 with a worse model)")
-    parser.add_argument("--refit", action="store_true",
-                        help="after selecting the best epoch E on the validation split, train again from the same "
-                             "initialisation on every training scene (validation included) for E epochs")
-    parser.add_argument("--horizon", type=_integer(1), default=None,
-                        help="future steps the model predicts (default: the training data's; must match it)")
-    parser.add_argument("--smoothing", choices=("none", "pos", "ctrl"), default="none",
-                        help="noise on each training batch: pos = PositionNoise(sigma), "
-                             "ctrl = ControlNoise(sigma, order=2)")
-    parser.add_argument("--sigma", type=_number(positive=True), default=None,
-                        help="smoothing noise level in metres (required with --smoothing)")
-    parser.add_argument("--denoiser", default=None, metavar="SPEC",
-                        help="train the model through this denoiser (needs --smoothing): none, projection:D, "
-                        "kalman:cv|ca[:Q], savgol:W:O or a learned-denoiser folder")
-    parser.add_argument("--train-denoiser", choices=("reconstruction", "stability"), default=None,
-                        help="train a learned denoiser (written to --out) instead of a model; needs --smoothing "
-                        "and, for the stability loss, --base")
-    parser.add_argument("--base", type=Path, default=None, metavar="DIR",
-                        help="with --train-denoiser: the frozen base model's checkpoint")
-    parser.add_argument("--k", type=_integer(1), default=6, help="samples per scene for evaluation (default 6)")
-    parser.add_argument("--model-config", type=_json_object, default={},
-                        help='JSON object of model constructor (or factory) arguments, e.g. \'{"hidden": 32}\'')
-    parser.add_argument("--threads", type=_integer(1), default=None, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--max-train", type=_integer(1), default=None,
-                        help="use at most this many training scenes (a seeded random subset; for quick runs)")
+    parser.add_argument(
+        "--lr-schedule",
+        choices=("constant", "cosine"),
+        default="cosine",
+        help="learning-rate schedule (default cosine: decays to lr/20 over the run)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the splits, the initialisation and the training"
+    )
+    parser.add_argument(
+        "--split",
+        choices=("group", "none"),
+        default="group",
+        help="group: hold out test groups (L-GAP subjects, ETH/UCY scene); none: train and "
+        "evaluate on all data (the seed paper's protocol)",
+    )
+    parser.add_argument(
+        "--val-fraction",
+        type=_number(positive=False, below_one=True),
+        default=0.15,
+        help="share of the training scenes held out by group as a validation split that selects "
+        "the best epoch (default 0.15; 0: no validation, keep the last epoch)",
+    )
+    parser.add_argument(
+        "--select",
+        choices=SELECT,
+        default="min_ade",
+        help="validation metric whose best epoch is kept (default min_ade, at --k samples)",
+    )
+    parser.add_argument(
+        "--patience",
+        type=_integer(0),
+        default=0,
+        help="stop after this many epochs without a better validation metric (default 0: run "
+        "every epoch and keep the best; early stopping also cuts the cosine schedule short: "
+        "on L-GAP patience 20 stopped the CVAE at epoch 29 of 100 with a worse model)",
+    )
+    parser.add_argument(
+        "--refit",
+        action="store_true",
+        help="after selecting the best epoch E on the validation split, train again from the same "
+        "initialisation on every training scene (validation included) for E epochs",
+    )
+    parser.add_argument(
+        "--horizon",
+        type=_integer(1),
+        default=None,
+        help="future steps the model predicts (default: the training data's; must match it)",
+    )
+    parser.add_argument(
+        "--smoothing",
+        choices=("none", "pos", "ctrl"),
+        default="none",
+        help="noise on each training batch: pos = PositionNoise(sigma), ctrl = ControlNoise(sigma, order=2)",
+    )
+    parser.add_argument(
+        "--sigma",
+        type=_number(positive=True),
+        default=None,
+        help="smoothing noise level in metres (required with --smoothing)",
+    )
+    parser.add_argument(
+        "--denoiser",
+        default=None,
+        metavar="SPEC",
+        help="train the model through this denoiser (needs --smoothing): none, projection:D, "
+        "kalman:cv|ca[:Q], savgol:W:O or a learned-denoiser folder",
+    )
+    parser.add_argument(
+        "--train-denoiser",
+        choices=("reconstruction", "stability"),
+        default=None,
+        help="train a learned denoiser (written to --out) instead of a model; needs --smoothing "
+        "and, for the stability loss, --base",
+    )
+    parser.add_argument(
+        "--base",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --train-denoiser: the frozen base model's checkpoint",
+    )
+    parser.add_argument(
+        "--k", type=_integer(1), default=6, help="samples per scene for evaluation (default 6)"
+    )
+    parser.add_argument(
+        "--model-config",
+        type=_json_object,
+        default={},
+        help="JSON object of model constructor (or factory) arguments, e.g. '{\"hidden\": 32}'",
+    )
+    parser.add_argument(
+        "--threads", type=_integer(1), default=None, help="torch CPU threads (default: torch's)"
+    )
+    parser.add_argument(
+        "--max-train",
+        type=_integer(1),
+        default=None,
+        help="use at most this many training scenes (a seeded random subset; for quick runs)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_data_arguments(parser, default="synthetic")  # --data PATH|synthetic|lgap|eth:<scene> + loading options
+    add_data_arguments(
+        parser, default="synthetic"
+    )  # --data PATH|synthetic|lgap|eth:<scene> + loading options
 
 
 def make_noise(kind: str, sigma: float | None) -> Any:
@@ -186,8 +260,10 @@ def load_data(args: argparse.Namespace) -> tuple[Any, Any]:
     (split by group, seeded with ``args.seed``); ``args.split == "none"``: the same scenes for both.
     Raises ValueError naming ``--data`` for a missing path or a bad table."""
     if is_path_data(args) and not Path(str(args.data)).exists():
-        raise ValueError(f"--data {args.data}: no such file or folder (expected a path or one of synthetic, "
-                         "lgap, eth:<scene>)")
+        raise ValueError(
+            f"--data {args.data}: no such file or folder (expected a path or one of synthetic, "
+            "lgap, eth:<scene>)"
+        )
     try:
         return scenes_from_args(args, seed=args.seed)
     except FileNotFoundError as err:
@@ -204,8 +280,14 @@ def data_identity(args: argparse.Namespace, scenes: Any) -> dict[str, Any]:
     loading = {k: v for k, v in sorted(loading_options(args).items())}
     if args.format != "auto":
         loading["format"] = args.format
-    return {"data_path": str(Path(str(args.data)).resolve()), "format": fmt, "loading": loading,
-            "dt": float(scenes.dt), "past": int(scenes.H), "future": int(scenes.T)}
+    return {
+        "data_path": str(Path(str(args.data)).resolve()),
+        "format": fmt,
+        "loading": loading,
+        "dt": float(scenes.dt),
+        "past": int(scenes.H),
+        "future": int(scenes.T),
+    }
 
 
 def check_model_config(name: str, config: dict[str, Any]) -> None:
@@ -213,11 +295,15 @@ def check_model_config(name: str, config: dict[str, Any]) -> None:
     from trajectories.predictors import REGISTRY
 
     params = inspect.signature(REGISTRY[name].__init__).parameters.values()
-    accepted = [p.name for p in params if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    accepted = [
+        p.name for p in params if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    ]
     unknown = sorted(set(config) - set(accepted))
     if unknown:
-        raise ValueError(f"--model-config: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} for "
-                         f"the {name!r} model; it takes {', '.join(accepted)}")
+        raise ValueError(
+            f"--model-config: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} for "
+            f"the {name!r} model; it takes {', '.join(accepted)}"
+        )
 
 
 def make_model(args: argparse.Namespace, train_scenes: Any) -> Any:
@@ -234,7 +320,9 @@ def make_model(args: argparse.Namespace, train_scenes: Any) -> Any:
         check_model_config(args.model, config)
         if args.horizon is not None:
             if config.get("horizon", args.horizon) != args.horizon:
-                raise ValueError(f"--horizon {args.horizon} and --model-config horizon {config['horizon']} differ")
+                raise ValueError(
+                    f"--horizon {args.horizon} and --model-config horizon {config['horizon']} differ"
+                )
             config["horizon"] = args.horizon
         try:
             model = build_model(args.model, seed=args.seed, scenes=train_scenes, **config)
@@ -245,7 +333,9 @@ def make_model(args: argparse.Namespace, train_scenes: Any) -> Any:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(args.seed)  # a seeded initialisation of the user's parameters
             made = load_factory(args.model, horizon=horizon, config=config)
-        model = as_predictor(made, horizon=None if getattr(made, "horizon", None) else horizon, name=args.model)
+        model = as_predictor(
+            made, horizon=None if getattr(made, "horizon", None) else horizon, name=args.model
+        )
     check_horizon(model, train_scenes, where)
     return model
 
@@ -271,8 +361,17 @@ def _train_denoiser(args: argparse.Namespace, noise: Any, train_scenes: Any, tes
         g = torch.Generator().manual_seed(args.seed)
         train_scenes = train_scenes[torch.randperm(train_scenes.B, generator=g)[: args.max_train]]
     start = time.perf_counter()
-    den = train_denoiser(base, train_scenes, noise, loss=args.train_denoiser, epochs=epochs, lr=args.lr,
-                         seed=args.seed, batch_size=args.batch_size, k=args.k if args.train_denoiser == "stability" else 1)
+    den = train_denoiser(
+        base,
+        train_scenes,
+        noise,
+        loss=args.train_denoiser,
+        epochs=epochs,
+        lr=args.lr,
+        seed=args.seed,
+        batch_size=args.batch_size,
+        k=args.k if args.train_denoiser == "stability" else 1,
+    )
     seconds = time.perf_counter() - start
     with torch.no_grad():
         g = torch.Generator().manual_seed(args.seed)
@@ -281,19 +380,31 @@ def _train_denoiser(args: argparse.Namespace, noise: Any, train_scenes: Any, tes
         err_noisy = float((noisy - clean).norm(dim=-1).mean())
         err_den = float((den(noisy, test_scenes.dt) - clean).norm(dim=-1).mean())
     weights = den.save(args.out)
-    metrics = {"denoiser": den.describe(), "loss": args.train_denoiser, "base": None if args.base is None else str(args.base),
-               "noise": noise.config(), "epochs": epochs, "train_time_s": round(seconds, 2), "seed": args.seed,
-               "test_mean_error_noisy": err_noisy, "test_mean_error_denoised": err_den}
+    metrics = {
+        "denoiser": den.describe(),
+        "loss": args.train_denoiser,
+        "base": None if args.base is None else str(args.base),
+        "noise": noise.config(),
+        "epochs": epochs,
+        "train_time_s": round(seconds, 2),
+        "seed": args.seed,
+        "test_mean_error_noisy": err_noisy,
+        "test_mean_error_denoised": err_den,
+    }
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    print(f"learned denoiser ({args.train_denoiser} loss, {epochs} epochs in {seconds:.1f} s): mean per-point error "
-          f"on the test pasts {err_noisy:.3f} m noisy -> {err_den:.3f} m denoised")
+    print(
+        f"learned denoiser ({args.train_denoiser} loss, {epochs} epochs in {seconds:.1f} s): mean per-point error "
+        f"on the test pasts {err_noisy:.3f} m noisy -> {err_den:.3f} m denoised"
+    )
     print(f"wrote {weights} and {args.out / 'metrics.json'}")
     return 0
 
 
 def _evaluate_line(args: argparse.Namespace, result: dict[str, Any], n_test: int) -> str:
-    return (f"{args.model} on {args.data} (test split, {n_test} scenes, k={args.k}): "
-            f"ADE {result['ade']:.4f} m  minADE_{args.k} {result['min_ade']:.4f} m  FDE {result['fde']:.4f} m")
+    return (
+        f"{args.model} on {args.data} (test split, {n_test} scenes, k={args.k}): "
+        f"ADE {result['ade']:.4f} m  minADE_{args.k} {result['min_ade']:.4f} m  FDE {result['fde']:.4f} m"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -326,26 +437,54 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     history = train(
-        model, train_scenes, None, epochs=epochs, batch_size=args.batch_size, lr=args.lr,
-        weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, noise=noise, seed=args.seed,
-        progress=not args.no_progress, out_dir=args.out, val_k=args.k,
-        val_fraction=args.val_fraction if validate else 0.0, select=args.select if validate else None,
-        patience=args.patience if validate and args.patience > 0 else None, refit=args.refit and validate,
+        model,
+        train_scenes,
+        None,
+        epochs=epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        lr_schedule=args.lr_schedule,
+        noise=noise,
+        seed=args.seed,
+        progress=not args.no_progress,
+        out_dir=args.out,
+        val_k=args.k,
+        val_fraction=args.val_fraction if validate else 0.0,
+        select=args.select if validate else None,
+        patience=args.patience if validate and args.patience > 0 else None,
+        refit=args.refit and validate,
     )
     train_time = time.perf_counter() - start
     result = evaluate(model, test_scenes, k=args.k, generator=torch.Generator().manual_seed(args.seed))
     trained = len(history["epoch"])
     metrics = {
-        "data": args.data, "model": args.model, "split": args.split, "horizon": test_scenes.T,
-        "n_train": history["n_train"], "n_val": history["n_val"], "val_fraction": args.val_fraction if validate else 0.0,
-        "val_groups": history["val_groups"], "n_test": test_scenes.B, "epochs": trained,
-        "max_epochs": epochs if model.trainable else 0, "best_epoch": history["best_epoch"],
-        "select": history["select"], "stopped_early": history["stopped_early"],
+        "data": args.data,
+        "model": args.model,
+        "split": args.split,
+        "horizon": test_scenes.T,
+        "n_train": history["n_train"],
+        "n_val": history["n_val"],
+        "val_fraction": args.val_fraction if validate else 0.0,
+        "val_groups": history["val_groups"],
+        "n_test": test_scenes.B,
+        "epochs": trained,
+        "max_epochs": epochs if model.trainable else 0,
+        "best_epoch": history["best_epoch"],
+        "select": history["select"],
+        "stopped_early": history["stopped_early"],
         "refit": history.get("refit", {}).get("epochs"),
-        "train_time_s": round(train_time, 2), "threads": torch.get_num_threads(), "seed": args.seed, "k": args.k,
-        "ade": result["ade"], f"min_ade_{args.k}": result["min_ade"], "fde": result["fde"],
-        f"min_fde_{args.k}": result["min_fde"], "n_nonfinite": result["n_nonfinite"],
-        "nonfinite_scenes": result["nonfinite_scenes"], "smoothing": None if noise is None else noise.config(),
+        "train_time_s": round(train_time, 2),
+        "threads": torch.get_num_threads(),
+        "seed": args.seed,
+        "k": args.k,
+        "ade": result["ade"],
+        f"min_ade_{args.k}": result["min_ade"],
+        "fde": result["fde"],
+        f"min_fde_{args.k}": result["min_fde"],
+        "n_nonfinite": result["n_nonfinite"],
+        "nonfinite_scenes": result["nonfinite_scenes"],
+        "smoothing": None if noise is None else noise.config(),
         "denoiser": args.denoiser,
         "final_train_loss": history["train_loss"][-1] if history["train_loss"] else None,
     }
@@ -353,25 +492,39 @@ def run(args: argparse.Namespace) -> int:
         metrics["data_identity"] = data_identity(args, test_scenes)
     wrote = [args.out / "metrics.json"]
     if not user or model.trainable:
-        extra = {"data": args.data, **data_identity(args, test_scenes), "split": args.split, "seed": args.seed,
-                 "epochs": trained,
-                 "best_epoch": history["best_epoch"], "select": history["select"], "noise": metrics["smoothing"],
-                 "metrics": {k: metrics[k] for k in ("ade", f"min_ade_{args.k}", "fde")}}
+        extra = {
+            "data": args.data,
+            **data_identity(args, test_scenes),
+            "split": args.split,
+            "seed": args.seed,
+            "epochs": trained,
+            "best_epoch": history["best_epoch"],
+            "select": history["select"],
+            "noise": metrics["smoothing"],
+            "metrics": {k: metrics[k] for k in ("ade", f"min_ade_{args.k}", "fde")},
+        }
         if user:
             extra["factory"] = args.model
         save_checkpoint(model, args.out, extra=extra)
         wrote.append(args.out / "model.pt")
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    selection = (f", best epoch {history['best_epoch']} by validation {history['select']} on {history['n_val']} "
-                 f"scenes" if history["select"] else "")
+    selection = (
+        f", best epoch {history['best_epoch']} by validation {history['select']} on {history['n_val']} scenes"
+        if history["select"]
+        else ""
+    )
     if "refit" in history:
         selection += f", refitted on {history['refit']['n_train']} scenes"
-    print(f"{_evaluate_line(args, result, test_scenes.B)}  (trained {trained} epochs{selection} in "
-          f"{train_time:.1f} s on {metrics['threads']} threads)")
+    print(
+        f"{_evaluate_line(args, result, test_scenes.B)}  (trained {trained} epochs{selection} in "
+        f"{train_time:.1f} s on {metrics['threads']} threads)"
+    )
     if result["n_nonfinite"]:
         shown = ", ".join(str(i) for i in result["nonfinite_scenes"][:10])
-        print(f"warning: {result['n_nonfinite']} of {test_scenes.B} test scenes have non-finite predictions "
-              f"(scene ids {shown}{', ...' if result['n_nonfinite'] > 10 else ''}); the metrics are NaN",
-              file=sys.stderr)
+        print(
+            f"warning: {result['n_nonfinite']} of {test_scenes.B} test scenes have non-finite predictions "
+            f"(scene ids {shown}{', ...' if result['n_nonfinite'] > 10 else ''}); the metrics are NaN",
+            file=sys.stderr,
+        )
     print(f"wrote {' and '.join(str(p) for p in wrote)}")
     return 0

@@ -185,8 +185,14 @@ def _draw_others(ax: Axes, past: np.ndarray, future: np.ndarray, tgt: int, names
     for a in range(past.shape[0]):
         if a == tgt:
             continue
-        ax.plot(past[a, :, 0], past[a, :, 1], "-", color=OTHER_COLOR, lw=1.5,
-                label=None if labelled else "other agents (past / future)")
+        ax.plot(
+            past[a, :, 0],
+            past[a, :, 1],
+            "-",
+            color=OTHER_COLOR,
+            lw=1.5,
+            label=None if labelled else "other agents (past / future)",
+        )
         ax.plot(future[a, :, 0], future[a, :, 1], ":", color=OTHER_COLOR, lw=1.0)
         if np.isfinite(past[a, -1]).all():
             ax.annotate(names[a], past[a, -1], fontsize=8, color=OTHER_COLOR)
@@ -198,21 +204,38 @@ def _draw_tube(ax: Axes, certificate: Any, index: int, radius_index: int, T: int
     returns the box corners for the view's extent ([] when it abstains)."""
     lo, hi, abstained, tube_label = _box(certificate, index, radius_index, T)
     if abstained:
-        ax.text(0.02, 0.02, f"abstained: {tube_label.replace('certified tube ', '')}",
-                transform=ax.transAxes, color=TUBE_COLOR, fontsize=8)
+        ax.text(
+            0.02,
+            0.02,
+            f"abstained: {tube_label.replace('certified tube ', '')}",
+            transform=ax.transAxes,
+            color=TUBE_COLOR,
+            fontsize=8,
+        )
         return []
     labelled = False
     for t in range(T):
         if not (np.isfinite(lo[t]).all() and np.isfinite(hi[t]).all()):
             continue
-        ax.add_patch(Rectangle(tuple(lo[t]), hi[t, 0] - lo[t, 0], hi[t, 1] - lo[t, 1], facecolor=TUBE_COLOR,
-                               edgecolor=TUBE_COLOR, alpha=0.18, lw=0.8, label=None if labelled else tube_label))
+        ax.add_patch(
+            Rectangle(
+                tuple(lo[t]),
+                hi[t, 0] - lo[t, 0],
+                hi[t, 1] - lo[t, 1],
+                facecolor=TUBE_COLOR,
+                edgecolor=TUBE_COLOR,
+                alpha=0.18,
+                lw=0.8,
+                label=None if labelled else tube_label,
+            )
+        )
         labelled = True
     return [lo, hi]
 
 
-def _draw_prediction(ax: Axes, pred: Any, name: str, color: str, label: str, index: int, B: int,
-                     T: int) -> np.ndarray:
+def _draw_prediction(
+    ax: Axes, pred: Any, name: str, color: str, label: str, index: int, B: int, T: int
+) -> np.ndarray:
     """K thin lines of one scene's predicted samples ([K, T, 2], [T, 2] or [B, K, T, 2]); returns
     the points [K * T, 2] for the view's extent."""
     p = _per_scene(pred, name, index, B, "[K, T, 2], [T, 2] or [B, K, T, 2]", 3)
@@ -224,7 +247,9 @@ def _draw_prediction(ax: Axes, pred: Any, name: str, color: str, label: str, ind
         )
     alpha = 1.0 if p.shape[0] == 1 else max(0.25, 1.0 / math.sqrt(p.shape[0]))
     for k in range(p.shape[0]):
-        ax.plot(p[k, :, 0], p[k, :, 1], "-", color=color, lw=1.2, alpha=alpha, label=label if k == 0 else None)
+        ax.plot(
+            p[k, :, 0], p[k, :, 1], "-", color=color, lw=1.2, alpha=alpha, label=label if k == 0 else None
+        )
     return p.reshape(-1, 2)
 
 
@@ -293,8 +318,16 @@ def plot_scene(
     if certificate is not None:
         extent += _draw_tube(ax, certificate, index, radius_index, T)
     tp = past[tgt]
-    ax.plot(tp[:, 0], tp[:, 1], "o-", color=TARGET_COLOR, lw=2.5, ms=4, zorder=4,
-            label=f"target past ({names[tgt]})")
+    ax.plot(
+        tp[:, 0],
+        tp[:, 1],
+        "o-",
+        color=TARGET_COLOR,
+        lw=2.5,
+        ms=4,
+        zorder=4,
+        label=f"target past ({names[tgt]})",
+    )
     truth = future[tgt]
     ax.plot(truth[:, 0], truth[:, 1], "--", color=TRUTH_COLOR, lw=2.0, zorder=4, label="ground truth future")
     for pred, name, color, label in (
@@ -391,8 +424,10 @@ def plot_certified_ade_curve(
     r, v = _radii_and_values(radii, certified_ade, "certified_ade")
     fig, ax = _new_axes(ax)
     q25, q50, q75 = _quantiles_with_inf(v, (0.25, 0.5, 0.75))
+
     def drawable(x):
         return np.where(np.isfinite(x), x, np.nan)
+
     # steps drawn "pre": on (rho_j-1, rho_j] the curve shows the bound certified at rho_j, which
     # covers every radius up to rho_j (straight lines would claim values nothing certifies)
     ax.fill_between(

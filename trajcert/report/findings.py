@@ -85,7 +85,7 @@ def _signed(x: float, unit: str) -> str:
 
 
 def _radius(radius: float, radius_m: float | None) -> str:
-    """"||delta||_w <= 0.5 (an L2 change of at most 0.125 m of the target's past)"."""
+    """ "||delta||_w <= 0.5 (an L2 change of at most 0.125 m of the target's past)"."""
     text = f"||delta||_w <= {num(radius)}"
     if radius_m is not None and math.isfinite(radius_m):
         text += f" (an L2 change of at most {num(radius_m, 'm')} of the target's whole past)"
@@ -95,7 +95,9 @@ def _radius(radius: float, radius_m: float | None) -> str:
 
 
 # ----------------------------------------------------------------------------------- words
-def compare_verdict(diff: float, se: float, z: float = 2.0) -> Literal["worse", "better", "not distinguishable"]:
+def compare_verdict(
+    diff: float, se: float, z: float = 2.0
+) -> Literal["worse", "better", "not distinguishable"]:
     """Verdict on a paired difference (smoothed minus unsmoothed, larger is worse): see the module."""
     if not (math.isfinite(diff) and math.isfinite(se)):
         return "not distinguishable"
@@ -107,7 +109,7 @@ def compare_verdict(diff: float, se: float, z: float = 2.0) -> Literal["worse", 
 
 
 def tightness_word(ratio: float) -> str:
-    """"tight" (>= :data:`TIGHT`), "moderately tight" (>= :data:`MODERATELY_TIGHT`), "loose", or
+    """ "tight" (>= :data:`TIGHT`), "moderately tight" (>= :data:`MODERATELY_TIGHT`), "loose", or
     "not measurable" (NaN)."""
     if not math.isfinite(ratio):
         return "not measurable"
@@ -115,7 +117,7 @@ def tightness_word(ratio: float) -> str:
 
 
 def auroc_word(ci_low: float, ci_high: float) -> str:
-    """"no better than chance" (the interval contains 0.5 or is undefined), "better than chance"
+    """ "no better than chance" (the interval contains 0.5 or is undefined), "better than chance"
     (above 0.5) or "worse than chance" (below)."""
     if not (math.isfinite(ci_low) and math.isfinite(ci_high)) or ci_low <= 0.5 <= ci_high:
         return "no better than chance"
@@ -123,7 +125,7 @@ def auroc_word(ci_low: float, ci_high: float) -> str:
 
 
 def coverage_word(coverage: float, se: float, level: float) -> str:
-    """"at or above", "within 3 standard errors below", "below" the stated level, or "not measurable"."""
+    """ "at or above", "within 3 standard errors below", "below" the stated level, or "not measurable"."""
     if not math.isfinite(coverage):
         return "not measurable"
     if coverage >= level:
@@ -158,8 +160,11 @@ def certified_finding(
     perturbation within ``radius`` (``radius_m`` metres for position noise, None otherwise); the
     median certified ADE bound (m) against the clean smoothed ADE (m); the abstention share."""
     ratio = median_bound / clean_ade if clean_ade > 0 and math.isfinite(median_bound) else math.nan
-    times = f", {num(ratio)} times the clean smoothed ADE of {num(clean_ade, 'm')}" if math.isfinite(ratio) else \
-        f" (clean smoothed ADE {num(clean_ade, 'm')})"
+    times = (
+        f", {num(ratio)} times the clean smoothed ADE of {num(clean_ade, 'm')}"
+        if math.isfinite(ratio)
+        else f" (clean smoothed ADE {num(clean_ade, 'm')})"
+    )
     return (
         f"Certified ({setting}, {method} certificate): for each of the {n_scenes} audited scenes, with probability "
         f"at least {pct(1 - alpha)} (alpha = {num(alpha)}) over the certificate's noise draws, the smoothed "
@@ -184,12 +189,18 @@ def tightness_finding(
     empirical ADE to certified ADE bound over the ``n_covered`` scenes within the radius grid."""
     word = tightness_word(median_ratio)
     if n_covered == 0 or word == "not measurable":
-        return (f"Tightness ({setting}): no attack stayed within the certified radii on any of the {n_scenes} "
-                f"scenes, so the certificate's tightness is not measurable.")
+        return (
+            f"Tightness ({setting}): no attack stayed within the certified radii on any of the {n_scenes} "
+            f"scenes, so the certificate's tightness is not measurable."
+        )
     slack = 1 / median_ratio if median_ratio > 0 else math.inf
-    reading = "an attacker reaches about what is certified" if word == "tight" else \
-        "the attacks reach part of the bound" if word == "moderately tight" else \
-        "the bound is far above what the attacks reach (a loose bound, or attacks too weak to find the worst case)"
+    reading = (
+        "an attacker reaches about what is certified"
+        if word == "tight"
+        else "the attacks reach part of the bound"
+        if word == "moderately tight"
+        else "the bound is far above what the attacks reach (a loose bound, or attacks too weak to find the worst case)"
+    )
     return (
         f"Tightness ({setting}): the strongest attack within the certified radii, {attack}, reaches a median "
         f"{num(median_ratio)} of the certified ADE bound (empirical ADE {num(median_empirical, 'm')} against a bound "
@@ -214,9 +225,11 @@ def smoothing_vs_none_finding(
     ``attacks`` (smoothed) against the unsmoothed model under its own attack at ``d_max`` (m);
     ``diff`` = mean paired difference (smoothed - none, m) with standard error ``se`` (m)."""
     verdict = compare_verdict(diff, se, z)
-    words = {"worse": "smoothing is worse than no smoothing",
-             "better": "smoothing is better than no smoothing",
-             "not distinguishable": "smoothing is not distinguishable from no smoothing at this number of scenes"}
+    words = {
+        "worse": "smoothing is worse than no smoothing",
+        "better": "smoothing is better than no smoothing",
+        "not distinguishable": "smoothing is not distinguishable from no smoothing at this number of scenes",
+    }
     return (
         f"Smoothing against no smoothing ({setting}, worst of {', '.join(attacks)} per scene at d_max = "
         f"{num(d_max, 'm')}): mean worst-attack ADE {num(mean_smoothed, 'm')} with smoothing against "
@@ -292,8 +305,11 @@ def robust_conformal_finding(
         parts.append(f"{label} {pct(c)} (s.e. {pct(s)}, {n} scenes; {word})")
         if word == "below":
             short.append(label)
-    tail = (f"below the stated level by more than 3 standard errors under {', '.join(short)}" if short else
-            "no attack pushes the coverage more than 3 standard errors below the stated level")
+    tail = (
+        f"below the stated level by more than 3 standard errors under {', '.join(short)}"
+        if short
+        else "no attack pushes the coverage more than 3 standard errors below the stated level"
+    )
     return (
         f"Robust conformal tube ({setting}, level 1 - alpha - 2 alpha_c = {pct(level)}, alpha = {num(alpha)}, "
         f"alpha_c = {num(alpha_c)}): covers the true future under attack, each at the smallest certified radius "
@@ -317,9 +333,11 @@ def proxy_finding(
     """Whether the variance proxy u detects attacks: the paired AUROC of u (attacked vs clean) with
     its confidence interval; "no better than chance" where the interval contains 0.5."""
     word = auroc_word(ci_low, ci_high)
-    consequence = {"no better than chance": "do not rely on u to flag attacks",
-                   "worse than chance": "u is lower on attacked inputs, so flagging high u misses these attacks",
-                   "better than chance": "u carries a signal about these attacks"}[word]
+    consequence = {
+        "no better than chance": "do not rely on u to flag attacks",
+        "worse than chance": "u is lower on attacked inputs, so flagging high u misses these attacks",
+        "better than chance": "u carries a signal about these attacks",
+    }[word]
     return (
         f"Variance proxy ({setting}, {attack}, u from {n_draws} smoothing draws per scene): AUROC {num(auroc)} "
         f"({pct(level)} CI {num(ci_low)} to {num(ci_high)}, {n_scenes} paired scenes) for telling attacked from "

@@ -258,7 +258,9 @@ def _findings_section(gates: list[dict[str, Any]], findings: Sequence[str]) -> l
         ok = all(g["passed"] for g in gates)
         n_fail = sum(not g["passed"] for g in gates)
         verdict = "PASS" if ok else f"FAIL ({n_fail} of {len(gates)} thresholds)"
-        out.append(f'<p>Deployment gate: <span class="verdict {"pass" if ok else "fail"}">{_e(verdict)}</span></p>')
+        out.append(
+            f'<p>Deployment gate: <span class="verdict {"pass" if ok else "fail"}">{_e(verdict)}</span></p>'
+        )
     if findings:
         out += ['<ul class="findings">', *(f"<li>{_e(sentence)}</li>" for sentence in findings), "</ul>"]
     elif not gates:
@@ -270,26 +272,40 @@ def _gate_section(gates: list[dict[str, Any]]) -> list[str]:
     out = ['<section id="gate">', "<h2>Deployment gate</h2>"]
     if not gates:
         return [*out, "<p><em>No thresholds configured.</em></p>", "</section>"]
-    out += ["<table>", "<thead><tr><th>threshold</th><th>result</th><th>description</th></tr></thead>", "<tbody>"]
+    out += [
+        "<table>",
+        "<thead><tr><th>threshold</th><th>result</th><th>description</th></tr></thead>",
+        "<tbody>",
+    ]
     for g in gates:
         cls = "pass" if g["passed"] else "fail"
         text = gate_row_text(_number(g["value"]), str(g["comparison"]), _number(g["threshold"]), g["passed"])
-        out.append(f'<tr><td>{_e(g["name"])}</td><td class="{cls}">{_e(text)}</td><td>{_e(g["description"])}</td></tr>')
+        out.append(
+            f'<tr><td>{_e(g["name"])}</td><td class="{cls}">{_e(text)}</td><td>{_e(g["description"])}</td></tr>'
+        )
     return [*out, "</tbody>", "</table>", "</section>"]
 
 
 def _glossary_section(glossary: Mapping[str, str] | None) -> list[str]:
     out = ['<section id="glossary">', "<h2>Glossary</h2>"]
     if glossary:
-        out += ['<dl class="glossary">', *(f"<dt>{_e(t)}</dt><dd>{_e(d)}</dd>" for t, d in glossary.items()), "</dl>"]
+        out += [
+            '<dl class="glossary">',
+            *(f"<dt>{_e(t)}</dt><dd>{_e(d)}</dd>" for t, d in glossary.items()),
+            "</dl>",
+        ]
     else:
         out.append("<p><em>No glossary given.</em></p>")
     return [*out, "</section>"]
 
 
 def _config_section(config_text: str, extra_configs: Mapping[str, str] | None) -> list[str]:
-    out = ['<section id="configuration">', "<h2>Configuration</h2>", "<p>The exact configuration of this run:</p>",
-           f'<pre class="config">{_e(config_text) if config_text else "(none given)"}</pre>']
+    out = [
+        '<section id="configuration">',
+        "<h2>Configuration</h2>",
+        "<p>The exact configuration of this run:</p>",
+        f'<pre class="config">{_e(config_text) if config_text else "(none given)"}</pre>',
+    ]
     for name, text in (extra_configs or {}).items():
         out += [f"<h3>{_e(name)}</h3>", f'<pre class="config">{_e(text)}</pre>']
     return [*out, "</section>"]

@@ -46,8 +46,17 @@ def _draw_boxes(ax: Axes, cert: Certificate, index: int, radii: list[int], statu
         shade = 0.12 + 0.2 * rank / max(1, len(radii) - 1)
         for t in range(cert.T):
             if np.isfinite(lo[t]).all() and np.isfinite(hi[t]).all():
-                ax.add_patch(Rectangle(tuple(lo[t]), *(hi[t] - lo[t]), facecolor=TUBE_COLOR, edgecolor=TUBE_COLOR,
-                                       alpha=shade, lw=0.6, label=label if t == 0 else None))
+                ax.add_patch(
+                    Rectangle(
+                        tuple(lo[t]),
+                        *(hi[t] - lo[t]),
+                        facecolor=TUBE_COLOR,
+                        edgecolor=TUBE_COLOR,
+                        alpha=shade,
+                        lw=0.6,
+                        label=label if t == 0 else None,
+                    )
+                )
                 pts += [lo[t], hi[t]]
     return pts
 
@@ -59,9 +68,18 @@ def _draw_robust(ax: Axes, robust: RobustTube, index: int) -> list[np.ndarray]:
     for t, pad in enumerate(robust.margin):
         if np.isfinite(lo[t]).all() and np.isfinite(hi[t]).all() and np.isfinite(pad):
             w, h = (float(v) for v in hi[t] - lo[t])
-            ax.add_patch(FancyBboxPatch(tuple(lo[t]), w, h, boxstyle=f"round,pad={pad}",
-                                        facecolor="none", edgecolor=ROBUST_COLOR, lw=0.9,
-                                        label=label if t == 0 else None))
+            ax.add_patch(
+                FancyBboxPatch(
+                    tuple(lo[t]),
+                    w,
+                    h,
+                    boxstyle=f"round,pad={pad}",
+                    facecolor="none",
+                    edgecolor=ROBUST_COLOR,
+                    lw=0.9,
+                    label=label if t == 0 else None,
+                )
+            )
             pts += [lo[t] - pad, hi[t] + pad]
     return pts
 
@@ -74,8 +92,16 @@ def _draw_ego(ax: Axes, ego_future: Any, index: int, T: int, r_ego: float | None
     ax.plot(ego[:, 0], ego[:, 1], "s-", color=EGO_COLOR, lw=1.5, ms=3, zorder=4, label="ego future")
     for t, e in enumerate(ego):
         if r_ego and np.isfinite(e).all():
-            ax.add_patch(Circle(tuple(e), r_ego, facecolor="none", edgecolor=EGO_COLOR, lw=0.6,
-                                label=f"ego footprint (r={r_ego:g} m)" if t == 0 else None))
+            ax.add_patch(
+                Circle(
+                    tuple(e),
+                    r_ego,
+                    facecolor="none",
+                    edgecolor=EGO_COLOR,
+                    lw=0.6,
+                    label=f"ego footprint (r={r_ego:g} m)" if t == 0 else None,
+                )
+            )
     return list(ego)
 
 
@@ -106,8 +132,10 @@ def plot_tube(
     if not isinstance(scenes, Scenes):
         raise ValueError(f"plot_tube: scenes: expected a trajectories.Scenes, got {type(scenes).__name__}")
     if certificate.B != scenes.B or certificate.T != scenes.T:
-        raise ValueError(f"plot_tube: certificate has B={certificate.B}, T={certificate.T}; expected the scenes' "
-                         f"B={scenes.B}, T={scenes.T}")
+        raise ValueError(
+            f"plot_tube: certificate has B={certificate.B}, T={certificate.T}; expected the scenes' "
+            f"B={scenes.B}, T={scenes.T}"
+        )
     if not -scenes.B <= index < scenes.B:
         raise ValueError(f"plot_tube: index {index} out of range for B={scenes.B} scenes")
     index %= scenes.B

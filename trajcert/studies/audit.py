@@ -54,7 +54,15 @@ from trajectories.metrics import ade as ade_metric
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["AuditData", "AuditOutcome", "GateRow", "evaluate_gate", "make_noise", "prepare_model", "run_audit"]
+__all__ = [
+    "AuditData",
+    "AuditOutcome",
+    "GateRow",
+    "evaluate_gate",
+    "make_noise",
+    "prepare_model",
+    "run_audit",
+]
 
 
 # ------------------------------------------------------------------------------------ set-up
@@ -71,8 +79,13 @@ def _data(cfg: dict[str, Any]) -> tuple[Scenes, Scenes]:
 
     d = cfg["data"]
     try:
-        return load_data_source(d["name"], seed=cfg["seed"], split=d["split"], loading=d.get("loading"),
-                                n_synthetic=d["n_synthetic"])
+        return load_data_source(
+            d["name"],
+            seed=cfg["seed"],
+            split=d["split"],
+            loading=d.get("loading"),
+            n_synthetic=d["n_synthetic"],
+        )
     except (ValueError, FileNotFoundError) as err:
         raise ValueError(f"config key 'data.name' {d['name']!r}: {err}") from None
 
@@ -95,8 +108,13 @@ def setting_noise_and_model(cfg: dict[str, Any], name: str, model: Predictor) ->
     return noise, (model if denoiser is None else DenoisedBase(model, denoiser))
 
 
-def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | None,
-                  progress: bool = True, log: Callable[[str], None] = print) -> tuple[Predictor, str]:
+def prepare_model(
+    cfg: dict[str, Any],
+    train: Scenes,
+    model_dir: str | Path | None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> tuple[Predictor, str]:
     """Load ``model_dir``, or train ``model.name`` on ``train`` and cache it; (model, description)."""
     from trajectories.training import build_model, load_checkpoint, save_checkpoint
     from trajectories.training import train as train_model
@@ -114,8 +132,10 @@ def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | No
         from trajectories.predictors import ConstantVelocity
 
         return ConstantVelocity().eval(), "constant velocity (no training)"
-    key = json.dumps({"data": cfg["data"], "model": {k: v for k, v in m.items() if k != "cache_dir"},
-                      "seed": cfg["seed"]}, sort_keys=True)
+    key = json.dumps(
+        {"data": cfg["data"], "model": {k: v for k, v in m.items() if k != "cache_dir"}, "seed": cfg["seed"]},
+        sort_keys=True,
+    )
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     cache = Path(m["cache_dir"]) / "models" / f"{m['name']}-{digest}"
     if (cache / "model.pt").exists():
@@ -123,8 +143,15 @@ def prepare_model(cfg: dict[str, Any], train: Scenes, model_dir: str | Path | No
         return model.eval(), f"{m['name']} trained on the fly ({m['epochs']} epochs), cached at {cache}"
     log(f"training {m['name']} on {train.B} scenes for {m['epochs']} epochs (cached at {cache})")
     model = build_model(m["name"], seed=cfg["seed"], scenes=train)  # its horizon: the data's
-    train_model(model, train, epochs=m["epochs"], batch_size=m["batch_size"], lr=m["lr"], seed=cfg["seed"],
-                progress=progress)
+    train_model(
+        model,
+        train,
+        epochs=m["epochs"],
+        batch_size=m["batch_size"],
+        lr=m["lr"],
+        seed=cfg["seed"],
+        progress=progress,
+    )
     save_checkpoint(model, cache, extra={"audit_key": json.loads(key)})
     return model.eval(), f"{m['name']} trained on the fly ({m['epochs']} epochs), cached at {cache}"
 
@@ -159,22 +186,36 @@ def _f(x: Any) -> Any:
     return encode(np.asarray(x, dtype=np.float64))
 
 
-def _attack(predictor: Any, d_max: float, cfg: dict[str, Any], seed: int, chunk: Scenes,
-            adaptive: bool = False) -> Any:
+def _attack(
+    predictor: Any, d_max: float, cfg: dict[str, Any], seed: int, chunk: Scenes, adaptive: bool = False
+) -> Any:
     """The control-action attack; adaptive attacks (on a smoothed model) use scaled step sizes."""
     from attacks import ControlActionAttack
     from attacks.control_action import STUDY_LR_A, STUDY_LR_KAPPA
 
     a = cfg["attack"]
     scale = a["adaptive_step_scale"] if adaptive else 1.0
-    return ControlActionAttack(predictor, d_max, iterations=a["iterations"], k=a["k"], eot_draws=a["eot_draws"],
-                               lr_a=STUDY_LR_A * scale, lr_kappa=STUDY_LR_KAPPA * scale, seed=seed).run(chunk)
+    return ControlActionAttack(
+        predictor,
+        d_max,
+        iterations=a["iterations"],
+        k=a["k"],
+        eot_draws=a["eot_draws"],
+        lr_a=STUDY_LR_A * scale,
+        lr_kappa=STUDY_LR_KAPPA * scale,
+        seed=seed,
+    ).run(chunk)
 
 
 def _check_record(check: Any) -> dict[str, Any]:
-    return {"rho_adv": _f(check.rho_adv), "radius_index": check.radius_index.tolist(),
-            "covered": check.covered.tolist(), "inside": check.inside.tolist(),
-            "empirical_ade": _f(check.empirical_ade), "certified_ade": _f(check.certified_ade)}
+    return {
+        "rho_adv": _f(check.rho_adv),
+        "radius_index": check.radius_index.tolist(),
+        "covered": check.covered.tolist(),
+        "inside": check.inside.tolist(),
+        "empirical_ade": _f(check.empirical_ade),
+        "certified_ade": _f(check.certified_ade),
+    }
 
 
 def _ran(result: Any) -> bool:
@@ -205,8 +246,16 @@ def conformal_settings(cfg: dict[str, Any]) -> list[str]:
     return list(dict.fromkeys(named)) or [next(iter(names))]
 
 
-def _robust_records(model: Predictor, chunk: Scenes, noise: Any, cfg: dict[str, Any], name: str, first: int,
-                    results: dict[str, Any], denoiser: Any = None) -> dict[str, list[dict[str, Any]]]:
+def _robust_records(
+    model: Predictor,
+    chunk: Scenes,
+    noise: Any,
+    cfg: dict[str, Any],
+    name: str,
+    first: int,
+    results: dict[str, Any],
+    denoiser: Any = None,
+) -> dict[str, list[dict[str, Any]]]:
     """Percentile certificates (the audit's n, alpha, band, k; all scenes of the chunk at once) at the
     attacked inputs of ``results`` (label -> AttackResult), keyed ``transfer:<d>``, ``adaptive:<d>``,
     ``pgd``: the boxes B(x', rho) of the robust conformal tube. Their draws are seeded apart from
@@ -216,10 +265,21 @@ def _robust_records(model: Predictor, chunk: Scenes, noise: Any, cfg: dict[str, 
     out = {}
     for kind, res in results.items():
         label = "pgd" if kind == "pgd" else f"{kind}:{d_top:g}"
-        cert = make_certificate("percentile", model, res.scenes.detach(), noise, radii=ce["radii"], n=ce["n"],
-                                alpha=ce["alpha"], seed=derive_seed(cfg["seed"], "robust", first, name, label),
-                                options={"k": ce["k"], "band": ce["band"],
-                                         **({"denoiser": denoiser} if denoiser is not None else {})})
+        cert = make_certificate(
+            "percentile",
+            model,
+            res.scenes.detach(),
+            noise,
+            radii=ce["radii"],
+            n=ce["n"],
+            alpha=ce["alpha"],
+            seed=derive_seed(cfg["seed"], "robust", first, name, label),
+            options={
+                "k": ce["k"],
+                "band": ce["band"],
+                **({"denoiser": denoiser} if denoiser is not None else {}),
+            },
+        )
         cert.seed = cfg["seed"]
         out[label] = cert.records()
     return out
@@ -242,8 +302,11 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
         transfer[d] = res
         err, _ = _predict(model, res.scenes, k, derive_seed(base, "predict", first, "base"))
         rec["base"]["transfer"][str(d)] = {
-            "ade": _f(err), "max_displacement": _f(res.max_displacement),
-            "feasible_violations": int(res.feasibility.n_final_violations), "ran": _ran(res)}
+            "ade": _f(err),
+            "max_displacement": _f(res.max_displacement),
+            "feasible_violations": int(res.feasibility.n_final_violations),
+            "ran": _ran(res),
+        }
     for name in settings_of(cfg):  # noise x sigma x denoiser
         noise, denoiser = setting_noise_and_denoiser(cfg, name)
         smoothed = _smoothed(model, noise, sm["n_eval"], denoiser)
@@ -257,8 +320,17 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
             opts = _certificate_options(ce)
             if denoiser is not None:
                 opts["denoiser"] = denoiser
-            cert = make_certificate(ce["method"], model, chunk[b], noise, radii=ce["radii"], n=ce["n"],
-                                    alpha=ce["alpha"], seed=scene_seed(cfg["seed"], ids[b]), options=opts)
+            cert = make_certificate(
+                ce["method"],
+                model,
+                chunk[b],
+                noise,
+                radii=ce["radii"],
+                n=ce["n"],
+                alpha=ce["alpha"],
+                seed=scene_seed(cfg["seed"], ids[b]),
+                options=opts,
+            )
             cert.seed = cfg["seed"]
             certs.append(cert)
         cert = Certificate.cat(certs)
@@ -269,28 +341,76 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
         adaptive_top: Any = None
         for d in at["d_max"]:
             for kind in ("transfer", "adaptive"):
-                res = transfer[d] if kind == "transfer" else _attack(
-                    smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True)
+                res = (
+                    transfer[d]
+                    if kind == "transfer"
+                    else _attack(
+                        smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True
+                    )
+                )
                 if kind == "adaptive" and d == d_top:
                     adaptive_top = res
                 err, u = _predict(smoothed, res.scenes, k, predict_seed)
-                check = compare_attack(cert, model, noise, chunk, res.scenes.target_past,
-                                       label=f"{kind} d_max={d:g}", n_reestimate=ce["n_check"] or ce["n"], seed=check_seed)
+                check = compare_attack(
+                    cert,
+                    model,
+                    noise,
+                    chunk,
+                    res.scenes.target_past,
+                    label=f"{kind} d_max={d:g}",
+                    n_reestimate=ce["n_check"] or ce["n"],
+                    seed=check_seed,
+                )
                 attacks[f"{kind}:{d:g}"] = {
-                    "kind": kind, "d_max": d, "ade": _f(err), "u": _f(u), "check": _check_record(check),
-                    "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None, "ran": _ran(res)}
-        pgd = WhitenedL2PGD(smoothed, noise, at["pgd_radius"], steps=at["pgd_steps"], eot_draws=at["eot_draws"],
-                            seed=derive_seed(base, "pgd", first, name), k=k).run(chunk)
+                    "kind": kind,
+                    "d_max": d,
+                    "ade": _f(err),
+                    "u": _f(u),
+                    "check": _check_record(check),
+                    "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None,
+                    "ran": _ran(res),
+                }
+        pgd = WhitenedL2PGD(
+            smoothed,
+            noise,
+            at["pgd_radius"],
+            steps=at["pgd_steps"],
+            eot_draws=at["eot_draws"],
+            seed=derive_seed(base, "pgd", first, name),
+            k=k,
+        ).run(chunk)
         err, u = _predict(smoothed, pgd.scenes, k, predict_seed)
-        check = compare_attack(cert, model, noise, chunk, pgd.scenes.target_past,
-                               label=f"pgd rho={at['pgd_radius']:g}", n_reestimate=ce["n_check"] or ce["n"], seed=check_seed)
-        attacks["pgd"] = {"kind": "pgd", "d_max": None, "ade": _f(err), "u": _f(u),
-                          "check": _check_record(check), "past": None, "ran": _ran(pgd)}
+        check = compare_attack(
+            cert,
+            model,
+            noise,
+            chunk,
+            pgd.scenes.target_past,
+            label=f"pgd rho={at['pgd_radius']:g}",
+            n_reestimate=ce["n_check"] or ce["n"],
+            seed=check_seed,
+        )
+        attacks["pgd"] = {
+            "kind": "pgd",
+            "d_max": None,
+            "ade": _f(err),
+            "u": _f(u),
+            "check": _check_record(check),
+            "past": None,
+            "ran": _ran(pgd),
+        }
         s_rec["attacks"] = attacks
         if name in conformal_settings(cfg):  # the robust tube's boxes: only for the settings the gate names
-            s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first,
-                                              {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd},
-                                              denoiser)
+            s_rec["robust"] = _robust_records(
+                model,
+                chunk,
+                noise,
+                cfg,
+                name,
+                first,
+                {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd},
+                denoiser,
+            )
         rec["settings"][name] = s_rec
     return rec
 
@@ -314,8 +434,11 @@ def _metric(data: AuditData, cfg: dict[str, Any], g: dict[str, Any]) -> float:
         return _values(s.attack(g["attack"], g["d_max"]).ade, metric)
     if metric == "inside_rate":
         which = g.get("attack", "all")
-        rates = [a.check.inside_rate() for a in s.attacks.values()
-                 if (which == "all" or a.kind == which) and a.check.n_covered > 0]
+        rates = [
+            a.check.inside_rate()
+            for a in s.attacks.values()
+            if (which == "all" or a.kind == which) and a.check.n_covered > 0
+        ]
         return float(min(rates)) if rates else math.nan
     if metric == "auroc":
         from certify.uncertainty import auroc_attacked_vs_clean
@@ -324,7 +447,9 @@ def _metric(data: AuditData, cfg: dict[str, Any], g: dict[str, Any]) -> float:
     raise ValueError(f"gate: unknown metric {metric!r}")
 
 
-def evaluate_gate(data: AuditData, cfg: dict[str, Any], derived: dict[str, Any] | None = None) -> list[GateRow]:
+def evaluate_gate(
+    data: AuditData, cfg: dict[str, Any], derived: dict[str, Any] | None = None
+) -> list[GateRow]:
     """One :class:`GateRow` per entry of the gate (:func:`trajcert.studies.audit_config.gate_entries`:
     the default gate and the user's entries; NaN never passes), plus a failing row when an attack ran
     no optimisation step (``attack.iterations`` or ``attack.pgd_steps`` 0): it measured nothing.
@@ -345,15 +470,31 @@ def evaluate_gate(data: AuditData, cfg: dict[str, Any], derived: dict[str, Any] 
         else:
             comparison, threshold, passed = ">=", float(g["min"]), value >= g["min"]
         desc = ", ".join(f"{k}={g[k]}" for k in ("setting", "radius", "attack", "d_max") if k in g)
-        results.append(GateRow(name=g["name"], metric=g["metric"], comparison=comparison, threshold=threshold,
-                               value=value, passed=bool(passed and not math.isnan(value)),
-                               description=f"{METRIC_TEXT[g['metric']]} ({desc})"
-                               + (" — not measurable" if math.isnan(value) else "")))
+        results.append(
+            GateRow(
+                name=g["name"],
+                metric=g["metric"],
+                comparison=comparison,
+                threshold=threshold,
+                value=value,
+                passed=bool(passed and not math.isnan(value)),
+                description=f"{METRIC_TEXT[g['metric']]} ({desc})"
+                + (" — not measurable" if math.isnan(value) else ""),
+            )
+        )
     if data.attacks_not_run:  # an attack that ran no step measured nothing: never read it as robustness
-        results.append(GateRow(name="every attack ran at least one optimisation step", metric="attacks_ran",
-                               comparison="==", threshold=0.0, value=float(len(data.attacks_not_run)), passed=False,
-                               description=f"attacks that ran 0 iterations / steps: {', '.join(data.attacks_not_run)} "
-                                           "(attack.iterations or attack.pgd_steps is 0)"))
+        results.append(
+            GateRow(
+                name="every attack ran at least one optimisation step",
+                metric="attacks_ran",
+                comparison="==",
+                threshold=0.0,
+                value=float(len(data.attacks_not_run)),
+                passed=False,
+                description=f"attacks that ran 0 iterations / steps: {', '.join(data.attacks_not_run)} "
+                "(attack.iterations or attack.pgd_steps is 0)",
+            )
+        )
     return results
 
 
@@ -384,31 +525,58 @@ def _mean(x: np.ndarray) -> float:
 
 
 def _study_rows(data: AuditData, cfg: dict[str, Any]) -> list[dict[str, Any]]:
-    rows = [{"setting": "none", "d_max": 0.0, "transfer ADE": _mean(data.base_clean),
-             "adaptive ADE": _mean(data.base_clean)}]
+    rows = [
+        {
+            "setting": "none",
+            "d_max": 0.0,
+            "transfer ADE": _mean(data.base_clean),
+            "adaptive ADE": _mean(data.base_clean),
+        }
+    ]
     for d, v in data.base_transfer.items():
         rows.append({"setting": "none", "d_max": d, "transfer ADE": _mean(v), "adaptive ADE": _mean(v)})
     for name, s in data.settings.items():
-        rows.append({"setting": name, "d_max": 0.0, "transfer ADE": _mean(s.clean_ade),
-                     "adaptive ADE": _mean(s.clean_ade)})
+        rows.append(
+            {
+                "setting": name,
+                "d_max": 0.0,
+                "transfer ADE": _mean(s.clean_ade),
+                "adaptive ADE": _mean(s.clean_ade),
+            }
+        )
         for d in cfg["attack"]["d_max"]:
-            rows.append({"setting": name, "d_max": float(d), "transfer ADE": _mean(s.attack("transfer", d).ade),
-                         "adaptive ADE": _mean(s.attack("adaptive", d).ade)})
+            rows.append(
+                {
+                    "setting": name,
+                    "d_max": float(d),
+                    "transfer ADE": _mean(s.attack("transfer", d).ade),
+                    "adaptive ADE": _mean(s.attack("adaptive", d).ade),
+                }
+            )
     return rows
 
 
 def _check_row(name: str, a: AttackRecord) -> dict[str, Any]:
     c = a.check
-    return {"setting": name, "attack": a.label, "median ||delta||_w": float(np.median(c.rho_adv)),
-            "covered scenes": c.n_covered, "inside rate": c.inside_rate(), "violations": c.violations,
-            "mean empirical ADE (m)": _mean(c.empirical_ade),
-            "median certified ADE (m)": float(np.median(c.certified_ade[c.covered])) if c.n_covered else math.nan}
+    return {
+        "setting": name,
+        "attack": a.label,
+        "median ||delta||_w": float(np.median(c.rho_adv)),
+        "covered scenes": c.n_covered,
+        "inside rate": c.inside_rate(),
+        "violations": c.violations,
+        "mean empirical ADE (m)": _mean(c.empirical_ade),
+        "median certified ADE (m)": float(np.median(c.certified_ade[c.covered])) if c.n_covered else math.nan,
+    }
 
 
 def _summaries(data: AuditData, cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, list]]:
     radii = cfg["certificate"]["radii"]
-    summary: dict[str, Any] = {"audited scenes": len(data.scene_ids), "base clean ADE (m)": _mean(data.base_clean),
-                               "attack feasibility violations": data.violations}
+    summary: dict[str, Any] = {
+        "audited scenes": len(data.scene_ids),
+        "base clean ADE (m)": _mean(data.base_clean),
+        "attack feasibility violations": data.violations,
+    }
     cert_rows, check_rows = [], []
     for name, s in data.settings.items():
         row: dict[str, Any] = {"setting": name}
@@ -417,9 +585,11 @@ def _summaries(data: AuditData, cfg: dict[str, Any]) -> tuple[dict[str, Any], di
             row[f"rho={r:g}: abstain"] = float(s.certificate.abstain[:, j].mean())
         cert_rows.append(row)
         check_rows += [_check_row(name, a) for a in s.attacks.values()]
-    tables = {"ADE (mean over samples) versus d_max": _study_rows(data, cfg),
-              "Certified ADE bound over the radius grid": cert_rows,
-              "Certified versus empirical (inside-the-certificate rate)": check_rows}
+    tables = {
+        "ADE (mean over samples) versus d_max": _study_rows(data, cfg),
+        "Certified ADE bound over the radius grid": cert_rows,
+        "Certified versus empirical (inside-the-certificate rate)": check_rows,
+    }
     return summary, tables
 
 
@@ -428,23 +598,56 @@ def _ade_rows(data: AuditData, cfg: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for d, v in [(0.0, data.base_clean), *data.base_transfer.items()]:
         for protocol in ("transfer", "adaptive"):
-            rows.append({"model": "base", "protocol": protocol, "smoothing": "none", "sigma": None, "applied": "eval",
-                         "d_max": float(d), "ade": _mean(v)})
+            rows.append(
+                {
+                    "model": "base",
+                    "protocol": protocol,
+                    "smoothing": "none",
+                    "sigma": None,
+                    "applied": "eval",
+                    "d_max": float(d),
+                    "ade": _mean(v),
+                }
+            )
     for name, st in data.settings.items():
         kind, sigma, spec = settings_of(cfg)[name]
         if spec.strip().lower() != "none":  # a denoised setting: its own line
-            kind = f"{kind}{name[name.index('+'):]}"
+            kind = f"{kind}{name[name.index('+') :]}"
         for protocol in ("transfer", "adaptive"):
-            rows.append({"model": "base", "protocol": protocol, "smoothing": kind, "sigma": float(sigma),
-                         "applied": "eval", "d_max": 0.0, "ade": _mean(st.clean_ade)})
+            rows.append(
+                {
+                    "model": "base",
+                    "protocol": protocol,
+                    "smoothing": kind,
+                    "sigma": float(sigma),
+                    "applied": "eval",
+                    "d_max": 0.0,
+                    "ade": _mean(st.clean_ade),
+                }
+            )
             for d in cfg["attack"]["d_max"]:
-                rows.append({"model": "base", "protocol": protocol, "smoothing": kind, "sigma": float(sigma),
-                             "applied": "eval", "d_max": float(d), "ade": _mean(st.attack(protocol, d).ade)})
+                rows.append(
+                    {
+                        "model": "base",
+                        "protocol": protocol,
+                        "smoothing": kind,
+                        "sigma": float(sigma),
+                        "applied": "eval",
+                        "d_max": float(d),
+                        "ade": _mean(st.attack(protocol, d).ade),
+                    }
+                )
     return rows
 
 
-def _worst_scenes(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor, derived: dict[str, Any],
-                  figs: dict[str, Any]) -> list[dict[str, Any]]:
+def _worst_scenes(
+    data: AuditData,
+    cfg: dict[str, Any],
+    test: Scenes,
+    model: Predictor,
+    derived: dict[str, Any],
+    figs: dict[str, Any],
+) -> list[dict[str, Any]]:
     """Per setting, the scenes with the highest adaptive attacked ADE at the largest budget, each drawn
     with its certified tube, the ego's future, the attacked past and the smoothed prediction at the
     clean and at the attacked input (:func:`trajcert.studies.audit_derive.worst_scene_figure`)."""
@@ -461,7 +664,9 @@ def _worst_scenes(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Pre
     for name, s in data.settings.items():
         adv = s.attack("adaptive", d_top)
         assert adv.past is not None  # adaptive attacks keep their pasts
-        order = np.argsort(-np.nan_to_num(adv.ade, nan=-np.inf), kind="stable")[: cfg["report"]["worst_scenes"]]
+        order = np.argsort(-np.nan_to_num(adv.ade, nan=-np.inf), kind="stable")[
+            : cfg["report"]["worst_scenes"]
+        ]
         noise, denoiser = setting_noise_and_denoiser(cfg, name)
         smoothed = _smoothed(model, noise, cfg["smoothing"]["n_eval"], denoiser)
         records = s.certificate.records()
@@ -475,21 +680,41 @@ def _worst_scenes(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Pre
                 clean_pred = smoothed.sample(one, cfg["smoothing"]["k"], generator=g)[0]
                 attacked_pred = smoothed.sample(attacked, cfg["smoothing"]["k"], generator=g)[0]
             title = f"{name}: scene {sid}"
-            fig = worst_scene_figure(one, Certificate.from_records([records[j]]), r_idx, attacked_past=adv.past[j],
-                                     attacked_pred=attacked_pred, clean_pred=clean_pred,
-                                     ego=None if ego is None else ego[j:j + 1], r_ego=cfg["tubes"]["r_ego"],
-                                     status=None if status is None else status[j:j + 1], title=title)
-            worst.append({"title": title, "figure": fig, "details": {
-                "setting": name, f"adaptive attacked ADE at d_max={d_top:g} (m)": float(adv.ade[j]),
-                "clean smoothed ADE (m)": float(s.clean_ade[j]), "||delta||_w of the attack": float(adv.check.rho_adv[j]),
-                f"certified ADE bound at rho={radii[r_idx]:g} (m)": float(s.certified_ade[j, r_idx]),
-                f"collision status at rho={radii[r_idx]:g}": "not checked" if status is None else str(status[j, r_idx])}})
+            fig = worst_scene_figure(
+                one,
+                Certificate.from_records([records[j]]),
+                r_idx,
+                attacked_past=adv.past[j],
+                attacked_pred=attacked_pred,
+                clean_pred=clean_pred,
+                ego=None if ego is None else ego[j : j + 1],
+                r_ego=cfg["tubes"]["r_ego"],
+                status=None if status is None else status[j : j + 1],
+                title=title,
+            )
+            worst.append(
+                {
+                    "title": title,
+                    "figure": fig,
+                    "details": {
+                        "setting": name,
+                        f"adaptive attacked ADE at d_max={d_top:g} (m)": float(adv.ade[j]),
+                        "clean smoothed ADE (m)": float(s.clean_ade[j]),
+                        "||delta||_w of the attack": float(adv.check.rho_adv[j]),
+                        f"certified ADE bound at rho={radii[r_idx]:g} (m)": float(s.certified_ade[j, r_idx]),
+                        f"collision status at rho={radii[r_idx]:g}": "not checked"
+                        if status is None
+                        else str(status[j, r_idx]),
+                    },
+                }
+            )
             figs[f"scene_{name}_{sid}"] = fig
     return worst
 
 
-def _figures(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor,
-             derived: dict[str, Any]) -> tuple[dict, dict, list]:
+def _figures(
+    data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor, derived: dict[str, Any]
+) -> tuple[dict, dict, list]:
     """Every setting's figures (certified ADE curve, certified accuracy, variance proxy against the
     error and its ROC), the ADE-versus-d_max lines of all settings, and the worst scenes."""
     from trajcert.report import figures as plots
@@ -499,31 +724,51 @@ def _figures(data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predicto
     caps: dict[str, str] = {}
     d_top = max(cfg["attack"]["d_max"])
     figs["ade_vs_dmax"] = plots.plot_ade_vs_dmax(_ade_rows(data, cfg), split_by="protocol")
-    caps["ade_vs_dmax"] = ("ADE under the control-action attack, transferred from the base model and adaptive, for "
-                           "every setting and without smoothing ('none').")
+    caps["ade_vs_dmax"] = (
+        "ADE under the control-action attack, transferred from the base model and adaptive, for "
+        "every setting and without smoothing ('none')."
+    )
     for name, s in data.settings.items():
         cert: Certificate = s.certificate
-        shown = [a for a in s.attacks.values() if a.kind in ("adaptive", "pgd")] + [s.attack("transfer", d_top)]
-        points = [{"whitened_norm": a.check.rho_adv, "ade": a.check.empirical_ade, "label": a.label} for a in shown]
+        shown = [a for a in s.attacks.values() if a.kind in ("adaptive", "pgd")] + [
+            s.attack("transfer", d_top)
+        ]
+        points = [
+            {"whitened_norm": a.check.rho_adv, "ade": a.check.empirical_ade, "label": a.label} for a in shown
+        ]
         figs[f"certified_ade_{name}"] = plots.plot_certified_ade_curve(
-            radii, s.certified_ade, attack_points=points, radii_m=cert.radii_m, title=f"Certified ADE bound ({name})")
+            radii,
+            s.certified_ade,
+            attack_points=points,
+            radii_m=cert.radii_m,
+            title=f"Certified ADE bound ({name})",
+        )
         caps[f"certified_ade_{name}"] = (
             f"Certified ADE bound over the whitened radius ({name}; median and interquartile band over scenes) with "
             "the empirical ADE of each attack at its whitened norm. Points right of the grid are beyond any "
-            "certified radius.")
-        figs[f"certified_accuracy_{name}"] = plots.plot_certified_accuracy(radii, s.certified_ade, abstain=cert.abstain,
-                                                                          radii_m=cert.radii_m)
-        caps[f"certified_accuracy_{name}"] = f"Share of scenes whose certified ADE bound is below each tolerance ({name})."
+            "certified radius."
+        )
+        figs[f"certified_accuracy_{name}"] = plots.plot_certified_accuracy(
+            radii, s.certified_ade, abstain=cert.abstain, radii_m=cert.radii_m
+        )
+        caps[f"certified_accuracy_{name}"] = (
+            f"Share of scenes whose certified ADE bound is below each tolerance ({name})."
+        )
         adv = s.attack("adaptive", d_top)
         proxy = derived[name].proxy
         u_clean, u_adv = (s.clean_u, adv.u) if proxy is None else (proxy.u_clean, proxy.u_attacked)
         draws = cfg["smoothing"]["n_eval"] if proxy is None else proxy.n_draws
-        figs[f"variance_vs_error_{name}"] = plots.plot_variance_vs_error(u_clean, s.clean_ade, attacked_u=u_adv,
-                                                                         attacked_err=adv.ade)
-        caps[f"variance_vs_error_{name}"] = (f"Variance proxy u(x) from {draws} draws against the smoothed ADE "
-                                            f"({name}), clean and adaptive d_max={d_top:g}.")
+        figs[f"variance_vs_error_{name}"] = plots.plot_variance_vs_error(
+            u_clean, s.clean_ade, attacked_u=u_adv, attacked_err=adv.ade
+        )
+        caps[f"variance_vs_error_{name}"] = (
+            f"Variance proxy u(x) from {draws} draws against the smoothed ADE "
+            f"({name}), clean and adaptive d_max={d_top:g}."
+        )
         figs[f"variance_roc_{name}"] = plots.plot_variance_roc(u_clean, u_adv)
-        caps[f"variance_roc_{name}"] = f"ROC of the variance proxy for telling attacked from clean inputs ({name})."
+        caps[f"variance_roc_{name}"] = (
+            f"ROC of the variance proxy for telling attacked from clean inputs ({name})."
+        )
     worst = _worst_scenes(data, cfg, test, model, derived, figs)
     return figs, caps, worst
 
@@ -575,9 +820,13 @@ def run_audit(
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
         model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
         model.eval()
-        done, computed, resumed = _chunks(run, model, test, cfg, progress, stop_after, backend, chunks_per_task)
+        done, computed, resumed = _chunks(
+            run, model, test, cfg, progress, stop_after, backend, chunks_per_task
+        )
         used = _configs_used(cfg, model_dir)
-        return _report(run, done, model, model_desc, test, calibration, cfg, used, computed, resumed, progress)
+        return _report(
+            run, done, model, model_desc, test, calibration, cfg, used, computed, resumed, progress
+        )
 
 
 def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scenes, Scenes | None]:
@@ -606,18 +855,32 @@ def _configs_used(cfg: dict[str, Any], model_dir: str | Path | None) -> tuple[st
     if not Path(model_dir).is_dir():
         return shown, {}
     own = (Path(model_dir) / CONFIG_FILE).read_text(encoding="utf-8")
-    return shown, {f"The loaded model's own training configuration ({Path(model_dir) / CONFIG_FILE}; the audit "
-                   "config's [model] section was not used)": own}
+    return shown, {
+        f"The loaded model's own training configuration ({Path(model_dir) / CONFIG_FILE}; the audit "
+        "config's [model] section was not used)": own
+    }
 
 
 #: what an audit writes (besides the figures); a folder holding any of them without a manifest is
 #: refused unless --force
-AUDIT_OUTPUTS = ("report.html", "summary.json", "certificates.jsonl", "config.toml", "work/chunks.jsonl",
-                 "work/config.toml")
+AUDIT_OUTPUTS = (
+    "report.html",
+    "summary.json",
+    "certificates.jsonl",
+    "config.toml",
+    "work/chunks.jsonl",
+    "work/config.toml",
+)
 
 
-def audit_fingerprint(cfg: dict[str, Any], model_dir: str | Path | None, train: Scenes,
-                      test: Scenes, calibration: Scenes | None = None, model_obj: Any = None) -> dict[str, Any]:
+def audit_fingerprint(
+    cfg: dict[str, Any],
+    model_dir: str | Path | None,
+    train: Scenes,
+    test: Scenes,
+    calibration: Scenes | None = None,
+    model_obj: Any = None,
+) -> dict[str, Any]:
     """The audit's run fingerprint: the whole validated config (but the model cache folder), the
     model (its checkpoint files' SHA-256, or "trained on the fly" from the config) and the data
     (name, split, hashes of the training, the audited and the conformal calibration scenes)."""
@@ -631,18 +894,31 @@ def audit_fingerprint(cfg: dict[str, Any], model_dir: str | Path | None, train: 
 
         model = model_identity(str(model_dir), model_obj)
     else:
-        model = {"model_sha256": file_hash(Path(model_dir) / MODEL_FILE),
-                 "config_sha256": file_hash(Path(model_dir) / CONFIG_FILE)}
-    data = {"name": cfg["data"]["name"], "split": cfg["data"]["split"], "train_sha256": scenes_hash(train),
-            "audited_sha256": scenes_hash(test)}
+        model = {
+            "model_sha256": file_hash(Path(model_dir) / MODEL_FILE),
+            "config_sha256": file_hash(Path(model_dir) / CONFIG_FILE),
+        }
+    data = {
+        "name": cfg["data"]["name"],
+        "split": cfg["data"]["split"],
+        "train_sha256": scenes_hash(train),
+        "audited_sha256": scenes_hash(test),
+    }
     if calibration is not None:
         data["calibration_sha256"] = scenes_hash(calibration)
     return fingerprint({"command": "audit", "config": config, "model": model, "data": data})
 
 
-def _chunks(run: RunDir, model: Predictor, test: Scenes, cfg: dict[str, Any], progress: bool,
-            stop_after: int | None, backend: Any = None,
-            chunks_per_task: int = 1) -> tuple[dict[int, dict[str, Any]], int, int]:
+def _chunks(
+    run: RunDir,
+    model: Predictor,
+    test: Scenes,
+    cfg: dict[str, Any],
+    progress: bool,
+    stop_after: int | None,
+    backend: Any = None,
+    chunks_per_task: int = 1,
+) -> tuple[dict[int, dict[str, Any]], int, int]:
     """Compute the chunks missing from ``work/chunks.jsonl`` on ``backend`` (default serial), in tasks
     of ``chunks_per_task`` chunks; (chunk index -> record, computed, resumed). Records are appended
     as tasks finish and the file is put in chunk order at the end; failed tasks are reported (naming
@@ -661,8 +937,13 @@ def _chunks(run: RunDir, model: Predictor, test: Scenes, cfg: dict[str, Any], pr
         tasks = split_tasks([i for i in range(len(starts)) if i not in done], chunks_per_task)
         failures: list[TaskFailure] = []
         results = (backend or SerialBackend()).map_tasks(
-            audit_chunk_task, tasks, shared=AuditShared(model, test, cfg, size), progress=progress,
-            desc="audit: attacks + certificates", initial=-(-resumed // chunks_per_task))
+            audit_chunk_task,
+            tasks,
+            shared=AuditShared(model, test, cfg, size),
+            progress=progress,
+            desc="audit: attacks + certificates",
+            initial=-(-resumed // chunks_per_task),
+        )
         try:
             for _, result in results:
                 if isinstance(result, TaskFailure):
@@ -670,21 +951,40 @@ def _chunks(run: RunDir, model: Predictor, test: Scenes, cfg: dict[str, Any], pr
                     continue
                 for record in result:
                     chunks.append(record)
-                    done[int(record["chunk"])] = chunks.records[-1]  # as read back on resume: one representation
+                    done[int(record["chunk"])] = chunks.records[
+                        -1
+                    ]  # as read back on resume: one representation
                     computed += 1
                 if stop_after is not None and computed >= stop_after:
                     raise KeyboardInterrupt(f"stop_after={stop_after} chunks (test hook)")
         finally:
             results.close()  # a Ctrl-C: the progress bar closes and unfinished tasks are cancelled
         chunks.reorder(lambda r: int(r["chunk"]), list(range(len(starts))))
-        raise_failures([dataclasses.replace(f, items=tuple(f"chunk {i} (scenes from row {starts[i]})" for i in f.items))
-                        for f in failures], f"audit {run.path}")
+        raise_failures(
+            [
+                dataclasses.replace(
+                    f, items=tuple(f"chunk {i} (scenes from row {starts[i]})" for i in f.items)
+                )
+                for f in failures
+            ],
+            f"audit {run.path}",
+        )
     return {i: done[i] for i in range(len(starts))}, computed, resumed
 
 
-def _report(run: RunDir, done: dict[int, dict[str, Any]], model: Predictor, model_desc: str, test: Scenes,
-            calibration: Scenes | None, cfg: dict[str, Any], used: tuple[str, dict[str, str]], computed: int,
-            resumed: int, progress: bool) -> AuditOutcome:
+def _report(
+    run: RunDir,
+    done: dict[int, dict[str, Any]],
+    model: Predictor,
+    model_desc: str,
+    test: Scenes,
+    calibration: Scenes | None,
+    cfg: dict[str, Any],
+    used: tuple[str, dict[str, str]],
+    computed: int,
+    resumed: int,
+    progress: bool,
+) -> AuditOutcome:
     """Derived results, gate, findings, summary, figures and report from the chunk records, each file
     written atomically; figures an earlier report of this run wrote and this one did not are removed
     (only files the run's manifest lists)."""
@@ -703,17 +1003,23 @@ def _report(run: RunDir, done: dict[int, dict[str, Any]], model: Predictor, mode
         gate = evaluate_gate(data, cfg, derived)
         findings = audit_findings(data, derived, cfg, gate, gate_entries(cfg))
         if cfg["data"]["split"] == "none":
-            findings.append("Caution: data.split = 'none' evaluates on the training data; the conformal calibration "
-                            "scenes were seen in training, so the coverage statements do not hold.")
+            findings.append(
+                "Caution: data.split = 'none' evaluates on the training data; the conformal calibration "
+                "scenes were seen in training, so the coverage statements do not hold."
+            )
         summary, tables = _summaries(data, cfg)
         tables.update(derived_tables(derived, cfg, {n: s.certificate for n, s in data.settings.items()}))
         # the cache path is left out of the report so that reruns and resumed runs match byte for byte
         summary["model"] = model_desc.split(", cached at")[0]
-        summary["data"] = (f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes of "
-                           f"groups not used for calibration)")
+        summary["data"] = (
+            f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes of "
+            f"groups not used for calibration)"
+        )
         summary["conformal calibration scenes"] = 0 if calibration is None else calibration.B
-        summary["certificate"] = (f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "
-                                  f"alpha={cfg['certificate']['alpha']}, band={cfg['certificate']['band']}")
+        summary["certificate"] = (
+            f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "
+            f"alpha={cfg['certificate']['alpha']}, band={cfg['certificate']['band']}"
+        )
         summary["gate verdict"] = "PASS" if all(g.passed for g in gate) else "FAIL"
         figs, caps, worst = _figures(data, cfg, test, model, derived)
         bar.update(1)
@@ -727,19 +1033,36 @@ def _report(run: RunDir, done: dict[int, dict[str, Any]], model: Predictor, mode
         for s in data.settings.values():
             s.certificate.to_jsonl(certs)
         run.write_text("certificates.jsonl", certs.getvalue())
-        run.write_text("summary.json", dumps({"findings": findings, "summary": summary, "gate": gate,
-                                              "tables": tables}, indent=2) + "\n")
+        run.write_text(
+            "summary.json",
+            dumps({"findings": findings, "summary": summary, "gate": gate, "tables": tables}, indent=2)
+            + "\n",
+        )
         config_text, extra_configs = used
         with run.staged("report.html") as tmp:
-            write_report(tmp, summary, {k: v for k, v in figs.items() if not k.startswith("scene_")},
-                         title="trajcert audit report", config_text=config_text, gate_results=gate, tables=tables,
-                         worst_scenes=worst, captions=caps, seed=cfg["seed"], date="not recorded (reproducible report)",
-                         findings=findings, glossary=glossary(data.settings), extra_configs=extra_configs)
+            write_report(
+                tmp,
+                summary,
+                {k: v for k, v in figs.items() if not k.startswith("scene_")},
+                title="trajcert audit report",
+                config_text=config_text,
+                gate_results=gate,
+                tables=tables,
+                worst_scenes=worst,
+                captions=caps,
+                seed=cfg["seed"],
+                date="not recorded (reproducible report)",
+                findings=findings,
+                glossary=glossary(data.settings),
+                extra_configs=extra_configs,
+            )
         bar.update(1)
     import matplotlib.pyplot as plt
 
     plt.close("all")
-    return AuditOutcome(summary=summary, gate=gate, out_dir=out, computed_chunks=computed, resumed_chunks=resumed)
+    return AuditOutcome(
+        summary=summary, gate=gate, out_dir=out, computed_chunks=computed, resumed_chunks=resumed
+    )
 
 
 def _remove_stale_figures(run: RunDir, written: set[str]) -> None:

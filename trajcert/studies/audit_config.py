@@ -56,12 +56,12 @@ METRIC_TEXT = {
     "attacked_ade_mean": "mean ADE (m) under the attack",
     "attacked_ade_max": "largest ADE (m) of any scene under the attack",
     "worst_attack_excess": "paired difference of the per-scene worst-attack ADE, smoothed minus no smoothing (m), "
-                           "minus 2 standard errors: above 0 means smoothing is worse with ~97.7% confidence",
+    "minus 2 standard errors: above 0 means smoothing is worse with ~97.7% confidence",
     "inside_rate": "share of covered attacks whose re-estimated output stays inside the certified box",
     "conformal_coverage_shortfall": "how many standard errors the clean split-conformal coverage lies below "
-                                    "1 - alpha (negative: above)",
+    "1 - alpha (negative: above)",
     "robust_coverage_shortfall": "largest over the attacks within the radius grid of how many standard errors the "
-                                 "robust tube's coverage lies below 1 - alpha - 2 alpha_c",
+    "robust tube's coverage lies below 1 - alpha - 2 alpha_c",
     "collision_free_rate": "share of scenes certified collision-free against the ego's recorded future at the radius",
     "auroc": "AUROC of the variance proxy for telling adaptively attacked from clean inputs",
 }
@@ -85,8 +85,12 @@ def settings_of(cfg: dict[str, Any]) -> dict[str, tuple[str, float, str]]:
     """Every smoothing setting of a resolved config: name -> (noise, sigma, denoiser spec), in the
     order noise x sigma x denoiser (``smoothing.denoisers``, default ``["none"]``)."""
     sm = cfg["smoothing"]
-    return {setting_name(n, s, d): (n, float(s), d) for n in sm["noises"] for s in sm["sigmas"]
-            for d in sm.get("denoisers", ["none"])}
+    return {
+        setting_name(n, s, d): (n, float(s), d)
+        for n in sm["noises"]
+        for s in sm["sigmas"]
+        for d in sm.get("denoisers", ["none"])
+    }
 
 
 def fingerprint_config(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -109,100 +113,170 @@ def _positive(default: float, doc: str = "") -> Float:
     return Float(default, lo=0.0, lo_open=True, doc=doc)
 
 
-_GATE = Table(fields={
-    "name": Str(),
-    "metric": Str(choices=GATE_METRICS),
-    "setting": Str(what="a setting '<noise>-<sigma>' of the run (or 'base' for attacked_* metrics)"),
-    "radius": Float(lo=0.0),
-    "d_max": Float(lo=0.0, lo_open=True),
-    "attack": Str(choices=("pgd", "transfer", "adaptive", "all")),
-    "max": Float(),
-    "min": Float(),
-})
+_GATE = Table(
+    fields={
+        "name": Str(),
+        "metric": Str(choices=GATE_METRICS),
+        "setting": Str(what="a setting '<noise>-<sigma>' of the run (or 'base' for attacked_* metrics)"),
+        "radius": Float(lo=0.0),
+        "d_max": Float(lo=0.0, lo_open=True),
+        "attack": Str(choices=("pgd", "transfer", "adaptive", "all")),
+        "max": Float(),
+        "min": Float(),
+    }
+)
 
 #: The default deployment gate (each threshold's meaning: docs/audit.md and the default config).
 _DEFAULT_GATE = [
-    {"name": "certified ADE bound at rho = 0.5 (0.125 m) at most twice the clean ADE", "metric": "certified_ade_ratio",
-     "setting": "pos-0.25", "radius": 0.5, "max": 2.0},
-    {"name": "abstention rate at rho = 0.5", "metric": "abstention_rate", "setting": "pos-0.25", "radius": 0.5,
-     "max": 0.1},
-    {"name": "smoothing not worse than no smoothing under the worst attack at d_max = 1 m (paired)",
-     "metric": "worst_attack_excess", "setting": "pos-0.25", "d_max": 1.0, "max": 0.0},
-    {"name": "inside-the-certificate rate (PGD at the certified radius)", "metric": "inside_rate",
-     "setting": "pos-0.25", "attack": "pgd", "min": 0.9},
-    {"name": "clean conformal coverage >= 1 - alpha - 3 s.e.", "metric": "conformal_coverage_shortfall",
-     "setting": "pos-0.25", "max": 3.0},
-    {"name": "robust conformal coverage under attack >= 1 - alpha - 2 alpha_c - 3 s.e.",
-     "metric": "robust_coverage_shortfall", "setting": "pos-0.25", "max": 3.0},
-    {"name": "certified collision-free rate at rho = 0.5 (0.125 m)", "metric": "collision_free_rate",
-     "setting": "pos-0.25", "radius": 0.5, "min": 0.8},
+    {
+        "name": "certified ADE bound at rho = 0.5 (0.125 m) at most twice the clean ADE",
+        "metric": "certified_ade_ratio",
+        "setting": "pos-0.25",
+        "radius": 0.5,
+        "max": 2.0,
+    },
+    {
+        "name": "abstention rate at rho = 0.5",
+        "metric": "abstention_rate",
+        "setting": "pos-0.25",
+        "radius": 0.5,
+        "max": 0.1,
+    },
+    {
+        "name": "smoothing not worse than no smoothing under the worst attack at d_max = 1 m (paired)",
+        "metric": "worst_attack_excess",
+        "setting": "pos-0.25",
+        "d_max": 1.0,
+        "max": 0.0,
+    },
+    {
+        "name": "inside-the-certificate rate (PGD at the certified radius)",
+        "metric": "inside_rate",
+        "setting": "pos-0.25",
+        "attack": "pgd",
+        "min": 0.9,
+    },
+    {
+        "name": "clean conformal coverage >= 1 - alpha - 3 s.e.",
+        "metric": "conformal_coverage_shortfall",
+        "setting": "pos-0.25",
+        "max": 3.0,
+    },
+    {
+        "name": "robust conformal coverage under attack >= 1 - alpha - 2 alpha_c - 3 s.e.",
+        "metric": "robust_coverage_shortfall",
+        "setting": "pos-0.25",
+        "max": 3.0,
+    },
+    {
+        "name": "certified collision-free rate at rho = 0.5 (0.125 m)",
+        "metric": "collision_free_rate",
+        "setting": "pos-0.25",
+        "radius": 0.5,
+        "min": 0.8,
+    },
 ]
 
 #: The audit's config schema; its defaults are ``trajcert/configs/audit/default.toml`` (a test checks).
-SCHEMA = Table(fields={
-    "seed": Int(0, lo=0),
-    "data": Table(fields={
-        "name": Str("synthetic", test=_data_name, what="'synthetic', 'lgap', 'eth:<scene>' or a data file or folder"),
-        "loading": FreeTable(doc="a data file or folder: load_path options (format, dt, past, future, columns, ...)"),
-        "n_synthetic": Int(600, lo=32),
-        "split": Str("group", choices=("group", "none")),
-        "max_scenes": Int(24, lo=1),
-    }),
-    "model": Table(fields={
-        "name": Str("cvae", choices=("cv", "cvae", "multimodal")),
-        "epochs": Int(8, lo=0),
-        "batch_size": Int(64, lo=1),
-        "lr": _positive(0.002),
-        "cache_dir": Str(".trajcert-cache", what="a path"),
-    }),
-    "smoothing": Table(fields={
-        "noises": List(["pos", "ctrl"], item=Str(choices=("pos", "ctrl"))),
-        "sigmas": List([0.25, 0.5], item=_positive(0.25, "metres")),
-        "denoisers": List(["none"], item=Str(what="a denoiser spec: none, projection:1, kalman:cv, savgol:7:2 or a path"),
-                          doc="denoisers inside every noise and sigma (setting '<noise>-<sigma>+<denoiser>')"),
-        "n_eval": Int(20, lo=1),
-        "k": Int(4, lo=1),
-    }),
-    "attack": Table(fields={
-        "d_max": List([0.25, 0.5, 1.0], item=_positive(0.5, "metres")),
-        # 0 is accepted so that a run can show the machinery, but the gate then fails (see audit.py)
-        "iterations": Int(30, lo=0),
-        "k": Int(4, lo=1),
-        "eot_draws": Int(4, lo=1),
-        "adaptive_step_scale": _positive(10.0),
-        "pgd_radius": Float(0.5, lo=0.0, doc="whitened radius"),
-        "pgd_steps": Int(10, lo=0),
-    }),
-    "certificate": Table(fields={
-        "method": Str("percentile", choices=CERTIFICATE_METHODS),
-        "n": Int(500, lo=1),
-        "n_check": Int(0, lo=0, doc="re-estimation draws per attacked input (0: the certificate's n)"),
-        "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
-        "band": Str("dkw", choices=("binomial", "dkw")),
-        "radii": List([0.0, 0.25, 0.5, 0.75, 1.0], item=Float(lo=0.0, doc="whitened radius"), increasing=True),
-        "k": Int(4, lo=1),
-    }),
-    "report": Table(fields={
-        "worst_scenes": Int(3, lo=0),
-        "chunk_scenes": Int(6, lo=1),
-    }),
-    "tubes": Table(fields={
-        "r_ego": Float(1.0, lo=0.0, doc="metres, the ego's disc footprint"),
-        "r_tar": Float(1.0, lo=0.0, doc="metres, the target's disc footprint"),
-    }),
-    "conformal": Table(fields={
-        "alpha": Float(0.1, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
-        "calibration_scenes": Int(48, lo=2),
-    }),
-    "proxy": Table(fields={
-        "n_draws": Int(100, lo=100),
-    }),
-    "gate_options": Table(fields={
-        "replace": Bool(False),
-    }),
-    "default_gate": TableList(item=_GATE, default=_DEFAULT_GATE, min_len=0),
-    "gate": TableList(item=_GATE, default=OPTIONAL),
-})
+SCHEMA = Table(
+    fields={
+        "seed": Int(0, lo=0),
+        "data": Table(
+            fields={
+                "name": Str(
+                    "synthetic",
+                    test=_data_name,
+                    what="'synthetic', 'lgap', 'eth:<scene>' or a data file or folder",
+                ),
+                "loading": FreeTable(
+                    doc="a data file or folder: load_path options (format, dt, past, future, columns, ...)"
+                ),
+                "n_synthetic": Int(600, lo=32),
+                "split": Str("group", choices=("group", "none")),
+                "max_scenes": Int(24, lo=1),
+            }
+        ),
+        "model": Table(
+            fields={
+                "name": Str("cvae", choices=("cv", "cvae", "multimodal")),
+                "epochs": Int(8, lo=0),
+                "batch_size": Int(64, lo=1),
+                "lr": _positive(0.002),
+                "cache_dir": Str(".trajcert-cache", what="a path"),
+            }
+        ),
+        "smoothing": Table(
+            fields={
+                "noises": List(["pos", "ctrl"], item=Str(choices=("pos", "ctrl"))),
+                "sigmas": List([0.25, 0.5], item=_positive(0.25, "metres")),
+                "denoisers": List(
+                    ["none"],
+                    item=Str(what="a denoiser spec: none, projection:1, kalman:cv, savgol:7:2 or a path"),
+                    doc="denoisers inside every noise and sigma (setting '<noise>-<sigma>+<denoiser>')",
+                ),
+                "n_eval": Int(20, lo=1),
+                "k": Int(4, lo=1),
+            }
+        ),
+        "attack": Table(
+            fields={
+                "d_max": List([0.25, 0.5, 1.0], item=_positive(0.5, "metres")),
+                # 0 is accepted so that a run can show the machinery, but the gate then fails (see audit.py)
+                "iterations": Int(30, lo=0),
+                "k": Int(4, lo=1),
+                "eot_draws": Int(4, lo=1),
+                "adaptive_step_scale": _positive(10.0),
+                "pgd_radius": Float(0.5, lo=0.0, doc="whitened radius"),
+                "pgd_steps": Int(10, lo=0),
+            }
+        ),
+        "certificate": Table(
+            fields={
+                "method": Str("percentile", choices=CERTIFICATE_METHODS),
+                "n": Int(500, lo=1),
+                "n_check": Int(
+                    0, lo=0, doc="re-estimation draws per attacked input (0: the certificate's n)"
+                ),
+                "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+                "band": Str("dkw", choices=("binomial", "dkw")),
+                "radii": List(
+                    [0.0, 0.25, 0.5, 0.75, 1.0], item=Float(lo=0.0, doc="whitened radius"), increasing=True
+                ),
+                "k": Int(4, lo=1),
+            }
+        ),
+        "report": Table(
+            fields={
+                "worst_scenes": Int(3, lo=0),
+                "chunk_scenes": Int(6, lo=1),
+            }
+        ),
+        "tubes": Table(
+            fields={
+                "r_ego": Float(1.0, lo=0.0, doc="metres, the ego's disc footprint"),
+                "r_tar": Float(1.0, lo=0.0, doc="metres, the target's disc footprint"),
+            }
+        ),
+        "conformal": Table(
+            fields={
+                "alpha": Float(0.1, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+                "calibration_scenes": Int(48, lo=2),
+            }
+        ),
+        "proxy": Table(
+            fields={
+                "n_draws": Int(100, lo=100),
+            }
+        ),
+        "gate_options": Table(
+            fields={
+                "replace": Bool(False),
+            }
+        ),
+        "default_gate": TableList(item=_GATE, default=_DEFAULT_GATE, min_len=0),
+        "gate": TableList(item=_GATE, default=OPTIONAL),
+    }
+)
 
 
 def default_audit_config() -> dict[str, Any]:
@@ -221,13 +295,19 @@ def _check_gate_entry(g: dict[str, Any], where: str, cfg: dict[str, Any], settin
     if ("max" in g) == ("min" in g):
         raise _fail(where, "give exactly one of 'max' or 'min'")
     attacked = metric.startswith("attacked")
-    if metric in ("conformal_coverage_shortfall", "robust_coverage_shortfall") and cfg["conformal"]["alpha"] + \
-            2 * cfg["certificate"]["alpha"] >= 1:
-        raise _fail(f"{where}.metric", "the robust tube's level 1 - conformal.alpha - 2 certificate.alpha must be > 0")
+    if (
+        metric in ("conformal_coverage_shortfall", "robust_coverage_shortfall")
+        and cfg["conformal"]["alpha"] + 2 * cfg["certificate"]["alpha"] >= 1
+    ):
+        raise _fail(
+            f"{where}.metric", "the robust tube's level 1 - conformal.alpha - 2 certificate.alpha must be > 0"
+        )
     setting = g.get("setting")
     if setting is None or (setting not in settings and not (setting == "base" and attacked)):
-        raise _fail(f"{where}.setting", f"{setting!r}; expected one of {sorted(settings)}"
-                    + (" or 'base'" if attacked else ""))
+        raise _fail(
+            f"{where}.setting",
+            f"{setting!r}; expected one of {sorted(settings)}" + (" or 'base'" if attacked else ""),
+        )
     radii = cfg["certificate"]["radii"]
     if metric in _NEEDS_RADIUS and g.get("radius") not in radii:
         raise _fail(f"{where}.radius", f"{g.get('radius')!r}; expected one of certificate.radii {radii}")
@@ -254,7 +334,9 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
 
     unknown = sorted(set(out["data"]["loading"]) - set(LOADING_KEYS))
     if unknown:
-        raise ConfigError(f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}")
+        raise ConfigError(
+            f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}"
+        )
     settings = set(settings_of(out))
     replace = out["gate_options"]["replace"]
     for key in ("gate",) if replace else ("default_gate", "gate"):
@@ -262,9 +344,13 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
             try:
                 _check_gate_entry(g, f"{key}[{i}]", out, settings)
             except ConfigError as err:
-                if key == "default_gate":  # the run's settings or grid do not have what the default gate names
-                    raise ConfigError(f"{err} (the default gate; give your own [[gate]] entries with "
-                                      "[gate_options] replace = true, or [[default_gate]] entries)") from None
+                if (
+                    key == "default_gate"
+                ):  # the run's settings or grid do not have what the default gate names
+                    raise ConfigError(
+                        f"{err} (the default gate; give your own [[gate]] entries with "
+                        "[gate_options] replace = true, or [[default_gate]] entries)"
+                    ) from None
                 raise
     if not gate_entries(out):
         raise _fail("gate", "no threshold: gate_options.replace = true needs at least one [[gate]] entry")
@@ -278,11 +364,14 @@ def gate_entries(cfg: dict[str, Any]) -> list[dict[str, Any]]:
     return user if cfg["gate_options"]["replace"] else [*cfg["default_gate"], *user]
 
 
-def load_audit_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+def load_audit_config(
+    path: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """The defaults merged with a TOML file (or built-in name) and then with ``overrides`` (nested or
     dotted keys); validated. Raises ConfigError (a ValueError) naming the key."""
-    raw = config.merge(SCHEMA, config.defaults(SCHEMA),
-                       {} if path is None else config.read_toml(path, "audit"))
+    raw = config.merge(
+        SCHEMA, config.defaults(SCHEMA), {} if path is None else config.read_toml(path, "audit")
+    )
     if overrides:
         raw = config.merge(SCHEMA, raw, config.nest(overrides))
     return validate(raw)

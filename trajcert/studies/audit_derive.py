@@ -44,8 +44,13 @@ __all__ = [
 ]
 
 #: gate metrics computed from the derived results (the others from the chunk records, audit.py)
-DERIVED_METRICS = ("certified_ade_ratio", "worst_attack_excess", "conformal_coverage_shortfall",
-                   "robust_coverage_shortfall", "collision_free_rate")
+DERIVED_METRICS = (
+    "certified_ade_ratio",
+    "worst_attack_excess",
+    "conformal_coverage_shortfall",
+    "robust_coverage_shortfall",
+    "collision_free_rate",
+)
 #: attacks (at the largest d_max, and the PGD) under which the robust tube's coverage is measured
 ROBUST_ATTACKS = ("transfer", "adaptive", "pgd")
 
@@ -73,12 +78,21 @@ class SettingDerived:
 def _robust_certificates(chunks: Sequence[Mapping[str, Any]], name: str) -> dict[str, Certificate]:
     """The percentile certificates at the attacked inputs kept in the chunk lines, per attack label."""
     labels = chunks[0]["settings"][name].get("robust", {})
-    return {label: Certificate.from_records([r for c in chunks for r in c["settings"][name]["robust"][label]])
-            for label in labels}
+    return {
+        label: Certificate.from_records([r for c in chunks for r in c["settings"][name]["robust"][label]])
+        for label in labels
+    }
 
 
-def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, Any], model: Any, audited: Scenes,
-           calibration: Scenes | None, log: Callable[[str], None] = print) -> dict[str, SettingDerived]:
+def derive(
+    data: AuditData,
+    chunks: Sequence[Mapping[str, Any]],
+    cfg: dict[str, Any],
+    model: Any,
+    audited: Scenes,
+    calibration: Scenes | None,
+    log: Callable[[str], None] = print,
+) -> dict[str, SettingDerived]:
     """One :class:`SettingDerived` per setting (see the module docstring).
 
     ``audited``: the audited scenes in the order of ``data.scene_ids``; ``calibration``: held-out
@@ -92,10 +106,14 @@ def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, 
     ego = G.ego_future(audited) if audited.ego is not None else None
     out: dict[str, SettingDerived] = {}
     for name, s in data.settings.items():
-        noise, setting_model = setting_noise_and_model(cfg, name, model)  # behind the setting's denoiser, if any
+        noise, setting_model = setting_noise_and_model(
+            cfg, name, model
+        )  # behind the setting's denoiser, if any
         notes: list[str] = []
         comparisons = {float(d): G.worst_attack_comparison(data, name, d) for d in cfg["attack"]["d_max"]}
-        collision = G.collision_summary(s.certificate, ego, tubes["r_ego"], tubes["r_tar"]) if ego is not None else {}
+        collision = (
+            G.collision_summary(s.certificate, ego, tubes["r_ego"], tubes["r_tar"]) if ego is not None else {}
+        )
         if ego is None:
             notes.append("the scenes name no ego agent: no collision checks")
         cal = conformal = None
@@ -104,27 +122,50 @@ def derive(data: AuditData, chunks: Sequence[Mapping[str, Any]], cfg: dict[str, 
         elif calibration is None or calibration.B < 2:
             notes.append("too few held-out calibration scenes of other groups: no conformal regions")
         else:
-            cal = G.calibrate_conformal(setting_model, noise, calibration, alpha=cfg["conformal"]["alpha"],
-                                        alpha_c=ce["alpha"], n=ce["n"], k=ce["k"], band=ce["band"],
-                                        seed=derive_seed(cfg["seed"], "conformal", name))
+            cal = G.calibrate_conformal(
+                setting_model,
+                noise,
+                calibration,
+                alpha=cfg["conformal"]["alpha"],
+                alpha_c=ce["alpha"],
+                n=ce["n"],
+                k=ce["k"],
+                band=ce["band"],
+                seed=derive_seed(cfg["seed"], "conformal", name),
+            )
             robust = _robust_certificates(chunks, name)
-            attacked = {label: (cert, s.attack(*_key(label)).check.radius_index) for label, cert in robust.items()}
+            attacked = {
+                label: (cert, s.attack(*_key(label)).check.radius_index) for label, cert in robust.items()
+            }
             clean = s.certificate if ce["method"] == "percentile" else None
-            conformal = G.conformal_summary(cal, clean if clean is not None else robust[next(iter(robust))],
-                                            future, attacked)
+            conformal = G.conformal_summary(
+                cal, clean if clean is not None else robust[next(iter(robust))], future, attacked
+            )
             if clean is None:
                 conformal["clean"] = (math.nan, math.nan, 0)
-                notes.append("the clean split-conformal region is centred on the smoothed median: it needs "
-                             "certificate.method = 'percentile'")
+                notes.append(
+                    "the clean split-conformal region is centred on the smoothed median: it needs "
+                    "certificate.method = 'percentile'"
+                )
         proxy = None
         adv = s.attack("adaptive", d_top)
         if adv.past is not None and audited.B >= 3:
-            smoothed = SmoothedPredictor(setting_model, noise, n=cfg["smoothing"]["n_eval"], aggregate="index_mean")
-            proxy = G.proxy_evaluation(smoothed, audited, adv.past, n_draws=cfg["proxy"]["n_draws"],
-                                       k=cfg["smoothing"]["k"], seed=derive_seed(cfg["seed"], "proxy", name))
+            smoothed = SmoothedPredictor(
+                setting_model, noise, n=cfg["smoothing"]["n_eval"], aggregate="index_mean"
+            )
+            proxy = G.proxy_evaluation(
+                smoothed,
+                audited,
+                adv.past,
+                n_draws=cfg["proxy"]["n_draws"],
+                k=cfg["smoothing"]["k"],
+                seed=derive_seed(cfg["seed"], "proxy", name),
+            )
         else:
             notes.append("fewer than 3 audited scenes: the variance proxy is not evaluated")
-        out[name] = SettingDerived(name, comparisons, G.strongest_attack(s), collision, cal, conformal, proxy, notes)
+        out[name] = SettingDerived(
+            name, comparisons, G.strongest_attack(s), collision, cal, conformal, proxy, notes
+        )
     return out
 
 
@@ -141,8 +182,9 @@ def _shortfall(coverage: float, se: float, level: float) -> float:
     return (level - coverage) / se
 
 
-def gate_metric(data: AuditData, derived: Mapping[str, SettingDerived] | None, cfg: dict[str, Any],
-                g: Mapping[str, Any]) -> float:
+def gate_metric(
+    data: AuditData, derived: Mapping[str, SettingDerived] | None, cfg: dict[str, Any], g: Mapping[str, Any]
+) -> float:
     """The value of a gate entry whose metric is one of :data:`DERIVED_METRICS` (NaN where the
     derived result is missing):
 
@@ -175,7 +217,9 @@ def gate_metric(data: AuditData, derived: Mapping[str, SettingDerived] | None, c
         c, se, _ = d.conformal["clean"]
         return _shortfall(c, se, 1 - d.calibration.alpha)
     if metric == "robust_coverage_shortfall":
-        values = [_shortfall(c, se, d.calibration.level) for c, se, n in d.conformal["robust"].values() if n > 0]
+        values = [
+            _shortfall(c, se, d.calibration.level) for c, se, n in d.conformal["robust"].values() if n > 0
+        ]
         values = [v for v in values if math.isfinite(v)]
         return max(values) if values else math.nan
     raise ValueError(f"gate: unknown derived metric {metric!r}")
@@ -198,8 +242,13 @@ def _radius_m(cert: Certificate, j: int) -> float | None:
     return None if cert.radii_m is None else float(cert.radii_m[j])
 
 
-def audit_findings(data: AuditData, derived: Mapping[str, SettingDerived], cfg: dict[str, Any],
-                   gate: Sequence[GateRow], gate_entries: Sequence[Mapping[str, Any]]) -> list[str]:
+def audit_findings(
+    data: AuditData,
+    derived: Mapping[str, SettingDerived],
+    cfg: dict[str, Any],
+    gate: Sequence[GateRow],
+    gate_entries: Sequence[Mapping[str, Any]],
+) -> list[str]:
     """The report's findings, in this order: the verdict; for every setting the gate names, what was
     certified, the tightness, smoothing against none under the worst attack, the certified
     collision-free rate, the conformal coverage clean and under attack, the variance proxy; then for
@@ -213,107 +262,239 @@ def audit_findings(data: AuditData, derived: Mapping[str, SettingDerived], cfg: 
     for name in primary:
         s, d = data.settings[name], derived[name]
         cert = s.certificate
-        out.append(F.certified_finding(
-            setting=name, method=cert.method, alpha=cert.alpha, radius=radius, radius_m=_radius_m(cert, j),
-            median_bound=float(np.median(s.certified_ade[:, j])), clean_ade=float(np.nanmean(s.clean_ade)),
-            abstain_rate=float(cert.abstain[:, j].mean()), n_scenes=len(data.scene_ids)))
+        out.append(
+            F.certified_finding(
+                setting=name,
+                method=cert.method,
+                alpha=cert.alpha,
+                radius=radius,
+                radius_m=_radius_m(cert, j),
+                median_bound=float(np.median(s.certified_ade[:, j])),
+                clean_ade=float(np.nanmean(s.clean_ade)),
+                abstain_rate=float(cert.abstain[:, j].mean()),
+                n_scenes=len(data.scene_ids),
+            )
+        )
         st = d.strongest
-        out.append(F.tightness_finding(setting=name, attack=st.label, median_ratio=st.median_ratio,
-                                       median_empirical=st.median_empirical, median_certified=st.median_certified,
-                                       n_covered=st.n_covered, n_scenes=st.n_scenes))
+        out.append(
+            F.tightness_finding(
+                setting=name,
+                attack=st.label,
+                median_ratio=st.median_ratio,
+                median_empirical=st.median_empirical,
+                median_certified=st.median_certified,
+                n_covered=st.n_covered,
+                n_scenes=st.n_scenes,
+            )
+        )
         out.append(_comparison_sentence(d.comparisons[d_top]))
         if d.collision:
             rate = d.collision["rates"][radius]
-            out.append(F.collision_finding(
-                setting=name, radius=radius, radius_m=_radius_m(cert, j), free_rate=rate["free"],
-                free_ci=rate.get("free_ci", (math.nan, math.nan)), colliding_rate=rate["colliding"],
-                n_scenes=rate["n"], r_ego=cfg["tubes"]["r_ego"], r_tar=cfg["tubes"]["r_tar"], alpha=cert.alpha))
+            out.append(
+                F.collision_finding(
+                    setting=name,
+                    radius=radius,
+                    radius_m=_radius_m(cert, j),
+                    free_rate=rate["free"],
+                    free_ci=rate.get("free_ci", (math.nan, math.nan)),
+                    colliding_rate=rate["colliding"],
+                    n_scenes=rate["n"],
+                    r_ego=cfg["tubes"]["r_ego"],
+                    r_tar=cfg["tubes"]["r_tar"],
+                    alpha=cert.alpha,
+                )
+            )
         if d.conformal is not None and d.calibration is not None:
             c, se, n = d.conformal["clean"]
             if n:
-                out.append(F.conformal_finding(setting=name, alpha=d.calibration.alpha, coverage=c, se=se, n_test=n,
-                                               n_calibration=d.calibration.m,
-                                               mean_radius=d.conformal["clean_mean_radius"]))
-            out.append(F.robust_conformal_finding(
-                setting=name, alpha=d.calibration.alpha, alpha_c=d.calibration.alpha_c,
-                coverage=d.conformal["robust"], mean_radius=d.conformal["robust_mean_radius"],
-                clean_mean_radius=d.conformal["clean_mean_radius"]))
+                out.append(
+                    F.conformal_finding(
+                        setting=name,
+                        alpha=d.calibration.alpha,
+                        coverage=c,
+                        se=se,
+                        n_test=n,
+                        n_calibration=d.calibration.m,
+                        mean_radius=d.conformal["clean_mean_radius"],
+                    )
+                )
+            out.append(
+                F.robust_conformal_finding(
+                    setting=name,
+                    alpha=d.calibration.alpha,
+                    alpha_c=d.calibration.alpha_c,
+                    coverage=d.conformal["robust"],
+                    mean_radius=d.conformal["robust_mean_radius"],
+                    clean_mean_radius=d.conformal["clean_mean_radius"],
+                )
+            )
         if d.proxy is not None:
             a = d.proxy.auroc
-            out.append(F.proxy_finding(setting=name, attack=f"adaptive:{d_top:g}", auroc=a.auroc, ci_low=a.ci_low,
-                                       ci_high=a.ci_high, n_scenes=a.n_clean, n_draws=d.proxy.n_draws,
-                                       level=a.level))
+            out.append(
+                F.proxy_finding(
+                    setting=name,
+                    attack=f"adaptive:{d_top:g}",
+                    auroc=a.auroc,
+                    ci_low=a.ci_low,
+                    ci_high=a.ci_high,
+                    n_scenes=a.n_clean,
+                    n_draws=d.proxy.n_draws,
+                    level=a.level,
+                )
+            )
         out += [f"Not computed ({name}): {note}." for note in d.notes]
-    out += [_comparison_sentence(derived[name].comparisons[d_top]) for name in data.settings if name not in primary]
+    out += [
+        _comparison_sentence(derived[name].comparisons[d_top])
+        for name in data.settings
+        if name not in primary
+    ]
     return out
 
 
 def _comparison_sentence(c: G.PairedComparison) -> str:
-    return F.smoothing_vs_none_finding(setting=c.setting, d_max=c.d_max, attacks=list(c.attacks),
-                                       mean_smoothed=c.mean_smoothed, mean_none=c.mean_none, diff=c.diff, se=c.se,
-                                       n_scenes=c.n)
+    return F.smoothing_vs_none_finding(
+        setting=c.setting,
+        d_max=c.d_max,
+        attacks=list(c.attacks),
+        mean_smoothed=c.mean_smoothed,
+        mean_none=c.mean_none,
+        diff=c.diff,
+        se=c.se,
+        n_scenes=c.n,
+    )
 
 
 # ------------------------------------------------------------------------------------ tables
-def derived_tables(derived: Mapping[str, SettingDerived], cfg: dict[str, Any],
-                   certificates: Mapping[str, Certificate]) -> dict[str, list[dict[str, Any]]]:
+def derived_tables(
+    derived: Mapping[str, SettingDerived], cfg: dict[str, Any], certificates: Mapping[str, Certificate]
+) -> dict[str, list[dict[str, Any]]]:
     """The report's tables of the derived results (title -> rows)."""
     comparison, tubes, conformal, proxy = [], [], [], []
     for name, d in derived.items():
         for dm, c in d.comparisons.items():
-            comparison.append({"setting": name, "d_max (m)": dm, "attacks (worst per scene)": ", ".join(c.attacks),
-                               "mean worst ADE smoothed (m)": c.mean_smoothed, "mean ADE no smoothing (m)": c.mean_none,
-                               "paired difference (m)": c.diff, "s.e. (m)": c.se, "scenes": c.n,
-                               "smoothing is": F.compare_verdict(c.diff, c.se)})
+            comparison.append(
+                {
+                    "setting": name,
+                    "d_max (m)": dm,
+                    "attacks (worst per scene)": ", ".join(c.attacks),
+                    "mean worst ADE smoothed (m)": c.mean_smoothed,
+                    "mean ADE no smoothing (m)": c.mean_none,
+                    "paired difference (m)": c.diff,
+                    "s.e. (m)": c.se,
+                    "scenes": c.n,
+                    "smoothing is": F.compare_verdict(c.diff, c.se),
+                }
+            )
         cert = certificates[name]
         for j, rho in enumerate(cert.radii):
             row: dict[str, Any] = {"setting": name, "rho": float(rho), "rho (m)": _radius_m(cert, j)}
             if d.collision:
                 rate = d.collision["rates"][float(rho)]
-                row.update({"ABD median (m)": float(d.collision["abd_median"][j]),
-                            "FBD median (m)": float(d.collision["fbd_median"][j]),
-                            "certified collision-free": rate["free"], "certified colliding": rate["colliding"],
-                            "undecided": rate["undecided"]})
+                row.update(
+                    {
+                        "ABD median (m)": float(d.collision["abd_median"][j]),
+                        "FBD median (m)": float(d.collision["fbd_median"][j]),
+                        "certified collision-free": rate["free"],
+                        "certified colliding": rate["colliding"],
+                        "undecided": rate["undecided"],
+                    }
+                )
             tubes.append(row)
         if d.conformal is not None and d.calibration is not None:
             c, se, n = d.conformal["clean"]
-            conformal.append({"setting": name, "region": "split conformal (clean)", "stated level": 1 - d.calibration.alpha,
-                              "coverage": c, "s.e.": se, "scenes": n, "calibration scenes": d.calibration.m,
-                              "mean radius (m)": d.conformal["clean_mean_radius"]})
+            conformal.append(
+                {
+                    "setting": name,
+                    "region": "split conformal (clean)",
+                    "stated level": 1 - d.calibration.alpha,
+                    "coverage": c,
+                    "s.e.": se,
+                    "scenes": n,
+                    "calibration scenes": d.calibration.m,
+                    "mean radius (m)": d.conformal["clean_mean_radius"],
+                }
+            )
             for label, (c, se, n) in d.conformal["robust"].items():
-                conformal.append({"setting": name, "region": f"robust tube under {label}",
-                                  "stated level": d.calibration.level, "coverage": c, "s.e.": se, "scenes": n,
-                                  "calibration scenes": d.calibration.m,
-                                  "mean radius (m)": d.conformal["robust_mean_radius"]})
+                conformal.append(
+                    {
+                        "setting": name,
+                        "region": f"robust tube under {label}",
+                        "stated level": d.calibration.level,
+                        "coverage": c,
+                        "s.e.": se,
+                        "scenes": n,
+                        "calibration scenes": d.calibration.m,
+                        "mean radius (m)": d.conformal["robust_mean_radius"],
+                    }
+                )
         if d.proxy is not None:
             a = d.proxy.auroc
-            proxy.append({"setting": name, "draws": d.proxy.n_draws, "AUROC": a.auroc, "CI low": a.ci_low,
-                          "CI high": a.ci_high, "reading": F.auroc_word(a.ci_low, a.ci_high),
-                          "Spearman(u, ADE) clean": float(d.proxy.spearman_clean.statistic),
-                          "Wilcoxon p (u attacked vs clean)": d.proxy.u_test.pvalue})
-    return {"Smoothing against no smoothing under the worst attack (paired over scenes)": comparison,
-            "Certified tubes and collision checks against the ego's recorded future": tubes,
-            "Conformal coverage of the true future, clean and under attack": conformal,
-            f"Variance proxy from {cfg['proxy']['n_draws']} smoothing draws (adaptive attack at the largest d_max)": proxy}
+            proxy.append(
+                {
+                    "setting": name,
+                    "draws": d.proxy.n_draws,
+                    "AUROC": a.auroc,
+                    "CI low": a.ci_low,
+                    "CI high": a.ci_high,
+                    "reading": F.auroc_word(a.ci_low, a.ci_high),
+                    "Spearman(u, ADE) clean": float(d.proxy.spearman_clean.statistic),
+                    "Wilcoxon p (u attacked vs clean)": d.proxy.u_test.pvalue,
+                }
+            )
+    return {
+        "Smoothing against no smoothing under the worst attack (paired over scenes)": comparison,
+        "Certified tubes and collision checks against the ego's recorded future": tubes,
+        "Conformal coverage of the true future, clean and under attack": conformal,
+        f"Variance proxy from {cfg['proxy']['n_draws']} smoothing draws (adaptive attack at the largest d_max)": proxy,
+    }
 
 
 # ------------------------------------------------------------------------------------ scene figure
-def worst_scene_figure(scene: Scenes, certificate: Certificate, radius_index: int, *, attacked_past: np.ndarray,
-                       attacked_pred: Any, clean_pred: Any, ego: np.ndarray | None, r_ego: float,
-                       status: np.ndarray | None, title: str) -> Any:
+def worst_scene_figure(
+    scene: Scenes,
+    certificate: Certificate,
+    radius_index: int,
+    *,
+    attacked_past: np.ndarray,
+    attacked_pred: Any,
+    clean_pred: Any,
+    ego: np.ndarray | None,
+    r_ego: float,
+    status: np.ndarray | None,
+    title: str,
+) -> Any:
     """One worst scene: the certified tube at ``radius_index`` (:func:`trajcert.report.tubes.plot_tube`)
     with the ego's future and footprint, the attacked past, and the smoothed prediction's samples at
     the clean (``clean_pred`` [K, T, 2]) and at the attacked input (``attacked_pred`` [K, T, 2])."""
     from trajcert.report.figures import ATTACK_COLOR, SMOOTH_COLOR
     from trajcert.report.tubes import plot_tube
 
-    fig = plot_tube(scene, 0, certificate, radius_indices=[radius_index], ego_future=ego, r_ego=r_ego,
-                    status=status, attacked_past=torch.as_tensor(attacked_past)[None], title=title)
+    fig = plot_tube(
+        scene,
+        0,
+        certificate,
+        radius_indices=[radius_index],
+        ego_future=ego,
+        r_ego=r_ego,
+        status=status,
+        attacked_past=torch.as_tensor(attacked_past)[None],
+        title=title,
+    )
     ax = fig.axes[0]
-    for pred, color, label in ((clean_pred, SMOOTH_COLOR, "smoothed prediction (clean input)"),
-                               (attacked_pred, ATTACK_COLOR, "smoothed prediction (attacked input)")):
+    for pred, color, label in (
+        (clean_pred, SMOOTH_COLOR, "smoothed prediction (clean input)"),
+        (attacked_pred, ATTACK_COLOR, "smoothed prediction (attacked input)"),
+    ):
         p = torch.as_tensor(pred).detach().double().cpu().numpy()
         for i, sample in enumerate(p):
-            ax.plot(sample[:, 0], sample[:, 1], "-", color=color, lw=1.0, alpha=0.8, label=label if i == 0 else None)
+            ax.plot(
+                sample[:, 0],
+                sample[:, 1],
+                "-",
+                color=color,
+                lw=1.0,
+                alpha=0.8,
+                label=label if i == 0 else None,
+            )
     ax.legend(fontsize=7, loc="best")
     return fig

@@ -80,8 +80,9 @@ def worst_attack_comparison(data: AuditData, setting: str, d_max: float) -> Pair
     s = data.settings[setting]
     d = float(d_max)
     if d not in data.base_transfer:
-        raise ValueError(f"worst_attack_comparison: no attack at d_max={d:g}; the audit has "
-                         f"{sorted(data.base_transfer)}")
+        raise ValueError(
+            f"worst_attack_comparison: no attack at d_max={d:g}; the audit has {sorted(data.base_transfer)}"
+        )
     attacks = [s.attack("transfer", d), s.attack("adaptive", d)]
     stacked = np.stack([a.ade for a in attacks])  # [2, B]
     finite = np.isfinite(stacked).all(axis=0) & np.isfinite(data.base_transfer[d])
@@ -90,10 +91,16 @@ def worst_attack_comparison(data: AuditData, setting: str, d_max: float) -> Pair
     diff = worst - none
     n = int(diff.size)
     se = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
-    return PairedComparison(setting=setting, d_max=d, attacks=tuple(a.label for a in attacks),
-                            mean_smoothed=float(worst.mean()) if n else math.nan,
-                            mean_none=float(none.mean()) if n else math.nan,
-                            diff=float(diff.mean()) if n else math.nan, se=se, n=n)
+    return PairedComparison(
+        setting=setting,
+        d_max=d,
+        attacks=tuple(a.label for a in attacks),
+        mean_smoothed=float(worst.mean()) if n else math.nan,
+        mean_none=float(none.mean()) if n else math.nan,
+        diff=float(diff.mean()) if n else math.nan,
+        se=se,
+        n=n,
+    )
 
 
 # ------------------------------------------------------------------------------ tightness
@@ -122,8 +129,14 @@ def strongest_attack(s: SettingRecord) -> StrongestAttack:
             continue
         ratio = float(np.median(c.empirical_ade[ok] / c.certified_ade[ok]))
         if best is None or ratio > best.median_ratio:
-            best = StrongestAttack(a.label, ratio, float(np.median(c.empirical_ade[ok])),
-                                   float(np.median(c.certified_ade[ok])), int(ok.sum()), n_scenes)
+            best = StrongestAttack(
+                a.label,
+                ratio,
+                float(np.median(c.empirical_ade[ok])),
+                float(np.median(c.certified_ade[ok])),
+                int(ok.sum()),
+                n_scenes,
+            )
     return best or StrongestAttack("none", math.nan, math.nan, math.nan, 0, n_scenes)
 
 
@@ -137,7 +150,9 @@ def ego_future(scenes: Scenes) -> np.ndarray:
     return fut[np.arange(scenes.B), idx]
 
 
-def collision_summary(certificate: Certificate, ego: np.ndarray, r_ego: float, r_tar: float) -> dict[str, Any]:
+def collision_summary(
+    certificate: Certificate, ego: np.ndarray, r_ego: float, r_tar: float
+) -> dict[str, Any]:
     """Tube sizes and certified collision status against the ego's future ``ego`` [B, T, 2].
 
     Returns ``{"status": [B, R] strings, "rates": certify.tubes.collision_rates(...) keyed by rho,
@@ -147,8 +162,12 @@ def collision_summary(certificate: Certificate, ego: np.ndarray, r_ego: float, r
 
     status = collision_status(certificate, ego, r_ego, r_tar)
     abd, fbd = box_sizes(certificate)
-    return {"status": status, "rates": collision_rates(status, certificate.radii),
-            "abd_median": np.median(abd, axis=0), "fbd_median": np.median(fbd, axis=0)}
+    return {
+        "status": status,
+        "rates": collision_rates(status, certificate.radii),
+        "abd_median": np.median(abd, axis=0),
+        "fbd_median": np.median(fbd, axis=0),
+    }
 
 
 # ------------------------------------------------------------------------------ conformal
@@ -183,8 +202,18 @@ class ConformalCalibration:
         return 1.0 - self.alpha - 2.0 * self.alpha_c
 
 
-def calibrate_conformal(model: Any, noise: Any, calibration: Scenes, *, alpha: float, alpha_c: float, n: int,
-                        k: int, band: str, seed: int) -> ConformalCalibration:
+def calibrate_conformal(
+    model: Any,
+    noise: Any,
+    calibration: Scenes,
+    *,
+    alpha: float,
+    alpha_c: float,
+    n: int,
+    k: int,
+    band: str,
+    seed: int,
+) -> ConformalCalibration:
     """Calibrate split conformal (around the smoothed median: the percentile certificate's centre at
     radius 0) and the robust tube (:class:`certify.conformal.RobustConformal`) on ``calibration``.
 
@@ -199,9 +228,16 @@ def calibrate_conformal(model: Any, noise: Any, calibration: Scenes, *, alpha: f
     assert cert0 is not None  # set by fit
     sc = SplitConformal(alpha).fit_predictions(cert0.center, calibration.target_future, calibration.dt)
     assert rc.weights_ is not None and rc.scores is not None and sc.scores is not None
-    return ConformalCalibration(alpha=alpha, alpha_c=alpha_c, tau=sc.tau, tau_robust=rc.tau,
-                                weights=rc.weights_.copy(), m=rc.m, scores=sc.scores.copy(),
-                                robust_scores=rc.scores.copy())
+    return ConformalCalibration(
+        alpha=alpha,
+        alpha_c=alpha_c,
+        tau=sc.tau,
+        tau_robust=rc.tau,
+        weights=rc.weights_.copy(),
+        m=rc.m,
+        scores=sc.scores.copy(),
+        robust_scores=rc.scores.copy(),
+    )
 
 
 def coverage_se(level: float, n: int) -> float:
@@ -215,8 +251,12 @@ def _robust_tube(cal: ConformalCalibration, certificate: Certificate) -> Any:
     return RobustTube(certificate, cal.tau_robust, cal.weights, cal.alpha, cal.alpha_c, cal.robust_scores)
 
 
-def conformal_summary(cal: ConformalCalibration, clean: Certificate, future: np.ndarray,
-                      attacked: dict[str, tuple[Certificate, np.ndarray]]) -> dict[str, Any]:
+def conformal_summary(
+    cal: ConformalCalibration,
+    clean: Certificate,
+    future: np.ndarray,
+    attacked: dict[str, tuple[Certificate, np.ndarray]],
+) -> dict[str, Any]:
     """Coverage of the true ``future`` [B, T, 2] by the clean split-conformal region (centred on the
     clean certificate's centre) and by the robust tube under each attack.
 
@@ -229,8 +269,11 @@ def conformal_summary(cal: ConformalCalibration, clean: Certificate, future: np.
     region = ConformalRegion(clean.center, cal.tau * cal.weights, cal.alpha)
     covered = region.covers(future)
     n = int(covered.size)
-    out: dict[str, Any] = {"clean": (float(covered.mean()) if n else math.nan, coverage_se(1 - cal.alpha, n), n),
-                           "robust": {}, "clean_mean_radius": float(np.mean(region.radii))}
+    out: dict[str, Any] = {
+        "clean": (float(covered.mean()) if n else math.nan, coverage_se(1 - cal.alpha, n), n),
+        "robust": {},
+        "clean_mean_radius": float(np.mean(region.radii)),
+    }
     sizes = []
     for label, (cert, idx) in attacked.items():
         tube = _robust_tube(cal, cert)
@@ -248,8 +291,9 @@ def conformal_summary(cal: ConformalCalibration, clean: Certificate, future: np.
 
 
 # ------------------------------------------------------------------------------ variance proxy
-def proxy_evaluation(smoothed: Any, clean: Scenes, attacked_past: np.ndarray, *, n_draws: int, k: int,
-                     seed: int) -> Any:
+def proxy_evaluation(
+    smoothed: Any, clean: Scenes, attacked_past: np.ndarray, *, n_draws: int, k: int, seed: int
+) -> Any:
     """:func:`certify.uncertainty.evaluate_proxy` on ``n_draws`` smoothing draws (>= 100) of the clean
     scenes and of the same scenes with the attacked target pasts [B, H, 2]; None for fewer than 3
     scenes (no rank correlation is defined)."""

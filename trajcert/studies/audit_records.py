@@ -31,8 +31,12 @@ def _floats(parts: Sequence[Any]) -> np.ndarray:
 
 def _floats_or_nan(parts: Sequence[Any], sizes: Sequence[int]) -> np.ndarray:
     """Like :func:`_floats`, a chunk without values (null: e.g. no variance proxy) as NaN [b]."""
-    return np.concatenate([np.full(n, math.nan) if p is None else np.asarray(decode(p), dtype=np.float64)
-                           for p, n in zip(parts, sizes)])
+    return np.concatenate(
+        [
+            np.full(n, math.nan) if p is None else np.asarray(decode(p), dtype=np.float64)
+            for p, n in zip(parts, sizes)
+        ]
+    )
 
 
 @dataclass(frozen=True)
@@ -51,12 +55,14 @@ class CheckRecord:
 
     @classmethod
     def from_chunks(cls, parts: Sequence[Mapping[str, Any]]) -> CheckRecord:
-        return cls(rho_adv=_floats([p["rho_adv"] for p in parts]),
-                   radius_index=np.concatenate([np.asarray(p["radius_index"], dtype=np.int64) for p in parts]),
-                   covered=np.concatenate([np.asarray(p["covered"], dtype=bool) for p in parts]),
-                   inside=np.concatenate([np.asarray(p["inside"], dtype=bool) for p in parts]),
-                   empirical_ade=_floats([p["empirical_ade"] for p in parts]),
-                   certified_ade=_floats([p["certified_ade"] for p in parts]))
+        return cls(
+            rho_adv=_floats([p["rho_adv"] for p in parts]),
+            radius_index=np.concatenate([np.asarray(p["radius_index"], dtype=np.int64) for p in parts]),
+            covered=np.concatenate([np.asarray(p["covered"], dtype=bool) for p in parts]),
+            inside=np.concatenate([np.asarray(p["inside"], dtype=bool) for p in parts]),
+            empirical_ade=_floats([p["empirical_ade"] for p in parts]),
+            certified_ade=_floats([p["certified_ade"] for p in parts]),
+        )
 
     @property
     def n_covered(self) -> int:
@@ -114,7 +120,9 @@ class SettingRecord:
         """The attack ``(kind, d_max)``; KeyError naming the attacks there are."""
         key = (kind, None if d_max is None else float(d_max))
         if key not in self.attacks:
-            raise KeyError(f"setting {self.name}: no attack {key}; it has {sorted(a.label for a in self.attacks.values())}")
+            raise KeyError(
+                f"setting {self.name}: no attack {key}; it has {sorted(a.label for a in self.attacks.values())}"
+            )
         return self.attacks[key]
 
 
@@ -123,10 +131,15 @@ def _attack_from_chunks(parts: Sequence[Mapping[str, Any]], sizes: Sequence[int]
     past = None
     if parts[0].get("past") is not None:
         past = np.concatenate([np.asarray(decode(p["past"]), dtype=np.float64) for p in parts])
-    return AttackRecord(kind=parts[0]["kind"], d_max=None if d is None else float(d),
-                        ade=_floats([p["ade"] for p in parts]), u=_floats_or_nan([p["u"] for p in parts], sizes),
-                        check=CheckRecord.from_chunks([p["check"] for p in parts]), past=past,
-                        ran=all(p.get("ran", True) for p in parts))
+    return AttackRecord(
+        kind=parts[0]["kind"],
+        d_max=None if d is None else float(d),
+        ade=_floats([p["ade"] for p in parts]),
+        u=_floats_or_nan([p["u"] for p in parts], sizes),
+        check=CheckRecord.from_chunks([p["check"] for p in parts]),
+        past=past,
+        ran=all(p.get("ran", True) for p in parts),
+    )
 
 
 @dataclass
@@ -147,9 +160,15 @@ class AuditData:
         """Concatenate the per-chunk JSON records (in chunk order)."""
         sizes = [len(c["scene_ids"]) for c in chunks]
         transfer_keys = list(chunks[0]["base"]["transfer"])
-        base_transfer = {float(d): _floats([c["base"]["transfer"][d]["ade"] for c in chunks]) for d in transfer_keys}
-        not_ran = {f"transfer:{float(d):g}" for c in chunks for d, t in c["base"]["transfer"].items()
-                   if not t.get("ran", True)}
+        base_transfer = {
+            float(d): _floats([c["base"]["transfer"][d]["ade"] for c in chunks]) for d in transfer_keys
+        }
+        not_ran = {
+            f"transfer:{float(d):g}"
+            for c in chunks
+            for d, t in c["base"]["transfer"].items()
+            if not t.get("ran", True)
+        }
         settings = {}
         for name in chunks[0]["settings"]:
             recs = [c["settings"][name] for c in chunks]
@@ -160,16 +179,27 @@ class AuditData:
                 if not a.ran:
                     not_ran.add(f"{name}/{a.label}")
             settings[name] = SettingRecord(
-                name=name, clean_ade=_floats([r["clean"]["ade"] for r in recs]),
+                name=name,
+                clean_ade=_floats([r["clean"]["ade"] for r in recs]),
                 clean_u=_floats_or_nan([r["clean"]["u"] for r in recs], sizes),
                 certificate=Certificate.from_records([x for r in recs for x in r["certificate"]]),
-                certified_ade=np.concatenate([np.asarray(decode(r["certified_ade"]), dtype=np.float64) for r in recs]),
-                attacks=attacks)
-        return cls(scene_ids=[int(i) for c in chunks for i in c["scene_ids"]],
-                   base_clean=_floats([c["base"]["clean_ade"] for c in chunks]), base_transfer=base_transfer,
-                   violations=sum(int(c["base"]["transfer"][d]["feasible_violations"]) for c in chunks
-                                  for d in c["base"]["transfer"]),
-                   attacks_not_run=sorted(not_ran), settings=settings)
+                certified_ade=np.concatenate(
+                    [np.asarray(decode(r["certified_ade"]), dtype=np.float64) for r in recs]
+                ),
+                attacks=attacks,
+            )
+        return cls(
+            scene_ids=[int(i) for c in chunks for i in c["scene_ids"]],
+            base_clean=_floats([c["base"]["clean_ade"] for c in chunks]),
+            base_transfer=base_transfer,
+            violations=sum(
+                int(c["base"]["transfer"][d]["feasible_violations"])
+                for c in chunks
+                for d in c["base"]["transfer"]
+            ),
+            attacks_not_run=sorted(not_ran),
+            settings=settings,
+        )
 
 
 @dataclass(frozen=True)

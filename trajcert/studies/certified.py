@@ -82,57 +82,74 @@ def _radii(default: list[float], lo_open: bool = False) -> List:
 
 
 #: The certified study's config schema (:mod:`trajcert.config`); defaults: the L-GAP study.
-SCHEMA = Table(fields={
-    "study": Str("certified", choices=("certified",)),
-    "name": Str("lgap-certified"),
-    "seed": Int(0, lo=0),
-    "model": Table(fields={"checkpoint": Str("runs/lgap-cvae", what="a checkpoint folder")}),
-    "data": Table(fields={
-        "name": Str("lgap", test=_data_name, what="'synthetic', 'lgap' or 'eth:<scene>' (the checkpoint's data)"),
-        "n_synthetic": Int(1024, lo=32),
-        "scenes_per_subject": Int(15, lo=0),
-    }),
-    "noise": Table(fields={"kind": Str("pos", choices=("pos", "ctrl")), "sigma": _positive(0.25)}),
-    "certificate": Table(fields={
-        "n": Int(2000, lo=1),
-        "alpha": _probability(0.05),
-        "radii": _radii([0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5]),
-        "k": Int(1, lo=1),
-        "band": Str("binomial", choices=("binomial", "dkw")),
-    }),
-    "bounded_mean": Table(fields={
-        "v_max": Float(0.0, lo=0.0),
-        "speed_quantile": Float(1.0, lo=0.0, hi=1.0, lo_open=True),
-        "confidence": Str("hoeffding", choices=("hoeffding", "bernstein")),
-    }),
-    "alpha_trim": Table(fields={
-        "trim": Float(0.1, lo=0.0, hi=0.5, hi_open=True),
-        "P": _probability(0.9),
-        "n_deploy": Int(100, lo=1),
-        "n0": Int(200, lo=1),
-        "eps_quantile": Float(0.995, lo=0.0, hi=1.0, lo_open=True),
-        "calibration_scenes": Int(32, lo=1),
-        "calibration_draws": Int(400, lo=2),
-    }),
-    "check": Table(fields={"n_reestimate": Int(6000, lo=1)}),
-    "attack": Table(fields={
-        "d_max": _radii([0.25, 0.5, 1.0], lo_open=True),
-        "region": Str("polyline", choices=("polyline", "displacement")),
-        "transfer_iterations": Int(100, lo=1),
-        "transfer_k": Int(20, lo=1),
-        "adaptive_iterations": Int(100, lo=1),
-        "adaptive_k": Int(20, lo=1),
-        "eot_draws": Int(8, lo=1),
-        "smoothed_n": Int(20, lo=1),
-        "pgd_radii": _radii([0.5, 1.0, 2.0], lo_open=True),
-        "pgd_steps": Int(40, lo=1),
-    }),
-    "report": Table(fields={"figure": Str("lgap_certified_ade.png", what="a .png path")}),
-})
+SCHEMA = Table(
+    fields={
+        "study": Str("certified", choices=("certified",)),
+        "name": Str("lgap-certified"),
+        "seed": Int(0, lo=0),
+        "model": Table(fields={"checkpoint": Str("runs/lgap-cvae", what="a checkpoint folder")}),
+        "data": Table(
+            fields={
+                "name": Str(
+                    "lgap",
+                    test=_data_name,
+                    what="'synthetic', 'lgap' or 'eth:<scene>' (the checkpoint's data)",
+                ),
+                "n_synthetic": Int(1024, lo=32),
+                "scenes_per_subject": Int(15, lo=0),
+            }
+        ),
+        "noise": Table(fields={"kind": Str("pos", choices=("pos", "ctrl")), "sigma": _positive(0.25)}),
+        "certificate": Table(
+            fields={
+                "n": Int(2000, lo=1),
+                "alpha": _probability(0.05),
+                "radii": _radii([0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5]),
+                "k": Int(1, lo=1),
+                "band": Str("binomial", choices=("binomial", "dkw")),
+            }
+        ),
+        "bounded_mean": Table(
+            fields={
+                "v_max": Float(0.0, lo=0.0),
+                "speed_quantile": Float(1.0, lo=0.0, hi=1.0, lo_open=True),
+                "confidence": Str("hoeffding", choices=("hoeffding", "bernstein")),
+            }
+        ),
+        "alpha_trim": Table(
+            fields={
+                "trim": Float(0.1, lo=0.0, hi=0.5, hi_open=True),
+                "P": _probability(0.9),
+                "n_deploy": Int(100, lo=1),
+                "n0": Int(200, lo=1),
+                "eps_quantile": Float(0.995, lo=0.0, hi=1.0, lo_open=True),
+                "calibration_scenes": Int(32, lo=1),
+                "calibration_draws": Int(400, lo=2),
+            }
+        ),
+        "check": Table(fields={"n_reestimate": Int(6000, lo=1)}),
+        "attack": Table(
+            fields={
+                "d_max": _radii([0.25, 0.5, 1.0], lo_open=True),
+                "region": Str("polyline", choices=("polyline", "displacement")),
+                "transfer_iterations": Int(100, lo=1),
+                "transfer_k": Int(20, lo=1),
+                "adaptive_iterations": Int(100, lo=1),
+                "adaptive_k": Int(20, lo=1),
+                "eot_draws": Int(8, lo=1),
+                "smoothed_n": Int(20, lo=1),
+                "pgd_radii": _radii([0.5, 1.0, 2.0], lo_open=True),
+                "pgd_steps": Int(40, lo=1),
+            }
+        ),
+        "report": Table(fields={"figure": Str("lgap_certified_ade.png", what="a .png path")}),
+    }
+)
 
 
-def load_study_config(source: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None = None
-                      ) -> dict[str, Any]:
+def load_study_config(
+    source: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """A study config: a built-in name (``trajcert/configs/study/``), a ``.toml`` path or a dict,
     merged key by key onto the defaults, then ``overrides`` (dotted keys); ConfigError naming the key."""
     return config.load(SCHEMA, source, command="study", overrides=overrides)
@@ -158,12 +175,21 @@ class AttackRecord:
     info: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        return {"label": self.label, "kind": self.kind, "past": self.past.double().tolist(), "info": self.info}
+        return {
+            "label": self.label,
+            "kind": self.kind,
+            "past": self.past.double().tolist(),
+            "info": self.info,
+        }
 
     @classmethod
     def from_json(cls, rec: Mapping[str, Any], dtype: torch.dtype) -> AttackRecord:
-        return cls(label=rec["label"], kind=rec["kind"], past=torch.tensor(rec["past"], dtype=dtype),
-                   info=dict(rec.get("info", {})))
+        return cls(
+            label=rec["label"],
+            kind=rec["kind"],
+            past=torch.tensor(rec["past"], dtype=dtype),
+            info=dict(rec.get("info", {})),
+        )
 
 
 _CHECK_ARRAYS = ("rho_adv", "radius_index", "covered", "inside", "empirical_ade", "certified_ade")
@@ -178,9 +204,13 @@ class CheckRecord:
     checks: dict[str, Any]  # method -> certify.empirical.EmpiricalCheck
 
     def to_json(self) -> dict[str, Any]:
-        return {"label": self.label, "checks": {
-            m: {k: np.asarray(getattr(c, k)).tolist() for k in (*_CHECK_ARRAYS, *_CHECK_SCALARS)}
-            for m, c in self.checks.items()}}
+        return {
+            "label": self.label,
+            "checks": {
+                m: {k: np.asarray(getattr(c, k)).tolist() for k in (*_CHECK_ARRAYS, *_CHECK_SCALARS)}
+                for m, c in self.checks.items()
+            },
+        }
 
     @classmethod
     def from_json(cls, rec: Mapping[str, Any], scene_ids: Mapping[str, np.ndarray]) -> CheckRecord:
@@ -189,12 +219,16 @@ class CheckRecord:
         checks = {}
         for m, c in rec["checks"].items():
             arrays: dict[str, Any] = {k: np.asarray(c[k]) for k in _CHECK_ARRAYS}
-            arrays["covered"], arrays["inside"] = arrays["covered"].astype(bool), arrays["inside"].astype(bool)
+            arrays["covered"], arrays["inside"] = (
+                arrays["covered"].astype(bool),
+                arrays["inside"].astype(bool),
+            )
             arrays["radius_index"] = arrays["radius_index"].astype(np.int64)
             for k in ("rho_adv", "empirical_ade", "certified_ade"):
                 arrays[k] = arrays[k].astype(np.float64)
-            checks[m] = EmpiricalCheck(label=rec["label"], scene_id=scene_ids[m], **arrays,
-                                       **{k: c[k] for k in _CHECK_SCALARS})
+            checks[m] = EmpiricalCheck(
+                label=rec["label"], scene_id=scene_ids[m], **arrays, **{k: c[k] for k in _CHECK_SCALARS}
+            )
         return cls(label=rec["label"], checks=checks)
 
 
@@ -216,7 +250,9 @@ def held_out_subset(test: Any, per_subject: int, seed: int) -> Any:
     if per_subject <= 0:
         return test
     if test.group_id is None:
-        raise ValueError("held_out_subset: the test scenes have no group_id (subjects); set data.scenes_per_subject = 0")
+        raise ValueError(
+            "held_out_subset: the test scenes have no group_id (subjects); set data.scenes_per_subject = 0"
+        )
     g = generator(seed)
     keep = []
     for subject in torch.unique(test.group_id).tolist():
@@ -248,16 +284,24 @@ def _setup(cfg: Mapping[str, Any]) -> _Setup:
 
     checkpoint = Path(cfg["model"]["checkpoint"])
     if not (checkpoint / "model.pt").is_file():
-        raise ValueError(f"config key 'model.checkpoint': {checkpoint} holds no model.pt; train one with "
-                         f"`trajcert train --data {cfg['data']['name']} --out {checkpoint}`")
+        raise ValueError(
+            f"config key 'model.checkpoint': {checkpoint} holds no model.pt; train one with "
+            f"`trajcert train --data {cfg['data']['name']} --out {checkpoint}`"
+        )
     model, spec = load_checkpoint(checkpoint)
     model.eval()
     extra = spec.get("extra", {})
     if extra.get("data") != cfg["data"]["name"]:
-        raise ValueError(f"config key 'data.name': {cfg['data']['name']!r}, but {checkpoint} was trained on "
-                         f"{extra.get('data')!r}")
-    train, test = default_data(cfg["data"]["name"], seed=int(extra.get("seed", 0)),
-                               n_synthetic=cfg["data"]["n_synthetic"], split=extra.get("split", "group"))
+        raise ValueError(
+            f"config key 'data.name': {cfg['data']['name']!r}, but {checkpoint} was trained on "
+            f"{extra.get('data')!r}"
+        )
+    train, test = default_data(
+        cfg["data"]["name"],
+        seed=int(extra.get("seed", 0)),
+        n_synthetic=cfg["data"]["n_synthetic"],
+        split=extra.get("split", "group"),
+    )
     if test.scene_id is None:
         test = dataclasses.replace(test, scene_id=torch.arange(test.B))
     scenes = held_out_subset(test, cfg["data"]["scenes_per_subject"], derive_seed(cfg["seed"], "subset"))
@@ -275,7 +319,9 @@ def _calibrate(cfg: Mapping[str, Any], s: _Setup) -> tuple[float, list[float], f
     v_max = bm["v_max"] or speed_limit_from_data(s.train, quantile=bm["speed_quantile"], step=1.0)
     g = generator(derive_seed(cfg["seed"], "calibration"))
     rows = torch.randperm(s.train.B, generator=g)[: at["calibration_scenes"]]
-    z = sample_summaries(s.model, s.train[rows], s.noise, at["calibration_draws"], k=1, summary="sample", generator=g)
+    z = sample_summaries(
+        s.model, s.train[rows], s.noise, at["calibration_draws"], k=1, summary="sample", generator=g
+    )
     eps, inside = box_from_summaries(z, at["eps_quantile"])
     return float(v_max), [float(e) for e in eps], inside
 
@@ -285,10 +331,21 @@ def _options(cfg: Mapping[str, Any], v_max: float, eps_y: list[float]) -> dict[s
     summary = "sample" if ce["k"] == 1 else "mean"
     return {
         "percentile": {"band": ce["band"], "k": ce["k"], "summary": "mean"},
-        "bounded-mean": {"confidence": cfg["bounded_mean"]["confidence"], "v_max": v_max, "k": ce["k"],
-                         "summary": "mean"},
-        "alpha-trim": {"trim": at["trim"], "P": at["P"], "n_deploy": at["n_deploy"], "n0": at["n0"],
-                       "eps_y": [[e, e] for e in eps_y], "k": ce["k"], "summary": summary},
+        "bounded-mean": {
+            "confidence": cfg["bounded_mean"]["confidence"],
+            "v_max": v_max,
+            "k": ce["k"],
+            "summary": "mean",
+        },
+        "alpha-trim": {
+            "trim": at["trim"],
+            "P": at["P"],
+            "n_deploy": at["n_deploy"],
+            "n0": at["n0"],
+            "eps_y": [[e, e] for e in eps_y],
+            "k": ce["k"],
+            "summary": summary,
+        },
     }
 
 
@@ -298,9 +355,16 @@ def _bar(total: int, initial: int, desc: str, progress: bool) -> Any:
     return tqdm(total=total, initial=initial, desc=desc, disable=not progress, leave=False)
 
 
-def _certificates(run: Any, cfg: Mapping[str, Any], s: _Setup, opts: Mapping[str, Any], progress: bool,
-                  counts: dict[str, dict[str, int]], backend: Any = None,
-                  scenes_per_task: int = 1) -> dict[str, Any]:
+def _certificates(
+    run: Any,
+    cfg: Mapping[str, Any],
+    s: _Setup,
+    opts: Mapping[str, Any],
+    progress: bool,
+    counts: dict[str, dict[str, int]],
+    backend: Any = None,
+    scenes_per_task: int = 1,
+) -> dict[str, Any]:
     """Per method, the Certificate of every scene (``certificates_<method>.jsonl``, one line per scene),
     computed on ``backend`` (default serial) in tasks of ``scenes_per_task`` scenes; lines are appended
     as tasks finish and put in scene order, so every backend writes the same file."""
@@ -315,12 +379,26 @@ def _certificates(run: Any, cfg: Mapping[str, Any], s: _Setup, opts: Mapping[str
         jl = run.jsonl(f"certificates_{method}.jsonl", kind=f"study-certificates-{method}")
         done = {int(r["scene_id"]) for r in jl.records}
         todo = [b for b, sid in enumerate(ids) if sid not in done]
-        shared = CertifyShared(method, s.model, s.scenes, s.noise, tuple(ce["radii"]), ce["n"], ce["alpha"],
-                               int(cfg["seed"]), dict(opts[method]))
+        shared = CertifyShared(
+            method,
+            s.model,
+            s.scenes,
+            s.noise,
+            tuple(ce["radii"]),
+            ce["n"],
+            ce["alpha"],
+            int(cfg["seed"]),
+            dict(opts[method]),
+        )
         failures: list[TaskFailure] = []
         results = (backend or SerialBackend()).map_tasks(
-            plain_certificate_task, scene_tasks([(b, ids[b]) for b in todo], scenes_per_task), shared=shared,
-            progress=progress, desc=f"certify ({method})", initial=-(-(len(ids) - len(todo)) // scenes_per_task))
+            plain_certificate_task,
+            scene_tasks([(b, ids[b]) for b in todo], scenes_per_task),
+            shared=shared,
+            progress=progress,
+            desc=f"certify ({method})",
+            initial=-(-(len(ids) - len(todo)) // scenes_per_task),
+        )
         for _, result in results:
             if isinstance(result, TaskFailure):
                 failures.append(result)
@@ -338,7 +416,9 @@ def _certificates(run: Any, cfg: Mapping[str, Any], s: _Setup, opts: Mapping[str
     return certs
 
 
-def _attack_plan(cfg: Mapping[str, Any], s: _Setup, progress: bool) -> list[tuple[str, str, Callable[[], Any]]]:
+def _attack_plan(
+    cfg: Mapping[str, Any], s: _Setup, progress: bool
+) -> list[tuple[str, str, Callable[[], Any]]]:
     from attacks import ControlActionAttack, WhitenedL2PGD
     from smoothing import SmoothedPredictor
 
@@ -346,16 +426,37 @@ def _attack_plan(cfg: Mapping[str, Any], s: _Setup, progress: bool) -> list[tupl
     smoothed = SmoothedPredictor(s.model, s.noise, n=at["smoothed_n"])
     plan: list[tuple[str, str, Callable[[], Any]]] = []
     for d in at["d_max"]:
-        transfer = ControlActionAttack(s.model, d, iterations=at["transfer_iterations"], k=at["transfer_k"],
-                                       region=at["region"], seed=derive_seed(seed, "transfer", d), progress=progress)
-        adaptive = ControlActionAttack(smoothed, d, iterations=at["adaptive_iterations"], k=at["adaptive_k"],
-                                       eot_draws=at["eot_draws"], region=at["region"],
-                                       seed=derive_seed(seed, "adaptive", d), progress=progress)
+        transfer = ControlActionAttack(
+            s.model,
+            d,
+            iterations=at["transfer_iterations"],
+            k=at["transfer_k"],
+            region=at["region"],
+            seed=derive_seed(seed, "transfer", d),
+            progress=progress,
+        )
+        adaptive = ControlActionAttack(
+            smoothed,
+            d,
+            iterations=at["adaptive_iterations"],
+            k=at["adaptive_k"],
+            eot_draws=at["eot_draws"],
+            region=at["region"],
+            seed=derive_seed(seed, "adaptive", d),
+            progress=progress,
+        )
         plan.append((f"transfer d_max={d:g}", "transfer", functools.partial(transfer.run, s.scenes)))
         plan.append((f"adaptive d_max={d:g}", "adaptive", functools.partial(adaptive.run, s.scenes)))
     for r in at["pgd_radii"]:
-        pgd = WhitenedL2PGD(smoothed, s.noise, r * (1 - 1e-4), steps=at["pgd_steps"], eot_draws=at["eot_draws"],
-                            k=at["adaptive_k"], seed=derive_seed(seed, "pgd", r))
+        pgd = WhitenedL2PGD(
+            smoothed,
+            s.noise,
+            r * (1 - 1e-4),
+            steps=at["pgd_steps"],
+            eot_draws=at["eot_draws"],
+            k=at["adaptive_k"],
+            seed=derive_seed(seed, "pgd", r),
+        )
         plan.append((f"PGD rho={r:g}", "PGD", functools.partial(pgd.run, s.scenes)))
     return plan
 
@@ -373,8 +474,9 @@ def _attack_info(res: Any) -> dict[str, Any]:
     }
 
 
-def _attacks(run: Any, cfg: Mapping[str, Any], s: _Setup, progress: bool,
-             counts: dict[str, dict[str, int]]) -> list[AttackRecord]:
+def _attacks(
+    run: Any, cfg: Mapping[str, Any], s: _Setup, progress: bool, counts: dict[str, dict[str, int]]
+) -> list[AttackRecord]:
     """Every attack's perturbed pasts (``attacks.jsonl``, one line per attack)."""
     plan = _attack_plan(cfg, s, progress)
     jl = run.jsonl("attacks.jsonl", kind="study-attacks")
@@ -398,24 +500,47 @@ def _attacks(run: Any, cfg: Mapping[str, Any], s: _Setup, progress: bool,
     return [AttackRecord.from_json(done[label], dtype) for label in order]
 
 
-def _check_one(cfg: Mapping[str, Any], s: _Setup, certs: Mapping[str, Any], label: str, past: Tensor) -> CheckRecord:
+def _check_one(
+    cfg: Mapping[str, Any], s: _Setup, certs: Mapping[str, Any], label: str, past: Tensor
+) -> CheckRecord:
     from certify.certificate import sample_summaries
     from certify.empirical import compare_attack
 
     attacked = s.scenes.with_target_past(past.to(s.scenes.past.dtype))
     pc = certs["percentile"]
-    z = sample_summaries(s.model, attacked, s.noise, cfg["check"]["n_reestimate"], k=int(pc.params["k"]),
-                         summary=pc.params["summary"], generator=generator(derive_seed(cfg["seed"], "reestimate", label)))
+    z = sample_summaries(
+        s.model,
+        attacked,
+        s.noise,
+        cfg["check"]["n_reestimate"],
+        k=int(pc.params["k"]),
+        summary=pc.params["summary"],
+        generator=generator(derive_seed(cfg["seed"], "reestimate", label)),
+    )
     checks = {}
     for method in METHODS:
-        checks[method] = compare_attack(certs[method], s.model, s.noise, s.scenes, past, label=label,
-                                        summaries=z if method != "alpha-trim" else None,
-                                        seed=derive_seed(cfg["seed"], "deploy", label))
+        checks[method] = compare_attack(
+            certs[method],
+            s.model,
+            s.noise,
+            s.scenes,
+            past,
+            label=label,
+            summaries=z if method != "alpha-trim" else None,
+            seed=derive_seed(cfg["seed"], "deploy", label),
+        )
     return CheckRecord(label, checks)
 
 
-def _checks(run: Any, cfg: Mapping[str, Any], s: _Setup, certs: Mapping[str, Any], attacks: list[AttackRecord],
-            progress: bool, counts: dict[str, dict[str, int]]) -> list[CheckRecord]:
+def _checks(
+    run: Any,
+    cfg: Mapping[str, Any],
+    s: _Setup,
+    certs: Mapping[str, Any],
+    attacks: list[AttackRecord],
+    progress: bool,
+    counts: dict[str, dict[str, int]],
+) -> list[CheckRecord]:
     """Per attack (and the clean inputs), the checks of every method (``checks.jsonl``); percentile and
     bounded mean share one set of fresh draws at each attacked input."""
     jl = run.jsonl("checks.jsonl", kind="study-checks")
@@ -451,29 +576,48 @@ def _median_with_abstentions(v: np.ndarray) -> float:
     return float(np.median(np.where(np.isfinite(v), v, np.inf)))
 
 
-def render_tables(cfg: Mapping[str, Any], certs: Mapping[str, Any], cert_ade: Mapping[str, np.ndarray],
-                  checks: list[CheckRecord]) -> str:
+def render_tables(
+    cfg: Mapping[str, Any],
+    certs: Mapping[str, Any],
+    cert_ade: Mapping[str, np.ndarray],
+    checks: list[CheckRecord],
+) -> str:
     """The two Markdown tables of docs/results.md: median certified ADE per radius (abstentions in
     brackets), and every attack against every certificate."""
     radii, sigma = cfg["certificate"]["radii"], cfg["noise"]["sigma"]
-    lines = ["| rho | metres | " + " | ".join(f"{LABELS[m]}: median certified ADE (m) [abstain]" for m in METHODS)
-             + " |", "|" + "---|" * (2 + len(METHODS))]
+    lines = [
+        "| rho | metres | "
+        + " | ".join(f"{LABELS[m]}: median certified ADE (m) [abstain]" for m in METHODS)
+        + " |",
+        "|" + "---|" * (2 + len(METHODS)),
+    ]
     for j, r in enumerate(radii):
-        cells = [f"{_fmt(_median_with_abstentions(cert_ade[m][:, j]))} [{int(certs[m].abstain[:, j].sum())}/"
-                 f"{cert_ade[m].shape[0]}]" for m in METHODS]
+        cells = [
+            f"{_fmt(_median_with_abstentions(cert_ade[m][:, j]))} [{int(certs[m].abstain[:, j].sum())}/"
+            f"{cert_ade[m].shape[0]}]"
+            for m in METHODS
+        ]
         lines.append(f"| {r:g} | {r * sigma:.3g} | " + " | ".join(cells) + " |")
-    rows = ["| attack | median rho_adv | method | covered (95% CI) | inside / covered (95% CI) | "
-            "median empirical ADE (m) | median certified ADE, covered (m) |", "|" + "---|" * 7]
+    rows = [
+        "| attack | median rho_adv | method | covered (95% CI) | inside / covered (95% CI) | "
+        "median empirical ADE (m) | median certified ADE, covered (m) |",
+        "|" + "---|" * 7,
+    ]
     for rec in checks:
         for m in METHODS:
             s = rec.checks[m].summary()
             lo, hi = s["covered_rate_ci"]
             ilo, ihi = s["inside_rate_ci"]
-            inside = (f"{s['inside_rate']:.2f} ({ilo:.2f}–{ihi:.2f}) of {s['n_covered']}" if s["n_covered"]
-                      else "– (none covered)")
-            rows.append(f"| {rec.label} | {s['rho_adv_median']:.2f} | {LABELS[m]} | {s['covered_rate']:.2f} "
-                        f"({lo:.2f}–{hi:.2f}) | {inside} | {_fmt(s['empirical_ade_median'])} | "
-                        f"{_fmt(s['certified_ade_median_covered'])} |")
+            inside = (
+                f"{s['inside_rate']:.2f} ({ilo:.2f}–{ihi:.2f}) of {s['n_covered']}"
+                if s["n_covered"]
+                else "– (none covered)"
+            )
+            rows.append(
+                f"| {rec.label} | {s['rho_adv_median']:.2f} | {LABELS[m]} | {s['covered_rate']:.2f} "
+                f"({lo:.2f}–{hi:.2f}) | {inside} | {_fmt(s['empirical_ade_median'])} | "
+                f"{_fmt(s['certified_ade_median_covered'])} |"
+            )
     return "\n".join(lines) + "\n\n" + "\n".join(rows) + "\n"
 
 
@@ -486,22 +630,34 @@ def _checks_csv(checks: list[CheckRecord]) -> str:
     return buf.getvalue()
 
 
-def _results(cfg: Mapping[str, Any], s: _Setup, calibration: tuple[float, list[float], float],
-             certs: Mapping[str, Any], cert_ade: Mapping[str, np.ndarray], attacks: list[AttackRecord],
-             checks: list[CheckRecord], fingerprint: Mapping[str, Any]) -> dict[str, Any]:
+def _results(
+    cfg: Mapping[str, Any],
+    s: _Setup,
+    calibration: tuple[float, list[float], float],
+    certs: Mapping[str, Any],
+    cert_ade: Mapping[str, np.ndarray],
+    attacks: list[AttackRecord],
+    checks: list[CheckRecord],
+    fingerprint: Mapping[str, Any],
+) -> dict[str, Any]:
     v_max, eps_y, inside = calibration
     R = len(cfg["certificate"]["radii"])
     return {
         "config": dict(cfg),
         "fingerprint": dict(fingerprint),
         "model": {"checkpoint": cfg["model"]["checkpoint"], "sha256": s.model_hash, **s.spec},
-        "scenes": {"n": s.scenes.B, "scene_ids": s.scenes.scene_id.tolist(),
-                   "subjects": sorted(set(s.scenes.group_id.tolist())) if s.scenes.group_id is not None else [],
-                   "test_split_scenes": s.test.B},
+        "scenes": {
+            "n": s.scenes.B,
+            "scene_ids": s.scenes.scene_id.tolist(),
+            "subjects": sorted(set(s.scenes.group_id.tolist())) if s.scenes.group_id is not None else [],
+            "test_split_scenes": s.test.B,
+        },
         "v_max": v_max,
         "eps_y": eps_y,
         "eps_y_training_inside_share": inside,
-        "certified_ade_median": {m: [_median_with_abstentions(cert_ade[m][:, j]) for j in range(R)] for m in METHODS},
+        "certified_ade_median": {
+            m: [_median_with_abstentions(cert_ade[m][:, j]) for j in range(R)] for m in METHODS
+        },
         "abstain": {m: certs[m].abstain.sum(axis=0).tolist() for m in METHODS},
         "alpha_trim_radius_median": float(np.median(certs["alpha-trim"].per_scene["radius"])),
         "checks": {c.label: {m: c.checks[m].summary() for m in METHODS} for c in checks},
@@ -515,8 +671,14 @@ def _curve_and_upper(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.quantile(v, 0.5, axis=0, method="higher"), np.quantile(v, 0.75, axis=0, method="higher")
 
 
-def _curve_panel(ax: Any, method: str, certs: Mapping[str, Any], cert_ade: Mapping[str, np.ndarray],
-                 checks: list[CheckRecord], xmax: float) -> None:
+def _curve_panel(
+    ax: Any,
+    method: str,
+    certs: Mapping[str, Any],
+    cert_ade: Mapping[str, np.ndarray],
+    checks: list[CheckRecord],
+    xmax: float,
+) -> None:
     from trajcert.report.figures import plot_certified_ade_curve
 
     attacked = [c for c in checks if not c.label.startswith("clean")]
@@ -525,11 +687,17 @@ def _curve_panel(ax: Any, method: str, certs: Mapping[str, Any], cert_ade: Mappi
         sel = [c for c in attacked if c.label.startswith(kind)]
         if sel:
             names = ", ".join(c.label.split(" ", 1)[1] for c in sel)
-            pts.append({"whitened_norm": np.concatenate([c.checks[method].rho_adv for c in sel]),
-                        "ade": np.concatenate([c.checks[method].empirical_ade for c in sel]),
-                        "label": f"{kind} ({names})"})
+            pts.append(
+                {
+                    "whitened_norm": np.concatenate([c.checks[method].rho_adv for c in sel]),
+                    "ade": np.concatenate([c.checks[method].empirical_ade for c in sel]),
+                    "label": f"{kind} ({names})",
+                }
+            )
     cert = certs[method]
-    plot_certified_ade_curve(cert.radii, cert_ade[method], attack_points=pts, radii_m=cert.radii_m, ax=ax, title=None)
+    plot_certified_ade_curve(
+        cert.radii, cert_ade[method], attack_points=pts, radii_m=cert.radii_m, ax=ax, title=None
+    )
     beyond = sum(int((c.checks[method].rho_adv > xmax).sum()) for c in attacked)
     total = sum(c.checks[method].B for c in attacked)
     with np.errstate(invalid="ignore"):  # quantiles over +inf (abstentions) stay +inf
@@ -538,7 +706,9 @@ def _curve_panel(ax: Any, method: str, certs: Mapping[str, Any], cert_ade: Mappi
     top = max([float(shown.max()) if shown.size else 1.0] + [float(np.nanmax(p["ade"])) for p in pts])
     ax.set_xlim(0, xmax)
     ax.set_ylim(0, 1.1 * top)
-    ax.set_title(f"{LABELS[method]} ({beyond} of {total} attack points lie beyond rho = {xmax:g})", fontsize=10)
+    ax.set_title(
+        f"{LABELS[method]} ({beyond} of {total} attack points lie beyond rho = {xmax:g})", fontsize=10
+    )
     ax.legend(fontsize=7, loc="center right" if method == "alpha-trim" else "upper left")
 
 
@@ -555,9 +725,18 @@ def _inside_panel(ax: Any, checks: list[CheckRecord], alpha: float) -> None:
             err_hi.append(s["inside_rate_ci"][1] - r if s["n_covered"] else 0)
             cov.append(s["covered_rate"])
         off = (i - 1) * 0.25
-        ax.errorbar(rates, y + off, xerr=[err_lo, err_hi], fmt="o", ms=4, capsize=2, label=f"{LABELS[m]}: inside")
-        ax.scatter(cov, y + off, marker="s", s=18, facecolors="none", edgecolors=f"C{i}",
-                   label=f"{LABELS[m]}: covered share")
+        ax.errorbar(
+            rates, y + off, xerr=[err_lo, err_hi], fmt="o", ms=4, capsize=2, label=f"{LABELS[m]}: inside"
+        )
+        ax.scatter(
+            cov,
+            y + off,
+            marker="s",
+            s=18,
+            facecolors="none",
+            edgecolors=f"C{i}",
+            label=f"{LABELS[m]}: covered share",
+        )
     ax.axvline(1 - alpha, color="grey", ls="--", lw=1, label=f"1 - alpha = {1 - alpha:g}")
     ax.set_yticks(y)
     ax.set_yticklabels([c.label for c in attacked], fontsize=7)
@@ -569,8 +748,14 @@ def _inside_panel(ax: Any, checks: list[CheckRecord], alpha: float) -> None:
     ax.grid(True, alpha=0.3)
 
 
-def render_figure(cfg: Mapping[str, Any], certs: Mapping[str, Any], cert_ade: Mapping[str, np.ndarray],
-                  checks: list[CheckRecord], data_desc: str, path: Path) -> None:
+def render_figure(
+    cfg: Mapping[str, Any],
+    certs: Mapping[str, Any],
+    cert_ade: Mapping[str, np.ndarray],
+    checks: list[CheckRecord],
+    data_desc: str,
+    path: Path,
+) -> None:
     """The study's figure: per method the certified ADE curve with the attack points, and the inside
     rates of every attack; saved to ``path`` (PNG)."""
     import matplotlib
@@ -584,8 +769,11 @@ def render_figure(cfg: Mapping[str, Any], certs: Mapping[str, Any], cert_ade: Ma
         _curve_panel(ax, m, certs, cert_ade, checks, xmax)
     _inside_panel(axes.flat[3], checks, cfg["certificate"]["alpha"])
     ce = cfg["certificate"]
-    fig.suptitle(f"{data_desc}, {cfg['noise']['kind']} noise sigma={cfg['noise']['sigma']:g} m, n={ce['n']}, "
-                 f"alpha={ce['alpha']:g}: certified ADE bound (median, IQR) and attacks", fontsize=11)
+    fig.suptitle(
+        f"{data_desc}, {cfg['noise']['kind']} noise sigma={cfg['noise']['sigma']:g} m, n={ce['n']}, "
+        f"alpha={ce['alpha']:g}: certified ADE bound (median, IQR) and attacks",
+        fontsize=11,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -602,14 +790,24 @@ def _figure_path(cfg: Mapping[str, Any], out_dir: str | Path, figure: str | Path
         target = Path(out_dir) / target
     outside = Path(out_dir).resolve() not in target.resolve().parents
     if outside and target.exists() and not force:
-        raise ValueError(f"figure {target} already exists (outside --out {out_dir}); use --force to replace it")
+        raise ValueError(
+            f"figure {target} already exists (outside --out {out_dir}); use --force to replace it"
+        )
     return target
 
 
-def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: bool = False, force: bool = False,
-                        figure: str | Path | None = None, progress: bool = True,
-                        log: Callable[[str], None] = print, backend: Any = None,
-                        scenes_per_task: int = 1) -> StudyOutcome:
+def run_certified_study(
+    cfg: Mapping[str, Any],
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    figure: str | Path | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    backend: Any = None,
+    scenes_per_task: int = 1,
+) -> StudyOutcome:
     """Run the certified study described by a resolved config (:func:`load_study_config`) into
     ``out_dir`` through the run store (see the module docstring); ``figure`` overrides
     ``report.figure`` (relative paths: inside ``out_dir``). ``backend`` (:mod:`trajcert.backends`;
@@ -624,19 +822,31 @@ def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: 
     torch.manual_seed(derive_seed(cfg["seed"], "global"))  # streams without an explicit generator
     start = time.perf_counter()
     s = _setup(cfg)
-    fp = fingerprint({"settings": _fingerprint_settings(cfg), "model_sha256": s.model_hash,
-                      "data": {"name": cfg["data"]["name"], "scenes": scenes_hash(s.scenes),
-                               "train": scenes_hash(s.train)}})
+    fp = fingerprint(
+        {
+            "settings": _fingerprint_settings(cfg),
+            "model_sha256": s.model_hash,
+            "data": {
+                "name": cfg["data"]["name"],
+                "scenes": scenes_hash(s.scenes),
+                "train": scenes_hash(s.train),
+            },
+        }
+    )
     calibration = _calibrate(cfg, s)
     v_max, eps_y, inside = calibration
-    log(f"{s.scenes.B} held-out scenes; v_max={v_max:g} m/s; eps_y={np.round(eps_y, 2).tolist()} "
-        f"(calibration in-box share {inside:.4f})")
+    log(
+        f"{s.scenes.B} held-out scenes; v_max={v_max:g} m/s; eps_y={np.round(eps_y, 2).tolist()} "
+        f"(calibration in-box share {inside:.4f})"
+    )
     outputs = ["results.json", "checks.csv", "table.md"]
     counts: dict[str, dict[str, int]] = {"computed": {}, "resumed": {}}
     with RunDir(out_dir, fp, kind="study-certified", resume=resume, force=force, outputs=outputs) as run:
         timings = {}
         t0 = time.perf_counter()
-        certs = _certificates(run, cfg, s, _options(cfg, v_max, eps_y), progress, counts, backend, scenes_per_task)
+        certs = _certificates(
+            run, cfg, s, _options(cfg, v_max, eps_y), progress, counts, backend, scenes_per_task
+        )
         timings["certificates_s"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         attacks = _attacks(run, cfg, s, progress, counts)
@@ -659,5 +869,10 @@ def run_certified_study(cfg: Mapping[str, Any], out_dir: str | Path, *, resume: 
         else:
             with staged(target) as tmp:
                 render_figure(cfg, certs, cert_ade, checks, desc, tmp)
-    return StudyOutcome(out_dir=Path(out_dir), results=results, figure=target, computed=counts["computed"],
-                        resumed=counts["resumed"])
+    return StudyOutcome(
+        out_dir=Path(out_dir),
+        results=results,
+        figure=target,
+        computed=counts["computed"],
+        resumed=counts["resumed"],
+    )

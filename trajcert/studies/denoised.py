@@ -71,79 +71,109 @@ def _denoiser_spec(v: str) -> bool:
     return True
 
 
-_SETTING = Table(fields={
-    "model": Str("cvae", what="a name from [[model]]"),
-    "noise": Str("pos", choices=("pos", "ctrl")),
-    "sigma": _positive(0.25),
-    "denoiser": Str("none", test=_denoiser_spec, what="a denoiser spec: none, projection:D, kalman:cv|ca[:Q], savgol:W:O"),
-    "train_sigma": Float(0.0, lo=0.0, doc="0: the base checkpoint; > 0: a model trained through the denoiser"),
-    "tightness": Bool(False),
-})
+_SETTING = Table(
+    fields={
+        "model": Str("cvae", what="a name from [[model]]"),
+        "noise": Str("pos", choices=("pos", "ctrl")),
+        "sigma": _positive(0.25),
+        "denoiser": Str(
+            "none",
+            test=_denoiser_spec,
+            what="a denoiser spec: none, projection:D, kalman:cv|ca[:Q], savgol:W:O",
+        ),
+        "train_sigma": Float(
+            0.0, lo=0.0, doc="0: the base checkpoint; > 0: a model trained through the denoiser"
+        ),
+        "tightness": Bool(False),
+    }
+)
 
-_MODEL = Table(fields={
-    "name": Str(),
-    "checkpoint": Str(what="a checkpoint folder"),
-    "epochs": Int(100, lo=1, doc="epochs of the models trained through a denoiser"),
-})
+_MODEL = Table(
+    fields={
+        "name": Str(),
+        "checkpoint": Str(what="a checkpoint folder"),
+        "epochs": Int(100, lo=1, doc="epochs of the models trained through a denoiser"),
+    }
+)
 
 #: The denoised study's schema (:mod:`trajcert.config`); defaults: the L-GAP study.
-SCHEMA = Table(fields={
-    "study": Str("denoised", choices=("denoised",)),
-    "name": Str("lgap-denoised"),
-    "seed": Int(0, lo=0),
-    "data": Table(fields={
-        "name": Str("lgap", test=lambda v: v in ("synthetic", "lgap") or v.startswith("eth:"),
-                    what="'synthetic', 'lgap' or 'eth:<scene>' (the checkpoints' data)"),
-        "n_synthetic": Int(1024, lo=32),
-        "scenes_per_subject": Int(15, lo=0),
-    }),
-    "model": TableList(item=_MODEL, default=[{"name": "cvae", "checkpoint": "runs/lgap-cvae", "epochs": 100}]),
-    "certificate": Table(fields={
-        "n": Int(2000, lo=1),
-        "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
-        "radii": _radii([0.0, 0.5, 1.0, 2.0]),
-        "band": Str("binomial", choices=("binomial", "dkw")),
-        "summary": Str("sample", choices=("sample", "mean")),
-        "k": Int(1, lo=1),
-        "base_k": Int(20, lo=1, doc="samples of the base model's own ADE"),
-    }),
-    "setting": TableList(item=_SETTING, default=[dict(_SETTING.default_value)]),
-    "moving": Table(fields={
-        "enabled": Bool(True),
-        "model": Str("cvae"),
-        "noise": Str("pos", choices=("pos", "ctrl")),
-        "denoiser": Str("projection:1", test=_denoiser_spec, what="a denoiser spec"),
-        "sigma": _positive(1.0),
-        "train_sigma": Float(0.0, lo=0.0),
-        "min_speed": Float(0.5, lo=0.0),
-        "d_max": _radii([0.25, 0.5, 1.0], lo_open=True),
-        "radii": _radii([0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 3.5]),
-        "iterations": Int(100, lo=1),
-        "k": Int(20, lo=1),
-    }),
-    "sweep": Table(fields={
-        "enabled": Bool(True),
-        "model": Str("cvae"),
-        "noises": List(["pos", "ctrl"], item=Str(choices=("pos", "ctrl"))),
-        "sigmas": _radii([0.1, 0.25, 0.5, 1.0], lo_open=True),
-        "denoisers": List(["none", "projection:2"], item=Str(test=_denoiser_spec, what="a denoiser spec")),
-        "radii": _radii([0.0, 0.25, 0.5, 1.0, 1.5, 2.0]),
-        "n": Int(1000, lo=1),
-        "tolerance": _positive(1.0),
-    }),
-    "tightness": Table(fields={
-        "radii": _radii([0.5, 1.0], lo_open=True),
-        "steps": Int(20, lo=1),
-        "eot_draws": Int(32, lo=1),
-        "select_draws": Int(128, lo=1),
-        "targets": Int(3, lo=1),
-    }),
-    "report": Table(fields={"figure": Str("sweep.png", what="a .png path (relative to --out)")}),
-})
+SCHEMA = Table(
+    fields={
+        "study": Str("denoised", choices=("denoised",)),
+        "name": Str("lgap-denoised"),
+        "seed": Int(0, lo=0),
+        "data": Table(
+            fields={
+                "name": Str(
+                    "lgap",
+                    test=lambda v: v in ("synthetic", "lgap") or v.startswith("eth:"),
+                    what="'synthetic', 'lgap' or 'eth:<scene>' (the checkpoints' data)",
+                ),
+                "n_synthetic": Int(1024, lo=32),
+                "scenes_per_subject": Int(15, lo=0),
+            }
+        ),
+        "model": TableList(
+            item=_MODEL, default=[{"name": "cvae", "checkpoint": "runs/lgap-cvae", "epochs": 100}]
+        ),
+        "certificate": Table(
+            fields={
+                "n": Int(2000, lo=1),
+                "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+                "radii": _radii([0.0, 0.5, 1.0, 2.0]),
+                "band": Str("binomial", choices=("binomial", "dkw")),
+                "summary": Str("sample", choices=("sample", "mean")),
+                "k": Int(1, lo=1),
+                "base_k": Int(20, lo=1, doc="samples of the base model's own ADE"),
+            }
+        ),
+        "setting": TableList(item=_SETTING, default=[dict(_SETTING.default_value)]),
+        "moving": Table(
+            fields={
+                "enabled": Bool(True),
+                "model": Str("cvae"),
+                "noise": Str("pos", choices=("pos", "ctrl")),
+                "denoiser": Str("projection:1", test=_denoiser_spec, what="a denoiser spec"),
+                "sigma": _positive(1.0),
+                "train_sigma": Float(0.0, lo=0.0),
+                "min_speed": Float(0.5, lo=0.0),
+                "d_max": _radii([0.25, 0.5, 1.0], lo_open=True),
+                "radii": _radii([0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 3.5]),
+                "iterations": Int(100, lo=1),
+                "k": Int(20, lo=1),
+            }
+        ),
+        "sweep": Table(
+            fields={
+                "enabled": Bool(True),
+                "model": Str("cvae"),
+                "noises": List(["pos", "ctrl"], item=Str(choices=("pos", "ctrl"))),
+                "sigmas": _radii([0.1, 0.25, 0.5, 1.0], lo_open=True),
+                "denoisers": List(
+                    ["none", "projection:2"], item=Str(test=_denoiser_spec, what="a denoiser spec")
+                ),
+                "radii": _radii([0.0, 0.25, 0.5, 1.0, 1.5, 2.0]),
+                "n": Int(1000, lo=1),
+                "tolerance": _positive(1.0),
+            }
+        ),
+        "tightness": Table(
+            fields={
+                "radii": _radii([0.5, 1.0], lo_open=True),
+                "steps": Int(20, lo=1),
+                "eot_draws": Int(32, lo=1),
+                "select_draws": Int(128, lo=1),
+                "targets": Int(3, lo=1),
+            }
+        ),
+        "report": Table(fields={"figure": Str("sweep.png", what="a .png path (relative to --out)")}),
+    }
+)
 
 
-def load_denoised_config(source: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None = None
-                         ) -> dict[str, Any]:
+def load_denoised_config(
+    source: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """A denoised-study config (built-in name, ``.toml`` path or dict) merged onto the defaults, then
     ``overrides``; ConfigError naming the key. Cross-checks model names and grid radii."""
     cfg = config.load(SCHEMA, source, command="study", overrides=overrides)
@@ -156,10 +186,14 @@ def load_denoised_config(source: str | Path | Mapping[str, Any], overrides: Mapp
     if cfg["sweep"]["enabled"] and cfg["sweep"]["model"] not in names:
         raise config.ConfigError(f"config key 'sweep.model': {cfg['sweep']['model']!r} is not one of {names}")
     if cfg["moving"]["enabled"] and cfg["moving"]["model"] not in names:
-        raise config.ConfigError(f"config key 'moving.model': {cfg['moving']['model']!r} is not one of {names}")
+        raise config.ConfigError(
+            f"config key 'moving.model': {cfg['moving']['model']!r} is not one of {names}"
+        )
     for r in cfg["tightness"]["radii"]:
         if r not in cfg["certificate"]["radii"]:
-            raise config.ConfigError(f"config key 'tightness.radii': {r} is not a radius of certificate.radii")
+            raise config.ConfigError(
+                f"config key 'tightness.radii': {r} is not a radius of certificate.radii"
+            )
     if cfg["certificate"]["summary"] == "sample" and cfg["certificate"]["k"] != 1:
         raise config.ConfigError("config key 'certificate.k': summary = 'sample' uses k = 1")
     return cfg
@@ -193,13 +227,17 @@ def _data(cfg: Mapping[str, Any]) -> _Data:
     for m in cfg["model"]:
         ckpt = Path(m["checkpoint"])
         if not (ckpt / "model.pt").is_file():
-            raise ValueError(f"config key 'model' ({m['name']}): {ckpt} holds no model.pt; train one with "
-                             f"`trajcert train --data {cfg['data']['name']} --model {m['name']} --out {ckpt}`")
+            raise ValueError(
+                f"config key 'model' ({m['name']}): {ckpt} holds no model.pt; train one with "
+                f"`trajcert train --data {cfg['data']['name']} --model {m['name']} --out {ckpt}`"
+            )
         model, spec = load_checkpoint(ckpt)
         extra = spec.get("extra", {})
         if extra.get("data") != cfg["data"]["name"]:
-            raise ValueError(f"config key 'data.name': {cfg['data']['name']!r}, but {ckpt} was trained on "
-                             f"{extra.get('data')!r}")
+            raise ValueError(
+                f"config key 'data.name': {cfg['data']['name']!r}, but {ckpt} was trained on "
+                f"{extra.get('data')!r}"
+            )
         this = (int(extra.get("seed", 0)), extra.get("split", "group"))
         if split is not None and this != split:
             raise ValueError(f"config key 'model': {ckpt} was trained on another split {this} than {split}")
@@ -207,8 +245,9 @@ def _data(cfg: Mapping[str, Any]) -> _Data:
         models[m["name"]] = model.eval()
         hashes[m["name"]] = file_hash(ckpt)
     assert split is not None
-    train, test = default_data(cfg["data"]["name"], seed=split[0], n_synthetic=cfg["data"]["n_synthetic"],
-                               split=split[1])
+    train, test = default_data(
+        cfg["data"]["name"], seed=split[0], n_synthetic=cfg["data"]["n_synthetic"], split=split[1]
+    )
     if test.scene_id is None:
         test = dataclasses.replace(test, scene_id=torch.arange(test.B))
     scenes = held_out_subset(test, cfg["data"]["scenes_per_subject"], derive_seed(cfg["seed"], "subset"))
@@ -219,8 +258,16 @@ def _tag(model: str, noise: str, sigma: float, denoiser: str) -> str:
     return f"{model}-{noise}{sigma:g}-{denoiser.replace(':', '')}"
 
 
-def _model_for(cfg: Mapping[str, Any], d: _Data, run: Any, model: str, noise: str, train_sigma: float,
-               denoiser: str, log: Callable[[str], None]) -> Any:
+def _model_for(
+    cfg: Mapping[str, Any],
+    d: _Data,
+    run: Any,
+    model: str,
+    noise: str,
+    train_sigma: float,
+    denoiser: str,
+    log: Callable[[str], None],
+) -> Any:
     """The base checkpoint (``train_sigma == 0``), or the model trained through ``denoiser`` at
     ``train_sigma`` (cached in ``OUT/models/<tag>/``)."""
     if train_sigma == 0:
@@ -239,23 +286,56 @@ def _model_for(cfg: Mapping[str, Any], d: _Data, run: Any, model: str, noise: st
     noise_t = noise_from_name(noise, train_sigma)
     t0 = time.time()
     log(f"training {tag} ({epochs} epochs, {kind} through {denoiser} at sigma {train_sigma:g})")
-    train(net, d.train, epochs=epochs, lr_schedule="cosine", progress=False,
-          noise=DenoisedNoise(noise_t, denoiser_from_spec(denoiser, noise_t)),
-          seed=derive_seed(cfg["seed"], "train", tag) % (2**31))
-    save_checkpoint(net, folder, extra={"data": cfg["data"]["name"], "trained_through": denoiser,
-                                        "train_sigma": train_sigma, "noise": noise,
-                                        "train_s": round(time.time() - t0, 1)})
+    train(
+        net,
+        d.train,
+        epochs=epochs,
+        lr_schedule="cosine",
+        progress=False,
+        noise=DenoisedNoise(noise_t, denoiser_from_spec(denoiser, noise_t)),
+        seed=derive_seed(cfg["seed"], "train", tag) % (2**31),
+    )
+    save_checkpoint(
+        net,
+        folder,
+        extra={
+            "data": cfg["data"]["name"],
+            "trained_through": denoiser,
+            "train_sigma": train_sigma,
+            "noise": noise,
+            "train_s": round(time.time() - t0, 1),
+        },
+    )
     for f in sorted(folder.iterdir()):
         run.register(f.relative_to(run.path))
     return net.eval()
 
 
-def _certificate(model: Any, scenes: Any, noise: Any, denoiser: Any, radii: list[float], n: int,
-                 cc: Mapping[str, Any], seed: int) -> Any:
+def _certificate(
+    model: Any,
+    scenes: Any,
+    noise: Any,
+    denoiser: Any,
+    radii: list[float],
+    n: int,
+    cc: Mapping[str, Any],
+    seed: int,
+) -> Any:
     from certify.percentile import percentile_certificate
 
-    return percentile_certificate(model, scenes, noise, radii=radii, n=n, alpha=cc["alpha"], band=cc["band"],
-                                  summary=cc["summary"], k=cc["k"], seed=seed, denoiser=denoiser)
+    return percentile_certificate(
+        model,
+        scenes,
+        noise,
+        radii=radii,
+        n=n,
+        alpha=cc["alpha"],
+        band=cc["band"],
+        summary=cc["summary"],
+        k=cc["k"],
+        seed=seed,
+        denoiser=denoiser,
+    )
 
 
 def _centre_ade(cert: Any, scenes: Any) -> np.ndarray:
@@ -283,8 +363,10 @@ def _tradeoff(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], N
     cc = cfg["certificate"]
     jl = run.jsonl("tradeoff.jsonl", kind="study-denoised-tradeoff")
     done = {r["index"]: r for r in jl.records}
-    base_ade = {name: _base_ade(m, d.scenes, cc["base_k"], derive_seed(cfg["seed"], "base-ade", name))
-                for name, m in d.models.items()}
+    base_ade = {
+        name: _base_ade(m, d.scenes, cc["base_k"], derive_seed(cfg["seed"], "base-ade", name))
+        for name, m in d.models.items()
+    }
     for i, s in enumerate(cfg["setting"]):
         if i in done:
             continue
@@ -292,19 +374,29 @@ def _tradeoff(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], N
         noise = noise_from_name(s["noise"], s["sigma"])
         den = denoiser_from_spec(s["denoiser"], noise)
         t0 = time.time()
-        cert = _certificate(model, d.scenes, noise, den, cc["radii"], cc["n"], cc,
-                            derive_seed(cfg["seed"], "tradeoff", i))
+        cert = _certificate(
+            model, d.scenes, noise, den, cc["radii"], cc["n"], cc, derive_seed(cfg["seed"], "tradeoff", i)
+        )
         bound = cert.certified_ade(d.scenes.target_future)
         centre = _centre_ade(cert, d.scenes)
-        rec = {"index": i, **s, "radii": cc["radii"], "median_bound": _median(bound),
-               "abstain_rate": [float(v) for v in cert.abstain.mean(axis=0)],
-               "centre_ade": float(centre.mean()), "base_ade": base_ade[s["model"]],
-               "ratio": float(centre.mean() / base_ade[s["model"]]), "time_s": round(time.time() - t0, 2)}
+        rec = {
+            "index": i,
+            **s,
+            "radii": cc["radii"],
+            "median_bound": _median(bound),
+            "abstain_rate": [float(v) for v in cert.abstain.mean(axis=0)],
+            "centre_ade": float(centre.mean()),
+            "base_ade": base_ade[s["model"]],
+            "ratio": float(centre.mean() / base_ade[s["model"]]),
+            "time_s": round(time.time() - t0, 2),
+        }
         jl.append(rec)
         done[i] = rec
-        log(f"setting {i} {_tag(s['model'], s['noise'], s['sigma'], s['denoiser'])} train_sigma "
+        log(
+            f"setting {i} {_tag(s['model'], s['noise'], s['sigma'], s['denoiser'])} train_sigma "
             f"{s['train_sigma']:g}: median bound {np.round(rec['median_bound'], 3).tolist()} m, "
-            f"centre ADE {rec['centre_ade']:.3f} m ({rec['ratio']:.2f} x base)")
+            f"centre ADE {rec['centre_ade']:.3f} m ({rec['ratio']:.2f} x base)"
+        )
     return [done[i] for i in range(len(cfg["setting"]))]
 
 
@@ -322,7 +414,9 @@ def _moving(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], Non
     model = _model_for(cfg, d, run, s["model"], s["noise"], mv["train_sigma"], s["denoiser"], log)
     noise = noise_from_name(s["noise"], mv["sigma"])
     den = denoiser_from_spec(s["denoiser"], noise)
-    cert = _certificate(model, scenes, noise, den, mv["radii"], cc["n"], cc, derive_seed(cfg["seed"], "moving"))
+    cert = _certificate(
+        model, scenes, noise, den, mv["radii"], cc["n"], cc, derive_seed(cfg["seed"], "moving")
+    )
     radii = np.asarray(cert.radii)
     finite = ~cert.abstain  # [B, R]
     base = d.models[s["model"]]
@@ -330,8 +424,13 @@ def _moving(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], Non
         if dm in done:
             continue
         t0 = time.time()
-        attack = ControlActionAttack(base, d_max=dm, iterations=mv["iterations"], k=mv["k"],
-                                     seed=derive_seed(cfg["seed"], "moving-attack", dm) % (2**31))
+        attack = ControlActionAttack(
+            base,
+            d_max=dm,
+            iterations=mv["iterations"],
+            k=mv["k"],
+            seed=derive_seed(cfg["seed"], "moving-attack", dm) % (2**31),
+        )
         result = attack.run(scenes)
         past = result.scenes.target_past.detach()
         plain = noise.whitened_norm(scenes, past).double().numpy()
@@ -346,19 +445,31 @@ def _moving(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], Non
         for b in range(scenes.B):
             if idx[b] < len(radii) and finite[b, idx[b]]:
                 covered[b], bound[b] = True, ade_cert[b, idx[b]]
-        rec = {"d_max": dm, "scenes": int(scenes.B), "model": mv["model"], "noise": mv["noise"], "sigma": mv["sigma"],
-               "train_sigma": mv["train_sigma"], "denoiser": s["denoiser"],
-               "covered_rate": float(covered.mean()), "covered": int(covered.sum()),
-               "base_clean_ade": clean_ade, "base_attacked_ade": attacked_ade,
-               "median_norm": float(np.median(plain)), "max_norm": float(plain.max()),
-               "median_projected_norm": float(np.nanmedian(proj)) if np.isfinite(proj).any() else math.nan,
-               "median_bound_at_norm": float(np.median(bound)) if covered.any() else math.inf,
-               "median_bound_covered": float(np.median(bound[covered])) if covered.any() else math.inf,
-               "time_s": round(time.time() - t0, 1)}
+        rec = {
+            "d_max": dm,
+            "scenes": int(scenes.B),
+            "model": mv["model"],
+            "noise": mv["noise"],
+            "sigma": mv["sigma"],
+            "train_sigma": mv["train_sigma"],
+            "denoiser": s["denoiser"],
+            "covered_rate": float(covered.mean()),
+            "covered": int(covered.sum()),
+            "base_clean_ade": clean_ade,
+            "base_attacked_ade": attacked_ade,
+            "median_norm": float(np.median(plain)),
+            "max_norm": float(plain.max()),
+            "median_projected_norm": float(np.nanmedian(proj)) if np.isfinite(proj).any() else math.nan,
+            "median_bound_at_norm": float(np.median(bound)) if covered.any() else math.inf,
+            "median_bound_covered": float(np.median(bound[covered])) if covered.any() else math.inf,
+            "time_s": round(time.time() - t0, 1),
+        }
         jl.append(rec)
         done[dm] = rec
-        log(f"moving d_max {dm:g}: {rec['covered']}/{rec['scenes']} covered, median bound at the attack's "
-            f"radius {rec['median_bound_at_norm']:.2f} m")
+        log(
+            f"moving d_max {dm:g}: {rec['covered']}/{rec['scenes']} covered, median bound at the attack's "
+            f"radius {rec['median_bound_at_norm']:.2f} m"
+        )
     return [done[dm] for dm in mv["d_max"]]
 
 
@@ -377,22 +488,40 @@ def _sweep(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], None
                 k = (kind, sigma, spec)
                 if k not in done:
                     noise = noise_from_name(kind, sigma)
-                    cert = _certificate(model, d.scenes, noise, denoiser_from_spec(spec, noise), sw["radii"],
-                                        sw["n"], cc, derive_seed(cfg["seed"], "sweep", *k))
+                    cert = _certificate(
+                        model,
+                        d.scenes,
+                        noise,
+                        denoiser_from_spec(spec, noise),
+                        sw["radii"],
+                        sw["n"],
+                        cc,
+                        derive_seed(cfg["seed"], "sweep", *k),
+                    )
                     bound = cert.certified_ade(d.scenes.target_future)
-                    rec = {"noise": kind, "sigma": sigma, "denoiser": spec, "radii": sw["radii"],
-                           "radii_m": [r * sigma for r in sw["radii"]], "median_bound": _median(bound),
-                           "certified_accuracy": [float(v) for v in (bound <= sw["tolerance"]).mean(axis=0)],
-                           "centre_ade": float(_centre_ade(cert, d.scenes).mean())}
+                    rec = {
+                        "noise": kind,
+                        "sigma": sigma,
+                        "denoiser": spec,
+                        "radii": sw["radii"],
+                        "radii_m": [r * sigma for r in sw["radii"]],
+                        "median_bound": _median(bound),
+                        "certified_accuracy": [float(v) for v in (bound <= sw["tolerance"]).mean(axis=0)],
+                        "centre_ade": float(_centre_ade(cert, d.scenes).mean()),
+                    }
                     jl.append(rec)
                     done[k] = rec
-                    log(f"sweep {kind} sigma {sigma:g} {spec}: median bound "
-                        f"{np.round(rec['median_bound'], 2).tolist()}")
+                    log(
+                        f"sweep {kind} sigma {sigma:g} {spec}: median bound "
+                        f"{np.round(rec['median_bound'], 2).tolist()}"
+                    )
                 out.append(done[k])
     return out
 
 
-def _tightness(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], None]) -> list[dict[str, Any]]:
+def _tightness(
+    cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], None]
+) -> list[dict[str, Any]]:
     from attacks import StatisticPGD
     from certify.empirical import compare_attack, tightness
     from smoothing import SmoothedPredictor, denoiser_from_spec, noise_from_name
@@ -410,8 +539,9 @@ def _tightness(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], 
         model = _model_for(cfg, d, run, s["model"], s["noise"], s["train_sigma"], s["denoiser"], log)
         noise = noise_from_name(s["noise"], s["sigma"])
         den = denoiser_from_spec(s["denoiser"], noise)
-        cert = _certificate(model, d.scenes, noise, den, cc["radii"], cc["n"], cc,
-                            derive_seed(cfg["seed"], "tradeoff", i))  # the trade-off row's certificate
+        cert = _certificate(
+            model, d.scenes, noise, den, cc["radii"], cc["n"], cc, derive_seed(cfg["seed"], "tradeoff", i)
+        )  # the trade-off row's certificate
         smoothed = SmoothedPredictor(model, noise, n=tg["eot_draws"], denoiser=den)
         for rho in tg["radii"]:
             if (i, rho) in done:
@@ -419,30 +549,65 @@ def _tightness(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], 
                 continue
             t0 = time.time()
             r = list(cert.radii).index(rho)
-            attack = StatisticPGD(smoothed, rho, cert.lower[:, r], cert.upper[:, r], center=cert.center,
-                                  summary=cc["summary"], k=cc["k"], steps=tg["steps"], eot_draws=tg["eot_draws"],
-                                  select_draws=tg["select_draws"], targets=tg["targets"],
-                                  seed=derive_seed(cfg["seed"], "statistic-pgd", i, rho) % (2**31))
+            attack = StatisticPGD(
+                smoothed,
+                rho,
+                cert.lower[:, r],
+                cert.upper[:, r],
+                center=cert.center,
+                summary=cc["summary"],
+                k=cc["k"],
+                steps=tg["steps"],
+                eot_draws=tg["eot_draws"],
+                select_draws=tg["select_draws"],
+                targets=tg["targets"],
+                seed=derive_seed(cfg["seed"], "statistic-pgd", i, rho) % (2**31),
+            )
             past = attack.run(d.scenes).scenes.target_past.detach()
-            check = compare_attack(cert, model, noise, d.scenes, past, label=f"statistic-pgd rho={rho:g}",
-                                   seed=derive_seed(cfg["seed"], "reestimate", i, rho) % (2**31), denoiser=den)
-            tight = tightness(cert, model, noise, d.scenes, {r: [past]},
-                              seed=derive_seed(cfg["seed"], "tightness", i, rho) % (2**31), denoiser=den)
+            check = compare_attack(
+                cert,
+                model,
+                noise,
+                d.scenes,
+                past,
+                label=f"statistic-pgd rho={rho:g}",
+                seed=derive_seed(cfg["seed"], "reestimate", i, rho) % (2**31),
+                denoiser=den,
+            )
+            tight = tightness(
+                cert,
+                model,
+                noise,
+                d.scenes,
+                {r: [past]},
+                seed=derive_seed(cfg["seed"], "tightness", i, rho) % (2**31),
+                denoiser=den,
+            )
             ratio = tight.ratio[:, 0]
             ok = np.isfinite(ratio)
             covered = np.asarray(check.covered, dtype=bool)
             violations = int((covered & ~np.asarray(check.inside, dtype=bool)).sum())
-            rec = {"index": i, "rho": rho, "rho_m": rho * s["sigma"], "scenes": int(d.scenes.B),
-                   "covered": int(covered.sum()), "violations": violations,
-                   "violation_rate": violations / max(int(covered.sum()), 1), "alpha": cc["alpha"],
-                   "ratio_median": float(np.median(ratio[ok])) if ok.any() else math.nan,
-                   "ratio_max": float(ratio[ok].max()) if ok.any() else math.nan,
-                   "n_reestimate": int(tight.n_reestimate), "time_s": round(time.time() - t0, 1)}
+            rec = {
+                "index": i,
+                "rho": rho,
+                "rho_m": rho * s["sigma"],
+                "scenes": int(d.scenes.B),
+                "covered": int(covered.sum()),
+                "violations": violations,
+                "violation_rate": violations / max(int(covered.sum()), 1),
+                "alpha": cc["alpha"],
+                "ratio_median": float(np.median(ratio[ok])) if ok.any() else math.nan,
+                "ratio_max": float(ratio[ok].max()) if ok.any() else math.nan,
+                "n_reestimate": int(tight.n_reestimate),
+                "time_s": round(time.time() - t0, 1),
+            }
             jl.append(rec)
             done[(i, rho)] = rec
             out.append(rec)
-            log(f"tightness setting {i} rho {rho:g}: ratio median {rec['ratio_median']:.2f} "
-                f"max {rec['ratio_max']:.2f}, {violations}/{rec['covered']} violations")
+            log(
+                f"tightness setting {i} rho {rho:g}: ratio median {rec['ratio_median']:.2f} "
+                f"max {rec['ratio_max']:.2f}, {violations}/{rec['covered']} violations"
+            )
     return out
 
 
@@ -451,54 +616,90 @@ def _fmt(x: float, digits: int = 2) -> str:
     return "inf" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
-def tables(cfg: Mapping[str, Any], n_scenes: int, rows: list[dict[str, Any]], moving: list[dict[str, Any]],
-           sweep: list[dict[str, Any]], tight: list[dict[str, Any]]) -> str:
+def tables(
+    cfg: Mapping[str, Any],
+    n_scenes: int,
+    rows: list[dict[str, Any]],
+    moving: list[dict[str, Any]],
+    sweep: list[dict[str, Any]],
+    tight: list[dict[str, Any]],
+) -> str:
     """The study's tables in Markdown (``table.md``)."""
     cc = cfg["certificate"]
     radii = cc["radii"]
     head = " | ".join(f"bound rho={r:g}" for r in radii)
-    lines = [f"Trade-off: median certified ADE bound (m) over {n_scenes} held-out scenes "
-             f"against the clean ADE of the certified statistic (percentile, n = {cc['n']}, alpha = {cc['alpha']}, "
-             f"{cc['band']} band, summary = {cc['summary']}).", "",
-             f"| model | noise | sigma | denoiser | trained through at | {head} | clean ADE | x base |",
-             "|---|---|---:|---|---:|" + "---:|" * len(radii) + "---:|---:|"]
+    lines = [
+        f"Trade-off: median certified ADE bound (m) over {n_scenes} held-out scenes "
+        f"against the clean ADE of the certified statistic (percentile, n = {cc['n']}, alpha = {cc['alpha']}, "
+        f"{cc['band']} band, summary = {cc['summary']}).",
+        "",
+        f"| model | noise | sigma | denoiser | trained through at | {head} | clean ADE | x base |",
+        "|---|---|---:|---|---:|" + "---:|" * len(radii) + "---:|---:|",
+    ]
     for r in rows:
         tr = "-" if r["train_sigma"] == 0 else f"{r['train_sigma']:g}"
-        lines.append(f"| {r['model']} | {r['noise']} | {r['sigma']:g} | {r['denoiser']} | {tr} | "
-                     + " | ".join(_fmt(b) for b in r["median_bound"])
-                     + f" | {r['centre_ade']:.3f} | {r['ratio']:.2f} |")
+        lines.append(
+            f"| {r['model']} | {r['noise']} | {r['sigma']:g} | {r['denoiser']} | {tr} | "
+            + " | ".join(_fmt(b) for b in r["median_bound"])
+            + f" | {r['centre_ade']:.3f} | {r['ratio']:.2f} |"
+        )
     if moving:
         m0 = moving[0]
-        lines += ["", f"Moving targets ({m0['scenes']} held-out scenes, target speed >= {cfg['moving']['min_speed']} "
-                  f"m/s): control-action attacks transferred from the unsmoothed base {m0['model']}, against its "
-                  f"{m0['noise']} smoothing at sigma = {m0['sigma']:g} with {m0['denoiser']} (model trained through "
-                  f"it at sigma {m0['train_sigma']:g}; percentile, n = {cfg['certificate']['n']}).", "",
-                  "| d_max | base ADE clean -> attacked | covered | median whitened norm | max | median projected norm | "
-                  "median bound at the attack's radius (covered) |", "|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            f"Moving targets ({m0['scenes']} held-out scenes, target speed >= {cfg['moving']['min_speed']} "
+            f"m/s): control-action attacks transferred from the unsmoothed base {m0['model']}, against its "
+            f"{m0['noise']} smoothing at sigma = {m0['sigma']:g} with {m0['denoiser']} (model trained through "
+            f"it at sigma {m0['train_sigma']:g}; percentile, n = {cfg['certificate']['n']}).",
+            "",
+            "| d_max | base ADE clean -> attacked | covered | median whitened norm | max | median projected norm | "
+            "median bound at the attack's radius (covered) |",
+            "|---:|---:|---:|---:|---:|---:|---:|",
+        ]
         for m in moving:
-            effect = (f"{m['base_clean_ade']:.3f} -> {m['base_attacked_ade']:.3f}" if "base_attacked_ade" in m
-                      else "-")
-            lines.append(f"| {m['d_max']:g} | {effect} | {m['covered']}/{m['scenes']} ({m['covered_rate']:.0%}) | "
-                         f"{m['median_norm']:.2f} | {m['max_norm']:.2f} | {_fmt(m['median_projected_norm'])} | "
-                         f"{_fmt(m['median_bound_covered'])} |")
+            effect = (
+                f"{m['base_clean_ade']:.3f} -> {m['base_attacked_ade']:.3f}"
+                if "base_attacked_ade" in m
+                else "-"
+            )
+            lines.append(
+                f"| {m['d_max']:g} | {effect} | {m['covered']}/{m['scenes']} ({m['covered_rate']:.0%}) | "
+                f"{m['median_norm']:.2f} | {m['max_norm']:.2f} | {_fmt(m['median_projected_norm'])} | "
+                f"{_fmt(m['median_bound_covered'])} |"
+            )
     if tight:
-        lines += ["", "Certificate-aimed attack (StatisticPGD on the smoothed median), corrected check:", "",
-                  "| setting | rho | rho (m) | covered | violations | tightness ratio median | max |",
-                  "|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            "Certificate-aimed attack (StatisticPGD on the smoothed median), corrected check:",
+            "",
+            "| setting | rho | rho (m) | covered | violations | tightness ratio median | max |",
+            "|---:|---:|---:|---:|---:|---:|---:|",
+        ]
         for t in tight:
-            lines.append(f"| {t['index']} | {t['rho']:g} | {t['rho_m']:.3g} | {t['covered']} | {t['violations']} | "
-                         f"{_fmt(t['ratio_median'])} | {_fmt(t['ratio_max'])} |")
+            lines.append(
+                f"| {t['index']} | {t['rho']:g} | {t['rho_m']:.3g} | {t['covered']} | {t['violations']} | "
+                f"{_fmt(t['ratio_median'])} | {_fmt(t['ratio_max'])} |"
+            )
     if sweep:
         sr = sweep[0]["radii"]
-        lines += ["", f"Sigma sweep ({cfg['sweep']['model']}, n = {cfg['sweep']['n']}): median certified ADE bound "
-                  f"(m) per whitened radius; certified accuracy = share of scenes with bound <= "
-                  f"{cfg['sweep']['tolerance']:g} m.", "",
-                  "| noise | sigma | denoiser | " + " | ".join(f"rho={r:g}" for r in sr)
-                  + " | certified accuracy | clean ADE |", "|---|---:|---|" + "---:|" * len(sr) + "---|---:|"]
+        lines += [
+            "",
+            f"Sigma sweep ({cfg['sweep']['model']}, n = {cfg['sweep']['n']}): median certified ADE bound "
+            f"(m) per whitened radius; certified accuracy = share of scenes with bound <= "
+            f"{cfg['sweep']['tolerance']:g} m.",
+            "",
+            "| noise | sigma | denoiser | "
+            + " | ".join(f"rho={r:g}" for r in sr)
+            + " | certified accuracy | clean ADE |",
+            "|---|---:|---|" + "---:|" * len(sr) + "---|---:|",
+        ]
         for s in sweep:
             acc = " / ".join(f"{a:.2f}" for a in s["certified_accuracy"])
-            lines.append(f"| {s['noise']} | {s['sigma']:g} | {s['denoiser']} | "
-                         + " | ".join(_fmt(b) for b in s["median_bound"]) + f" | {acc} | {s['centre_ade']:.3f} |")
+            lines.append(
+                f"| {s['noise']} | {s['sigma']:g} | {s['denoiser']} | "
+                + " | ".join(_fmt(b) for b in s["median_bound"])
+                + f" | {acc} | {s['centre_ade']:.3f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -518,24 +719,49 @@ def sweep_figure(sweep: list[dict[str, Any]], tolerance: float) -> Any:
             grid = np.unique(np.concatenate([np.asarray(s["radii_m"]) for s in curves]))
             env_b, env_a = np.full(grid.shape, np.inf), np.zeros(grid.shape)
             for s in curves:
-                x, b, a = np.asarray(s["radii_m"]), np.asarray(s["median_bound"]), np.asarray(s["certified_accuracy"])
-                line = ax_b.plot(x, np.where(np.isfinite(b), b, np.nan), marker="o", ms=3,
-                                 label=f"{spec}, sigma {s['sigma']:g}")[0]
-                ax_a.plot(x, a, marker="o", ms=3, color=line.get_color(), label=f"{spec}, sigma {s['sigma']:g}")
+                x, b, a = (
+                    np.asarray(s["radii_m"]),
+                    np.asarray(s["median_bound"]),
+                    np.asarray(s["certified_accuracy"]),
+                )
+                line = ax_b.plot(
+                    x,
+                    np.where(np.isfinite(b), b, np.nan),
+                    marker="o",
+                    ms=3,
+                    label=f"{spec}, sigma {s['sigma']:g}",
+                )[0]
+                ax_a.plot(
+                    x, a, marker="o", ms=3, color=line.get_color(), label=f"{spec}, sigma {s['sigma']:g}"
+                )
                 for j, g in enumerate(grid):  # the curves are step-wise constant between grid radii
                     usable = x >= g - 1e-12
                     if usable.any():
                         i = int(np.argmax(usable))
                         env_b[j] = min(env_b[j], b[i])
                         env_a[j] = max(env_a[j], a[i])
-            ax_b.plot(grid, np.where(np.isfinite(env_b), env_b, np.nan), ls="--", color="k", lw=1,
-                      label=f"{spec}: envelope over sigma")
+            ax_b.plot(
+                grid,
+                np.where(np.isfinite(env_b), env_b, np.nan),
+                ls="--",
+                color="k",
+                lw=1,
+                label=f"{spec}: envelope over sigma",
+            )
             ax_a.plot(grid, env_a, ls="--", color="k", lw=1, label=f"{spec}: envelope over sigma")
         unit = "m" if kind == "pos" else "m, position-equivalent"
-        ax_b.set(xlabel=f"radius rho * sigma ({unit})", ylabel="median certified ADE bound (m)",
-                 title=f"{kind} noise: certified ADE bound", yscale="log")
-        ax_a.set(xlabel=f"radius rho * sigma ({unit})", ylabel=f"share with bound <= {tolerance:g} m",
-                 title=f"{kind} noise: certified accuracy", ylim=(-0.02, 1.02))
+        ax_b.set(
+            xlabel=f"radius rho * sigma ({unit})",
+            ylabel="median certified ADE bound (m)",
+            title=f"{kind} noise: certified ADE bound",
+            yscale="log",
+        )
+        ax_a.set(
+            xlabel=f"radius rho * sigma ({unit})",
+            ylabel=f"share with bound <= {tolerance:g} m",
+            title=f"{kind} noise: certified accuracy",
+            ylim=(-0.02, 1.02),
+        )
         ax_b.legend(fontsize=7)
         ax_a.legend(fontsize=7)
     fig.tight_layout()
@@ -551,18 +777,30 @@ class DenoisedOutcome:
     figure: Path | None
 
 
-def run_denoised_study(cfg: Mapping[str, Any], out: str | Path, *, resume: bool = False, force: bool = False,
-                       progress: bool = True, log: Callable[[str], None] = print) -> DenoisedOutcome:
+def run_denoised_study(
+    cfg: Mapping[str, Any],
+    out: str | Path,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> DenoisedOutcome:
     """Run the denoised-smoothing study of ``cfg`` (:func:`load_denoised_config`) into folder ``out``
     (module docstring: stages, files, run store)."""
     from trajcert.store import RunDir, dumps, scenes_hash
 
     t0 = time.time()
     d = _data(cfg)
-    fp = {"study": dict(cfg), "models": d.hashes, "scenes": scenes_hash(d.scenes),
-          "train": scenes_hash(d.train)}
-    with RunDir(out, fp, kind="study-denoised", resume=resume, force=force,
-                outputs=["results.json", "table.md"]) as run:
+    fp = {
+        "study": dict(cfg),
+        "models": d.hashes,
+        "scenes": scenes_hash(d.scenes),
+        "train": scenes_hash(d.train),
+    }
+    with RunDir(
+        out, fp, kind="study-denoised", resume=resume, force=force, outputs=["results.json", "table.md"]
+    ) as run:
         rows = _tradeoff(cfg, d, run, log)
         moving = _moving(cfg, d, run, log) if cfg["moving"]["enabled"] else []
         tight = _tightness(cfg, d, run, log)
@@ -573,9 +811,17 @@ def run_denoised_study(cfg: Mapping[str, Any], out: str | Path, *, resume: bool 
             with run.staged(cfg["report"]["figure"]) as tmp:
                 fig.savefig(tmp, dpi=120, format="png")
             figure = run.path / cfg["report"]["figure"]
-        results = {"config": dict(cfg), "scene_ids": [int(i) for i in d.scenes.scene_id],
-                   "tradeoff": rows, "moving": moving, "tightness": tight, "sweep": sweep,
-                   "total_s": round(time.time() - t0, 1)}
-        run.write_text("results.json", json.dumps(json.loads(dumps(results)), indent=1, sort_keys=True) + "\n")
+        results = {
+            "config": dict(cfg),
+            "scene_ids": [int(i) for i in d.scenes.scene_id],
+            "tradeoff": rows,
+            "moving": moving,
+            "tightness": tight,
+            "sweep": sweep,
+            "total_s": round(time.time() - t0, 1),
+        }
+        run.write_text(
+            "results.json", json.dumps(json.loads(dumps(results)), indent=1, sort_keys=True) + "\n"
+        )
         run.write_text("table.md", tables(cfg, int(d.scenes.B), rows, moving, sweep, tight))
     return DenoisedOutcome(Path(out), results, figure)

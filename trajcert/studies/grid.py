@@ -134,64 +134,94 @@ def _positive(default: float) -> Float:
 
 #: The experiment's config schema (:mod:`trajcert.config`). Tables of free keyword arguments
 #: (``models.<name>``, ``attack.options``) are checked against the constructors by :func:`resolve_config`.
-SCHEMA = Table(fields={
-    "name": Str("experiment"),
-    "seed": _count(0),
-    "device": Str("cpu", what="a torch device string such as 'cpu' or 'cuda'"),
-    "data": Table(fields={
-        "name": Str("synthetic", test=_data_name, what="'synthetic', 'lgap', 'eth:<scene>' or a data file or folder"),
-        "loading": FreeTable(doc="a data file or folder: load_path options (format, dt, past, future, columns, ...)"),
-        "split": Str("group", choices=("group", "none")),
-        "split_seed": _count(0),  # default_data's seed: which 4 of the 16 subjects are held out
-        "n_synthetic": _count(1024, 1),
-        "max_train_scenes": _count(0),
-        "max_test_scenes": _count(0),
-        "subset_seed": _count(0),
-    }),
-    "models": Table(fields={"names": List(["cvae", "multimodal"], item=Str(what="a registered predictor name"))},
-                    extra=FreeTable(), extra_doc="or a [models.<name>] table of constructor arguments"),
-    "training": Table(fields={
-        "epochs": _count(20),
-        "epochs_by_model": FreeTable(doc="model name -> epochs (an integer >= 0) overriding 'epochs'"),
-        "batch_size": _count(64, 1),
-        "lr": _positive(1e-3),
+SCHEMA = Table(
+    fields={
+        "name": Str("experiment"),
         "seed": _count(0),
-    }),
-    "grid": Table(fields={
-        "protocols": List(list(PROTOCOLS), item=Str(choices=PROTOCOLS)),
-        "smoothing": List(list(SMOOTHINGS), item=Str(choices=SMOOTHINGS)),
-        "sigma": List([0.25, 0.5, 1.0], item=_positive(0.5), doc="metres"),
-        "applied": List(list(APPLIED), item=Str(choices=APPLIED)),
-        "d_max": List([0.0, 0.25, 0.5, 1.0], item=Float(lo=0.0), doc="metres"),
-        "denoiser": List(["none"], item=Str(what="a denoiser spec: none, projection:1, kalman:cv, savgol:7:2 or a path"),
-                         doc="denoisers inside every smoothed setting"),
-    }),
-    "smoothing": Table(fields={
-        "n": _count(20, 1),
-        "aggregate": Str("index_mean", choices=AGGREGATES),
-        "trim": Float(0.1, lo=0.0, hi=0.5, hi_open=True),
-        "ctrl_order": OneOf(2, values=(1, 2, "unicycle")),
-        "noise_initial_state": Bool(True),
-        "chunk_size": _count(0),
-    }),
-    "attack": Table(fields={
-        "iterations": _count(100, 1),
-        "k": _count(20, 1),
-        "batch_size": _count(64, 1),
-        "options": FreeTable(doc="extra ControlActionAttack keyword arguments"),
-    }),
-    "adaptive": Table(fields={
-        "n": _count(20, 1),
-        "eot_draws": _count(20, 1),
-        "k": _count(4, 1),
-        "step_scale": _positive(1.0),
-    }),
-    "eval": Table(fields={
-        "k": _count(20, 6),
-        "batch_size": _count(128, 1),
-        "seed": _count(0),
-    }),
-})
+        "device": Str("cpu", what="a torch device string such as 'cpu' or 'cuda'"),
+        "data": Table(
+            fields={
+                "name": Str(
+                    "synthetic",
+                    test=_data_name,
+                    what="'synthetic', 'lgap', 'eth:<scene>' or a data file or folder",
+                ),
+                "loading": FreeTable(
+                    doc="a data file or folder: load_path options (format, dt, past, future, columns, ...)"
+                ),
+                "split": Str("group", choices=("group", "none")),
+                "split_seed": _count(0),  # default_data's seed: which 4 of the 16 subjects are held out
+                "n_synthetic": _count(1024, 1),
+                "max_train_scenes": _count(0),
+                "max_test_scenes": _count(0),
+                "subset_seed": _count(0),
+            }
+        ),
+        "models": Table(
+            fields={"names": List(["cvae", "multimodal"], item=Str(what="a registered predictor name"))},
+            extra=FreeTable(),
+            extra_doc="or a [models.<name>] table of constructor arguments",
+        ),
+        "training": Table(
+            fields={
+                "epochs": _count(20),
+                "epochs_by_model": FreeTable(
+                    doc="model name -> epochs (an integer >= 0) overriding 'epochs'"
+                ),
+                "batch_size": _count(64, 1),
+                "lr": _positive(1e-3),
+                "seed": _count(0),
+            }
+        ),
+        "grid": Table(
+            fields={
+                "protocols": List(list(PROTOCOLS), item=Str(choices=PROTOCOLS)),
+                "smoothing": List(list(SMOOTHINGS), item=Str(choices=SMOOTHINGS)),
+                "sigma": List([0.25, 0.5, 1.0], item=_positive(0.5), doc="metres"),
+                "applied": List(list(APPLIED), item=Str(choices=APPLIED)),
+                "d_max": List([0.0, 0.25, 0.5, 1.0], item=Float(lo=0.0), doc="metres"),
+                "denoiser": List(
+                    ["none"],
+                    item=Str(what="a denoiser spec: none, projection:1, kalman:cv, savgol:7:2 or a path"),
+                    doc="denoisers inside every smoothed setting",
+                ),
+            }
+        ),
+        "smoothing": Table(
+            fields={
+                "n": _count(20, 1),
+                "aggregate": Str("index_mean", choices=AGGREGATES),
+                "trim": Float(0.1, lo=0.0, hi=0.5, hi_open=True),
+                "ctrl_order": OneOf(2, values=(1, 2, "unicycle")),
+                "noise_initial_state": Bool(True),
+                "chunk_size": _count(0),
+            }
+        ),
+        "attack": Table(
+            fields={
+                "iterations": _count(100, 1),
+                "k": _count(20, 1),
+                "batch_size": _count(64, 1),
+                "options": FreeTable(doc="extra ControlActionAttack keyword arguments"),
+            }
+        ),
+        "adaptive": Table(
+            fields={
+                "n": _count(20, 1),
+                "eot_draws": _count(20, 1),
+                "k": _count(4, 1),
+                "step_scale": _positive(1.0),
+            }
+        ),
+        "eval": Table(
+            fields={
+                "k": _count(20, 6),
+                "batch_size": _count(128, 1),
+                "seed": _count(0),
+            }
+        ),
+    }
+)
 
 
 def load_config(source: str | os.PathLike | dict, overrides: dict[str, Any] | None = None) -> dict:
@@ -204,8 +234,11 @@ def load_config(source: str | os.PathLike | dict, overrides: dict[str, Any] | No
     present) as nested dicts; raises :class:`ExperimentError` naming the key.
     """
     try:
-        raw = config.merge(SCHEMA, config.defaults(SCHEMA),
-                           source if isinstance(source, dict) else config.read_toml(source, "experiment"))
+        raw = config.merge(
+            SCHEMA,
+            config.defaults(SCHEMA),
+            source if isinstance(source, dict) else config.read_toml(source, "experiment"),
+        )
         if overrides:
             raw = config.merge(SCHEMA, raw, config.nest(overrides))
     except ConfigError as exc:
@@ -229,21 +262,29 @@ def resolve_config(raw: dict) -> dict:
     names = out["models"]["names"]
     extra = sorted(set(out["models"]) - {"names"} - set(names))
     if extra:
-        raise ExperimentError(f"unknown config key 'models.{extra[0]}'; expected one of ['names'] or a "
-                              f"[models.<name>] table for a name in models.names {names}")
+        raise ExperimentError(
+            f"unknown config key 'models.{extra[0]}'; expected one of ['names'] or a "
+            f"[models.<name>] table for a name in models.names {names}"
+        )
     for name in names:
         if name not in REGISTRY:
             if is_pretrained(name):
                 if out["models"].get(name):
-                    raise ExperimentError(f"config key 'models.{name}': a checkpoint or MODULE:FACTORY model takes no "
-                                          "constructor arguments here")
+                    raise ExperimentError(
+                        f"config key 'models.{name}': a checkpoint or MODULE:FACTORY model takes no "
+                        "constructor arguments here"
+                    )
                 if "train_eval" in out["grid"]["applied"]:
-                    raise ExperimentError(f"config key 'grid.applied': 'train_eval' trains each model with noise, but "
-                                          f"{name!r} is a checkpoint or MODULE:FACTORY model used as it is; use "
-                                          "applied = [\"eval\"]")
+                    raise ExperimentError(
+                        f"config key 'grid.applied': 'train_eval' trains each model with noise, but "
+                        f"{name!r} is a checkpoint or MODULE:FACTORY model used as it is; use "
+                        'applied = ["eval"]'
+                    )
                 continue
-            raise ExperimentError(f"config key 'models.names': unknown predictor {name!r}; "
-                                  f"expected one of {sorted(REGISTRY)}, a checkpoint folder or MODULE:FACTORY")
+            raise ExperimentError(
+                f"config key 'models.names': unknown predictor {name!r}; "
+                f"expected one of {sorted(REGISTRY)}, a checkpoint folder or MODULE:FACTORY"
+            )
         out["models"][name] = kwargs = out["models"].get(name, {})
         _check_kwargs(REGISTRY[name].__init__, kwargs, f"models.{name}", set())
     from trajcert.studies.inputs import check_denoiser_spec, denoiser_tag
@@ -252,14 +293,22 @@ def resolve_config(raw: dict) -> dict:
         check_denoiser_spec(spec, f"config key 'grid.denoiser[{i}]'")
     tags = [denoiser_tag(spec) for spec in out["grid"]["denoiser"]]
     if len(set(tags)) != len(tags):
-        raise ExperimentError(f"config key 'grid.denoiser': a denoiser is listed twice ({out['grid']['denoiser']})")
+        raise ExperimentError(
+            f"config key 'grid.denoiser': a denoiser is listed twice ({out['grid']['denoiser']})"
+        )
     unknown = sorted(set(out["data"]["loading"]) - set(LOADING_KEYS))
     if unknown:
-        raise ExperimentError(f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}")
+        raise ExperimentError(
+            f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}"
+        )
     from attacks import ControlActionAttack
 
-    _check_kwargs(ControlActionAttack.__init__, out["attack"]["options"], "attack.options",
-                  {"predictor", "d_max", "iterations", "k", "eot_draws", "seed"})
+    _check_kwargs(
+        ControlActionAttack.__init__,
+        out["attack"]["options"],
+        "attack.options",
+        {"predictor", "d_max", "iterations", "k", "eot_draws", "seed"},
+    )
     for name, epochs in out["training"]["epochs_by_model"].items():
         key = f"training.epochs_by_model.{name}"
         if name not in names:
@@ -295,10 +344,14 @@ def _check_kwargs(fn: Callable, kwargs: dict, key: str, reserved: set[str]) -> N
     params = set(inspect.signature(fn).parameters) - {"self"}
     for name in kwargs:
         if name in reserved:
-            raise ExperimentError(f"config key '{key}.{name}': set by the experiment itself "
-                                  f"(use the [attack]/[adaptive] keys), not in {key}")
+            raise ExperimentError(
+                f"config key '{key}.{name}': set by the experiment itself "
+                f"(use the [attack]/[adaptive] keys), not in {key}"
+            )
         if name not in params:
-            raise ExperimentError(f"unknown config key '{key}.{name}'; expected one of {sorted(params - reserved)}")
+            raise ExperimentError(
+                f"unknown config key '{key}.{name}'; expected one of {sorted(params - reserved)}"
+            )
 
 
 def dump_toml(cfg: dict) -> str:
@@ -369,7 +422,14 @@ class Cell:
     @property
     def key(self) -> tuple[str, str, str, str, str, str]:
         s = self.setting
-        key = (self.protocol, self.model, s.smoothing, _fmt_opt(s.sigma), s.applied or "", repr(float(self.d_max)))
+        key = (
+            self.protocol,
+            self.model,
+            s.smoothing,
+            _fmt_opt(s.sigma),
+            s.applied or "",
+            repr(float(self.d_max)),
+        )
         return (*key, s.denoiser) if s.denoised else key  # type: ignore[return-value]
 
     @property
@@ -461,14 +521,30 @@ class CellResult:
 #: the column ``denoiser`` (:data:`DENOISED_FIELDS`)
 RESULT_FIELDS = [f.name for f in fields(CellResult) if f.name != "denoiser"]
 DENOISED_FIELDS = [*RESULT_FIELDS, "denoiser"]
-_FLOAT_FIELDS = {"sigma", "d_max", "ade", "min_ade_6", "fde", "attack_ade", "max_displacement_mean",
-                 "max_displacement_max", "seconds"}
+_FLOAT_FIELDS = {
+    "sigma",
+    "d_max",
+    "ade",
+    "min_ade_6",
+    "fde",
+    "attack_ade",
+    "max_displacement_mean",
+    "max_displacement_max",
+    "seconds",
+}
 _INT_FIELDS = {"n_violated", "n_reset", "n_infeasible", "n_scenes", "eval_k"}
 
 
 def _row_key(row: dict) -> tuple[str, ...]:
     sigma = "" if row["sigma"] in ("", None) else repr(float(row["sigma"]))
-    key = (row["protocol"], row["model"], row["smoothing"], sigma, row["applied"] or "", repr(float(row["d_max"])))
+    key = (
+        row["protocol"],
+        row["model"],
+        row["smoothing"],
+        sigma,
+        row["applied"] or "",
+        repr(float(row["d_max"])),
+    )
     denoiser = row.get("denoiser") or "none"
     return (*key, denoiser) if denoiser != "none" and row["smoothing"] != "none" else key
 
@@ -485,14 +561,18 @@ def read_results(path: str | os.PathLike) -> list[dict]:
     lines = path.read_text().splitlines(keepends=True)
     names = {",".join(RESULT_FIELDS): RESULT_FIELDS, ",".join(DENOISED_FIELDS): DENOISED_FIELDS}
     if not lines or lines[0].strip() not in names:
-        raise ExperimentError(f"{path}: unexpected header; expected {','.join(RESULT_FIELDS)} (and ',denoiser')")
+        raise ExperimentError(
+            f"{path}: unexpected header; expected {','.join(RESULT_FIELDS)} (and ',denoiser')"
+        )
     header = names[lines[0].strip()]
     rows = []
     for number, line in enumerate(lines[1:], start=2):
         values = next(csv.reader([line]), [])
         if not line.endswith("\n") or len(values) != len(header):
-            raise ExperimentError(f"{path}, line {number}: expected {len(header)} fields and a newline; "
-                                  "the file was changed (rerun the experiment with --resume to rewrite it)")
+            raise ExperimentError(
+                f"{path}, line {number}: expected {len(header)} fields and a newline; "
+                "the file was changed (rerun the experiment with --resume to rewrite it)"
+            )
         row: dict[str, Any] = dict(zip(header, values))
         if row.get("denoiser") == "none":
             del row["denoiser"]
@@ -532,8 +612,9 @@ def _model_label(name: str) -> str:
     return cls.__name__ if cls is not None else name
 
 
-def render_table(rows: list[dict], config: dict, protocol: str, fmt: str = "md",
-                 n_scenes: int | None = None) -> str:
+def render_table(
+    rows: list[dict], config: dict, protocol: str, fmt: str = "md", n_scenes: int | None = None
+) -> str:
     """The study-shaped table of ``protocol`` from result rows, as Markdown (``md``) or LaTeX (``tex``).
 
     Rows: smoothing / sigma / applied; columns: d_max per model; entries: ADE in metres (mean
@@ -567,16 +648,20 @@ def render_table(rows: list[dict], config: dict, protocol: str, fmt: str = "md",
         return text
 
     k = config["eval"]["k"]
-    what = ("attacks computed on the unsmoothed base model and transferred to every model (the study's protocol)"
-            if protocol == "transfer" else
-            "attacks computed on each evaluated (smoothed) model itself: adaptive, EOT")
+    what = (
+        "attacks computed on the unsmoothed base model and transferred to every model (the study's protocol)"
+        if protocol == "transfer"
+        else "attacks computed on each evaluated (smoothed) model itself: adaptive, EOT"
+    )
     data = config["data"]
-    split = ("held-out groups (subjects)" if data["split"] == "group" else "the training data (no split)")
+    split = "held-out groups (subjects)" if data["split"] == "group" else "the training data (no split)"
     scenes = f"{n_scenes} scenes" if n_scenes is not None else "scenes"
-    caption = (f"{config['name']}: ADE in m (mean over K={k} samples and future steps, then over {scenes} "
-               f"of {data['name']} {split}) under the control-action attack with budget d_max (m); "
-               f"{what}. d_max = 0 is the clean ADE. Smoothing with n={config['smoothing']['n']} draws "
-               f"({config['smoothing']['aggregate']}). Bold: lowest per column.")
+    caption = (
+        f"{config['name']}: ADE in m (mean over K={k} samples and future steps, then over {scenes} "
+        f"of {data['name']} {split}) under the control-action attack with budget d_max (m); "
+        f"{what}. d_max = 0 is the clean ADE. Smoothing with n={config['smoothing']['n']} draws "
+        f"({config['smoothing']['aggregate']}). Bold: lowest per column."
+    )
     denoised = any(s.denoised for s in table_rows)  # a denoiser column only where the grid has one
 
     def labels(s: Setting) -> list[str]:
@@ -584,22 +669,38 @@ def render_table(rows: list[dict], config: dict, protocol: str, fmt: str = "md",
 
     n_labels = 4 if denoised else 3
     if fmt == "md":
-        head = ["smoothing", "σ (m)", "applied"] + (["denoiser"] if denoised else []) \
+        head = (
+            ["smoothing", "σ (m)", "applied"]
+            + (["denoiser"] if denoised else [])
             + [f"{_model_label(m)} d={d:g}" for m, d in columns]
-        lines = [f"_{caption}_", "", "| " + " | ".join(head) + " |",
-                 "|" + "|".join([":--"] * n_labels + ["--:"] * len(columns)) + "|"]
+        )
+        lines = [
+            f"_{caption}_",
+            "",
+            "| " + " | ".join(head) + " |",
+            "|" + "|".join([":--"] * n_labels + ["--:"] * len(columns)) + "|",
+        ]
         for i, s in enumerate(table_rows):
             lines.append("| " + " | ".join(labels(s) + [cell(i, j) for j in range(len(columns))]) + " |")
         return "\n".join(lines) + "\n"
     spec = "l" * n_labels + "|" + "|".join("r" * len(d_maxes) for _ in models)
-    lines = ["% generated by trajcert experiment (needs \\usepackage{booktabs})", "\\begin{table}[t]", "\\centering",
-             f"\\caption{{{_tex_escape(caption)}}}", f"\\label{{tab:{protocol}}}",
-             f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
-             " & " * n_labels + " & ".join(f"\\multicolumn{{{len(d_maxes)}}}{{c}}{{{_model_label(m)}}}"
-                                          for m in models) + " \\\\",
-             "smoothing & $\\sigma$ (m) & applied & " + ("denoiser & " if denoised else "")
-             + " & ".join(f"{d:g}" for _, d in columns) + " \\\\",
-             "\\midrule"]
+    lines = [
+        "% generated by trajcert experiment (needs \\usepackage{booktabs})",
+        "\\begin{table}[t]",
+        "\\centering",
+        f"\\caption{{{_tex_escape(caption)}}}",
+        f"\\label{{tab:{protocol}}}",
+        f"\\begin{{tabular}}{{{spec}}}",
+        "\\toprule",
+        " & " * n_labels
+        + " & ".join(f"\\multicolumn{{{len(d_maxes)}}}{{c}}{{{_model_label(m)}}}" for m in models)
+        + " \\\\",
+        "smoothing & $\\sigma$ (m) & applied & "
+        + ("denoiser & " if denoised else "")
+        + " & ".join(f"{d:g}" for _, d in columns)
+        + " \\\\",
+        "\\midrule",
+    ]
     for i, s in enumerate(table_rows):
         texts = [_tex_escape(x.replace("–", "--")) for x in labels(s)]
         lines.append(" & ".join(texts + [cell(i, j) for j in range(len(columns))]) + " \\\\")
@@ -616,8 +717,16 @@ def _tex_escape(s: str) -> str:
 # ---------------------------------------------------------------------------- the runner
 #: files an experiment writes at the top of OUT; a folder holding any of them without a manifest is
 #: refused unless --force
-EXPERIMENT_OUTPUTS = ("results.jsonl", "results.csv", "config.toml", "log.txt", "table_transfer.md",
-                      "table_adaptive.md", "table_transfer.tex", "table_adaptive.tex")
+EXPERIMENT_OUTPUTS = (
+    "results.jsonl",
+    "results.csv",
+    "config.toml",
+    "log.txt",
+    "table_transfer.md",
+    "table_adaptive.md",
+    "table_transfer.tex",
+    "table_adaptive.tex",
+)
 
 
 class Experiment:
@@ -632,14 +741,27 @@ class Experiment:
     locked until :meth:`close` (``with Experiment(...) as ex``).
     """
 
-    def __init__(self, config: dict, out: str | os.PathLike, *, resume: bool = True, force: bool = False,
-                 progress: bool = True) -> None:
+    def __init__(
+        self,
+        config: dict,
+        out: str | os.PathLike,
+        *,
+        resume: bool = True,
+        force: bool = False,
+        progress: bool = True,
+    ) -> None:
         self.config = resolve_config(config)
         self.out = Path(out)
         self.progress = progress
         self.device = torch.device(self.config["device"])
-        self.stats = {"trained": 0, "models_loaded": 0, "attack_chunks_computed": 0,
-                      "attack_chunks_loaded": 0, "cells_computed": 0, "cells_skipped": 0}
+        self.stats = {
+            "trained": 0,
+            "models_loaded": 0,
+            "attack_chunks_computed": 0,
+            "attack_chunks_loaded": 0,
+            "cells_computed": 0,
+            "cells_skipped": 0,
+        }
         self._models: dict[tuple[str, str], Any] = {}
         self._attacks: dict[tuple[str, str, float], dict[str, np.ndarray]] = {}
         self._data: tuple[Any, Any] | None = None
@@ -653,8 +775,10 @@ class Experiment:
             try:
                 previous = resolve_config(tomllib.loads(cfg_path.read_text()))
             except (tomllib.TOMLDecodeError, ExperimentError) as exc:
-                raise ExperimentError(f"{cfg_path} is not a valid experiment config ({exc}); "
-                                      "use --force to replace the run, or another --out") from None
+                raise ExperimentError(
+                    f"{cfg_path} is not a valid experiment config ({exc}); "
+                    "use --force to replace the run, or another --out"
+                ) from None
             diff = config.diff(previous, self.config)
             if diff:
                 raise ExperimentError(
@@ -663,16 +787,23 @@ class Experiment:
                 )
         train, test, self._all = _load_data(self.config)
         self._data = (train, test)
-        fp: dict[str, Any] = {"command": "experiment", "config": fingerprint_config(self.config),
-                              "data": {"train_sha256": scenes_hash(train), "test_sha256": scenes_hash(test)}}
-        pretrained = {name: self.model(name, "base") for name in self.config["models"]["names"]
-                      if name not in _registry()}
+        fp: dict[str, Any] = {
+            "command": "experiment",
+            "config": fingerprint_config(self.config),
+            "data": {"train_sha256": scenes_hash(train), "test_sha256": scenes_hash(test)},
+        }
+        pretrained = {
+            name: self.model(name, "base")
+            for name in self.config["models"]["names"]
+            if name not in _registry()
+        }
         if pretrained:  # checkpoint folders and users' factories: identified by their files and parameters
             from trajcert.studies.inputs import model_identity
 
             fp["models"] = {name: model_identity(name, m) for name, m in pretrained.items()}
-        self.run_dir = RunDir(self.out, fp, kind="experiment", resume=resume, force=force,
-                              outputs=EXPERIMENT_OUTPUTS)
+        self.run_dir = RunDir(
+            self.out, fp, kind="experiment", resume=resume, force=force, outputs=EXPERIMENT_OUTPUTS
+        )
         try:
             self.run_dir.write_text("config.toml", dump_toml(fingerprint_config(self.config)))
             self.results = self.run_dir.jsonl("results.jsonl", kind="experiment-results")
@@ -681,8 +812,10 @@ class Experiment:
             raise
         self.results_path = self.out / "results.csv"
         self.rows = [dict(r) for r in self.results.records]
-        self.log(f"data {self.config['data']['name']} split={self.config['data']['split']}: "
-                 f"{train.B} training scenes, {test.B} evaluation scenes")
+        self.log(
+            f"data {self.config['data']['name']} split={self.config['data']['split']}: "
+            f"{train.B} training scenes, {test.B} evaluation scenes"
+        )
 
     def close(self) -> None:
         """Close the results file and release the folder's lock."""
@@ -734,8 +867,11 @@ class Experiment:
         if smoothing == "pos":
             return sm.PositionNoise(sigma)
         if smoothing == "ctrl":
-            return sm.ControlNoise(sigma, order=self.config["smoothing"]["ctrl_order"],
-                                   noise_initial_state=self.config["smoothing"]["noise_initial_state"])
+            return sm.ControlNoise(
+                sigma,
+                order=self.config["smoothing"]["ctrl_order"],
+                noise_initial_state=self.config["smoothing"]["noise_initial_state"],
+            )
         raise ValueError(f"no noise for smoothing {smoothing!r}")
 
     def _pretrained(self, name: str) -> Any:
@@ -747,7 +883,9 @@ class Experiment:
             model, _ = load_model(name, scenes=test)
         except ValueError as err:
             text = str(err)
-            raise ExperimentError(text if text.startswith("--model") else f"models.names {name!r}: {text}") from None
+            raise ExperimentError(
+                text if text.startswith("--model") else f"models.names {name!r}: {text}"
+            ) from None
         return model
 
     def model(self, name: str, train_tag: str) -> Any:
@@ -785,16 +923,27 @@ class Experiment:
             model = training.build_model(name, seed=seed, scenes=train, **self.config["models"][name])
             start = time.perf_counter()
             epochs = tcfg["epochs_by_model"].get(name, tcfg["epochs"])
-            history = training.train(model, train.to(self.device) if self.device.type != "cpu" else train,
-                                     None, epochs=epochs, batch_size=tcfg["batch_size"], lr=tcfg["lr"],
-                                     noise=noise, seed=seed, progress=self.progress)
+            history = training.train(
+                model,
+                train.to(self.device) if self.device.type != "cpu" else train,
+                None,
+                epochs=epochs,
+                batch_size=tcfg["batch_size"],
+                lr=tcfg["lr"],
+                noise=noise,
+                seed=seed,
+                progress=self.progress,
+            )
             seconds = time.perf_counter() - start
             rel = directory.relative_to(self.out)
             (directory / "DONE").unlink(missing_ok=True)
             for name_ in (training.MODEL_FILE, training.CONFIG_FILE):
                 self.run_dir.register(rel / name_)
-            training.save_checkpoint(model, directory, extra={"train_tag": train_tag, "seconds": seconds,
-                                                              "history": encode(history)})
+            training.save_checkpoint(
+                model,
+                directory,
+                extra={"train_tag": train_tag, "seconds": seconds, "history": encode(history)},
+            )
             self.run_dir.write_text(str(rel / "DONE"), f"{seconds:.3f}\n")
             self.stats["trained"] += 1
             self.log(f"trained {name}-{train_tag} in {seconds:.1f} s")
@@ -826,8 +975,15 @@ class Experiment:
         scfg = self.config["smoothing"]
         noise = self._noise(setting.smoothing, setting.sigma)
         denoiser = denoiser_from_spec(setting.denoiser, noise) if setting.denoised else None
-        return SmoothedPredictor(model, noise, n=n or scfg["n"], aggregate=scfg["aggregate"], trim=scfg["trim"],
-                                 chunk_size=scfg["chunk_size"] or None, denoiser=denoiser)
+        return SmoothedPredictor(
+            model,
+            noise,
+            n=n or scfg["n"],
+            aggregate=scfg["aggregate"],
+            trim=scfg["trim"],
+            chunk_size=scfg["chunk_size"] or None,
+            denoiser=denoiser,
+        )
 
     # ------------------------------------------------------------------ attacks
     def attack(self, name: str, attacked: Setting, d_max: float) -> dict[str, np.ndarray]:
@@ -840,8 +996,13 @@ class Experiment:
             return self._attacks[key]
         _, test = self.data
         acfg = self.config["attack"]
-        directory = self.out / "attacks" / name / ("base" if attacked.smoothing == "none" else attacked.tag) \
+        directory = (
+            self.out
+            / "attacks"
+            / name
+            / ("base" if attacked.smoothing == "none" else attacked.tag)
             / f"d{d_max:g}"
+        )
         directory.mkdir(parents=True, exist_ok=True)
         bs = acfg["batch_size"]
         starts = list(range(0, test.B, bs))
@@ -869,8 +1030,10 @@ class Experiment:
             self.stats["attack_chunks_computed"] += 1
         merged = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
         if computed:
-            self.log(f"attack {name} on {attacked.tag} d_max={d_max:g}: {computed} chunk(s) of <= {bs} scenes "
-                     f"in {time.perf_counter() - start_time:.1f} s")
+            self.log(
+                f"attack {name} on {attacked.tag} d_max={d_max:g}: {computed} chunk(s) of <= {bs} scenes "
+                f"in {time.perf_counter() - start_time:.1f} s"
+            )
         self._attacks[key] = merged
         return merged
 
@@ -880,8 +1043,9 @@ class Experiment:
             return self.model(name, "base")
         return self.predictor(name, attacked, n=self.config["adaptive"]["n"])
 
-    def attack_chunk(self, name: str, attacked: Setting, d_max: float, start: int,
-                     predictor: Any = None) -> dict[str, np.ndarray]:
+    def attack_chunk(
+        self, name: str, attacked: Setting, d_max: float, start: int, predictor: Any = None
+    ) -> dict[str, np.ndarray]:
         """The attack's arrays for the chunk of test scenes starting at ``start`` (``attack.batch_size``
         scenes), seeded from the run's seed and (model, attacked row, d_max, start) only, so that it is
         the same whoever computes it (this process or a backend's worker)."""
@@ -942,7 +1106,7 @@ class Experiment:
         out: dict[str, list[Tensor]] = {"ade": [], "min_ade_6": [], "fde": []}
         with torch.no_grad():
             for s in range(0, scenes.B, ecfg["batch_size"]):
-                batch = scenes[s:s + ecfg["batch_size"]].to(self.device)
+                batch = scenes[s : s + ecfg["batch_size"]].to(self.device)
                 pred = predictor.sample(batch, ecfg["k"], generator=gen)
                 truth = batch.target_future
                 out["ade"].append(metrics.ade(pred, truth).cpu())
@@ -954,28 +1118,50 @@ class Experiment:
         """Compute one cell's :class:`CellResult`: means over scenes of :meth:`scene_metrics` plus the
         attack's diagnostics."""
         start = time.perf_counter()
-        row: dict[str, Any] = {"protocol": cell.protocol, "model": cell.model, "smoothing": cell.setting.smoothing,
-                               "sigma": cell.setting.sigma, "applied": cell.setting.applied or "",
-                               "d_max": cell.d_max}
+        row: dict[str, Any] = {
+            "protocol": cell.protocol,
+            "model": cell.model,
+            "smoothing": cell.setting.smoothing,
+            "sigma": cell.setting.sigma,
+            "applied": cell.setting.applied or "",
+            "d_max": cell.d_max,
+        }
         if cell.setting.denoised:
             row["denoiser"] = cell.setting.denoiser
         scenes, att = self.attacked_scenes(cell)
         if att is not None:
-            row.update(attack_ade=float(np.nanmean(att["attack_ade"])),
-                       max_displacement_mean=float(np.mean(att["max_displacement"])),
-                       max_displacement_max=float(np.max(att["max_displacement"])),
-                       n_violated=int(np.sum(att["violated"])), n_reset=int(np.sum(att["reset"])),
-                       n_infeasible=int(np.sum(att["infeasible"])))
+            row.update(
+                attack_ade=float(np.nanmean(att["attack_ade"])),
+                max_displacement_mean=float(np.mean(att["max_displacement"])),
+                max_displacement_max=float(np.max(att["max_displacement"])),
+                n_violated=int(np.sum(att["violated"])),
+                n_reset=int(np.sum(att["reset"])),
+                n_infeasible=int(np.sum(att["infeasible"])),
+            )
         else:
-            row.update(attack_ade=None, max_displacement_mean=0.0, max_displacement_max=0.0,
-                       n_violated=0, n_reset=0, n_infeasible=0)
+            row.update(
+                attack_ade=None,
+                max_displacement_mean=0.0,
+                max_displacement_max=0.0,
+                n_violated=0,
+                n_reset=0,
+                n_infeasible=0,
+            )
         m = self.scene_metrics(cell)
-        row.update(ade=_nanmean([m["ade"]]), min_ade_6=_nanmean([m["min_ade_6"]]), fde=_nanmean([m["fde"]]),
-                   n_scenes=scenes.B, eval_k=self.config["eval"]["k"], seconds=time.perf_counter() - start)
+        row.update(
+            ade=_nanmean([m["ade"]]),
+            min_ade_6=_nanmean([m["min_ade_6"]]),
+            fde=_nanmean([m["fde"]]),
+            n_scenes=scenes.B,
+            eval_k=self.config["eval"]["k"],
+            seconds=time.perf_counter() - start,
+        )
         return CellResult.from_row(row)
 
     # ------------------------------------------------------------------ the loop
-    def run(self, max_cells: int | None = None, backend: Any = None, cells_per_task: int = 1) -> dict[str, int]:
+    def run(
+        self, max_cells: int | None = None, backend: Any = None, cells_per_task: int = 1
+    ) -> dict[str, int]:
         """Compute every cell not yet in ``results.jsonl``; returns counters of what was done.
 
         ``max_cells``: stop after computing that many new cells (a deliberate interruption,
@@ -988,7 +1174,9 @@ class Experiment:
         self.stats["cells_skipped"] = len(cells(self.config)) - len(todo)
         self.write_tables()
         if backend is not None and getattr(backend, "name", "serial") != "serial":
-            return self.run_tasks(todo[:max_cells] if max_cells is not None else todo, backend, cells_per_task)
+            return self.run_tasks(
+                todo[:max_cells] if max_cells is not None else todo, backend, cells_per_task
+            )
         bar = self._bar(todo, desc="cells", unit="cell")
         for cell in bar:
             if max_cells is not None and self.stats["cells_computed"] >= max_cells:
@@ -997,8 +1185,10 @@ class Experiment:
             self.results.append(row.as_row())
             self.rows.append(dict(self.results.records[-1]))  # as read back on resume
             self.stats["cells_computed"] += 1
-            self.log(f"cell {cell.protocol} {cell.model} {cell.setting.tag} d_max={cell.d_max:g}: "
-                     f"ADE {row.ade:.4f} ({row.seconds:.1f} s)")
+            self.log(
+                f"cell {cell.protocol} {cell.model} {cell.setting.tag} d_max={cell.d_max:g}: "
+                f"ADE {row.ade:.4f} ({row.seconds:.1f} s)"
+            )
             self.write_tables()
         self.log("stats " + " ".join(f"{k}={v}" for k, v in self.stats.items()))
         return dict(self.stats)
@@ -1031,8 +1221,13 @@ class Experiment:
         a_max = self.a_max if attacks and "a_max" not in self.config["attack"]["options"] else None
         jobs = []
         for name, attacked, d_max in attacks:
-            directory = self.out / "attacks" / name / ("base" if attacked.smoothing == "none" else attacked.tag) \
+            directory = (
+                self.out
+                / "attacks"
+                / name
+                / ("base" if attacked.smoothing == "none" else attacked.tag)
                 / f"d{d_max:g}"
+            )
             for start in range(0, test.B, bs):
                 path = directory / f"{start:06d}.npz"
                 if path.exists():
@@ -1043,8 +1238,9 @@ class Experiment:
         failures: list[TaskFailure] = []
         shared = GridShared(self.config, dict(self._models), test, a_max, {})
         tasks = split_tasks([job[:4] for job in jobs], 1)
-        for task_id, result in backend.map_tasks(grid_attack_task, tasks, shared=shared, progress=self.progress,
-                                                 desc="attack chunks"):
+        for task_id, result in backend.map_tasks(
+            grid_attack_task, tasks, shared=shared, progress=self.progress, desc="attack chunks"
+        ):
             if isinstance(result, TaskFailure):
                 failures.append(result)
                 continue
@@ -1055,13 +1251,25 @@ class Experiment:
             self.stats["attack_chunks_computed"] += 1
         raise_failures(failures, f"experiment {self.out}: attack chunks")
         if jobs:
-            self.log(f"attacks: {len(jobs)} chunk(s) of <= {bs} scenes on {getattr(backend, 'name', backend)}")
+            self.log(
+                f"attacks: {len(jobs)} chunk(s) of <= {bs} scenes on {getattr(backend, 'name', backend)}"
+            )
         merged = {key: self.attack(*key) for key in attacks}  # loaded from the files just written
-        shared = GridShared(self.config, dict(self._models), test, a_max, {(n, s.tag, d): v for (n, s, d), v
-                                                                          in merged.items()})
+        shared = GridShared(
+            self.config,
+            dict(self._models),
+            test,
+            a_max,
+            {(n, s.tag, d): v for (n, s, d), v in merged.items()},
+        )
         order = [c.key for c in cells(self.config)]
-        for _, result in backend.map_tasks(grid_cell_task, split_tasks(todo, cells_per_task), shared=shared,
-                                           progress=self.progress, desc="cells"):
+        for _, result in backend.map_tasks(
+            grid_cell_task,
+            split_tasks(todo, cells_per_task),
+            shared=shared,
+            progress=self.progress,
+            desc="cells",
+        ):
             if isinstance(result, TaskFailure):
                 failures.append(result)
                 continue
@@ -1069,8 +1277,10 @@ class Experiment:
                 self.results.append(row)
                 self.rows.append(dict(self.results.records[-1]))  # as read back on resume
                 self.stats["cells_computed"] += 1
-                self.log(f"cell {row['protocol']} {row['model']} d_max={row['d_max']:g}: ADE {row['ade']:.4f} "
-                         f"({row['seconds']:.1f} s, on {getattr(backend, 'name', backend)})")
+                self.log(
+                    f"cell {row['protocol']} {row['model']} d_max={row['d_max']:g}: ADE {row['ade']:.4f} "
+                    f"({row['seconds']:.1f} s, on {getattr(backend, 'name', backend)})"
+                )
                 self.write_tables()  # kept up to date as in the serial loop
         self.results.reorder(_row_key, order)
         self.rows = [dict(r) for r in self.results.records]
@@ -1085,8 +1295,9 @@ class Experiment:
         self.run_dir.write_text("results.csv", results_csv(self.rows))
         for protocol in self.config["grid"]["protocols"]:
             for fmt in ("md", "tex"):
-                self.run_dir.write_text(f"table_{protocol}.{fmt}",
-                                        render_table(self.rows, self.config, protocol, fmt, n_scenes=n))
+                self.run_dir.write_text(
+                    f"table_{protocol}.{fmt}", render_table(self.rows, self.config, protocol, fmt, n_scenes=n)
+                )
 
 
 def _nanmean(parts: list[Tensor]) -> float:
@@ -1122,8 +1333,13 @@ def _load_data(config: dict) -> tuple[Any, Any, Any]:
 
     d = config["data"]
     try:
-        train, test = load_data_source(d["name"], seed=d["split_seed"], split=d["split"],
-                                       loading=d.get("loading"), n_synthetic=d["n_synthetic"])
+        train, test = load_data_source(
+            d["name"],
+            seed=d["split_seed"],
+            split=d["split"],
+            loading=d.get("loading"),
+            n_synthetic=d["n_synthetic"],
+        )
     except (ValueError, FileNotFoundError) as err:
         raise ExperimentError(f"config key 'data.name' {d['name']!r}: {err}") from None
     everything = train if d["split"] == "none" else Scenes.cat([train, test])
@@ -1146,9 +1362,18 @@ def _subset(scenes: Any, m: int, seed: int) -> Any:
     return scenes[idx]
 
 
-def run_experiment(config: str | os.PathLike | dict, out: str | os.PathLike, *, resume: bool = True,
-                   force: bool = False, progress: bool = True, overrides: dict[str, Any] | None = None,
-                   max_cells: int | None = None, backend: Any = None, cells_per_task: int = 1) -> dict[str, int]:
+def run_experiment(
+    config: str | os.PathLike | dict,
+    out: str | os.PathLike,
+    *,
+    resume: bool = True,
+    force: bool = False,
+    progress: bool = True,
+    overrides: dict[str, Any] | None = None,
+    max_cells: int | None = None,
+    backend: Any = None,
+    cells_per_task: int = 1,
+) -> dict[str, int]:
     """Load ``config`` (name, file or dict; dotted ``overrides``) and run the grid into ``out`` (on
     ``backend``, :meth:`Experiment.run`)."""
     cfg = load_config(config, overrides)

@@ -52,12 +52,19 @@ def main(argv: list[str] | None = None) -> int:
     first_cfg = experiments[0][1]
     rows = []
     for model in first_cfg["models"]["names"]:
-        cells = [(f"{name}:{protocol}", exp) for name, cfg, exp in experiments
-                 for protocol in cfg["grid"]["protocols"]]
+        cells = [
+            (f"{name}:{protocol}", exp)
+            for name, cfg, exp in experiments
+            for protocol in cfg["grid"]["protocols"]
+        ]
 
         def envelope(setting, cells=cells, model=model):
-            ades = torch.stack([exp.scene_metrics(Cell(label.split(":")[1], model, setting, args.d_max))["ade"]
-                                for label, exp in cells])  # [attacks, scenes]
+            ades = torch.stack(
+                [
+                    exp.scene_metrics(Cell(label.split(":")[1], model, setting, args.d_max))["ade"]
+                    for label, exp in cells
+                ]
+            )  # [attacks, scenes]
             return ades, ades.max(dim=0)
 
         _, (none_worst, _) = envelope(Setting("none"))
@@ -65,16 +72,25 @@ def main(argv: list[str] | None = None) -> int:
             ades, (worst, which) = envelope(setting)
             diff = worst - none_worst
             row = {
-                "model": model, "row": setting.tag, "d_max": args.d_max, "scenes": int(worst.numel()),
+                "model": model,
+                "row": setting.tag,
+                "d_max": args.d_max,
+                "scenes": int(worst.numel()),
                 "mean_ade": {label: float(a.mean()) for (label, _), a in zip(cells, ades)},
-                "worst": float(worst.mean()), "diff_vs_unsmoothed": float(diff.mean()),
+                "worst": float(worst.mean()),
+                "diff_vs_unsmoothed": float(diff.mean()),
                 "se": float(diff.std() / math.sqrt(diff.numel())) if diff.numel() > 1 else float("nan"),
-                "worst_share": {label: float((which == i).float().mean()) for i, (label, _) in enumerate(cells)},
+                "worst_share": {
+                    label: float((which == i).float().mean()) for i, (label, _) in enumerate(cells)
+                },
             }
             rows.append(row)
             means = "  ".join(f"{label} {v:.3f}" for label, v in row["mean_ade"].items())
-            print(f"{model:<10} {setting.tag:<22} {means}  worst {row['worst']:.3f}  "
-                  f"vs unsmoothed {row['diff_vs_unsmoothed']:+.3f} +- {row['se']:.3f}", flush=True)
+            print(
+                f"{model:<10} {setting.tag:<22} {means}  worst {row['worst']:.3f}  "
+                f"vs unsmoothed {row['diff_vs_unsmoothed']:+.3f} +- {row['se']:.3f}",
+                flush=True,
+            )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
     return 0

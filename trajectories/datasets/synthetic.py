@@ -339,8 +339,16 @@ def gap_acceptance_statistics(scenes: Scenes, lane_y: float = -1.75) -> dict[str
 LANE_WIDTH = 3.5  # metres
 
 
-def _highway_paths(rng: np.random.Generator, n: int, times: np.ndarray, speed: float, speed_std: float,
-                   accel: float, lane_change: float, lanes: int) -> np.ndarray:
+def _highway_paths(
+    rng: np.random.Generator,
+    n: int,
+    times: np.ndarray,
+    speed: float,
+    speed_std: float,
+    accel: float,
+    lane_change: float,
+    lanes: int,
+) -> np.ndarray:
     """n vehicle paths [n, len(times), 2] (float64, metres) along +x: speed ~ N(speed, speed_std)
     (at least speed / 2), constant acceleration ~ U(-accel, accel), a lane among ``lanes``, and
     with probability ``lane_change`` a smooth (half-cosine) lane change of 4-6 s to a neighbouring lane."""
@@ -354,7 +362,9 @@ def _highway_paths(rng: np.random.Generator, n: int, times: np.ndarray, speed: f
     duration = rng.uniform(4.0, 6.0, n)
     start = rng.uniform(times[0] - 3.0, times[-1] - 1.0, n)
     phase = np.clip((t - start[:, None]) / duration[:, None], 0.0, 1.0)
-    y = LANE_WIDTH * (lane[:, None] + np.where(changes, direction, 0)[:, None] * 0.5 * (1 - np.cos(np.pi * phase)))
+    y = LANE_WIDTH * (
+        lane[:, None] + np.where(changes, direction, 0)[:, None] * 0.5 * (1 - np.cos(np.pi * phase))
+    )
     return np.stack([x, y], axis=-1)
 
 
@@ -388,7 +398,9 @@ def highway(
     """
     for name, value in (("n", n), ("H", H), ("T", T)):
         if isinstance(value, bool) or not isinstance(value, int) or value < (3 if name == "H" else 1):
-            raise ValueError(f"highway: expected {name} an integer >= {3 if name == 'H' else 1}, got {value!r}")
+            raise ValueError(
+                f"highway: expected {name} an integer >= {3 if name == 'H' else 1}, got {value!r}"
+            )
     for name, number in (("speed", speed), ("dt", dt)):
         if not (isinstance(number, (int, float)) and math.isfinite(number) and number > 0):
             raise ValueError(f"highway: expected {name} > 0, got {number!r}")
@@ -408,9 +420,15 @@ def highway(
     mean_speed = np.linalg.norm(np.diff(tar, axis=1), axis=-1).mean(axis=1) / dt
     t = torch.from_numpy(paths).to(dtype)
     return Scenes(
-        past=t[:, :, :H], future=t[:, :, H:], dt=float(dt), target=0, ego=1,
-        scene_id=torch.arange(n), group_id=torch.from_numpy(rng.integers(0, 16, n)),
-        agent_names=("tar", "ego"), info={"speed": torch.from_numpy(mean_speed)},
+        past=t[:, :, :H],
+        future=t[:, :, H:],
+        dt=float(dt),
+        target=0,
+        ego=1,
+        scene_id=torch.arange(n),
+        group_id=torch.from_numpy(rng.integers(0, 16, n)),
+        agent_names=("tar", "ego"),
+        info={"speed": torch.from_numpy(mean_speed)},
         meta={"source": "synthetic_highway", "seed": seed, "speed": float(speed)},
     )
 
@@ -439,22 +457,33 @@ def highway_tracks(
     if isinstance(n_tracks, bool) or not isinstance(n_tracks, int) or n_tracks < 1:
         raise ValueError(f"highway_tracks: expected n_tracks an integer >= 1, got {n_tracks!r}")
     if not (isinstance(duration, (int, float)) and duration > 2 * dt > 0):
-        raise ValueError(f"highway_tracks: expected duration > 2 dt > 0 seconds, got duration={duration!r}, dt={dt!r}")
+        raise ValueError(
+            f"highway_tracks: expected duration > 2 dt > 0 seconds, got duration={duration!r}, dt={dt!r}"
+        )
     rng = np.random.default_rng(seed)
     times = np.arange(int(round(duration / dt)) + 1) * dt
-    paths = _highway_paths(rng, n_tracks, times, speed, float(options.get("speed_std", 1.0)),
-                           float(options.get("accel", 1.0)), float(options.get("lane_change", 0.3)),
-                           int(options.get("lanes", 3)))
+    paths = _highway_paths(
+        rng,
+        n_tracks,
+        times,
+        speed,
+        float(options.get("speed_std", 1.0)),
+        float(options.get("accel", 1.0)),
+        float(options.get("lane_change", 0.3)),
+        int(options.get("lanes", 3)),
+    )
     paths[..., 0] += rng.uniform(0.0, 150.0, n_tracks)[:, None]
     if jitter > 0:
         paths = paths + jitter * rng.standard_normal(paths.shape)
     paths = paths + np.asarray(origin, dtype=np.float64)
     L = len(times)
-    return pd.DataFrame({
-        "scene": np.repeat(np.arange(n_tracks) % recordings, L),
-        "track": np.repeat(np.arange(n_tracks), L),
-        "time": np.tile(times, n_tracks),
-        "x": paths[..., 0].reshape(-1),
-        "y": paths[..., 1].reshape(-1),
-        "type": "car",
-    })
+    return pd.DataFrame(
+        {
+            "scene": np.repeat(np.arange(n_tracks) % recordings, L),
+            "track": np.repeat(np.arange(n_tracks), L),
+            "time": np.tile(times, n_tracks),
+            "x": paths[..., 0].reshape(-1),
+            "y": paths[..., 1].reshape(-1),
+            "type": "car",
+        }
+    )

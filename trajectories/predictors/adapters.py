@@ -58,7 +58,9 @@ def _check_horizon_value(horizon: Any, who: str) -> int | None:
     if horizon is None:
         return None
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"{who}: expected horizon to be an integer >= 1 (future steps) or None, got {horizon!r}")
+        raise ValueError(
+            f"{who}: expected horizon to be an integer >= 1 (future steps) or None, got {horizon!r}"
+        )
     return int(horizon)
 
 
@@ -111,7 +113,9 @@ class CallablePredictor(Predictor):
         if isinstance(fn, Predictor):
             raise ValueError(f"from_callable: {type(fn).__name__} is already a Predictor; use it as it is")
         if not callable(fn):
-            raise ValueError(f"from_callable: expected a function or a torch.nn.Module, got {type(fn).__name__}")
+            raise ValueError(
+                f"from_callable: expected a function or a torch.nn.Module, got {type(fn).__name__}"
+            )
         self.horizon = _check_horizon_value(horizon, "from_callable")
         names = _parameter_names(fn)
         self.inputs = {
@@ -207,7 +211,9 @@ def from_callable(
     Raises ValueError for an ``fn`` that is not callable or already a Predictor, a bad horizon,
     and (at call time) outputs of another shape than ``[B, T, 2]`` / ``[B, K, T, 2]``.
     """
-    return CallablePredictor(fn, horizon, neighbours=neighbours, dt=dt, sampling=sampling, loss=loss, name=name)
+    return CallablePredictor(
+        fn, horizon, neighbours=neighbours, dt=dt, sampling=sampling, loss=loss, name=name
+    )
 
 
 def as_predictor(obj: Any, horizon: int | None = None, name: str | None = None) -> Predictor:

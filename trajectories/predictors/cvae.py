@@ -104,7 +104,9 @@ class CVAE(Predictor):
     ) -> None:
         super().__init__()
         if horizon < 1 or latents < 1 or hidden < 1:
-            raise ValueError(f"CVAE: expected horizon, latents, hidden >= 1, got {horizon}, {latents}, {hidden}")
+            raise ValueError(
+                f"CVAE: expected horizon, latents, hidden >= 1, got {horizon}, {latents}, {hidden}"
+            )
         if not (a_max > 0 and kappa_max > 0):
             raise ValueError(f"CVAE: expected a_max, kappa_max > 0, got {a_max}, {kappa_max}")
         self.horizon = int(horizon)
@@ -122,7 +124,9 @@ class CVAE(Predictor):
         self.history = nn.GRU(feat.TARGET_FEATURES, hidden, batch_first=True)
         self.neighbours = NeighbourEncoder(feat.AGENT_FEATURES, neighbour_hidden, hidden)
         ctx_in = hidden + neighbour_hidden + feat.CONTEXT_FEATURES + 1
-        self.context = nn.Sequential(nn.Linear(ctx_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.context = nn.Sequential(
+            nn.Linear(ctx_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()
+        )
         self.prior = nn.Linear(hidden, latents)
         self.future = nn.GRU(5, hidden, batch_first=True)
         self.posterior = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, latents))
@@ -164,7 +168,12 @@ class CVAE(Predictor):
         nb_feats, _, nb_valid = feat.agent_features(scenes, frame, feat.other_agents(scenes))
         nb = self.neighbours(nb_feats.to(dtype), nb_valid, h)
         ctx = torch.cat(
-            [h, nb, feat.context_features(scenes, frame).to(dtype), feat.scaled(v0, feat.VEL_SCALE).to(dtype)[:, None]],
+            [
+                h,
+                nb,
+                feat.context_features(scenes, frame).to(dtype),
+                feat.scaled(v0, feat.VEL_SCALE).to(dtype)[:, None],
+            ],
             dim=-1,
         )
         return {"frame": frame, "theta0": theta0, "v0": v0, "c": self.context(ctx)}
@@ -225,7 +234,9 @@ class CVAE(Predictor):
         T = y.shape[1]
         B = c.shape[0]
         log_p = torch.log_softmax(self.prior(c), dim=-1)
-        log_q = torch.log_softmax(self.posterior(torch.cat([c, self._future_encoding(y, mask, scenes.dt)], -1)), -1)
+        log_q = torch.log_softmax(
+            self.posterior(torch.cat([c, self._future_encoding(y, mask, scenes.dt)], -1)), -1
+        )
         z = torch.arange(self.latents, device=c.device).expand(B, -1)
         pred = self.decode(c, z, enc["theta0"], enc["v0"], scenes.dt)[:, :, :T]  # [B, Z, T, 2]
         std = torch.exp(self.log_std[:T]).clamp(min=self.min_std)  # [T]

@@ -191,7 +191,9 @@ def other_agents(scenes: Scenes) -> Tensor:
     return idx[keep].view(B, A - 1)
 
 
-def agent_features(scenes: Scenes, frame: TargetFrame, agents: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+def agent_features(
+    scenes: Scenes, frame: TargetFrame, agents: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """Per-step features of a set of agents in the target frame, NaN-safe.
 
     agents : [B, N] agent indices (default: all A agents, target included).
@@ -223,7 +225,14 @@ def agent_features(scenes: Scenes, frame: TargetFrame, agents: Tensor | None = N
     is_target = (agents == scenes.target_index[:, None]).to(pos.dtype)[:, :, None, None].expand_as(speed)
     mask = observed.to(pos.dtype)[..., None]
     feats = torch.cat(
-        [scaled(pos, POS_SCALE), scaled(v, VEL_SCALE), scaled(rel, POS_SCALE), scaled(speed, VEL_SCALE), is_target, mask],
+        [
+            scaled(pos, POS_SCALE),
+            scaled(v, VEL_SCALE),
+            scaled(rel, POS_SCALE),
+            scaled(speed, VEL_SCALE),
+            is_target,
+            mask,
+        ],
         dim=-1,
     )
     return feats * mask, observed, observed[..., -1]
@@ -256,7 +265,6 @@ def unicycle_rollout(theta0: Tensor, v0: Tensor, controls: Tensor, dt: float) ->
     initial = torch.stack([zero, zero, theta1, v1], dim=-1)
     path = Unicycle().forward(initial, controls[..., 1:, :], dt)  # [..., T + 1, 2]
     return path[..., 1:, :]
-
 
 
 def future_local(scenes: Scenes, frame: TargetFrame, horizon: int) -> tuple[Tensor, Tensor]:

@@ -122,7 +122,9 @@ class MultiModal(Predictor):
         valid = valid | is_target
         out = self.transformer(tokens, src_key_padding_mask=~valid)
         target_out = out[torch.arange(B, device=x.device), scenes.target]
-        trunk = self.trunk(torch.cat([target_out, ht[-1], feat.context_features(scenes, frame).to(dtype)], dim=-1))
+        trunk = self.trunk(
+            torch.cat([target_out, ht[-1], feat.context_features(scenes, frame).to(dtype)], dim=-1)
+        )
         offsets = self.offsets(trunk).view(B, self.modes, self.horizon, 2)
         p = scenes.target_past
         v_last = frame.to_local((p[:, -1] - p[:, -2]) / scenes.dt).to(dtype)  # [B, 2]
