@@ -30,35 +30,9 @@ import math
 import sys
 from pathlib import Path
 
+from trajcert.cli.argtypes import integer, number
+
 HELP = "attack each scene (control-action, PGD, statistic PGD) and write the perturbations as JSON lines"
-
-
-def _count(name: str, low: int):
-    def parse(value: str) -> int:
-        try:
-            v = int(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= {low}, got {value!r}") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= {low}, got {value!r}")
-        return v
-
-    return parse
-
-
-def _number(name: str, *, strict: bool = True, below_one: bool = False):
-    def parse(value: str) -> float:
-        try:
-            v = float(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a number, got {value!r}") from None
-        ok = math.isfinite(v) and (v > 0 if strict else v >= 0) and (v < 1 or not below_one)
-        if not ok:
-            what = "in (0, 1)" if below_one else "> 0" if strict else ">= 0"
-            raise argparse.ArgumentTypeError(f"{name}: expected a finite number {what}, got {value!r}")
-        return v
-
-    return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,32 +51,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--d-max",
-        type=_number("--d-max"),
+        type=number("--d-max"),
         default=None,
         help="control-action: the bound of every step's displacement, metres",
     )
     g.add_argument(
         "--radius",
-        type=_number("--radius"),
+        type=number("--radius"),
         default=None,
         help="pgd, statistic-pgd: whitened radius rho of the smoothing noise (metres / sigma for "
         "position noise)",
     )
     g.add_argument(
         "--iterations",
-        type=_count("--iterations", 1),
+        type=integer(1, "--iterations"),
         default=None,
         help="optimisation steps (default: 100 for control-action, 40 for the PGDs)",
     )
     g.add_argument(
         "--k",
-        type=_count("--k", 1),
+        type=integer(1, "--k"),
         default=20,
         help="prediction samples per attack step (default %(default)s)",
     )
     g.add_argument(
         "--eot-draws",
-        type=_count("--eot-draws", 1),
+        type=integer(1, "--eot-draws"),
         default=None,
         help="smoothing draws per step of an adaptive attack (default: 8; statistic-pgd 64)",
     )
@@ -115,14 +89,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--a-max",
-        type=_number("--a-max"),
+        type=number("--a-max"),
         default=None,
         help="control-action: acceleration limit m/s^2 (default: from the training split, "
         "attacks.a_max_from_data; recorded in the fingerprint)",
     )
     g.add_argument(
         "--eval-k",
-        type=_count("--eval-k", 1),
+        type=integer(1, "--eval-k"),
         default=20,
         help="samples of the ADE before and after (default %(default)s)",
     )
@@ -139,32 +113,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="none",
         help="pos: PositionNoise(sigma); ctrl: ControlNoise(sigma, order=2) (default %(default)s)",
     )
-    g.add_argument("--sigma", type=_number("--sigma"), default=None, help="noise sigma in metres")
+    g.add_argument("--sigma", type=number("--sigma"), default=None, help="noise sigma in metres")
     g.add_argument(
-        "--n", type=_count("--n", 1), default=20, help="smoothing draws per prediction (default %(default)s)"
+        "--n", type=integer(1, "--n"), default=20, help="smoothing draws per prediction (default %(default)s)"
     )
     add_denoiser_argument(g, help_extra="needs --smoothing")
     g.add_argument(
         "--cert-n",
-        type=_count("--cert-n", 1),
+        type=integer(1, "--cert-n"),
         default=1000,
         help="statistic-pgd: draws of the percentile certificate attacked (default %(default)s)",
     )
     g.add_argument(
         "--alpha",
-        type=_number("--alpha", below_one=True),
+        type=number("--alpha", below_one=True),
         default=0.05,
         help="statistic-pgd: the certificate's failure probability (default %(default)s)",
     )
     g.add_argument(
         "--p",
-        type=_number("--p", below_one=True),
+        type=number("--p", below_one=True),
         default=0.5,
         help="statistic-pgd: the certified percentile (default %(default)s)",
     )
     g.add_argument(
         "--select-draws",
-        type=_count("--select-draws", 1),
+        type=integer(1, "--select-draws"),
         default=256,
         help="statistic-pgd: draws of the re-estimate selecting the kept iterate (default %(default)s)",
     )
@@ -188,7 +162,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "a missing file starts fresh)",
     )
     g.add_argument("--force", action="store_true", help="replace an existing --out (never done without it)")
-    g.add_argument("--threads", type=_count("--threads", 1), default=None, help="torch CPU threads")
+    g.add_argument("--threads", type=integer(1, "--threads"), default=None, help="torch CPU threads")
     g.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
 
 

@@ -33,22 +33,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from trajcert.cli.argtypes import integer, number, probability
+
 HELP = "compute per-scene certificates and write them as JSON lines"
-
-
-def _probability(name: str):
-    def parse(value: str) -> float:
-        try:
-            v = float(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{name}: expected a probability in (0, 1), got {value!r}"
-            ) from None
-        if not 0.0 < v < 1.0:
-            raise argparse.ArgumentTypeError(f"{name}: expected a probability in (0, 1), got {value!r}")
-        return v
-
-    return parse
 
 
 def _trim(value: str) -> float:
@@ -61,34 +48,6 @@ def _trim(value: str) -> float:
             f"--trim: expected the share trimmed from each tail in [0, 0.5), got {value!r}"
         )
     return v
-
-
-def _positive_int(name: str):
-    def parse(value: str) -> int:
-        try:
-            v = int(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {value!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {value!r}")
-        return v
-
-    return parse
-
-
-def _nonnegative(name: str, strict: bool = False):
-    def parse(value: str) -> float:
-        try:
-            v = float(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a number, got {value!r}") from None
-        if not math.isfinite(v) or v < 0 or (strict and v == 0):
-            raise argparse.ArgumentTypeError(
-                f"{name}: expected a finite number {'>' if strict else '>='} 0, got {value!r}"
-            )
-        return v
-
-    return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -114,32 +73,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_denoiser_argument(g)
     g.add_argument(
         "--sigma",
-        type=_nonnegative("--sigma", strict=True),
+        type=number("--sigma", strict=True),
         default=0.25,
         help="noise sigma in metres (position-matched) (default %(default)s)",
     )
     g.add_argument(
         "--n",
-        type=_positive_int("--n"),
+        type=integer(1, "--n"),
         default=1000,
         help="noise draws per scene (alpha-trim: the estimation draws n_tr) (default %(default)s)",
     )
     g.add_argument(
         "--alpha",
-        type=_probability("--alpha"),
+        type=probability("--alpha"),
         default=0.05,
         help="failure probability of the certificate (alpha-trim: beta) (default %(default)s)",
     )
     g.add_argument(
         "--radii",
-        type=_nonnegative("--radii"),
+        type=number("--radii", strict=False),
         nargs="+",
         default=[0.0, 0.25, 0.5, 0.75, 1.0],
         help="whitened radii rho (metres / sigma for position noise) (default %(default)s)",
     )
     g.add_argument(
         "--k",
-        type=_positive_int("--k"),
+        type=integer(1, "--k"),
         default=None,
         help="base samples per draw averaged into one summary (default: 20 for percentile and "
         "bounded-mean, 1 for alpha-trim)",
@@ -152,7 +111,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--p",
-        type=_probability("--p"),
+        type=probability("--p"),
         default=0.5,
         help="percentile: the percentile certified (default %(default)s)",
     )
@@ -164,7 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--v-max",
-        type=_nonnegative("--v-max", strict=True),
+        type=number("--v-max", strict=True),
         default=20.0,
         help="bounded-mean: speed (m/s) of the output range fixed before sampling (default %(default)s)",
     )
@@ -176,26 +135,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--P",
-        type=_probability("--P"),
+        type=probability("--P"),
         default=0.9,
         help="alpha-trim: probability that the deployment smoother stays in the accepted box "
         "(default %(default)s)",
     )
     g.add_argument(
         "--eps-y",
-        type=_nonnegative("--eps-y", strict=True),
+        type=number("--eps-y", strict=True),
         default=1.0,
         help="alpha-trim: half-width (m) of the accepted box (default %(default)s)",
     )
     g.add_argument(
         "--n0",
-        type=_positive_int("--n0"),
+        type=integer(1, "--n0"),
         default=None,
         help="alpha-trim: selection draws fixing the box centre (default max(10, n // 10))",
     )
     g.add_argument(
         "--n-deploy",
-        type=_positive_int("--n-deploy"),
+        type=integer(1, "--n-deploy"),
         default=100,
         help="alpha-trim: draws of the deployment smoother (default %(default)s)",
     )
@@ -221,13 +180,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--force", action="store_true", help="replace an existing --out (never done without it)")
     g.add_argument(
         "--chunk-size",
-        type=_positive_int("--chunk-size"),
+        type=integer(1, "--chunk-size"),
         default=None,
         help="noisy scenes per base-model call (default: the smoother's per-device default)",
     )
     g.add_argument(
         "--threads",
-        type=_positive_int("--threads"),
+        type=integer(1, "--threads"),
         default=None,
         help="torch CPU threads (with --backend ray: CPUs and threads of each task)",
     )

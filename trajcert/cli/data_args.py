@@ -11,10 +11,10 @@ group (no group on both sides), seeded.
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 from typing import Any
 
+from trajcert.cli.argtypes import integer, number
 from trajectories import Scenes
 from trajectories.datasets import FORMATS, TRACK_COLUMNS, default_data, load_path, split_by_group
 from trajectories.datasets.tracks import GROUP_BY
@@ -66,34 +66,6 @@ def parse_types(text: str) -> list[str]:
     return types
 
 
-def _count(name: str, low: int):
-    def parse(value: str) -> int:
-        try:
-            v = int(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= {low}, got {value!r}") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= {low}, got {value!r}")
-        return v
-
-    return parse
-
-
-def _number(name: str, strict: bool):
-    def parse(value: str) -> float:
-        try:
-            v = float(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a number, got {value!r}") from None
-        if not math.isfinite(v) or v < 0 or (strict and v == 0):
-            raise argparse.ArgumentTypeError(
-                f"{name}: expected a finite number {'>' if strict else '>='} 0, got {value!r}"
-            )
-        return v
-
-    return parse
-
-
 def add_loading_arguments(parser: argparse.ArgumentParser) -> None:
     """The loading options (everything but the path); each defaults to the format's own default."""
     g = parser.add_argument_group("data loading (defaults: the format's; see trajcert data inspect)")
@@ -105,18 +77,18 @@ def add_loading_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--dt",
-        type=_number("--dt", True),
+        type=number("--dt", strict=True),
         default=None,
         help="time step in seconds; tracks are resampled to it (default: the format's, e.g. 0.1)",
     )
-    g.add_argument("--past", type=_count("--past", 2), default=None, help="observed steps H")
-    g.add_argument("--future", type=_count("--future", 1), default=None, help="predicted steps T")
+    g.add_argument("--past", type=integer(2, "--past"), default=None, help="observed steps H")
+    g.add_argument("--future", type=integer(1, "--future"), default=None, help="predicted steps T")
     g.add_argument(
-        "--stride", type=_count("--stride", 1), default=None, help="keep every n-th window (default 1)"
+        "--stride", type=integer(1, "--stride"), default=None, help="keep every n-th window (default 1)"
     )
     g.add_argument(
         "--agents",
-        type=_count("--agents", 1),
+        type=integer(1, "--agents"),
         default=None,
         help="agents per scene: the target and its nearest neighbours (default 2)",
     )
@@ -129,7 +101,7 @@ def add_loading_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--min-speed",
-        type=_number("--min-speed", False),
+        type=number("--min-speed", strict=False),
         default=None,
         help="only targets at least this fast (m/s) at the last observed step",
     )
@@ -148,7 +120,7 @@ def add_loading_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--frame-rate",
-        type=_number("--frame-rate", True),
+        type=number("--frame-rate", strict=True),
         default=None,
         help="generic tables: the time column counts frames at this rate (default: seconds)",
     )

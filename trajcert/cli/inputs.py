@@ -21,24 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from trajcert.cli.argtypes import integer
 from trajcert.cli.data_args import _is_builtin, add_data_arguments, loading_options, scenes_from_args
 from trajcert.cli.model_args import add_model_argument, load_model, parse_factory
 from trajcert.studies.inputs import model_identity
 
 __all__ = ["Inputs", "add_input_arguments", "load_inputs", "model_identity"]
-
-
-def _positive_int(name: str) -> Any:
-    def parse(value: str) -> int:
-        try:
-            v = int(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {value!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {value!r}")
-        return v
-
-    return parse
 
 
 def add_input_arguments(parser: argparse.ArgumentParser, *, what: str = "use") -> None:
@@ -60,7 +48,7 @@ def add_input_arguments(parser: argparse.ArgumentParser, *, what: str = "use") -
     )
     g.add_argument(
         "--max-scenes",
-        type=_positive_int("--max-scenes"),
+        type=integer(1, "--max-scenes"),
         default=None,
         help=f"{what} only the first N scenes of the split",
     )

@@ -46,6 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from trajcert.cli.argtypes import integer, number
 from trajcert.cli.data_args import _is_builtin, add_data_arguments, loading_options, scenes_from_args
 from trajcert.cli.model_args import load_factory, parse_factory
 
@@ -75,37 +76,6 @@ def _json_object(value: str) -> dict:
     return out
 
 
-def _integer(minimum: int) -> Any:
-    def parse(value: str) -> int:
-        try:
-            out = int(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value!r}") from None
-        if out < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
-        return out
-
-    parse.__name__ = f"integer >= {minimum}"
-    return parse
-
-
-def _number(positive: bool, below_one: bool = False) -> Any:
-    what = "a finite number " + ("in [0, 1)" if below_one else "> 0" if positive else ">= 0")
-
-    def parse(value: str) -> float:
-        try:
-            out = float(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {value!r}") from None
-        ok = math.isfinite(out) and (out > 0 if positive else out >= 0) and (out < 1 or not below_one)
-        if not ok:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
-        return out
-
-    parse.__name__ = what
-    return parse
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--model",
@@ -122,14 +92,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--epochs",
-        type=_integer(0),
+        type=integer(0),
         default=None,
         help=f"maximum training epochs (default per model: {DEFAULT_EPOCHS}; "
         f"MODULE:FACTORY: {DEFAULT_USER_EPOCHS})",
     )
-    parser.add_argument("--batch-size", type=_integer(1), default=64)
-    parser.add_argument("--lr", type=_number(positive=True), default=1e-3, help="learning rate (finite, > 0)")
-    parser.add_argument("--weight-decay", type=_number(positive=False), default=0.0)
+    parser.add_argument("--batch-size", type=integer(1), default=64)
+    parser.add_argument("--lr", type=number(strict=True), default=1e-3, help="learning rate (finite, > 0)")
+    parser.add_argument("--weight-decay", type=number(strict=False), default=0.0)
     parser.add_argument(
         "--lr-schedule",
         choices=("constant", "cosine"),
@@ -148,7 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--val-fraction",
-        type=_number(positive=False, below_one=True),
+        type=number(strict=False, below_one=True),
         default=0.15,
         help="share of the training scenes held out by group as a validation split that selects "
         "the best epoch (default 0.15; 0: no validation, keep the last epoch)",
@@ -161,7 +131,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--patience",
-        type=_integer(0),
+        type=integer(0),
         default=0,
         help="stop after this many epochs without a better validation metric (default 0: run "
         "every epoch and keep the best; early stopping also cuts the cosine schedule short: "
@@ -175,7 +145,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--horizon",
-        type=_integer(1),
+        type=integer(1),
         default=None,
         help="future steps the model predicts (default: the training data's; must match it)",
     )
@@ -187,7 +157,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--sigma",
-        type=_number(positive=True),
+        type=number(strict=True),
         default=None,
         help="smoothing noise level in metres (required with --smoothing)",
     )
@@ -213,7 +183,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --train-denoiser: the frozen base model's checkpoint",
     )
     parser.add_argument(
-        "--k", type=_integer(1), default=6, help="samples per scene for evaluation (default 6)"
+        "--k", type=integer(1), default=6, help="samples per scene for evaluation (default 6)"
     )
     parser.add_argument(
         "--model-config",
@@ -222,11 +192,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="JSON object of model constructor (or factory) arguments, e.g. '{\"hidden\": 32}'",
     )
     parser.add_argument(
-        "--threads", type=_integer(1), default=None, help="torch CPU threads (default: torch's)"
+        "--threads", type=integer(1), default=None, help="torch CPU threads (default: torch's)"
     )
     parser.add_argument(
         "--max-train",
-        type=_integer(1),
+        type=integer(1),
         default=None,
         help="use at most this many training scenes (a seeded random subset; for quick runs)",
     )
