@@ -30,7 +30,7 @@ import math
 import sys
 from pathlib import Path
 
-from trajcert.cli.argtypes import integer, number
+from trajcert.cli.argtypes import add_jsonl_run_arguments, integer, number
 
 HELP = "attack each scene (control-action, PGD, statistic PGD) and write the perturbations as JSON lines"
 
@@ -143,25 +143,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="statistic-pgd: draws of the re-estimate selecting the kept iterate (default %(default)s)",
     )
     g = parser.add_argument_group("run")
-    g.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        help="seed of every draw; the same seed gives a byte-identical file (default %(default)s)",
-    )
-    g.add_argument(
-        "--out",
-        required=True,
-        help="output JSON-lines file (header with the run's fingerprint, one line per scene); "
+    add_jsonl_run_arguments(
+        g,
+        out_default=None,
+        out_help="output JSON-lines file (header with the run's fingerprint, one line per scene); "
         "'-' streams to standard output",
     )
-    g.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue --out: skip the scenes already there (refused when written with other settings; "
-        "a missing file starts fresh)",
-    )
-    g.add_argument("--force", action="store_true", help="replace an existing --out (never done without it)")
     g.add_argument("--threads", type=integer(1, "--threads"), default=None, help="torch CPU threads")
     g.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
 

@@ -33,7 +33,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from trajcert.cli.argtypes import integer, number, probability
+from trajcert.cli.argtypes import add_jsonl_run_arguments, integer, number, probability
 
 HELP = "compute per-scene certificates and write them as JSON lines"
 
@@ -159,25 +159,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="alpha-trim: draws of the deployment smoother (default %(default)s)",
     )
     g = parser.add_argument_group("run")
-    g.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        help="seed of every draw; the same seed gives a byte-identical file (default %(default)s)",
-    )
-    g.add_argument(
-        "--out",
-        default="certificates.jsonl",
-        help="output JSON-lines file: a header line with the run's settings, then one line per scene; "
+    add_jsonl_run_arguments(
+        g,
+        out_default="certificates.jsonl",
+        out_help="output JSON-lines file: a header line with the run's settings, then one line per scene; "
         "'-' or /dev/stdout streams to standard output (default %(default)s)",
     )
-    g.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue --out: skip the scenes already there (refused when it was written with other "
-        "settings, model or data; a missing file starts fresh)",
-    )
-    g.add_argument("--force", action="store_true", help="replace an existing --out (never done without it)")
     g.add_argument(
         "--chunk-size",
         type=integer(1, "--chunk-size"),
