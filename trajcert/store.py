@@ -784,3 +784,17 @@ class RunDir:
             self.close()
         else:
             self.abort()
+
+
+def resumed_scene_ids(run: JsonlRun, ids: Sequence[int], out: str | os.PathLike) -> set[int]:
+    """The scene ids a resumed per-scene run already holds; :class:`RunMismatchError` when a line
+    holds a scene that is not among ``ids`` (another data set, split or subset)."""
+    wanted = {int(i) for i in ids}
+    for number, rec in enumerate(run.records, start=2):
+        if int(rec["scene_id"]) not in wanted:
+            raise RunMismatchError(
+                f"--resume: line {number} of {os.fspath(out)} holds scene_id {rec['scene_id']}, which is not "
+                f"among this run's {len(wanted)} scenes (different data, split or --max-scenes?)",
+                ["scene_id"],
+            )
+    return {int(r["scene_id"]) for r in run.records}

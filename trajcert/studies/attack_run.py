@@ -44,7 +44,7 @@ import torch
 from tqdm.auto import tqdm
 
 from trajcert.seeds import derive_seed
-from trajcert.store import JsonlRun, RunMismatchError, encode, fingerprint, is_stream, scenes_hash
+from trajcert.store import JsonlRun, encode, fingerprint, is_stream, resumed_scene_ids, scenes_hash
 from trajcert.studies.certify_run import _noise_identity, denoiser_identity
 from trajectories.scene import Scenes
 
@@ -345,15 +345,7 @@ def attack_to_jsonl(
     if not is_stream(out):
         Path(out).parent.mkdir(parents=True, exist_ok=True)
     with JsonlRun(out, fp, kind="attack", resume=resume, force=force) as run:
-        wanted = set(ids)
-        for number, rec in enumerate(run.records, start=2):
-            if int(rec["scene_id"]) not in wanted:
-                raise RunMismatchError(
-                    f"--resume: line {number} of {out} holds scene_id {rec['scene_id']}, which is not among "
-                    f"this run's {len(ids)} scenes (different data, split or --max-scenes?)",
-                    ["scene_id"],
-                )
-        done = {int(r["scene_id"]) for r in run.records}
+        done = resumed_scene_ids(run, ids, out)
         todo = [b for b, sid in enumerate(ids) if sid not in done]
         bar = tqdm(
             total=len(ids),

@@ -21,12 +21,12 @@ from trajcert.backends.runs import certify_into
 from trajcert.backends.tasks import CertifyShared
 from trajcert.store import (
     JsonlRun,
-    RunMismatchError,
     array_hash,
     encode,
     fingerprint,
     is_stream,
     read_run,
+    resumed_scene_ids,
     scenes_hash,
 )
 from trajectories.predictors.base import Predictor
@@ -293,15 +293,7 @@ def certify_to_jsonl(
     if not is_stream(out):
         Path(out).parent.mkdir(parents=True, exist_ok=True)
     with JsonlRun(out, fp, kind="certify", resume=resume, force=force) as run:
-        wanted = set(ids)
-        for number, rec in enumerate(run.records, start=2):
-            if int(rec["scene_id"]) not in wanted:
-                raise RunMismatchError(
-                    f"--resume: line {number} of {out} holds scene_id {rec['scene_id']}, which is not among "
-                    f"this run's {len(ids)} scenes (different data, split or --max-scenes?)",
-                    ["scene_id"],
-                )
-        done = {int(r["scene_id"]) for r in run.records}
+        done = resumed_scene_ids(run, ids, out)
         todo = [(b, sid) for b, sid in enumerate(ids) if sid not in done]
         shared = CertifyShared(method, predictor, scenes, noise, tuple(radii), n, alpha, seed, options)
         failures: list[TaskFailure] = []
