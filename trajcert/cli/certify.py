@@ -124,8 +124,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--v-max",
         type=number("--v-max", strict=True),
-        default=20.0,
-        help="bounded-mean: speed (m/s) of the output range fixed before sampling (default %(default)s)",
+        default=None,
+        help="bounded-mean: speed (m/s) of the output range fixed before sampling (default: derived "
+        "from the training split, certify.calibration.data_defaults: the fastest target speed or the "
+        "speed the noisy predictions need, whichever is larger; printed and recorded in the header)",
     )
     g.add_argument(
         "--trim",
@@ -143,8 +145,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--eps-y",
         type=number("--eps-y", strict=True),
-        default=1.0,
-        help="alpha-trim: half-width (m) of the accepted box (default %(default)s)",
+        default=None,
+        help="alpha-trim: half-width (m) of the accepted box (default: calibrated per future step on the "
+        "training split, certify.calibration.data_defaults; printed and recorded in the header)",
     )
     g.add_argument(
         "--n0",
@@ -196,6 +199,48 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
     return opts
 
 
+def _derived_defaults(
+    args: argparse.Namespace, options: dict[str, Any], train: Any, model: Any, noise: Any, denoiser: Any
+) -> None:
+    """Fill the bounded mean's v_max and alpha-trimming's eps_y from the training split where they
+    were not given (``certify.calibration.data_defaults``; DESIGN 10.1) and say so on stderr; the
+    values go into the options and so into the run's fingerprint (the output's header)."""
+    need_v = args.method == "bounded-mean" and options.get("v_max") is None
+    need_eps = args.method == "alpha-trim" and options.get("eps_y") is None
+    if not (need_v or need_eps):
+        return
+    from certify.calibration import data_defaults
+    from trajcert.seeds import derive_seed
+    from trajcert.studies.inputs import DenoisedBase
+
+    # calibrate on the draws the certificate will see: the model behind the denoiser (if any)
+    predictor = model if denoiser is None else DenoisedBase(model, denoiser)
+    if train is None or getattr(train, "B", 0) == 0:
+        raise ValueError(
+            f"trajcert certify: --method {args.method} needs --v-max / --eps-y, or a training "
+            "split to derive them from"
+        )
+    d = data_defaults(train, predictor=predictor, noise=noise, seed=derive_seed(args.seed, "data-defaults"))
+    if need_v:
+        options["v_max"] = float(d.v_max)
+        print(
+            f"trajcert certify: v_max = {d.v_max:.3g} m/s derived from the training split "
+            f"({train.B} scenes; --v-max overrides)",
+            file=sys.stderr,
+        )
+    if need_eps:
+        if d.eps_y is None:
+            raise ValueError(
+                "trajcert certify: could not calibrate eps_y on the training split; give --eps-y"
+            )
+        options["eps_y"] = [float(e) for e in d.eps_y]
+        print(
+            f"trajcert certify: eps_y = {options['eps_y'][0]:.3g} ... {options['eps_y'][-1]:.3g} m per "
+            f"future step calibrated on the training split (--eps-y overrides)",
+            file=sys.stderr,
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     import warnings
 
@@ -223,6 +268,7 @@ def run(args: argparse.Namespace) -> int:
     denoiser = make_denoiser(args.denoiser, noise)
     if denoiser is not None:
         options["denoiser"] = denoiser
+    _derived_defaults(args, options, inputs.train, model, noise, denoiser)
     n_abstain_all = n_abstain_any = count = 0
     needed: list[float] = []
     runs = certify_to_jsonl(
