@@ -31,10 +31,12 @@ def test_bounded_mean_v_max_comes_from_the_training_split_and_is_recorded(
     out2 = tmp_path / "bm2.jsonl"
     assert main(["certify", "--method", "bounded-mean", "--v-max", "7.5", "--out", str(out2), *BASE]) == 0
     assert "derived from the training split" not in capsys.readouterr().err
-    assert '7.5' in json.dumps(_header(out2)) and _header(out) != _header(out2)
+    assert "7.5" in json.dumps(_header(out2)) and _header(out) != _header(out2)
 
 
-def test_alpha_trimming_box_is_calibrated_not_one_metre(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_alpha_trimming_box_is_calibrated_not_one_metre(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "at.jsonl"
     assert main(["certify", "--method", "alpha-trim", "--out", str(out), *BASE]) == 0
     err = capsys.readouterr().err
