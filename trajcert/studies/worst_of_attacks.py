@@ -33,6 +33,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("runs", nargs="+", help="experiment output folders (each with its config.toml)")
     p.add_argument("--d-max", type=float, default=1.0, help="attack budget (m) of the compared cells")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    p.add_argument(
+        "--models",
+        nargs="+",
+        default=None,
+        help="only these base models (default: every model of the first folder's config)",
+    )
     return p.parse_args(argv)
 
 
@@ -51,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         experiments.append((Path(run).name, cfg, Experiment(cfg, run, resume=True, progress=False)))
     first_cfg = experiments[0][1]
     rows = []
-    for model in first_cfg["models"]["names"]:
+    models = args.models or first_cfg["models"]["names"]
+    unknown = [m for m in models if m not in first_cfg["models"]["names"]]
+    if unknown:
+        raise SystemExit(f"--models: {unknown} not among the grid's models {first_cfg['models']['names']}")
+    for model in models:
         cells = [
             (f"{name}:{protocol}", exp)
             for name, cfg, exp in experiments
