@@ -137,31 +137,28 @@ def load_av2(
     if anchor:
         df["_observed"] = df["observed"].to_numpy(bool)
     source = str(files[0]) if len(files) == 1 else str(path)
-    try:
-        scenes = tracks_to_scenes(
-            df,
-            source,
-            columns={
-                "scene": "scenario_id",
-                "track": "track_id",
-                "time": "timestep",
-                "x": "position_x",
-                "y": "position_y",
-                "type": "object_type",
-            },
-            time_scale=AV2_DT,
-            dt=dt,
-            past=past,
-            future=future,
-            stride=stride,
-            agents=agents,
-            target_types=target_types,
-            min_speed=min_speed,
-            group_by=group_by,
-            who="load_av2",
-        )
-    except ValueError as e:
-        raise ValueError(str(e).replace("load_tracks:", "load_av2:", 1)) from None
+    scenes = tracks_to_scenes(
+        df,
+        source,
+        columns={
+            "scene": "scenario_id",
+            "track": "track_id",
+            "time": "timestep",
+            "x": "position_x",
+            "y": "position_y",
+            "type": "object_type",
+        },
+        time_scale=AV2_DT,
+        dt=dt,
+        past=past,
+        future=future,
+        stride=stride,
+        agents=agents,
+        target_types=target_types,
+        min_speed=min_speed,
+        group_by=group_by,
+        who="load_av2",
+    )
     names = scenes.agent_names
     if names is not None and len(names) >= 2 and names[1] == "ego":
         scenes.agent_names = ("focal" if targets == "focal" else "target", "AV", *names[2:])

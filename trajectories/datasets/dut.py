@@ -120,23 +120,20 @@ def load_dut(
     files = dut_files(directory, clips)
     table = pd.concat([_read(f) for f in files], ignore_index=True)
     source = str(files[0]) if len(files) == 1 else str(files[0].parent)
-    try:
-        scenes = tracks_to_scenes(
-            table,
-            source,
-            columns={"scene": "clip", "track": "track", "time": "frame", "x": "x", "y": "y", "type": "type"},
-            time_scale=1.0 / DUT_FRAME_RATE,
-            dt=dt,
-            past=past,
-            future=future,
-            stride=stride,
-            agents=agents,
-            target_types=target_types,
-            min_speed=min_speed,
-            group_by=group_by,
-            who="load_dut",
-        )
-    except ValueError as e:
-        raise ValueError(str(e).replace("load_tracks:", "load_dut:", 1)) from None
+    scenes = tracks_to_scenes(
+        table,
+        source,
+        columns={"scene": "clip", "track": "track", "time": "frame", "x": "x", "y": "y", "type": "type"},
+        time_scale=1.0 / DUT_FRAME_RATE,
+        dt=dt,
+        past=past,
+        future=future,
+        stride=stride,
+        agents=agents,
+        target_types=target_types,
+        min_speed=min_speed,
+        group_by=group_by,
+        who="load_dut",
+    )
     scenes.meta.update({"source": "dut", "files": [str(f) for f in files]})
     return scenes

@@ -255,22 +255,19 @@ def load_eth_files(
         table["_file"] = str(path)
         tables.append(table)
     source = str(paths[0]) if len(paths) == 1 else str(Path(paths[0]).parent)
-    try:
-        s = tracks_to_scenes(
-            pd.concat(tables, ignore_index=True),
-            source,
-            columns={"scene": "scene", "track": "ped_id", "time": "frame"},
-            time_scale=1.0 / ETH_UCY_FPS,
-            dt=dt,
-            past=H,
-            future=T,
-            stride=stride,
-            agents=max_agents,
-            group_by="scene",
-            who="load_eth_ucy",
-        )
-    except ValueError as e:
-        raise ValueError(str(e).replace("load_tracks:", "load_eth_ucy:", 1)) from None
+    s = tracks_to_scenes(
+        pd.concat(tables, ignore_index=True),
+        source,
+        columns={"scene": "scene", "track": "ped_id", "time": "frame"},
+        time_scale=1.0 / ETH_UCY_FPS,
+        dt=dt,
+        past=H,
+        future=T,
+        stride=stride,
+        agents=max_agents,
+        group_by="scene",
+        who="load_eth_ucy",
+    )
     info = s.info
     assert info is not None  # tracks_to_scenes always labels its windows
     frame = torch.round(info["time"] * ETH_UCY_FPS).long()

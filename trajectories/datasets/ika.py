@@ -152,30 +152,27 @@ def load_ika(
             f"load_ika: {d}: recordings {names} have different frame rates {list(rates)}; load them one by one"
         )
     source = str(d / f"{names[0]}_tracks.csv") if len(names) == 1 else str(d)
-    try:
-        scenes = tracks_to_scenes(
-            pd.concat(tables, ignore_index=True),
-            source,
-            columns={
-                "scene": "recording",
-                "track": "track",
-                "time": "frame",
-                "x": "x",
-                "y": "y",
-                "type": "type",
-            },
-            time_scale=1.0 / rates[0],
-            dt=dt,
-            past=past,
-            future=future,
-            stride=stride,
-            agents=agents,
-            target_types=target_types,
-            min_speed=min_speed,
-            group_by=group_by,
-            who="load_ika",
-        )
-    except ValueError as e:
-        raise ValueError(str(e).replace("load_tracks:", "load_ika:", 1)) from None
+    scenes = tracks_to_scenes(
+        pd.concat(tables, ignore_index=True),
+        source,
+        columns={
+            "scene": "recording",
+            "track": "track",
+            "time": "frame",
+            "x": "x",
+            "y": "y",
+            "type": "type",
+        },
+        time_scale=1.0 / rates[0],
+        dt=dt,
+        past=past,
+        future=future,
+        stride=stride,
+        agents=agents,
+        target_types=target_types,
+        min_speed=min_speed,
+        group_by=group_by,
+        who="load_ika",
+    )
     scenes.meta.update({"source": "ika", "directory": str(d), "recordings": names})
     return scenes

@@ -706,7 +706,12 @@ def tracks_to_scenes(
     """:func:`load_tracks` on a DataFrame whose time column counts units of ``time_scale`` seconds
     (the named schemas' entry point; ``source`` names the table in messages)."""
     opts = _options(dt, past, future, stride, agents, target_types, min_speed, group_by, time_scale, who)
-    return _windows_from_table(_prepare(df, columns, source), opts, meta)
+    try:
+        return _windows_from_table(_prepare(df, columns, source), opts, meta)
+    except ValueError as e:  # the table's messages name the loader the user called
+        if who == "load_tracks":
+            raise
+        raise ValueError(str(e).replace("load_tracks:", f"{who}:", 1)) from None
 
 
 def load_tracks(
