@@ -145,24 +145,10 @@ def add_data_arguments(
 
 def loading_options(args: argparse.Namespace) -> dict[str, Any]:
     """The keyword options of :func:`trajectories.datasets.load_path` that were given."""
-    names = (
-        "dt",
-        "past",
-        "future",
-        "stride",
-        "agents",
-        "target_types",
-        "min_speed",
-        "group_by",
-        "columns",
-        "frame_rate",
-        "recording",
-    )
+    from trajcert.studies.inputs import LOADING_KEYS
+
+    names = [k for k in LOADING_KEYS if k != "format"]  # the format is load_path's own argument
     return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
-
-
-def _is_builtin(name: str) -> bool:
-    return name in ("synthetic", "lgap") or name.startswith("eth:")
 
 
 def load_from_args(args: argparse.Namespace, path: str | Path | None = None) -> Scenes:
@@ -193,7 +179,9 @@ def scenes_from_args(
     if data is None:
         raise ValueError("no data: pass --data PATH or a built-in name (" + ", ".join(BUILTIN_DATA) + ")")
     split = getattr(args, "split", "group")
-    if _is_builtin(str(data)) and not Path(str(data)).exists():
+    from trajcert.studies.inputs import is_builtin_data
+
+    if is_builtin_data(str(data)):
         if loading_options(args) or getattr(args, "format", "auto") != "auto":
             raise ValueError(
                 f"--data {data}: the loading options (--dt, --past, ...) apply to files, not to "

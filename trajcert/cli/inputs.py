@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from trajcert.cli.argtypes import integer
-from trajcert.cli.data_args import _is_builtin, add_data_arguments, loading_options, scenes_from_args
+from trajcert.cli.data_args import add_data_arguments, loading_options, scenes_from_args
 from trajcert.cli.model_args import add_model_argument, load_model, parse_factory
-from trajcert.studies.inputs import model_identity
+from trajcert.studies.inputs import is_builtin_data, model_identity
 
 __all__ = ["Inputs", "add_input_arguments", "load_inputs", "model_identity"]
 
@@ -171,7 +171,7 @@ def load_inputs(args: argparse.Namespace, command: str) -> Inputs:
         "side": args.split,
         "scenes_sha256": scenes_hash(scenes),
     }
-    if not (_is_builtin(data) and not Path(data).exists()):
+    if not is_builtin_data(data):
         data_id["format"] = scenes.meta.get("format") if isinstance(scenes.meta, dict) else None
         data_id["loading"] = {k: v for k, v in sorted(loading_options(ns).items())}
     identity = {"model": model_identity(spec, model, getattr(args, "weights", None)), "data": data_id}

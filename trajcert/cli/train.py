@@ -47,8 +47,9 @@ from pathlib import Path
 from typing import Any
 
 from trajcert.cli.argtypes import integer, number
-from trajcert.cli.data_args import _is_builtin, add_data_arguments, loading_options, scenes_from_args
+from trajcert.cli.data_args import add_data_arguments, loading_options, scenes_from_args
 from trajcert.cli.model_args import load_factory, parse_factory
+from trajcert.studies.inputs import is_builtin_data
 
 HELP = "train a base predictor (optionally with smoothing noise) and evaluate it on the held-out split"
 
@@ -221,7 +222,7 @@ def make_noise(kind: str, sigma: float | None) -> Any:
 
 def is_path_data(args: argparse.Namespace) -> bool:
     """Whether ``args.data`` names a file or folder (else a built-in data set)."""
-    return not (_is_builtin(str(args.data)) and not Path(str(args.data)).exists())
+    return not is_builtin_data(str(args.data))
 
 
 def load_data(args: argparse.Namespace) -> tuple[Any, Any]:
