@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import html5lib
+import numpy as np
 import pytest
 
 from trajcert.cli import main
@@ -310,3 +311,87 @@ def test_gate_rows_are_typed_records_that_read_like_dicts() -> None:
         AttackRecord(kind="pgd", d_max=None, ade=check.empirical_ade, u=check.rho_adv, check=check).label
         == "pgd"
     )
+
+
+def test_certificate_aimed_attack_is_checked_and_in_the_robust_tube(tmp_path: Path) -> None:
+    # issue 12: the robust tube's coverage is measured under the certificate-aimed attack too
+    # (attacks.StatisticPGD at the smallest grid radius >= attack.pgd_radius), and it is checked
+    # against the certificate like every other attack; statistic_pgd_steps = 0 turns it off
+    extra = "statistic_pgd_steps = 3\nstatistic_pgd_draws = 8\nstatistic_pgd_select_draws = 32\n"
+    conformal = "[conformal]\ncalibration_scenes = 12\n"
+    code, summary = _tiny_run(
+        tmp_path / "on", {"pgd_steps = 2": "pgd_steps = 2\n" + extra}, gate=PASSING_GATE + conformal
+    )
+    assert code == 0
+    tables = summary["tables"]
+    rows = [
+        r
+        for r in tables["Certified versus empirical (inside-the-certificate rate)"]
+        if r["attack"] == "statistic-pgd"
+    ]
+    assert len(rows) == 1
+    rho = rows[0]["median ||delta||_w"]
+    assert 0.2 < rho <= 0.25 + 1e-6  # the attack moved the input, within the certified radius 0.25
+    regions = [r["region"] for r in tables["Conformal coverage of the true future, clean and under attack"]]
+    assert "robust tube under statistic-pgd" in regions
+    code, summary = _tiny_run(
+        tmp_path / "off",
+        {"pgd_steps = 2": "pgd_steps = 2\nstatistic_pgd_steps = 0"},
+        gate=PASSING_GATE + conformal,
+    )
+    assert code == 0
+    tables = summary["tables"]
+    attacks = [r["attack"] for r in tables["Certified versus empirical (inside-the-certificate rate)"]]
+    assert "statistic-pgd" not in attacks and "pgd" in attacks
+    regions = [r["region"] for r in tables["Conformal coverage of the true future, clean and under attack"]]
+    assert not any("statistic-pgd" in r for r in regions) and "robust tube under pgd" in regions
+
+
+@pytest.mark.parametrize(
+    ("method", "key", "option"),
+    [("alpha-trim", "alpha-trimming eps_y", "eps_y"), ("bounded-mean", "bounded-mean v_max", "v_max")],
+)
+def test_box_defaults_come_from_the_training_split(
+    tmp_path: Path, method: str, key: str, option: str
+) -> None:
+    # issue 11: the audit derives alpha-trimming's box and the bounded mean's speed from the training
+    # split (certify.calibration.data_defaults), reports them, and uses them in every certificate;
+    # values given in the config win, and so does attack.a_max
+    from certify.calibration import data_defaults
+    from smoothing import PositionNoise
+    from trajcert.seeds import derive_seed
+    from trajcert.studies.audit import _data
+    from trajectories.predictors import ConstantVelocity
+
+    code, summary = _tiny_run(tmp_path / "derived", {"n = 120": f'method = "{method}"\nn = 120'})
+    assert code == 0
+    (label,) = [k for k in summary["summary"] if k.startswith(key)]
+    assert "training split" in label
+    lines = [
+        json.loads(x)
+        for x in (tmp_path / "derived" / "report" / "certificates.jsonl").read_text().splitlines()
+    ]
+    train, _ = _data(load_audit_config(tmp_path / "derived" / "audit.toml"))
+    seed = derive_seed(0, "data-defaults", "pos-0.25")  # the audit's stream for the setting pos-0.25
+    ref = data_defaults(train, predictor=ConstantVelocity(), noise=PositionNoise(0.25), warn=False, seed=seed)
+    if option == "v_max":
+        assert summary["summary"][label] == pytest.approx(ref.v_max)
+        assert all(x["params"]["v_max"] == pytest.approx(ref.v_max) for x in lines)
+    else:
+        used = np.asarray(lines[0]["params"]["eps_y"])[:, 0]
+        assert used.shape == (len(ref.eps_y),) and used[-1] > used[0] > 0  # per step, widening
+        assert f"{used[0]:.3g} / {used[-1]:.3g}" == summary["summary"][label]
+    a_label = "attack a_max (m/s^2, training split)"
+    assert summary["summary"][a_label] == pytest.approx(ref.a_max)
+
+    given = {
+        "n = 120": f'method = "{method}"\nn = 120\n{option} = 3.5',
+        "k = 4\neot": "k = 4\na_max = 2.5\neot",
+    }
+    code, summary = _tiny_run(tmp_path / "given", given)
+    assert code in (0, 1) and not any(k.startswith(key) for k in summary["summary"])
+    assert summary["summary"]["attack a_max (m/s^2, config)"] == 2.5
+    lines = [
+        json.loads(x) for x in (tmp_path / "given" / "report" / "certificates.jsonl").read_text().splitlines()
+    ]
+    assert all(np.all(np.asarray(x["params"][option]) == 3.5) for x in lines)

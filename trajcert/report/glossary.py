@@ -107,8 +107,9 @@ GLOSSARY: dict[str, str] = {
     "perturbed past stays physically plausible and within d_max of the original.",
     "PGD attack": "projected gradient descent on the smoothed model's ADE in the whitened L2 ball of radius "
     "attack.pgd_radius: the attack that matches the certificate's notion of radius.",
-    "certificate-aimed attack": "a PGD that pushes the re-estimated certified statistic (the smoothed percentile "
-    "of each coordinate) towards and past the box edge inside the radius; the attack "
+    "certificate-aimed attack": "'statistic-pgd' in the tables: a PGD that pushes the re-estimated certified "
+    "statistic (the smoothed percentile, or the bounded mean's clipped mean, of each coordinate) towards and "
+    "past the box edge inside the radius (the smallest grid radius >= attack.pgd_radius); the attack "
     "that tests a bound.",
     "percentile certificate": "the certificate of the smoothed median (Chiang et al. 2020): boxes that contain "
     "the smoothed median at every input within rho.",

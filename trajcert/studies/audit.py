@@ -15,11 +15,14 @@ double-integrator control noise with a noisy initial state, full rank):
   on the smoothed model (the seed study's protocol);
 * adaptive: the control-action attack on the smoothed model itself (EOT over its draws);
 * PGD: the whitened-L2 PGD on the smoothed model at the certificate radius ``pgd_radius``;
+* statistic-PGD (percentile and bounded-mean certificates): :class:`attacks.StatisticPGD`, aimed at
+  the certificate itself, pushing the certified statistic out of its box at the smallest grid radius
+  >= ``pgd_radius`` (``attack.statistic_pgd_steps = 0``: not run);
 * a percentile (or bounded-mean / alpha-trimming) certificate per scene over the radius grid, and
   for every attack whether the re-estimated smoothed output lies inside it (certify.empirical);
 * the variance proxy u(x) (DESIGN 7) on clean and attacked inputs;
 * a percentile certificate at the inputs of the transfer and adaptive attacks at the largest d_max
-  and of the PGD (the robust conformal tube R(x') of DESIGN 6.7 is built on them).
+  and of the PGD and statistic-PGD (the robust conformal tube R(x') of DESIGN 6.7 is built on them).
 
 The report stage (:mod:`trajcert.studies.audit_derive`) adds, from these records: the paired
 worst-of-attacks comparison with no smoothing, the certificate's tightness against the strongest
@@ -48,6 +51,7 @@ from certify.empirical import compare_attack
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import RunDir, dumps, encode, file_hash, fingerprint, scenes_hash
 from trajcert.studies.audit_config import METRIC_TEXT, fingerprint_config, gate_entries, settings_of, to_toml
+from trajcert.studies.audit_defaults import derive_audit_defaults, with_defaults
 from trajcert.studies.audit_records import AttackRecord, AuditData, GateRow
 from trajcert.studies.certify_run import make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
@@ -203,6 +207,7 @@ def _attack(
         eot_draws=a["eot_draws"],
         lr_a=STUDY_LR_A * scale,
         lr_kappa=STUDY_LR_KAPPA * scale,
+        a_max=cfg.get("derived", {}).get("a_max", a.get("a_max")),  # the training split's (audit_defaults)
         seed=seed,
     ).run(chunk)
 
@@ -224,14 +229,22 @@ def _ran(result: Any) -> bool:
     return bool(result.loss_history.shape[0] > 0) if ran is None else bool(ran)
 
 
-def _certificate_options(ce: dict[str, Any]) -> dict[str, Any]:
-    """Method options of the audit's certificates: ``k`` base samples per draw, summarised by their
-    mean (alpha-trimming's default summary is one sample, which k > 1 contradicts)."""
+def _certificate_options(cfg: dict[str, Any], name: str) -> dict[str, Any]:
+    """Method options of the audit's certificates of setting ``name``: ``k`` base samples per draw,
+    summarised by their mean (alpha-trimming's default summary is one sample, which k > 1
+    contradicts); the bounded mean's ``v_max`` and alpha-trimming's ``eps_y`` from the config, else
+    derived from the training split (``cfg["derived"]``, :mod:`trajcert.studies.audit_defaults`)."""
+    ce = cfg["certificate"]
+    derived = cfg.get("derived", {}).get("settings", {}).get(name, {})
     opts: dict[str, Any] = {"k": ce["k"]}
     if ce["method"] == "percentile":
         opts["band"] = ce["band"]
+    if ce["method"] == "bounded-mean" and ("v_max" in ce or "v_max" in derived):
+        opts["v_max"] = ce.get("v_max", derived.get("v_max"))
     if ce["method"] == "alpha-trim":
         opts["summary"] = "mean" if ce["k"] > 1 else "sample"
+        if "eps_y" in ce or "eps_y" in derived:
+            opts["eps_y"] = ce.get("eps_y", derived.get("eps_y"))
     return opts
 
 
@@ -258,13 +271,13 @@ def _robust_records(
 ) -> dict[str, list[dict[str, Any]]]:
     """Percentile certificates (the audit's n, alpha, band, k; all scenes of the chunk at once) at the
     attacked inputs of ``results`` (label -> AttackResult), keyed ``transfer:<d>``, ``adaptive:<d>``,
-    ``pgd``: the boxes B(x', rho) of the robust conformal tube. Their draws are seeded apart from
+    ``pgd`` and ``statistic-pgd``: the boxes B(x', rho) of the robust conformal tube. Their draws are seeded apart from
     the attacks' and the clean certificates'."""
     ce = cfg["certificate"]
     d_top = max(cfg["attack"]["d_max"])
     out = {}
     for kind, res in results.items():
-        label = "pgd" if kind == "pgd" else f"{kind}:{d_top:g}"
+        label = kind if kind in ("pgd", STATISTIC_PGD) else f"{kind}:{d_top:g}"
         cert = make_certificate(
             "percentile",
             model,
@@ -283,6 +296,45 @@ def _robust_records(
         cert.seed = cfg["seed"]
         out[label] = cert.records()
     return out
+
+
+#: the certificate-aimed attack's kind (:class:`attacks.StatisticPGD`) in the records and the report
+STATISTIC_PGD = "statistic-pgd"
+#: certificate methods whose certified statistic the aimed attack can push (alpha-trimming: not)
+AIMED_METHODS = ("percentile", "bounded-mean")
+
+
+def statistic_radius(cfg: dict[str, Any]) -> float:
+    """The grid radius the certificate-aimed attack pushes at: the smallest grid radius >=
+    ``attack.pgd_radius`` (the largest grid radius when none is)."""
+    radii = cfg["certificate"]["radii"]
+    return float(radii[_statistic_radius_index(cfg)])
+
+
+def _statistic_radius_index(cfg: dict[str, Any]) -> int:
+    radii = np.asarray(cfg["certificate"]["radii"], dtype=float)
+    return min(int(np.searchsorted(radii, cfg["attack"]["pgd_radius"] - 1e-12)), len(radii) - 1)
+
+
+def _statistic_attack(smoothed: Any, cert: Certificate, cfg: dict[str, Any], seed: int, chunk: Scenes) -> Any:
+    """:class:`attacks.StatisticPGD` on the chunk's certificates ``cert`` at the grid radius
+    :func:`statistic_radius`: a whitened-L2 PGD through the smoothing draws that pushes the certified
+    statistic (the percentile, or the bounded mean's clipped mean) out of its box. None where
+    ``attack.statistic_pgd_steps`` is 0 or the method has no such statistic (alpha-trimming)."""
+    from attacks import StatisticPGD
+
+    at = cfg["attack"]
+    if at["statistic_pgd_steps"] == 0 or cfg["certificate"]["method"] not in AIMED_METHODS:
+        return None
+    return StatisticPGD.from_certificate(
+        smoothed,
+        cert,
+        _statistic_radius_index(cfg),
+        steps=at["statistic_pgd_steps"],
+        eot_draws=at["statistic_pgd_draws"],
+        select_draws=at["statistic_pgd_select_draws"],
+        seed=seed % (2**31),
+    ).run(chunk)
 
 
 def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: int) -> dict[str, Any]:
@@ -317,7 +369,7 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
         s_rec["clean"] = {"ade": _f(clean_err), "u": _f(clean_u)}
         certs = []
         for b in range(chunk.B):
-            opts = _certificate_options(ce)
+            opts = _certificate_options(cfg, name)
             if denoiser is not None:
                 opts["denoiser"] = denoiser
             cert = make_certificate(
@@ -399,18 +451,33 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
             "past": None,
             "ran": _ran(pgd),
         }
+        robust_inputs = {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd}
+        aimed = _statistic_attack(smoothed, cert, cfg, derive_seed(base, "statistic-pgd", first, name), chunk)
+        if aimed is not None:
+            err, u = _predict(smoothed, aimed.scenes, k, predict_seed)
+            check = compare_attack(
+                cert,
+                model,
+                noise,
+                chunk,
+                aimed.scenes.target_past,
+                label=f"statistic-pgd rho={statistic_radius(cfg):g}",
+                n_reestimate=ce["n_check"] or ce["n"],
+                seed=check_seed,
+            )
+            attacks[STATISTIC_PGD] = {
+                "kind": STATISTIC_PGD,
+                "d_max": None,
+                "ade": _f(err),
+                "u": _f(u),
+                "check": _check_record(check),
+                "past": None,
+                "ran": _ran(aimed),
+            }
+            robust_inputs[STATISTIC_PGD] = aimed
         s_rec["attacks"] = attacks
         if name in conformal_settings(cfg):  # the robust tube's boxes: only for the settings the gate names
-            s_rec["robust"] = _robust_records(
-                model,
-                chunk,
-                noise,
-                cfg,
-                name,
-                first,
-                {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd},
-                denoiser,
-            )
+            s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first, robust_inputs, denoiser)
         rec["settings"][name] = s_rec
     return rec
 
@@ -577,6 +644,17 @@ def _summaries(data: AuditData, cfg: dict[str, Any]) -> tuple[dict[str, Any], di
         "base clean ADE (m)": _mean(data.base_clean),
         "attack feasibility violations": data.violations,
     }
+    derived = cfg.get("derived")
+    if derived is not None:  # the data-derived defaults (audit_defaults), with where they came from
+        summary[f"attack a_max (m/s^2, {derived['a_max_source']})"] = derived["a_max"]
+        for name, entry in derived["settings"].items():
+            if "v_max" in entry:
+                summary[f"bounded-mean v_max (m/s, training split), {name}"] = entry["v_max"]
+            if "eps_y" in entry:
+                eps = entry["eps_y"]
+                summary[f"alpha-trimming eps_y (m, training split, first / last step), {name}"] = (
+                    f"{eps[0]:.3g} / {eps[-1]:.3g}"
+                )
     cert_rows, check_rows = [], []
     for name, s in data.settings.items():
         row: dict[str, Any] = {"setting": name}
@@ -730,7 +808,7 @@ def _figures(
     )
     for name, s in data.settings.items():
         cert: Certificate = s.certificate
-        shown = [a for a in s.attacks.values() if a.kind in ("adaptive", "pgd")] + [
+        shown = [a for a in s.attacks.values() if a.kind in ("adaptive", "pgd", STATISTIC_PGD)] + [
             s.attack("transfer", d_top)
         ]
         points = [
@@ -820,6 +898,7 @@ def run_audit(
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
         model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
         model.eval()
+        cfg = with_defaults(cfg, derive_audit_defaults(cfg, train, model))
         done, computed, resumed = _chunks(
             run, model, test, cfg, progress, stop_after, backend, chunks_per_task
         )
@@ -830,15 +909,17 @@ def run_audit(
 
 
 def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scenes, Scenes | None]:
-    """``(audited, calibration)``: the held-out scenes split by group
-    (:func:`trajcert.studies.audit_guarantees.conformal_split`, seeded by the audit's seed); the first
+    """``(audited, calibration)``: the held-out scenes split by group or by scene (``conformal.split``,
+    :func:`trajcert.studies.audit_guarantees.conformal_split`, seeded by the audit's seed); the first
     ``data.max_scenes`` of the one part are audited, the first ``conformal.calibration_scenes`` of the
     other calibrate the conformal regions (None when fewer than 2 scenes remain for it)."""
     from trajcert.studies.audit_guarantees import conformal_split
 
     if held_out.B < 3:
         return held_out[: cfg["data"]["max_scenes"]], None
-    calibration, rest = conformal_split(held_out, derive_seed(cfg["seed"], "calibration-split"))
+    calibration, rest = conformal_split(
+        held_out, derive_seed(cfg["seed"], "calibration-split"), by=cfg["conformal"]["split"]
+    )
     calibration = calibration[: cfg["conformal"]["calibration_scenes"]]
     return rest[: cfg["data"]["max_scenes"]], (calibration if calibration.B >= 2 else None)
 

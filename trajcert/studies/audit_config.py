@@ -20,6 +20,7 @@ from typing import Any
 
 from trajcert import config
 from trajcert.config import OPTIONAL, Bool, ConfigError, Float, FreeTable, Int, List, Str, Table, TableList
+from trajcert.studies.inputs import data_name_ok
 
 __all__ = [
     "GATE_METRICS",
@@ -98,15 +99,12 @@ def fingerprint_config(cfg: dict[str, Any]) -> dict[str, Any]:
     denoisers are left out while they hold their defaults (``smoothing.denoisers = ["none"]``, an empty
     ``data.loading``), so the fingerprints and files of audits without them are unchanged."""
     out = {**cfg, "smoothing": dict(cfg["smoothing"]), "data": dict(cfg["data"])}
+    out.pop("derived", None)  # the run's derived defaults (audit_defaults): reported in summary.json
     if out["smoothing"].get("denoisers") == ["none"]:
         del out["smoothing"]["denoisers"]
     if not out["data"].get("loading"):
         out["data"].pop("loading", None)
     return out
-
-
-def _data_name(v: str) -> bool:
-    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4) or Path(v).exists()
 
 
 def _positive(default: float, doc: str = "") -> Float:
@@ -120,7 +118,7 @@ _GATE = Table(
         "setting": Str(what="a setting '<noise>-<sigma>' of the run (or 'base' for attacked_* metrics)"),
         "radius": Float(lo=0.0),
         "d_max": Float(lo=0.0, lo_open=True),
-        "attack": Str(choices=("pgd", "transfer", "adaptive", "all")),
+        "attack": Str(choices=("pgd", "statistic-pgd", "transfer", "adaptive", "all")),
         "max": Float(),
         "min": Float(),
     }
@@ -185,7 +183,7 @@ SCHEMA = Table(
             fields={
                 "name": Str(
                     "synthetic",
-                    test=_data_name,
+                    test=data_name_ok,
                     what="'synthetic', 'lgap', 'eth:<scene>' or a data file or folder",
                 ),
                 "loading": FreeTable(
@@ -228,6 +226,19 @@ SCHEMA = Table(
                 "adaptive_step_scale": _positive(10.0),
                 "pgd_radius": Float(0.5, lo=0.0, doc="whitened radius"),
                 "pgd_steps": Int(10, lo=0),
+                "a_max": Float(
+                    lo=0.0,
+                    lo_open=True,
+                    doc="m/s^2, the control-action attack's acceleration limit (default: from the "
+                    "training split's smoothed accelerations)",
+                ),
+                "statistic_pgd_steps": Int(
+                    10, lo=0, doc="certificate-aimed attack (attacks.StatisticPGD) steps; 0: not run"
+                ),
+                "statistic_pgd_draws": Int(32, lo=1, doc="smoothing draws per statistic-PGD step (EOT)"),
+                "statistic_pgd_select_draws": Int(
+                    256, lo=1, doc="draws re-estimating the statistic that select the kept iterate"
+                ),
             }
         ),
         "certificate": Table(
@@ -243,6 +254,18 @@ SCHEMA = Table(
                     [0.0, 0.25, 0.5, 0.75, 1.0], item=Float(lo=0.0, doc="whitened radius"), increasing=True
                 ),
                 "k": Int(4, lo=1),
+                "v_max": Float(
+                    lo=0.0,
+                    lo_open=True,
+                    doc="m/s, the bounded mean's output box p_0 +- v_max t dt (default: from the "
+                    "training split and the setting's noisy draws)",
+                ),
+                "eps_y": Float(
+                    lo=0.0,
+                    lo_open=True,
+                    doc="m, alpha-trimming's accepted box half-width (default: calibrated per step on "
+                    "the training split's noisy draws)",
+                ),
             }
         ),
         "report": Table(
@@ -261,6 +284,12 @@ SCHEMA = Table(
             fields={
                 "alpha": Float(0.1, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
                 "calibration_scenes": Int(48, lo=2),
+                "split": Str(
+                    "group",
+                    choices=("group", "scene"),
+                    doc="calibration scenes from other held-out groups than the audited ones, or a "
+                    "random half of the held-out scenes (exchangeable with the audited ones)",
+                ),
             }
         ),
         "proxy": Table(

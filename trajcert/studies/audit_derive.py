@@ -52,12 +52,13 @@ DERIVED_METRICS = (
     "collision_free_rate",
 )
 #: attacks (at the largest d_max, and the PGD) under which the robust tube's coverage is measured
-ROBUST_ATTACKS = ("transfer", "adaptive", "pgd")
+#: (statistic-pgd: where the certificate method has a certified statistic it can push)
+ROBUST_ATTACKS = ("transfer", "adaptive", "pgd", "statistic-pgd")
 
 
 def robust_attack_labels(d_top: float) -> list[tuple[str, float | None]]:
-    """The ``(kind, d_max)`` of the attacks whose inputs get a robust-tube certificate in each chunk."""
-    return [(k, None if k == "pgd" else float(d_top)) for k in ROBUST_ATTACKS]
+    """The ``(kind, d_max)`` of the attacks whose inputs may get a robust-tube certificate in each chunk."""
+    return [(k, float(d_top) if k in ("transfer", "adaptive") else None) for k in ROBUST_ATTACKS]
 
 
 @dataclass
@@ -424,7 +425,7 @@ def derived_tables(
                         "s.e.": se,
                         "scenes": n,
                         "calibration scenes": d.calibration.m,
-                        "mean radius (m)": d.conformal["robust_mean_radius"],
+                        "mean radius (m)": d.conformal["robust_radius"][label],
                     }
                 )
         if d.proxy is not None:

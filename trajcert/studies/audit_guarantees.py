@@ -171,14 +171,20 @@ def collision_summary(
 
 
 # ------------------------------------------------------------------------------ conformal
-def conformal_split(test: Scenes, seed: int) -> tuple[Scenes, Scenes]:
-    """``(calibration, rest)`` of the held-out scenes: a quarter of their groups (at least one) for
-    calibration when there are at least two groups (no group on both sides), else a seeded split of
-    the scenes in halves (all of them held out from training: ETH/UCY's one test file)."""
+def conformal_split(test: Scenes, seed: int, by: str = "group") -> tuple[Scenes, Scenes]:
+    """``(calibration, rest)`` of the held-out scenes.
+
+    ``by="group"``: a quarter of their groups (at least one) for calibration when there are at least
+    two groups (no group on both sides: the regions are tested on road users of other groups, and
+    the coverage guarantee then needs the groups to be exchangeable), else as ``"scene"``.
+    ``by="scene"``: a seeded split of the scenes in halves (all of them held out from training), which
+    makes calibration and audited scenes exchangeable: the coverage guarantee holds as stated."""
     from certify.conformal import calibration_split
 
+    if by not in ("group", "scene"):
+        raise ValueError(f"conformal_split: expected by='group' or 'scene', got {by!r}")
     groups = None if test.group_id is None else np.unique(test.group_id.cpu().numpy())
-    if groups is not None and groups.size >= 2:
+    if by == "group" and groups is not None and groups.size >= 2:
         return calibration_split(test, by="group", seed=seed)
     return calibration_split(test, by="scene", seed=seed)
 
@@ -263,7 +269,9 @@ def conformal_summary(
     ``attacked[label] = (percentile certificate at the attacked inputs [B, R], radius_index [B])``
     with the grid radius covering each scene's ``||delta||_w`` (-1: beyond the grid, left out).
     Returns ``{"clean": (coverage, s.e., n), "robust": {label: (coverage, s.e., n)},
-    "clean_mean_radius": m, "robust_mean_radius": m}`` (s.e. binomial at the stated level)."""
+    "clean_mean_radius": m, "robust_radius": {label: m}, "robust_mean_radius": m}`` (s.e. binomial
+    at the stated level; the robust radii are means over the scenes each attack is covered on, and
+    over all of them; abstaining, infinite tubes left out)."""
     from certify.conformal import ConformalRegion
 
     region = ConformalRegion(clean.center, cal.tau * cal.weights, cal.alpha)
@@ -273,6 +281,7 @@ def conformal_summary(
         "clean": (float(covered.mean()) if n else math.nan, coverage_se(1 - cal.alpha, n), n),
         "robust": {},
         "clean_mean_radius": float(np.mean(region.radii)),
+        "robust_radius": {},
     }
     sizes = []
     for label, (cert, idx) in attacked.items():
@@ -282,10 +291,11 @@ def conformal_summary(
         hit = cov[np.flatnonzero(ok), idx[ok]]
         m = int(ok.sum())
         out["robust"][label] = (float(hit.mean()) if m else math.nan, coverage_se(cal.level, m), m)
-        if m:
-            sizes.append(tube.sizes()["mean_radius"][np.flatnonzero(ok), idx[ok]])
+        mine = tube.sizes()["mean_radius"][np.flatnonzero(ok), idx[ok]]  # [m]
+        mine = mine[np.isfinite(mine)]
+        out["robust_radius"][label] = float(np.mean(mine)) if mine.size else math.nan
+        sizes.append(mine)
     finite = np.concatenate(sizes) if sizes else np.zeros(0)
-    finite = finite[np.isfinite(finite)]
     out["robust_mean_radius"] = float(np.mean(finite)) if finite.size else math.nan
     return out
 

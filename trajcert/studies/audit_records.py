@@ -20,7 +20,7 @@ from certify.jsonio import decode
 
 __all__ = ["AttackKey", "AttackRecord", "AuditData", "CheckRecord", "GateRow", "SettingRecord"]
 
-#: an attack of a setting: ``("transfer" | "adaptive", d_max)`` or ``("pgd", None)``
+#: an attack of a setting: ``("transfer" | "adaptive", d_max)``, ``("pgd", None)`` or ``("statistic-pgd", None)``
 AttackKey = tuple[str, float | None]
 
 
@@ -81,8 +81,8 @@ class CheckRecord:
 
 @dataclass(frozen=True)
 class AttackRecord:
-    """One attack on one setting: ``kind`` (transfer / adaptive / pgd), its budget ``d_max`` (m;
-    None for PGD), the smoothed ADE [B] and variance proxy ``u`` [B] at the attacked inputs, the
+    """One attack on one setting: ``kind`` (transfer / adaptive / pgd / statistic-pgd), its budget
+    ``d_max`` (m; None for the two PGDs), the smoothed ADE [B] and variance proxy ``u`` [B] at the attacked inputs, the
     check against the certificate, the attacked pasts [B, H, 2] (kept for adaptive attacks) and
     whether the attack ran at least one optimisation step."""
 
@@ -100,7 +100,7 @@ class AttackRecord:
 
     @property
     def label(self) -> str:
-        """``"transfer:0.5"``, ``"adaptive:1"`` or ``"pgd"`` (the label in the report's tables)."""
+        """``"transfer:0.5"``, ``"adaptive:1"``, ``"pgd"`` or ``"statistic-pgd"`` (the report's label)."""
         return self.kind if self.d_max is None else f"{self.kind}:{self.d_max:g}"
 
 
