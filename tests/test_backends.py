@@ -247,3 +247,73 @@ def test_certify_cli_backend_options(
     err = capsys.readouterr().err
     assert 'Ray is not installed; install the optional extra: pip install -e ".[ray]"' in err
     assert "Traceback" not in err and not (tmp_path / "ray.jsonl").exists()
+
+
+ATTACK_CLI = [
+    "attack", "--model", "cv", "--attack", "pgd", "--radius", "0.5", "--iterations", "3",
+    "--smoothing", "pos", "--sigma", "0.25", "--n", "4", "--adaptive", "--max-scenes", "5", "--quiet",
+]  # fmt: skip
+
+
+def test_attack_cli_backend_options(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # issue 13: trajcert attack takes --backend / --address / --scenes-per-task like certify; the
+    # grouping of the scenes into tasks never changes a byte of the output
+    from trajcert.cli import main
+
+    plain, tasks = tmp_path / "plain.jsonl", tmp_path / "tasks.jsonl"
+    assert main([*ATTACK_CLI, "--out", str(plain)]) == 0
+    assert main([*ATTACK_CLI, "--out", str(tasks), "--backend", "serial", "--scenes-per-task", "2"]) == 0
+    assert tasks.read_bytes() == plain.read_bytes()
+    assert len(plain.read_text().splitlines()) == 1 + 5
+    monkeypatch.setattr("trajcert.backends.ray_available", lambda: False)
+    capsys.readouterr()
+    assert main([*ATTACK_CLI, "--out", str(tmp_path / "ray.jsonl"), "--backend", "ray"]) == 2
+    err = capsys.readouterr().err
+    assert 'pip install -e ".[ray]"' in err and "Traceback" not in err
+    assert not (tmp_path / "ray.jsonl").exists()
+
+
+def test_attack_failures_are_reported_with_scene_ids_and_the_rest_kept(tmp_path: Path) -> None:
+    # a scene whose attack fails (here: a model returning NaN for one scene) is named once the
+    # other scenes' lines are written; --resume then redoes only that scene
+    import torch
+
+    from trajcert.studies.attack_run import AttackSpec, attack_to_jsonl
+    from trajectories.datasets import default_data
+    from trajectories.predictors import ConstantVelocity
+
+    class Broken(ConstantVelocity):
+        def sample(self, scenes, k, generator=None):  # type: ignore[override]
+            out = super().sample(scenes, k, generator=generator)
+            bad = (scenes.scene_id == int(scenes_all.scene_id[2])).reshape(-1, *[1] * (out.dim() - 1))
+            return torch.where(bad, torch.full_like(out, float("nan")), out)
+
+    scenes_all = default_data("synthetic", seed=0)[1][:5]
+    sids = [int(i) for i in scenes_all.scene_id]
+    spec = AttackSpec(attack="control-action", d_max=0.5, iterations=2, k=2)
+    out = tmp_path / "attack.jsonl"
+    # the serial default fails fast, naming the scene, and keeps the lines written before it
+    with pytest.raises(ValueError, match=rf"scene_id {sids[2]}: the model returned non-finite"):
+        list(attack_to_jsonl(spec, Broken(), scenes_all, out, progress=False, scenes_per_task=2))
+    assert [json.loads(x)["scene_id"] for x in out.read_text().splitlines()[1:]] == sids[:2]
+    # as on Ray: the failed task is reported after the others are written
+    out2 = tmp_path / "attack2.jsonl"
+    with pytest.raises(
+        ValueError, match=rf"1 task\(s\) failed, covering 2 item\(s\) \({sids[2]}, {sids[3]}\)"
+    ):
+        run = attack_to_jsonl(
+            spec,
+            Broken(),
+            scenes_all,
+            out2,
+            progress=False,
+            scenes_per_task=2,
+            backend=SerialBackend(fail_fast=False),
+        )
+        list(run)
+    assert [json.loads(x)["scene_id"] for x in out2.read_text().splitlines()[1:]] == [*sids[:2], sids[4]]
+    good = list(attack_to_jsonl(spec, ConstantVelocity(), scenes_all, out2, progress=False, resume=True))
+    assert [r["scene_id"] for r in good] == sids[2:4]  # only the failed task's scenes are redone
+    assert [json.loads(x)["scene_id"] for x in out2.read_text().splitlines()[1:]] == sids

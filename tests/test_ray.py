@@ -175,6 +175,20 @@ def test_a_killed_cli_driver_resumes_to_the_same_bytes(
     assert out.read_bytes() == serial.read_bytes()
 
 
+def test_attack_on_the_cluster_writes_the_serial_bytes(
+    cluster, on_cluster: RayBackend, tmp_path: Path
+) -> None:
+    """``trajcert attack`` (an adaptive whitened PGD on the smoothed model, 5 scenes) with --backend
+    ray --address and 2 scenes per task: the serial file, byte for byte."""
+    from test_backends import ATTACK_CLI
+
+    serial, on_ray = tmp_path / "serial.jsonl", tmp_path / "ray.jsonl"
+    assert main([*ATTACK_CLI, "--out", str(serial)]) == 0
+    ray_args = ["--backend", "ray", "--address", cluster.address, "--scenes-per-task", "2"]
+    assert main([*ATTACK_CLI, "--out", str(on_ray), *ray_args]) == 0
+    assert on_ray.read_bytes() == serial.read_bytes()
+
+
 def test_a_small_audit_on_the_cluster_writes_the_serial_files(
     cluster, on_cluster: RayBackend, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -16,10 +16,12 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "AttackShared",
     "AuditShared",
     "CertifyShared",
     "SceneResult",
     "GridShared",
+    "attack_task",
     "audit_chunk_task",
     "certify_scene",
     "certify_task",
@@ -163,6 +165,47 @@ def probe_task(shared: Any, payload: Any) -> dict[str, Any]:
         "payload": payload,
         "shared": shared,
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class AttackShared:
+    """What every attack task reads (put in the object store once): the attack's spec
+    (:class:`trajcert.studies.attack_run.AttackSpec`), the model, the scenes (a task names rows of
+    them) and the smoothing (noise None: the base model), with the run's seed."""
+
+    spec: Any
+    model: Any
+    scenes: Any
+    noise: Any
+    n: int | None
+    denoiser: Any
+    adaptive: bool
+    seed: int
+
+
+def attack_task(shared: AttackShared, payload: Sequence[tuple[int, int]]) -> list[dict[str, Any]]:
+    """The JSON-ready lines (:func:`trajcert.studies.attack_run.attack_record`, encoded) of the
+    ``(row, scene_id)`` pairs of one task, in order; each scene is attacked alone with the seeds of
+    ``attack_scene_seed(seed, scene_id)``, so a line does not depend on the task or the worker."""
+    from trajcert.store import encode
+    from trajcert.studies.attack_run import attack_record
+
+    return [
+        encode(
+            attack_record(
+                shared.spec,
+                shared.model,
+                shared.scenes[int(row)],
+                int(sid),
+                noise=shared.noise,
+                n=shared.n,
+                denoiser=shared.denoiser,
+                adaptive=shared.adaptive,
+                seed=shared.seed,
+            )
+        )
+        for row, sid in payload
+    ]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -18,7 +18,9 @@ Each line (:mod:`trajcert.studies.attack_run`) holds the scene's perturbed targe
 and after, feasibility, the whitened norm ``||delta||_w`` and, for a linear denoiser, the projected
 norm ``||P delta|| / sigma``. The header holds the run's fingerprint (attack settings, smoothing,
 denoiser, seed, the model's hash, the data's identity); ``--resume`` continues only the same run,
-``--force`` replaces an existing ``--out``; per-scene seeds make the file byte-identical under ``--seed``.
+``--force`` replaces an existing ``--out``; per-scene seeds make the file byte-identical under ``--seed``,
+also with ``--backend ray [--address ADDR]`` (the scenes attacked in tasks of ``--scenes-per-task``
+on a local Ray or a cluster; this process is the only writer; docs/scale-out.md).
 ``--model MODULE:FACTORY`` imports and runs your Python module (an explicit opt-in); a model whose
 horizon differs from the data's future length is refused (exit status 2).
 """
@@ -149,7 +151,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         out_help="output JSON-lines file (header with the run's fingerprint, one line per scene); "
         "'-' streams to standard output",
     )
-    g.add_argument("--threads", type=integer(1, "--threads"), default=None, help="torch CPU threads")
+    g.add_argument(
+        "--threads",
+        type=integer(1, "--threads"),
+        default=None,
+        help="torch CPU threads (with --backend ray: CPUs and threads of each task)",
+    )
+    from trajcert.backends.cli_args import add_backend_arguments
+
+    add_backend_arguments(g, "scenes")
     g.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
 
 
@@ -182,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
 
     from attacks import a_max_from_data
     from smoothing import noise_from_name
+    from trajcert.backends.cli_args import backend_from_args, per_task
     from trajcert.cli.denoiser_args import make_denoiser
     from trajcert.cli.inputs import load_inputs
     from trajcert.store import UsageError
@@ -202,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     _spec(args, None)  # bad attack options are refused before any data is loaded
+    backend = backend_from_args(args)  # before loading anything: --backend ray without Ray is exit 2
     inputs = load_inputs(args, "attack")
     a_max = None
     if args.attack == "control-action":
@@ -223,12 +235,15 @@ def run(args: argparse.Namespace) -> int:
         force=args.force,
         identity=inputs.identity,
         progress=not args.quiet,
+        backend=backend,
+        scenes_per_task=per_task(args),
     )
     count, before, after = 0, [], []
-    for rec in records:
-        count += 1
-        before.append(rec["ade_before"])
-        after.append(rec["ade_after"])
+    with backend:  # a Ray started for the run is stopped after it
+        for rec in records:  # bad input or a model returning NaN: ValueError, exit status 2
+            count += 1
+            before.append(rec["ade_before"])
+            after.append(rec["ade_after"])
     mean = (lambda xs: sum(xs) / len(xs)) if count else (lambda xs: math.nan)
     print(
         f"trajcert attack: attacked {count} new scene(s) of {inputs.scenes.B} ({inputs.data}, {args.split} split, "

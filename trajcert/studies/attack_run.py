@@ -41,10 +41,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
+from certify.jsonio import decode
+from trajcert.backends import SerialBackend, TaskFailure, raise_failures
+from trajcert.backends.tasks import AttackShared, attack_task, scene_tasks
 from trajcert.seeds import derive_seed
-from trajcert.store import JsonlRun, encode, fingerprint, is_stream, resumed_scene_ids, scenes_hash
+from trajcert.store import JsonlRun, fingerprint, is_stream, resumed_scene_ids, scenes_hash
 from trajcert.studies.certify_run import _noise_identity, denoiser_identity
 from trajectories.scene import Scenes
 
@@ -309,6 +311,10 @@ def attack_to_jsonl(
     force: bool = False,
     identity: Mapping[str, Any] | None = None,
     progress: bool = True,
+    backend: Any = None,
+    scenes_per_task: int = 1,
+    max_in_flight: int | None = None,
+    retries: int = 3,
 ) -> Iterator[dict[str, Any]]:
     """Attack each scene of ``scenes`` and append its line to the run file ``out``; yields the records.
 
@@ -320,6 +326,13 @@ def attack_to_jsonl(
     When the iterator is exhausted the file is in the order of ``scenes`` (a resumed run ends with the
     same bytes as an uninterrupted one). ``noise`` None: no smoothing (then ``denoiser`` must be None and
     the attack must be control-action).
+
+    ``backend`` (:mod:`trajcert.backends`; default serial) attacks the scenes in tasks of
+    ``scenes_per_task`` scenes (at most ``max_in_flight`` at a time); this process alone appends
+    each task's lines as it finishes, so every backend and task size gives the same bytes. A task
+    that fails (after ``retries`` resubmissions for a lost worker) is reported once the other
+    scenes are written: ValueError (bad input, e.g. non-finite predictions) or RuntimeError, naming
+    the scene ids; ``resume`` then redoes only those.
     """
     if noise is None and (denoiser is not None or spec.attack != "control-action" or adaptive):
         raise ValueError(
@@ -346,30 +359,27 @@ def attack_to_jsonl(
         Path(out).parent.mkdir(parents=True, exist_ok=True)
     with JsonlRun(out, fp, kind="attack", resume=resume, force=force) as run:
         done = resumed_scene_ids(run, ids, out)
-        todo = [b for b, sid in enumerate(ids) if sid not in done]
-        bar = tqdm(
-            total=len(ids),
-            initial=len(ids) - len(todo),
+        todo = [(b, sid) for b, sid in enumerate(ids) if sid not in done]
+        tasks = scene_tasks(todo, scenes_per_task)
+        shared = AttackShared(spec, model, scenes, noise, n, denoiser, adaptive, seed)
+        failures: list[TaskFailure] = []
+        results = (backend if backend is not None else SerialBackend()).map_tasks(
+            attack_task,
+            tasks,
+            shared=shared,
+            max_in_flight=max_in_flight,
+            retries=retries,
+            ordered=bool(getattr(run, "stream", False)),
+            progress=progress,
             desc=f"attack ({spec.attack})",
-            disable=not progress,
-            unit="scene",
+            initial=math.ceil((len(ids) - len(todo)) / scenes_per_task),
         )
-        try:
-            for b in todo:
-                rec = attack_record(
-                    spec,
-                    model,
-                    scenes[b],
-                    ids[b],
-                    noise=noise,
-                    n=n,
-                    denoiser=denoiser,
-                    adaptive=adaptive,
-                    seed=seed,
-                )
-                run.append(encode(rec))
-                bar.update(1)
-                yield rec
-        finally:
-            bar.close()
+        for _, result in results:
+            if isinstance(result, TaskFailure):
+                failures.append(result)
+                continue
+            for rec in result:
+                run.append(rec)
+                yield decode(rec)  # "inf" / "nan" back to floats
         run.reorder(lambda r: int(r["scene_id"]), ids)
+        raise_failures(failures, f"attack {out}")
