@@ -240,3 +240,38 @@ def test_certify_refuses_a_trained_model_on_another_future(table: Path, tmp_path
     assert rc == 2
     assert "horizon" in err and "6" in err and "5" in err
     assert not (tmp_path / "b.jsonl").exists()
+
+
+def test_the_certified_study_runs_on_the_checkpoints_track_table(table: Path, tmp_path: Path, capsys) -> None:
+    # issue 11: `trajcert study --data PATH` evaluates a checkpoint trained on a track table on the
+    # held-out side of that table, loaded with the options the checkpoint records; another file is refused
+    from test_study import TINY
+
+    ckpt = tmp_path / "cvae"
+    assert train(table, ckpt, "--epochs", "1", "--val-fraction", "0", model="cvae") == 0
+    cfg = tmp_path / "study.toml"
+    cfg.write_text(TINY.format(checkpoint=ckpt).replace("scenes_per_subject = 1", "scenes_per_subject = 2"))
+    out = tmp_path / "run"
+    capsys.readouterr()
+    assert main(["study", "--config", str(cfg), "--data", str(table), "--out", str(out), "--quiet"]) == 0
+    from trajcert.studies.inputs import load_data_source
+
+    results = json.loads((out / "results.json").read_text())
+    extra = json.loads((ckpt / "config.json").read_text())["extra"]
+    train_side, test_side = load_data_source(str(table), seed=0, loading=extra["loading"])
+    held_out = {int(i) for i in test_side.scene_id}
+    assert results["scenes"]["test_split_scenes"] == test_side.B
+    assert results["scenes"]["scene_ids"] and set(results["scenes"]["scene_ids"]) <= held_out
+    assert not held_out & {int(i) for i in train_side.scene_id}
+    lines = [json.loads(x) for x in (out / "certificates_percentile.jsonl").read_text().splitlines()[1:]]
+    assert len(lines) == len(results["scenes"]["scene_ids"])
+    assert all(np.asarray(x["center"]).shape[-2:] == (6, 2) for x in lines)  # the table's 6-step future
+    other = tmp_path / "other.csv"
+    write_table(other, seed=1)
+    capsys.readouterr()
+    assert (
+        main(["study", "--config", str(cfg), "--data", str(other), "--out", str(tmp_path / "x"), "--quiet"])
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "config key 'data.name'" in err and extra["data_path"] in err and "Traceback" not in err

@@ -48,6 +48,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--checkpoint", default=None, metavar="DIR", help="override model.checkpoint (the certified study)"
     )
     parser.add_argument(
+        "--data",
+        default=None,
+        metavar="PATH|NAME",
+        help="override data.name: a built-in name (lgap, synthetic, eth:<scene>) or the file or folder "
+        "the checkpoints were trained on (trajcert train --data PATH); it is loaded with the loading "
+        "options and split the checkpoint records, so the study runs on its held-out side",
+    )
+    parser.add_argument(
         "--figure",
         default=None,
         metavar="PATH.png",
@@ -79,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
         overrides["seed"] = args.seed
     if args.checkpoint is not None:
         overrides["model.checkpoint"] = args.checkpoint
+    if args.data is not None:
+        overrides["data.name"] = args.data
     cfg = getattr(module, load_name)(args.config, overrides)
     if args.threads is not None:
         if args.threads < 1:

@@ -47,6 +47,7 @@ from torch import Tensor
 from trajcert import config
 from trajcert.config import Float, Int, List, Str, Table
 from trajcert.seeds import derive_seed, generator
+from trajcert.studies.inputs import data_name_ok
 
 __all__ = [
     "LABELS",
@@ -65,10 +66,6 @@ LABELS = {"percentile": "percentile (median)", "bounded-mean": "bounded mean", "
 
 
 # ------------------------------------------------------------------------------------------ config
-def _data_name(v: str) -> bool:
-    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4)
-
-
 def _positive(default: float) -> Float:
     return Float(default, lo=0.0, lo_open=True)
 
@@ -92,8 +89,8 @@ SCHEMA = Table(
             fields={
                 "name": Str(
                     "lgap",
-                    test=_data_name,
-                    what="'synthetic', 'lgap' or 'eth:<scene>' (the checkpoint's data)",
+                    test=data_name_ok,
+                    what="'synthetic', 'lgap', 'eth:<scene>' or an existing file or folder (the checkpoint's data)",
                 ),
                 "n_synthetic": Int(1024, lo=32),
                 "scenes_per_subject": Int(15, lo=0),
@@ -279,7 +276,7 @@ def _setup(cfg: Mapping[str, Any]) -> _Setup:
 
     from smoothing import noise_from_name
     from trajcert.store import file_hash
-    from trajectories.datasets import default_data
+    from trajcert.studies.inputs import checkpoint_split
     from trajectories.training import load_checkpoint
 
     checkpoint = Path(cfg["model"]["checkpoint"])
@@ -290,17 +287,8 @@ def _setup(cfg: Mapping[str, Any]) -> _Setup:
         )
     model, spec = load_checkpoint(checkpoint)
     model.eval()
-    extra = spec.get("extra", {})
-    if extra.get("data") != cfg["data"]["name"]:
-        raise ValueError(
-            f"config key 'data.name': {cfg['data']['name']!r}, but {checkpoint} was trained on "
-            f"{extra.get('data')!r}"
-        )
-    train, test = default_data(
-        cfg["data"]["name"],
-        seed=int(extra.get("seed", 0)),
-        n_synthetic=cfg["data"]["n_synthetic"],
-        split=extra.get("split", "group"),
+    train, test = checkpoint_split(
+        cfg["data"]["name"], spec.get("extra", {}), str(checkpoint), n_synthetic=cfg["data"]["n_synthetic"]
     )
     if test.scene_id is None:
         test = dataclasses.replace(test, scene_id=torch.arange(test.B))

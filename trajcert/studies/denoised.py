@@ -49,6 +49,7 @@ import torch
 from trajcert import config
 from trajcert.config import Bool, Float, Int, List, Str, Table, TableList
 from trajcert.seeds import derive_seed, generator
+from trajcert.studies.inputs import data_name_ok
 
 __all__ = ["SCHEMA", "DenoisedOutcome", "load_denoised_config", "moving_mask", "run_denoised_study"]
 
@@ -106,8 +107,8 @@ SCHEMA = Table(
             fields={
                 "name": Str(
                     "lgap",
-                    test=lambda v: v in ("synthetic", "lgap") or v.startswith("eth:"),
-                    what="'synthetic', 'lgap' or 'eth:<scene>' (the checkpoints' data)",
+                    test=data_name_ok,
+                    what="'synthetic', 'lgap', 'eth:<scene>' or an existing file or folder (the checkpoints' data)",
                 ),
                 "n_synthetic": Int(1024, lo=32),
                 "scenes_per_subject": Int(15, lo=0),
@@ -220,7 +221,7 @@ class _Data:
 def _data(cfg: Mapping[str, Any]) -> _Data:
     from trajcert.store import file_hash
     from trajcert.studies.certified import held_out_subset
-    from trajectories.datasets import default_data
+    from trajcert.studies.inputs import checkpoint_split
     from trajectories.training import load_checkpoint
 
     models, hashes, split = {}, {}, None
@@ -233,21 +234,16 @@ def _data(cfg: Mapping[str, Any]) -> _Data:
             )
         model, spec = load_checkpoint(ckpt)
         extra = spec.get("extra", {})
-        if extra.get("data") != cfg["data"]["name"]:
+        this = (int(extra.get("seed", 0)), extra.get("split", "group"), repr(extra.get("loading")))
+        if split is not None and this != split[0]:
             raise ValueError(
-                f"config key 'data.name': {cfg['data']['name']!r}, but {ckpt} was trained on "
-                f"{extra.get('data')!r}"
+                f"config key 'model': {ckpt} was trained on another split {this} than {split[0]}"
             )
-        this = (int(extra.get("seed", 0)), extra.get("split", "group"))
-        if split is not None and this != split:
-            raise ValueError(f"config key 'model': {ckpt} was trained on another split {this} than {split}")
-        split = this
+        split = (this, checkpoint_split(cfg["data"]["name"], extra, str(ckpt), cfg["data"]["n_synthetic"]))
         models[m["name"]] = model.eval()
         hashes[m["name"]] = file_hash(ckpt)
     assert split is not None
-    train, test = default_data(
-        cfg["data"]["name"], seed=split[0], n_synthetic=cfg["data"]["n_synthetic"], split=split[1]
-    )
+    train, test = split[1]
     if test.scene_id is None:
         test = dataclasses.replace(test, scene_id=torch.arange(test.B))
     scenes = held_out_subset(test, cfg["data"]["scenes_per_subject"], derive_seed(cfg["seed"], "subset"))

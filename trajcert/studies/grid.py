@@ -79,6 +79,7 @@ from trajcert.config import Bool, ConfigError, Float, FreeTable, Int, List, OneO
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import RunDir, encode, scenes_hash
 from trajcert.studies.inputs import LOADING_KEYS as _LOADING_KEYS
+from trajcert.studies.inputs import data_name_ok
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -116,10 +117,6 @@ PROTOCOLS = ("transfer", "adaptive")
 AGGREGATES = ("index_mean", "pool", "mean", "median", "trimmed")
 
 
-def _data_name(v: str) -> bool:
-    return v in ("synthetic", "lgap") or (v.startswith("eth:") and len(v) > 4) or Path(v).exists()
-
-
 #: keys of ``data.loading`` (the options of :func:`trajectories.datasets.load_path`)
 LOADING_KEYS = _LOADING_KEYS
 
@@ -143,7 +140,7 @@ SCHEMA = Table(
             fields={
                 "name": Str(
                     "synthetic",
-                    test=_data_name,
+                    test=data_name_ok,
                     what="'synthetic', 'lgap', 'eth:<scene>' or a data file or folder",
                 ),
                 "loading": FreeTable(

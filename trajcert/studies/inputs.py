@@ -4,6 +4,8 @@
   ``lgap``, ``eth:<scene>``: :func:`trajectories.datasets.default_data`) or by path (a file or
   folder in any format of :func:`trajectories.datasets.load_path`, with its loading options),
   split by group into ``(train, test)``;
+* :func:`checkpoint_split`: the ``(train, test)`` split a ``trajcert train`` checkpoint was trained
+  on (its recorded data, loading options, split and seed), checked against the config's data;
 * :func:`model_identity`: a model's part of a run fingerprint (a checkpoint's file hashes, a
   built-in's config, a ``MODULE:FACTORY`` model's spec, config and parameter hash);
 * :func:`denoiser_tag`: a short, path-safe tag of a ``--denoiser`` spec for cache folders and
@@ -23,6 +25,8 @@ __all__ = [
     "LOADING_KEYS",
     "DenoisedBase",
     "check_denoiser_spec",
+    "checkpoint_split",
+    "data_name_ok",
     "denoiser_tag",
     "is_builtin_data",
     "load_data_source",
@@ -91,6 +95,39 @@ def load_data_source(
             "recordings)"
         )
     return split_by_group(scenes, n_test=n_test, seed=seed)
+
+
+def data_name_ok(name: str) -> bool:
+    """A config's ``data.name``: a built-in name or an existing file or folder."""
+    return is_builtin_data(name) or Path(name).exists()
+
+
+def checkpoint_split(
+    name: str, extra: Mapping[str, Any], where: str, n_synthetic: int | None = None
+) -> tuple[Any, Any]:
+    """``(train, test)`` of the data a ``trajcert train`` checkpoint was trained on, split as it was.
+
+    ``name``: the config's ``data.name`` (a built-in name or a path); ``extra``: the checkpoint's
+    ``config.json`` ``extra`` (``data``, ``data_path``, ``loading``, ``split``, ``seed``; written by
+    ``trajcert train``); ``where``: the checkpoint, for the messages. A path must be the file or
+    folder the checkpoint records (``data_path``), and is loaded with the recorded loading options,
+    so that the held-out side is the one the model never saw. ValueError naming ``data.name``
+    and what the checkpoint was trained on otherwise.
+    """
+    seed, split = int(extra.get("seed", 0)), str(extra.get("split", "group"))
+    trained_on = extra.get("data")
+    if is_builtin_data(name):
+        if trained_on != name:
+            raise ValueError(f"config key 'data.name': {name!r}, but {where} was trained on {trained_on!r}")
+        return load_data_source(name, seed=seed, split=split, n_synthetic=n_synthetic)
+    recorded = extra.get("data_path")
+    if not (isinstance(recorded, str) and Path(name).exists() and Path(name).resolve() == Path(recorded)):
+        raise ValueError(
+            f"config key 'data.name': {name!r}, but {where} was trained on {trained_on!r}"
+            + (f" ({recorded})" if isinstance(recorded, str) else "")
+            + ": a study evaluates a checkpoint on the held-out side of its own data"
+        )
+    return load_data_source(name, seed=seed, split=split, loading=dict(extra.get("loading") or {}))
 
 
 def model_identity(spec: str, model: Any, weights: str | Path | None = None) -> dict[str, Any]:
