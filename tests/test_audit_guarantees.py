@@ -184,3 +184,20 @@ def test_calibration_split_is_by_group_and_the_proxy_uses_100_draws() -> None:
     assert G.proxy_evaluation(sm, rest[:2], rest[:2].target_past.numpy(), n_draws=100, k=2, seed=0) is None
     with pytest.raises(ValueError, match="at least 100"):
         G.proxy_evaluation(sm, rest[:6], rest[:6].target_past.numpy(), n_draws=50, k=2, seed=0)
+
+
+def test_conformal_split_by_scene_mixes_groups_and_the_findings_say_which() -> None:
+    # conformal.split = "scene": a seeded random half of the held-out scenes (exchangeable with the
+    # audited half, so groups appear on both sides); the findings name the kind of calibration
+    from trajectories.datasets import default_data
+
+    _, test = default_data("synthetic", seed=0, n_synthetic=200, split="group")
+    cal, rest = G.conformal_split(test, seed=0, by="scene")
+    assert cal.B + rest.B == test.B and abs(cal.B - rest.B) <= 1
+    assert set(cal.group_id.tolist()) & set(rest.group_id.tolist())
+    assert sorted(cal.scene_id.tolist() + rest.scene_id.tolist()) == sorted(test.scene_id.tolist())
+    assert G.calibration_description(rest, cal) == "drawn at random from the same held-out scenes"
+    cal_g, rest_g = G.conformal_split(test, seed=0, by="group")
+    assert G.calibration_description(rest_g, cal_g) == "of other groups"
+    with pytest.raises(ValueError, match="by='group' or 'scene'"):
+        G.conformal_split(test, seed=0, by="subject")

@@ -274,13 +274,15 @@ def conformal_finding(
     n_test: int,
     n_calibration: int,
     mean_radius: float,
+    calibration_from: str = "of other groups",
 ) -> str:
-    """Clean split-conformal coverage of the real road user's future (calibration split held out by
-    group): the measured share against the stated ``1 - alpha``, and the mean region radius (m)."""
+    """Clean split-conformal coverage of the real road user's future (calibration scenes held out
+    from training, ``calibration_from`` says how they relate to the test scenes): the measured share
+    against the stated ``1 - alpha``, and the mean region radius (m)."""
     word = coverage_word(coverage, se, 1 - alpha)
     return (
         f"Conformal region for the real road user ({setting}, clean inputs): calibrated on {n_calibration} held-out "
-        f"scenes of other groups, the region covers the true future on {pct(coverage)} of {n_test} test scenes "
+        f"scenes {calibration_from}, the region covers the true future on {pct(coverage)} of {n_test} test scenes "
         f"(s.e. {pct(se)}), {word} the stated {pct(1 - alpha)} (alpha = {num(alpha)}); mean region radius "
         f"{num(mean_radius, 'm')}."
     )

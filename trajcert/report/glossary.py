@@ -83,7 +83,8 @@ GLOSSARY: dict[str, str] = {
     "observed step; split conformal prediction promises at least 1 - alpha for scenes like "
     "the calibration scenes.",
     "split conformal region": "a disc of radius tau * w_t around the smoothed median at each future step t, with "
-    "tau calibrated on held-out scenes (of other groups than the test scenes).",
+    "tau calibrated on held-out scenes (of other groups than the test scenes, or a random half of the held-out "
+    "scenes with conformal.split = scene).",
     "robust conformal tube": "each certified box at radius rho dilated by a disc of radius tau * w_t; it covers "
     "the true future with probability >= 1 - alpha - 2 alpha_c for every perturbation "
     "within rho (a statement about the real road user under attack).",

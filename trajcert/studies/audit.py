@@ -1093,8 +1093,12 @@ def _report(
         # the cache path is left out of the report so that reruns and resumed runs match byte for byte
         summary["model"] = model_desc.split(", cached at")[0]
         summary["data"] = (
-            f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes of "
-            f"groups not used for calibration)"
+            f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes "
+            + (
+                "of groups not used for calibration)"
+                if cfg["conformal"]["split"] == "group"
+                else "not used for calibration (conformal.split = scene))"
+            )
         )
         summary["conformal calibration scenes"] = 0 if calibration is None else calibration.B
         summary["certificate"] = (

@@ -142,6 +142,7 @@ def derive(
             conformal = G.conformal_summary(
                 cal, clean if clean is not None else robust[next(iter(robust))], future, attacked
             )
+            conformal["calibration_from"] = G.calibration_description(audited, calibration)
             if clean is None:
                 conformal["clean"] = (math.nan, math.nan, 0)
                 notes.append(
@@ -317,6 +318,7 @@ def audit_findings(
                         n_test=n,
                         n_calibration=d.calibration.m,
                         mean_radius=d.conformal["clean_mean_radius"],
+                        calibration_from=d.conformal.get("calibration_from", "of other groups"),
                     )
                 )
             out.append(

@@ -189,6 +189,16 @@ def conformal_split(test: Scenes, seed: int, by: str = "group") -> tuple[Scenes,
     return calibration_split(test, by="scene", seed=seed)
 
 
+def calibration_description(audited: Scenes, calibration: Scenes) -> str:
+    """How the calibration scenes relate to the audited ones, in words for the findings: "of other
+    groups" (no group on both sides) or "drawn at random from the same held-out scenes" (exchangeable)."""
+    if audited.group_id is None or calibration.group_id is None:
+        return "drawn at random from the same held-out scenes"
+    a = set(np.unique(audited.group_id.cpu().numpy()).tolist())
+    c = set(np.unique(calibration.group_id.cpu().numpy()).tolist())
+    return "of other groups" if not a & c else "drawn at random from the same held-out scenes"
+
+
 @dataclass
 class ConformalCalibration:
     """The fitted clean split-conformal quantile ``tau`` and robust ``tau_robust`` of one setting,
