@@ -12,7 +12,9 @@ the config gives them:
   of the setting's noisy training draws need;
 * ``certificate.eps_y`` (``method = "alpha-trim"``) — the half-width (m) of alpha-trimming's accepted
   box per future step, per setting: the 99.5 % quantile of how far single noisy training draws fall
-  from their median (the L-GAP default of 1 m abstains on every vehicle scene).
+  from their median (the L-GAP default of 1 m abstains on every vehicle scene). The audit's
+  summaries average ``certificate.k`` samples, which spread less than single draws, so this box is
+  on the wide side: alpha-trimming then abstains less and certifies a looser bound, never a wrong one.
 
 The values go into the chunk work (:func:`trajcert.studies.audit._process_chunk` reads
 ``cfg["derived"]``) and into ``summary.json`` ("data defaults"), with the share of values each one
