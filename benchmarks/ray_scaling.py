@@ -10,8 +10,9 @@ Measured side by side in one run (inside a loopback-only network namespace, see 
   be faster than the cores it has; the point is that it costs almost nothing) and the task
   throughput scaling ``T(ray, 1 CPU) / T(ray, 2 CPUs)`` (target >= 1.7). Ray's start-up and the
   workers' first import of torch are one-off costs outside the timed maps (a warm-up map runs first).
-* The smoke grid (``trajcert experiment --config smoke``) the same three ways (its tiny models are
-  trained in the driver in every run; attack chunks and cells are the tasks).
+* The smoke grid (``trajcert experiment --config smoke``) the same three ways, twice: the whole run
+  (its tiny models trained in the driver, a serial part) and its tasks only (the models of the
+  first run loaded, so that only the attack chunks and the cells, the tasks, are timed).
 * The projected wall time of the full ``paper-lgap`` grid on all 247 held-out scenes for 8, 32 and
   128 CPUs, from the measured per-task costs (assumptions printed with the numbers).
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shutil
 import socket
 import sys
 import tempfile
@@ -145,16 +147,24 @@ def main(argv: list[str] | None = None) -> int:
             pass
         return time.perf_counter() - start
 
-    def grid(out: Path, backend=None) -> float:
+    def grid(out: Path, backend=None, models: Path | None = None) -> float:
+        """Wall time of the smoke grid; with ``models`` (a finished run's ``models/``) the trained
+        models are loaded instead of trained, so that only the attack chunks and cells (the tasks) count."""
+        if models is not None:
+            out.mkdir(parents=True)
+            shutil.copytree(models, out / "models")
         start = time.perf_counter()
-        run_experiment("smoke", out, force=True, progress=False, backend=backend, cells_per_task=4)
+        run_experiment("smoke", out, force=models is None, progress=False, backend=backend, cells_per_task=4)
         return time.perf_counter() - start
 
     serial = certify(tmp / "serial.jsonl", SerialBackend(), threads=args.cpus)
     print(f"  serial backend, {args.cpus} torch threads:      {serial:8.1f} s")
     grid(tmp / "grid-serial-warm")  # the grid's code, once, in this process (as the workers get below)
     grid_serial = grid(tmp / "grid-serial")
+    trained = tmp / "grid-serial" / "models"
+    tasks_serial = grid(tmp / "grid-serial-tasks", models=trained)
     grids: dict[int, float] = {}
+    grid_tasks: dict[int, float] = {}
     timings: dict[int, float] = {}
     probe_s = 0.0
     for cpus in (args.cpus, 1):
@@ -166,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             timings[cpus] = certify(tmp / f"ray{cpus}.jsonl", backend)
             grid(tmp / f"grid-warm{cpus}", backend)  # the grid's task code, once, in every worker
             grids[cpus] = grid(tmp / f"grid-ray{cpus}", backend)
+            grid_tasks[cpus] = grid(tmp / f"grid-ray{cpus}-tasks", backend, models=trained)
             if cpus == args.cpus:  # Ray's own cost per task: empty tasks through the same machinery
                 probes = [Task(i, (i,), i) for i in range(PROBE_TASKS)]
                 t0 = time.perf_counter()
@@ -191,6 +202,14 @@ def main(argv: list[str] | None = None) -> int:
         f"the driver, 4 cells per task): serial {grid_serial:.1f} s, ray {args.cpus} CPUs {grids[args.cpus]:.1f} s, "
         f"ray 1 CPU {grids[1]:.1f} s; overhead ratio {grids[args.cpus] / grid_serial:.3f} "
         f"(target <= {OVERHEAD_TARGET}), scaling 1 -> {args.cpus} CPUs {grids[1] / grids[args.cpus]:.2f}x"
+    )
+    t_over, t_scale = grid_tasks[args.cpus] / tasks_serial, grid_tasks[1] / grid_tasks[args.cpus]
+    print(
+        f"smoke grid tasks only (the trained models loaded, so only the attack chunks and cells run): serial "
+        f"{tasks_serial:.2f} s, ray {args.cpus} CPUs {grid_tasks[args.cpus]:.2f} s, ray 1 CPU {grid_tasks[1]:.2f} s; "
+        f"overhead ratio {t_over:.3f} (target <= {OVERHEAD_TARGET}): {'PASS' if t_over <= OVERHEAD_TARGET else 'FAIL'}, "
+        f"scaling 1 -> {args.cpus} CPUs {t_scale:.2f}x (target >= {SCALING_TARGET}x): "
+        f"{'PASS' if t_scale >= SCALING_TARGET else 'FAIL'}"
     )
 
     # ---------------------------------------------------------------- projection
