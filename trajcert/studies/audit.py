@@ -337,6 +337,52 @@ def _statistic_attack(smoothed: Any, cert: Certificate, cfg: dict[str, Any], see
     ).run(chunk)
 
 
+@dataclass(frozen=True)
+class _AttackCheck:
+    """What every attack of one setting and chunk is evaluated with: the smoothed predictor, the base
+    model and noise, the chunk's certificates, the scenes, k, the re-estimation draws and the seeds
+    (common random numbers for all attacks of the setting)."""
+
+    smoothed: Any
+    model: Predictor
+    noise: Any
+    cert: Certificate
+    chunk: Scenes
+    k: int
+    n_reestimate: int
+    predict_seed: int
+    check_seed: int
+
+
+def _attack_entry(
+    ctx: _AttackCheck, res: Any, kind: str, d_max: float | None, label: str, keep_past: bool = False
+) -> dict[str, Any]:
+    """The chunk record of one attack result ``res``: the smoothed ADE and variance proxy at the
+    attacked inputs, its check against the certificate (:func:`certify.empirical.compare_attack`),
+    the attacked pasts [B, H, 2] when ``keep_past`` and whether it ran an optimisation step."""
+    err, u = _predict(ctx.smoothed, res.scenes, ctx.k, ctx.predict_seed)
+    past = res.scenes.target_past
+    check = compare_attack(
+        ctx.cert,
+        ctx.model,
+        ctx.noise,
+        ctx.chunk,
+        past,
+        label=label,
+        n_reestimate=ctx.n_reestimate,
+        seed=ctx.check_seed,
+    )
+    return {
+        "kind": kind,
+        "d_max": d_max,
+        "ade": _f(err),
+        "u": _f(u),
+        "check": _check_record(check),
+        "past": _f(past.detach()) if keep_past else None,
+        "ran": _ran(res),
+    }
+
+
 def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: int) -> dict[str, Any]:
     from attacks import WhitenedL2PGD
 
@@ -388,6 +434,9 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
         cert = Certificate.cat(certs)
         s_rec["certificate"] = cert.records()
         s_rec["certified_ade"] = _f(cert.certified_ade(chunk.target_future.double().numpy()))
+        ctx = _AttackCheck(
+            smoothed, model, noise, cert, chunk, k, ce["n_check"] or ce["n"], predict_seed, check_seed
+        )
         attacks: dict[str, Any] = {}
         d_top = max(at["d_max"])
         adaptive_top: Any = None
@@ -402,26 +451,9 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
                 )
                 if kind == "adaptive" and d == d_top:
                     adaptive_top = res
-                err, u = _predict(smoothed, res.scenes, k, predict_seed)
-                check = compare_attack(
-                    cert,
-                    model,
-                    noise,
-                    chunk,
-                    res.scenes.target_past,
-                    label=f"{kind} d_max={d:g}",
-                    n_reestimate=ce["n_check"] or ce["n"],
-                    seed=check_seed,
+                attacks[f"{kind}:{d:g}"] = _attack_entry(
+                    ctx, res, kind, d, f"{kind} d_max={d:g}", keep_past=kind == "adaptive"
                 )
-                attacks[f"{kind}:{d:g}"] = {
-                    "kind": kind,
-                    "d_max": d,
-                    "ade": _f(err),
-                    "u": _f(u),
-                    "check": _check_record(check),
-                    "past": _f(res.scenes.target_past.detach()) if kind == "adaptive" else None,
-                    "ran": _ran(res),
-                }
         pgd = WhitenedL2PGD(
             smoothed,
             noise,
@@ -431,49 +463,12 @@ def _process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: 
             seed=derive_seed(base, "pgd", first, name),
             k=k,
         ).run(chunk)
-        err, u = _predict(smoothed, pgd.scenes, k, predict_seed)
-        check = compare_attack(
-            cert,
-            model,
-            noise,
-            chunk,
-            pgd.scenes.target_past,
-            label=f"pgd rho={at['pgd_radius']:g}",
-            n_reestimate=ce["n_check"] or ce["n"],
-            seed=check_seed,
-        )
-        attacks["pgd"] = {
-            "kind": "pgd",
-            "d_max": None,
-            "ade": _f(err),
-            "u": _f(u),
-            "check": _check_record(check),
-            "past": None,
-            "ran": _ran(pgd),
-        }
+        attacks["pgd"] = _attack_entry(ctx, pgd, "pgd", None, f"pgd rho={at['pgd_radius']:g}")
         robust_inputs = {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd}
         aimed = _statistic_attack(smoothed, cert, cfg, derive_seed(base, "statistic-pgd", first, name), chunk)
         if aimed is not None:
-            err, u = _predict(smoothed, aimed.scenes, k, predict_seed)
-            check = compare_attack(
-                cert,
-                model,
-                noise,
-                chunk,
-                aimed.scenes.target_past,
-                label=f"statistic-pgd rho={statistic_radius(cfg):g}",
-                n_reestimate=ce["n_check"] or ce["n"],
-                seed=check_seed,
-            )
-            attacks[STATISTIC_PGD] = {
-                "kind": STATISTIC_PGD,
-                "d_max": None,
-                "ade": _f(err),
-                "u": _f(u),
-                "check": _check_record(check),
-                "past": None,
-                "ran": _ran(aimed),
-            }
+            label = f"statistic-pgd rho={statistic_radius(cfg):g}"
+            attacks[STATISTIC_PGD] = _attack_entry(ctx, aimed, STATISTIC_PGD, None, label)
             robust_inputs[STATISTIC_PGD] = aimed
         s_rec["attacks"] = attacks
         if name in conformal_settings(cfg):  # the robust tube's boxes: only for the settings the gate names
