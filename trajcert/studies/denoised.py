@@ -234,12 +234,21 @@ def _data(cfg: Mapping[str, Any]) -> _Data:
             )
         model, spec = load_checkpoint(ckpt)
         extra = spec.get("extra", {})
-        this = (int(extra.get("seed", 0)), extra.get("split", "group"), repr(extra.get("loading")))
+        this = (
+            extra.get("data_path", extra.get("data")),
+            int(extra.get("seed", 0)),
+            extra.get("split", "group"),
+            repr(extra.get("loading")),
+        )
         if split is not None and this != split[0]:
             raise ValueError(
-                f"config key 'model': {ckpt} was trained on another split {this} than {split[0]}"
+                f"config key 'model': {ckpt} was trained on other data or another split {this} than {split[0]}"
             )
-        split = (this, checkpoint_split(cfg["data"]["name"], extra, str(ckpt), cfg["data"]["n_synthetic"]))
+        if split is None:  # the data are loaded once, for the first checkpoint; the others match it
+            split = (
+                this,
+                checkpoint_split(cfg["data"]["name"], extra, str(ckpt), cfg["data"]["n_synthetic"]),
+            )
         models[m["name"]] = model.eval()
         hashes[m["name"]] = file_hash(ckpt)
     assert split is not None
