@@ -51,7 +51,7 @@ from certify.empirical import compare_attack
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import RunDir, dumps, encode, file_hash, fingerprint, scenes_hash
 from trajcert.studies.audit_config import METRIC_TEXT, fingerprint_config, gate_entries, settings_of, to_toml
-from trajcert.studies.audit_defaults import derive_audit_defaults, with_defaults
+from trajcert.studies.audit_defaults import derive_audit_defaults
 from trajcert.studies.audit_records import AttackRecord, AuditData, GateRow
 from trajcert.studies.certify_run import make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
@@ -305,15 +305,11 @@ AIMED_METHODS = ("percentile", "bounded-mean")
 
 
 def statistic_radius(cfg: dict[str, Any]) -> float:
-    """The grid radius the certificate-aimed attack pushes at: the smallest grid radius >=
-    ``attack.pgd_radius`` (the largest grid radius when none is)."""
-    radii = cfg["certificate"]["radii"]
-    return float(radii[_statistic_radius_index(cfg)])
+    """The grid radius the certificate-aimed attack pushes at: the one the findings speak of, the
+    smallest grid radius >= ``attack.pgd_radius`` (:func:`trajcert.studies.audit_derive.finding_radius_index`)."""
+    from trajcert.studies.audit_derive import finding_radius_index
 
-
-def _statistic_radius_index(cfg: dict[str, Any]) -> int:
-    radii = np.asarray(cfg["certificate"]["radii"], dtype=float)
-    return min(int(np.searchsorted(radii, cfg["attack"]["pgd_radius"] - 1e-12)), len(radii) - 1)
+    return float(cfg["certificate"]["radii"][finding_radius_index(cfg)])
 
 
 def _statistic_attack(smoothed: Any, cert: Certificate, cfg: dict[str, Any], seed: int, chunk: Scenes) -> Any:
@@ -326,10 +322,12 @@ def _statistic_attack(smoothed: Any, cert: Certificate, cfg: dict[str, Any], see
     at = cfg["attack"]
     if at["statistic_pgd_steps"] == 0 or cfg["certificate"]["method"] not in AIMED_METHODS:
         return None
+    from trajcert.studies.audit_derive import finding_radius_index
+
     return StatisticPGD.from_certificate(
         smoothed,
         cert,
-        _statistic_radius_index(cfg),
+        finding_radius_index(cfg),
         steps=at["statistic_pgd_steps"],
         eot_draws=at["statistic_pgd_draws"],
         select_draws=at["statistic_pgd_select_draws"],
@@ -893,7 +891,7 @@ def run_audit(
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
         model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
         model.eval()
-        cfg = with_defaults(cfg, derive_audit_defaults(cfg, train, model))
+        cfg = {**cfg, "derived": derive_audit_defaults(cfg, train, model)}  # read by the chunks
         done, computed, resumed = _chunks(
             run, model, test, cfg, progress, stop_after, backend, chunks_per_task
         )

@@ -32,7 +32,7 @@ from trajcert.seeds import derive_seed
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["derive_audit_defaults", "with_defaults"]
+__all__ = ["derive_audit_defaults"]
 
 
 def derive_audit_defaults(cfg: dict[str, Any], train: Scenes, model: Predictor) -> dict[str, Any]:
@@ -86,8 +86,3 @@ def derive_audit_defaults(cfg: dict[str, Any], train: Scenes, model: Predictor) 
             entry["eps_y"] = [float(e) for e in d.eps_y]
         out["settings"][name] = entry
     return out
-
-
-def with_defaults(cfg: dict[str, Any], derived: dict[str, Any]) -> dict[str, Any]:
-    """``cfg`` with ``cfg["derived"] = derived`` (a shallow copy; the config itself is unchanged)."""
-    return {**cfg, "derived": derived}
