@@ -288,9 +288,7 @@ def user_module(tmp_path, monkeypatch):
 def test_load_model_module_factory(user_module):
     s = moving_scenes(dtype=torch.float64)
     model, info = load_model(f"{user_module}:make", scenes=s)
-    source = info.pop("source")  # the hash of the module's file: its identity in a run's fingerprint
     assert info == {"kind": "factory", "spec": f"{user_module}:make", "weights": None}
-    assert list(source) == [user_module] and len(source[user_module]) == 64
     assert isinstance(model, Predictor) and model.horizon == 12
     torch.testing.assert_close(model.sample(s, 2), ConstantVelocity().sample(s, 2))
     # a factory with a horizon parameter gets the data's

@@ -386,3 +386,22 @@ def test_box_defaults_come_from_the_training_split(
         json.loads(x) for x in (tmp_path / "given" / "report" / "certificates.jsonl").read_text().splitlines()
     ]
     assert all(np.all(np.asarray(x["params"][option]) == 3.5) for x in lines)
+
+
+def test_resume_refuses_a_user_model_whose_source_changed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    # issue 23 item 13: before, the audit resumed across an edit of the user's model file ("2
+    # computed, 1 resumed": two models in one report, no warning)
+    monkeypatch.chdir(tmp_path)
+    spec = hanging_model(tmp_path, "usermodel_audit")  # constant velocity, unless told to stop
+    args = ["audit", "--config", str(_config(tmp_path, PASSING_GATE)), "--model", spec, "--out", "report"]
+    assert main([*args, "--quiet"]) == 0
+    chunks = (tmp_path / "report" / "work" / "chunks.jsonl").read_bytes()
+    source = tmp_path / "usermodel_audit.py"
+    source.write_text(source.read_text().replace("time.sleep(600)", "time.sleep(60)"))  # another model file
+    capsys.readouterr()
+    assert main([*args, "--quiet", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "model.source.usermodel_audit" in err and "Traceback" not in err
+    assert (tmp_path / "report" / "work" / "chunks.jsonl").read_bytes() == chunks

@@ -11,6 +11,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import resource
 import stat
 import subprocess
@@ -305,3 +306,34 @@ def test_a_device_as_data_is_refused(
     assert main([*command, "/dev/zero"]) == 2
     err = _err(capsys)
     assert "/dev/zero: not a data file or folder (a device, pipe or socket)" in err and "not found" not in err
+
+
+# ------------------------------------------------------------------------------------ item 16
+@pytest.mark.parametrize("p", ["1e-9", "0.9999999"])
+@pytest.mark.parametrize("band", ["dkw", "binomial"])
+def test_an_unusable_percentile_level_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], p: str, band: str
+) -> None:
+    out = tmp_path / "c.jsonl"
+    assert _certify(out, "--p", p, "--band", band) == 2  # was an OverflowError (exit 3) or minutes of looping
+    err = _err(capsys)
+    assert f"--p {float(p)}: percentile level p = {float(p)}: 60 draws cannot bound that percentile" in err
+    assert re.search(r"use p in \[0\.\d+, 0\.\d+\]", err) and not out.exists()
+    assert _certify(out, "--p", "0.6", "--band", band) == 0  # a usable level still runs
+
+
+def test_a_ray_address_where_nothing_listens_is_refused_at_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("ray")
+    # nothing listens on 127.0.0.1:1; Ray's own connect retried there for ~15 minutes before exit 3.
+    # The probe refuses before Ray is started (no server, no cluster: fine outside a namespace).
+    assert _certify(tmp_path / "c.jsonl", "--backend", "ray", "--address", "127.0.0.1:1") == 2
+    err = _err(capsys)
+    assert "--address 127.0.0.1:1: no Ray cluster answers there (Connection refused)" in err
+    from trajcert.backends.ray_backend import check_address
+    from trajcert.store import UsageError
+
+    with pytest.raises(UsageError, match="expected HOST:PORT"):
+        check_address("127.0.0.1")
+    check_address("auto")  # Ray finds that one itself

@@ -26,12 +26,13 @@ from __future__ import annotations
 import contextlib
 import importlib
 import os
+import socket
 from collections.abc import Generator, Hashable, Sequence
 from typing import Any
 
 from trajcert.backends.base import Task, TaskFailure, TaskFn, progress_bar, show_counts
 
-__all__ = ["RayBackend", "task_device"]
+__all__ = ["RayBackend", "check_address", "task_device"]
 
 #: per worker process: the shared objects already fetched, by object id (the last few maps)
 _SHARED_CACHE: dict[str, Any] = {}
@@ -73,6 +74,31 @@ def _fn_name(fn: TaskFn) -> tuple[str, str]:
             "module (workers import it by name), not a lambda, closure or a function of __main__"
         )
     return module, name
+
+
+def check_address(address: str, timeout: float = 10.0) -> None:
+    """:class:`trajcert.store.UsageError` (exit status 2) unless something accepts a TCP connection
+    at the cluster address ``HOST:PORT`` (also after a ``ray://`` scheme) within ``timeout``
+    seconds. Ray's own connect keeps retrying for about 15 minutes where nothing listens; this
+    says so at once. ``"auto"`` and ``"local"`` are not probed (Ray finds those itself)."""
+    from trajcert.store import UsageError
+
+    if address in ("auto", "local"):
+        return
+    host, sep, port = address.split("://")[-1].rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise UsageError(
+            f"--address {address}: expected HOST:PORT of a Ray cluster's head (e.g. 10.0.0.5:6379) or auto"
+        )
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as err:
+        reason = "no answer" if isinstance(err, TimeoutError) else (err.strerror or type(err).__name__)
+        raise UsageError(
+            f"--address {address}: no Ray cluster answers there ({reason}); start one there "
+            f"(ray start --head --port {port}) or leave out --address to run a local Ray"
+        ) from None
 
 
 def _default_node_ip(address: str | None) -> str | None:
@@ -129,6 +155,8 @@ class RayBackend:
         import ray
 
         if not ray.is_initialized():
+            if self.address is not None:
+                check_address(self.address)  # before ray.init, which retries for minutes
             os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
             # "local": always a new Ray here (never one found in /tmp/ray or RAY_ADDRESS)
             kwargs: dict[str, Any] = {"address": self.address or "local", "ignore_reinit_error": True}

@@ -113,7 +113,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--p",
         type=probability("--p"),
         default=0.5,
-        help="percentile: the percentile certified (default %(default)s)",
+        help="percentile: the percentile certified (default %(default)s); a level that --n draws cannot "
+        "bound even at radius 0 is refused, naming the usable range",
     )
     g.add_argument(
         "--confidence",
@@ -233,6 +234,18 @@ def _derived_defaults(
         )
 
 
+def _check_level(args: argparse.Namespace, T: int) -> None:
+    """Refuse a ``--p`` that alone makes every radius abstain at this ``--n`` (exit 2), naming the
+    usable range (:func:`certify.percentile.check_level`), before anything is drawn."""
+    from certify.percentile import check_level
+    from trajcert.store import UsageError
+
+    try:
+        check_level(args.p, args.n, args.alpha, T, len(args.radii), args.band)
+    except ValueError as err:
+        raise UsageError(f"--p {args.p}: {err}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     import warnings
 
@@ -245,6 +258,8 @@ def run(args: argparse.Namespace) -> int:
     options = _options(args)
     backend, inputs = start_run(args, "certify")
     model, scenes, identity = inputs.model, inputs.scenes, inputs.identity
+    if args.method == "percentile":
+        _check_level(args, int(scenes.T))
     noise = noise_from_name(args.noise, args.sigma)
     denoiser = make_denoiser(args.denoiser, noise)
     if denoiser is not None:

@@ -65,7 +65,7 @@ class Inputs:
     ``model``: the predictor in eval mode; ``scenes``: the chosen side of the split (``--split``),
     cut to ``--max-scenes``; ``train``: the training side (for defaults derived from the data);
     ``identity``: ``{"model": ..., "data": ...}`` for the run's fingerprint (a ``MODULE:FACTORY``
-    model's includes ``source``, the hashes of its source files); ``data``: the data's
+    model's includes ``source``, the hashes of its source files: :func:`model_identity`); ``data``: the data's
     name or path; ``split_seed`` and ``split_kind`` (``"group"`` or ``"none"``); ``n_total``: scenes
     of the side before ``--max-scenes``.
     """
@@ -161,7 +161,7 @@ def load_inputs(args: argparse.Namespace, command: str) -> Inputs:
         raise UsageError(f"--data {data}: {err}") from None
     scenes = test if args.split == "test" else train
     try:
-        model, described = load_model(spec, scenes=scenes, weights=getattr(args, "weights", None))
+        model, _ = load_model(spec, scenes=scenes, weights=getattr(args, "weights", None))
     except ValueError as err:
         text = str(err)
         raise UsageError(text if text.startswith("--model") else f"--model {spec}: {text}") from None
@@ -175,10 +175,7 @@ def load_inputs(args: argparse.Namespace, command: str) -> Inputs:
     if not is_builtin_data(data):
         data_id["format"] = scenes.meta.get("format") if isinstance(scenes.meta, dict) else None
         data_id["loading"] = {k: v for k, v in sorted(loading_options(ns).items())}
-    model_id = model_identity(spec, model, getattr(args, "weights", None))
-    if "source" in described:  # a MODULE:FACTORY model: its source files' hashes too
-        model_id = {**model_id, "source": described["source"]}
-    identity = {"model": model_id, "data": data_id}
+    identity = {"model": model_identity(spec, model, getattr(args, "weights", None)), "data": data_id}
     n_total = int(scenes.B)
     if getattr(args, "max_scenes", None) is not None:
         scenes = scenes[: args.max_scenes]

@@ -196,7 +196,7 @@ def load_model(
     ``config``: keyword arguments of the factory.
 
     Returns ``(model, {"kind": "checkpoint" | "builtin" | "factory", "spec": spec, ...})``
-    (a checkpoint adds its ``config.json``, a factory its ``source``: :func:`factory_source`). Raises ValueError with the reason for anything else.
+    (a checkpoint adds its ``config.json``). Raises ValueError with the reason for anything else.
     """
     from trajectories.predictors import REGISTRY, as_predictor, check_horizon
 
@@ -225,12 +225,7 @@ def load_model(
         model = as_predictor(made, horizon=None if getattr(made, "horizon", None) else horizon, name=spec)
         if weights is not None:
             _load_weights(model, weights, spec)
-        description = {
-            "kind": "factory",
-            "spec": spec,
-            "weights": None if weights is None else str(weights),
-            "source": factory_source(spec, made),
-        }
+        description = {"kind": "factory", "spec": spec, "weights": None if weights is None else str(weights)}
     else:
         raise ValueError(
             f"--model {spec!r}: not a checkpoint directory, a built-in model (cv) or MODULE:FACTORY"

@@ -133,7 +133,10 @@ def checkpoint_split(
 def model_identity(spec: str, model: Any, weights: str | Path | None = None) -> dict[str, Any]:
     """The model's part of a run fingerprint: a checkpoint's files' SHA-256 (``model_sha256``,
     ``config_sha256``), a built-in model's config, or a ``MODULE:FACTORY`` model's spec, class,
-    config and the SHA-256 of its parameters (and of ``weights``)."""
+    config, the SHA-256 of its parameters (and of ``weights``) and of its source files
+    (``source``: :func:`trajcert.cli.model_args.factory_source`, so that an edited constant in the
+    user's module changes the fingerprint)."""
+    from trajcert.cli.model_args import factory_source
     from trajcert.store import array_hash, encode, file_hash
     from trajectories.training import CONFIG_FILE, MODEL_FILE
 
@@ -153,6 +156,7 @@ def model_identity(spec: str, model: Any, weights: str | Path | None = None) -> 
     out["state_sha256"] = array_hash(*[v for _, v in items]) if items else None
     if weights is not None:
         out["weights_sha256"] = file_hash(weights)
+    out["source"] = factory_source(spec, getattr(model, "fn", model))  # a wrapped callable: the user's own
     return out
 
 
