@@ -305,7 +305,7 @@ def test_a_device_as_data_is_refused(
     monkeypatch.chdir(tmp_path)
     assert main([*command, "/dev/zero"]) == 2
     err = _err(capsys)
-    assert "/dev/zero: not a data file or folder (a device, pipe or socket)" in err and "not found" not in err
+    assert "/dev/zero: not a regular file or a folder" in err and "not found" not in err  # it exists
 
 
 # ------------------------------------------------------------------------------------ item 16

@@ -197,12 +197,6 @@ def _call_loader(loader: Callable[..., T], args: argparse.Namespace, path: str |
     target = path if path is not None else getattr(args, "data", None)
     if target is None:
         raise ValueError("no data: pass --data PATH")
-    given = Path(target)
-    if given.exists() and not (given.is_file() or given.is_dir()):  # /dev/zero, a pipe, a socket
-        raise ValueError(
-            f"{target}: not a data file or folder (a device, pipe or socket); expected a track table "
-            "(CSV or parquet), an Argoverse 2 / inD / DUT / ETH file, or a folder of them"
-        )
     fmt = getattr(args, "format", "auto")
     opts = loading_options(args)
     try:
