@@ -405,3 +405,52 @@ def test_resume_refuses_a_user_model_whose_source_changed(
     err = capsys.readouterr().err
     assert "model.source.usermodel_audit" in err and "Traceback" not in err
     assert (tmp_path / "report" / "work" / "chunks.jsonl").read_bytes() == chunks
+
+
+def test_the_audit_reestimates_on_10_n_and_states_the_checks_power(tmp_path: Path) -> None:
+    # issue 23 items 1-2: n_check = 0 means 10 n (it meant n: a 30%-too-small box went unnoticed),
+    # the check's power and the attacks beyond the radius grid are in the table and the findings
+    from trajcert.studies.audit_chunk import reestimate_draws
+    from trajcert.studies.audit_config import default_audit_config
+
+    cfg = default_audit_config()
+    assert cfg["certificate"]["n_check"] == 0 and reestimate_draws(cfg) == 10 * cfg["certificate"]["n"]
+    cfg["certificate"]["n_check"] = 700
+    assert reestimate_draws(cfg) == 700
+    code, summary = _tiny_run(tmp_path)
+    assert code == 0
+    rows = summary["tables"]["Certified versus empirical (inside-the-certificate rate)"]
+    assert all(0 < r["detects past the edge (probability)"] < 0.1 for r in rows)  # 1200 draws: ~0.07
+    assert all(r["detects past the edge (m)"] > 0 for r in rows if r["covered scenes"])  # NaN where none is
+    beyond = sum(r["beyond the grid"] for r in rows)
+    (finding,) = [f for f in summary["findings"] if f.startswith("Inside-the-certificate check")]
+    assert "1200 fresh draws" in finding and "the first 120" in finding
+    assert f"{beyond} of {2 * len(rows)} attacked scenes lie beyond the radius grid" in finding
+
+
+def test_an_infinite_conformal_region_never_passes_the_gate(tmp_path: Path) -> None:
+    # issue 20 item 3: with 4 calibration scenes the conformal quantile's index exceeds m, the region
+    # is the whole plane and covers 100%; the gate said PASS. Now the metric is NaN (fails) and the
+    # finding says how many calibration scenes a finite region needs (9 at alpha = 0.1).
+    gate = """
+[conformal]
+calibration_scenes = 4
+[gate_options]
+replace = true
+[[gate]]
+name = "clean conformal coverage"
+metric = "conformal_coverage_shortfall"
+setting = "pos-0.25"
+max = 3.0
+[[gate]]
+name = "robust conformal coverage"
+metric = "robust_coverage_shortfall"
+setting = "pos-0.25"
+max = 3.0
+"""
+    code, summary = _tiny_run(tmp_path, gate=gate)
+    assert code == 1
+    rows = {g["name"]: g for g in summary["gate"]}
+    assert not rows["clean conformal coverage"]["passed"] and not rows["robust conformal coverage"]["passed"]
+    findings = [f for f in summary["findings"] if "needs at least 9 calibration scenes" in f]
+    assert len(findings) == 2 and all("with 4 calibration scenes" in f for f in findings)

@@ -197,7 +197,12 @@ def test_findings_state_the_numbers_of_the_tables(default_gate_run: tuple[int, P
     proxy = tables[next(t for t in tables if t.startswith("Variance proxy from 100"))][0]
     p = sentence("Variance proxy (pos-0.25")
     assert proxy["draws"] == 100 and f"AUROC {num(proxy['AUROC'])}" in p and proxy["reading"] in p
-    assert ("no better than chance" in p) == (proxy["CI low"] <= 0.5 <= proxy["CI high"])
+    # the verdict is the permutation test's (issue 23 item 4): "too few scenes" below 6 paired scenes
+    assert f"permutation p = {num(proxy['permutation p'])}" in p
+    if proxy["permutation p"] <= 0.05:
+        assert proxy["reading"] in ("better than chance", "worse than chance")
+    else:
+        assert proxy["reading"] in ("no better than chance", "too few scenes")
 
 
 def test_smoothing_worse_than_none_fails_the_default_gate() -> None:

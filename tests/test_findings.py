@@ -205,6 +205,7 @@ def test_collision_finding() -> None:
     assert has_pct(s, 20 / 24) and has_pct(s, 0.626) and has_pct(s, 0.953) and has_pct(s, 1 / 24)
     assert has_pct(s, 1 - 20 / 24 - 1 / 24) and has_pct(s, 0.95)
     assert "1 m" in s and "0.9 m" in s and "0.125 m" in s and "not about the real road user" in s
+    assert "at every moment between steps" in s  # issue 23 item 5: the swept check's statement
 
 
 def test_conformal_findings() -> None:
@@ -300,3 +301,34 @@ def test_glossary_has_every_term_the_report_uses() -> None:
     for bad in ("gauss-0.2", "pos", "pos-x"):
         with pytest.raises(ValueError, match="setting"):
             setting_description(bad)
+
+
+def test_check_finding_states_the_violations_the_beyond_grid_count_and_the_power() -> None:
+    kw = {"setting": "pos-0.25", "n_attacks": 8, "n_covered": 150, "n_pairs": 192, "violations": 2}
+    kw |= {"n_beyond": 42, "lowest": ("pgd", 0.96), "detectable_level": 0.0342, "detectable_m": 0.231}
+    s = F.check_finding(**kw, n_reestimate=5000, screen_draws=500)
+    for part in (
+        "2 of 150 covered",
+        "42 of 192",
+        "96% under pgd",
+        "5000 fresh draws",
+        "the first 500",
+        "0.0342",
+        "0.231 m",
+    ):
+        assert part in s, part
+    kw |= {"lowest": None, "detectable_level": math.nan, "detectable_m": 0.1}  # a bounded mean's check
+    mean = F.check_finding(**kw, n_reestimate=100, screen_draws=100)
+    assert "in probability" not in mean and "0.1 m past a box edge" in mean and "clearing" not in mean
+
+
+def test_proxy_finding_reads_the_permutation_verdict() -> None:
+    # issue 23 item 4: the verdict is the permutation test's; at 3 paired scenes it is "too few scenes"
+    from certify.uncertainty import auroc_attacked_vs_clean
+
+    a = auroc_attacked_vs_clean([1.0, 2.0, 3.0], [4.0, 5.0, 6.0], paired=True)
+    assert a.ci_low == a.ci_high == 1.0  # the bootstrap's zero-width interval of a perfect 3-vs-3 split
+    numbers = {"auroc": a.auroc, "ci_low": a.ci_low, "ci_high": a.ci_high, "n_scenes": 3, "n_draws": 100}
+    test = {"word": a.word, "pvalue": a.chance_pvalue, "min_pvalue": a.chance_min_pvalue}
+    s = F.proxy_finding(setting="pos-0.25", attack="adaptive:1", **numbers, **test)
+    assert "too few scenes" in s and "better than chance" not in s and "smallest possible 0.25" in s

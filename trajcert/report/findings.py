@@ -30,6 +30,7 @@ __all__ = [
     "MODERATELY_TIGHT",
     "auroc_word",
     "certified_finding",
+    "check_finding",
     "collision_finding",
     "compare_verdict",
     "conformal_finding",
@@ -174,6 +175,46 @@ def certified_finding(
     )
 
 
+def check_finding(
+    *,
+    setting: str,
+    n_attacks: int,
+    n_covered: int,
+    n_pairs: int,
+    violations: int,
+    n_beyond: int,
+    lowest: tuple[str, float] | None,
+    detectable_level: float,
+    detectable_m: float,
+    n_reestimate: int,
+    screen_draws: int,
+) -> str:
+    """The inside-the-certificate check of every attack on one setting and what it can detect:
+    ``violations`` of ``n_covered`` covered attack-scene pairs (of ``n_pairs``; ``n_beyond`` beyond
+    the radius grid, counted, not checked), the attack with the lowest inside rate ``lowest = (label,
+    rate)``, and the check's power: a violation of ``detectable_level`` in probability
+    (``detectable_m`` metres, median) is flagged with probability >= 90% on ``n_reestimate`` draws
+    (the first ``screen_draws`` clearing the scenes clearly inside)."""
+    worst = f"; lowest inside rate {pct(lowest[1])} under {lowest[0]}" if lowest is not None else ""
+    level = (
+        f"a re-estimated statistic past a box edge by {num(detectable_level)} in probability (about "
+        f"{num(detectable_m, 'm')} here)"
+        if math.isfinite(detectable_level)
+        else f"a re-estimated statistic about {num(detectable_m, 'm')} past a box edge"
+    )
+    screen = (
+        f", the first {screen_draws} clearing the scenes whose interval is inside"
+        if screen_draws < n_reestimate
+        else ""
+    )
+    return (
+        f"Inside-the-certificate check ({setting}, {n_attacks} attacks): the re-estimated output left its box on "
+        f"{violations} of {n_covered} covered attacked scenes{worst}; {n_beyond} of {n_pairs} attacked scenes lie "
+        f"beyond the radius grid and are not checked. Its power: with {n_reestimate} fresh draws per attacked "
+        f"input{screen}, it flags {level} with probability at least 90%; smaller violations can go unnoticed."
+    )
+
+
 def tightness_finding(
     *,
     setting: str,
@@ -258,7 +299,8 @@ def collision_finding(
     return (
         f"Certified collision checks ({setting}, {_radius(radius, radius_m)}, discs of radius {num(r_ego, 'm')} "
         f"(ego) and {num(r_tar, 'm')} (target)): {pct(free_rate)} of the {n_scenes} scenes are certified "
-        f"collision-free against the ego's future (95% CI {pct(free_ci[0])} to {pct(free_ci[1])}), "
+        f"collision-free against the ego's future at every step and at every moment between steps (both moving "
+        f"on straight lines between them; 95% CI {pct(free_ci[0])} to {pct(free_ci[1])}), "
         f"{pct(colliding_rate)} certified colliding and {pct(undecided)} undecided. Each holds with probability "
         f"at least {pct(1 - alpha)} for the smoothed prediction at every input within the radius; it is a "
         f"statement about what the planner is told, not about the real road user."
@@ -275,10 +317,19 @@ def conformal_finding(
     n_calibration: int,
     mean_radius: float,
     calibration_from: str = "of other groups",
+    needed: int | None = None,
 ) -> str:
     """Clean split-conformal coverage of the real road user's future (calibration scenes held out
     from training, ``calibration_from`` says how they relate to the test scenes): the measured share
-    against the stated ``1 - alpha``, and the mean region radius (m)."""
+    against the stated ``1 - alpha``, and the mean region radius (m). ``needed``: the region is
+    infinite, and this many calibration scenes would make it finite (the sentence says so instead)."""
+    if needed is not None:
+        return (
+            f"Conformal region for the real road user ({setting}, clean inputs): not measurable: with "
+            f"{n_calibration} calibration scenes {calibration_from} the region is infinite (the whole plane), "
+            f"because a finite region at alpha = {num(alpha)} needs at least {needed} calibration scenes; its "
+            f"coverage of {pct(coverage)} holds by construction and says nothing, so the gate does not pass it."
+        )
     word = coverage_word(coverage, se, 1 - alpha)
     return (
         f"Conformal region for the real road user ({setting}, clean inputs): calibrated on {n_calibration} held-out "
@@ -296,11 +347,20 @@ def robust_conformal_finding(
     coverage: Mapping[str, tuple[float, float, int]],
     mean_radius: float,
     clean_mean_radius: float,
+    needed: int | None = None,
+    n_calibration: int = 0,
 ) -> str:
     """The robust tube's coverage of the true future under each attack, ``coverage[label] =
     (share, s.e., scenes within the radius grid)``, against the stated ``1 - alpha - 2 alpha_c``,
-    and its mean radius (m) next to the clean region's."""
+    and its mean radius (m) next to the clean region's. ``needed``: the tube's quantile is infinite
+    with ``n_calibration`` scenes, and this many would make it finite (the sentence says so instead)."""
     level = 1 - alpha - 2 * alpha_c
+    if needed is not None:
+        return (
+            f"Robust conformal tube ({setting}): not measurable: with {n_calibration} calibration scenes the tube "
+            f"is infinite, because a finite one at alpha = {num(alpha)} needs at least {needed} calibration "
+            f"scenes; its coverage holds by construction and says nothing, so the gate does not pass it."
+        )
     parts, short = [], []
     for label, (c, s, n) in coverage.items():
         word = coverage_word(c, s, level)
@@ -314,7 +374,8 @@ def robust_conformal_finding(
     )
     return (
         f"Robust conformal tube ({setting}, level 1 - alpha - 2 alpha_c = {pct(level)}, alpha = {num(alpha)}, "
-        f"alpha_c = {num(alpha_c)}): covers the true future under attack, each at the smallest certified radius "
+        f"alpha_c = {num(alpha_c)}; the guarantee covers attacks chosen without knowledge of the tube's noise draws, "
+        f"as these are): covers the true future under attack, each at the smallest certified radius "
         f"covering the attack's ||delta||_w: {'; '.join(parts) if parts else 'no attack within the radius grid'}; "
         f"{tail}. Mean tube radius {num(mean_radius, 'm')} against {num(clean_mean_radius, 'm')} for the clean "
         f"region."
@@ -331,19 +392,32 @@ def proxy_finding(
     n_scenes: int,
     n_draws: int,
     level: float = 0.95,
+    word: str | None = None,
+    pvalue: float = math.nan,
+    min_pvalue: float = math.nan,
 ) -> str:
     """Whether the variance proxy u detects attacks: the paired AUROC of u (attacked vs clean) with
-    its confidence interval; "no better than chance" where the interval contains 0.5."""
-    word = auroc_word(ci_low, ci_high)
+    its confidence interval. The verdict ``word`` is the permutation test's
+    (:attr:`certify.uncertainty.AurocResult.word`, with its ``pvalue`` and smallest possible
+    ``min_pvalue``: "too few scenes" where no outcome could be significant); without it, "no better
+    than chance" where the interval contains 0.5."""
+    word = word or auroc_word(ci_low, ci_high)
     consequence = {
         "no better than chance": "do not rely on u to flag attacks",
         "worse than chance": "u is lower on attacked inputs, so flagging high u misses these attacks",
         "better than chance": "u carries a signal about these attacks",
+        "too few scenes": f"even the most extreme outcome would not be significant at {pct(1 - level)}; "
+        "audit more scenes to tell",
     }[word]
+    test = (
+        f"; permutation p = {num(pvalue)}, smallest possible {num(min_pvalue)}"
+        if math.isfinite(pvalue)
+        else ""
+    )
     return (
         f"Variance proxy ({setting}, {attack}, u from {n_draws} smoothing draws per scene): AUROC {num(auroc)} "
-        f"({pct(level)} CI {num(ci_low)} to {num(ci_high)}, {n_scenes} paired scenes) for telling attacked from "
-        f"clean inputs: {word}; {consequence}."
+        f"({pct(level)} CI {num(ci_low)} to {num(ci_high)}, {n_scenes} paired scenes{test}) for telling attacked "
+        f"from clean inputs: {word}; {consequence}."
     )
 
 

@@ -34,7 +34,8 @@ GLOSSARY: dict[str, str] = {
     "prediction.",
     "sigma": "the standard deviation of the smoothing noise, in metres for position noise.",
     "n, n_eval, n_check": "numbers of noisy draws: n for a certificate, n_eval for the smoothed prediction whose "
-    "ADE is reported, n_check for re-estimating the smoothed output at an attacked input.",
+    "ADE is reported, n_check for re-estimating the smoothed output at an attacked input (default 10 n, the "
+    "first n deciding the scenes whose interval already lies inside the box).",
     "||delta||_w": "the whitened norm of a perturbation delta of the target's past (DESIGN 5): its size "
     "measured in units of the smoothing noise. For position noise ||delta||_w = ||delta||_2 / "
     "sigma, the Euclidean norm over all past positions divided by sigma, so a whitened norm rho is "

@@ -229,7 +229,10 @@ def audit_fingerprint(
     }
     if calibration is not None:
         data["calibration_sha256"] = scenes_hash(calibration)
-    return fingerprint({"command": "audit", "config": config, "model": model, "data": data})
+    from trajcert.studies.audit_chunk import reestimate_draws
+
+    check = {"n_reestimate": reestimate_draws(cfg), "screen_draws": cfg["certificate"]["n"]}
+    return fingerprint({"command": "audit", "config": config, "check": check, "model": model, "data": data})
 
 
 def _chunks(

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from certify.certificate import Certificate
-from certify.empirical import compare_attack
+from certify.empirical import REESTIMATE_FACTOR, compare_attack
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import encode
 from trajcert.studies.audit_config import settings_of
@@ -90,6 +90,13 @@ def _attack(
     ).run(chunk)
 
 
+def reestimate_draws(cfg: dict[str, Any]) -> int:
+    """The re-estimation draws per attacked input: ``certificate.n_check``, or (0) ``REESTIMATE_FACTOR``
+    = 10 times the certificate's n, of which the first n screen (:func:`certify.empirical.compare_attack`)."""
+    ce = cfg["certificate"]
+    return int(ce["n_check"] or REESTIMATE_FACTOR * ce["n"])
+
+
 def _check_record(check: Any) -> dict[str, Any]:
     return {
         "rho_adv": _f(check.rho_adv),
@@ -98,6 +105,10 @@ def _check_record(check: Any) -> dict[str, Any]:
         "inside": check.inside.tolist(),
         "empirical_ade": _f(check.empirical_ade),
         "certified_ade": _f(check.certified_ade),
+        "beyond_grid": np.asarray(check.beyond_grid, dtype=bool).tolist(),
+        "n_draws": np.asarray(check.n_draws, dtype=np.int64).tolist(),
+        "detectable_level": _f(check.detectable_level),
+        "detectable_m": _f(check.detectable_m),
     }
 
 
@@ -297,7 +308,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
         s_rec["certificate"] = cert.records()
         s_rec["certified_ade"] = _f(cert.certified_ade(chunk.target_future.double().numpy()))
         ctx = _AttackCheck(
-            smoothed, model, noise, cert, chunk, k, ce["n_check"] or ce["n"], predict_seed, check_seed
+            smoothed, model, noise, cert, chunk, k, reestimate_draws(cfg), predict_seed, check_seed
         )
         attacks: dict[str, Any] = {}
         d_top = max(at["d_max"])

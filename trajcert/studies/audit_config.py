@@ -246,7 +246,10 @@ SCHEMA = Table(
                 "method": Str("percentile", choices=CERTIFICATE_METHODS),
                 "n": Int(500, lo=1),
                 "n_check": Int(
-                    0, lo=0, doc="re-estimation draws per attacked input (0: the certificate's n)"
+                    0,
+                    lo=0,
+                    doc="re-estimation draws per attacked input (0: 10 times the certificate's n, the first n "
+                    "screening)",
                 ),
                 "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
                 "band": Str("dkw", choices=("binomial", "dkw")),

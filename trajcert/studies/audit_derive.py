@@ -194,9 +194,12 @@ def gate_metric(
       divided by the mean clean ADE of the smoothed model;
     * ``worst_attack_excess`` (setting, d_max): the paired difference of worst-of-attacks ADE
       (smoothed - none, m) minus 2 standard errors (> 0: smoothing is worse with ~97.7% confidence);
-    * ``conformal_coverage_shortfall`` (setting): (1 - alpha - clean coverage) / s.e.;
+    * ``conformal_coverage_shortfall`` (setting): (1 - alpha - clean coverage) / s.e.; NaN (never
+      passes) where the region is infinite (fewer calibration scenes than
+      :func:`certify.conformal.min_calibration_scenes`: its coverage is 100% by construction);
     * ``robust_coverage_shortfall`` (setting): the largest, over the attacks within the radius grid,
-      of (1 - alpha - 2 alpha_c - coverage) / s.e. (s.e. binomial at the stated level);
+      of (1 - alpha - 2 alpha_c - coverage) / s.e. (s.e. binomial at the stated level); NaN where
+      the robust tube's quantile is infinite;
     * ``collision_free_rate`` (setting, radius): the share of scenes certified collision-free.
     """
     metric, name = g["metric"], g["setting"]
@@ -216,9 +219,13 @@ def gate_metric(
     if d is None or d.conformal is None or d.calibration is None:
         return math.nan
     if metric == "conformal_coverage_shortfall":
+        if not math.isfinite(d.calibration.tau):
+            return math.nan
         c, se, _ = d.conformal["clean"]
         return _shortfall(c, se, 1 - d.calibration.alpha)
     if metric == "robust_coverage_shortfall":
+        if not math.isfinite(d.calibration.tau_robust):
+            return math.nan
         values = [
             _shortfall(c, se, d.calibration.level) for c, se, n in d.conformal["robust"].values() if n > 0
         ]
@@ -238,6 +245,29 @@ def finding_radius_index(cfg: dict[str, Any]) -> int:
     """The grid radius the findings speak of: the smallest grid radius >= ``attack.pgd_radius``."""
     radii = np.asarray(cfg["certificate"]["radii"], dtype=np.float64)
     return min(int(np.searchsorted(radii, cfg["attack"]["pgd_radius"] - 1e-12)), len(radii) - 1)
+
+
+def _check_sentence(name: str, s: Any, cfg: dict[str, Any]) -> str:
+    """:func:`trajcert.report.findings.check_finding` over every attack of setting ``name``."""
+    from trajcert.studies.audit_chunk import reestimate_draws
+
+    checks = [(a.label, a.check) for a in s.attacks.values()]
+    rated = [(label, c.inside_rate()) for label, c in checks if c.n_covered]
+    metres = np.concatenate([c.detectable_m[c.covered] for _, c in checks]) if checks else np.zeros(0)
+    levels = [c.detectable_level for _, c in checks if not math.isnan(c.detectable_level)]
+    return F.check_finding(
+        setting=name,
+        n_attacks=len(checks),
+        n_covered=sum(c.n_covered for _, c in checks),
+        n_pairs=sum(c.covered.size for _, c in checks),
+        violations=sum(c.violations for _, c in checks),
+        n_beyond=sum(c.n_beyond_grid for _, c in checks),
+        lowest=min(rated, key=lambda r: r[1]) if rated else None,
+        detectable_level=max(levels) if levels else math.nan,
+        detectable_m=float(np.nanmedian(metres)) if metres.size and not np.isnan(metres).all() else math.nan,
+        n_reestimate=reestimate_draws(cfg),
+        screen_draws=int(cfg["certificate"]["n"]),
+    )
 
 
 def _radius_m(cert: Certificate, j: int) -> float | None:
@@ -289,6 +319,7 @@ def audit_findings(
                 n_scenes=st.n_scenes,
             )
         )
+        out.append(_check_sentence(name, s, cfg))
         out.append(_comparison_sentence(d.comparisons[d_top]))
         if d.collision:
             rate = d.collision["rates"][radius]
@@ -307,7 +338,10 @@ def audit_findings(
                 )
             )
         if d.conformal is not None and d.calibration is not None:
+            from certify.conformal import min_calibration_scenes
+
             c, se, n = d.conformal["clean"]
+            needed = min_calibration_scenes(d.calibration.alpha)
             if n:
                 out.append(
                     F.conformal_finding(
@@ -319,6 +353,7 @@ def audit_findings(
                         n_calibration=d.calibration.m,
                         mean_radius=d.conformal["clean_mean_radius"],
                         calibration_from=d.conformal.get("calibration_from", "of other groups"),
+                        needed=None if math.isfinite(d.calibration.tau) else needed,
                     )
                 )
             out.append(
@@ -329,6 +364,8 @@ def audit_findings(
                     coverage=d.conformal["robust"],
                     mean_radius=d.conformal["robust_mean_radius"],
                     clean_mean_radius=d.conformal["clean_mean_radius"],
+                    needed=None if math.isfinite(d.calibration.tau_robust) else needed,
+                    n_calibration=d.calibration.m,
                 )
             )
         if d.proxy is not None:
@@ -343,6 +380,9 @@ def audit_findings(
                     n_scenes=a.n_clean,
                     n_draws=d.proxy.n_draws,
                     level=a.level,
+                    word=a.word,
+                    pvalue=a.chance_pvalue,
+                    min_pvalue=a.chance_min_pvalue,
                 )
             )
         out += [f"Not computed ({name}): {note}." for note in d.notes]
@@ -439,7 +479,8 @@ def derived_tables(
                     "AUROC": a.auroc,
                     "CI low": a.ci_low,
                     "CI high": a.ci_high,
-                    "reading": F.auroc_word(a.ci_low, a.ci_high),
+                    "permutation p": a.chance_pvalue,
+                    "reading": a.word,
                     "Spearman(u, ADE) clean": float(d.proxy.spearman_clean.statistic),
                     "Wilcoxon p (u attacked vs clean)": d.proxy.u_test.pvalue,
                 }

@@ -44,7 +44,12 @@ class CheckRecord:
     """An attack checked against the certificate (:func:`certify.empirical.compare_attack`), [B] each:
     the attack's whitened norm ``rho_adv``, the grid radius covering it (``radius_index``, -1 none),
     ``covered``, ``inside`` (the re-estimated output lies in the covering box), ``empirical_ade`` and
-    ``certified_ade`` (NaN where not covered)."""
+    ``certified_ade`` (NaN where not covered); ``beyond_grid`` (the attack lies beyond every radius
+    the certificate states: counted, not checked), ``n_draws`` (the draws each scene was decided
+    on), and the check's power: ``detectable_level`` (a box edge this far inside the attacked
+    output's distribution, in probability, is flagged with probability >= 0.9; NaN for the bounded
+    mean) and ``detectable_m`` [B] (the same in metres). Records written before these existed read
+    as no scene beyond the grid and NaN power."""
 
     rho_adv: np.ndarray
     radius_index: np.ndarray
@@ -52,6 +57,10 @@ class CheckRecord:
     inside: np.ndarray
     empirical_ade: np.ndarray
     certified_ade: np.ndarray
+    beyond_grid: np.ndarray | None = None
+    n_draws: np.ndarray | None = None
+    detectable_level: float = math.nan
+    detectable_m: np.ndarray | None = None
 
     @classmethod
     def from_chunks(cls, parts: Sequence[Mapping[str, Any]]) -> CheckRecord:
@@ -62,11 +71,29 @@ class CheckRecord:
             inside=np.concatenate([np.asarray(p["inside"], dtype=bool) for p in parts]),
             empirical_ade=_floats([p["empirical_ade"] for p in parts]),
             certified_ade=_floats([p["certified_ade"] for p in parts]),
+            beyond_grid=np.concatenate(
+                [np.asarray(p.get("beyond_grid", [False] * len(p["covered"])), dtype=bool) for p in parts]
+            ),
+            n_draws=np.concatenate(
+                [np.asarray(p.get("n_draws", [0] * len(p["covered"])), dtype=np.int64) for p in parts]
+            ),
+            detectable_level=float(np.max(_floats([[p.get("detectable_level", math.nan)] for p in parts]))),
+            detectable_m=_floats([p.get("detectable_m", [math.nan] * len(p["covered"])) for p in parts]),
         )
 
     @property
     def n_covered(self) -> int:
         return int(self.covered.sum())
+
+    @property
+    def n_beyond_grid(self) -> int:
+        return 0 if self.beyond_grid is None else int(self.beyond_grid.sum())
+
+    @property
+    def detectable_m_median(self) -> float:
+        """Median over the covered scenes of the violation (m) the check flags with probability >= 0.9."""
+        m = np.zeros(0) if self.detectable_m is None else self.detectable_m[self.covered]
+        return float(np.nanmedian(m)) if m.size and not np.isnan(m).all() else math.nan
 
     @property
     def violations(self) -> int:

@@ -60,8 +60,11 @@ def _check_row(name: str, a: AttackRecord) -> dict[str, Any]:
         "attack": a.label,
         "median ||delta||_w": float(np.median(c.rho_adv)),
         "covered scenes": c.n_covered,
+        "beyond the grid": c.n_beyond_grid,
         "inside rate": c.inside_rate(),
         "violations": c.violations,
+        "detects past the edge (probability)": c.detectable_level,
+        "detects past the edge (m)": c.detectable_m_median,
         "mean empirical ADE (m)": _mean(c.empirical_ade),
         "median certified ADE (m)": float(np.median(c.certified_ade[c.covered])) if c.n_covered else math.nan,
     }
