@@ -410,8 +410,7 @@ def test_resume_refuses_a_user_model_whose_source_changed(
 def test_the_audit_reestimates_on_10_n_and_states_the_checks_power(tmp_path: Path) -> None:
     # issue 23 items 1-2: n_check = 0 means 10 n (it meant n: a 30%-too-small box went unnoticed),
     # the check's power and the attacks beyond the radius grid are in the table and the findings
-    from trajcert.studies.audit_chunk import reestimate_draws
-    from trajcert.studies.audit_config import default_audit_config
+    from trajcert.studies.audit_config import default_audit_config, reestimate_draws
 
     cfg = default_audit_config()
     assert cfg["certificate"]["n_check"] == 0 and reestimate_draws(cfg) == 10 * cfg["certificate"]["n"]

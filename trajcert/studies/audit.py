@@ -53,7 +53,7 @@ from tqdm.auto import tqdm
 
 from trajcert.seeds import derive_seed
 from trajcert.store import RunDir, dumps, file_hash, fingerprint, scenes_hash
-from trajcert.studies.audit_config import fingerprint_config, gate_entries, to_toml
+from trajcert.studies.audit_config import fingerprint_config, gate_entries, reestimate_draws, to_toml
 from trajcert.studies.audit_defaults import derive_audit_defaults
 from trajcert.studies.audit_figures import report_figures
 from trajcert.studies.audit_gate import evaluate_gate
@@ -229,8 +229,6 @@ def audit_fingerprint(
     }
     if calibration is not None:
         data["calibration_sha256"] = scenes_hash(calibration)
-    from trajcert.studies.audit_chunk import reestimate_draws
-
     check = {"n_reestimate": reestimate_draws(cfg), "screen_draws": cfg["certificate"]["n"]}
     return fingerprint({"command": "audit", "config": config, "check": check, "model": model, "data": data})
 

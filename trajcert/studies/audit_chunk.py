@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from certify.certificate import Certificate
-from certify.empirical import REESTIMATE_FACTOR, compare_attack
+from certify.empirical import compare_attack
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import encode
-from trajcert.studies.audit_config import settings_of
+from trajcert.studies.audit_config import reestimate_draws, settings_of
 from trajcert.studies.audit_derive import finding_radius_index
 from trajcert.studies.audit_setup import conformal_settings, setting_noise_and_denoiser
 from trajcert.studies.certify_run import make_certificate, scene_seed
@@ -88,13 +88,6 @@ def _attack(
         a_max=cfg.get("derived", {}).get("a_max", a.get("a_max")),  # the training split's (audit_defaults)
         seed=seed,
     ).run(chunk)
-
-
-def reestimate_draws(cfg: dict[str, Any]) -> int:
-    """The re-estimation draws per attacked input: ``certificate.n_check``, or (0) ``REESTIMATE_FACTOR``
-    = 10 times the certificate's n, of which the first n screen (:func:`certify.empirical.compare_attack`)."""
-    ce = cfg["certificate"]
-    return int(ce["n_check"] or REESTIMATE_FACTOR * ce["n"])
 
 
 def _check_record(check: Any) -> dict[str, Any]:

@@ -82,6 +82,16 @@ def setting_name(noise: str, sigma: float, denoiser: str | None = None) -> str:
     return f"{name}+{denoiser_tag(denoiser)}"
 
 
+def reestimate_draws(cfg: dict[str, Any]) -> int:
+    """The re-estimation draws per attacked input: ``certificate.n_check``, or (0) 10 times the
+    certificate's n (``certify.empirical.REESTIMATE_FACTOR``), of which the first n screen
+    (:func:`certify.empirical.compare_attack`)."""
+    from certify.empirical import REESTIMATE_FACTOR
+
+    ce = cfg["certificate"]
+    return int(ce["n_check"] or REESTIMATE_FACTOR * ce["n"])
+
+
 def settings_of(cfg: dict[str, Any]) -> dict[str, tuple[str, float, str]]:
     """Every smoothing setting of a resolved config: name -> (noise, sigma, denoiser spec), in the
     order noise x sigma x denoiser (``smoothing.denoisers``, default ``["none"]``)."""

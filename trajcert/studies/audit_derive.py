@@ -26,6 +26,7 @@ from certify.certificate import Certificate
 from trajcert.report import findings as F
 from trajcert.seeds import derive_seed
 from trajcert.studies import audit_guarantees as G
+from trajcert.studies.audit_config import reestimate_draws
 from trajcert.studies.audit_records import AuditData, GateRow
 from trajectories.scene import Scenes
 
@@ -249,8 +250,6 @@ def finding_radius_index(cfg: dict[str, Any]) -> int:
 
 def _check_sentence(name: str, s: Any, cfg: dict[str, Any]) -> str:
     """:func:`trajcert.report.findings.check_finding` over every attack of setting ``name``."""
-    from trajcert.studies.audit_chunk import reestimate_draws
-
     checks = [(a.label, a.check) for a in s.attacks.values()]
     rated = [(label, c.inside_rate()) for label, c in checks if c.n_covered]
     metres = np.concatenate([c.detectable_m[c.covered] for _, c in checks]) if checks else np.zeros(0)
