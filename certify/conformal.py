@@ -477,7 +477,11 @@ class RobustConformal:
     with probability ``>= 1 - alpha_c``, and then ``h(x) in B_t(x', rho)``. A union bound gives the level.
 
     ``denoiser`` (denoised smoothing, DESIGN 4.1) is passed to every percentile certificate, so the
-    median, the boxes and the statement are those of ``f(D(x + eps))``.
+    median, the boxes and the statement are those of ``f(D(x + eps))``. ``plan`` (a
+    :class:`certify.SequentialPlan`; ``n`` then unused) makes every box the anytime-valid one of
+    :func:`certify.sequential_percentile_certificate`: its boxes hold at level ``alpha_c`` at each
+    scene's stopping time, so the argument above is unchanged, and calibration and test scenes get
+    the same procedure (exchangeable scores).
     """
 
     def __init__(
@@ -495,6 +499,7 @@ class RobustConformal:
         seed: int = 0,
         chunk_size: int | None = None,
         denoiser: object = None,
+        plan: Any = None,
     ) -> None:
         self.alpha = _check_alpha(alpha, "alpha", "RobustConformal")
         self.alpha_c = _check_alpha(alpha_c, "alpha_c", "RobustConformal")
@@ -510,6 +515,7 @@ class RobustConformal:
             "denoiser": denoiser,  # denoised smoothing (DESIGN 4.1), as in percentile_certificate
         }
         self.seed = int(seed)
+        self.plan = plan  # a certify.SequentialPlan: the anytime-valid percentile boxes (band unused)
         self.predictor: Any = None
         self.scores: np.ndarray | None = None
         self.tau = math.nan
@@ -519,6 +525,13 @@ class RobustConformal:
         self.calibration_certificate: Certificate | None = None
 
     def _certificate(self, scenes: Scenes, radii: Sequence[float] | np.ndarray, seed: int) -> Certificate:
+        if self.plan is not None:
+            from certify.sequential_certificates import sequential_percentile_certificate
+
+            kw = {k: v for k, v in self.cert_kwargs.items() if k != "band"}
+            return sequential_percentile_certificate(
+                self.predictor, scenes, self.noise, radii, self.alpha_c, self.plan, seed=seed, **kw
+            )
         return percentile_certificate(
             self.predictor, scenes, self.noise, radii, self.n, self.alpha_c, seed=seed, **self.cert_kwargs
         )

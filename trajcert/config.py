@@ -39,6 +39,7 @@ else:  # pragma: no cover
 __all__ = [
     "Bool",
     "ConfigError",
+    "Draws",
     "Float",
     "FreeTable",
     "Int",
@@ -114,6 +115,22 @@ class Int(Key):
         if not ok:
             raise _fail(where, self.expected(), value)
         return int(value)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Draws(Int):
+    """A number of draws: an integer in ``[lo, hi]``, or the string ``"auto"`` (the sequential,
+    anytime-valid certificates: as many draws as each scene needs)."""
+
+    def expected(self) -> str:
+        return super().expected() + ' or "auto"'
+
+    def check(self, value: Any, where: str) -> int | str:  # type: ignore[override]
+        if value == "auto":
+            return "auto"
+        if not _is_int(value):
+            raise _fail(where, self.expected(), value)
+        return super().check(value, where)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -11,7 +11,7 @@ import argparse
 import math
 from collections.abc import Callable
 
-__all__ = ["integer", "number", "probability", "seed"]
+__all__ = ["draws", "integer", "number", "probability", "seed"]
 
 
 def _prefix(name: str) -> str:
@@ -33,6 +33,23 @@ def integer(low: int, name: str = "") -> Callable[[str], int]:
         return v
 
     parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+def draws(name: str = "") -> Callable[[str], int | str]:
+    """A number of draws (an integer >= 1) or ``"auto"`` (sequential: as many as each scene needs)."""
+    count = integer(1, name)
+
+    def parse(value: str) -> int | str:
+        if value.strip().lower() == "auto":
+            return "auto"
+        try:
+            return count(value)
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(
+                f"{_prefix(name)}expected an integer >= 1 or 'auto', got {value!r}"
+            ) from None
+
     return parse
 
 

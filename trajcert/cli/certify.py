@@ -23,17 +23,24 @@ certifies the denoised smoother ``S(f(D(x + eps)))``; the denoiser is part of th
 ``--backend ray [--address HOST:PORT] [--scenes-per-task K]`` computes the scenes as Ray tasks (a
 local Ray, or an existing cluster; docs/scale-out.md); this process still writes ``--out``, and the
 file is byte-identical to the serial run's.
+
+``--n auto`` (with ``--n-max``, ``--tolerance``, ``--width``) certifies with the anytime-valid
+certificates of ``certify.sequential_certificates``: draws in looks of 100, 200, 400, ... per scene,
+bounds that hold at every look at once, and each scene stopped as soon as its boxes are decided
+(docs/sequential.md); each line records the draws the scene used (``per_scene.n``).
+``--device cuda`` certifies on a GPU.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import statistics
 import sys
 from pathlib import Path
 from typing import Any
 
-from trajcert.cli.argtypes import integer, number, probability
+from trajcert.cli.argtypes import draws, integer, number, probability
 from trajcert.cli.scene_run import add_run_arguments, add_worker_arguments, report_run, start_run
 
 HELP = "compute per-scene certificates and write them as JSON lines"
@@ -79,9 +86,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--n",
-        type=integer(1, "--n"),
+        type=draws("--n"),
         default=1000,
-        help="noise draws per scene (alpha-trim: the estimation draws n_tr) (default %(default)s)",
+        help="noise draws per scene (alpha-trim: the estimation draws n_tr), or 'auto': anytime-valid "
+        "certificates that draw in looks and stop each scene when its boxes are decided "
+        "(docs/sequential.md) (default %(default)s)",
+    )
+    g.add_argument(
+        "--n-max",
+        type=integer(1, "--n-max"),
+        default=10_000,
+        help="--n auto: the most draws per scene (default %(default)s)",
+    )
+    g.add_argument(
+        "--tolerance",
+        type=number("--tolerance", strict=False, below_one=True),
+        default=0.05,
+        help="--n auto: stop a scene when the next doubling of n is predicted to shrink every box by less "
+        "than this share of its largest box (default %(default)s)",
+    )
+    g.add_argument(
+        "--width",
+        type=number("--width"),
+        default=None,
+        help="--n auto: also stop a radius once its box size (mean half diagonal, metres) is at most this, "
+        "or cannot get there by --n-max (default: not used)",
     )
     g.add_argument(
         "--alpha",
@@ -107,7 +136,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--band",
         choices=["binomial", "dkw"],
         default="dkw",
-        help="percentile: joint band over radii (default %(default)s)",
+        help="percentile: joint band over radii (default %(default)s; --n auto uses binomial order "
+        "statistics at every look)",
     )
     g.add_argument(
         "--p",
@@ -118,9 +148,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--confidence",
-        choices=["hoeffding", "bernstein"],
-        default="hoeffding",
-        help="bounded-mean: confidence bound (default %(default)s)",
+        choices=["hoeffding", "bernstein", "betting"],
+        default=None,
+        help="bounded-mean: confidence bound (default hoeffding; with --n auto betting, the betting "
+        "confidence sequence, which only --n auto has)",
     )
     g.add_argument(
         "--v-max",
@@ -174,21 +205,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="noisy scenes per base-model call (default: the smoother's per-device default)",
     )
+    g.add_argument(
+        "--device",
+        default=None,
+        help="torch device to certify on, e.g. cuda (the model and each scene are moved there; the draws "
+        "are then not bit-identical to a CPU run, so the device is part of the fingerprint) "
+        "(default: the CPU, or a Ray task's GPU)",
+    )
     add_worker_arguments(g)
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
+    auto = args.n == "auto"
     opts: dict[str, Any] = {"chunk_size": args.chunk_size}
     if args.k is not None:
         opts["k"] = args.k
     if args.method == "percentile":
-        opts.update(band=args.band, p=args.p)
+        opts.update(p=args.p) if auto else opts.update(band=args.band, p=args.p)
     elif args.method == "bounded-mean":
-        opts.update(confidence=args.confidence, v_max=args.v_max)
+        confidence = args.confidence or ("betting" if auto else "hoeffding")
+        if confidence == "betting" and not auto:
+            raise ValueError("trajcert certify: --confidence betting needs --n auto (a confidence sequence)")
+        opts.update(confidence=confidence, v_max=args.v_max)
     else:
         opts.update(trim=args.trim, P=args.P, eps_y=args.eps_y, n_deploy=args.n_deploy)
         if args.n0 is not None:
             opts["n0"] = args.n0
+    if auto:
+        opts["sequential"] = {"tolerance": float(args.tolerance), "width": args.width}
     return opts
 
 
@@ -246,6 +290,23 @@ def _check_level(args: argparse.Namespace, T: int) -> None:
         raise UsageError(f"--p {args.p}: {err}") from None
 
 
+def _device(name: str | None) -> str | None:
+    """``--device``: None, or a torch device this machine has (ValueError otherwise, exit status 2)."""
+    if name is None:
+        return None
+    import torch
+
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ValueError(
+            f"trajcert certify: --device: not a torch device: {name!r} (e.g. cpu, cuda)"
+        ) from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"trajcert certify: --device {name}: torch sees no CUDA device on this machine")
+    return str(dev)
+
+
 def run(args: argparse.Namespace) -> int:
     import warnings
 
@@ -256,6 +317,7 @@ def run(args: argparse.Namespace) -> int:
     from trajcert.studies.certify_run import certify_to_jsonl
 
     options = _options(args)
+    device = _device(args.device)
     backend, inputs = start_run(args, "certify")
     model, scenes, identity = inputs.model, inputs.scenes, inputs.identity
     if args.method == "percentile":
@@ -274,7 +336,7 @@ def run(args: argparse.Namespace) -> int:
         noise,
         Path(args.out),
         radii=list(args.radii),
-        n=args.n,
+        n=args.n_max if args.n == "auto" else args.n,
         alpha=args.alpha,
         seed=args.seed,
         options=options,
@@ -284,7 +346,9 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         backend=backend,
         scenes_per_task=per_task(args),
+        device=device,
     )
+    used: list[int] = []
     with backend, warnings.catch_warnings():
         warnings.simplefilter("always", CertificateWarning)
         for cert in runs:  # bad input or a model returning NaN: ValueError, exit status 2
@@ -293,11 +357,18 @@ def run(args: argparse.Namespace) -> int:
             n_abstain_any += int(cert.abstain.any())
             wanted = cert.n_needed[cert.abstain]
             needed.extend(float(v) for v in wanted if math.isfinite(v))
+            used.extend(int(v) for v in cert.per_scene.get("n", []))
     abstained = f"; {n_abstain_any} abstained at some radius, {n_abstain_all} at every radius"
+    if used:
+        abstained += (
+            f"; draws per scene (--n auto, n_max {args.n_max}): median {statistics.median(used):g}, "
+            f"mean {statistics.fmean(used):.0f}, total {sum(used)}"
+        )
     report_run("certify", "certified", count, inputs, args, abstained)
     if needed:
         print(
-            f"trajcert certify: warning: n={args.n} is too small for some radii at alpha={args.alpha}; "
+            f"trajcert certify: warning: n={args.n_max if args.n == 'auto' else args.n} is too small for some "
+            f"radii at alpha={args.alpha}; "
             f"up to n={max(needed):g} draws would be needed (see n_needed in the lines)",
             file=sys.stderr,
         )

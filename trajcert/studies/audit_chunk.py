@@ -23,7 +23,7 @@ from trajcert.store import encode
 from trajcert.studies.audit_config import reestimate_draws, settings_of
 from trajcert.studies.audit_derive import finding_radius_index
 from trajcert.studies.audit_setup import conformal_settings, setting_noise_and_denoiser
-from trajcert.studies.certify_run import make_certificate, scene_seed
+from trajcert.studies.certify_run import draws_setting, make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
@@ -111,6 +111,12 @@ def _ran(result: Any) -> bool:
     return bool(result.loss_history.shape[0] > 0) if ran is None else bool(ran)
 
 
+def _draws_used(cert: Certificate) -> int:
+    """The certificate's n, or with ``n = "auto"`` the most draws a scene of it used."""
+    used = cert.per_scene.get("n")
+    return int(cert.n) if used is None else int(np.max(used))
+
+
 def _certificate_options(cfg: dict[str, Any], name: str) -> dict[str, Any]:
     """Method options of the audit's certificates of setting ``name``: ``k`` base samples per draw,
     summarised by their mean (alpha-trimming's default summary is one sample, which k > 1
@@ -119,6 +125,9 @@ def _certificate_options(cfg: dict[str, Any], name: str) -> dict[str, Any]:
     ce = cfg["certificate"]
     derived = cfg.get("derived", {}).get("settings", {}).get(name, {})
     opts: dict[str, Any] = {"k": ce["k"]}
+    _, sequential = draws_setting(ce)
+    if sequential is not None:  # n = "auto": the anytime-valid certificates (certify_run.make_certificate)
+        opts["sequential"] = sequential
     if ce["method"] == "percentile":
         opts["band"] = ce["band"]
     if ce["method"] == "bounded-mean" and ("v_max" in ce or "v_max" in derived):
@@ -155,13 +164,14 @@ def _robust_records(
             res.scenes.detach(),
             noise,
             radii=ce["radii"],
-            n=ce["n"],
+            n=draws_setting(ce)[0],
             alpha=ce["alpha"],
             seed=derive_seed(cfg["seed"], "robust", first, name, label),
             options={
                 "k": ce["k"],
                 "band": ce["band"],
                 **({"denoiser": denoiser} if denoiser is not None else {}),
+                **({"sequential": draws_setting(ce)[1]} if ce["n"] == "auto" else {}),
             },
         )
         cert.seed = cfg["seed"]
@@ -290,7 +300,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
                 chunk[b],
                 noise,
                 radii=ce["radii"],
-                n=ce["n"],
+                n=draws_setting(ce)[0],
                 alpha=ce["alpha"],
                 seed=scene_seed(cfg["seed"], ids[b]),
                 options=opts,
@@ -301,7 +311,15 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
         s_rec["certificate"] = cert.records()
         s_rec["certified_ade"] = _f(cert.certified_ade(chunk.target_future.double().numpy()))
         ctx = _AttackCheck(
-            smoothed, model, noise, cert, chunk, k, reestimate_draws(cfg), predict_seed, check_seed
+            smoothed,
+            model,
+            noise,
+            cert,
+            chunk,
+            k,
+            reestimate_draws(cfg, _draws_used(cert)),
+            predict_seed,
+            check_seed,
         )
         attacks: dict[str, Any] = {}
         d_top = max(at["d_max"])

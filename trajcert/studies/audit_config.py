@@ -19,7 +19,19 @@ from pathlib import Path
 from typing import Any
 
 from trajcert import config
-from trajcert.config import OPTIONAL, Bool, ConfigError, Float, FreeTable, Int, List, Str, Table, TableList
+from trajcert.config import (
+    OPTIONAL,
+    Bool,
+    ConfigError,
+    Draws,
+    Float,
+    FreeTable,
+    Int,
+    List,
+    Str,
+    Table,
+    TableList,
+)
 from trajcert.studies.inputs import data_name_ok
 
 __all__ = [
@@ -82,14 +94,22 @@ def setting_name(noise: str, sigma: float, denoiser: str | None = None) -> str:
     return f"{name}+{denoiser_tag(denoiser)}"
 
 
-def reestimate_draws(cfg: dict[str, Any]) -> int:
+def reestimate_draws(cfg: dict[str, Any], used: int | None = None) -> int:
     """The re-estimation draws per attacked input: ``certificate.n_check``, or (0) 10 times the
     certificate's n (``certify.empirical.REESTIMATE_FACTOR``), of which the first n screen
-    (:func:`certify.empirical.compare_attack`)."""
+    (:func:`certify.empirical.compare_attack`). With ``n = "auto"`` the certificate's n is ``used``
+    (the most draws a certificate of the chunk used), else ``n_max``."""
     from certify.empirical import REESTIMATE_FACTOR
 
     ce = cfg["certificate"]
-    return int(ce["n_check"] or REESTIMATE_FACTOR * ce["n"])
+    if ce["n_check"]:
+        return int(ce["n_check"])
+    n = ce["n"]
+    if n == "auto":
+        from trajcert.studies.certify_run import AUTO_N_MAX
+
+        n = (ce.get("n_max") or AUTO_N_MAX) if used is None else used
+    return int(REESTIMATE_FACTOR * int(n))
 
 
 def settings_of(cfg: dict[str, Any]) -> dict[str, tuple[str, float, str]]:
@@ -254,12 +274,19 @@ SCHEMA = Table(
         "certificate": Table(
             fields={
                 "method": Str("percentile", choices=CERTIFICATE_METHODS),
-                "n": Int(500, lo=1),
+                "n": Draws(500, lo=1, doc='draws per scene, or "auto" (sequential, anytime-valid)'),
+                "n_max": Int(lo=1, doc='n = "auto": the most draws per scene (default 10000)'),
+                "tolerance": Float(
+                    lo=0.0, hi=1.0, hi_open=True, doc='n = "auto": the stopping tolerance (default 0.05)'
+                ),
+                "width": Float(
+                    lo=0.0, lo_open=True, doc='n = "auto": a target box size in metres (default: none)'
+                ),
                 "n_check": Int(
                     0,
                     lo=0,
                     doc="re-estimation draws per attacked input (0: 10 times the certificate's n, the first n "
-                    "screening)",
+                    'screening; with n = "auto" 10 times the most draws a certificate of the chunk used)',
                 ),
                 "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
                 "band": Str("dkw", choices=("binomial", "dkw")),

@@ -101,6 +101,7 @@ def derive(
     scenes of other groups (None: no conformal results)."""
     from smoothing import SmoothedPredictor
     from trajcert.studies.audit_setup import conformal_settings, setting_noise_and_model
+    from trajcert.studies.certify_run import draws_setting
 
     ce, tubes = cfg["certificate"], cfg["tubes"]
     d_top = max(cfg["attack"]["d_max"])
@@ -130,10 +131,11 @@ def derive(
                 calibration,
                 alpha=cfg["conformal"]["alpha"],
                 alpha_c=ce["alpha"],
-                n=ce["n"],
+                n=draws_setting(ce)[0],
                 k=ce["k"],
                 band=ce["band"],
                 seed=derive_seed(cfg["seed"], "conformal", name),
+                sequential=draws_setting(ce)[1],
             )
             robust = _robust_certificates(chunks, name)
             attacked = {

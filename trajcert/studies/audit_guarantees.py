@@ -229,16 +229,30 @@ def calibrate_conformal(
     k: int,
     band: str,
     seed: int,
+    sequential: Any = None,
 ) -> ConformalCalibration:
     """Calibrate split conformal (around the smoothed median: the percentile certificate's centre at
     radius 0) and the robust tube (:class:`certify.conformal.RobustConformal`) on ``calibration``.
 
     The percentile certificates use ``n`` draws of ``k``-sample means at level ``alpha_c`` with the
     ``band``, the same estimator as the audit's certificates, so that the audited scenes' centres
-    and boxes are exchangeable with the calibration scenes'."""
+    and boxes are exchangeable with the calibration scenes'. ``sequential`` (the plan settings of
+    ``n = "auto"``, ``n`` then its n_max): the anytime-valid boxes, as the audited scenes get them."""
     from certify.conformal import RobustConformal, SplitConformal
+    from trajcert.studies.certify_run import sequential_plan
 
-    rc = RobustConformal(noise, n, alpha, alpha_c, "time", summary="mean", band=band, k=k, seed=seed)  # type: ignore[arg-type]
+    rc = RobustConformal(  # type: ignore[arg-type]
+        noise,
+        n,
+        alpha,
+        alpha_c,
+        "time",
+        summary="mean",
+        band=band,
+        k=k,
+        seed=seed,
+        plan=sequential_plan(sequential, n),
+    )
     rc.fit(model, calibration)
     cert0 = rc.calibration_certificate
     assert cert0 is not None  # set by fit

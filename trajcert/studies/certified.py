@@ -56,7 +56,7 @@ from trajcert.studies.certified_outputs import (
     render_tables,
 )
 from trajcert.studies.certified_records import AttackRecord, CheckRecord
-from trajcert.studies.certify_run import CertifyShared, make_certificate, scene_seed
+from trajcert.studies.certify_run import CertifyShared, draws_setting, make_certificate, scene_seed
 
 __all__ = [
     "LABELS",
@@ -162,7 +162,12 @@ def _calibrate(cfg: Mapping[str, Any], s: _Setup) -> tuple[float, list[float], f
 def _options(cfg: Mapping[str, Any], v_max: float, eps_y: list[float]) -> dict[str, dict[str, Any]]:
     ce, at = cfg["certificate"], cfg["alpha_trim"]
     summary = "sample" if ce["k"] == 1 else "mean"
-    return {
+    _, sequential = draws_setting(ce)
+    if sequential is None and cfg["bounded_mean"]["confidence"] == "betting":
+        raise ValueError(
+            'config key \'bounded_mean.confidence\': "betting" needs certificate.n = "auto" (a confidence sequence)'
+        )
+    opts = {
         "percentile": {"band": ce["band"], "k": ce["k"], "summary": "mean"},
         "bounded-mean": {
             "confidence": cfg["bounded_mean"]["confidence"],
@@ -180,6 +185,10 @@ def _options(cfg: Mapping[str, Any], v_max: float, eps_y: list[float]) -> dict[s
             "summary": summary,
         },
     }
+    if sequential is not None:  # n = "auto": the anytime-valid certificates
+        for o in opts.values():
+            o["sequential"] = sequential
+    return opts
 
 
 def _bar(total: int, initial: int, desc: str, progress: bool) -> Any:
@@ -244,7 +253,7 @@ def _certificates(
             s.scenes,
             s.noise,
             tuple(ce["radii"]),
-            ce["n"],
+            draws_setting(ce)[0],
             ce["alpha"],
             int(cfg["seed"]),
             dict(opts[method]),

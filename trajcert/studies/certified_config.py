@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from trajcert import config
-from trajcert.config import Float, Int, List, Str, Table
+from trajcert.config import Draws, Float, Int, List, Str, Table
 from trajcert.studies.inputs import data_name_ok
 
 __all__ = ["LABELS", "METHODS", "SCHEMA", "fingerprint_settings", "load_study_config"]
@@ -50,7 +50,14 @@ SCHEMA = Table(
         "noise": Table(fields={"kind": Str("pos", choices=("pos", "ctrl")), "sigma": _positive(0.25)}),
         "certificate": Table(
             fields={
-                "n": Int(2000, lo=1),
+                "n": Draws(2000, lo=1, doc='draws per scene, or "auto" (sequential)'),
+                "n_max": Int(lo=1, doc='n = "auto": the most draws per scene (default 10000)'),
+                "tolerance": Float(
+                    lo=0.0, hi=1.0, hi_open=True, doc='n = "auto": the stopping tolerance (default 0.05)'
+                ),
+                "width": Float(
+                    lo=0.0, lo_open=True, doc='n = "auto": a target box size in metres (default: none)'
+                ),
                 "alpha": _probability(0.05),
                 "radii": _radii([0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5]),
                 "k": Int(1, lo=1),
@@ -61,7 +68,11 @@ SCHEMA = Table(
             fields={
                 "v_max": Float(0.0, lo=0.0),
                 "speed_quantile": Float(1.0, lo=0.0, hi=1.0, lo_open=True),
-                "confidence": Str("hoeffding", choices=("hoeffding", "bernstein")),
+                "confidence": Str(
+                    "hoeffding",
+                    choices=("hoeffding", "bernstein", "betting"),
+                    doc='betting (a confidence sequence) needs certificate.n = "auto"',
+                ),
             }
         ),
         "alpha_trim": Table(

@@ -53,6 +53,13 @@ def render_tables(
             for m in METHODS
         ]
         lines.append(f"| {r:g} | {r * sigma:.3g} | " + " | ".join(cells) + " |")
+    if cfg["certificate"]["n"] == "auto":  # the sequential certificates: the draws each scene used
+        used = {m: np.asarray(certs[m].per_scene["n"]) for m in METHODS}
+        lines.append(
+            "| draws per scene, median (mean) | | "
+            + " | ".join(f"{np.median(used[m]):g} ({used[m].mean():.0f})" for m in METHODS)
+            + " |"
+        )
     rows = [
         "| attack | median rho_adv | method | covered (95% CI) | inside / covered (95% CI) | "
         "median empirical ADE (m) | median certified ADE, covered (m) |",

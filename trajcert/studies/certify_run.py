@@ -37,6 +37,7 @@ from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
 __all__ = [
+    "AUTO_N_MAX",
     "METHODS",
     "CertifyShared",
     "SceneResult",
@@ -46,10 +47,12 @@ __all__ = [
     "certify_task",
     "certify_to_jsonl",
     "denoiser_identity",
+    "draws_setting",
     "done_scene_ids",
     "make_certificate",
     "run_fingerprint",
     "scene_seed",
+    "sequential_plan",
 ]
 
 #: ``--method`` names; "alpha-trim" is the Certificate's "alpha-trimming"
@@ -72,6 +75,38 @@ def scene_seed(seed: int, scene_id: int) -> int:
     return derive_seed(int(seed), "scene", int(scene_id))
 
 
+#: ``n_max`` of ``n = "auto"`` where a config gives none
+AUTO_N_MAX = 10_000
+
+
+def draws_setting(table: Mapping[str, Any]) -> tuple[int, dict[str, Any] | None]:
+    """``(n, sequential)`` of a config table whose ``n`` is a count or ``"auto"`` (keys ``n_max``,
+    ``tolerance``, ``width``, all optional): the count and None, or ``n_max`` (default
+    :data:`AUTO_N_MAX`) and the plan settings for ``options["sequential"]`` of
+    :func:`make_certificate`."""
+    if table["n"] != "auto":
+        return int(table["n"]), None
+    settings = {k: table[k] for k in ("tolerance", "width") if k in table}
+    return int(table.get("n_max", AUTO_N_MAX)), settings
+
+
+def sequential_plan(settings: Any, n_max: int) -> Any:
+    """The :class:`certify.SequentialPlan` of an ``options["sequential"]`` entry (a plan, or a dict
+    of its settings: ``tolerance``, ``width``, ``n_first``, ...) with ``n_max`` draws at most; None
+    for None (fixed n)."""
+    if settings is None:
+        return None
+    from certify.sequential import SequentialPlan
+
+    if isinstance(settings, SequentialPlan):
+        return dataclasses.replace(settings, n_max=int(n_max))
+    keys = {f.name for f in dataclasses.fields(SequentialPlan)} - {"n_max", "rule"}
+    unknown = sorted(set(settings) - keys)
+    if unknown:
+        raise ValueError(f"sequential: unknown settings {unknown}; expected some of {sorted(keys)}")
+    return SequentialPlan(n_max=int(n_max), **dict(settings))
+
+
 def make_certificate(
     method: str,
     predictor: Predictor,
@@ -92,33 +127,56 @@ def make_certificate(
     ``P`` (0.9), ``k``, ``summary`` — for alpha-trimming ``n`` is the estimation count n_tr and
     ``alpha`` is beta. Every option may also be ``chunk_size`` and ``denoiser`` (denoised smoothing:
     a module, a spec such as ``"projection:1"``, or None).
+
+    ``options["sequential"]`` (a :class:`certify.SequentialPlan` or a dict of its settings; ``n``
+    is then its ``n_max``) selects the anytime-valid certificates of
+    :mod:`certify.sequential_certificates` (``--n auto``): draws in looks, early stopping, the
+    draws each scene used in ``per_scene["n"]``. The percentile then uses binomial order
+    statistics at every look (``band`` does not apply), the bounded mean's ``confidence`` may be
+    ``"betting"`` (the default there), and alpha-trimming's ``n0`` defaults to ``max(10, n_first)``.
     """
     opts = dict(options or {})
+    plan = sequential_plan(opts.pop("sequential", None), n)
     kind = certificate_method(method)
     if kind == "percentile":
+        if plan is not None:
+            from certify.sequential_certificates import sequential_percentile_certificate
+
+            opts.pop("band", None)
+            return sequential_percentile_certificate(
+                predictor, scenes, noise, radii, alpha, plan, seed=seed, **opts
+            )
         from certify.percentile import percentile_certificate
 
         return percentile_certificate(predictor, scenes, noise, radii, n, alpha, seed=seed, **opts)
     if kind == "bounded-mean":
+        if plan is not None:
+            from certify.sequential_certificates import sequential_bounded_mean_certificate
+
+            return sequential_bounded_mean_certificate(
+                predictor, scenes, noise, radii, alpha, plan, seed=seed, **opts
+            )
         from certify.bounded_mean import bounded_mean_certificate
 
         return bounded_mean_certificate(predictor, scenes, noise, radii, n, alpha, seed=seed, **opts)
+    trimming = {
+        "eps_y": opts.pop("eps_y", 1.0),
+        "trim": float(opts.pop("trim", 0.1)),
+        "n_deploy": int(opts.pop("n_deploy", 100)),
+        "P": float(opts.pop("P", 0.9)),
+    }
+    if plan is not None:
+        from certify.sequential_certificates import sequential_alpha_trimming_certificate
+
+        n0 = int(opts.pop("n0", max(10, plan.n_first)))
+        return sequential_alpha_trimming_certificate(
+            predictor, scenes, noise, n0, alpha, plan=plan, radii=radii, seed=seed, **trimming, **opts
+        )
     from certify.alpha_trimming import alpha_trimming_certificate
 
+    n0 = int(opts.pop("n0", max(10, n // 10)))
     return alpha_trimming_certificate(
-        predictor,
-        scenes,
-        noise,
-        n0=int(opts.pop("n0", max(10, n // 10))),
-        n_tr=n,
-        beta=alpha,
-        eps_y=opts.pop("eps_y", 1.0),
-        trim=float(opts.pop("trim", 0.1)),
-        n_deploy=int(opts.pop("n_deploy", 100)),
-        P=float(opts.pop("P", 0.9)),
-        radii=radii,
-        seed=seed,
-        **opts,
+        predictor, scenes, noise, n0=n0, n_tr=n, beta=alpha, radii=radii, seed=seed, **trimming, **opts
     )
 
 
@@ -189,6 +247,7 @@ def run_fingerprint(
     seed: int,
     options: dict[str, Any] | None = None,
     identity: Mapping[str, Any] | None = None,
+    device: str | None = None,
 ) -> dict[str, Any]:
     """The fingerprint of a certify run (:func:`trajcert.store.fingerprint`): method, noise (class,
     sigma, parameters), n, alpha, seed, radii, the method options (k, band, p, ..., chunk_size) and
@@ -216,6 +275,8 @@ def run_fingerprint(
     }
     if denoiser is not None:  # absent without one: the fingerprints of runs without a denoiser are unchanged
         settings["denoiser"] = denoiser_identity(denoiser, noise)
+    if device is not None and device != "cpu":  # likewise: CPU runs keep their fingerprints
+        settings["device"] = str(device)
     return fingerprint(settings)
 
 
@@ -250,6 +311,7 @@ class CertifyShared:
     alpha: float
     seed: int
     options: dict[str, Any] | None
+    device: str | None = None  # None: the task's device (cuda in a Ray task given a GPU, else cpu)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,7 +360,7 @@ def certify_scene(shared: CertifyShared, row: int, scene_id: int, device: str = 
 
 def certify_task(shared: CertifyShared, payload: Sequence[tuple[int, int]]) -> list[SceneResult]:
     """Certify the ``(row, scene_id)`` pairs of one task, in order (:func:`certify_scene`)."""
-    device = task_device()
+    device = shared.device or task_device()
     return [certify_scene(shared, int(row), int(sid), device) for row, sid in payload]
 
 
@@ -375,6 +437,7 @@ def certify_to_jsonl(
     scenes_per_task: int = 1,
     max_in_flight: int | None = None,
     retries: int = 3,
+    device: str | None = None,
 ) -> Iterator[Certificate]:
     """Certify each scene of ``scenes`` and append its line to the run file ``out``; yields certificates.
 
@@ -404,6 +467,10 @@ def certify_to_jsonl(
     Warnings of the certificates (e.g. :class:`~certify.certificate.CertificateWarning` for an
     abstention, with the n that would be needed) are re-issued once per distinct message. A model
     returning non-finite predictions raises ValueError naming the scene's row and scene_id.
+
+    ``device`` (e.g. ``"cuda"``): the model and each scene are moved there (:func:`certify_scene`);
+    recorded in the fingerprint, since the draws are not bit-identical across devices. None: the
+    task's device (a Ray task given a GPU runs on it), the CPU otherwise.
     """
     certificate_method(method)  # fail early on an unknown method
     ids = [int(i) for i in scenes.scene_id.tolist()] if scenes.scene_id is not None else list(range(scenes.B))
@@ -421,13 +488,16 @@ def certify_to_jsonl(
         seed=seed,
         options=options,
         identity=identity,
+        device=device,
     )
     if not is_stream(out):
         Path(out).parent.mkdir(parents=True, exist_ok=True)
     with JsonlRun(out, fp, kind="certify", resume=resume, force=force) as run:
         done = resumed_scene_ids(run, ids, out)
         todo = [(b, sid) for b, sid in enumerate(ids) if sid not in done]
-        shared = CertifyShared(method, predictor, scenes, noise, tuple(radii), n, alpha, seed, options)
+        shared = CertifyShared(
+            method, predictor, scenes, noise, tuple(radii), n, alpha, seed, options, device
+        )
         failures: list[TaskFailure] = []
         results = certify_into(
             run,

@@ -187,12 +187,29 @@ def _certificate(
     noise: Any,
     denoiser: Any,
     radii: list[float],
-    n: int,
+    n: int | str,
     cc: Mapping[str, Any],
     seed: int,
 ) -> Any:
     from certify.percentile import percentile_certificate
 
+    if n == "auto":  # the anytime-valid certificate (binomial order statistics at every look)
+        from certify.sequential_certificates import sequential_percentile_certificate
+        from trajcert.studies.certify_run import draws_setting, sequential_plan
+
+        n_max, settings = draws_setting(cc)
+        return sequential_percentile_certificate(
+            model,
+            scenes,
+            noise,
+            radii,
+            cc["alpha"],
+            sequential_plan(settings, n_max),
+            summary=cc["summary"],
+            k=cc["k"],
+            seed=seed,
+            denoiser=denoiser,
+        )
     return percentile_certificate(
         model,
         scenes,
@@ -206,6 +223,14 @@ def _certificate(
         seed=seed,
         denoiser=denoiser,
     )
+
+
+def _draws(cert: Any) -> dict[str, float]:
+    """The draws per scene of a sequential certificate (median, mean; nothing for a fixed n)."""
+    if "n" not in cert.per_scene:
+        return {}
+    used = np.asarray(cert.per_scene["n"], dtype=np.float64)
+    return {"draws_median": float(np.median(used)), "draws_mean": float(used.mean())}
 
 
 def _centre_ade(cert: Any, scenes: Any) -> np.ndarray:
@@ -258,6 +283,7 @@ def _tradeoff(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], N
             "centre_ade": float(centre.mean()),
             "base_ade": base_ade[s["model"]],
             "ratio": float(centre.mean() / base_ade[s["model"]]),
+            **_draws(cert),
             "time_s": round(time.time() - t0, 2),
         }
         jl.append(rec)
@@ -332,6 +358,7 @@ def _moving(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], Non
             "median_projected_norm": float(np.nanmedian(proj)) if np.isfinite(proj).any() else math.nan,
             "median_bound_at_norm": float(np.median(bound)) if covered.any() else math.inf,
             "median_bound_covered": float(np.median(bound[covered])) if covered.any() else math.inf,
+            **_draws(cert),
             "time_s": round(time.time() - t0, 1),
         }
         jl.append(rec)

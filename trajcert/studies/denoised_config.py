@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from trajcert import config
-from trajcert.config import Bool, Float, Int, List, Str, Table, TableList
+from trajcert.config import Bool, Draws, Float, Int, List, Str, Table, TableList
 from trajcert.studies.inputs import data_name_ok
 
 __all__ = ["SCHEMA", "load_denoised_config"]
@@ -79,7 +79,14 @@ SCHEMA = Table(
         ),
         "certificate": Table(
             fields={
-                "n": Int(2000, lo=1),
+                "n": Draws(2000, lo=1, doc='draws per scene, or "auto" (sequential)'),
+                "n_max": Int(lo=1, doc='n = "auto": the most draws per scene (default 10000)'),
+                "tolerance": Float(
+                    lo=0.0, hi=1.0, hi_open=True, doc='n = "auto": the stopping tolerance (default 0.05)'
+                ),
+                "width": Float(
+                    lo=0.0, lo_open=True, doc='n = "auto": a target box size in metres (default: none)'
+                ),
                 "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
                 "radii": _radii([0.0, 0.5, 1.0, 2.0]),
                 "band": Str("binomial", choices=("binomial", "dkw")),

@@ -28,13 +28,20 @@ def tables(
     cc = cfg["certificate"]
     radii = cc["radii"]
     head = " | ".join(f"bound rho={r:g}" for r in radii)
+    auto = cc["n"] == "auto"  # the sequential certificates: a column with the draws per scene
+    how = (
+        f"n = auto (sequential: binomial order statistics at every look, n_max = {cc.get('n_max', 10000)}), "
+        f"alpha = {cc['alpha']}"
+        if auto
+        else f"n = {cc['n']}, alpha = {cc['alpha']}, {cc['band']} band"
+    )
     lines = [
         f"Trade-off: median certified ADE bound (m) over {n_scenes} held-out scenes "
-        f"against the clean ADE of the certified statistic (percentile, n = {cc['n']}, alpha = {cc['alpha']}, "
-        f"{cc['band']} band, summary = {cc['summary']}).",
+        f"against the clean ADE of the certified statistic (percentile, {how}, summary = {cc['summary']}).",
         "",
-        f"| model | noise | sigma | denoiser | trained through at | {head} | clean ADE | x base |",
-        "|---|---|---:|---|---:|" + "---:|" * len(radii) + "---:|---:|",
+        f"| model | noise | sigma | denoiser | trained through at | {head} | clean ADE | x base |"
+        + (" draws median (mean) |" if auto else ""),
+        "|---|---|---:|---|---:|" + "---:|" * len(radii) + "---:|---:|" + ("---:|" if auto else ""),
     ]
     for r in rows:
         tr = "-" if r["train_sigma"] == 0 else f"{r['train_sigma']:g}"
@@ -42,6 +49,7 @@ def tables(
             f"| {r['model']} | {r['noise']} | {r['sigma']:g} | {r['denoiser']} | {tr} | "
             + " | ".join(_fmt(b) for b in r["median_bound"])
             + f" | {r['centre_ade']:.3f} | {r['ratio']:.2f} |"
+            + (f" {r['draws_median']:g} ({r['draws_mean']:.0f}) |" if auto else "")
         )
     if moving:
         m0 = moving[0]
