@@ -241,14 +241,14 @@ def calibrate_conformal(
     from certify.conformal import RobustConformal, SplitConformal
     from trajcert.studies.certify_run import sequential_plan
 
-    rc = RobustConformal(  # type: ignore[arg-type]
+    rc = RobustConformal(
         noise,
         n,
         alpha,
         alpha_c,
         "time",
         summary="mean",
-        band=band,
+        band=band,  # type: ignore[arg-type]
         k=k,
         seed=seed,
         plan=sequential_plan(sequential, n),

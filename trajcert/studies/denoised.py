@@ -215,7 +215,7 @@ def _certificate(
         scenes,
         noise,
         radii=radii,
-        n=n,
+        n=int(n),
         alpha=cc["alpha"],
         band=cc["band"],
         summary=cc["summary"],
