@@ -27,6 +27,10 @@ Four parts, each printing its numbers side by side from one run:
 * ``batches`` - time per draw of the smoother by rows per base-model call, and the sequential
   certificate's draws per second next to the fixed-n certificate's on the same scenes: the looks'
   batched calls stay at the chunked floor.
+* ``audit`` - the default ``trajcert audit`` and its fast path (``[certificate] n = "auto"`` with
+  ``--audit-n-max``, the sequential re-estimate check with ``--audit-n-check`` draws at most), run
+  one after the other in one process with a shared, pre-trained model cache: wall times, their
+  ratio, the gate verdicts and rows, and the findings compared (numbers masked).
 * ``device`` - draws per second on the GPU over the CPU and the share of the time spent in the
   model's own forward passes; says so plainly and prints the CPU figures where torch sees no GPU.
 
@@ -53,7 +57,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    p.add_argument("part", choices=["bounds", "study", "threat", "batches", "device"])
+    p.add_argument("part", choices=["bounds", "study", "threat", "batches", "device", "audit"])
     p.add_argument("--base", default=str(ROOT / "runs" / "lgap-cvae"), help="the base CVAE (its data split)")
     p.add_argument(
         "--model",
@@ -75,6 +79,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--d-max", type=float, nargs="+", default=[0.25, 0.5, 1.0], help="threat: disc radii (m)")
     p.add_argument("--scenes", type=int, default=8, help="scenes (batches, device)")
+    p.add_argument("--audit-n-max", type=int, default=500, help="audit: n_max of the fast path")
+    p.add_argument("--audit-n-check", type=int, default=500, help="audit: re-estimate draws of the fast path")
+    p.add_argument("--work", default=None, help="audit: folder for the runs (default: a temporary one)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
@@ -433,9 +440,80 @@ def device(args: argparse.Namespace) -> None:
     model.to("cpu")
 
 
+def audit(args: argparse.Namespace) -> None:
+    import json
+    import os
+    import re
+    import subprocess
+    import tempfile
+
+    work = Path(args.work or tempfile.mkdtemp(prefix="audit-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    fast = work / "fast.toml"
+    fast.write_text(
+        f'[certificate]\nn = "auto"\nn_max = {args.audit_n_max}\nsequential_check = true\n'
+        f"n_check = {args.audit_n_check}\n"
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+
+    def audit_run(name: str, *extra: str) -> tuple[int, float]:
+        t0 = time.perf_counter()
+        cmd = [
+            sys.executable,
+            "-m",
+            "trajcert",
+            "audit",
+            "--out",
+            str(work / name),
+            "--quiet",
+            "--force",
+            *extra,
+        ]
+        code = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True).returncode
+        return code, time.perf_counter() - t0
+
+    print(f"work folder {work}; warm-up (trains and caches the default model) ...", flush=True)
+    audit_run("warmup", "--max-scenes", "2")
+    runs = {}
+    for name, extra in (("default", ()), ("fast", ("--config", str(fast)))):
+        code, seconds = audit_run(name, *extra)
+        runs[name] = (code, seconds, json.loads((work / name / "summary.json").read_text()))
+        print(f"{name}: exit {code}, {seconds:.0f} s", flush=True)
+    (c0, t0, s0), (c1, t1, s1) = runs["default"], runs["fast"]
+    print(f"time default / fast: {t0 / t1:.2f}x; verdict (exit status) {'same' if c0 == c1 else 'DIFFERENT'}")
+
+    def gate_rows(summary: dict) -> list[tuple[str, bool]]:
+        return [
+            (g.get("name", str(i)), bool(g.get("passed", g.get("pass"))))
+            for i, g in enumerate(summary["gate"])
+        ]
+
+    g0, g1 = gate_rows(s0), gate_rows(s1)
+    print("gate rows:", "same" if g0 == g1 else f"DIFFERENT: {[a for a, b in zip(g0, g1) if a != b]}")
+    mask = re.compile(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?")
+    f0 = [mask.sub("#", f) for f in s0["findings"]]
+    f1 = [mask.sub("#", f) for f in s1["findings"]]
+    print(
+        f"findings: {len(f0)} vs {len(f1)}; with numbers masked " + ("the same" if f0 == f1 else "different:")
+    )
+    for a, b in zip(f0, f1):
+        if a != b:
+            print(f"  default: {a[:200]}\n  fast:    {b[:200]}")
+    for a, b in zip(s0["findings"], s1["findings"]):
+        if a != b:
+            print(f"  numbers: {a[:160]}\n       vs: {b[:160]}")
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    parts = {"bounds": bounds, "study": study, "threat": threat, "batches": batches, "device": device}
+    parts = {
+        "bounds": bounds,
+        "study": study,
+        "threat": threat,
+        "batches": batches,
+        "device": device,
+        "audit": audit,
+    }
     parts[args.part](args)
 
 

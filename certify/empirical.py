@@ -420,6 +420,7 @@ def compare_attack(
     mean_interval: str = "clt",
     denoiser: Any = None,
     screen_draws: int | None = None,
+    sequential: bool = False,
 ) -> EmpiricalCheck:
     """Check one attack against a certificate computed on ``clean`` with the same noise model.
 
@@ -442,7 +443,10 @@ def compare_attack(
     (seeded apart from the first stage's) and are decided on all of them. Drawn-beforehand
     ``summaries`` are used in one stage.
     The draws go through the certificate's denoiser (:func:`certificate_denoiser`: rebuilt from
-    its description, or ``denoiser``, which must match it).
+    its description, or ``denoiser``, which must match it). ``sequential`` (percentile, interval
+    rule): instead of the two stages, looks of ``screen_draws``, twice that, ... up to
+    ``n_reestimate`` draws with time-uniform intervals, each scene stopped at the first look that
+    puts its interval inside or outside the box (:mod:`certify.sequential_check`).
     """
     _check_inputs(certificate, clean, attacked_past, rule, ci_alpha, mean_interval)
     _check_noise(certificate, noise)
@@ -485,38 +489,58 @@ def compare_attack(
         return ((high < lo) | (low > hi)).reshape(rows.size, -1).any(axis=1)
 
     every = np.arange(clean.B)
-    z = draws(None, n1, seed)
-    stat = statistic_of(certificate, z)  # [B, T, 2]
-    n_draws = np.full(clean.B, n1, dtype=np.int64)
-    low = high = None
     level, detect = math.nan, np.full(clean.B, np.nan)
-    if rule == "ci":
-        low, high = statistic_interval(certificate, z, ci_alpha, mean_interval)
-        flagged = outside(low, high, every)
+    low: np.ndarray | None
+    high: np.ndarray | None
+    if sequential and rule == "ci" and certificate.method == "percentile" and n1 < n_re:
+        from certify.sequential_check import sequential_percentile_check
+
+        sc = sequential_percentile_check(
+            draws, boxes.lower[:, 0], boxes.upper[:, 0], covered, n_total=n_re, first=n1, ci_alpha=ci_alpha,
+            p=float(certificate.params.get("p", 0.5)), seed=seed,
+        )  # fmt: skip
+        stat, low, high, n_draws, inside = sc.stat, sc.low, sc.high, sc.n_draws, ~sc.flagged & covered
         level, detect = detectable_violation(
-            certificate, z, n_re, ci_alpha, mean_interval, screened=n1 < n_re
+            certificate,
+            sc.first_draws,
+            n_re,
+            ci_alpha,
+            mean_interval,
+            screened=True,
+            indices=sc.final_indices,
         )
-        if n1 < n_re:
-            lo, hi = boxes.lower[:, 0], boxes.upper[:, 0]
-            cleared = ((low >= lo) & (high <= hi)).reshape(clean.B, -1).all(axis=1)
-            rows = np.flatnonzero(covered & ~cleared)
-            flagged[:] = False
-            if rows.size:  # the second stage: decided on all n_re draws
-                extra = draws(rows, n_re - n1, (seed + _SECOND_STAGE_OFFSET) % (2**63 - 1))
-                zz = torch.cat([z[torch.as_tensor(rows)], extra], dim=1)
-                stat[rows] = statistic_of(certificate, zz, rows)
-                low[rows], high[rows] = statistic_interval(certificate, zz, ci_alpha, mean_interval, rows)
-                flagged[rows] = outside(low[rows], high[rows], rows)
-                _, detect[rows] = detectable_violation(
-                    certificate, zz, n_re, ci_alpha, mean_interval, screened=True, rows=rows
-                )
-                n_draws[rows] = n_re
-                del zz, extra
-        inside = ~flagged & covered
+    else:
+        z = draws(None, n1, seed)
+        stat = statistic_of(certificate, z)  # [B, T, 2]
+        n_draws = np.full(clean.B, n1, dtype=np.int64)
+        low = high = None
+        if rule == "ci":
+            low, high = statistic_interval(certificate, z, ci_alpha, mean_interval)
+            flagged = outside(low, high, every)
+            level, detect = detectable_violation(
+                certificate, z, n_re, ci_alpha, mean_interval, screened=n1 < n_re
+            )
+            if n1 < n_re:
+                lo, hi = boxes.lower[:, 0], boxes.upper[:, 0]
+                cleared = ((low >= lo) & (high <= hi)).reshape(clean.B, -1).all(axis=1)
+                rows = np.flatnonzero(covered & ~cleared)
+                flagged[:] = False
+                if rows.size:  # the second stage: decided on all n_re draws
+                    extra = draws(rows, n_re - n1, (seed + _SECOND_STAGE_OFFSET) % (2**63 - 1))
+                    zz = torch.cat([z[torch.as_tensor(rows)], extra], dim=1)
+                    stat[rows] = statistic_of(certificate, zz, rows)
+                    low[rows], high[rows] = statistic_interval(certificate, zz, ci_alpha, mean_interval, rows)
+                    flagged[rows] = outside(low[rows], high[rows], rows)
+                    _, detect[rows] = detectable_violation(
+                        certificate, zz, n_re, ci_alpha, mean_interval, screened=True, rows=rows
+                    )
+                    n_draws[rows] = n_re
+                    del zz, extra
+            inside = ~flagged & covered
+        del z
     point_inside = boxes.contains(stat, 0) & covered
     if rule != "ci":
         inside = point_inside
-    del z
     truth = clean.target_future.detach().cpu().double()
     empirical = ade(torch.as_tensor(stat)[:, None], truth).numpy()  # [B], NaN-aware
     certified = np.where(covered, boxes.certified_ade(truth.numpy())[:, 0], np.nan)

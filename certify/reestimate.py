@@ -304,6 +304,7 @@ def detectable_violation(
     power: float = DEFAULT_POWER,
     screened: bool = False,
     rows: np.ndarray | None = None,
+    indices: tuple[int, int] | None = None,
 ) -> tuple[float, np.ndarray]:
     """The check's power: ``(level, metres [B])``, how far past a box edge the attacked statistic
     must lie for :func:`statistic_interval` on ``n_total`` draws (default ``z.shape[1]``) to flag it.
@@ -321,7 +322,9 @@ def detectable_violation(
     cleared some scenes on a subset of the draws with the same intervals, which loses at most the
     interval's one-sided level (``ci_alpha / (2 q)``) of power; it is added to ``power``.
     ``level = inf`` (and inf metres) where N draws give no finite interval. ``rows`` as in
-    :func:`statistic_interval`.
+    :func:`statistic_interval`. ``indices``: the percentile interval's order statistics ``(l, u)``
+    at N draws when they are not the fixed-n ones (the sequential check's last look,
+    :mod:`certify.sequential_check`).
     """
     if not 0 < power < 1:
         raise ValueError(f"detectable_violation: expected power in (0, 1), got {power!r}")
@@ -335,8 +338,10 @@ def detectable_violation(
     zn = zt.numpy()
     if certificate.method == "percentile":
         p = float(certificate.params.get("p", 0.5))
-        lo_k = int(binomial_lower_index(N, p, side))
-        hi_k = int(binomial_upper_index(N, p, side))
+        if indices is None:
+            lo_k, hi_k = int(binomial_lower_index(N, p, side)), int(binomial_upper_index(N, p, side))
+        else:
+            lo_k, hi_k = (int(i) for i in indices)
         if lo_k < 1 or hi_k > N:
             return math.inf, np.full(B, np.inf)
         below = p - float(stats.beta.ppf(1 - target, lo_k, N - lo_k + 1))  # upper edge this far below p

@@ -245,7 +245,11 @@ def sequential_upper_counts(
 
 
 def sequential_order_statistic_indices(
-    schedule: LookSchedule, rho: np.ndarray | float, a: float, p: float = 0.5, method: Method = "exact"
+    schedule: LookSchedule,
+    rho: np.ndarray | float | Sequence[float],
+    a: float,
+    p: float = 0.5,
+    method: Method = "exact",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Order statistics ``(k_lower, k_upper)``, each [K, R], bounding shifted percentiles at every look.
 

@@ -116,8 +116,9 @@ def test_audit_options_and_the_robust_calibration_with_auto() -> None:
 
 @pytest.mark.slow
 def test_the_audit_runs_end_to_end_with_auto(tmp_path: Path) -> None:
-    """The tests' smallest audit (tests/test_audit.py TINY) with n = "auto": the same gate verdict
-    as with its fixed n, and every certificate line records its draws."""
+    """The tests' smallest audit (tests/test_audit.py TINY) with n = "auto", and with the sequential
+    re-estimate check too: the same gate verdict as with its fixed n, and every certificate line
+    records its draws."""
     import json
 
     from test_audit import TINY
@@ -125,10 +126,12 @@ def test_the_audit_runs_end_to_end_with_auto(tmp_path: Path) -> None:
     from trajcert.cli import main
 
     codes = {}
-    for name, body in (("fixed", TINY), ("auto", TINY.replace("n = 120", 'n = "auto"\nn_max = 400'))):
+    auto = TINY.replace("n = 120", 'n = "auto"\nn_max = 400')
+    looks = auto.replace("[certificate]", "[certificate]\nsequential_check = true\nn_check = 800")
+    for name, body in (("fixed", TINY), ("auto", auto), ("looks", looks)):
         path = tmp_path / f"{name}.toml"
         path.write_text(body)
         codes[name] = main(["audit", "--config", str(path), "--out", str(tmp_path / name), "--quiet"])
-    assert codes["auto"] == codes["fixed"] and codes["auto"] in (0, 1)
+    assert codes["auto"] == codes["fixed"] == codes["looks"] and codes["auto"] in (0, 1)
     lines = (tmp_path / "auto" / "certificates.jsonl").read_text().splitlines()[1:]
     assert lines and all(1 <= json.loads(x)["per_scene"]["n"] <= 400 for x in lines)

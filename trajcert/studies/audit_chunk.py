@@ -227,6 +227,7 @@ class _AttackCheck:
     n_reestimate: int
     predict_seed: int
     check_seed: int
+    sequential: bool = False
 
 
 def _attack_entry(
@@ -246,6 +247,8 @@ def _attack_entry(
         label=label,
         n_reestimate=ctx.n_reestimate,
         seed=ctx.check_seed,
+        sequential=ctx.sequential,
+        screen_draws=max(1, ctx.n_reestimate // 8) if ctx.sequential else None,
     )
     return {
         "kind": kind,
@@ -320,6 +323,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
             reestimate_draws(cfg, _draws_used(cert)),
             predict_seed,
             check_seed,
+            ce["sequential_check"],
         )
         attacks: dict[str, Any] = {}
         d_top = max(at["d_max"])
