@@ -323,7 +323,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
             reestimate_draws(cfg, _draws_used(cert)),
             predict_seed,
             check_seed,
-            ce["sequential_check"],
+            bool(ce.get("sequential_check", False)),
         )
         attacks: dict[str, Any] = {}
         d_top = max(at["d_max"])

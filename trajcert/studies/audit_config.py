@@ -283,8 +283,8 @@ SCHEMA = Table(
                     lo=0.0, lo_open=True, doc='n = "auto": a target box size in metres (default: none)'
                 ),
                 "sequential_check": Bool(
-                    False,
-                    doc="re-estimate each attacked input in looks of n_check/8, n_check/4, ... with time-uniform "
+                    doc="(default false) "
+                    "re-estimate each attacked input in looks of n_check/8, n_check/4, ... with time-uniform "
                     "intervals, stopping at the first look that decides it (certify.sequential_check)",
                 ),
                 "n_check": Int(
