@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -84,6 +84,9 @@ class Membership:
     inside: np.ndarray
     reason: list[str]
     max_step: np.ndarray
+    #: per scene the violated constraint: "" (inside), "non-finite", "pinned", "d_max", "speed",
+    #: "acceleration" or "curvature"
+    kind: list[str] = field(default_factory=list)
 
     @property
     def rate(self) -> float:
@@ -181,23 +184,26 @@ class RealisticThreat:
         step = torch.linalg.vector_norm(xp - x, dim=-1)  # [B, H]
         finite = torch.isfinite(xp).flatten(1).all(dim=1)
         reasons = ["" for _ in range(scenes.B)]
+        kinds = ["" for _ in range(scenes.B)]
         pinned = step[:, : self.fixed]
         pin_bad = (pinned > atol).any(dim=1) if self.fixed else torch.zeros(scenes.B, dtype=torch.bool)
         far = (step > self.d_max + atol).any(dim=1)
         for b in torch.nonzero(~finite | pin_bad | far).flatten().tolist():
             s = step[b]
             if not bool(finite[b]):
-                reasons[b] = "non-finite perturbed past"
+                reasons[b], kinds[b] = "non-finite perturbed past", "non-finite"
             elif bool(pin_bad[b]):
                 t = int(pinned[b].argmax())
                 reasons[b] = f"pinned step {t} moved {float(s[t]):.4g} m (the first {self.fixed} are fixed)"
+                kinds[b] = "pinned"
             else:
                 t = int(s.argmax())
                 reasons[b] = f"step {t} moved {float(s[t]):.4g} m > d_max = {self.d_max:g} m"
+                kinds[b] = "d_max"
         if self.limits is not None and H >= 3:
-            self._limit_reasons(x, xp, scenes.dt, atol, reasons)
+            self._limit_reasons(x, xp, scenes.dt, atol, reasons, kinds)
         inside = np.array([r == "" for r in reasons], dtype=bool)
-        return Membership(inside, reasons, step.max(dim=1).values.numpy())
+        return Membership(inside, reasons, step.max(dim=1).values.numpy(), kinds)
 
     def limit_bounds(self, clean_past: Tensor, dt: float) -> tuple[Tensor, Tensor, Tensor]:
         """Per-step bounds (|v| [B, H-1], |a| [B, H-2], |kappa| [B, H-2], float64; inf = no limit) that
@@ -212,7 +218,9 @@ class RealisticThreat:
 
         return bound(v, lim.v_max), bound(a, lim.a_max), bound(k, lim.kappa_max)
 
-    def _limit_reasons(self, x: Tensor, xp: Tensor, dt: float, atol: float, reasons: list[str]) -> None:
+    def _limit_reasons(
+        self, x: Tensor, xp: Tensor, dt: float, atol: float, reasons: list[str], kinds: list[str]
+    ) -> None:
         bounds = self.limit_bounds(x, dt)
         values = _unicycle_kinematics(xp, dt)
         for label, unit, val, bnd in zip(
@@ -226,6 +234,7 @@ class RealisticThreat:
                 reasons[b] = (
                     f"{label} at step {t + 1} is {float(val[b, t]):.4g} {unit} > its limit {float(bnd[b, t]):.4g} {unit}"
                 )
+                kinds[b] = label
 
 
 def parse_threats(

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,8 @@ from certify.threat_radius import ThreatRadius
 
 __all__ = [
     "GRID_DIGITS",
+    "record_threats",
+    "recorded_threat_radii",
     "threat_grid",
     "threat_statement_prefix",
     "threat_tube",
@@ -48,12 +51,16 @@ GRID_DIGITS = 4
 
 
 def _round_up(x: np.ndarray, digits: int) -> np.ndarray:
+    """Each positive finite value rounded up to ``digits`` significant digits (a short decimal that is
+    never below the value)."""
     out = np.array(x, dtype=np.float64)
-    pos = np.isfinite(out) & (out > 0)
-    e = np.floor(np.log10(out[pos])) - (digits - 1)
-    scale = 10.0**e
-    up = np.ceil(out[pos] / scale - 1e-9) * scale
-    out[pos] = np.maximum(np.nextafter(up, np.inf), out[pos])  # never below the bound after rounding
+    for i in np.flatnonzero(np.isfinite(out) & (out > 0)):
+        v = float(out[i])
+        scale = 10.0 ** (math.floor(math.log10(v)) - (digits - 1))
+        up = float(f"{math.ceil(v / scale - 1e-9) * scale:.{digits}g}")
+        while up < v:  # the decimal's float fell below the value: one more unit in the last digit
+            up = float(f"{up + scale:.{digits}g}")
+        out[i] = up
     return out
 
 
@@ -108,16 +115,79 @@ def _check(certificate: Certificate, threat_radii: Sequence[ThreatRadius], where
             )
 
 
-def threat_view(certificate: Certificate, threat_radii: Sequence[ThreatRadius]) -> Certificate:
+def record_threats(
+    certificate: Certificate, threat_radii: Sequence[ThreatRadius], rows: Any = None
+) -> Certificate:
+    """``certificate`` with its threat sets recorded: ``params["threat_sets"]`` (per threat: the
+    threat, the radius method, norm, note, noise and denoiser descriptions) and ``per_scene
+    ["threat_radius"]`` / ``["threat_radius_lower"]`` [B, J] (the bounds on rho_T of each scene;
+    ``rows`` picks the certificate's scenes among the radii's, default all). The per-scene file then
+    carries everything :func:`threat_view` needs (``threat_view(certificate)``)."""
+    idx = np.arange(certificate.B) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+    for r in threat_radii:
+        if idx.size != certificate.B or idx.max(initial=-1) >= r.upper.size:
+            raise ValueError(
+                f"record_threats: rows {idx.tolist()} do not pick B={certificate.B} of the radii's scenes"
+            )
+    sets = [
+        {
+            "threat": r.threat,
+            "method": r.method,
+            "norm": r.norm,
+            "note": r.note,
+            "noise": r.noise,
+            "denoiser": r.denoiser,
+        }
+        for r in threat_radii
+    ]
+    per_scene = dict(certificate.per_scene)
+    per_scene["threat_radius"] = np.stack([r.upper[idx] for r in threat_radii], axis=1)
+    per_scene["threat_radius_lower"] = np.stack([r.lower[idx] for r in threat_radii], axis=1)
+    return dataclasses.replace(
+        certificate, params={**certificate.params, "threat_sets": sets}, per_scene=per_scene
+    )
+
+
+def recorded_threat_radii(certificate: Certificate) -> list[ThreatRadius]:
+    """The :class:`ThreatRadius` objects a certificate recorded with :func:`record_threats` (without
+    their witnesses); ValueError where it recorded none."""
+    sets = certificate.params.get("threat_sets")
+    if not sets or "threat_radius" not in certificate.per_scene:
+        raise ValueError("recorded_threat_radii: the certificate records no threat sets (record_threats)")
+    up = np.asarray(certificate.per_scene["threat_radius"], dtype=np.float64).reshape(certificate.B, -1)
+    lo = np.asarray(certificate.per_scene["threat_radius_lower"], dtype=np.float64).reshape(certificate.B, -1)
+    out = []
+    for j, s in enumerate(sets):
+        out.append(
+            ThreatRadius(
+                upper=up[:, j],
+                lower=lo[:, j],
+                unbounded=~np.isfinite(up[:, j]),
+                method=str(s["method"]),
+                norm=str(s["norm"]),
+                witness=np.zeros((certificate.B, 0, 2)),
+                threat=dict(s["threat"]),
+                noise=dict(s["noise"]),
+                denoiser=None if s.get("denoiser") is None else dict(s["denoiser"]),
+                note=str(s.get("note", "")),
+            )
+        )
+    return out
+
+
+def threat_view(certificate: Certificate, threat_radii: Sequence[ThreatRadius] | None = None) -> Certificate:
     """A :class:`Certificate` with one column per threat: ``lower/upper [B, J, T, 2]`` are each
     scene's boxes at its smallest grid radius ``>= threat_radii[j].upper[b]`` (abstention where that
     is unbounded or beyond the grid). ``radii [J]`` holds, per threat, the largest grid radius any
     scene used (its ``radii_m`` likewise); ``per_scene`` gains ``threat_radius`` and
     ``threat_radius_lower`` [B, J] (the bounds on rho_T) and ``grid_radius`` [B, J] (the radius read;
     inf where none); ``params["threats"]`` the threat descriptions. The certificate's per-scene
-    arrays (alpha-trimming's certified radius) are kept.
+    arrays (alpha-trimming's certified radius) are kept. ``threat_radii`` None: the radii the
+    certificate recorded (:func:`record_threats`, e.g. a ``trajcert certify --threat`` file).
     """
     where = "threat_view"
+    if threat_radii is None:
+        threat_radii = recorded_threat_radii(certificate)
     _check(certificate, threat_radii, where)
     B = certificate.B
     # exact comparison (rtol = 0): a grid radius a hair below rho_T does not cover the set
@@ -204,7 +274,7 @@ def threat_column(view: Certificate, j: int) -> Certificate:
     B = view.B
     return dataclasses.replace(
         view,
-        radii=np.array([np.finfo(np.float64).max]),
+        radii=np.array([1e300]),  # covers every finite norm (times 1 + RADIUS_RTOL without overflow)
         radii_m=None,
         lower=view.lower[:, j : j + 1],
         upper=view.upper[:, j : j + 1],

@@ -44,21 +44,27 @@ def threat_check(
     within ``atol``) and the threat-set box is finite; ``inside``: the statistic re-estimated at the
     attacked input lies in that box (``compare_kwargs`` go to :func:`certify.empirical.compare_attack`:
     ``n_reestimate``, ``seed``, ``rule``, ``ci_alpha``, ``chunk_size``, ``denoiser``). ``extra``
-    gains ``threat`` (its description), ``in_threat_set`` [B] (bool) and ``outside_threat`` (scene
-    index -> why the attack is not in the set).
+    gains ``threat`` (its description), ``in_threat_set`` [B] (bool), ``outside_threat`` (scene
+    index -> why the attack is not in the set), ``outside_kinds`` (constraint -> count, e.g.
+    ``{"d_max": 12}``) and ``max_step`` [B] (each attack's largest per-step displacement, metres).
     """
     threat = RealisticThreat.from_config(view.params["threats"][j])
     member = threat.membership(clean, attacked_past, atol=atol)
     check = compare_attack(
         threat_column(view, j), predictor, noise, clean, attacked_past, label=label, **compare_kwargs
     )
-    covered = check.covered & member.inside
+    covered = check.covered & member.inside & ~view.abstain[:, j]  # (alpha-trimming: its radius >= rho_T)
     outside = {int(b): member.reason[b] for b in np.flatnonzero(~member.inside)}
+    why: dict[str, int] = {}
+    for b in np.flatnonzero(~member.inside):
+        why[member.kind[b]] = why.get(member.kind[b], 0) + 1
     extra = {
         **check.extra,
         "threat": threat.describe(),
         "in_threat_set": member.inside,
         "outside_threat": outside,
+        "outside_kinds": why,
+        "max_step": member.max_step,
     }
     return dataclasses.replace(
         check,

@@ -245,3 +245,27 @@ def test_the_threat_statement() -> None:
     none = threat_statement(threat_view(cert, radii[2:]), sc.target_future)
     assert none.text.startswith("No realistic threat set is certified on 50% of the scenes")
     assert none.summary["threat_bound_m"] == math.inf
+
+
+def test_an_alpha_trimming_scene_without_the_threat_radius_is_not_checked() -> None:
+    sc = _scenes(6, seed=9)
+    r = threat_radius(RealisticThreat(D), NOISE, sc)
+    cert = alpha_trimming_certificate(
+        CV, sc, NOISE, 200, 2000, 0.01, 4.0, 0.1, 30, 0.9, radii=threat_grid([0.0], [r]), chunk_size=CHUNK
+    )
+    assert (cert.per_scene["radius"] > 0.4).all()
+    # the first three scenes certify only 0.35 < rho_T = 0.4 (but more than the attacks' own norms)
+    radius = np.where(np.arange(6) < 3, 0.35, cert.per_scene["radius"])
+    abstain = ~(cert.radii[None] <= radius[:, None])
+    small = dataclasses.replace(
+        cert,
+        per_scene={**cert.per_scene, "radius": radius},
+        abstain=abstain,
+        lower=np.where(abstain[..., None, None], -np.inf, cert.lower),
+        upper=np.where(abstain[..., None, None], np.inf, cert.upper),
+    )
+    view = threat_view(small, [r])
+    past = sc.target_past + _random_in_set(6, D, seed=10)
+    assert (NOISE.whitened_norm(sc, past).numpy() < 0.35).all()
+    check = threat_check(view, 0, CV, NOISE, sc, past, chunk_size=CHUNK)
+    assert check.covered.tolist() == [False] * 3 + [True] * 3

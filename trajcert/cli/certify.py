@@ -20,6 +20,12 @@ split by group; ``--model MODULE:FACTORY`` imports and runs your Python module (
 A model whose horizon differs from the data's future length is refused (exit status 2).
 ``--denoiser projection:1`` (``kalman:cv``, ``savgol:7:2``, a learned denoiser's directory)
 certifies the denoised smoother ``S(f(D(x + eps)))``; the denoiser is part of the fingerprint.
+``--threat 0.25,0.5`` certifies realistic threat sets (every observed point of the target moved by at
+most 0.25 m, resp. 0.5 m, the first ``--threat-fixed`` = 2 unmoved; docs/threat.md): each set's
+whitened radius (a sound upper bound, :func:`certify.threat_radius.threat_radius`) joins ``--radii``
+before any draw, every scene's line records the sets and its radius bounds
+(``certify.threat_certificate.threat_view(read_jsonl(out))`` gives the boxes for every perturbation
+in each set), and the run ends with the threat-set statement on standard error.
 ``--backend ray [--address HOST:PORT] [--scenes-per-task K]`` computes the scenes as Ray tasks (a
 local Ray, or an existing cluster; docs/scale-out.md); this process still writes ``--out``, and the
 file is byte-identical to the serial run's.
@@ -56,6 +62,42 @@ def _trim(value: str) -> float:
             f"--trim: expected the share trimmed from each tail in [0, 0.5), got {value!r}"
         )
     return v
+
+
+def _threats(value: str) -> list[float]:
+    budgets = []
+    for part in value.split(","):
+        try:
+            d = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"--threat: expected comma-separated budgets d_max in metres (e.g. 0.25,0.5), got {value!r}"
+            ) from None
+        if not (math.isfinite(d) and d >= 0):
+            raise argparse.ArgumentTypeError(
+                f"--threat: expected finite budgets d_max >= 0 metres, got {value!r}"
+            )
+        budgets.append(d)
+    return budgets
+
+
+def add_threat_arguments(group: Any) -> None:
+    """``--threat D[,D...]`` and ``--threat-fixed K`` (trajcert certify and trajcert study)."""
+    group.add_argument(
+        "--threat",
+        type=_threats,
+        default=None,
+        metavar="D[,D...]",
+        help="realistic threat sets: every observed point of the target moved by at most D metres, the first "
+        "--threat-fixed unmoved; each set's whitened radius joins the grid before sampling and the "
+        "result is stated for every perturbation in the set (docs/threat.md)",
+    )
+    group.add_argument(
+        "--threat-fixed",
+        type=integer(0, "--threat-fixed"),
+        default=2,
+        help="observed points the threat sets leave unmoved (default %(default)s, as the control-action attack)",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -193,6 +235,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=100,
         help="alpha-trim: draws of the deployment smoother (default %(default)s)",
     )
+    add_threat_arguments(g)
     g = add_run_arguments(
         parser,
         out_default="certificates.jsonl",
@@ -327,6 +370,9 @@ def run(args: argparse.Namespace) -> int:
     if denoiser is not None:
         options["denoiser"] = denoiser
     _derived_defaults(args, options, inputs.train, model, noise, denoiser)
+    from certify.threat import parse_threats
+
+    threats = parse_threats(args.threat or [], fixed=args.threat_fixed)
     n_abstain_all = n_abstain_any = count = 0
     needed: list[float] = []
     runs = certify_to_jsonl(
@@ -347,6 +393,7 @@ def run(args: argparse.Namespace) -> int:
         backend=backend,
         scenes_per_task=per_task(args),
         device=device,
+        threats=threats,
     )
     used: list[int] = []
     with backend, warnings.catch_warnings():
@@ -372,4 +419,34 @@ def run(args: argparse.Namespace) -> int:
             f"up to n={max(needed):g} draws would be needed (see n_needed in the lines)",
             file=sys.stderr,
         )
+    if threats:
+        _threat_statement(args, scenes)
     return 0
+
+
+def _threat_statement(args: argparse.Namespace, scenes: Any) -> None:
+    """Print the threat-set statement of the run's file (all its scenes, resumed ones included)."""
+    from trajcert.store import is_stream
+
+    if is_stream(args.out):
+        return
+    import numpy as np
+
+    from certify import read_jsonl
+    from certify.threat_certificate import threat_view
+    from certify.threat_statement import threat_statement
+
+    cert = read_jsonl(args.out)
+    ids = scenes.scene_id.tolist() if scenes.scene_id is not None else list(range(scenes.B))
+    row = {int(i): b for b, i in enumerate(ids)}
+    order = [row[int(i)] for i in (cert.scene_id if cert.scene_id is not None else np.arange(cert.B))]
+    future = scenes.target_future.detach().cpu().double().numpy()[order]
+    statement = threat_statement(threat_view(cert), future)
+    print(f"trajcert certify: {statement.text}", file=sys.stderr)
+    for e in statement.entries:
+        print(
+            f"trajcert certify: threat d_max = {e['threat']['d_max']:g} m: rho_T <= {e['rho_T_upper_median']:.4g} "
+            f"(median over scenes; a feasible perturbation reaches {e['rho_T_lower_median']:.4g}), a finite box on "
+            f"{100 * e['finite_share']:.0f}% of the scenes, median certified ADE bound {e['certified_ade_median']:.3g} m",
+            file=sys.stderr,
+        )

@@ -63,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PATH.png",
         help="where the figure goes (default report.figure, relative to --out)",
     )
+    from trajcert.cli.certify import add_threat_arguments
+
+    add_threat_arguments(parser)  # the certified study's [threat] table (docs/threat.md)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
     from trajcert.backends.cli_args import add_backend_arguments
@@ -91,6 +94,9 @@ def run(args: argparse.Namespace) -> int:
         overrides["model.checkpoint"] = args.checkpoint
     if args.data is not None:
         overrides["data.name"] = args.data
+    if args.threat is not None:
+        overrides["threat.d_max"] = sorted(set(args.threat))
+        overrides["threat.fixed"] = args.threat_fixed
     cfg = getattr(module, load_name)(args.config, overrides)
     if args.threads is not None:
         if args.threads < 1:

@@ -56,6 +56,7 @@ from trajcert.studies.certified_outputs import (
     render_tables,
 )
 from trajcert.studies.certified_records import AttackRecord, CheckRecord
+from trajcert.studies.certified_threat import THREAT_OUTPUTS, render_threat_table, threat_stage
 from trajcert.studies.certify_run import CertifyShared, draws_setting, make_certificate, scene_seed
 
 __all__ = [
@@ -233,18 +234,25 @@ def _certificates(
     counts: dict[str, dict[str, int]],
     backend: Any = None,
     scenes_per_task: int = 1,
+    stage: str = "certificates",
+    radii: Sequence[float] | None = None,
+    seed: int | None = None,
+    threat_radii: Sequence[Any] = (),
 ) -> dict[str, Any]:
-    """Per method, the Certificate of every scene (``certificates_<method>.jsonl``, one line per scene),
+    """Per method, the Certificate of every scene (``<stage>_<method>.jsonl``, one line per scene),
     computed on ``backend`` (default serial) in tasks of ``scenes_per_task`` scenes; lines are appended
-    as tasks finish and put in scene order, so every backend writes the same file."""
+    as tasks finish and put in scene order, so every backend writes the same file. ``radii`` and
+    ``seed`` default to the config's; ``threat_radii`` are recorded in every line
+    (:func:`certify.threat_certificate.record_threats`; the threat stage)."""
     from certify.certificate import Certificate
     from trajcert.backends import SerialBackend, TaskFailure, raise_failures, scene_tasks
 
     ce = cfg["certificate"]
     ids = [int(i) for i in s.scenes.scene_id.tolist()]
+    row_of = {sid: b for b, sid in enumerate(ids)}
     certs = {}
     for method in METHODS:
-        jl = run.jsonl(f"certificates_{method}.jsonl", kind=f"study-certificates-{method}")
+        jl = run.jsonl(f"{stage}_{method}.jsonl", kind=f"study-{stage.replace('_', '-')}-{method}")
         done = {int(r["scene_id"]) for r in jl.records}
         todo = [b for b, sid in enumerate(ids) if sid not in done]
         shared = CertifyShared(
@@ -252,10 +260,10 @@ def _certificates(
             s.model,
             s.scenes,
             s.noise,
-            tuple(ce["radii"]),
+            tuple(ce["radii"] if radii is None else radii),
             draws_setting(ce)[0],
             ce["alpha"],
-            int(cfg["seed"]),
+            int(cfg["seed"] if seed is None else seed),
             dict(opts[method]),
         )
         failures: list[TaskFailure] = []
@@ -272,15 +280,19 @@ def _certificates(
                 failures.append(result)
                 continue
             for sid, cert in result:
+                if threat_radii:
+                    from certify.threat_certificate import record_threats
+
+                    cert = record_threats(cert, threat_radii, rows=[row_of[sid]])
                 cert.scene_id = np.asarray([sid], dtype=np.int64)
-                cert.seed = int(cfg["seed"])
+                cert.seed = int(cfg["seed"] if seed is None else seed)
                 jl.append(cert.records()[0])
         jl.reorder(lambda r: int(r["scene_id"]), ids)
         raise_failures(failures, f"study certificates ({method})")
         jl.close()
         certs[method] = Certificate.from_records(jl.records)
-        counts["computed"][f"certificates_{method}"] = len(todo)
-        counts["resumed"][f"certificates_{method}"] = len(ids) - len(todo)
+        counts["computed"][f"{stage}_{method}"] = len(todo)
+        counts["resumed"][f"{stage}_{method}"] = len(ids) - len(todo)
     return certs
 
 
@@ -444,7 +456,7 @@ def _results(
     v_max, eps_y, inside = calibration
     R = len(cfg["certificate"]["radii"])
     return {
-        "config": dict(cfg),
+        "config": {k: v for k, v in cfg.items() if k != "threat" or cfg["threat"]["d_max"]},
         "fingerprint": dict(fingerprint),
         "model": {"checkpoint": cfg["model"]["checkpoint"], "sha256": s.model_hash, **s.spec},
         "scenes": {
@@ -527,13 +539,14 @@ def run_certified_study(
         f"(calibration in-box share {inside:.4f})"
     )
     outputs = ["results.json", "checks.csv", "table.md"]
+    if cfg["threat"]["d_max"]:
+        outputs += list(THREAT_OUTPUTS)
     counts: dict[str, dict[str, int]] = {"computed": {}, "resumed": {}}
     with RunDir(out_dir, fp, kind="study-certified", resume=resume, force=force, outputs=outputs) as run:
         timings = {}
         t0 = time.perf_counter()
-        certs = _certificates(
-            run, cfg, s, _options(cfg, v_max, eps_y), progress, counts, backend, scenes_per_task
-        )
+        opts = _options(cfg, v_max, eps_y)
+        certs = _certificates(run, cfg, s, opts, progress, counts, backend, scenes_per_task)
         timings["certificates_s"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         attacks = _attacks(run, cfg, s, progress, counts)
@@ -544,6 +557,20 @@ def run_certified_study(
         truth = s.scenes.target_future.double().numpy()
         cert_ade = {m: certs[m].certified_ade(truth) for m in METHODS}
         results = _results(cfg, s, calibration, certs, cert_ade, attacks, checks, fp)
+        t0 = time.perf_counter()
+        threat = threat_stage(
+            run,
+            cfg,
+            s,
+            functools.partial(_certificates, run, cfg, s, opts, progress, counts, backend, scenes_per_task),
+            attacks,
+            METHODS,
+            counts,
+        )
+        if threat is not None:
+            results["threat"] = threat
+            timings["threat_s"] = round(time.perf_counter() - t0, 1)
+            run.write_text("threat.md", render_threat_table(threat, LABELS))
         results["timings"] = {**timings, "total_s": round(time.perf_counter() - start, 1)}
         results["work"] = counts
         run.write_text("checks.csv", checks_csv(checks))

@@ -102,6 +102,14 @@ SCHEMA = Table(
             }
         ),
         "report": Table(fields={"figure": Str("lgap_certified_ade.png", what="a .png path")}),
+        # realistic threat sets (docs/threat.md): every observed point moved by at most d_max metres, the
+        # first `fixed` unmoved; empty: none (trajcert study --threat 0.25,0.5)
+        "threat": Table(
+            fields={
+                "d_max": List([], item=Float(lo=0.0, lo_open=True), increasing=True, min_len=0),
+                "fixed": Int(2, lo=0),
+            }
+        ),
     }
 )
 
@@ -119,4 +127,6 @@ def fingerprint_settings(cfg: Mapping[str, Any]) -> dict[str, Any]:
     in the fingerprint instead) and where the figure goes."""
     out = {k: v for k, v in cfg.items() if k not in ("name", "report")}
     out["model"] = {k: v for k, v in cfg["model"].items() if k != "checkpoint"}
+    if not cfg.get("threat", {}).get("d_max"):
+        out.pop("threat", None)  # without threat sets the fingerprint is that of before they existed
     return out

@@ -248,6 +248,7 @@ def run_fingerprint(
     options: dict[str, Any] | None = None,
     identity: Mapping[str, Any] | None = None,
     device: str | None = None,
+    threats: Sequence[Any] = (),
 ) -> dict[str, Any]:
     """The fingerprint of a certify run (:func:`trajcert.store.fingerprint`): method, noise (class,
     sigma, parameters), n, alpha, seed, radii, the method options (k, band, p, ..., chunk_size) and
@@ -256,7 +257,9 @@ def run_fingerprint(
     model is identified by its class, config and state-dict hash and the data by
     :func:`~trajcert.store.scenes_hash` of ``scenes``. A denoiser in ``options`` is recorded under
     the top-level key ``denoiser`` (:func:`denoiser_identity`); without one the key is absent, so the
-    fingerprints of runs without a denoiser are those of before denoisers existed."""
+    fingerprints of runs without a denoiser are those of before denoisers existed. ``threats``
+    (:class:`certify.threat.RealisticThreat`, ``--threat``) are recorded under ``threats`` where given
+    (absent otherwise, for the same reason)."""
     ident = dict(identity or {})
     opts = dict(options or {})
     denoiser = opts.pop("denoiser", None)
@@ -277,6 +280,8 @@ def run_fingerprint(
         settings["denoiser"] = denoiser_identity(denoiser, noise)
     if device is not None and device != "cpu":  # likewise: CPU runs keep their fingerprints
         settings["device"] = str(device)
+    if threats:
+        settings["threats"] = [t.describe() for t in threats]
     return fingerprint(settings)
 
 
@@ -312,6 +317,9 @@ class CertifyShared:
     seed: int
     options: dict[str, Any] | None
     device: str | None = None  # None: the task's device (cuda in a Ray task given a GPU, else cpu)
+    #: :class:`certify.threat_radius.ThreatRadius` of each ``--threat`` over all B scenes (recorded
+    #: in every scene's line, :func:`certify.threat_certificate.record_threats`)
+    threat_radii: tuple[Any, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -352,6 +360,10 @@ def certify_scene(shared: CertifyShared, row: int, scene_id: int, device: str = 
             )
         except ValueError as err:
             raise ValueError(f"certify: scene {row} (scene_id {scene_id}): {err}") from err
+    if shared.threat_radii:
+        from certify.threat_certificate import record_threats
+
+        cert = record_threats(cert, shared.threat_radii, rows=[row])
     cert.scene_id = np.asarray([scene_id], dtype=np.int64)
     cert.seed = int(shared.seed)  # the run's seed; the scene's generator is scene_seed(seed, id)
     cert.params = {**cert.params, "seeding": "per-scene generator seed = scene_seed(seed, scene_id)"}
@@ -438,8 +450,16 @@ def certify_to_jsonl(
     max_in_flight: int | None = None,
     retries: int = 3,
     device: str | None = None,
+    threats: Sequence[Any] = (),
 ) -> Iterator[Certificate]:
     """Certify each scene of ``scenes`` and append its line to the run file ``out``; yields certificates.
+
+    ``threats`` (:class:`certify.threat.RealisticThreat`, ``--threat``): before any draw, each
+    threat's radius bound is computed for every scene (:func:`certify.threat_radius.threat_radius`
+    under ``noise`` and the denoiser in ``options``) and added to the radius grid
+    (:func:`certify.threat_certificate.threat_grid`); every scene's line records the threats and its
+    radius bounds, so :func:`certify.threat_certificate.threat_view` of the file's certificates gives
+    the boxes for every perturbation in each set.
 
     ``out`` is a :class:`trajcert.store.JsonlRun` (kind ``"certify"``): a header line with
     :func:`run_fingerprint`, then one sealed line per scene (:meth:`Certificate.records`, plus a
@@ -477,6 +497,14 @@ def certify_to_jsonl(
     if len(set(ids)) != len(ids):
         raise ValueError("certify_to_jsonl: scene_id must be unique within the batch")
     radii = [float(r) for r in radii]
+    threat_radii: tuple[Any, ...] = ()
+    if threats:
+        from certify.threat_certificate import threat_grid
+        from certify.threat_radius import threat_radius
+
+        denoiser = (options or {}).get("denoiser")
+        threat_radii = tuple(threat_radius(t, noise, scenes, denoiser) for t in threats)
+        radii = [float(r) for r in threat_grid(radii, threat_radii)]
     fp = run_fingerprint(
         method,
         predictor,
@@ -489,6 +517,7 @@ def certify_to_jsonl(
         options=options,
         identity=identity,
         device=device,
+        threats=threats,
     )
     if not is_stream(out):
         Path(out).parent.mkdir(parents=True, exist_ok=True)
@@ -496,7 +525,7 @@ def certify_to_jsonl(
         done = resumed_scene_ids(run, ids, out)
         todo = [(b, sid) for b, sid in enumerate(ids) if sid not in done]
         shared = CertifyShared(
-            method, predictor, scenes, noise, tuple(radii), n, alpha, seed, options, device
+            method, predictor, scenes, noise, tuple(radii), n, alpha, seed, options, device, threat_radii
         )
         failures: list[TaskFailure] = []
         results = certify_into(
