@@ -46,7 +46,7 @@ def threat_check(
     ``n_reestimate``, ``seed``, ``rule``, ``ci_alpha``, ``chunk_size``, ``denoiser``). ``extra``
     gains ``threat`` (its description), ``in_threat_set`` [B] (bool), ``outside_threat`` (scene
     index -> why the attack is not in the set), ``outside_kinds`` (constraint -> count, e.g.
-    ``{"d_max": 12}``) and ``max_step`` [B] (each attack's largest per-step displacement, metres).
+    ``{"d_max": 12}``), ``kind`` [B] (each scene's violated constraint, "" inside) and ``max_step`` [B] (each attack's largest per-step displacement, metres).
     """
     threat = RealisticThreat.from_config(view.params["threats"][j])
     member = threat.membership(clean, attacked_past, atol=atol)
@@ -64,6 +64,7 @@ def threat_check(
         "in_threat_set": member.inside,
         "outside_threat": outside,
         "outside_kinds": why,
+        "kind": list(member.kind),
         "max_step": member.max_step,
     }
     return dataclasses.replace(

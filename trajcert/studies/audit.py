@@ -316,7 +316,8 @@ def _report(
 
     from trajcert.report.glossary import glossary
     from trajcert.report.html import figure_to_png_bytes, write_report
-    from trajcert.studies.audit_derive import audit_findings, derive, derived_tables
+    from trajcert.studies.audit_derive import audit_findings, derive, derived_tables, primary_settings
+    from trajcert.studies.audit_threat import threat_findings, threat_rows, threat_summary
 
     out = run.path
     chunks = [done[i] for i in sorted(done)]
@@ -326,6 +327,10 @@ def _report(
         bar.update(1)
         gate = evaluate_gate(data, cfg, derived)
         findings = audit_findings(data, derived, cfg, gate, gate_entries(cfg))
+        threats = {n: s.threat for n, s in data.settings.items()}
+        future = test.target_future.detach().double().cpu().numpy()
+        # the threat-set statements right after the verdict (engineer "audit" places the headline)
+        findings[1:1] = threat_findings(threats, future, primary_settings(data, gate_entries(cfg)))
         if cfg["data"]["split"] == "none":
             findings.append(
                 "Caution: data.split = 'none' evaluates on the training data; the conformal calibration "
@@ -333,6 +338,10 @@ def _report(
             )
         summary, tables = summaries(data, cfg)
         tables.update(derived_tables(derived, cfg, {n: s.certificate for n, s in data.settings.items()}))
+        if any(t is not None for t in threats.values()):
+            tables["Threat sets: the certified ADE bound for every perturbation in the set"] = threat_rows(
+                threats, future
+            )
         # the cache path is left out of the report so that reruns and resumed runs match byte for byte
         summary["model"] = model_desc.split(", cached at")[0]
         summary["data"] = (
@@ -363,7 +372,16 @@ def _report(
         run.write_text("certificates.jsonl", certs.getvalue())
         run.write_text(
             "summary.json",
-            dumps({"findings": findings, "summary": summary, "gate": gate, "tables": tables}, indent=2)
+            dumps(
+                {
+                    "findings": findings,
+                    "summary": summary,
+                    "gate": gate,
+                    "tables": tables,
+                    **({"threat": threat_summary(threats, future)} if any(threats.values()) else {}),
+                },
+                indent=2,
+            )
             + "\n",
         )
         config_text, extra_configs = used

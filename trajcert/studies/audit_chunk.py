@@ -23,6 +23,7 @@ from trajcert.store import encode
 from trajcert.studies.audit_config import reestimate_draws, settings_of
 from trajcert.studies.audit_derive import finding_radius_index
 from trajcert.studies.audit_setup import conformal_settings, setting_noise_and_denoiser
+from trajcert.studies.audit_threat import threat_chunk_record
 from trajcert.studies.certify_run import draws_setting, make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
 from trajectories.predictors.base import Predictor
@@ -326,6 +327,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
             bool(ce.get("sequential_check", False)),
         )
         attacks: dict[str, Any] = {}
+        control: dict[tuple[str, float], Any] = {}  # the control-action attacks, for the threat sets
         d_top = max(at["d_max"])
         adaptive_top: Any = None
         for d in at["d_max"]:
@@ -339,6 +341,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
                 )
                 if kind == "adaptive" and d == d_top:
                     adaptive_top = res
+                control[(kind, float(d))] = res
                 attacks[f"{kind}:{d:g}"] = _attack_entry(
                     ctx, res, kind, d, f"{kind} d_max={d:g}", keep_past=kind == "adaptive"
                 )
@@ -359,6 +362,11 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
             attacks[STATISTIC_PGD] = _attack_entry(ctx, aimed, STATISTIC_PGD, None, label)
             robust_inputs[STATISTIC_PGD] = aimed
         s_rec["attacks"] = attacks
+        threat = threat_chunk_record(
+            model, chunk, noise, denoiser, cfg, name, control, opts, ce["n_check"] or ce["n"]
+        )
+        if threat is not None:
+            s_rec["threat"] = threat
         if name in conformal_settings(cfg):  # the robust tube's boxes: only for the settings the gate names
             s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first, robust_inputs, denoiser)
         rec["settings"][name] = s_rec

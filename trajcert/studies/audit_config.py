@@ -342,6 +342,22 @@ SCHEMA = Table(
                 "n_draws": Int(100, lo=100),
             }
         ),
+        # realistic threat sets (docs/threat.md): the certificate read at each set's whitened radius
+        "threat": Table(
+            fields={
+                "enabled": Bool(
+                    True, doc="certify every realistic threat set (one more certificate per scene)"
+                ),
+                "d_max": List(
+                    [],
+                    item=_positive(0.5, "metres"),
+                    increasing=True,
+                    min_len=0,
+                    doc="budgets: every observed point moved by at most d_max (empty: attack.d_max)",
+                ),
+                "fixed": Int(2, lo=0, doc="observed points the threat leaves unmoved"),
+            }
+        ),
         "gate_options": Table(
             fields={
                 "replace": Bool(False),

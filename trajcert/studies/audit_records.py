@@ -17,6 +17,7 @@ import numpy as np
 
 from certify.certificate import Certificate
 from certify.jsonio import decode
+from trajcert.studies.audit_threat import threat_from_chunks
 
 __all__ = ["AttackKey", "AttackRecord", "AuditData", "CheckRecord", "GateRow", "SettingRecord"]
 
@@ -142,6 +143,8 @@ class SettingRecord:
     certificate: Certificate
     certified_ade: np.ndarray
     attacks: dict[AttackKey, AttackRecord] = field(default_factory=dict)
+    #: the threat sets' certificate and checks (:class:`trajcert.studies.audit_threat.ThreatRecord`), or None
+    threat: Any = None
 
     def attack(self, kind: str, d_max: float | None = None) -> AttackRecord:
         """The attack ``(kind, d_max)``; KeyError naming the attacks there are."""
@@ -214,6 +217,7 @@ class AuditData:
                     [np.asarray(decode(r["certified_ade"]), dtype=np.float64) for r in recs]
                 ),
                 attacks=attacks,
+                threat=threat_from_chunks(recs),
             )
         return cls(
             scene_ids=[int(i) for c in chunks for i in c["scene_ids"]],
