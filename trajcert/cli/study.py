@@ -24,6 +24,7 @@ HELP = "run a configured study (the certified L-GAP study: certificates against 
 STUDIES: dict[str, tuple[str, str, str]] = {
     "certified": ("trajcert.studies.certified", "load_study_config", "run_certified_study"),
     "denoised": ("trajcert.studies.denoised", "load_denoised_config", "run_denoised_study"),
+    "frontier": ("trajcert.studies.threat_frontier", "load_frontier_config", "run_frontier_study"),
 }
 
 

@@ -1,0 +1,79 @@
+"""The threat-set frontier study (`trajcert study --config lgap-threat`) on synthetic data, and its
+selection rule (validation only)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trajcert.config import ConfigError
+from trajcert.studies.threat_frontier import load_frontier_config, run_frontier_study, select_settings
+
+
+def _config() -> dict:
+    return {
+        "name": "tiny",
+        "data": {"name": "synthetic", "max_val_scenes": 6, "max_test_scenes": 6},
+        "base": {"epochs": 1, "k": 4},
+        "certificate": {"n": 80, "summary": "sample", "k": 1},
+        "threat": {"d_max": [0.25, 0.5]},
+        "setting": [
+            {"sigma": 0.5, "denoiser": "anchored:2:0,1,-1"},
+            {"noise": "pos", "sigma": 0.5, "denoiser": "none"},
+            {"sigma": 0.5, "denoiser": "projection:1", "train_sigma": 0.25, "stability": 1.0},
+        ],
+    }
+
+
+@pytest.mark.slow
+def test_the_study_certifies_every_setting_on_both_splits_and_resumes(tmp_path: Path) -> None:
+    cfg = load_frontier_config(_config())
+    out = run_frontier_study(cfg, tmp_path / "run", log=lambda _: None)
+    rows = out.results["rows"]
+    assert [len(rows[s]) for s in ("val", "test")] == [3, 3]
+    for split in ("val", "test"):
+        anchored, plain = rows[split][0], rows[split][1]
+        # the anchored fit reads one free step: its threat radius is d / sigma, exactly
+        assert anchored["radius_upper"] == pytest.approx([0.5, 1.0], rel=1e-6)
+        assert anchored["radius_lower"] == pytest.approx([0.5, 1.0], rel=1e-6)
+        # position noise without a denoiser: sqrt(H - fixed) d / sigma (H = 12 observed steps)
+        assert plain["radius_upper"] == pytest.approx([math.sqrt(10) * 0.5, math.sqrt(10)], rel=1e-6)
+        for r in rows[split]:
+            assert r["ratio"] == pytest.approx(r["centre_ade"] / r["base_ade"])
+            assert len(r["median_bound"]) == 2 and all(0 <= f <= 1 for f in r["finite_share"])
+    assert (tmp_path / "run" / "models" / "cvae-base" / "model.pt").is_file()
+    assert any(p.name.startswith("cvae-steps0.25") for p in (tmp_path / "run" / "models").iterdir())
+    table = (tmp_path / "run" / "table.md").read_text()
+    assert "Validation (6 scenes" in table and "Test (6 scenes" in table
+    assert (tmp_path / "run" / "frontier.png").stat().st_size > 0
+    results = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert [c["d_max"] for c in results["chosen"]] == [0.25, 0.5]
+    again = run_frontier_study(cfg, tmp_path / "run", resume=True, log=lambda _: None)
+    assert again.results["rows"] == out.results["rows"]  # every record read back, nothing recomputed
+
+
+def test_selection_reads_validation_rows_only_and_prefers_the_ratio() -> None:
+    val = [
+        {"index": 0, "name": "tight-but-inaccurate", "median_bound": [0.8, 1.5], "ratio": 3.0},
+        {"index": 1, "name": "accurate", "median_bound": [1.2, math.inf], "ratio": 1.2},
+        {"index": 2, "name": "abstains", "median_bound": [math.inf, math.inf], "ratio": 1.0},
+    ]
+    chosen = select_settings(val, [0.25, 0.5], max_ratio=1.5)
+    assert [c["index"] for c in chosen] == [1, 0]  # d = 0.5: nobody meets the ratio with a finite bound
+    assert [c["meets_ratio"] for c in chosen] == [True, False]
+    none = select_settings(val[2:], [0.25], max_ratio=1.5)
+    assert none[0]["index"] is None and not none[0]["meets_ratio"]
+    assert np.isfinite(chosen[0]["d_max"])
+
+
+def test_bad_configs_name_the_key() -> None:
+    with pytest.raises(ConfigError, match="setting\\[0\\].denoiser"):
+        load_frontier_config({"setting": [{"denoiser": "projection:9"}]})
+    with pytest.raises(ConfigError, match="certificate.k"):
+        load_frontier_config({"certificate": {"summary": "sample", "k": 5}})
+    with pytest.raises(ConfigError, match="distinct settings"):
+        load_frontier_config({"setting": [{"sigma": 0.5}, {"sigma": 0.5}]})
