@@ -51,7 +51,7 @@ def _ckpt(tmp_path: Path, name: str, spread: float) -> str:
     [
         (["--k", "20"], ["--k", "5"], "options.k"),
         (["--band", "dkw"], ["--band", "binomial"], "options.band"),
-        (["--p", "0.5"], ["--p", "0.9"], "options.p"),
+        (["--p", "0.5"], ["--p", "0.7"], "options.p"),
         (["--split-seed", "0"], ["--split-seed", "1"], "data.scenes_sha256"),
         (["--sigma", "0.25"], ["--sigma", "0.5"], "noise"),
         (["--chunk-size", "16"], ["--chunk-size", "32"], "options.chunk_size"),
