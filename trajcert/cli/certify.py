@@ -323,12 +323,15 @@ def _derived_defaults(
 
 def _check_level(args: argparse.Namespace, T: int) -> None:
     """Refuse a ``--p`` that alone makes every radius abstain at this ``--n`` (exit 2), naming the
-    usable range (:func:`certify.percentile.check_level`), before anything is drawn."""
+    usable range (:func:`certify.percentile.check_level`), before anything is drawn. With ``--n auto``
+    the check is made at ``--n-max`` (a fixed-n band at n_max is narrower than the sequential one, so
+    a level refused there is unusable for the sequential certificate too)."""
     from certify.percentile import check_level
     from trajcert.store import UsageError
 
     try:
-        check_level(args.p, args.n, args.alpha, T, len(args.radii), args.band)
+        n = args.n_max if args.n == "auto" else args.n
+        check_level(args.p, n, args.alpha, T, len(args.radii), args.band)
     except ValueError as err:
         raise UsageError(f"--p {args.p}: {err}") from None
 
