@@ -23,7 +23,7 @@ def _config() -> dict:
         "threat": {"d_max": [0.25, 0.5]},
         "setting": [
             {"sigma": 0.5, "denoiser": "anchored:2:0,1,-1"},
-            {"noise": "pos", "sigma": 0.5, "denoiser": "none"},
+            {"noise": "pos", "sigma": 0.5, "denoiser": "none", "n": 120},
             {"sigma": 0.5, "denoiser": "projection:1", "train_sigma": 0.25, "stability": 1.0},
         ],
     }
@@ -42,6 +42,8 @@ def test_the_study_certifies_every_setting_on_both_splits_and_resumes(tmp_path: 
         assert anchored["radius_lower"] == pytest.approx([0.5, 1.0], rel=1e-6)
         # position noise without a denoiser: sqrt(H - fixed) d / sigma (H = 12 observed steps)
         assert plain["radius_upper"] == pytest.approx([math.sqrt(10) * 0.5, math.sqrt(10)], rel=1e-6)
+        assert [r["n_draws"] for r in rows[split]] == [80, 120, 80]  # a setting's own n
+        assert plain["name"].endswith(" n120")
         for r in rows[split]:
             assert r["ratio"] == pytest.approx(r["centre_ade"] / r["base_ade"])
             assert len(r["median_bound"]) == 2 and all(0 <= f <= 1 for f in r["finite_share"])
@@ -75,5 +77,23 @@ def test_bad_configs_name_the_key() -> None:
         load_frontier_config({"setting": [{"denoiser": "projection:9"}]})
     with pytest.raises(ConfigError, match="certificate.k"):
         load_frontier_config({"certificate": {"summary": "sample", "k": 5}})
+    with pytest.raises(ConfigError, match="setting\\[0\\].k"):
+        load_frontier_config({"setting": [{"summary": "sample", "k": 20}]})
     with pytest.raises(ConfigError, match="distinct settings"):
         load_frontier_config({"setting": [{"sigma": 0.5}, {"sigma": 0.5}]})
+
+
+@pytest.mark.parametrize("name", ["lgap-threat", "lgap-threat-fixed0", "lgap-threat-start", "dut-threat"])
+def test_builtin_frontier_configs_load(name: str) -> None:
+    cfg = load_frontier_config(name)
+    assert cfg["study"] == "frontier" and cfg["name"] == name
+    assert cfg["threat"]["d_max"] == [0.25, 0.5, 1.0]
+
+
+def test_the_fixed0_frontier_uses_the_same_split_and_models_as_lgap_threat() -> None:
+    main, free = load_frontier_config("lgap-threat"), load_frontier_config("lgap-threat-fixed0")
+    assert main["threat"]["fixed"] == 2 and free["threat"]["fixed"] == 0
+    assert free["data"] == main["data"] and free["seed"] == main["seed"]
+    # every model is one lgap-threat trains (its models/ folder), certified as it is
+    assert all(s["checkpoint"].startswith("runs/lgap-threat/models/") for s in free["setting"])
+    assert free["base"]["checkpoint"] == "runs/lgap-threat/models/cvae-base"

@@ -17,7 +17,8 @@ at most d_max, the first ``threat.fixed`` points kept), on the moving targets (s
    smoothed median lies in the boxes; per threat the median over scenes of the certified ADE / FDE
    bound, the share of scenes with a finite bound, and the clean ADE of the certified statistic
    (the certificate's ``center``) over the base CVAE's ADE (mean over ``base.k`` samples) on the
-   same scenes (``ratio``);
+   same scenes (``ratio``); a setting's ``n`` (default ``certificate.n``) buys larger radii with more
+   draws (``n_draws`` in its record);
 3. **selection on validation scenes only**: the same on the moving targets of validation groups
    carved from the training split (``data.val_fraction``; the base model and every trained model
    learn from the rest of the training split only). Per threat the chosen setting is the one with
@@ -76,6 +77,8 @@ _SETTING = Table(
         "train_sigma": Float(0.0, lo=0.0, doc="0: the base CVAE; > 0: a CVAE trained through the denoiser"),
         "stability": Float(0.0, lo=0.0, doc="stability weight of the training through the denoiser"),
         "summary": Str("", choices=("", "sample", "mean"), empty=True, doc="'' = certificate.summary"),
+        "n": Int(0, lo=0, doc="draws per scene; 0 = certificate.n (a larger n where the radius needs it)"),
+        "k": Int(0, lo=0, doc="model samples averaged per draw (summary 'mean'); 0 = certificate.k"),
         "checkpoint": Str(
             "",
             empty=True,
@@ -146,6 +149,8 @@ def load_frontier_config(
     if cfg["certificate"]["summary"] == "sample" and cfg["certificate"]["k"] != 1:
         raise config.ConfigError("config key 'certificate.k': summary = 'sample' uses k = 1")
     for i, s in enumerate(cfg["setting"]):
+        if (s["summary"] or cfg["certificate"]["summary"]) == "sample" and s["k"] > 1:
+            raise config.ConfigError(f"config key 'setting[{i}].k': summary = 'sample' uses k = 1")
         if s["checkpoint"] and (s["train_sigma"] or s["stability"]):
             raise config.ConfigError(
                 f"config key 'setting[{i}].checkpoint': a checkpoint is certified as it is (train_sigma = stability = 0)"
@@ -166,7 +171,9 @@ def setting_name(s: Mapping[str, Any]) -> str:
     if s["stability"]:
         trained += f"+stab{s['stability']:g}"
     summ = f" {s['summary']}" if s["summary"] else ""
-    return f"{s['noise']}{s['sigma']:g} {s['denoiser']} {trained}{summ}"
+    summ += f" k{s['k']}" if s["k"] else ""
+    draws = f" n{s['n']}" if s["n"] else ""
+    return f"{s['noise']}{s['sigma']:g} {s['denoiser']} {trained}{summ}{draws}"
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -307,7 +314,8 @@ def evaluate_setting(
     noise = _noise(s, s["sigma"], tc["fixed"])
     den = denoiser_from_spec(s["denoiser"], noise)
     summary = s["summary"] or cc["summary"]
-    k = 1 if summary == "sample" else cc["k"]
+    k = 1 if summary == "sample" else s["k"] or cc["k"]
+    n = s["n"] or cc["n"]
     t0 = time.time()
     radii = [
         threat_radius(RealisticThreat(dm, fixed=tc["fixed"]), noise, scenes, denoiser=den)
@@ -319,7 +327,7 @@ def evaluate_setting(
         scenes,
         noise,
         grid,
-        n=cc["n"],
+        n=n,
         alpha=cc["alpha"],
         band=cc["band"],
         summary=summary,
@@ -338,6 +346,7 @@ def evaluate_setting(
         "noise_config": noise.config(),
         "summary": summary,
         "k": k,
+        "n_draws": n,
         "grid": [float(r) for r in grid],
         "radius_upper": [float(np.median(r.upper)) for r in radii],
         "radius_lower": [float(np.median(r.lower)) for r in radii],
