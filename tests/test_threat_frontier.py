@@ -83,7 +83,9 @@ def test_bad_configs_name_the_key() -> None:
         load_frontier_config({"setting": [{"sigma": 0.5}, {"sigma": 0.5}]})
 
 
-@pytest.mark.parametrize("name", ["lgap-threat", "lgap-threat-fixed0", "lgap-threat-start", "dut-threat"])
+@pytest.mark.parametrize(
+    "name", ["lgap-threat", "lgap-threat-fixed0", "lgap-threat-start", "dut-threat", "dut-threat-fixed0"]
+)
 def test_builtin_frontier_configs_load(name: str) -> None:
     cfg = load_frontier_config(name)
     assert cfg["study"] == "frontier" and cfg["name"] == name
