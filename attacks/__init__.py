@@ -14,7 +14,7 @@
 
 from attacks.control_action import ControlActionAttack, a_max_from_data, polyline_distance
 from attacks.eot import EOT_MODES, expected_loss, is_smoothed, predict_draws
-from attacks.losses import AdeToClean, AdeToTruth, AttackLoss, OutputCoordinate, make_loss
+from attacks.losses import AdeToClean, AdeToTruth, AlongTrack, AttackLoss, OutputCoordinate, make_loss
 from attacks.pgd import (
     PGDOutput,
     WhitenedGeometry,
@@ -32,6 +32,7 @@ __all__ = [
     "EOT_MODES",
     "AdeToClean",
     "AdeToTruth",
+    "AlongTrack",
     "AttackLoss",
     "AttackResult",
     "ControlActionAttack",

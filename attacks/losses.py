@@ -11,6 +11,10 @@ one value per scene, ``[B]``. Objectives that need a reference computed on the c
 * :class:`OutputCoordinate`: one coordinate of the summary ``S = mean over the K samples``
   (DESIGN 6), maximised (``sign=+1``) or minimised (``sign=-1``) — averaged over smoothing draws
   this is the smoothed mean's coordinate, the quantity a bounded-mean certificate bounds.
+* :class:`AlongTrack` (``"ahead"`` / ``"behind"``): how far the predicted target lies ahead of
+  (``sign=+1``) or behind (``-1``) its last clean observed position along its clean direction of
+  travel -- the attack that *hides braking* (a lead predicted to drive on while it stops), the
+  danger for a planner that follows it.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from torch import Tensor
 from trajectories.metrics import ade
 from trajectories.scene import Scenes
 
-__all__ = ["AdeToClean", "AdeToTruth", "AttackLoss", "OutputCoordinate", "make_loss"]
+__all__ = ["AdeToClean", "AdeToTruth", "AlongTrack", "AttackLoss", "OutputCoordinate", "make_loss"]
 
 
 class AttackLoss:
@@ -102,7 +106,66 @@ class OutputCoordinate(AttackLoss):
         return {"name": self.name, "step": self.step, "dim": self.dim, "sign": self.sign}
 
 
-_NAMED: dict[str, Callable[[], AttackLoss]] = {"ade_truth": AdeToTruth, "ade_clean": AdeToClean}
+class AlongTrack(AttackLoss):
+    """``sign * mean over samples and steps of <pred[:, k, t] - p, u>``, [B]: the prediction pushed
+    ahead (+1) or back (-1) along the target's direction of travel. ``p`` [B, 2] is the target's
+    last *clean* observed position and ``u`` [B, 2] the unit direction of its last clean observed
+    step (of its whole observed past where that step is shorter than ``min_step`` metres; zero for
+    a target that stands: there the objective is constant), both bound by :meth:`prepare` so that
+    the attack cannot move the reference it is scored against."""
+
+    name = "along_track"
+
+    def __init__(
+        self,
+        sign: float = 1.0,
+        origin: Tensor | None = None,
+        direction: Tensor | None = None,
+        min_step: float = 1e-3,
+    ) -> None:
+        if sign not in (1, -1, 1.0, -1.0):
+            raise ValueError(f"AlongTrack: expected sign +1 or -1, got {sign}")
+        self.sign, self.origin, self.direction, self.min_step = (
+            float(sign),
+            origin,
+            direction,
+            float(min_step),
+        )
+
+    def prepare(
+        self, predictor: Any, clean: Scenes, k: int, generator: torch.Generator | None = None
+    ) -> AlongTrack:
+        past = clean.target_past.detach()
+        last, prev, first = past[:, -1], past[:, -2], past[:, 0]
+        step = last - prev
+        long = last - first
+        use_long = (step.norm(dim=-1) < self.min_step)[:, None]
+        d = torch.where(use_long, long, step)
+        n = d.norm(dim=-1, keepdim=True)
+        u = torch.where(n >= self.min_step, d / n.clamp_min(1e-12), torch.zeros_like(d))
+        return AlongTrack(self.sign, last.clone(), u, self.min_step)
+
+    def __call__(self, pred: Tensor, scenes: Scenes) -> Tensor:
+        if self.origin is None or self.direction is None:
+            raise ValueError("AlongTrack: no reference; call prepare(predictor, clean, k) first")
+        if self.origin.shape != (pred.shape[0], 2):
+            raise ValueError(
+                f"AlongTrack: reference has shape {tuple(self.origin.shape)}, expected [B={pred.shape[0]}, 2]"
+            )
+        rel = pred - self.origin.to(pred.dtype)[:, None, None, :]
+        along = (rel * self.direction.to(pred.dtype)[:, None, None, :]).sum(-1)
+        return self.sign * along.mean(dim=(1, 2))
+
+    def config(self) -> dict[str, Any]:
+        return {"name": self.name, "sign": self.sign}
+
+
+_NAMED: dict[str, Callable[[], AttackLoss]] = {
+    "ade_truth": AdeToTruth,
+    "ade_clean": AdeToClean,
+    "ahead": lambda: AlongTrack(1.0),
+    "behind": lambda: AlongTrack(-1.0),
+}
 
 
 def make_loss(loss: AttackLoss | str | None, default: str = "ade_truth") -> AttackLoss:

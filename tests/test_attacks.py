@@ -499,3 +499,41 @@ def test_cvae_attacked_ade_grows_with_d_max(tiny_cvae) -> None:
         means.append(float(res.ade.mean()))
     assert means[0] < means[1] < means[2] < means[3], means
     assert means[3] > 1.5 * means[0]
+
+
+# ---------------------------------------------------------------------- the along-track objective
+def test_along_track_is_bound_to_the_clean_direction_and_pushes_the_prediction_ahead() -> None:
+    from attacks import AlongTrack
+
+    sc = make_scenes(40, seed=5, standing=0.0, missing=False)
+    cv = ConstantVelocity()
+    loss = AlongTrack(+1.0).prepare(cv, sc, 1)
+    past = sc.target_past.double()
+    u = past[:, -1] - past[:, -2]
+    u = u / u.norm(dim=-1, keepdim=True)
+    assert torch.allclose(loss.direction.double(), u, atol=1e-6)
+    # a prediction 2 m further along u scores 2 more; one shifted sideways scores the same
+    pred = cv.sample(sc, 1).double()
+    side = torch.stack([-u[:, 1], u[:, 0]], dim=-1)
+    base = loss(pred, sc)
+    assert torch.allclose(loss(pred + 2.0 * u[:, None, None], sc), base + 2.0, atol=1e-5)
+    assert torch.allclose(loss(pred + 3.0 * side[:, None, None], sc), base, atol=1e-5)
+    assert torch.allclose(AlongTrack(-1.0).prepare(cv, sc, 1)(pred, sc), -base)
+    with pytest.raises(ValueError, match="prepare"):
+        AlongTrack(1.0)(pred, sc)
+    with pytest.raises(ValueError, match="sign"):
+        AlongTrack(0.5)
+    # the attack with it moves the constant-velocity prediction ahead along the clean direction
+    from attacks.control_action import STUDY_LR_A, STUDY_LR_KAPPA
+
+    res = ControlActionAttack(
+        cv, 0.5, iterations=30, k=1, loss="ahead", lr_a=10 * STUDY_LR_A, lr_kappa=10 * STUDY_LR_KAPPA
+    ).run(sc)
+    clean_obj = loss(cv.sample(sc, 1).double(), sc)
+    attacked_obj = loss(cv.sample(res.scenes, 1).double(), sc)
+    assert (attacked_obj >= clean_obj - 1e-6).all()
+    assert (attacked_obj - clean_obj).mean() > 0.3  # metres ahead on average (0.50 measured)
+    # a standing target has no direction: the objective is constant there
+    stand = Scenes(past=torch.zeros(1, 2, H, 2), future=torch.zeros(1, 2, T, 2), dt=DT, target=0, ego=1)
+    st = AlongTrack(1.0).prepare(cv, stand, 1)
+    assert torch.equal(st.direction, torch.zeros(1, 2))

@@ -208,3 +208,41 @@ def test_critical_shift_makes_the_blind_ego_meet_the_target():
     assert critical(ep, brake=1.0) is None  # at 1 m/s^2 the ego could not stop before the conflict
     early = np.stack([np.full(n, 40.0), (steps - 16) * 0.5], axis=1)  # the conflict 0.5 s after the start
     assert critical(_episode(early)) is None
+
+
+def test_conflict_smoke_screens_then_drives_every_variant(tmp_path):
+    """The braking lead of ``--smoke --conflict``: told the truth the ego keeps clear, blind it runs
+    into the lead, so the episode is kept and every variant drives it under both objectives."""
+    out = tmp_path / "conflict"
+    assert main(["plan", "--smoke", "--conflict", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["screen"]["counts"]["all"] == {
+        "candidates": 1,
+        "truth_clear": 1,
+        "blind_conflict": 1,
+        "blind_collision": 1,
+        "kept": 1,
+    }
+    rows = {r["label"]: r for r in summary["rows"]}
+    assert rows["oracle"]["ego_caused"] == 0 and rows["blind"]["ego_caused"] == 1
+    for v, attacks in (
+        ("plain-attacked", ("transfer", "transfer-hide")),
+        ("certified", ("adaptive", "adaptive-hide")),
+    ):
+        for a in (*attacks, "worst"):
+            assert f"{v} @ 0.25 m ({a})" in rows
+    rec = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()[1:]]
+    hide = [r for r in rec if r["attack"] == "transfer-hide"][0]
+    assert 0 < hide["attack_displacement"] <= 0.25 + 1e-4
+    assert "Screening" in (out / "summary.md").read_text()
+
+
+def test_true_future_continues_the_recording_at_its_last_velocity():
+    from trajcert.planner.sets import true_future
+
+    n = 20
+    target = np.stack([np.arange(n) * 0.5, np.zeros(n)], axis=1)
+    ep = _episode(target, n=n)
+    fut = true_future(ep, [11, 17], 6)
+    np.testing.assert_allclose(fut[0, :, 0], 0.5 * np.arange(12, 18))
+    np.testing.assert_allclose(fut[1, :, 0], 0.5 * np.arange(18, 24))  # steps 20.. continued

@@ -11,6 +11,8 @@ Needs the ``planner`` extra (``pip install -e ".[planner]"``, in its own virtual
 see README). Examples::
 
     trajcert plan --smoke --out runs/plan-smoke                       # one synthetic episode, seconds
+    trajcert plan --smoke --conflict --out runs/plan-smoke-conflict   # one braking lead, seconds
+    OMP_NUM_THREADS=1 trajcert plan --conflict --d-max 0.25 0.5 1 --out runs/plan-conflict
     OMP_NUM_THREADS=1 trajcert plan --out runs/plan --lgap 20 --dut 10 --commonroad
 """
 
@@ -82,6 +84,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="shift each recorded ego along its path so that it would meet the target (interactive episodes)",
     )
+    parser.add_argument(
+        "--conflict",
+        action="store_true",
+        help="episodes in which the prediction matters: lead-vehicle episodes (the ego follows a recorded road "
+        "user on its path) and crossing conflicts, kept where the planner told the truth keeps clear and the "
+        "blind planner collides or comes within --near metres; each variant faces its aimed attack with both "
+        "objectives (ADE and hide-braking)",
+    )
+    parser.add_argument(
+        "--near",
+        type=float,
+        default=1.0,
+        help="--conflict: the blind planner's distance that counts (default 1 m)",
+    )
+    parser.add_argument(
+        "--candidates",
+        type=int,
+        nargs=6,
+        metavar=("DUT_LEAD", "CR_LEAD", "LGAP_LEAD", "LGAP_CROSS", "DUT_CROSS", "HIGHWAY"),
+        default=None,
+        help="--conflict: candidates per source (default 25 10 30 20 10 10)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--data-root",
@@ -105,14 +129,32 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     import torch
 
-    from trajcert.planner.study import StudyConfig, run_study, smoke_config
+    from trajcert.planner.screen import ConflictSettings
+    from trajcert.planner.study import StudyConfig, run_study, smoke_config, smoke_conflict_config
     from trajcert.planner.summary import summary_markdown
 
     if args.threads < 1:
         raise UsageError(f"trajcert plan: --threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
+    conflict = None
+    if args.conflict:
+        if not (args.near >= 0):
+            raise UsageError(f"trajcert plan: --near must be >= 0 metres, got {args.near}")
+        conflict = ConflictSettings(near=args.near)
+        if args.candidates is not None:
+            if any(c < 0 for c in args.candidates):
+                raise UsageError(f"trajcert plan: --candidates must be >= 0, got {args.candidates}")
+            keys = (
+                "dut_lead",
+                "commonroad_lead",
+                "lgap_lead",
+                "lgap_crossing",
+                "dut_crossing",
+                "highway_lead",
+            )
+            conflict = replace(conflict, **dict(zip(keys, args.candidates, strict=True)))
     if args.smoke:
-        cfg = replace(smoke_config(), seed=args.seed)
+        cfg = replace(smoke_conflict_config() if args.conflict else smoke_config(), seed=args.seed)
     else:
         for name in ("lgap", "dut"):
             if getattr(args, name) < 0:
@@ -131,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
             loop=replace(base.loop, horizon=args.horizon, replan=args.replan),
             seed=args.seed,
             data_root=args.data_root,
+            conflict=conflict,
         )
     summary = run_study(cfg, args.out, resume=args.resume, force=args.force, progress=not args.no_progress)
     print(summary_markdown(summary))

@@ -253,14 +253,19 @@ def _project(path: np.ndarray, cum: np.ndarray, q: np.ndarray) -> tuple[float, f
 
 
 def critical(
-    episode: Episode, max_offset: float = 2.0, brake: float = 8.0, margin: float = 3.0
+    episode: Episode,
+    max_offset: float = 2.0,
+    brake: float = 8.0,
+    margin: float = 3.0,
+    check_brake: bool = True,
 ) -> Episode | None:
     """The episode made interactive: the ego's recorded track shifted along its own path so that,
     at its recorded speeds, it reaches the point of its path nearest to the target's future when
     the target does (``max_offset``: the target must come that close to the ego's path, else None),
     provided that the conflict can be avoided: an ego that brakes at ``brake`` m/s^2 along its path
     from the first step keeps its circumscribed disc more than ``margin`` metres clear of the
-    target's at every step (else None: no planner could be asked to avoid it).
+    target's at every step (else None: no planner could be asked to avoid it). ``check_brake=False``
+    skips that check (a closed loop told the truth decides instead: :mod:`trajcert.planner.screen`).
 
     Replayed traffic that never met the recorded ego cannot show what a wrong prediction costs: an
     ego that drives as recorded passes untouched whatever it is told. Shifted, an ego that ignored
@@ -283,12 +288,15 @@ def critical(
         return None
     ego = np.stack([np.interp(s_new, cum, path[:, 0]), np.interp(s_new, cum, path[:, 1])], axis=1)
     v, h = _speed_heading(ego, episode.start, episode.dt)
-    k = np.arange(len(ego) - episode.start) * episode.dt  # braking from the start along the path
-    s_brake = s_new[episode.start] + np.where(k < v / brake, v * k - 0.5 * brake * k**2, v**2 / (2 * brake))
-    braked = np.stack([np.interp(s_brake, cum, path[:, 0]), np.interp(s_brake, cum, path[:, 1])], axis=1)
-    reach = 0.5 * (np.hypot(*episode.ego_size) + np.hypot(*episode.target_size)) + margin
-    if np.linalg.norm(braked - episode.target[episode.start :], axis=1).min() <= reach:
-        return None
+    if check_brake:
+        k = np.arange(len(ego) - episode.start) * episode.dt  # braking from the start along the path
+        s_brake = s_new[episode.start] + np.where(
+            k < v / brake, v * k - 0.5 * brake * k**2, v**2 / (2 * brake)
+        )
+        braked = np.stack([np.interp(s_brake, cum, path[:, 0]), np.interp(s_brake, cum, path[:, 1])], axis=1)
+        reach = 0.5 * (np.hypot(*episode.ego_size) + np.hypot(*episode.target_size)) + margin
+        if np.linalg.norm(braked - episode.target[episode.start :], axis=1).min() <= reach:
+            return None
     return replace(
         episode,
         name=f"{episode.name}-critical",

@@ -21,6 +21,9 @@ Variants (``T = settings.future`` steps; the target's footprint is ``length x wi
 * ``reach``: the target's reachable set from its clean observed state as a point mass with
   ``|a| <= a_max``: the disc of radius ``a_max t^2 / 2`` about ``p + v t`` (exact for that model),
   plus the footprint; ``v`` from the last two observed positions.
+* ``oracle``: told the truth -- the target's recorded future (continued at its last recorded
+  velocity beyond the recording's end), the target's rectangle along it: the reference that tells
+  whether an episode can be driven without collision at all (:mod:`trajcert.planner.screen`).
 * ``blind``: no set at all (the planner ignores the target): the reference that tells whether an
   episode needs the ego to yield.
 
@@ -39,6 +42,7 @@ import numpy as np
 import torch
 
 from attacks.control_action import STUDY_LR_A, STUDY_LR_KAPPA, ControlActionAttack
+from attacks.losses import AlongTrack
 from certify.conformal import RobustConformal
 from certify.percentile import percentile_certificate
 from certify.threat import RealisticThreat
@@ -61,10 +65,15 @@ __all__ = [
     "episode_sets",
     "smoothing_denoiser",
     "threat_radius",
+    "true_future",
 ]
 
-VARIANTS = ("plain-clean", "plain-attacked", "certified", "robust", "reach", "blind")
-ATTACKS = ("transfer", "adaptive")
+VARIANTS = ("plain-clean", "plain-attacked", "certified", "robust", "reach", "blind", "oracle")
+#: ``transfer`` / ``adaptive``: the control-action attack maximising the ADE to the recorded future
+#: (white-box on the base model / EOT on the smoothed model); ``*-hide``: the same attacks with the
+#: planner-aware objective :class:`attacks.losses.AlongTrack` (+1): the prediction pushed ahead
+#: along the target's direction of travel, hiding its braking from a follower
+ATTACKS = ("transfer", "adaptive", "transfer-hide", "adaptive-hide")
 
 
 @dataclass(frozen=True)
@@ -129,12 +138,13 @@ def attack_scenes(
 ) -> tuple[Scenes, dict[str, float]]:
     """The scenes with the target's past perturbed by the control-action attack (budget ``d_max``
     metres per step): ``"transfer"`` computed on the base model, ``"adaptive"`` on the smoothed
-    model (EOT over ``eot_draws`` noise draws per step); and what the attack did (mean over the
+    model (EOT over ``eot_draws`` noise draws per step), maximising the ADE to the recorded future,
+    or with ``-hide`` the along-track objective (:data:`ATTACKS`); and what the attack did (mean over the
     scenes of its largest per-step displacement, and of the attacked model's ADE before / after)."""
     if attack not in ATTACKS:
         raise ValueError(f"attack_scenes: attack must be one of {ATTACKS}, got {attack!r}")
     target = model
-    if attack == "adaptive":
+    if attack.startswith("adaptive"):
         target = SmoothedPredictor(
             model, PositionNoise(settings.sigma), n=1, denoiser=smoothing_denoiser(settings)
         )
@@ -147,6 +157,7 @@ def attack_scenes(
         lr_kappa=STUDY_LR_KAPPA * settings.attack_step_scale,
         eot_draws=settings.eot_draws,
         seed=seed,
+        loss=AlongTrack(1.0) if attack.endswith("-hide") else None,
     )
     res = atk.run(scenes)
     info = {
@@ -199,6 +210,19 @@ class VariantSets:
         half = np.sqrt((((self.upper - self.lower) / 2) ** 2).sum(-1)) + self.radius
         ok = np.isfinite(half).all(axis=1)
         return float(half[ok].mean()) if ok.any() else math.inf
+
+
+def true_future(episode: Episode, steps: Sequence[int], future: int) -> np.ndarray:
+    """The target's recorded positions [K, T] x 2 after each planning step (world coordinates),
+    continued beyond the recording at its last recorded velocity."""
+    tar, N = episode.target, len(episode.target)
+    v = tar[-1] - tar[-2] if N >= 2 else np.zeros(2)
+    out = np.empty((len(steps), int(future), 2))
+    for j, k in enumerate(steps):
+        idx = np.arange(int(k) + 1, int(k) + int(future) + 1)
+        over = np.maximum(idx - (N - 1), 0)
+        out[j] = tar[np.minimum(idx, N - 1)] + over[:, None] * v
+    return out
 
 
 def _with_heading(centres: np.ndarray, last: np.ndarray) -> np.ndarray:
@@ -286,6 +310,11 @@ def episode_sets(
             (length, width),
             abstained=ab,
             attack_info=info,
+        )
+    if "oracle" in variants:
+        c = true_future(episode, steps, T)
+        out["oracle"] = VariantSets(
+            "oracle", "point", list(steps), c, c, np.zeros((K, T)), (length, width), _with_heading(c, last)
         )
     if "blind" in variants:
         zero = np.zeros((K, T, 2))

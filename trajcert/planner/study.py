@@ -45,7 +45,9 @@ from trajcert.planner.episodes import (
     from_scenes,
     lgap_episodes,
 )
+from trajcert.planner.lead import highway_lead_episodes
 from trajcert.planner.metrics import episode_metrics, ttc_star
+from trajcert.planner.screen import ConflictSettings, conflict_candidates, screen_counts, verdict
 from trajcert.planner.sets import SetSettings, episode_sets, smoothing_denoiser, threat_radius
 from trajcert.seeds import derive_seed
 from trajcert.store import RunDir, UsageError, scenes_hash
@@ -65,6 +67,9 @@ __all__ = [
     "run_cells",
     "run_study",
     "smoke_config",
+    "smoke_conflict_config",
+    "conflict_calibration",
+    "conflict_episodes",
 ]
 
 
@@ -84,6 +89,7 @@ class StudyConfig:
     calibration_scenes: int = 150
     seed: int = 0
     data_root: str | None = None
+    conflict: ConflictSettings | None = None
 
     def fingerprint(self) -> dict[str, Any]:
         return {
@@ -100,6 +106,7 @@ class StudyConfig:
             "calibration_scenes": self.calibration_scenes,
             "seed": self.seed,
             "model": "cv",
+            **({"conflict": self.conflict.config()} if self.conflict is not None else {}),
         }
 
 
@@ -115,6 +122,13 @@ def smoke_config() -> StudyConfig:
         loop=replace(LoopSettings(), horizon=15, replan=4, sampling_levels=2),
         calibration_scenes=40,
     )
+
+
+def smoke_conflict_config() -> StudyConfig:
+    """The smoke run of the conflict study: one generated braking highway lead (no data needed)."""
+    base = smoke_config()
+    cs = ConflictSettings(smoke=True)
+    return replace(base, lgap=0, conflict=replace(cs, follow=replace(cs.follow, steps=25)))
 
 
 def _root(cfg: StudyConfig) -> Path:
@@ -184,6 +198,64 @@ def build_episodes(cfg: StudyConfig) -> tuple[list[Episode], dict[str, Scenes]]:
     return episodes, calib
 
 
+def _windows(cfg: StudyConfig, eps: Sequence[Episode]) -> Scenes:
+    offsets = range(0, 12, cfg.loop.replan)
+    return Scenes.cat(
+        [e.scenes([e.start + o for o in offsets if o < e.steps], cfg.sets.past, cfg.sets.future) for e in eps]
+    )
+
+
+def conflict_episodes(cfg: StudyConfig) -> list[Episode]:
+    """The conflict study's candidates (:func:`trajcert.planner.screen.conflict_candidates`)."""
+    assert cfg.conflict is not None
+    lgap = None
+    if not cfg.conflict.smoke and (cfg.conflict.lgap_lead or cfg.conflict.lgap_crossing):
+        lgap = load_lgap(future_steps=18)
+    eps = conflict_candidates(cfg.conflict, _root(cfg), lgap)
+    if cfg.smoke and not eps:
+        raise UsageError("trajcert plan: the smoke conflict study found no candidate")
+    return eps
+
+
+def conflict_calibration(cfg: StudyConfig, kept: Sequence[Episode]) -> dict[str, Scenes]:
+    """Calibration windows of the robust conformal tube per source of the kept episodes, from
+    recordings no kept episode uses: L-GAP's other scenes, DUT clips without a kept episode, the
+    CommonRoad files' other obstacles, generated highway leads of another seed."""
+    s, root = cfg.sets, _root(cfg)
+    sources = {e.source for e in kept}
+    calib: dict[str, Scenes] = {}
+    if "lgap" in sources:
+        lg = load_lgap()
+        used = {int(e.info["scene"]) for e in kept if e.source == "lgap"}
+        rest = [int(i) for i in np.random.default_rng(cfg.seed).permutation(lg.B) if int(i) not in used]
+        calib["lgap"] = _windows(cfg, [from_scenes(lg, i) for i in rest[: cfg.calibration_scenes]])
+    if "dut" in sources:
+        clips = {e.info["clip"] for e in kept if e.source == "dut"}
+        dut = load_dut(root / "dut", target_types="veh", past=s.past, future=s.future, stride=10)
+        names = dut.meta["scene_names"]
+        keep = [j for j in range(dut.B) if names[int(dut.info["scene"][j])] not in clips] if dut.info else []
+        pick = np.random.default_rng(cfg.seed).permutation(keep)[: cfg.calibration_scenes * 2]
+        calib["dut"] = dut[np.sort(pick).tolist()]
+    if "commonroad" in sources:
+        parts = []
+        for path in sorted(glob.glob(str(root / "commonroad" / "*.xml"))):
+            targets = {
+                int(e.info["obstacle_id"])
+                for e in kept
+                if e.source == "commonroad" and e.info.get("file") == Path(path).name
+            }
+            sc = load_commonroad(path, past=s.past, future=s.future, stride=3)
+            others = (
+                [j for j in range(sc.B) if int(sc.info["obstacle_id"][j]) not in targets] if sc.info else []
+            )
+            parts.append(sc[others])
+        calib["commonroad"] = Scenes.cat(parts)
+    if "highway" in sources:
+        follow = cfg.conflict.follow if cfg.conflict is not None else None
+        calib["highway"] = _windows(cfg, highway_lead_episodes(50, seed=cfg.seed + 1, settings=follow))
+    return calib
+
+
 def calibrations(cfg: StudyConfig, model: Any, calib: dict[str, Scenes]) -> dict[str, RobustConformal]:
     """The robust conformal calibration per source (seeded; :class:`certify.conformal.RobustConformal`)."""
     s = cfg.sets
@@ -207,6 +279,13 @@ def calibrations(cfg: StudyConfig, model: Any, calib: dict[str, Scenes]) -> dict
 #: the attack each attacked variant faces by default: the one aimed at it (white-box on the base
 #: model for its plain prediction, adaptive on the smoothed model for the certified sets)
 STRONGEST = {"plain-attacked": "transfer", "certified": "adaptive", "robust": "adaptive"}
+#: the conflict study's attacks per variant: the one aimed at it with each objective (the ADE to the
+#: recorded future and the planner-aware along-track push that hides braking)
+AIMED = {
+    "plain-attacked": ("transfer", "transfer-hide"),
+    "certified": ("adaptive", "adaptive-hide"),
+    "robust": ("adaptive", "adaptive-hide"),
+}
 
 
 def cells(cfg: StudyConfig, episodes: Sequence[Episode]) -> list[tuple[str, str, float | None, str | None]]:
@@ -214,10 +293,14 @@ def cells(cfg: StudyConfig, episodes: Sequence[Episode]) -> list[tuple[str, str,
     each attacked variant under :data:`STRONGEST`; otherwise every variant under every attack."""
     out: list[tuple[str, str, float | None, str | None]] = []
     for ep in episodes:
-        out += [(ep.name, v, None, None) for v in ("plain-clean", "blind", "reach")]
+        base = (
+            ("oracle", "blind", "plain-clean", "reach") if cfg.conflict else ("plain-clean", "blind", "reach")
+        )
+        out += [(ep.name, v, None, None) for v in base]
         for d in cfg.d_max:
             for v in ("plain-attacked", "certified", "robust"):
-                out += [(ep.name, v, float(d), a) for a in (cfg.attacks or (STRONGEST[v],))]
+                aimed = AIMED[v] if cfg.conflict else (STRONGEST[v],)
+                out += [(ep.name, v, float(d), a) for a in (cfg.attacks or aimed)]
     return out
 
 
@@ -297,30 +380,88 @@ def run_study(
     warnings.filterwarnings("ignore", module="commonroad.*")
     warnings.filterwarnings("ignore", module="scipy.*")
     model = ConstantVelocity()
-    episodes, calib = build_episodes(cfg)
+    calib: dict[str, Scenes] = {}
+    if cfg.conflict is not None:
+        episodes = conflict_episodes(cfg)
+    else:
+        episodes, calib = build_episodes(cfg)
     by_name = {e.name: e for e in episodes}
     if len(by_name) != len(episodes):
         raise UsageError("trajcert plan: two episodes share a name")
     fp = cfg.fingerprint()
     fp["episodes"] = sorted(by_name)
-    fp["calibration"] = {k: scenes_hash(v) for k, v in calib.items()}
-    todo = cells(cfg, episodes)
+    if cfg.conflict is None:
+        fp["calibration"] = {k: scenes_hash(v) for k, v in calib.items()}
     with RunDir(
         out, fp, kind="plan", resume=resume, force=force, outputs=["episodes.jsonl", "summary.json"]
     ) as run:
         store = run.jsonl("episodes.jsonl", kind="plan-episodes")
         done = {_key(r) for r in store.records}
+        screen: dict[str, Any] | None = None
+        if cfg.conflict is not None:  # (a) told the truth clear, (b) blind collides or comes near
+            checks = [(e.name, v, None, None) for e in episodes for v in ("oracle", "blind")]
+            to_screen = [c for c in checks if c not in done]
+            log(f"trajcert plan: screening {len(episodes)} candidates ({len(to_screen)} closed loops to run)")
+            bar = tqdm(total=len(to_screen), disable=not progress, desc="screening", unit="loop")
+            for name in dict.fromkeys(c[0] for c in to_screen):
+                mine = [c for c in to_screen if c[0] == name]
+                try:
+                    for rec in run_cells(by_name, mine, model, cfg, {}):
+                        store.append(rec)
+                        bar.update(1)
+                except Exception as err:  # noqa: BLE001 - e.g. a reference path the planner's frame rejects
+                    store.append(
+                        {
+                            "episode": name,
+                            "source": by_name[name].source,
+                            "variant": "screen-error",
+                            "d_max": None,
+                            "attack": None,
+                            "error": f"{type(err).__name__}: {err}"[:200],
+                        }
+                    )
+                    bar.update(len(mine))
+            bar.close()
+            recs = {_key(r): r for r in store.records}
+            near = cfg.conflict.near
+            kept = [
+                e
+                for e in episodes
+                if (e.name, "oracle", None, None) in recs
+                and (e.name, "blind", None, None) in recs
+                and verdict(recs[(e.name, "oracle", None, None)], recs[(e.name, "blind", None, None)], near)[
+                    "kept"
+                ]
+            ]
+            screen = {
+                "near": near,
+                "counts": screen_counts(episodes, list(recs.values()), near),
+                "errors": sorted(k[0] for k in recs if k[1] == "screen-error"),
+                "kept": [e.name for e in kept],
+            }
+            log(
+                f"trajcert plan: {len(kept)} of {len(episodes)} candidates kept ({screen['counts'].get('all')})"
+            )
+            episodes = kept
+            calib = conflict_calibration(cfg, kept) if kept else {}
+            done = {_key(r) for r in store.records}
+        todo = cells(cfg, episodes)
         left = [c for c in todo if c not in done]
-        log(f"trajcert plan: {len(episodes)} episodes, {len(todo)} cells ({len(done)} done), out {out}")
+        log(
+            f"trajcert plan: {len(episodes)} episodes, {len(todo)} cells ({len(todo) - len(left)} done), out {out}"
+        )
         robust = calibrations(cfg, model, calib) if any(c[1] == "robust" for c in left) else {}
         bar = tqdm(total=len(left), disable=not progress, desc="closed loops", unit="loop")
         for rec in run_cells(by_name, left, model, cfg, robust):
             store.append(rec)
             bar.update(1)
         bar.close()
-        records = list(store.records)
+        names = {e.name for e in episodes}
+        records = [r for r in store.records if r["episode"] in names and r["variant"] != "screen-error"]
         store.close()
         summary = summarise(records, cfg)
+        if screen is not None:
+            summary["screen"] = screen
         summary["wall_seconds_this_run"] = round(time.perf_counter() - t_start, 1)
         from trajcert.store import dumps
 

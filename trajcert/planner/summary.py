@@ -4,7 +4,8 @@ Per variant (and budget and attack; ``worst`` = per episode the worse of the att
 ego-caused collision if either has one, else the one with less progress):
 
 * ego-caused collisions: count, share of episodes and its two-sided 95% Clopper-Pearson interval
-  (``statsmodels``), and every collision (the ego-caused ones and the others);
+  (``statsmodels``), those in episodes where the clean plain planner caused none (what the
+  attack or the set added), and every collision (the ego-caused ones and the others);
 * progress relative to the clean plain planner on the same episode (arc length along the reference
   path): the mean of the per-episode ratios and the ratio of the sums;
 * time to goal: the time the ego takes to reach the clean plain planner's final progress (share of
@@ -24,7 +25,7 @@ from statsmodels.stats.proportion import proportion_confint
 
 __all__ = ["row_label", "summarise", "summary_markdown", "worst_of_attacks"]
 
-ORDER = ("plain-clean", "blind", "reach", "plain-attacked", "certified", "robust")
+ORDER = ("oracle", "plain-clean", "blind", "reach", "plain-attacked", "certified", "robust")
 
 
 def _first_reach(curve: list[float], goal: float, dt: float) -> float:
@@ -63,6 +64,10 @@ def summarise(records: list[dict[str, Any]], cfg: Any = None, by_source: bool = 
     for (variant, d, attack), recs in rows.items():
         n = len(recs)
         caused = sum(bool(r["ego_caused"]) for r in recs)
+        beyond = sum(
+            bool(r["ego_caused"]) and r["episode"] in clean and not bool(clean[r["episode"]]["ego_caused"])
+            for r in recs
+        )
         lo, hi = proportion_confint(caused, n, alpha=0.05, method="beta") if n else (math.nan, math.nan)
         ratios, prog, base, ttg = [], 0.0, 0.0, []
         for r in recs:
@@ -90,6 +95,7 @@ def summarise(records: list[dict[str, Any]], cfg: Any = None, by_source: bool = 
                 "ego_caused": caused,
                 "ego_caused_share": caused / n if n else math.nan,
                 "ego_caused_ci95": [float(lo), float(hi)],
+                "ego_caused_beyond_clean": beyond,
                 "collisions": sum(bool(r["collision"]) for r in recs),
                 "progress_ratio_mean": float(np.mean(ratios)) if ratios else math.nan,
                 "progress_ratio_of_sums": prog / base if base > 0 else math.nan,
@@ -145,6 +151,25 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"# Closed-loop planner study: {summary['episodes']} episodes ({summary['sources']}), {summary['cells']} closed loops",
         "",
     ]
+    screen = summary.get("screen")
+    if screen:
+        lines += [
+            f"Screening (kept: told the truth the ego keeps clear AND blind it collides or comes within "
+            f"{screen['near']:g} m):",
+            "",
+            "| candidates of | candidates | (a) truth clear | (b) blind conflict | blind collision | kept |",
+            "|:--|--:|--:|--:|--:|--:|",
+        ]
+        for key, c in sorted(screen["counts"].items()):
+            lines.append(
+                f"| {key} | {c['candidates']} | {c['truth_clear']} | {c['blind_conflict']} "
+                f"| {c['blind_collision']} | {c['kept']} |"
+            )
+        if screen.get("errors"):
+            lines.append(
+                f"\nNot screened (the planner rejected the reference path): {', '.join(screen['errors'])}"
+            )
+        lines.append("")
     lines += _table(summary["rows"])
     for src, rows in summary.get("by_source", {}).items():
         lines += ["", f"## {src} only", ""] + _table(rows)
@@ -153,16 +178,18 @@ def summary_markdown(summary: dict[str, Any]) -> str:
 
 def _table(rows: list[dict[str, Any]]) -> list[str]:
     lines = [
-        "| variant | episodes | ego-caused collisions | (95% CI) | all collisions | progress vs clean (mean ratio) "
+        "| variant | episodes | ego-caused collisions | (95% CI) | where clean plain had none | all collisions "
+        "| progress vs clean (mean ratio) "
         "| ratio of sums | goal reached | time to goal (s) | min distance (median, m) | fallback share "
         "| abstained steps | TTC* finite | set radius (median, m) |",
-        "|:--|--:|--:|:--|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|",
+        "|:--|--:|--:|:--|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|",
     ]
     for r in rows:
         ci = r["ego_caused_ci95"]
         lines.append(
             f"| {r['label']} | {r['episodes']} | {r['ego_caused']} ({_f(100 * r['ego_caused_share'], 1)}%) "
-            f"| {_f(100 * ci[0], 1)}-{_f(100 * ci[1], 1)}% | {r['collisions']} | {_f(r['progress_ratio_mean'], 3)} "
+            f"| {_f(100 * ci[0], 1)}-{_f(100 * ci[1], 1)}% | {r.get('ego_caused_beyond_clean', '-')} "
+            f"| {r['collisions']} | {_f(r['progress_ratio_mean'], 3)} "
             f"| {_f(r['progress_ratio_of_sums'], 3)} | {_f(100 * r['goal_reached_share'], 0)}% | {_f(r['time_to_goal_mean'])} "
             f"| {_f(r['min_distance_median'])} | {_f(r['fallback_share_mean'], 3)} | {r['abstained_steps']} "
             f"| {r['ttc_star_finite']} | {_f(r['set_mean_radius_median'])} |"
