@@ -21,6 +21,8 @@ Variants (``T = settings.future`` steps; the target's footprint is ``length x wi
 * ``reach``: the target's reachable set from its clean observed state as a point mass with
   ``|a| <= a_max``: the disc of radius ``a_max t^2 / 2`` about ``p + v t`` (exact for that model),
   plus the footprint; ``v`` from the last two observed positions.
+* ``reach-cr``: the target's reachable set from ``commonroad-reach`` on a stand-in corridor
+  (:mod:`trajcert.planner.reach_cr`), computed per planning step as the loop asks for it.
 * ``oracle``: told the truth -- the target's recorded future (continued at its last recorded
   velocity beyond the recording's end), the target's rectangle along it: the reference that tells
   whether an episode can be driven without collision at all (:mod:`trajcert.planner.screen`).
@@ -53,6 +55,7 @@ from smoothing.smoothed import SmoothedPredictor
 from trajcert.planner.closed_loop import IGNORE
 from trajcert.planner.episodes import Episode, headings
 from trajcert.planner.occupancy import disc_prediction, point_prediction, set_prediction
+from trajcert.planner.reach_cr import reach_cr_sets
 from trajectories.predictors.base import evaluation_mode
 from trajectories.scene import Scenes
 
@@ -68,7 +71,7 @@ __all__ = [
     "true_future",
 ]
 
-VARIANTS = ("plain-clean", "plain-attacked", "certified", "robust", "reach", "blind", "oracle")
+VARIANTS = ("plain-clean", "plain-attacked", "certified", "robust", "reach", "reach-cr", "blind", "oracle")
 #: ``transfer`` / ``adaptive``: the control-action attack maximising the ADE to the recorded future
 #: (white-box on the base model / EOT on the smoothed model); ``*-hide``: the same attacks with the
 #: planner-aware objective :class:`attacks.losses.AlongTrack` (+1): the prediction pushed ahead
@@ -311,6 +314,8 @@ def episode_sets(
             abstained=ab,
             attack_info=info,
         )
+    if "reach-cr" in variants:
+        out["reach-cr"] = reach_cr_sets(episode, steps, settings.past, T)  # type: ignore[assignment]
     if "oracle" in variants:
         c = true_future(episode, steps, T)
         out["oracle"] = VariantSets(

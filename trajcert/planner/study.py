@@ -294,7 +294,9 @@ def cells(cfg: StudyConfig, episodes: Sequence[Episode]) -> list[tuple[str, str,
     out: list[tuple[str, str, float | None, str | None]] = []
     for ep in episodes:
         base = (
-            ("oracle", "blind", "plain-clean", "reach") if cfg.conflict else ("plain-clean", "blind", "reach")
+            ("oracle", "blind", "plain-clean", "reach", "reach-cr")
+            if cfg.conflict
+            else ("plain-clean", "blind", "reach")
         )
         out += [(ep.name, v, None, None) for v in base]
         for d in cfg.d_max:
@@ -302,6 +304,12 @@ def cells(cfg: StudyConfig, episodes: Sequence[Episode]) -> list[tuple[str, str,
                 aimed = AIMED[v] if cfg.conflict else (STRONGEST[v],)
                 out += [(ep.name, v, float(d), a) for a in (cfg.attacks or aimed)]
     return out
+
+
+def _tier(cell: tuple[str, str, float | None, str | None]) -> int:
+    if cell[1] == "reach-cr":
+        return 2
+    return 1 if cell[2] is not None and cell[2] > 0.5 else 0
 
 
 def _key(rec: dict[str, Any]) -> tuple[str, str, float | None, str | None]:
@@ -446,7 +454,9 @@ def run_study(
             calib = conflict_calibration(cfg, kept) if kept else {}
             done = {_key(r) for r in store.records}
         todo = cells(cfg, episodes)
-        left = [c for c in todo if c not in done]
+        # the budgets up to 0.5 m first (every episode), then larger budgets, then commonroad-reach's
+        # sets (slow: a reachable-set computation per planning step); episode order within each
+        left = sorted((c for c in todo if c not in done), key=_tier)
         log(
             f"trajcert plan: {len(episodes)} episodes, {len(todo)} cells ({len(todo) - len(left)} done), out {out}"
         )

@@ -25,7 +25,7 @@ from statsmodels.stats.proportion import proportion_confint
 
 __all__ = ["row_label", "summarise", "summary_markdown", "worst_of_attacks"]
 
-ORDER = ("oracle", "plain-clean", "blind", "reach", "plain-attacked", "certified", "robust")
+ORDER = ("oracle", "plain-clean", "blind", "reach", "reach-cr", "plain-attacked", "certified", "robust")
 
 
 def _first_reach(curve: list[float], goal: float, dt: float) -> float:
