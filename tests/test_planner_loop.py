@@ -246,3 +246,29 @@ def test_true_future_continues_the_recording_at_its_last_velocity():
     fut = true_future(ep, [11, 17], 6)
     np.testing.assert_allclose(fut[0, :, 0], 0.5 * np.arange(12, 18))
     np.testing.assert_allclose(fut[1, :, 0], 0.5 * np.arange(18, 24))  # steps 20.. continued
+
+
+def test_audit_planner_section_on_lead_vehicle_episodes():
+    import torch
+
+    from trajcert.planner.audit_section import planner_section
+    from trajectories.predictors import ConstantVelocity
+    from trajectories.scene import Scenes
+
+    # one target at 6 m/s that brakes at 7 m/s^2 0.2 s after the last observed step, until it stands
+    t = (np.arange(30) - 11) * 0.1
+    tau = np.clip(t - 0.2, 0.0, 6.0 / 7.0)
+    x = 6.0 * np.minimum(t, 0.2) + 6.0 * tau - 3.5 * tau**2
+    track = torch.tensor(np.stack([x, np.zeros(30)], axis=1), dtype=torch.float32)[None, None]
+    scenes = Scenes(past=track[:, :, :12], future=track[:, :, 12:], dt=0.1, target=0)
+    section = planner_section(
+        scenes, ConstantVelocity(), sigma=1.0, denoiser="projection:1", n=200, horizon=15, conflict=True
+    )
+    s = section["summary"]
+    assert s["screen"]["counts"]["all"]["kept"] == 1 and s["episodes"] == 1
+    rows = {r["label"]: r for r in s["rows"]}
+    assert rows["blind"]["ego_caused"] == 1 and rows["oracle"]["ego_caused"] == 0
+    assert (
+        "lead-vehicle episodes" in section["text"] and "the episodes need the ego to react" in section["text"]
+    )
+    assert sum(r["variant"] == "blind" for r in section["records"]) == 1

@@ -83,6 +83,28 @@ def section_text(summary: dict[str, Any]) -> str:
                 f"; the robust conformal tube {rob['ego_caused']} at {_pct(rob['progress_ratio_of_sums'])}"
             )
         parts.append(sentence + ".")
+    blind = rows.get(("blind", None, None))
+    if blind is not None:
+        if blind["ego_caused"] == 0:
+            parts.append(
+                "The blind reference (a planner that ignores the target) caused no collision either, so these "
+                "episodes do not need the ego to react to the target and the numbers above say little about "
+                "what a wrong prediction costs."
+            )
+        else:
+            parts.append(
+                f"The blind reference (a planner that ignores the target) caused {blind['ego_caused']} "
+                f"ego-caused collision(s) in {blind['episodes']}: the episodes need the ego to react."
+            )
+    screen = summary.get("screen")
+    if screen:
+        c = screen["counts"].get("all", {})
+        parts.insert(
+            1,
+            f"The episodes are lead-vehicle episodes built from the audited targets (the ego follows the target "
+            f"on its recorded path): of {c.get('candidates', 0)} candidates, {c.get('kept', 0)} passed both checks "
+            f"(told the truth the ego keeps clear; blind it collides or comes within {screen['near']:g} m).",
+        )
     reach = rows.get(("reach", None, None))
     if reach is not None:
         parts.append(
@@ -105,16 +127,22 @@ def planner_section(
     n: int = 1000,
     horizon: int = 30,
     seed: int = 0,
+    conflict: bool = False,
+    near: float = 1.0,
 ) -> dict[str, Any]:
     """The planner section on up to ``max_scenes`` audited ``scenes`` (with an ego) for ``model``
     smoothed with position noise ``sigma`` (and ``denoiser``); ``calibration`` scenes (held out,
     exchangeable with the audited ones) add the robust conformal tube; ``horizon`` planned and
-    predicted steps; ``n`` certificate draws. Needs the planner extra."""
+    predicted steps; ``n`` certificate draws. ``conflict``: instead of replaying the recorded ego,
+    the ego follows each audited target on its recorded path (:func:`trajcert.planner.lead.
+    scenes_lead_episodes`, largest slowdown first), and only the episodes that pass both checks of
+    :mod:`trajcert.planner.screen` (told the truth clear; blind within ``near`` m) are driven; the
+    scenes need no ego then. Needs the planner extra."""
     from trajcert.planner.episodes import from_scenes
     from trajcert.planner.study import StudyConfig, calibrations, cells, run_cells
     from trajcert.planner.summary import summarise
 
-    if scenes.ego is None:
+    if scenes.ego is None and not conflict:
         raise ValueError("planner_section: the audited scenes have no ego (Scenes.ego is None)")
     base = StudyConfig()
     cfg = replace(
@@ -130,7 +158,34 @@ def planner_section(
         seed=seed,
     )
     episodes = {}
-    for i in range(min(int(max_scenes), scenes.B)):
+    screen = None
+    checks: list[dict[str, Any]] = []
+    if conflict:
+        from trajcert.planner.lead import FollowSettings, scenes_lead_episodes
+        from trajcert.planner.screen import screen_counts, verdict
+
+        targets = {int(scenes.target)} if isinstance(scenes.target, int) else set(scenes.target.tolist())
+        if len(targets) != 1:
+            raise ValueError("planner_section: conflict=True needs one target agent index for all scenes")
+        cands = scenes_lead_episodes(
+            scenes, "audit", agents=(targets.pop(),), settings=FollowSettings(past=scenes.H)
+        )[: int(max_scenes)]
+        cfg = replace(cfg, loop=replace(cfg.loop, horizon=int(horizon)))
+        checks = list(
+            run_cells(
+                {e.name: e for e in cands},
+                [(e.name, v, None, None) for e in cands for v in ("oracle", "blind")],
+                model,
+                cfg,
+                {},
+            )
+        )
+        by = {(r["episode"], r["variant"]): r for r in checks}
+        for e in cands:
+            if verdict(by[(e.name, "oracle")], by[(e.name, "blind")], near)["kept"]:
+                episodes[e.name] = e
+        screen = {"near": near, "counts": screen_counts(cands, checks, near), "kept": sorted(episodes)}
+    for i in range(0 if conflict else min(int(max_scenes), scenes.B)):
         try:
             ep = from_scenes(scenes, i, name=f"audit-{i}", source="audit")
         except ValueError:
@@ -142,8 +197,14 @@ def planner_section(
         if calibration is None
         else calibrations(cfg, model, {"audit": with_horizon(calibration, int(horizon))})
     )
-    records = list(run_cells(episodes, todo, model, cfg, robust))
+    records = []
+    if screen is not None:  # the screening's blind and oracle loops of the kept episodes count too
+        todo = [c for c in todo if c[1] != "blind"]
+        records = [r for r in checks if r["episode"] in episodes]
+    records += list(run_cells(episodes, todo, model, cfg, robust))
     summary = summarise(records, cfg)
+    if screen is not None:
+        summary["screen"] = screen
     return {
         "title": "A planner in the loop",
         "text": section_text(summary),
