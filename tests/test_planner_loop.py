@@ -235,6 +235,13 @@ def test_conflict_smoke_screens_then_drives_every_variant(tmp_path):
     hide = [r for r in rec if r["attack"] == "transfer-hide"][0]
     assert 0 < hide["attack_displacement"] <= 0.25 + 1e-4
     assert "Screening" in (out / "summary.md").read_text()
+    # --merge pools conflict runs (here one) into one summary without running a loop
+    merged = tmp_path / "merged"
+    assert main(["plan", "--merge", str(out), "--out", str(merged)]) == 0
+    m = json.loads((merged / "summary.json").read_text())
+    assert m["episodes"] == 1 and m["screen"]["counts"]["all"]["kept"] == 1 and m["incomplete_kept"] == []
+    assert {r["label"] for r in m["rows"]} == set(rows)
+    assert main(["plan", "--merge", str(tmp_path / "nothing"), "--out", str(merged)]) == 2
 
 
 def test_true_future_continues_the_recording_at_its_last_velocity():

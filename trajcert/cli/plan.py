@@ -106,6 +106,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="--conflict: candidates per source (default 25 10 30 20 10 10)",
     )
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="RUN",
+        help="only summarise these --conflict runs together (e.g. run side by side per source) into --out "
+        "(summary.json, summary.md); no closed loop runs",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--data-root",
@@ -133,6 +141,22 @@ def run(args: argparse.Namespace) -> int:
     from trajcert.planner.study import StudyConfig, run_study, smoke_config, smoke_conflict_config
     from trajcert.planner.summary import summary_markdown
 
+    if args.merge:
+        import json
+        from pathlib import Path
+
+        from trajcert.planner.summary import merge_runs
+
+        try:
+            merged = merge_runs(args.merge, near=args.near if args.conflict else None)
+        except (OSError, ValueError) as err:
+            raise UsageError(f"trajcert plan --merge: {err}") from None
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.json").write_text(json.dumps(merged, indent=2, default=str) + "\n")
+        (out / "summary.md").write_text(summary_markdown(merged))
+        print(summary_markdown(merged))
+        return 0
     if args.threads < 1:
         raise UsageError(f"trajcert plan: --threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from statsmodels.stats.proportion import proportion_confint
 
-__all__ = ["row_label", "summarise", "summary_markdown", "worst_of_attacks"]
+__all__ = ["merge_runs", "row_label", "summarise", "summary_markdown", "worst_of_attacks"]
 
 ORDER = ("oracle", "plain-clean", "blind", "reach", "reach-cr", "plain-attacked", "certified", "robust")
 
@@ -134,6 +134,62 @@ def summarise(records: list[dict[str, Any]], cfg: Any = None, by_source: bool = 
         }
     if cfg is not None and hasattr(cfg, "fingerprint"):
         out["settings"] = cfg.fingerprint()
+    return out
+
+
+def merge_runs(folders: list[str], near: float | None = None) -> dict[str, Any]:
+    """One summary of several ``trajcert plan --conflict`` runs (e.g. one per group of sources, run
+    side by side): their screening records and counts pooled, and the rows over the kept episodes
+    whose every cell of the budgets up to 0.5 m has finished (an interrupted run adds only whole
+    episodes; ``complete`` lists per episode which further cells -- 1 m, reach-cr -- exist)."""
+    from pathlib import Path
+
+    from trajcert.planner.screen import verdict
+    from trajcert.store.runfile import read_run
+
+    records: list[dict[str, Any]] = []
+    nears = set()
+    for folder in folders:
+        header, recs, _ = read_run(Path(folder) / "episodes.jsonl")
+        fp = (header or {}).get("fingerprint", {})
+        if "conflict" not in fp:
+            raise ValueError(f"merge_runs: {folder} is not a --conflict run")
+        nears.add(float(fp["conflict"]["near"]))
+        records += [r for r in recs if r.get("variant") not in (None, "screen-error")]
+    d_near = float(near) if near is not None else max(nears)
+    by = {(r["episode"], r["variant"], r.get("d_max"), r.get("attack")): r for r in records}
+    names = sorted({r["episode"] for r in records})
+    kept = [
+        e
+        for e in names
+        if (e, "oracle", None, None) in by
+        and (e, "blind", None, None) in by
+        and verdict(by[(e, "oracle", None, None)], by[(e, "blind", None, None)], d_near)["kept"]
+    ]
+    core = {(v, d, a) for (e, v, d, a) in by if e in kept and v != "reach-cr" and (d is None or d <= 0.5)}
+    whole = [e for e in kept if all((e, v, d, a) in by for (v, d, a) in core)]
+    rows = [r for r in records if r["episode"] in whole]
+    out = summarise(rows)
+    counts: dict[str, dict[str, int]] = {}
+    for e in names:
+        o, b = by.get((e, "oracle", None, None)), by.get((e, "blind", None, None))
+        if o is None or b is None:
+            continue
+        v = verdict(o, b, d_near)
+        src = o["source"]
+        kind = "follow" if "-lead-" in e else "crossing"
+        for key in ("all", src, f"{src}/{kind}"):
+            c = counts.setdefault(
+                key, {"candidates": 0, "truth_clear": 0, "blind_conflict": 0, "blind_collision": 0, "kept": 0}
+            )
+            c["candidates"] += 1
+            c["truth_clear"] += v["truth_clear"]
+            c["blind_conflict"] += v["blind_conflict"]
+            c["blind_collision"] += bool(b["collision"])
+            c["kept"] += v["kept"]
+    out["screen"] = {"near": d_near, "counts": counts, "kept": kept, "errors": []}
+    out["complete"] = {e: sorted({f"{v}@{d}" for (ee, v, d, a) in by if ee == e}) for e in whole}
+    out["incomplete_kept"] = [e for e in kept if e not in whole]
     return out
 
 
