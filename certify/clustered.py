@@ -21,6 +21,8 @@ independent-sample form.
 * :func:`clustered_auroc` — the AUROC of telling attacked from clean values with DeLong's
   variance computed on group totals of the structural components (Obuchowski 1997) and a t
   quantile on G - 1 degrees of freedom, so that correlated windows do not shrink the interval.
+* :func:`cluster_chance_test` — the permutation test of "no effect" on paired windows that swaps
+  the labels of a whole group at once; :func:`group_means` for tests on one value per group.
 * :func:`spread_over_groups` — indices of ``k`` windows taken round-robin over the groups (in a
   seeded order), so that an audit of ``k`` windows spans as many groups as it can.
 """
@@ -38,9 +40,11 @@ from torch import Tensor
 __all__ = [
     "ClusterMean",
     "cluster_bootstrap_se",
+    "cluster_chance_test",
     "cluster_mean",
     "clustered_auroc",
     "group_count",
+    "group_means",
     "paired_difference",
     "spread_over_groups",
     "stated_level_se",
@@ -233,25 +237,113 @@ def clustered_auroc(
     return (auc, max(0.0, auc - half), min(1.0, auc + half), groups)
 
 
+def _as_codes(x: np.ndarray | Tensor | Sequence[int]) -> np.ndarray:
+    g = x.detach().cpu().numpy() if isinstance(x, Tensor) else np.asarray(x)
+    return np.unique(g.reshape(-1), return_inverse=True)[1].reshape(-1)
+
+
+def _round_robin(codes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Each window's round [n] when the units ``codes`` (in a random order) give one window per round
+    (each unit's windows in a random order)."""
+    n = len(codes)
+    within = rng.permutation(n)
+    order = np.lexsort((within, codes))
+    start = np.searchsorted(codes[order], np.arange(int(codes.max()) + 1 if n else 0))
+    position = np.empty(n, np.int64)
+    position[order] = np.arange(n) - start[codes[order]]
+    return position
+
+
 def spread_over_groups(
-    groups: np.ndarray | Tensor | Sequence[int] | None, k: int, seed: int = 0, n: int | None = None
+    groups: np.ndarray | Tensor | Sequence[int] | None,
+    k: int,
+    seed: int = 0,
+    n: int | None = None,
+    within: np.ndarray | Tensor | Sequence[int] | None = None,
 ) -> np.ndarray:
     """Indices (sorted) of ``k`` windows spread over the groups: the groups in a seeded random order,
-    then one window of each group per round (each group's windows also in a seeded order), until
-    ``k`` are taken or none is left. None: the first ``k`` of ``n`` windows."""
+    one window of each group per round until ``k`` are taken or none is left; inside a group the
+    windows are taken round-robin over the ``within`` units (e.g. the tracks of a recording), so
+    that they spread over those too. None: the first ``k`` of ``n`` windows."""
     if groups is None:
         if n is None:
             raise ValueError("spread_over_groups: give groups or n")
         return np.arange(min(int(k), int(n)))
-    g = groups.detach().cpu().numpy() if isinstance(groups, Tensor) else np.asarray(groups)
-    codes = np.unique(g.reshape(-1), return_inverse=True)[1].reshape(-1)
+    codes = _as_codes(groups)
+    if len(codes) == 0:
+        return np.zeros(0, np.int64)
     rng = np.random.default_rng(seed)
-    G = int(codes.max()) + 1 if len(codes) else 0
-    rank_of_group = rng.permutation(G)
-    within = rng.permutation(len(codes))  # a random order of the windows, used within each group
-    order = np.lexsort((within, codes))  # each group's windows in the random order
-    position = np.empty(len(codes), np.int64)  # the window's place within its group
-    start = np.searchsorted(codes[order], np.arange(G))
-    position[order] = np.arange(len(codes)) - start[codes[order]]
+    rank_of_group = rng.permutation(int(codes.max()) + 1)
+    if within is None:
+        position = _round_robin(codes, rng)
+    else:  # inside each group: round-robin over its units, each unit's windows in a random order
+        unit = _as_codes(within)
+        if len(unit) != len(codes):
+            raise ValueError(f"spread_over_groups: expected {len(codes)} unit ids, got {len(unit)}")
+        unit_round = _round_robin(unit, rng)  # the window's place inside its unit
+        unit_rank = rng.permutation(int(unit.max()) + 1)[unit]
+        order = np.lexsort((unit_rank, unit_round, codes))  # per group: round over its units
+        start = np.searchsorted(codes[order], np.arange(int(codes.max()) + 1))
+        position = np.empty(len(codes), np.int64)
+        position[order] = np.arange(len(codes)) - start[codes[order]]
     take = np.lexsort((rank_of_group[codes], position))[: int(k)]  # round by round, groups in order
     return np.sort(take)
+
+
+def group_means(
+    values: np.ndarray | Tensor | Sequence[float], groups: np.ndarray | Tensor | Sequence[int]
+) -> np.ndarray:
+    """[G] the mean of the finite ``values`` of each group (groups without one left out)."""
+    x = _array(values)
+    g = _codes(groups, len(x), "group_means")
+    keep = np.isfinite(x)
+    x, g = x[keep], g[keep]
+    sums = np.bincount(g, weights=x, minlength=int(g.max()) + 1 if len(g) else 0)
+    counts = np.bincount(g, minlength=len(sums))
+    return sums[counts > 0] / counts[counts > 0]
+
+
+def cluster_chance_test(
+    clean: np.ndarray | Tensor | Sequence[float],
+    attacked: np.ndarray | Tensor | Sequence[float],
+    groups: np.ndarray | Tensor | Sequence[int],
+    n_resamples: int = 9999,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """``(pvalue, min_pvalue)``: two-sided permutation test of "u does not tell attacked from clean"
+    on paired windows (``clean[i]``, ``attacked[i]`` the same window) that are correlated within
+    ``groups``: under the null the labels of a group's pairs are swapped together (all of them or
+    none), the statistic is the AUROC (pooled midranks fixed). Every one of the ``2^G`` relabellings
+    is enumerated where there are at most ``n_resamples``, else ``n_resamples`` seeded ones are drawn
+    (Monte Carlo, counting the observed one). ``min_pvalue = 2 / 2^G``: with G <= 5 groups no
+    outcome is significant at 5 %."""
+    c, a = _array(clean), _array(attacked)
+    g = _codes(groups, len(c), "cluster_chance_test")
+    if len(a) != len(c):
+        raise ValueError(
+            f"cluster_chance_test: expected pairs, got {len(c)} clean and {len(a)} attacked values"
+        )
+    keep = np.isfinite(c) & np.isfinite(a)
+    c, a, g = c[keep], a[keep], np.unique(g[keep], return_inverse=True)[1].reshape(-1)
+    n = len(c)
+    if n == 0:
+        return (math.nan, math.nan)
+    G = int(g.max()) + 1
+    ranks = stats.rankdata(np.concatenate([c, a]))
+    rc = np.bincount(g, weights=ranks[:n], minlength=G)  # per group: rank sums of its clean values
+    ra = np.bincount(g, weights=ranks[n:], minlength=G)
+
+    def centred(flip: np.ndarray) -> np.ndarray:  # flip [m, G] bool -> |AUROC - 1/2| [m]
+        attacked_sum = np.where(flip, rc, ra).sum(axis=1)
+        return np.abs((attacked_sum - n * (n + 1) / 2) / (n * n) - 0.5)
+
+    observed = centred(np.zeros((1, G), bool))[0]
+    total = 2**G
+    if total <= n_resamples:
+        flips = ((np.arange(total)[:, None] >> np.arange(G)) & 1).astype(bool)
+        p = float((centred(flips) >= observed - 1e-12).mean())
+    else:
+        rng = np.random.default_rng(seed)
+        flips = rng.integers(0, 2, (int(n_resamples), G)).astype(bool)
+        p = float(((centred(flips) >= observed - 1e-12).sum() + 1) / (n_resamples + 1))
+    return min(1.0, p), min(1.0, 2.0 / total)

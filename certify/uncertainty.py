@@ -105,7 +105,8 @@ class AurocResult:
     versions of the same scenes) the two-sided Wilcoxon signed-rank test of ``u_attacked - u_clean``
     (``test`` names which). ``[ci_low, ci_high]``: a ``level`` confidence interval for the AUROC,
     by ``ci_method`` ("delong": DeLong et al. 1988, normal approximation, clipped to [0, 1], for
-    independent samples; "bootstrap": scipy's percentile bootstrap over scenes, pairs kept together
+    independent samples; "clustered delong": on group totals, for windows correlated within groups,
+    :func:`certify.clustered.clustered_auroc`; "bootstrap": scipy's percentile bootstrap over scenes, pairs kept together
     when paired, seeded).
     """
 
@@ -247,6 +248,35 @@ def _auc_statistic(c: np.ndarray, a: np.ndarray, axis: int = -1) -> np.ndarray:
     return stats.mannwhitneyu(a, c, axis=axis).statistic / (a.shape[axis] * c.shape[axis])
 
 
+def _auroc_samples(
+    u_clean: np.ndarray | Tensor,
+    u_attacked: np.ndarray | Tensor,
+    paired: bool,
+    groups: np.ndarray | Tensor | Sequence[int] | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The finite samples (pairs with a NaN dropped when ``paired``) and the pairs' groups (None
+    where every pair is its own)."""
+    c, a = _numpy(u_clean).reshape(-1), _numpy(u_attacked).reshape(-1)
+    if not paired:
+        if groups is not None:
+            raise ValueError("auroc_attacked_vs_clean: groups apply to paired samples")
+        return c[np.isfinite(c)], a[np.isfinite(a)], None
+    if c.shape != a.shape:
+        raise ValueError(
+            f"auroc_attacked_vs_clean: paired samples need the same shape [B], got {c.shape} and {a.shape}"
+        )
+    keep = np.isfinite(c) & np.isfinite(a)
+    g = None
+    if groups is not None:
+        g = (groups.detach().cpu().numpy() if isinstance(groups, Tensor) else np.asarray(groups)).reshape(-1)
+        if g.shape != keep.shape:
+            raise ValueError(f"auroc_attacked_vs_clean: expected {keep.size} group ids, got {g.size}")
+        g = g[keep]
+        if len(np.unique(g)) == g.size:
+            g = None  # every pair its own group: the independent case
+    return c[keep], a[keep], g
+
+
 def auroc_attacked_vs_clean(
     u_clean: np.ndarray | Tensor,
     u_attacked: np.ndarray | Tensor,
@@ -257,6 +287,7 @@ def auroc_attacked_vs_clean(
     n_boot: int = 2000,
     seed: int = 0,
     n_permutations: int = 9999,
+    groups: np.ndarray | Tensor | Sequence[int] | None = None,
 ) -> AurocResult:
     """AUROC of the proxy for attacked versus clean inputs (``scipy.stats.mannwhitneyu``), with a CI
     and the permutation test of no effect that the verdict rests on (:func:`chance_test`, exact up
@@ -269,26 +300,22 @@ def auroc_attacked_vs_clean(
     scenes that keeps pairs together). Otherwise NaNs are dropped from each sample and the interval
     is DeLong's (``ci_method`` overrides: "bootstrap" resamples each sample independently).
     The bootstrap (``scipy.stats.bootstrap``, percentile, ``n_boot`` resamples) is seeded by ``seed``.
+    ``groups`` [B] (paired only): the pairs' independent units (e.g. tracks: windows of one are
+    correlated); where some share one, the interval is DeLong's on group totals
+    (:func:`certify.clustered.clustered_auroc`, method ``"clustered delong"``) and the test swaps the
+    labels of a whole group at once (:func:`certify.clustered.cluster_chance_test`).
     """
-    c, a = _numpy(u_clean).reshape(-1), _numpy(u_attacked).reshape(-1)
     if not 0 < level < 1:
         raise ValueError(f"auroc_attacked_vs_clean: expected level in (0, 1), got {level!r}")
-    if paired:
-        if c.shape != a.shape:
-            raise ValueError(
-                f"auroc_attacked_vs_clean: paired samples need the same shape [B], got {c.shape} "
-                f"and {a.shape}"
-            )
-        keep = np.isfinite(c) & np.isfinite(a)
-        c, a = c[keep], a[keep]
-    else:
-        c, a = c[np.isfinite(c)], a[np.isfinite(a)]
+    c, a, g = _auroc_samples(u_clean, u_attacked, paired, groups)
     if c.size == 0 or a.size == 0:
         raise ValueError(
             f"auroc_attacked_vs_clean: expected finite values in both samples, got {c.size} and {a.size}"
         )
-    method = ci_method or ("bootstrap" if paired else "delong")
-    if method not in ("delong", "bootstrap"):
+    method: str = ci_method or ("bootstrap" if paired else "delong")
+    if g is not None:
+        method = "clustered delong"
+    if method not in ("delong", "bootstrap", "clustered delong"):
         raise ValueError(
             f"auroc_attacked_vs_clean: ci_method must be 'delong' or 'bootstrap', got {ci_method!r}"
         )
@@ -297,7 +324,11 @@ def auroc_attacked_vs_clean(
     pvalue, test = float(res.pvalue), "mannwhitneyu"
     if paired:
         pvalue, test = _wilcoxon_p(a - c), "wilcoxon"
-    if method == "delong":
+    if g is not None:
+        from certify.clustered import cluster_chance_test, clustered_auroc
+
+        _, lo, hi, _ = clustered_auroc(c, a, g, g, level)
+    elif method == "delong":
         _, lo, hi = delong_interval(c, a, level)
     elif min(a.size, c.size) < 2 or np.all(np.concatenate([a, c]) == a[0]):
         lo = hi = auc  # nothing to resample
@@ -313,11 +344,12 @@ def auroc_attacked_vs_clean(
             rng=np.random.default_rng(seed),
         )
         lo, hi = float(boot.confidence_interval.low), float(boot.confidence_interval.high)
-    chance_p, chance_min = (
-        chance_test(c, a, paired=paired, n_resamples=n_permutations, seed=seed)
-        if n_permutations > 0
-        else (math.nan, math.nan)
-    )
+    if n_permutations <= 0:
+        chance_p, chance_min = math.nan, math.nan
+    elif g is not None:
+        chance_p, chance_min = cluster_chance_test(c, a, g, n_resamples=n_permutations, seed=seed)
+    else:
+        chance_p, chance_min = chance_test(c, a, paired=paired, n_resamples=n_permutations, seed=seed)
     return AurocResult(
         auc,
         float(res.statistic),
@@ -368,11 +400,14 @@ def paired_wilcoxon(
     clean: np.ndarray | Tensor,
     attacked: np.ndarray | Tensor,
     alternative: Literal["two-sided", "greater", "less"] = "two-sided",
+    groups: np.ndarray | Tensor | Sequence[int] | None = None,
 ) -> PairedTest:
     """Paired test of a per-scene quantity (u, an error) on clean versus attacked versions of the scenes.
 
     ``clean`` and ``attacked`` [B] (NaN pairs dropped); ``alternative="greater"`` tests whether the
-    attacked values tend to be larger. Raises ValueError on shape mismatch or fewer than 2 pairs.
+    attacked values tend to be larger. ``groups`` [B]: the pairs' independent units (tracks); the
+    test then runs on one mean difference per group (``n`` groups), not on correlated windows.
+    Raises ValueError on shape mismatch or fewer than 2 pairs (groups).
     """
     c, a = _numpy(clean).reshape(-1), _numpy(attacked).reshape(-1)
     if c.shape != a.shape:
@@ -383,6 +418,15 @@ def paired_wilcoxon(
     if keep.sum() < 2:
         raise ValueError(f"paired_wilcoxon: expected at least 2 finite pairs, got {int(keep.sum())}")
     d = a[keep] - c[keep]
+    if groups is not None:
+        from certify.clustered import group_means
+
+        g = (groups.detach().cpu().numpy() if isinstance(groups, Tensor) else np.asarray(groups)).reshape(-1)
+        if g.shape != keep.shape:
+            raise ValueError(f"paired_wilcoxon: expected {keep.size} group ids, got {g.size}")
+        d = group_means(d, g[keep])
+        if d.size < 2:
+            raise ValueError(f"paired_wilcoxon: expected at least 2 groups, got {d.size}")
     if np.any(d != 0):
         res = stats.wilcoxon(d, alternative=alternative)
         stat, p = float(res.statistic), float(res.pvalue)
@@ -617,10 +661,13 @@ def evaluate_proxy(
     seed: int = 0,
     n_boot: int = 2000,
     min_draws: int = MIN_PROXY_DRAWS,
+    groups: np.ndarray | Tensor | Sequence[int] | None = None,
 ) -> ProxyEvaluation:
     """Evaluate u honestly on the raw draws [B, n, K, T, 2] of the clean and attacked versions of B scenes.
 
-    u from the K-averaged summaries (DESIGN 7); the AUROC paired (bootstrap CI over scenes, seeded);
+    u from the K-averaged summaries (DESIGN 7); ``groups`` [B]: the scenes' independent units (tracks):
+    the AUROC interval and test and the paired tests then count groups, not correlated windows;
+    the AUROC paired (bootstrap CI over scenes, seeded);
     Wilcoxon signed-rank tests of u and of the error (``error_clean`` / ``error_attacked`` [B], e.g.
     ADE) attacked against clean; interval coverage from the pooled base samples against ``truth``
     [B, T, 2] (``truth_attacked``: the attacked scenes' future when the attack moved it).
@@ -648,9 +695,11 @@ def evaluate_proxy(
         u_attacked=u_a,
         spearman_clean=spearman_with_error(u_c, error_clean),
         spearman_attacked=spearman_with_error(u_a, error_attacked),
-        auroc=auroc_attacked_vs_clean(u_c, u_a, paired=True, level=level, n_boot=n_boot, seed=seed),
-        u_test=paired_wilcoxon(u_c, u_a),
-        error_test=paired_wilcoxon(error_clean, error_attacked),
+        auroc=auroc_attacked_vs_clean(
+            u_c, u_a, paired=True, level=level, n_boot=n_boot, seed=seed, groups=groups
+        ),
+        u_test=paired_wilcoxon(u_c, u_a, groups=groups),
+        error_test=paired_wilcoxon(error_clean, error_attacked, groups=groups),
         coverage_clean=interval_coverage(dc, truth, levels),
         coverage_attacked=interval_coverage(da, truth if truth_attacked is None else truth_attacked, levels),
         n_draws=int(dc.shape[1]),

@@ -138,3 +138,67 @@ def test_audited_windows_spread_over_groups() -> None:
     assert len(np.unique(first24)) < 6
     assert (spread_over_groups(None, 5, n=9) == np.arange(5)).all()
     assert len(spread_over_groups(np.zeros(3), 10)) == 3  # fewer windows than asked: all of them
+
+
+def test_spreading_inside_a_group_goes_round_the_tracks() -> None:
+    _, track = few_track_windows()
+    recording = np.where(track < 3, 0, 1)  # 2 recordings of 3 tracks each
+    pick = spread_over_groups(recording, 6, seed=0, within=track)
+    assert sorted(track[pick].tolist()) == [0, 1, 2, 3, 4, 5]  # one window of each track
+    assert np.bincount(recording[pick]).tolist() == [3, 3]
+    plain = spread_over_groups(recording, 6, seed=0)  # without: three windows per recording, any tracks
+    assert np.bincount(recording[plain]).tolist() == [3, 3]
+
+
+def test_the_audit_spreads_its_scenes_and_keeps_a_track_on_one_side_of_the_conformal_split() -> None:
+    """Issue 20 item 2 in the audit: 24 audited windows from every group, not the first 24 (from 1-2
+    tracks 0.1 s apart), and conformal.split = "scene" never calibrates on windows of an audited track."""
+    from trajcert.studies.audit import audited_and_calibration
+    from trajcert.studies.audit_config import load_audit_config
+    from trajcert.studies.audit_guarantees import conformal_split, coverage_se, track_keys
+
+    held_out = load_tracks(
+        highway_tracks(8, seed=5, duration=10.0, recordings=4, accel=0.3), past=10, future=20
+    )
+    assert len(np.unique(held_out.group_id.numpy())) == 8  # group by track (the generic default)
+    assert len(np.unique(held_out.info["track"][:24].numpy())) == 2  # what main audited: 2 of 8 tracks
+    for split in ("group", "scene"):
+        cfg = load_audit_config(None, {"conformal": {"split": split}, "data": {"max_scenes": 24}})
+        audited, calibration = audited_and_calibration(held_out, cfg)
+        a, c = set(track_keys(audited).tolist()), set(track_keys(calibration).tolist())
+        assert audited.B == 24 and not a & c  # no track on both sides
+        assert len(a) == len(set(track_keys(held_out).tolist()) - c)  # every remaining track audited
+    cal, rest = conformal_split(held_out, 0, by="scene")
+    assert not set(track_keys(cal).tolist()) & set(track_keys(rest).tolist())
+    groups = np.repeat(np.arange(4), 6)
+    assert coverage_se(0.9, 24, groups) == pytest.approx(math.sqrt(0.09 / 4))
+    assert coverage_se(0.9, 24) == pytest.approx(math.sqrt(0.09 / 24))
+
+
+def test_the_proxy_tests_count_groups_under_a_null_of_no_average_effect() -> None:
+    """Monte Carlo: the attack shifts u by a random delta_g ~ N(0, 1) per track (8 tracks x 10 windows,
+    mean 0: no average effect). Relabelling single pairs (main) rejects far above 5%; swapping whole
+    tracks, and Wilcoxon on one mean per track, stay at 5% + 3 s.e. (400 runs: +-1.1%)."""
+    from certify.clustered import cluster_chance_test
+    from certify.uncertainty import auroc_attacked_vs_clean, chance_test, paired_wilcoxon
+
+    rng = np.random.default_rng(5)
+    G, per, runs = 8, 10, 400
+    group = np.repeat(np.arange(G), per)
+    naive = clustered = wilcoxon = 0
+    for _ in range(runs):
+        base = rng.standard_normal(G * per)
+        clean = base + 0.1 * rng.standard_normal(G * per)
+        attacked = base + rng.standard_normal(G)[group] + 0.1 * rng.standard_normal(G * per)
+        naive += chance_test(clean, attacked, paired=True, n_resamples=999, seed=1)[0] <= 0.05
+        clustered += cluster_chance_test(clean, attacked, group)[0] <= 0.05
+        wilcoxon += paired_wilcoxon(clean, attacked, groups=group).pvalue <= 0.05
+    se = math.sqrt(0.05 * 0.95 / runs)
+    assert naive / runs > 0.3
+    assert clustered / runs <= 0.05 + 3 * se and wilcoxon / runs <= 0.05 + 3 * se
+    r = auroc_attacked_vs_clean(clean, attacked, paired=True, groups=group)
+    r0 = auroc_attacked_vs_clean(clean, attacked, paired=True)
+    assert r.ci_method == "clustered delong" and r.auroc == pytest.approx(r0.auroc)
+    assert r.chance_min_pvalue == pytest.approx(2 / 2**G)
+    with pytest.raises(ValueError, match="paired"):
+        auroc_attacked_vs_clean(clean, attacked, groups=group)

@@ -121,7 +121,7 @@ def test_every_missing_column_is_named_in_command_line_syntax() -> None:
     with pytest.raises(ValueError) as e:
         load_tracks(df)
     text = str(e.value)
-    assert "columns 'track' (the 'track' column) and 'time' (the 'time' column) not found" in text
+    assert "columns 'track' and 'time' not found" in text
     assert "--columns track=COLUMN,time=COLUMN" in text and "vehicle, t_s" in text
 
 
@@ -174,3 +174,14 @@ def test_every_command_reports_the_share_of_stationary_targets(tmp_path: Path, c
     c = load_tracks(tmp_path / "h.csv", columns=COLS, frame_rate=RATE, dt=0.1).meta["counts"]
     assert f"stationary targets (< 0.5 m/s over the observed past): {c['stationary']} (" in err
     assert f"{train.B + test.B} windows (dt 0.1 s) of 9 tracks, 9 groups (by track)" in err
+
+
+def test_the_audit_names_data_not_a_config_key_when_the_user_passed_data(tmp_path: Path, capsys) -> None:
+    highway().rename(columns={"frame": "t"}).to_csv(tmp_path / "h.csv", index=False)
+    for command in (["audit", "--model", "cv"], ["certify", "--model", "cv", "--sigma", "0.1"]):
+        out = tmp_path / command[0]
+        assert main([*command, "--data", str(tmp_path / "h.csv"), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "config key" not in err and "load_tracks" not in err, err
+        assert f"--data {tmp_path / 'h.csv'}: columns 'track' and 'time' not found" in err
+        assert err.count(str(tmp_path / "h.csv")) == 1  # the path said once

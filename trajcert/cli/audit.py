@@ -8,7 +8,9 @@ or data), 3 internal error, 130 Ctrl-C (finished chunks are kept; rerun with --r
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+from collections.abc import Iterator
 
 from trajcert.cli.argtypes import seed
 
@@ -64,6 +66,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_backend_arguments(parser, "chunks")
 
 
+@contextlib.contextmanager
+def _as_data_errors(data: str | None) -> Iterator[None]:
+    """Errors about ``--data`` given on the command line name ``--data``, not the config key it set."""
+    try:
+        yield
+    except (ValueError, FileNotFoundError) as err:
+        if data is None or not str(err).startswith("config key 'data.name'"):
+            raise
+        from trajcert.cli.data_args import data_error
+
+        raise type(err)(data_error(data, err)) from None
+
+
 def run(args: argparse.Namespace) -> int:
     from trajcert.store import UsageError
     from trajcert.studies.audit import run_audit
@@ -94,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     backend = backend_from_args(args)  # --backend ray without Ray: exit status 2
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     # Ctrl-C: exit status 130 (trajcert.cli.main); finished chunks stay in OUT/work for --resume
-    with backend:  # a Ray started for the audit is stopped after it
+    with backend, _as_data_errors(args.data):  # a Ray started for the audit is stopped after it
         outcome = run_audit(
             cfg,
             args.out,

@@ -27,6 +27,7 @@ from trajectories.datasets.tracks import GROUP_BY
 __all__ = [
     "BUILTIN_DATA",
     "add_data_arguments",
+    "data_error",
     "describe_loaded",
     "add_loading_arguments",
     "inspect_from_args",
@@ -40,8 +41,6 @@ __all__ = [
 #: Names ``--data`` accepts besides paths (``eth:<scene>`` takes an ETH/UCY scene name).
 BUILTIN_DATA = ("synthetic", "lgap", "eth:<scene>")
 _LOADER_PREFIX = re.compile(r"^load_[a-z0-9_]+: ")
-#: Loading options of one format (Argoverse 2: targets, anchor; tables: ego), besides a config's keys.
-FORMAT_KEYS = ("targets", "anchor", "ego")
 T = TypeVar("T")
 
 
@@ -181,7 +180,7 @@ def loading_options(args: argparse.Namespace) -> dict[str, Any]:
     """The keyword options of :func:`trajectories.datasets.load_path` that were given."""
     from trajcert.studies.inputs import LOADING_KEYS
 
-    names = [k for k in (*LOADING_KEYS, *FORMAT_KEYS) if k != "format"]  # format: load_path's own argument
+    names = [k for k in LOADING_KEYS if k != "format"]  # the format is load_path's own argument
     out = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
     if isinstance(out.get("columns"), str):
         try:
@@ -189,6 +188,19 @@ def loading_options(args: argparse.Namespace) -> dict[str, Any]:
         except argparse.ArgumentTypeError as e:
             raise ValueError(str(e)) from None
     return out
+
+
+def data_error(data: str | Path, err: BaseException | str) -> str:
+    """A loading error about ``--data DATA`` for the command line: ``--data DATA: <what>``, without
+    the library's function names (``load_tracks:``) or a config key, and the path said once."""
+    text = str(err)
+    for prefix in (f"config key 'data.name' {str(data)!r}: ", "config key 'data.name': "):
+        if text.startswith(prefix):
+            text = text[len(prefix) :]
+    text = _LOADER_PREFIX.sub("", text, count=1)
+    if text.startswith(f"{data}: "):
+        text = text[len(str(data)) + 2 :]
+    return text if text.startswith(f"--data {data}") else f"--data {data}: {text}"
 
 
 def _call_loader(loader: Callable[..., T], args: argparse.Namespace, path: str | Path | None) -> T:
@@ -269,16 +281,7 @@ def scenes_from_args(
     print(f"data: {data}: {describe_loaded(scenes)}", file=sys.stderr)
     if split == "none":
         return scenes, scenes
-    groups = scenes.group_id.unique() if scenes.group_id is not None else []
-    if len(groups) < 2:
-        by = scenes.meta.get("group_by", "?")
-        advice = ["more recordings"] if by == "track" else ["--group-by track", "more recordings"]
-        if scenes.meta.get("source") == "av2" and (
-            scenes.meta.get("targets") == "focal" or scenes.meta.get("anchor")
-        ):
-            advice.insert(0, "--targets scored|all or --no-anchor (more windows per scenario)")
-        raise ValueError(
-            f"--data {data}: {len(groups)} group(s) (by {by}) in {scenes.B} window(s); a held-out split needs "
-            f"at least 2: use {', or '.join(advice)}"
-        )
+    from trajcert.studies.inputs import check_groups
+
+    check_groups(scenes, f"--data {data}")
     return split_by_group(scenes, n_test=n_test, seed=seed)

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from trajcert.cli.argtypes import integer, seed
-from trajcert.cli.data_args import add_data_arguments, loading_options, scenes_from_args
+from trajcert.cli.data_args import add_data_arguments, data_error, loading_options, scenes_from_args
 from trajcert.cli.model_args import add_model_argument, load_model, parse_factory
 from trajcert.studies.inputs import is_builtin_data, model_identity
 
@@ -158,7 +158,7 @@ def load_inputs(args: argparse.Namespace, command: str) -> Inputs:
     try:
         train, test = scenes_from_args(ns, seed=split_seed)
     except (ValueError, FileNotFoundError) as err:
-        raise UsageError(f"--data {data}: {err}") from None
+        raise UsageError(data_error(data, err)) from None
     scenes = test if args.split == "test" else train
     try:
         model, _ = load_model(spec, scenes=scenes, weights=getattr(args, "weights", None))

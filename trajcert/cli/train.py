@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import Any
 
 from trajcert.cli.argtypes import integer, number, seed
-from trajcert.cli.data_args import add_data_arguments, loading_options, scenes_from_args
+from trajcert.cli.data_args import add_data_arguments, data_error, loading_options, scenes_from_args
 from trajcert.cli.model_args import factory_source, load_factory, parse_factory
 from trajcert.studies.inputs import is_builtin_data
 
@@ -268,7 +268,7 @@ def load_data(args: argparse.Namespace) -> tuple[Any, Any]:
     try:
         return scenes_from_args(args, seed=args.seed)
     except FileNotFoundError as err:
-        raise ValueError(f"--data {args.data}: {err}") from None
+        raise ValueError(data_error(args.data, err)) from None
 
 
 def data_identity(args: argparse.Namespace, scenes: Any) -> dict[str, Any]:

@@ -85,6 +85,15 @@ def _signed(x: float, unit: str) -> str:
     return ("+" if x > 0 else "") + num(x, unit) if math.isfinite(x) else num(x, unit)
 
 
+def scenes_of(n: int, groups: int | None) -> str:
+    """``"24 scenes"``, or ``"24 scenes from 4 tracks (the independent units)"`` where several
+    windows come from one track (a verdict rests on the tracks, not on the overlapping windows)."""
+    text = f"{n} scene{'s' if n != 1 else ''}"
+    if groups is not None and groups != n:
+        text += f" from {groups} track{'s' if groups != 1 else ''} (the independent units)"
+    return text
+
+
 def _radius(radius: float, radius_m: float | None) -> str:
     """ "||delta||_w <= 0.5 (an L2 change of at most 0.125 m of the target's past)"."""
     text = f"||delta||_w <= {num(radius)}"
@@ -261,6 +270,7 @@ def smoothing_vs_none_finding(
     se: float,
     n_scenes: int,
     z: float = 2.0,
+    n_groups: int | None = None,
 ) -> str:
     """Whether smoothing beats no smoothing under the worst attack: per scene the worst ADE over
     ``attacks`` (smoothed) against the unsmoothed model under its own attack at ``d_max`` (m);
@@ -275,7 +285,7 @@ def smoothing_vs_none_finding(
         f"Smoothing against no smoothing ({setting}, worst of {', '.join(attacks)} per scene at d_max = "
         f"{num(d_max, 'm')}): mean worst-attack ADE {num(mean_smoothed, 'm')} with smoothing against "
         f"{num(mean_none, 'm')} without; paired difference {_signed(diff, 'm')} (s.e. {num(se, 'm')}, "
-        f"{n_scenes} scenes), so {words[verdict]} (difference {'beyond' if verdict != 'not distinguishable' else 'within'} "
+        f"{scenes_of(n_scenes, n_groups)}), so {words[verdict]} (difference {'beyond' if verdict != 'not distinguishable' else 'within'} "
         f"{num(z)} standard errors of 0)."
     )
 
@@ -292,13 +302,14 @@ def collision_finding(
     r_ego: float,
     r_tar: float,
     alpha: float,
+    n_groups: int | None = None,
 ) -> str:
     """The certified collision-free rate against the ego's recorded (or planned) future, with its
     Clopper-Pearson interval, and the certified colliding rate, at one radius."""
     undecided = max(0.0, 1.0 - free_rate - colliding_rate)
     return (
         f"Certified collision checks ({setting}, {_radius(radius, radius_m)}, discs of radius {num(r_ego, 'm')} "
-        f"(ego) and {num(r_tar, 'm')} (target)): {pct(free_rate)} of the {n_scenes} scenes are certified "
+        f"(ego) and {num(r_tar, 'm')} (target)): {pct(free_rate)} of the {scenes_of(n_scenes, n_groups)} are certified "
         f"collision-free against the ego's future at every step and at every moment between steps (both moving "
         f"on straight lines between them; 95% CI {pct(free_ci[0])} to {pct(free_ci[1])}), "
         f"{pct(colliding_rate)} certified colliding and {pct(undecided)} undecided. Each holds with probability "
@@ -318,6 +329,7 @@ def conformal_finding(
     mean_radius: float,
     calibration_from: str = "of other groups",
     needed: int | None = None,
+    n_groups: int | None = None,
 ) -> str:
     """Clean split-conformal coverage of the real road user's future (calibration scenes held out
     from training, ``calibration_from`` says how they relate to the test scenes): the measured share
@@ -333,7 +345,7 @@ def conformal_finding(
     word = coverage_word(coverage, se, 1 - alpha)
     return (
         f"Conformal region for the real road user ({setting}, clean inputs): calibrated on {n_calibration} held-out "
-        f"scenes {calibration_from}, the region covers the true future on {pct(coverage)} of {n_test} test scenes "
+        f"scenes {calibration_from}, the region covers the true future on {pct(coverage)} of {scenes_of(n_test, n_groups)} "
         f"(s.e. {pct(se)}), {word} the stated {pct(1 - alpha)} (alpha = {num(alpha)}); mean region radius "
         f"{num(mean_radius, 'm')}."
     )

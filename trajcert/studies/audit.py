@@ -151,19 +151,25 @@ def run_audit(
 
 
 def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scenes, Scenes | None]:
-    """``(audited, calibration)``: the held-out scenes split by group or by scene (``conformal.split``,
-    :func:`trajcert.studies.audit_guarantees.conformal_split`, seeded by the audit's seed); the first
-    ``data.max_scenes`` of the one part are audited, the first ``conformal.calibration_scenes`` of the
-    other calibrate the conformal regions (None when fewer than 2 scenes remain for it)."""
-    from trajcert.studies.audit_guarantees import conformal_split
+    """``(audited, calibration)``: the held-out scenes split by group or by track (``conformal.split``,
+    :func:`trajcert.studies.audit_guarantees.conformal_split`, seeded by the audit's seed);
+    ``data.max_scenes`` of the one part are audited and ``conformal.calibration_scenes`` of the other
+    calibrate the conformal regions (None when fewer than 2 scenes remain for it), each chosen
+    spread over the groups and their tracks (:func:`~trajcert.studies.audit_guarantees.spread_selection`:
+    not the first windows, which come from few tracks 0.1 s apart)."""
+    from trajcert.studies.audit_guarantees import conformal_split, spread_selection
 
+    k = cfg["data"]["max_scenes"]
     if held_out.B < 3:
-        return held_out[: cfg["data"]["max_scenes"]], None
+        return spread_selection(held_out, k, derive_seed(cfg["seed"], "audited-scenes")), None
     calibration, rest = conformal_split(
         held_out, derive_seed(cfg["seed"], "calibration-split"), by=cfg["conformal"]["split"]
     )
-    calibration = calibration[: cfg["conformal"]["calibration_scenes"]]
-    return rest[: cfg["data"]["max_scenes"]], (calibration if calibration.B >= 2 else None)
+    calibration = spread_selection(
+        calibration, cfg["conformal"]["calibration_scenes"], derive_seed(cfg["seed"], "calibration-scenes")
+    )
+    audited = spread_selection(rest, k, derive_seed(cfg["seed"], "audited-scenes"))
+    return audited, (calibration if calibration.B >= 2 else None)
 
 
 def _configs_used(cfg: dict[str, Any], model_dir: str | Path | None) -> tuple[str, dict[str, str]]:
@@ -322,6 +328,10 @@ def _report(
     out = run.path
     chunks = [done[i] for i in sorted(done)]
     data = AuditData.from_chunks(chunks)
+    if len(data.scene_ids) == test.B:  # the chunks cover the audited scenes in order
+        from trajcert.studies.audit_guarantees import independent_groups
+
+        data.groups = independent_groups(test)
     with tqdm(total=4, desc="audit: report", disable=not progress) as bar:
         derived = derive(data, chunks, cfg, model, test, calibration)
         bar.update(1)
@@ -345,13 +355,15 @@ def _report(
         # the cache path is left out of the report so that reruns and resumed runs match byte for byte
         summary["model"] = model_desc.split(", cached at")[0]
         summary["data"] = (
-            f"{cfg['data']['name']} (split {cfg['data']['split']}, first {test.B} held-out scenes "
+            f"{cfg['data']['name']} (split {cfg['data']['split']}, {test.B} held-out scenes from "
+            f"{data.n_groups()} independent units (tracks, or scenes without tracks), spread over the groups "
             + (
                 "of groups not used for calibration)"
                 if cfg["conformal"]["split"] == "group"
-                else "not used for calibration (conformal.split = scene))"
+                else "of tracks not used for calibration (conformal.split = scene))"
             )
         )
+        summary["independent units of the audited scenes (tracks)"] = data.n_groups()
         summary["conformal calibration scenes"] = 0 if calibration is None else calibration.B
         summary["certificate"] = (
             f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "

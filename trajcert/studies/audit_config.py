@@ -333,7 +333,7 @@ SCHEMA = Table(
                     "group",
                     choices=("group", "scene"),
                     doc="calibration scenes from other held-out groups than the audited ones, or a "
-                    "random half of the held-out scenes (exchangeable with the audited ones)",
+                    "random half of the held-out tracks (all windows of a track on one side)",
                 ),
             }
         ),

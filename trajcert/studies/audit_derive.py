@@ -143,7 +143,7 @@ def derive(
             }
             clean = s.certificate if ce["method"] == "percentile" else None
             conformal = G.conformal_summary(
-                cal, clean if clean is not None else robust[next(iter(robust))], future, attacked
+                cal, clean if clean is not None else robust[next(iter(robust))], future, attacked, data.groups
             )
             conformal["calibration_from"] = G.calibration_description(audited, calibration)
             if clean is None:
@@ -336,6 +336,7 @@ def audit_findings(
                     r_ego=cfg["tubes"]["r_ego"],
                     r_tar=cfg["tubes"]["r_tar"],
                     alpha=cert.alpha,
+                    n_groups=data.n_groups(),
                 )
             )
         if d.conformal is not None and d.calibration is not None:
@@ -355,6 +356,7 @@ def audit_findings(
                         mean_radius=d.conformal["clean_mean_radius"],
                         calibration_from=d.conformal.get("calibration_from", "of other groups"),
                         needed=None if math.isfinite(d.calibration.tau) else needed,
+                        n_groups=d.conformal.get("groups"),
                     )
                 )
             out.append(
@@ -405,6 +407,7 @@ def _comparison_sentence(c: G.PairedComparison) -> str:
         diff=c.diff,
         se=c.se,
         n_scenes=c.n,
+        n_groups=c.groups or None,
     )
 
 

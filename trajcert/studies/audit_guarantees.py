@@ -17,8 +17,12 @@ is needed, of explicitly passed predictors and scenes:
 * :func:`proxy_evaluation` — the variance proxy evaluated with :func:`certify.uncertainty.evaluate_proxy`
   on at least 100 smoothing draws per scene, clean against the adaptive attack.
 
-Coverage standard errors are binomial at the stated level, ``sqrt(L (1 - L) / n)``: the spread a
-coverage share of n scenes has when the guarantee holds with equality.
+Standard errors count independent units, not windows (issue 20 item 2): windows cut from one
+track 0.1 s apart are correlated, so the unit is the target's track (:func:`independent_groups`). Paired differences use a cluster-robust
+standard error over the scenes' groups (:mod:`certify.clustered`); coverage standard errors are
+binomial at the stated level on the effective number of scenes, ``sqrt(L (1 - L) sum_g n_g^2) / n``
+(``sqrt(L (1 - L) / n)`` for independent scenes): the spread a coverage share has when the guarantee
+holds with equality and a group's windows are covered or missed together.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import numpy as np
 import torch
 
 from certify.certificate import Certificate
+from certify.clustered import paired_difference
 from trajcert.studies.audit_records import AuditData, SettingRecord
 from trajectories.scene import Scenes
 
@@ -43,9 +48,12 @@ __all__ = [
     "conformal_split",
     "conformal_summary",
     "coverage_se",
+    "independent_groups",
     "ego_future",
     "proxy_evaluation",
+    "spread_selection",
     "strongest_attack",
+    "track_keys",
     "worst_attack_comparison",
 ]
 
@@ -55,10 +63,12 @@ __all__ = [
 class PairedComparison:
     """Worst-of-attacks ADE with smoothing against without, paired over scenes (metres).
 
-    ``diff = mean(worst_smoothed - none)`` over the ``n`` scenes where both are finite, ``se`` its
-    standard error (std / sqrt(n), ddof = 1; NaN for n < 2); ``excess_low = diff - 2 se``: the
-    smallest excess the data allow at about 97.7% one-sided confidence (the default gate requires
-    it <= 0, i.e. no evidence that smoothing is worse)."""
+    ``diff = mean(worst_smoothed - none)`` over the ``n`` scenes where both are finite, from
+    ``groups`` independent groups (tracks or the table's groups: windows of one are correlated), ``se``
+    its cluster-robust standard error over those groups (:func:`certify.clustered.paired_difference`;
+    ``std / sqrt(n)`` when every scene is its own group; NaN for fewer than 2 groups);
+    ``excess_low = diff - 2 se``: the smallest excess the data allow at about 97.7% one-sided
+    confidence (the default gate requires it <= 0, i.e. no evidence that smoothing is worse)."""
 
     setting: str
     d_max: float
@@ -68,6 +78,7 @@ class PairedComparison:
     diff: float
     se: float
     n: int
+    groups: int = 0
 
     @property
     def excess_low(self) -> float:
@@ -90,7 +101,8 @@ def worst_attack_comparison(data: AuditData, setting: str, d_max: float) -> Pair
     none = data.base_transfer[d][finite]
     diff = worst - none
     n = int(diff.size)
-    se = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+    paired = paired_difference(worst, none, None if data.groups is None else data.groups[finite])
+    se = paired.se
     return PairedComparison(
         setting=setting,
         d_max=d,
@@ -100,6 +112,7 @@ def worst_attack_comparison(data: AuditData, setting: str, d_max: float) -> Pair
         diff=float(diff.mean()) if n else math.nan,
         se=se,
         n=n,
+        groups=paired.groups,
     )
 
 
@@ -177,8 +190,10 @@ def conformal_split(test: Scenes, seed: int, by: str = "group") -> tuple[Scenes,
     ``by="group"``: a quarter of their groups (at least one) for calibration when there are at least
     two groups (no group on both sides: the regions are tested on road users of other groups, and
     the coverage guarantee then needs the groups to be exchangeable), else as ``"scene"``.
-    ``by="scene"``: a seeded split of the scenes in halves (all of them held out from training), which
-    makes calibration and audited scenes exchangeable: the coverage guarantee holds as stated."""
+    ``by="scene"``: a seeded split in halves of the held-out tracks (windows cut from one track, 0.1 s
+    apart, all go to one side: a window next to an audited one is no exchangeable calibration
+    scene), or of the scenes themselves where they name no tracks; the coverage guarantee then
+    holds as stated for tracks exchangeable with the audited ones."""
     from certify.conformal import calibration_split
 
     if by not in ("group", "scene"):
@@ -186,7 +201,50 @@ def conformal_split(test: Scenes, seed: int, by: str = "group") -> tuple[Scenes,
     groups = None if test.group_id is None else np.unique(test.group_id.cpu().numpy())
     if by == "group" and groups is not None and groups.size >= 2:
         return calibration_split(test, by="group", seed=seed)
+    keys = track_keys(test)
+    if keys is not None and len(np.unique(keys)) >= 2:  # windows of one track stay on one side
+        tracks = np.unique(keys)
+        rng = np.random.default_rng(seed)
+        cal_tracks = rng.permutation(tracks)[: max(1, len(tracks) // 2)]
+        on = np.isin(keys, cal_tracks)
+        return test[torch.as_tensor(np.flatnonzero(on))], test[torch.as_tensor(np.flatnonzero(~on))]
     return calibration_split(test, by="scene", seed=seed)
+
+
+def track_keys(scenes: Scenes) -> np.ndarray | None:
+    """[B] one id per (scene, track) of the windows' targets (``info["scene"]``, ``info["track"]`` of
+    the track loaders), None without them."""
+    info = scenes.info or {}
+    if "track" not in info:
+        return None
+    track = info["track"].cpu().numpy().astype(np.int64)
+    scene = info["scene"].cpu().numpy().astype(np.int64) if "scene" in info else np.zeros_like(track)
+    # a multiplier of the whole table (not of this subset), so that subsets' keys agree
+    names = (scenes.meta or {}).get("track_names")
+    width = len(names) if names else (1 << 31)
+    return scene * width + track
+
+
+def independent_groups(scenes: Scenes) -> np.ndarray:
+    """[B] the independent unit every standard error of the audit clusters on: the target's track
+    where the loader names tracks (windows cut from one track 0.1 s apart share almost everything;
+    different tracks are different road users), else each window on its own (the L-GAP trials and
+    the synthetic scenes are independent samples)."""
+    keys = track_keys(scenes)
+    return keys if keys is not None else np.arange(scenes.B)
+
+
+def spread_selection(scenes: Scenes, k: int, seed: int) -> Scenes:
+    """``k`` of ``scenes`` spread over their groups (``group_id``: recordings, subjects or tracks),
+    and inside a group over its tracks (:func:`certify.clustered.spread_over_groups`), in their
+    original order."""
+    from certify.clustered import spread_over_groups
+
+    if k >= scenes.B:
+        return scenes
+    groups = scenes.group_id.cpu().numpy() if scenes.group_id is not None else independent_groups(scenes)
+    idx = spread_over_groups(groups, k, seed=seed, within=track_keys(scenes))
+    return scenes[torch.as_tensor(idx, dtype=torch.long)]
 
 
 def calibration_description(audited: Scenes, calibration: Scenes) -> str:
@@ -270,9 +328,18 @@ def calibrate_conformal(
     )
 
 
-def coverage_se(level: float, n: int) -> float:
-    """Binomial standard error of a coverage share of n scenes at the stated level (NaN for n = 0)."""
-    return math.sqrt(level * (1.0 - level) / n) if n > 0 else math.nan
+def coverage_se(level: float, n: int, groups: np.ndarray | None = None) -> float:
+    """Standard error of a coverage share of ``n`` scenes at the stated level (NaN for n = 0):
+    binomial, ``sqrt(L (1 - L) / n)``, for independent scenes; with the scenes' ``groups`` [n] on
+    the effective number of scenes ``n^2 / sum_g n_g^2`` (:func:`certify.clustered.stated_level_se`:
+    exact when a group's windows are all covered or all missed)."""
+    if n <= 0:
+        return math.nan
+    if groups is None:
+        return math.sqrt(level * (1.0 - level) / n)
+    from certify.clustered import stated_level_se
+
+    return stated_level_se(level, groups)
 
 
 def _robust_tube(cal: ConformalCalibration, certificate: Certificate) -> Any:
@@ -286,6 +353,7 @@ def conformal_summary(
     clean: Certificate,
     future: np.ndarray,
     attacked: dict[str, tuple[Certificate, np.ndarray]],
+    groups: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Coverage of the true ``future`` [B, T, 2] by the clean split-conformal region (centred on the
     clean certificate's centre) and by the robust tube under each attack.
@@ -293,16 +361,18 @@ def conformal_summary(
     ``attacked[label] = (percentile certificate at the attacked inputs [B, R], radius_index [B])``
     with the grid radius covering each scene's ``||delta||_w`` (-1: beyond the grid, left out).
     Returns ``{"clean": (coverage, s.e., n), "robust": {label: (coverage, s.e., n)},
-    "clean_mean_radius": m, "robust_radius": {label: m}, "robust_mean_radius": m}`` (s.e. binomial
-    at the stated level; the robust radii are means over the scenes each attack is covered on, and
-    over all of them; abstaining, infinite tubes left out)."""
+    "clean_mean_radius": m, "robust_radius": {label: m}, "robust_mean_radius": m, "groups": G}``
+    (s.e. at the stated level on the effective number of scenes of ``groups`` [B], :func:`coverage_se`;
+    G the independent groups of the scenes; the robust radii are means over the scenes each attack
+    is covered on, and over all of them; abstaining, infinite tubes left out)."""
     from certify.conformal import ConformalRegion
 
     region = ConformalRegion(clean.center, cal.tau * cal.weights, cal.alpha)
     covered = region.covers(future)
     n = int(covered.size)
     out: dict[str, Any] = {
-        "clean": (float(covered.mean()) if n else math.nan, coverage_se(1 - cal.alpha, n), n),
+        "clean": (float(covered.mean()) if n else math.nan, coverage_se(1 - cal.alpha, n, groups), n),
+        "groups": n if groups is None else int(len(np.unique(groups))),
         "robust": {},
         "clean_mean_radius": float(np.mean(region.radii)),
         "robust_radius": {},
@@ -314,7 +384,8 @@ def conformal_summary(
         ok = idx >= 0
         hit = cov[np.flatnonzero(ok), idx[ok]]
         m = int(ok.sum())
-        out["robust"][label] = (float(hit.mean()) if m else math.nan, coverage_se(cal.level, m), m)
+        se = coverage_se(cal.level, m, None if groups is None else groups[ok])
+        out["robust"][label] = (float(hit.mean()) if m else math.nan, se, m)
         mine = tube.sizes()["mean_radius"][np.flatnonzero(ok), idx[ok]]  # [m]
         mine = mine[np.isfinite(mine)]
         out["robust_radius"][label] = float(np.mean(mine)) if mine.size else math.nan
@@ -329,8 +400,9 @@ def proxy_evaluation(
     smoothed: Any, clean: Scenes, attacked_past: np.ndarray, *, n_draws: int, k: int, seed: int
 ) -> Any:
     """:func:`certify.uncertainty.evaluate_proxy` on ``n_draws`` smoothing draws (>= 100) of the clean
-    scenes and of the same scenes with the attacked target pasts [B, H, 2]; None for fewer than 3
-    scenes (no rank correlation is defined)."""
+    scenes and of the same scenes with the attacked target pasts [B, H, 2], the tests counting the
+    scenes' tracks (:func:`independent_groups`); None for fewer than 3 scenes (no rank correlation
+    is defined)."""
     from certify.uncertainty import evaluate_proxy
     from trajcert.seeds import generator
     from trajectories.metrics import ade
@@ -344,4 +416,4 @@ def proxy_evaluation(
     truth = clean.target_future
     err_c = ade(dc.mean(dim=(1, 2))[:, None], truth).double().numpy()
     err_a = ade(da.mean(dim=(1, 2))[:, None], truth).double().numpy()
-    return evaluate_proxy(dc, da, truth, err_c, err_a, seed=seed)
+    return evaluate_proxy(dc, da, truth, err_c, err_a, seed=seed, groups=independent_groups(clean))

@@ -176,7 +176,9 @@ def _attack_from_chunks(parts: Sequence[Mapping[str, Any]], sizes: Sequence[int]
 class AuditData:
     """Everything the audit measured, over the audited scenes in order: the base model's clean ADE and
     its ADE under each transferred attack ``base_transfer[d_max]`` [B], the feasibility violations,
-    the attacks that ran no step (labels) and one :class:`SettingRecord` per setting."""
+    the attacks that ran no step (labels) and one :class:`SettingRecord` per setting. ``groups`` [B]:
+    the independent unit of each audited scene (its group or track; set by the audit from the
+    scenes, :func:`trajcert.studies.audit_guarantees.independent_groups`), None: every scene its own."""
 
     scene_ids: list[int]
     base_clean: np.ndarray
@@ -184,6 +186,14 @@ class AuditData:
     violations: int
     attacks_not_run: list[str]
     settings: dict[str, SettingRecord]
+    groups: np.ndarray | None = None
+
+    def n_groups(self, mask: np.ndarray | None = None) -> int:
+        """Independent groups among the audited scenes (those of ``mask`` [B] if given)."""
+        if self.groups is None:
+            return int(len(self.scene_ids) if mask is None else np.count_nonzero(mask))
+        g = self.groups if mask is None else self.groups[mask]
+        return int(len(np.unique(g)))
 
     @classmethod
     def from_chunks(cls, chunks: Sequence[Mapping[str, Any]]) -> AuditData:

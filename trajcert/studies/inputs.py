@@ -25,6 +25,7 @@ __all__ = [
     "LOADING_KEYS",
     "DenoisedBase",
     "check_denoiser_spec",
+    "check_groups",
     "checkpoint_split",
     "data_name_ok",
     "denoiser_tag",
@@ -48,6 +49,9 @@ LOADING_KEYS = (
     "columns",
     "frame_rate",
     "recording",
+    "targets",  # Argoverse 2: "focal" | "scored" | "all"
+    "anchor",  # Argoverse 2: one window per target at the last observed step (true) or every window
+    "ego",  # generic tables: the ego's track id
 )
 
 
@@ -88,13 +92,27 @@ def load_data_source(
     scenes = load_path(name, format=None if fmt in (None, "auto") else fmt, **opts)
     if split == "none":
         return scenes, scenes
-    groups = scenes.group_id.unique() if scenes.group_id is not None else []
-    if len(groups) < 2:
-        raise ValueError(
-            f"data {name}: {len(groups)} group(s); a held-out split needs at least 2 (group by track, or more "
-            "recordings)"
-        )
+    check_groups(scenes, f"data {name}")
     return split_by_group(scenes, n_test=n_test, seed=seed)
+
+
+def check_groups(scenes: Any, where: str) -> None:
+    """Refuse a held-out split of fewer than 2 groups, with advice that fits how the data was loaded
+    (never "group by track" to data grouped by track; Argoverse 2: more windows per scenario)."""
+    groups = scenes.group_id.unique() if scenes.group_id is not None else []
+    if len(groups) >= 2:
+        return
+    meta = scenes.meta or {}
+    by = meta.get("group_by", "?")
+    advice = (
+        ["more recordings"] if by == "track" else ["group by track (--group-by track)", "more recordings"]
+    )
+    if meta.get("source") == "av2" and (meta.get("targets") == "focal" or meta.get("anchor")):
+        advice.insert(0, "--targets scored|all or --no-anchor (more windows per scenario)")
+    raise ValueError(
+        f"{where}: {len(groups)} group(s) (by {by}) in {scenes.B} window(s); a held-out split needs at least 2: "
+        f"use {', or '.join(advice)}"
+    )
 
 
 def data_name_ok(name: str) -> bool:

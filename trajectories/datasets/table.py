@@ -132,7 +132,9 @@ def _column_map(df: pd.DataFrame, columns: Mapping[str, str] | None, source: str
         elif name in REQUIRED_COLUMNS or name in columns:
             missing[name] = col
     if missing:
-        listed = [f"{col!r} (the {name!r} column)" for name, col in missing.items()]
+        listed = [
+            f"{col!r}" if col == name else f"{col!r} (the {name!r} column)" for name, col in missing.items()
+        ]
         what = listed[0] if len(listed) == 1 else ", ".join(listed[:-1]) + " and " + listed[-1]
         raise ValueError(
             f"load_tracks: {source}: column{'s' if len(listed) > 1 else ''} {what} not found; the table has columns "
