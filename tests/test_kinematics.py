@@ -3,6 +3,7 @@ command (issue 20 item 1): per track, glitches repaired, capped per agent type."
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import numpy as np
@@ -94,3 +95,29 @@ def test_curvature_limits_are_stated_per_agent_type() -> None:
     assert (kp.kappa_max, kp.delta_kappa_max) == (1.0, 0.25)
     d = data_defaults(cars)
     assert (d.kappa_max, d.delta_kappa_max) == (0.2, 0.05) and d.kinematics["tracks"] == 12
+
+
+def test_attack_prints_the_a_max_it_uses_and_the_study_grid_derives_it_on_the_same_split(
+    tmp_path, capsys
+) -> None:
+    """``trajcert attack`` says which a_max it attacks with (main printed none) and the study grid
+    takes it from the same training split (main: from the whole table, test scenes included)."""
+    from trajcert.cli import main
+    from trajcert.studies.grid_compute import load_data
+    from trajcert.studies.grid_config import load_config
+
+    urban("stretch").to_csv(tmp_path / "u.csv", index=False)
+    out = tmp_path / "a.jsonl"
+    fast = ["--iterations", "2", "--k", "2", "--eval-k", "2", "--max-scenes", "2", "--quiet"]
+    data = ["--data", str(tmp_path / "u.csv"), "--split-seed", "3"]
+    assert main(["attack", "--model", "cv", *data, "--out", str(out), "--attack", "control-action",
+                 "--d-max", "0.3", *fast]) == 0  # fmt: skip
+    a_max = json.loads(out.read_text().splitlines()[0])["fingerprint"]["attack"]["a_max"]
+    err = capsys.readouterr().err
+    assert f"attack: a_max = {a_max:.4f} m/s^2 (from the training split's " in err
+    cfg = load_config({"data": {"name": str(tmp_path / "u.csv"), "split_seed": 3, "max_train_scenes": 20}})
+    train, test, full_train = load_data(cfg)
+    assert train.B == 20 < full_train.B
+    assert a_max_from_data(full_train) == pytest.approx(a_max) == data_defaults(full_train).a_max
+    everything = load_tracks(urban("stretch"))
+    assert full_train.B + test.B == everything.B and a_max_from_data(everything) != pytest.approx(a_max)

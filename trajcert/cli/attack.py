@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 from trajcert.cli.argtypes import integer, number
@@ -204,6 +205,8 @@ def run(args: argparse.Namespace) -> int:
     a_max = None
     if args.attack == "control-action":
         a_max = args.a_max if args.a_max is not None else a_max_from_data(inputs.train)
+        source = "--a-max" if args.a_max is not None else f"the training split's {inputs.train.B} windows"
+        print(f"attack: a_max = {a_max:.4f} m/s^2 (from {source})", file=sys.stderr)
     spec = _spec(args, a_max)
     noise = None if args.smoothing == "none" else noise_from_name(args.smoothing, args.sigma)
     denoiser = make_denoiser(args.denoiser, noise) if noise is not None else None

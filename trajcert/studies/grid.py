@@ -181,7 +181,7 @@ class Experiment(GridComputation):
                     f"{self.out} holds a run with a different config (first differences: "
                     f"{'; '.join(diff[:5])}); use --force to replace it, or another --out"
                 )
-        train, test, self._all = load_data(self.config)
+        train, test, self._full_train = load_data(self.config)
         self._data = (train, test)
         fp: dict[str, Any] = {
             "command": "experiment",

@@ -80,21 +80,22 @@ class GridComputation:
     def data(self) -> tuple[Any, Any]:
         """(train, test) Scenes: the test scenes are the (subset of) scenes every cell evaluates."""
         if self._data is None:  # loaded by _prepare (the data's hash is part of the fingerprint)
-            train, test, self._all = load_data(self.config)
+            train, test, self._full_train = load_data(self.config)
             self._data = (train, test)
         return self._data
 
     @property
     def a_max(self) -> float:
         """The attack's acceleration limit (m/s^2) unless ``attack.options.a_max`` sets one: from the
-        whole data set before splitting and subsetting (:func:`attacks.control_action.a_max_from_data`),
-        so that it does not depend on the chunking or on the subset of evaluated scenes."""
+        whole training split before subsetting (:func:`attacks.control_action.a_max_from_data`), the
+        number ``trajcert attack`` and the audit derive on the same split; it does not depend on the
+        chunking or on the subset of evaluated scenes, and the evaluated scenes never set it."""
         if self._a_max is None:
             from attacks.control_action import a_max_from_data
 
-            _ = self.data  # loads self._all
-            self._a_max = a_max_from_data(self._all)
-            self.log(f"attack a_max from the data: {self._a_max:.4f} m/s^2")
+            _ = self.data  # loads self._full_train (the training split before subsetting)
+            self._a_max = a_max_from_data(self._full_train)
+            self.log(f"attack a_max from the training split: {self._a_max:.4f} m/s^2")
         return self._a_max
 
     # ------------------------------------------------------------------ models
@@ -418,15 +419,14 @@ def _feasibility_flags(feasibility: Any, b: int) -> dict[str, np.ndarray]:
 
 
 def load_data(config: dict) -> tuple[Any, Any, Any]:
-    """(train, test, all) Scenes per ``config['data']``.
+    """(train, test, full_train) Scenes per ``config['data']``.
 
     ``split = "group"``: :func:`trajectories.datasets.default_data`'s held-out groups (L-GAP:
     subjects); ``"none"``: train and evaluate on all scenes (the seed study's choice). Then the
-    seeded subsets of ``max_train_scenes`` / ``max_test_scenes`` (0 = all). ``all``: every scene
-    before splitting and subsetting (for data-derived attack limits).
+    seeded subsets of ``max_train_scenes`` / ``max_test_scenes`` (0 = all). ``full_train``: the training
+    split before subsetting (every scene with ``split = "none"``), for data-derived attack limits.
     """
     from trajcert.studies.inputs import load_data_source
-    from trajectories.scene import Scenes
 
     d = config["data"]
     try:
@@ -439,10 +439,10 @@ def load_data(config: dict) -> tuple[Any, Any, Any]:
         )
     except (ValueError, FileNotFoundError) as err:
         raise ExperimentError(f"config key 'data.name' {d['name']!r}: {err}") from None
-    everything = train if d["split"] == "none" else Scenes.cat([train, test])
+    full_train = train
     train = _subset(train, d["max_train_scenes"], derive_seed(d["subset_seed"], "train"))
     test = _subset(test, d["max_test_scenes"], derive_seed(d["subset_seed"], "test"))
-    return train, test, everything
+    return train, test, full_train
 
 
 def _registry() -> dict[str, Any]:
