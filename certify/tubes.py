@@ -389,8 +389,8 @@ def collision_status(
     r_tar: float,
     footprint: Footprint = "disc",
     *,
-    ego_size: tuple[float, float] | None = None,
-    tar_size: tuple[float, float] | None = None,
+    ego_size: tuple[float, float] | np.ndarray | None = None,
+    tar_size: tuple[float, float] | np.ndarray | None = None,
     ego_heading: np.ndarray | Tensor | float | None = None,
     tar_heading: Literal["any", "path"] | np.ndarray | Tensor | float = "any",
     margin: np.ndarray | float = 0.0,
@@ -409,7 +409,9 @@ def collision_status(
         Disc radii (``footprint="disc"``) or the rounding radii of the rectangles (``"rectangle"``;
         0 for sharp rectangles), metres.
     footprint : "disc" | "rectangle"
-        With ``"rectangle"``, ``ego_size`` and ``tar_size`` = (length, width) in metres are required.
+        With ``"rectangle"``, ``ego_size`` and ``tar_size`` = (length, width) in metres are required:
+        one pair for every scene, or one per scene [B, 2] (e.g. each road user's own size,
+        :func:`trajectories.agent_types.footprints`).
     ego_heading : [B, T] radians, a scalar, or None (from the ego path, :func:`headings_from_path`).
     tar_heading : "any" (default: certified for every heading), "path" (the heading of the
         certificate's centre path, an assumption), or [B, T] radians.
@@ -452,12 +454,17 @@ def collision_status(
         return status_from_boxes(*boxes, margin=margin, between_steps=between_steps)
     sizes = []
     for name, size in (("ego_size", ego_size), ("tar_size", tar_size)):
-        if size is None or len(size) != 2 or not all(math.isfinite(float(s)) and float(s) >= 0 for s in size):
+        arr = None if size is None else np.asarray(size, dtype=np.float64)
+        if (
+            arr is None
+            or arr.shape not in ((2,), (B, 2))
+            or not (np.isfinite(arr).all() and (arr >= 0).all())
+        ):
             raise ValueError(
-                f"collision_status: footprint='rectangle' needs {name}=(length, width) >= 0 metres, "
-                f"got {size!r}"
+                f"collision_status: footprint='rectangle' needs {name}=(length, width) >= 0 metres "
+                f"(or [B={B}, 2] of them), got {size!r}"
             )
-        sizes.append((float(size[0]), float(size[1])))
+        sizes.append(np.broadcast_to(arr, (B, 2)))
     eh = (
         headings_from_path(ego, dt, "collision_status: ego heading")
         if ego_heading is None
@@ -475,15 +482,28 @@ def collision_status(
         )
     else:
         th = _heading(tar_heading, "tar_heading", B, T)
-    return status_from_boxes(
-        *boxes,
-        margin=margin,
-        ego_size=sizes[0],
-        tar_size=sizes[1],
-        ego_heading=eh,
-        tar_heading=th,
-        between_steps=between_steps,
-    )
+    # one check per distinct (ego size, target size) pair of scenes
+    pairs = np.concatenate(sizes, axis=1)  # [B, 4]
+    keys, which = np.unique(pairs, axis=0, return_inverse=True)
+    which = which.reshape(-1)
+    m = _margin(margin, B, certificate.R, T)
+    out = np.full((B, certificate.R), "undecided", dtype="<U9")
+    for j, key in enumerate(keys):
+        idx = np.flatnonzero(which == j)
+        out[idx] = status_from_boxes(
+            certificate.lower[idx],
+            certificate.upper[idx],
+            ego[idx],
+            r_ego,
+            r_tar,
+            margin=m[idx],
+            ego_size=(float(key[0]), float(key[1])),
+            tar_size=(float(key[2]), float(key[3])),
+            ego_heading=eh[idx],
+            tar_heading=None if th is None else th[idx],
+            between_steps=between_steps,
+        )
+    return out
 
 
 def collision_rates(

@@ -303,13 +303,17 @@ def collision_finding(
     r_tar: float,
     alpha: float,
     n_groups: int | None = None,
+    footprints: str | None = None,
 ) -> str:
     """The certified collision-free rate against the ego's recorded (or planned) future, with its
-    Clopper-Pearson interval, and the certified colliding rate, at one radius."""
+    Clopper-Pearson interval, and the certified colliding rate, at one radius; ``footprints``:
+    the footprints' description where they are not discs of ``r_ego``, ``r_tar``."""
     undecided = max(0.0, 1.0 - free_rate - colliding_rate)
+    if footprints is None or footprints.startswith("discs"):
+        footprints = f"discs of radius {num(r_ego, 'm')} (ego) and {num(r_tar, 'm')} (target)"
     return (
-        f"Certified collision checks ({setting}, {_radius(radius, radius_m)}, discs of radius {num(r_ego, 'm')} "
-        f"(ego) and {num(r_tar, 'm')} (target)): {pct(free_rate)} of the {scenes_of(n_scenes, n_groups)} are certified "
+        f"Certified collision checks ({setting}, {_radius(radius, radius_m)}, {footprints}): "
+        f"{pct(free_rate)} of the {scenes_of(n_scenes, n_groups)} are certified "
         f"collision-free against the ego's future at every step and at every moment between steps (both moving "
         f"on straight lines between them; 95% CI {pct(free_ci[0])} to {pct(free_ci[1])}), "
         f"{pct(colliding_rate)} certified colliding and {pct(undecided)} undecided. Each holds with probability "

@@ -172,6 +172,18 @@ def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scen
     return audited, (calibration if calibration.B >= 2 else None)
 
 
+def _footprints_summary(test: Scenes, cfg: dict[str, Any]) -> Any:
+    """The collision checks' footprints for summary.json: per kind of road user the egos, targets,
+    median length and width (m) and how many sizes came from the table (``tubes.footprint``), or
+    the discs' radii."""
+    from trajcert.studies.audit_guarantees import collision_footprints
+
+    fp = collision_footprints(test, cfg["tubes"]["footprint"]) if test.ego is not None else None
+    if fp is None:
+        return {"discs": {"r_ego": cfg["tubes"]["r_ego"], "r_tar": cfg["tubes"]["r_tar"]}}
+    return fp["per_kind"]
+
+
 def _configs_used(cfg: dict[str, Any], model_dir: str | Path | None) -> tuple[str, dict[str, str]]:
     """The configuration text shown in the report and further configurations actually used: with a
     loaded model, its own training configuration (``config.json``) instead of the ``[model]`` section."""
@@ -364,6 +376,7 @@ def _report(
             )
         )
         summary["independent units of the audited scenes (tracks)"] = data.n_groups()
+        summary["collision footprints"] = _footprints_summary(test, cfg)
         summary["conformal calibration scenes"] = 0 if calibration is None else calibration.B
         summary["certificate"] = (
             f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "

@@ -321,8 +321,15 @@ SCHEMA = Table(
         ),
         "tubes": Table(
             fields={
-                "r_ego": Float(1.0, lo=0.0, doc="metres, the ego's disc footprint"),
-                "r_tar": Float(1.0, lo=0.0, doc="metres, the target's disc footprint"),
+                "footprint": Str(
+                    "auto",
+                    choices=("auto", "disc", "type"),
+                    doc="collision footprints: rectangles of each road user's length x width (the "
+                    "table's size columns, else its type's) where the data name types or sizes "
+                    "(auto) or always (type), else discs of r_ego, r_tar (disc)",
+                ),
+                "r_ego": Float(1.0, lo=0.0, doc="metres, the ego's disc footprint (tubes.footprint disc)"),
+                "r_tar": Float(1.0, lo=0.0, doc="metres, the target's disc footprint (tubes.footprint disc)"),
             }
         ),
         "conformal": Table(

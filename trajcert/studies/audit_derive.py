@@ -107,6 +107,7 @@ def derive(
     d_top = max(cfg["attack"]["d_max"])
     future = audited.target_future.double().cpu().numpy()
     ego = G.ego_future(audited) if audited.ego is not None else None
+    footprints = G.collision_footprints(audited, tubes["footprint"]) if ego is not None else None
     out: dict[str, SettingDerived] = {}
     for name, s in data.settings.items():
         noise, setting_model = setting_noise_and_model(
@@ -115,7 +116,9 @@ def derive(
         notes: list[str] = []
         comparisons = {float(d): G.worst_attack_comparison(data, name, d) for d in cfg["attack"]["d_max"]}
         collision = (
-            G.collision_summary(s.certificate, ego, tubes["r_ego"], tubes["r_tar"]) if ego is not None else {}
+            G.collision_summary(s.certificate, ego, tubes["r_ego"], tubes["r_tar"], footprints, audited.dt)
+            if ego is not None
+            else {}
         )
         if ego is None:
             notes.append("the scenes name no ego agent: no collision checks")
@@ -337,6 +340,7 @@ def audit_findings(
                     r_tar=cfg["tubes"]["r_tar"],
                     alpha=cert.alpha,
                     n_groups=data.n_groups(),
+                    footprints=d.collision.get("footprints"),
                 )
             )
         if d.conformal is not None and d.calibration is not None:

@@ -164,22 +164,109 @@ def ego_future(scenes: Scenes) -> np.ndarray:
 
 
 def collision_summary(
-    certificate: Certificate, ego: np.ndarray, r_ego: float, r_tar: float
+    certificate: Certificate,
+    ego: np.ndarray,
+    r_ego: float,
+    r_tar: float,
+    footprints: dict[str, Any] | None = None,
+    dt: float = 1.0,
 ) -> dict[str, Any]:
-    """Tube sizes and certified collision status against the ego's future ``ego`` [B, T, 2].
+    """Tube sizes and certified collision status against the ego's future ``ego`` [B, T, 2]: discs
+    of radii ``r_ego``, ``r_tar``, or with ``footprints`` (:func:`collision_footprints`) each
+    scene's ego and target rectangles (length x width, the ego's heading from its path, the
+    target's any heading; ``dt`` s tells standing from moving steps).
 
     Returns ``{"status": [B, R] strings, "rates": certify.tubes.collision_rates(...) keyed by rho,
-    "abd_median": [R], "fbd_median": [R]}`` (metres; medians over scenes, inf where most abstain).
+    "abd_median": [R], "fbd_median": [R], "footprints": text}`` (metres; medians over scenes, inf
+    where most abstain; the text describes the footprints for the findings).
     """
     from certify.tubes import box_sizes, collision_rates, collision_status
 
-    status = collision_status(certificate, ego, r_ego, r_tar)
+    if footprints is None:
+        status = collision_status(certificate, ego, r_ego, r_tar)
+        text = f"discs of radius {r_ego:g} m (ego) and {r_tar:g} m (target)"
+    else:
+        status = collision_status(
+            certificate,
+            ego,
+            0.0,
+            0.0,
+            "rectangle",
+            ego_size=footprints["ego"],
+            tar_size=footprints["target"],
+            dt=dt,
+        )
+        text = footprints["text"]
     abd, fbd = box_sizes(certificate)
     return {
         "status": status,
         "rates": collision_rates(status, certificate.radii),
         "abd_median": np.median(abd, axis=0),
         "fbd_median": np.median(fbd, axis=0),
+        "footprints": text,
+    }
+
+
+def collision_footprints(scenes: Scenes, how: str = "auto") -> dict[str, Any] | None:
+    """The footprints of the collision checks (config ``tubes.footprint``): None for discs
+    (``"disc"``, or ``"auto"`` where the scenes name neither agent types nor sizes: L-GAP, the
+    synthetic scenes); else each scene's ego and target rectangle (length x width, metres:
+    the table's size columns where given, else the agent type's footprint,
+    :func:`trajectories.agent_types.footprints`; a car 4.7 x 2.1 m, not a 1 m disc).
+
+    Returns ``{"ego": [B, 2], "target": [B, 2], "per_kind": {kind: {"egos": n, "targets": n,
+    "length": median m, "width": median m, "from_table": n}}, "text": words}`` (scenes without an
+    ego take a 0 x 0 ego: their checks are undecided anyway)."""
+    from trajectories.agent_types import agent_kind, footprints
+
+    if how not in ("auto", "disc", "type"):
+        raise ValueError(f"collision_footprints: expected 'auto', 'disc' or 'type', got {how!r}")
+    info = scenes.info or {}
+    rows = np.arange(scenes.B)
+    tar = scenes.target_index.reshape(-1).expand(scenes.B).cpu().numpy()
+    ego = (
+        torch.as_tensor(scenes.ego).reshape(-1).expand(scenes.B).cpu().numpy()
+        if scenes.ego is not None
+        else tar
+    )
+    typed = "agent_type" in info and bool((info["agent_type"].cpu().numpy()[rows, tar] >= 0).any())
+    sized = "agent_size" in info and bool(np.isfinite(info["agent_size"].cpu().numpy()[rows, tar]).any())
+    if how == "disc" or (how == "auto" and not (typed or sized)):
+        return None
+    size = footprints(scenes)  # [B, A, 2]
+    names = (scenes.meta or {}).get("type_names") or []
+    codes = info["agent_type"].cpu().numpy() if "agent_type" in info else np.full((scenes.B, scenes.A), -1)
+    table = (
+        info["agent_size"].cpu().numpy() if "agent_size" in info else np.full((scenes.B, scenes.A, 2), np.nan)
+    )
+    per_kind: dict[str, dict[str, Any]] = {}
+    for role, idx in (("targets", tar), ("egos", ego if scenes.ego is not None else None)):
+        if idx is None:
+            continue
+        for b in rows:
+            if not np.isfinite(size[b, idx[b]]).all():
+                continue  # a scene without its ego
+            code = int(codes[b, idx[b]])
+            kind = agent_kind(names[code] if 0 <= code < len(names) else None)
+            row = per_kind.setdefault(kind, {"egos": 0, "targets": 0, "sizes": [], "from_table": 0})
+            row[role] += 1
+            row["sizes"].append(size[b, idx[b]])
+            row["from_table"] += int(np.isfinite(table[b, idx[b]]).all())
+    parts = []
+    for kind, row in sorted(per_kind.items()):
+        med = np.median(np.array(row.pop("sizes")), axis=0)
+        row["length"], row["width"] = float(med[0]), float(med[1])
+        n = row["egos"] + row["targets"]
+        src = {n: "the table's size columns", 0: "its type"}.get(
+            row["from_table"], f"{row['from_table']} of {n} from the table's size columns, else its type"
+        )
+        parts.append(f"{kind} {row['length']:.1f} x {row['width']:.1f} m (median, from {src})")
+    sz = np.nan_to_num(size, nan=0.0)
+    return {
+        "ego": sz[rows, ego] if scenes.ego is not None else np.zeros((scenes.B, 2)),
+        "target": sz[rows, tar],
+        "per_kind": per_kind,
+        "text": "rectangles of each road user's length x width: " + ", ".join(parts),
     }
 
 
