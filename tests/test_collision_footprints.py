@@ -78,3 +78,16 @@ def test_data_without_types_or_sizes_keeps_the_discs() -> None:
     assert collision_footprints(scenes, "type") is not None  # 1 x 1 m squares of the unknown type
     with pytest.raises(ValueError, match="'auto', 'disc' or 'type'"):
         collision_footprints(scenes, "box")
+
+
+def test_audit_and_study_configs_name_the_ego_and_the_argoverse_targets(tmp_path) -> None:
+    """data.loading takes ego / targets / anchor (issue 20 items 7 and 8; main: "unknown config key")."""
+    from trajcert.studies.grid_config import load_config
+    from trajcert.studies.inputs import load_data_source
+
+    for key, value in (("targets", "all"), ("anchor", False), ("ego", "ego")):
+        assert load_audit_config(None, {"data": {"loading": {key: value}}})["data"]["loading"][key] == value
+        assert load_config({"data": {"loading": {key: value}}})["data"]["loading"][key] == value
+    convoy().to_csv(tmp_path / "c.csv", index=False)
+    train, test = load_data_source(str(tmp_path / "c.csv"), split="group", loading={"ego": "ego", "past": 10})
+    assert train.ego is not None and collision_footprints(test) is not None
