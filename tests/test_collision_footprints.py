@@ -17,16 +17,17 @@ DT = 0.1
 
 def convoy(gap: float = 4.0) -> pd.DataFrame:
     """The ego at 10 m/s along x; a car ``gap`` metres ahead (centre to centre) at the same speed
-    with its size in the table (4.5 x 1.8 m); a truck 40 m behind without a size."""
+    with its size in the table (4.5 x 1.8 m); a truck 40 m behind without a size; a car beside the ego in the next lane (3.5 m)."""
     t = np.arange(60) * DT
     rows = [
-        ("ego", 0.0, "car", 4.6, 1.9),
-        ("car1", gap, "car", 4.5, 1.8),
-        ("truck", -40.0, "truck", np.nan, np.nan),
+        ("ego", 0.0, 0.0, "car", 4.6, 1.9),
+        ("car1", gap, 0.0, "car", 4.5, 1.8),
+        ("truck", -40.0, 0.0, "truck", np.nan, np.nan),
+        ("car2", 0.0, 3.5, "car", 4.9, 2.1),  # beside the ego in the next lane
     ]
     parts = [
-        pd.DataFrame({"track": k, "time": t, "x": x0 + 10 * t, "y": 0.0, "type": kind, "l": ln, "w": wd})
-        for k, x0, kind, ln, wd in rows
+        pd.DataFrame({"track": k, "time": t, "x": x0 + 10 * t, "y": y, "type": kind, "l": ln, "w": wd})
+        for k, x0, y, kind, ln, wd in rows
     ]
     return pd.concat(parts, ignore_index=True)
 
@@ -48,20 +49,27 @@ def test_a_car_four_metres_ahead_is_not_certified_free_with_car_footprints() -> 
     )
     names = scenes.meta["track_names"]
     targets = [names[int(k)] for k in scenes.info["track"]]
-    car = np.array([n == "car1" for n in targets])
-    assert car.any() and (~car).any() and "ego" not in targets
+    car, truck = np.array([n == "car1" for n in targets]), np.array([n == "truck" for n in targets])
+    beside = np.array([n == "car2" for n in targets])
+    assert car.any() and truck.any() and beside.any() and "ego" not in targets
     cert, ego = tight_certificate(scenes), ego_future(scenes)
     discs = collision_summary(cert, ego, 1.0, 1.0)  # main's only check: 1 m discs
     assert (discs["status"][car, 0] == "free").all()  # 4 m apart > 2 m: "free" while the cars touch
     fp = collision_footprints(scenes, load_audit_config(None)["tubes"]["footprint"])  # the default
     assert fp is not None
     np.testing.assert_allclose(fp["target"][car], [[4.5, 1.8]] * car.sum())  # the table's size
-    np.testing.assert_allclose(fp["target"][~car], [[12.0, 2.55]] * (~car).sum())  # a truck's type
+    np.testing.assert_allclose(fp["target"][truck], [[12.0, 2.55]] * truck.sum())  # a truck's type
     np.testing.assert_allclose(fp["ego"], [[4.6, 1.9]] * scenes.B)
     rects = collision_summary(cert, ego, 1.0, 1.0, fp, scenes.dt)
     assert not (rects["status"][car, 0] == "free").any()  # bumpers 0.45 m apart: never certified free
-    assert (rects["status"][~car, 0] == "free").all()  # the truck 40 m behind is
-    assert fp["per_kind"]["heavy"]["targets"] == (~car).sum() and fp["per_kind"]["heavy"]["from_table"] == 0
+    assert (rects["status"][truck | beside, 0] == "free").all()  # the truck 40 m behind and car2 are
+    assert fp["per_kind"]["heavy"]["targets"] == truck.sum() and fp["per_kind"]["heavy"]["from_table"] == 0
+    assert "heading of its certified centre path: an assumption" in rects["footprints"]
+    any_heading = collision_summary(
+        cert, ego, 1.0, 1.0, collision_footprints(scenes, "auto", "any"), scenes.dt
+    )
+    assert (any_heading["status"][truck, 0] == "free").all()
+    assert not (any_heading["status"][beside, 0] == "free").any()  # turned by 90 degrees it could touch
     assert "car 4.6 x 1.9 m" in rects["footprints"] or "car 4.5 x 1.8 m" in rects["footprints"]
     assert "heavy 12.0 x 2.5 m (median, from its type)" in rects["footprints"]
     far = load_tracks(convoy(gap=9.0), columns={"length": "l", "width": "w"}, ego="ego", past=10, future=20)

@@ -178,7 +178,11 @@ def _footprints_summary(test: Scenes, cfg: dict[str, Any]) -> Any:
     the discs' radii."""
     from trajcert.studies.audit_guarantees import collision_footprints
 
-    fp = collision_footprints(test, cfg["tubes"]["footprint"]) if test.ego is not None else None
+    fp = (
+        collision_footprints(test, cfg["tubes"]["footprint"], cfg["tubes"]["target_heading"])
+        if test.ego is not None
+        else None
+    )
     if fp is None:
         return {"discs": {"r_ego": cfg["tubes"]["r_ego"], "r_tar": cfg["tubes"]["r_tar"]}}
     return fp["per_kind"]

@@ -328,6 +328,13 @@ SCHEMA = Table(
                     "table's size columns, else its type's) where the data name types or sizes "
                     "(auto) or always (type), else discs of r_ego, r_tar (disc)",
                 ),
+                "target_heading": Str(
+                    "path",
+                    choices=("path", "any"),
+                    doc="rectangles: the target's turned to the heading of its certified centre path "
+                    "(an assumption: the certificate bounds a position, not an orientation) or "
+                    "certified for every heading (its circumscribed disc)",
+                ),
                 "r_ego": Float(1.0, lo=0.0, doc="metres, the ego's disc footprint (tubes.footprint disc)"),
                 "r_tar": Float(1.0, lo=0.0, doc="metres, the target's disc footprint (tubes.footprint disc)"),
             }

@@ -107,7 +107,11 @@ def derive(
     d_top = max(cfg["attack"]["d_max"])
     future = audited.target_future.double().cpu().numpy()
     ego = G.ego_future(audited) if audited.ego is not None else None
-    footprints = G.collision_footprints(audited, tubes["footprint"]) if ego is not None else None
+    footprints = (
+        G.collision_footprints(audited, tubes["footprint"], tubes["target_heading"])
+        if ego is not None
+        else None
+    )
     out: dict[str, SettingDerived] = {}
     for name, s in data.settings.items():
         noise, setting_model = setting_noise_and_model(

@@ -194,6 +194,7 @@ def collision_summary(
             "rectangle",
             ego_size=footprints["ego"],
             tar_size=footprints["target"],
+            tar_heading=footprints.get("target_heading", "any"),
             dt=dt,
         )
         text = footprints["text"]
@@ -207,20 +208,31 @@ def collision_summary(
     }
 
 
-def collision_footprints(scenes: Scenes, how: str = "auto") -> dict[str, Any] | None:
+def collision_footprints(
+    scenes: Scenes, how: str = "auto", target_heading: str = "path"
+) -> dict[str, Any] | None:
     """The footprints of the collision checks (config ``tubes.footprint``): None for discs
     (``"disc"``, or ``"auto"`` where the scenes name neither agent types nor sizes: L-GAP, the
     synthetic scenes); else each scene's ego and target rectangle (length x width, metres:
     the table's size columns where given, else the agent type's footprint,
-    :func:`trajectories.agent_types.footprints`; a car 4.7 x 2.1 m, not a 1 m disc).
+    :func:`trajectories.agent_types.footprints`; a car 4.7 x 2.1 m, not a 1 m disc), the ego's
+    turned to its heading along its recorded path, the target's (``target_heading``) to the heading
+    of the certificate's centre path (``"path"``: an assumption, stated in the text) or certified
+    for every heading (``"any"``: its circumscribed disc; a car in the next lane, 3.5 m away, is
+    then never free).
 
     Returns ``{"ego": [B, 2], "target": [B, 2], "per_kind": {kind: {"egos": n, "targets": n,
-    "length": median m, "width": median m, "from_table": n}}, "text": words}`` (scenes without an
+    "length": median m, "width": median m, "from_table": n}}, "target_heading": target_heading,
+    "text": words}`` (scenes without an
     ego take a 0 x 0 ego: their checks are undecided anyway)."""
     from trajectories.agent_types import agent_kind, footprints
 
     if how not in ("auto", "disc", "type"):
         raise ValueError(f"collision_footprints: expected 'auto', 'disc' or 'type', got {how!r}")
+    if target_heading not in ("path", "any"):
+        raise ValueError(
+            f"collision_footprints: expected target_heading 'path' or 'any', got {target_heading!r}"
+        )
     info = scenes.info or {}
     rows = np.arange(scenes.B)
     tar = scenes.target_index.reshape(-1).expand(scenes.B).cpu().numpy()
@@ -266,7 +278,15 @@ def collision_footprints(scenes: Scenes, how: str = "auto") -> dict[str, Any] | 
         "ego": sz[rows, ego] if scenes.ego is not None else np.zeros((scenes.B, 2)),
         "target": sz[rows, tar],
         "per_kind": per_kind,
-        "text": "rectangles of each road user's length x width: " + ", ".join(parts),
+        "target_heading": target_heading,
+        "text": "rectangles of each road user's length x width ("
+        + ", ".join(parts)
+        + "; the ego turned to its recorded heading, the target "
+        + (
+            "to the heading of its certified centre path: an assumption, the certificate bounds its position)"
+            if target_heading == "path"
+            else "at every heading)"
+        ),
     }
 
 
