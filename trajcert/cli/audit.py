@@ -47,7 +47,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "give none too to keep the plain settings the default gate names): " + DENOISER_HELP,
     )
     parser.add_argument("--out", default="audit-report", help="output folder (default audit-report/)")
-    parser.add_argument("--max-scenes", type=int, default=None, help="audit the first N held-out scenes")
+    parser.add_argument(
+        "--max-scenes",
+        type=int,
+        default=None,
+        help="audit N held-out scenes (spread over their groups and tracks)",
+    )
     parser.add_argument("--seed", type=seed(), default=None)
     parser.add_argument(
         "--resume",

@@ -411,6 +411,7 @@ def proxy_finding(
     word: str | None = None,
     pvalue: float = math.nan,
     min_pvalue: float = math.nan,
+    n_groups: int | None = None,
 ) -> str:
     """Whether the variance proxy u detects attacks: the paired AUROC of u (attacked vs clean) with
     its confidence interval. The verdict ``word`` is the permutation test's
@@ -432,7 +433,7 @@ def proxy_finding(
     )
     return (
         f"Variance proxy ({setting}, {attack}, u from {n_draws} smoothing draws per scene): AUROC {num(auroc)} "
-        f"({pct(level)} CI {num(ci_low)} to {num(ci_high)}, {n_scenes} paired scenes{test}) for telling attacked "
+        f"({pct(level)} CI {num(ci_low)} to {num(ci_high)}, {scenes_of(n_scenes, n_groups).replace(' scene', ' paired scene', 1)}{test}) for telling attacked "
         f"from clean inputs: {word}; {consequence}."
     )
 

@@ -372,11 +372,11 @@ def _report(
         summary["model"] = model_desc.split(", cached at")[0]
         summary["data"] = (
             f"{cfg['data']['name']} (split {cfg['data']['split']}, {test.B} held-out scenes from "
-            f"{data.n_groups()} independent units (tracks, or scenes without tracks), spread over the groups "
+            f"{data.n_groups()} independent units (tracks, or scenes without tracks), spread over the "
             + (
-                "of groups not used for calibration)"
+                "groups not used for calibration)"
                 if cfg["conformal"]["split"] == "group"
-                else "of tracks not used for calibration (conformal.split = scene))"
+                else "tracks not used for calibration (conformal.split = scene))"
             )
         )
         summary["independent units of the audited scenes (tracks)"] = data.n_groups()

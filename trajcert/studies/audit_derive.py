@@ -394,6 +394,7 @@ def audit_findings(
                     word=a.word,
                     pvalue=a.chance_pvalue,
                     min_pvalue=a.chance_min_pvalue,
+                    n_groups=data.n_groups(),
                 )
             )
         out += [f"Not computed ({name}): {note}." for note in d.notes]
