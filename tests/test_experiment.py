@@ -407,3 +407,21 @@ def test_split_none_evaluates_on_the_training_data(tmp_path: Path) -> None:
     g_train, g_test = grouped.data
     assert g_train.B + g_test.B == 48
     assert not set(g_train.group_id.tolist()) & set(g_test.group_id.tolist())
+
+
+def test_the_tables_state_the_constant_velocity_baseline_on_the_same_scenes(smoke: dict) -> None:
+    """Issue 20 item 8: every study says what extrapolating the last velocity achieves on its scenes
+    (main's tables had no baseline), with the standard error over the independent units."""
+    from trajcert.studies.grid_compute import load_data
+    from trajectories.metrics import ade
+    from trajectories.predictors import ConstantVelocity
+
+    test = load_data(smoke["config"])[1]
+    cv = ade(ConstantVelocity().sample(test, 1), test.target_future).double()
+    want = f"Constant velocity (no learning) on the same scenes: clean ADE {cv.mean().item():.3f} m (s.e. "
+    for name in TABLES:
+        text = (smoke["out"] / name).read_text()
+        assert want in text, name
+    assert (
+        f"over {test.B} scenes)" in (smoke["out"] / "table_transfer.md").read_text()
+    )  # synthetic: independent

@@ -150,6 +150,11 @@ def test_study_writes_every_stage_and_table(tiny: dict) -> None:
     assert len(re.findall(r"^\| (0|0\.5|1) \| ", table, flags=re.M)) == 3
     for label in LABELS:
         assert sum(line.startswith(f"| {label} |") for line in table.splitlines()) == 3
+    # the constant-velocity baseline on the same scenes (issue 20 item 8; main had none)
+    cv = re.search(
+        r"^Constant velocity \(no learning\) on the same scenes: clean ADE ([0-9.]+) m \(s\.e\. ", table, re.M
+    )
+    assert cv is not None and 0 < float(cv.group(1)) < 50
 
 
 def test_rerun_refuses_resume_continues_and_force_replaces(

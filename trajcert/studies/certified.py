@@ -574,7 +574,10 @@ def run_certified_study(
         results["timings"] = {**timings, "total_s": round(time.perf_counter() - start, 1)}
         results["work"] = counts
         run.write_text("checks.csv", checks_csv(checks))
-        run.write_text("table.md", render_tables(cfg, certs, cert_ade, checks))
+        from trajcert.studies.grid_tables import cv_baseline
+
+        baseline = cv_baseline(s.scenes)  # the constant-velocity baseline on the same scenes
+        run.write_text("table.md", render_tables(cfg, certs, cert_ade, checks, baseline))
         run.write_text("results.json", dumps(results, indent=2) + "\n")
         desc = f"{cfg['data']['name']} held-out subjects, {s.spec.get('name', 'model')}"
         if Path(out_dir).resolve() in target.resolve().parents:

@@ -36,9 +36,11 @@ def render_tables(
     certs: Mapping[str, Any],
     cert_ade: Mapping[str, np.ndarray],
     checks: list[CheckRecord],
+    baseline: str | None = None,
 ) -> str:
     """The two Markdown tables of docs/results.md: median certified ADE per radius (abstentions in
-    brackets), and every attack against every certificate."""
+    brackets), and every attack against every certificate; ``baseline`` (a sentence,
+    :func:`trajcert.studies.grid_tables.cv_baseline`) between them."""
     radii, sigma = cfg["certificate"]["radii"], cfg["noise"]["sigma"]
     lines = [
         "| rho | metres | "
@@ -80,7 +82,8 @@ def render_tables(
                 f"({lo:.2f}–{hi:.2f}) | {inside} | {_fmt(s['empirical_ade_median'])} | "
                 f"{_fmt(s['certified_ade_median_covered'])} |"
             )
-    return "\n".join(lines) + "\n\n" + "\n".join(rows) + "\n"
+    between = f"\n{baseline}\n\n" if baseline else "\n"
+    return "\n".join(lines) + "\n" + between + "\n".join(rows) + "\n"
 
 
 def checks_csv(checks: list[CheckRecord]) -> str:

@@ -92,6 +92,7 @@ from trajcert.studies.grid_config import (
 from trajcert.studies.grid_tables import (
     RESULT_FIELDS,
     CellResult,
+    cv_baseline,
     read_results,
     render_table,
     results_csv,
@@ -359,12 +360,15 @@ class Experiment(GridComputation):
     def write_tables(self) -> None:
         """(Re)write ``results.csv`` and ``table_{protocol}.{md,tex}`` (atomically) from the rows so far."""
         n = self._data[1].B if self._data is not None else (self.rows[0]["n_scenes"] if self.rows else None)
+        if self._baseline is None and self._data is not None:
+            self._baseline = cv_baseline(self._data[1])  # the constant-velocity baseline on the same scenes
         self.run_dir.write_text("results.csv", results_csv(self.rows))
         for protocol in self.config["grid"]["protocols"]:
             for fmt in ("md", "tex"):
-                self.run_dir.write_text(
-                    f"table_{protocol}.{fmt}", render_table(self.rows, self.config, protocol, fmt, n_scenes=n)
+                table = render_table(
+                    self.rows, self.config, protocol, fmt, n_scenes=n, baseline=self._baseline
                 )
+                self.run_dir.write_text(f"table_{protocol}.{fmt}", table)
 
 
 def run_experiment(

@@ -66,6 +66,7 @@ class GridComputation:
         self._attacks: dict[tuple[str, str, float], dict[str, np.ndarray]] = {}
         self._data: tuple[Any, Any] | None = None
         self._a_max: float | None = None
+        self._baseline: str | None = None  # the tables' constant-velocity sentence (grid_tables.cv_baseline)
 
     def log(self, message: str) -> None:
         self.run_dir.append_text("log.txt", f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")

@@ -19,6 +19,7 @@ __all__ = [
     "DENOISED_FIELDS",
     "RESULT_FIELDS",
     "CellResult",
+    "cv_baseline",
     "read_results",
     "render_table",
     "results_csv",
@@ -168,13 +169,40 @@ def _model_label(name: str) -> str:
     return cls.__name__ if cls is not None else name
 
 
+def cv_baseline(test: Any) -> str:
+    """The constant-velocity baseline on the evaluated scenes ``test``, for the tables' captions:
+    its clean ADE (m, mean over scenes) with its standard error over the scenes' independent units
+    (the targets' tracks where the loader names them, else the scenes:
+    :func:`certify.clustered.cluster_mean` over
+    :func:`trajcert.studies.audit_guarantees.independent_groups`). A learned model whose clean ADE
+    is above it does worse than extrapolating the last velocity."""
+    from certify.clustered import cluster_mean
+    from trajcert.studies.audit_guarantees import independent_groups
+    from trajectories.metrics import ade
+    from trajectories.predictors import ConstantVelocity
+
+    pred = ConstantVelocity(horizon=test.T).sample(test, 1)
+    c = cluster_mean(ade(pred, test.target_future).double().cpu().numpy(), independent_groups(test))
+    units = f"{c.groups} tracks" if c.groups != c.n else f"{c.n} scenes"
+    return (
+        f"Constant velocity (no learning) on the same scenes: clean ADE {c.mean:.3f} m "
+        f"(s.e. {c.se:.3f} m over {units})."
+    )
+
+
 def render_table(
-    rows: list[dict], config: dict, protocol: str, fmt: str = "md", n_scenes: int | None = None
+    rows: list[dict],
+    config: dict,
+    protocol: str,
+    fmt: str = "md",
+    n_scenes: int | None = None,
+    baseline: str | None = None,
 ) -> str:
     """The study-shaped table of ``protocol`` from result rows, as Markdown (``md``) or LaTeX (``tex``).
 
     Rows: smoothing / sigma / applied; columns: d_max per model; entries: ADE in metres (mean
     over samples); the lowest value of each column in bold (ties: all of them). Missing cells: "–".
+    ``baseline``: a sentence ending the caption (:func:`cv_baseline`).
     """
     if fmt not in ("md", "tex"):
         raise ValueError(f"render_table: fmt must be 'md' or 'tex', got {fmt!r}")
@@ -217,6 +245,7 @@ def render_table(
         f"of {data['name']} {split}) under the control-action attack with budget d_max (m); "
         f"{what}. d_max = 0 is the clean ADE. Smoothing with n={config['smoothing']['n']} draws "
         f"({config['smoothing']['aggregate']}). Bold: lowest per column."
+        + (f" {baseline}" if baseline else "")
     )
     denoised = any(s.denoised for s in table_rows)  # a denoiser column only where the grid has one
 
