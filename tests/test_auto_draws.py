@@ -95,19 +95,29 @@ def test_denoised_study_certificate_and_table_with_auto() -> None:
 
 
 def test_audit_options_and_the_robust_calibration_with_auto() -> None:
-    from trajcert.studies.audit_chunk import _certificate_options, _draws_used
+    from trajcert.studies.audit_chunk import _certificate_options
+    from trajcert.studies.audit_config import draws_used, reestimate_draws, screen_draws
     from trajcert.studies.audit_config import load_audit_config
 
     cfg = load_audit_config(overrides={"certificate": {"n": "auto", "n_max": 600, "tolerance": 0.1}})
     opts = _certificate_options(cfg, "pos-0.25")
     assert opts["sequential"] == {"tolerance": 0.1}
-    plain = _certificate_options(load_audit_config(), "pos-0.25")
+    plain_cfg = load_audit_config()
+    plain = _certificate_options(plain_cfg, "pos-0.25")
     assert "sequential" not in plain
     cert = make_certificate(
         "percentile", ConstantVelocity(), straight_line_scenes(2), PositionNoise(0.25),
         radii=[0.0], n=600, alpha=0.1, seed=1, options=opts,
     )  # fmt: skip
-    assert _draws_used(cert) == int(cert.per_scene["n"].max()) <= 600
+    used = draws_used(cert)
+    assert used == int(cert.per_scene["n"].max()) <= 600
+    # the re-estimate: 10 x the draws the chunk's certificates used (n_max before any certificate),
+    # screened by n_max (the certificate's header n), or by its first look with sequential_check
+    assert (reestimate_draws(cfg, used), reestimate_draws(cfg)) == (10 * used, 6000)
+    assert screen_draws(cfg, used) == 600
+    seq = load_audit_config(overrides={"certificate": {"n": "auto", "n_max": 600, "sequential_check": True}})
+    assert screen_draws(seq, used) == 10 * used // 8
+    assert (reestimate_draws(plain_cfg), screen_draws(plain_cfg)) == (5000, 500)
     rc = RobustConformal(PositionNoise(0.25), 600, 0.2, 0.05, plan=sequential_plan({}, 600), summary="sample")
     rc.fit(ConstantVelocity(), straight_line_scenes(8, T=3, future="cv+0.3"))
     assert rc.calibration_certificate is not None and "n" in rc.calibration_certificate.per_scene

@@ -20,7 +20,7 @@ from certify.certificate import Certificate
 from certify.empirical import compare_attack
 from trajcert.seeds import derive_seed, generator
 from trajcert.store import encode
-from trajcert.studies.audit_config import reestimate_draws, settings_of
+from trajcert.studies.audit_config import draws_used, reestimate_draws, settings_of
 from trajcert.studies.audit_derive import finding_radius_index
 from trajcert.studies.audit_setup import conformal_settings, setting_noise_and_denoiser
 from trajcert.studies.audit_threat import threat_chunk_record
@@ -110,12 +110,6 @@ def _ran(result: Any) -> bool:
     """Whether an attack ran at least one optimisation step (``AttackResult.ran``)."""
     ran = getattr(result, "ran", None)
     return bool(result.loss_history.shape[0] > 0) if ran is None else bool(ran)
-
-
-def _draws_used(cert: Certificate) -> int:
-    """The certificate's n, or with ``n = "auto"`` the most draws a scene of it used."""
-    used = cert.per_scene.get("n")
-    return int(cert.n) if used is None else int(np.max(used))
 
 
 def _certificate_options(cfg: dict[str, Any], name: str) -> dict[str, Any]:
@@ -209,6 +203,7 @@ def _statistic_attack(smoothed: Any, cert: Certificate, cfg: dict[str, Any], see
         steps=at["statistic_pgd_steps"],
         eot_draws=at["statistic_pgd_draws"],
         select_draws=at["statistic_pgd_select_draws"],
+        select_every=at.get("statistic_pgd_select_every", 1),
         seed=seed % (2**31),
     ).run(chunk)
 
@@ -321,7 +316,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
             cert,
             chunk,
             k,
-            reestimate_draws(cfg, _draws_used(cert)),
+            reestimate_draws(cfg, draws_used(cert)),
             predict_seed,
             check_seed,
             bool(ce.get("sequential_check", False)),
@@ -363,7 +358,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
             robust_inputs[STATISTIC_PGD] = aimed
         s_rec["attacks"] = attacks
         threat = threat_chunk_record(
-            model, chunk, noise, denoiser, cfg, name, control, opts, ce["n_check"] or ce["n"]
+            model, chunk, noise, denoiser, cfg, name, control, opts, ce["n_check"] or draws_used(cert)
         )
         if threat is not None:
             s_rec["threat"] = threat

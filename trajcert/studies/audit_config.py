@@ -94,6 +94,15 @@ def setting_name(noise: str, sigma: float, denoiser: str | None = None) -> str:
     return f"{name}+{denoiser_tag(denoiser)}"
 
 
+def draws_used(cert: Any) -> int:
+    """A certificate's n, or with ``n = "auto"`` the most draws a scene of it used
+    (``per_scene["n"]``)."""
+    import numpy as np
+
+    used = cert.per_scene.get("n")
+    return int(cert.n) if used is None else int(np.max(used))
+
+
 def reestimate_draws(cfg: dict[str, Any], used: int | None = None) -> int:
     """The re-estimation draws per attacked input: ``certificate.n_check``, or (0) 10 times the
     certificate's n (``certify.empirical.REESTIMATE_FACTOR``), of which the first n screen
@@ -110,6 +119,18 @@ def reestimate_draws(cfg: dict[str, Any], used: int | None = None) -> int:
 
         n = (ce.get("n_max") or AUTO_N_MAX) if used is None else used
     return int(REESTIMATE_FACTOR * int(n))
+
+
+def screen_draws(cfg: dict[str, Any], used: int | None = None) -> int:
+    """The re-estimate's first stage (:func:`certify.empirical.compare_attack`): the certificate's n
+    (``n_max`` with ``n = "auto"``), or with ``sequential_check`` its first look, an eighth of
+    :func:`reestimate_draws` ``(cfg, used)``."""
+    ce = cfg["certificate"]
+    if ce.get("sequential_check"):
+        return max(1, reestimate_draws(cfg, used) // 8)
+    from trajcert.studies.certify_run import draws_setting
+
+    return draws_setting(ce)[0]
 
 
 def settings_of(cfg: dict[str, Any]) -> dict[str, tuple[str, float, str]]:
@@ -268,6 +289,11 @@ SCHEMA = Table(
                 "statistic_pgd_draws": Int(32, lo=1, doc="smoothing draws per statistic-PGD step (EOT)"),
                 "statistic_pgd_select_draws": Int(
                     256, lo=1, doc="draws re-estimating the statistic that select the kept iterate"
+                ),
+                "statistic_pgd_select_every": Int(
+                    lo=0,
+                    doc="(default 1) the kept iterate is selected among every s-th statistic-PGD "
+                    "iterate and the last; 0: the last only (attacks.pgd.pgd score_every)",
                 ),
             }
         ),

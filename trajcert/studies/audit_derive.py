@@ -26,7 +26,8 @@ from certify.certificate import Certificate
 from trajcert.report import findings as F
 from trajcert.seeds import derive_seed
 from trajcert.studies import audit_guarantees as G
-from trajcert.studies.audit_config import reestimate_draws
+from trajcert.studies.audit_config import draws_used as _draws_used
+from trajcert.studies.audit_config import reestimate_draws, screen_draws
 from trajcert.studies.audit_records import AuditData, GateRow
 from trajectories.scene import Scenes
 
@@ -273,8 +274,8 @@ def _check_sentence(name: str, s: Any, cfg: dict[str, Any]) -> str:
         lowest=min(rated, key=lambda r: r[1]) if rated else None,
         detectable_level=max(levels) if levels else math.nan,
         detectable_m=float(np.nanmedian(metres)) if metres.size and not np.isnan(metres).all() else math.nan,
-        n_reestimate=reestimate_draws(cfg),
-        screen_draws=int(cfg["certificate"]["n"]),
+        n_reestimate=reestimate_draws(cfg, _draws_used(s.certificate)),
+        screen_draws=screen_draws(cfg, _draws_used(s.certificate)),
     )
 
 

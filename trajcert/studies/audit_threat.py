@@ -71,7 +71,7 @@ def threat_chunk_record(
     from certify.threat_certificate import record_threats, threat_grid, threat_view
     from certify.threat_check import threat_check
     from certify.threat_radius import threat_radius
-    from trajcert.studies.certify_run import make_certificate, scene_seed
+    from trajcert.studies.certify_run import draws_setting, make_certificate, scene_seed
 
     ce = cfg["certificate"]
     ids = chunk.scene_id.tolist()
@@ -86,7 +86,7 @@ def threat_chunk_record(
             chunk[b],
             noise,
             radii=grid,
-            n=ce["n"],
+            n=draws_setting(ce)[0],
             alpha=ce["alpha"],
             seed=scene_seed(derive_seed(cfg["seed"], "threat", name), ids[b]),
             options=dict(options),
