@@ -79,8 +79,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--d-max", type=float, nargs="+", default=[0.25, 0.5, 1.0], help="threat: disc radii (m)")
     p.add_argument("--scenes", type=int, default=8, help="scenes (batches, device)")
-    p.add_argument("--audit-n-max", type=int, default=500, help="audit: n_max of the fast path")
-    p.add_argument("--audit-n-check", type=int, default=500, help="audit: re-estimate draws of the fast path")
+    p.add_argument("--audit-n-max", type=int, default=500, help="audit: n_max of the fast paths")
+    p.add_argument(
+        "--audit-variants",
+        nargs="+",
+        default=list(AUDIT_VARIANTS),
+        choices=list(AUDIT_VARIANTS),
+        help="audit",
+    )
+    p.add_argument(
+        "--audit-config", default=None, help="audit: a config every run starts from (default: none)"
+    )
+    p.add_argument("--audit-max-scenes", type=int, default=0, help="audit: --max-scenes (0: the config's)")
     p.add_argument("--work", default=None, help="audit: folder for the runs (default: a temporary one)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
@@ -440,68 +450,106 @@ def device(args: argparse.Namespace) -> None:
     model.to("cpu")
 
 
+AUDIT_VARIANTS = {
+    # the sequential certificates (n_max = the default's n) and the anytime-valid re-estimate
+    # (looks up to the same 10 x n draws as the default's two-stage check)
+    "auto": '[certificate]\nn = "auto"\nn_max = {n}\nsequential_check = true\n',
+    # ... and the certificate-aimed attack's kept iterate chosen among its final iterates only
+    "auto+select0": '[certificate]\nn = "auto"\nn_max = {n}\nsequential_check = true\n'
+    "[attack]\nstatistic_pgd_select_every = 0\n",
+}
+
+
 def audit(args: argparse.Namespace) -> None:
     import json
     import os
     import re
+    import resource
     import subprocess
     import tempfile
 
     work = Path(args.work or tempfile.mkdtemp(prefix="audit-bench-"))
     work.mkdir(parents=True, exist_ok=True)
-    fast = work / "fast.toml"
-    fast.write_text(
-        f'[certificate]\nn = "auto"\nn_max = {args.audit_n_max}\nsequential_check = true\n'
-        f"n_check = {args.audit_n_check}\n"
-    )
+    base_cfg = Path(args.audit_config).read_text() if args.audit_config else ""
+    configs = {"default": work / "default.toml"}
+    configs["default"].write_text(base_cfg)
+    for name in args.audit_variants:
+        configs[name] = work / f"{name}.toml"
+        configs[name].write_text(_merge_toml(base_cfg, AUDIT_VARIANTS[name].format(n=args.audit_n_max)))
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    extra = ["--max-scenes", str(args.audit_max_scenes)] if args.audit_max_scenes else []
 
-    def audit_run(name: str, *extra: str) -> tuple[int, float]:
+    def audit_run(name: str, config: Path, *more: str) -> tuple[int, float, float]:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        cmd = [
-            sys.executable,
-            "-m",
-            "trajcert",
-            "audit",
-            "--out",
-            str(work / name),
-            "--quiet",
-            "--force",
-            *extra,
-        ]
-        code = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True).returncode
-        return code, time.perf_counter() - t0
+        cmd = [sys.executable, "-m", "trajcert", "audit", "--out", str(work / name), "--quiet", "--force"]
+        cmd += ["--config", str(config), *more]
+        done = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        if done.returncode not in (0, 1):
+            print(done.stderr[-2000:], flush=True)
+        return done.returncode, wall, cpu
 
     print(f"work folder {work}; warm-up (trains and caches the default model) ...", flush=True)
-    audit_run("warmup", "--max-scenes", "2")
+    audit_run("warmup", configs["default"], "--max-scenes", "2")
     runs = {}
-    for name, extra in (("default", ()), ("fast", ("--config", str(fast)))):
-        code, seconds = audit_run(name, *extra)
-        runs[name] = (code, seconds, json.loads((work / name / "summary.json").read_text()))
-        print(f"{name}: exit {code}, {seconds:.0f} s", flush=True)
-    (c0, t0, s0), (c1, t1, s1) = runs["default"], runs["fast"]
-    print(f"time default / fast: {t0 / t1:.2f}x; verdict (exit status) {'same' if c0 == c1 else 'DIFFERENT'}")
+    for name, config in configs.items():
+        code, wall, cpu = audit_run(name, config, *extra)
+        summary_path = work / name / "summary.json"
+        runs[name] = (
+            code,
+            wall,
+            cpu,
+            json.loads(summary_path.read_text()) if summary_path.exists() else None,
+        )
+        print(
+            f"{name}: exit {code}, {wall:.0f} s wall, {cpu:.0f} s CPU ({os.getloadavg()[0]:.1f} load)",
+            flush=True,
+        )
 
     def gate_rows(summary: dict) -> list[tuple[str, bool]]:
-        return [
-            (g.get("name", str(i)), bool(g.get("passed", g.get("pass"))))
-            for i, g in enumerate(summary["gate"])
-        ]
+        return [(g.get("name", str(i)), bool(g.get("passed"))) for i, g in enumerate(summary["gate"])]
 
-    g0, g1 = gate_rows(s0), gate_rows(s1)
-    print("gate rows:", "same" if g0 == g1 else f"DIFFERENT: {[a for a, b in zip(g0, g1) if a != b]}")
     mask = re.compile(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?")
-    f0 = [mask.sub("#", f) for f in s0["findings"]]
-    f1 = [mask.sub("#", f) for f in s1["findings"]]
-    print(
-        f"findings: {len(f0)} vs {len(f1)}; with numbers masked " + ("the same" if f0 == f1 else "different:")
-    )
-    for a, b in zip(f0, f1):
-        if a != b:
-            print(f"  default: {a[:200]}\n  fast:    {b[:200]}")
-    for a, b in zip(s0["findings"], s1["findings"]):
-        if a != b:
-            print(f"  numbers: {a[:160]}\n       vs: {b[:160]}")
+    c0, w0, u0, s0 = runs["default"]
+    for name in args.audit_variants:
+        c1, w1, u1, s1 = runs[name]
+        print(
+            f"\n== {name} against the default: time {w0 / w1:.2f}x wall, {u0 / u1:.2f}x CPU; "
+            f"verdict (exit status {c0} / {c1}) {'same' if c0 == c1 else 'DIFFERENT'}"
+        )
+        if s0 is None or s1 is None:
+            continue
+        g0, g1 = gate_rows(s0), gate_rows(s1)
+        print("gate rows:", "same" if g0 == g1 else f"DIFFERENT: {[a for a, b in zip(g0, g1) if a != b]}")
+        for a, b in zip(s0["gate"], s1["gate"]):
+            print(f"  {a['name'][:70]:70s} {a['value']:.4g} / {b['value']:.4g}")
+        f0 = [mask.sub("#", f) for f in s0["findings"]]
+        f1 = [mask.sub("#", f) for f in s1["findings"]]
+        same = f0 == f1
+        print(
+            f"findings: {len(f0)} vs {len(f1)}; with numbers masked " + ("the same" if same else "different:")
+        )
+        for a, b in zip(f0, f1):
+            if a != b:
+                print(f"  default: {a[:300]}\n  {name}: {b[:300]}")
+        for a, b in zip(s0["findings"], s1["findings"]):
+            if a != b:
+                print(f"  numbers: {a[:240]}\n       vs: {b[:240]}")
+
+
+def _merge_toml(base: str, extra: str) -> str:
+    """``extra``'s tables merged into the TOML text ``base`` (keys of ``extra`` win)."""
+    import tomllib
+
+    from trajcert import config
+
+    merged = tomllib.loads(base)
+    for table, values in tomllib.loads(extra).items():
+        merged.setdefault(table, {}).update(values)
+    return config.dump_toml(merged)
 
 
 def main(argv: list[str] | None = None) -> None:
