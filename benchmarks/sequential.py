@@ -451,11 +451,11 @@ def device(args: argparse.Namespace) -> None:
 
 
 AUDIT_VARIANTS = {
-    # the sequential certificates (n_max = the default's n) and the anytime-valid re-estimate
-    # (looks up to the same 10 x n draws as the default's two-stage check)
-    "auto": '[certificate]\nn = "auto"\nn_max = {n}\nsequential_check = true\n',
+    # the sequential certificates (n_max = the default's n) and the anytime-valid re-estimate: looks
+    # of n / 4, n / 2, ... up to the same 10 x n draws as the default's two-stage check (n, then 10 n)
+    "auto": '[certificate]\nn = "auto"\nn_max = {n}\nsequential_check = true\ncheck_first = {first}\n',
     # ... and the certificate-aimed attack's kept iterate chosen among its final iterates only
-    "auto+select0": '[certificate]\nn = "auto"\nn_max = {n}\nsequential_check = true\n'
+    "auto+select0": '[certificate]\nn = "auto"\nn_max = {n}\nsequential_check = true\ncheck_first = {first}\n'
     "[attack]\nstatistic_pgd_select_every = 0\n",
 }
 
@@ -475,7 +475,11 @@ def audit(args: argparse.Namespace) -> None:
     configs["default"].write_text(base_cfg)
     for name in args.audit_variants:
         configs[name] = work / f"{name}.toml"
-        configs[name].write_text(_merge_toml(base_cfg, AUDIT_VARIANTS[name].format(n=args.audit_n_max)))
+        configs[name].write_text(
+            _merge_toml(
+                base_cfg, AUDIT_VARIANTS[name].format(n=args.audit_n_max, first=max(1, args.audit_n_max // 4))
+            )
+        )
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     extra = ["--max-scenes", str(args.audit_max_scenes)] if args.audit_max_scenes else []
 

@@ -96,8 +96,7 @@ def test_denoised_study_certificate_and_table_with_auto() -> None:
 
 def test_audit_options_and_the_robust_calibration_with_auto() -> None:
     from trajcert.studies.audit_chunk import _certificate_options
-    from trajcert.studies.audit_config import draws_used, reestimate_draws, screen_draws
-    from trajcert.studies.audit_config import load_audit_config
+    from trajcert.studies.audit_config import draws_used, load_audit_config, reestimate_draws, screen_draws
 
     cfg = load_audit_config(overrides={"certificate": {"n": "auto", "n_max": 600, "tolerance": 0.1}})
     opts = _certificate_options(cfg, "pos-0.25")
@@ -117,6 +116,10 @@ def test_audit_options_and_the_robust_calibration_with_auto() -> None:
     assert screen_draws(cfg, used) == 600
     seq = load_audit_config(overrides={"certificate": {"n": "auto", "n_max": 600, "sequential_check": True}})
     assert screen_draws(seq, used) == 10 * used // 8
+    first = load_audit_config(
+        overrides={"certificate": {"n": "auto", "n_max": 600, "sequential_check": True, "check_first": 50}}
+    )
+    assert screen_draws(first, used) == 50
     assert (reestimate_draws(plain_cfg), screen_draws(plain_cfg)) == (5000, 500)
     rc = RobustConformal(PositionNoise(0.25), 600, 0.2, 0.05, plan=sequential_plan({}, 600), summary="sample")
     rc.fit(ConstantVelocity(), straight_line_scenes(8, T=3, future="cv+0.3"))

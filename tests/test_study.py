@@ -237,3 +237,25 @@ def test_a_figure_outside_the_run_is_replaced_only_with_force(
     assert cli.main([*args, "--resume", "--force"]) == 2
     assert cli.main([*args, "--force"]) == 0
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_study_runs_end_to_end_with_auto(checkpoint: Path, tmp_path: Path) -> None:
+    """``[certificate] n = "auto"``: every method's certificates come from the sequential ones (each
+    line records the draws its scene used, at most n_max), the table gains the draws row, and the
+    re-estimate checks still run."""
+    path = tmp_path / "auto.toml"
+    body = TINY.format(checkpoint=checkpoint).replace("n = 60\n", 'n = "auto"\nn_max = 240\n', 1)
+    path.write_text(body + '[bounded_mean]\nconfidence = "betting"\n')
+    out = tmp_path / "run"
+    assert cli.main(["study", "--config", str(path), "--out", str(out), "--quiet"]) == 0
+    for m in certified.METHODS:
+        lines = (out / f"certificates_{m}.jsonl").read_text().splitlines()[1:]
+        used = [loads(x)["per_scene"]["n"] for x in lines]
+        assert len(used) == 4 and all(1 <= n <= 240 for n in used), (m, used)
+        assert "stopping time" in loads(lines[0])["statement"]
+    table = (out / "table.md").read_text()
+    assert re.search(
+        r"^\| draws per scene, median \(mean\) \| \|( \d+(\.\d+)? \(\d+\) \|){3}$", table, flags=re.M
+    )
+    results = loads((out / "results.json").read_text())
+    assert all(results["checks"][label]["percentile"]["n_scenes"] == 4 for label in LABELS)

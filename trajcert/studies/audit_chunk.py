@@ -224,6 +224,7 @@ class _AttackCheck:
     predict_seed: int
     check_seed: int
     sequential: bool = False
+    first_look: int = 0
 
 
 def _attack_entry(
@@ -244,7 +245,7 @@ def _attack_entry(
         n_reestimate=ctx.n_reestimate,
         seed=ctx.check_seed,
         sequential=ctx.sequential,
-        screen_draws=max(1, ctx.n_reestimate // 8) if ctx.sequential else None,
+        screen_draws=(ctx.first_look or max(1, ctx.n_reestimate // 8)) if ctx.sequential else None,
     )
     return {
         "kind": kind,
@@ -320,6 +321,7 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
             predict_seed,
             check_seed,
             bool(ce.get("sequential_check", False)),
+            int(ce.get("check_first", 0)),
         )
         attacks: dict[str, Any] = {}
         control: dict[tuple[str, float], Any] = {}  # the control-action attacks, for the threat sets

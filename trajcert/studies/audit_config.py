@@ -123,11 +123,11 @@ def reestimate_draws(cfg: dict[str, Any], used: int | None = None) -> int:
 
 def screen_draws(cfg: dict[str, Any], used: int | None = None) -> int:
     """The re-estimate's first stage (:func:`certify.empirical.compare_attack`): the certificate's n
-    (``n_max`` with ``n = "auto"``), or with ``sequential_check`` its first look, an eighth of
-    :func:`reestimate_draws` ``(cfg, used)``."""
+    (``n_max`` with ``n = "auto"``), or with ``sequential_check`` its first look, ``check_first``
+    (default an eighth of :func:`reestimate_draws` ``(cfg, used)``)."""
     ce = cfg["certificate"]
     if ce.get("sequential_check"):
-        return max(1, reestimate_draws(cfg, used) // 8)
+        return int(ce.get("check_first", 0)) or max(1, reestimate_draws(cfg, used) // 8)
     from trajcert.studies.certify_run import draws_setting
 
     return draws_setting(ce)[0]
@@ -312,6 +312,11 @@ SCHEMA = Table(
                     doc="(default false) "
                     "re-estimate each attacked input in looks of n_check/8, n_check/4, ... with time-uniform "
                     "intervals, stopping at the first look that decides it (certify.sequential_check)",
+                ),
+                "check_first": Int(
+                    lo=1,
+                    doc="sequential_check: draws of the first look (default n_check / 8; the looks double "
+                    "up to n_check)",
                 ),
                 "n_check": Int(
                     0,

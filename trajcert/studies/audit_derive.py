@@ -26,8 +26,7 @@ from certify.certificate import Certificate
 from trajcert.report import findings as F
 from trajcert.seeds import derive_seed
 from trajcert.studies import audit_guarantees as G
-from trajcert.studies.audit_config import draws_used as _draws_used
-from trajcert.studies.audit_config import reestimate_draws, screen_draws
+from trajcert.studies.audit_config import draws_used, reestimate_draws, screen_draws
 from trajcert.studies.audit_records import AuditData, GateRow
 from trajectories.scene import Scenes
 
@@ -274,8 +273,8 @@ def _check_sentence(name: str, s: Any, cfg: dict[str, Any]) -> str:
         lowest=min(rated, key=lambda r: r[1]) if rated else None,
         detectable_level=max(levels) if levels else math.nan,
         detectable_m=float(np.nanmedian(metres)) if metres.size and not np.isnan(metres).all() else math.nan,
-        n_reestimate=reestimate_draws(cfg, _draws_used(s.certificate)),
-        screen_draws=screen_draws(cfg, _draws_used(s.certificate)),
+        n_reestimate=reestimate_draws(cfg, draws_used(s.certificate)),
+        screen_draws=screen_draws(cfg, draws_used(s.certificate)),
     )
 
 
