@@ -3,6 +3,7 @@ command (issue 20 item 1): per track, glitches repaired, capped per agent type."
 
 from __future__ import annotations
 
+import contextlib
 import json
 import warnings
 
@@ -121,3 +122,34 @@ def test_attack_prints_the_a_max_it_uses_and_the_study_grid_derives_it_on_the_sa
     assert a_max_from_data(full_train) == pytest.approx(a_max) == data_defaults(full_train).a_max
     everything = load_tracks(urban("stretch"))
     assert full_train.B + test.B == everything.B and a_max_from_data(everything) != pytest.approx(a_max)
+
+
+def test_the_audit_prints_the_a_max_that_trajcert_attack_uses_on_the_same_split(tmp_path) -> None:
+    """The audit says on stderr which a_max it attacks with and the share of stationary targets
+    (main printed neither); the number is the one ``trajcert attack`` prints for the same split."""
+    from trajcert.studies.audit import run_audit
+    from trajcert.studies.audit_config import load_audit_config
+    from trajcert.studies.inputs import load_data_source
+
+    urban("stretch").to_csv(tmp_path / "u.csv", index=False)
+    cfg = load_audit_config(
+        None,
+        {
+            "data": {"name": str(tmp_path / "u.csv"), "max_scenes": 1},
+            "model": {"name": "cv"},
+            "smoothing": {"noises": ["pos"], "sigmas": [0.25]},
+            "attack": {"iterations": 1, "pgd_steps": 1, "statistic_pgd_steps": 0},
+            "certificate": {"n": 50},
+            "report": {"chunk_scenes": 1},
+        },
+    )
+    lines: list[str] = []
+    with contextlib.suppress(KeyboardInterrupt):  # stopped after the first chunk
+        run_audit(cfg, tmp_path / "audit", progress=False, log=lines.append, stop_after=1)
+    train, _ = load_data_source(str(tmp_path / "u.csv"), seed=cfg["data"].get("split_seed", 0), split="group")
+    line = next(x for x in lines if "attack a_max" in x)
+    assert (
+        f"attack a_max = {a_max_from_data(train):.4f} m/s^2 (from the training split's {train.B} windows)"
+        in line
+    )
+    assert "stationary targets (< 0.5 m/s over the observed past): 0 (0%)" in line

@@ -141,6 +141,7 @@ def run_audit(
         model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
         model.eval()
         cfg = {**cfg, "derived": derive_audit_defaults(cfg, train, model)}  # read by the chunks
+        log(_loaded_line(cfg, train, held_out, test))
         done, computed, resumed = _chunks(
             run, model, test, cfg, progress, stop_after, backend, chunks_per_task
         )
@@ -170,6 +171,24 @@ def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scen
     )
     audited = spread_selection(rest, k, derive_seed(cfg["seed"], "audited-scenes"))
     return audited, (calibration if calibration.B >= 2 else None)
+
+
+def _loaded_line(cfg: dict[str, Any], train: Scenes, held_out: Scenes, audited: Scenes) -> str:
+    """What the audit runs on, for stderr (every command says it): the windows, the share of
+    stationary targets (< 0.5 m/s over the observed past, where the loader measured it) and the
+    attack's a_max with its source, the number ``trajcert attack`` derives on the same split."""
+    import numpy as np
+
+    text = f"audit: {train.B} training and {held_out.B} held-out windows, {audited.B} audited"
+    speeds = [
+        s.info["target_speed"].cpu().numpy() for s in (train, held_out) if s.info and "target_speed" in s.info
+    ]
+    if len(speeds) == 2:
+        v = np.concatenate(speeds)
+        text += f"; stationary targets (< 0.5 m/s over the observed past): {int((v < 0.5).sum())} ({np.mean(v < 0.5):.0%})"
+    d = cfg["derived"]
+    source = "attack.a_max" if d["a_max_source"] == "config" else f"the training split's {train.B} windows"
+    return text + f"; attack a_max = {d['a_max']:.4f} m/s^2 (from {source})"
 
 
 def _footprints_summary(test: Scenes, cfg: dict[str, Any]) -> Any:
