@@ -103,6 +103,7 @@ def test_study_runs_resumes_to_the_same_bytes_and_the_denoiser_tightens(
     m = outcome.results["moving"][0]
     assert m["covered"] <= m["scenes"] and m["median_norm"] > 0
     table = (out / "table.md").read_bytes()
+    assert b"Constant velocity (no learning) on the same scenes: clean ADE " in table  # issue 20 item 8
     results = json.loads((out / "results.json").read_text())
     assert results["scene_ids"] == outcome.results["scene_ids"]
     # resume: nothing recomputed, the same bytes; a different setting is refused naming the key

@@ -563,5 +563,8 @@ def run_denoised_study(
         run.write_text(
             "results.json", json.dumps(json.loads(dumps(results)), indent=1, sort_keys=True) + "\n"
         )
-        run.write_text("table.md", tables(cfg, int(d.scenes.B), rows, moving, sweep, tight))
+        from trajcert.studies.grid_tables import cv_baseline
+
+        baseline = cv_baseline(d.scenes)  # the constant-velocity baseline on the same scenes
+        run.write_text("table.md", tables(cfg, int(d.scenes.B), rows, moving, sweep, tight, baseline))
     return DenoisedOutcome(Path(out), results, figure)

@@ -23,8 +23,10 @@ def tables(
     moving: list[dict[str, Any]],
     sweep: list[dict[str, Any]],
     tight: list[dict[str, Any]],
+    baseline: str | None = None,
 ) -> str:
-    """The study's tables in Markdown (``table.md``)."""
+    """The study's tables in Markdown (``table.md``); ``baseline``: the constant-velocity sentence
+    on the same scenes (:func:`trajcert.studies.grid_tables.cv_baseline`) under the first table."""
     cc = cfg["certificate"]
     radii = cc["radii"]
     head = " | ".join(f"bound rho={r:g}" for r in radii)
@@ -51,6 +53,8 @@ def tables(
             + f" | {r['centre_ade']:.3f} | {r['ratio']:.2f} |"
             + (f" {r['draws_median']:g} ({r['draws_mean']:.0f}) |" if auto else "")
         )
+    if baseline:
+        lines += ["", baseline]
     if moving:
         m0 = moving[0]
         lines += [
