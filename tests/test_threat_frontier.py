@@ -99,3 +99,12 @@ def test_the_fixed0_frontier_uses_the_same_split_and_models_as_lgap_threat() -> 
     # every model is one lgap-threat trains (its models/ folder), certified as it is
     assert all(s["checkpoint"].startswith("runs/lgap-threat/models/") for s in free["setting"])
     assert free["base"]["checkpoint"] == "runs/lgap-threat/models/cvae-base"
+
+
+def test_a_missing_checkpoint_is_refused_naming_its_key(tmp_path: Path) -> None:
+    cfg = load_frontier_config(
+        {"setting": [{"sigma": 0.5}, {"sigma": 1.0, "checkpoint": str(tmp_path / "nope")}]}
+    )
+    with pytest.raises(ValueError, match=r"setting\[1\]\.checkpoint.*holds no model.pt"):
+        run_frontier_study(cfg, tmp_path / "run", log=lambda _: None)
+    assert not (tmp_path / "run").exists()  # refused before anything was written

@@ -256,11 +256,18 @@ def _train_model(
     return net.eval()
 
 
+def _check_checkpoint(path: str, key: str) -> None:
+    if not (Path(path) / "model.pt").is_file():
+        raise ValueError(
+            f"config key '{key}': {path} holds no model.pt (train one with `trajcert train`, or run "
+            "the study whose models/ folder it names first)"
+        )
+
+
 def _checkpoint(path: str, key: str) -> Any:
     from trajectories.training import load_checkpoint
 
-    if not (Path(path) / "model.pt").is_file():
-        raise ValueError(f"config key '{key}': {path} holds no model.pt (train one with `trajcert train`)")
+    _check_checkpoint(path, key)
     return load_checkpoint(path)[0].eval()
 
 
@@ -478,6 +485,11 @@ def run_frontier_study(
     from trajcert.store import RunDir, dumps, file_hash, scenes_hash
 
     t0 = time.time()
+    keys = [("base.checkpoint", cfg["base"]["checkpoint"])]
+    keys += [(f"setting[{i}].checkpoint", s["checkpoint"]) for i, s in enumerate(cfg["setting"])]
+    for key, path in keys:
+        if path:
+            _check_checkpoint(path, key)  # before the data are loaded
     d = _data(cfg)
     fp = {
         "study": dict(cfg),
