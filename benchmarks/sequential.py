@@ -27,10 +27,12 @@ Four parts, each printing its numbers side by side from one run:
 * ``batches`` - time per draw of the smoother by rows per base-model call, and the sequential
   certificate's draws per second next to the fixed-n certificate's on the same scenes: the looks'
   batched calls stay at the chunked floor.
-* ``audit`` - the default ``trajcert audit`` and its fast path (``[certificate] n = "auto"`` with
-  ``--audit-n-max``, the sequential re-estimate check with ``--audit-n-check`` draws at most), run
-  one after the other in one process with a shared, pre-trained model cache: wall times, their
-  ratio, the gate verdicts and rows, and the findings compared (numbers masked).
+* ``audit`` - the default ``trajcert audit`` (or ``--audit-config``'s) and its fast variants
+  (``AUDIT_VARIANTS``: ``[certificate] n = "auto"`` with ``n_max`` = ``--audit-n-max``, the
+  sequential re-estimate check looking at n / 4 first; and with statistic-PGD's final iterates
+  kept), one after the other in one process after a warm-up that trains and caches the model:
+  each child's wall and CPU time, their ratios, the gate rows and values, and the findings
+  compared (numbers masked).
 * ``device`` - draws per second on the GPU over the CPU and the share of the time spent in the
   model's own forward passes; says so plainly and prints the CPU figures where torch sees no GPU.
 
@@ -460,6 +462,14 @@ AUDIT_VARIANTS = {
 }
 
 
+#: The warm-up audit: the runs' [data] and [model], little else.
+WARMUP = (
+    '[smoothing]\nnoises = ["pos"]\nsigmas = [0.25]\nn_eval = 2\n'
+    "[attack]\nd_max = [1.0]\niterations = 1\npgd_steps = 1\nstatistic_pgd_steps = 0\n"
+    "[certificate]\nn = 50\nn_check = 50\n[proxy]\nn_draws = 100\n"
+)
+
+
 def audit(args: argparse.Namespace) -> None:
     import json
     import os
@@ -496,8 +506,12 @@ def audit(args: argparse.Namespace) -> None:
             print(done.stderr[-2000:], flush=True)
         return done.returncode, wall, cpu
 
+    # the model cache is keyed by [data] (max_scenes included) and [model]: the warm-up keeps both and
+    # makes everything else small, so that no measured run trains the model
+    warm = work / "warmup.toml"
+    warm.write_text(_merge_toml(base_cfg, WARMUP))
     print(f"work folder {work}; warm-up (trains and caches the default model) ...", flush=True)
-    audit_run("warmup", configs["default"], "--max-scenes", "2")
+    audit_run("warmup", warm, *extra)
     runs = {}
     for name, config in configs.items():
         code, wall, cpu = audit_run(name, config, *extra)
