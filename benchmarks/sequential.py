@@ -478,7 +478,7 @@ def audit(args: argparse.Namespace) -> None:
     import subprocess
     import tempfile
 
-    work = Path(args.work or tempfile.mkdtemp(prefix="audit-bench-"))
+    work = Path(args.work or tempfile.mkdtemp(prefix="audit-bench-")).resolve()  # the children run in it
     work.mkdir(parents=True, exist_ok=True)
     base_cfg = Path(args.audit_config).read_text() if args.audit_config else ""
     configs = {"default": work / "default.toml"}
