@@ -26,6 +26,7 @@ name = "cv"
 [smoothing]
 noises = ["pos"]
 sigmas = [0.25]
+denoisers = ["none"]
 n_eval = 4
 [attack]
 d_max = [0.5, 1.0]
@@ -270,7 +271,17 @@ def test_gate_rows_are_typed_records_that_read_like_dicts() -> None:
         description="d",
     )
     assert row["passed"] is False and row.threshold == 0.9 and dict(row)["metric"] == "inside_rate"
-    assert list(row) == ["name", "metric", "comparison", "threshold", "value", "passed", "description"]
+    assert list(row) == [
+        "name",
+        "metric",
+        "comparison",
+        "threshold",
+        "value",
+        "passed",
+        "description",
+        "setting",
+        "unit",
+    ]
     assert json.loads(dumps(row))["value"] == "nan"
     with pytest.raises(KeyError):
         row["nope"]

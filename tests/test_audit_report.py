@@ -31,6 +31,7 @@ name = "cv"
 [smoothing]
 noises = ["pos"]
 sigmas = [0.25]
+denoisers = ["none"]
 n_eval = 4
 [attack]
 d_max = [1.0]
@@ -135,7 +136,9 @@ def test_default_gate_run_reports_findings_first(default_gate_run: tuple[int, Pa
     assert items == findings
     rows = tree.find(f".//{NS}section[@id='gate']").findall(f".//{NS}tbody/{NS}tr")
     texts = ["".join(row[1].itertext()) for row in rows]
-    assert all(re.fullmatch(r"measured .+, required (<=|>=) .+: (PASS|FAIL)", t) for t in texts), texts
+    assert all(re.fullmatch(r"measured .+, (allowed <=|required >=) .+: (PASS|FAIL)", t) for t in texts), (
+        texts
+    )
     glossary = [dt.text for dt in tree.find(f".//{NS}section[@id='glossary']").iter(f"{NS}dt")]
     assert glossary[0] == "pos-0.25" and "rho" in glossary and "tightness ratio" in glossary
     # figures for every setting and worst scenes with their tube
@@ -210,7 +213,7 @@ def test_smoothing_worse_than_none_fails_the_default_gate() -> None:
     the finding says so and the default gate fails on it."""
     from test_audit_guarantees import audit_data
 
-    from trajcert.studies.audit_derive import _comparison_sentence
+    from trajcert.studies.audit_findings import comparison_sentence
     from trajcert.studies.audit_gate import evaluate_gate
     from trajcert.studies.audit_guarantees import worst_attack_comparison
 
@@ -221,7 +224,7 @@ def test_smoothing_worse_than_none_fails_the_default_gate() -> None:
         overrides={
             "attack": {"d_max": [1.0]},
             "certificate": {"radii": [0.0, 0.5]},
-            "smoothing": {"noises": ["pos"], "sigmas": [0.25]},
+            "smoothing": {"noises": ["pos"], "sigmas": [0.25], "denoisers": ["none"]},
         }
     )
     rows = {g.metric: g for g in evaluate_gate(data, cfg)}
@@ -229,7 +232,7 @@ def test_smoothing_worse_than_none_fails_the_default_gate() -> None:
     c = worst_attack_comparison(data, "pos-0.25", 1.0)
     assert c.diff > 0.5 and row.value == pytest.approx(c.diff - 2 * c.se) and not row.passed
     assert row.comparison == "<=" and row.threshold == 0.0
-    assert "smoothing is worse than no smoothing" in _comparison_sentence(c)
+    assert "smoothing is worse than no smoothing" in comparison_sentence(c)
     # without derived results the conformal and collision metrics are not measurable: never a pass
     assert all(
         not rows[m].passed and math.isnan(rows[m].value)

@@ -34,9 +34,12 @@ def test_the_statement_leads_and_reads_back_from_the_report(tmp_path: Path) -> N
         and "setting pos-0.25" in statement
     )
     assert entry["threat_d_max"] == 0.02 and [t["threat"]["d_max"] for t in entry["threats"]] == [0.02, 0.5]
-    assert summary["findings"][1].startswith(statement)  # right after the verdict
+    # right after the verdict, as the headline's guarantee (the recommended setting's statement)
+    head = summary["findings"][1]
+    assert head.startswith("Recommended: deploy pos-0.25 (") and summary["headline"] == head
+    assert f": {statement[0].lower()}{statement[1:].rstrip('.')}; under the worst attack" in head
     report = (out / "report.html").read_text()
-    assert html.escape(statement, quote=False) in report or statement in report
+    assert html.escape(head, quote=False) in report or head in report
     # the control-action attack at 0.5 m against the 0.5 m set: each scene in the set or said why not
     attacks = {a["attack"]: a for a in entry["attacks"]}
     assert set(attacks) == {"transfer d_max=0.5", "adaptive d_max=0.5"}

@@ -329,6 +329,7 @@ name = "cv"
 [smoothing]
 noises = ["pos"]
 sigmas = [0.25]
+denoisers = ["none"]
 n_eval = 4
 [attack]
 d_max = [0.5]

@@ -59,9 +59,19 @@ def test_num_and_pct_special_values() -> None:
 
 
 def test_gate_row_text_states_measured_required_and_verdict() -> None:
-    assert F.gate_row_text(3.2614, "<=", 1.0, False) == "measured 3.26, required <= 1: FAIL"
+    assert F.gate_row_text(3.2614, "<=", 1.0, False) == "measured 3.26, allowed <= 1: FAIL"
     assert F.gate_row_text(0.97, ">=", 0.9, True) == "measured 0.97, required >= 0.9: PASS"
     assert F.gate_row_text(math.nan, ">=", 0.9, False) == "measured not measurable, required >= 0.9: FAIL"
+    # issue 23 item 9: units on every value, the name of a shortfall matching its number
+    assert F.gate_row_text(1.77, "<=", 3.0, True, "s.e.") == "measured 1.77 s.e., allowed <= 3 s.e.: PASS"
+    assert F.gate_row_text(0.955, ">=", 0.9, True, "share") == "measured 95.5%, required >= 90%: PASS"
+    assert F.gate_row_text(-0.29, "<=", 0.0, True, "m") == "measured -0.29 m, allowed <= 0 m: PASS"
+    assert F.gate_row_text(2.78, "<=", 2.0, False, "x clean ADE") == (
+        "measured 2.78x clean ADE, allowed <= 2x clean ADE: FAIL"
+    )
+    assert F.gate_row_text(math.nan, "<=", 3.0, False, "s.e.") == (
+        "measured not measurable, allowed <= 3 s.e.: FAIL"
+    )
 
 
 # ----------------------------------------------------------------------------------- verdicts

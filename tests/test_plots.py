@@ -124,9 +124,11 @@ def test_plot_scene_draws_tube_predictions_and_attack(run):
         "base prediction",
         "smoothed prediction",
         "attacked past",
-        "other agents (past / future)",
     ):
         assert label in legend
+    # the ego (x -93 to -52 m) lies outside the view fitted to the target (x 5-8 m): drawn, not listed
+    # (issue 23 item 10: worst-scene legends listed lines that are not visible)
+    assert "other agents (past / future)" not in legend
     assert any(t.startswith("certified tube") for t in legend)
     assert ax.get_aspect() == 1.0
     assert ax.get_xlabel() == "x [m]" and ax.get_ylabel() == "y [m]"
@@ -243,8 +245,10 @@ def test_certified_ade_curve_infinite_norm_points_are_counted():
     fig = plots.plot_certified_ade_curve(
         [0.0, 1.0], np.ones((4, 2)), attack_points={"whitened_norm": rho, "ade": np.ones(4), "label": "a"}
     )
-    (sc,) = [c for c in fig.axes[0].collections if isinstance(c, PathCollection)]
-    assert len(sc.get_offsets()) == 2 and sc.get_label() == "a (2 with infinite norm not shown)"
+    # (finite points beyond the radius grid are drawn at the axis' edge by a second, unlabelled scatter)
+    sc, *edge = [c for c in fig.axes[0].collections if isinstance(c, PathCollection)]
+    assert len(sc.get_offsets()) + sum(len(c.get_offsets()) for c in edge) == 2
+    assert sc.get_label().startswith("a (2 with infinite norm not shown")
 
 
 def test_certified_accuracy_counts_abstentions_as_uncertified(run):
@@ -378,3 +382,56 @@ def test_no_pyplot_state(run, proxy):
         for _ in range(21):
             plots.plot_variance_roc(proxy[0], proxy[2])
     assert plt.get_fignums() == before
+
+
+def test_certified_ade_curve_keeps_its_axis_when_attacks_lie_far_beyond_the_grid():
+    # issue 23 item 10: attack points at rho ~ 60 ran the x-axis to 60 and squeezed the certified
+    # curve (rho 0-1) into a sliver, with the legend over the scatter
+    radii = [0.0, 0.25, 0.5, 1.0]
+    cad = np.tile(np.array([1.0, 1.2, 1.5, 2.5]), (6, 1))
+    rho = np.array([0.1, 0.3, 0.8, 40.0, 60.0, np.inf])
+    fig = plots.plot_certified_ade_curve(
+        radii, cad, attack_points={"whitened_norm": rho, "ade": np.arange(6.0) + 1, "label": "adaptive"}
+    )
+    ax = fig.axes[0]
+    x0, x1 = ax.get_xlim()
+    assert x0 == 0 and x1 == pytest.approx(1.15)  # the curve spans 1 / 1.15 = 87% of its axis
+    (median,) = [ln for ln in ax.get_lines() if ln.get_label().startswith("median certified ADE")]
+    assert max(median.get_xdata()) / x1 > 0.85
+    scatters = [c for c in ax.collections if isinstance(c, PathCollection)]
+    near, far = scatters
+    assert (
+        near.get_label()
+        == "adaptive (1 with infinite norm not shown; 2 beyond rho = 1.15 drawn at the edge (>))"
+    )
+    np.testing.assert_allclose(near.get_offsets()[:, 0], [0.1, 0.3, 0.8])
+    np.testing.assert_allclose(far.get_offsets(), [[1.15, 4.0], [1.15, 5.0]])  # at the edge, their ADE kept
+    legend = ax.get_legend()
+    assert legend is not None and legend.get_bbox_to_anchor().y1 < ax.get_window_extent().y0 + 1  # below
+
+
+def test_scene_legend_lists_only_what_is_in_view(run):
+    scenes = run["scenes"]
+    far = scenes.past.clone()
+    others = [a for a in range(scenes.A) if a != int(scenes.target_index[0])]
+    far[0, others] += 1000.0  # every other agent of scene 0 far outside the target's view
+    import dataclasses
+
+    fut = scenes.future.clone()
+    fut[0, others] += 1000.0
+    moved = dataclasses.replace(scenes, past=far, future=fut)
+    labels = [t.get_text() for t in plots.plot_scene(moved, 0).axes[0].get_legend().get_texts()]
+    assert "other agents (past / future)" not in labels and any(t.startswith("target past") for t in labels)
+    labels = [t.get_text() for t in plots.plot_scene(scenes, 1).axes[0].get_legend().get_texts()]
+    assert labels.count("other agents (past / future)") <= 1
+
+
+def test_certified_accuracy_tolerances_are_where_the_bounds_are():
+    from trajcert.studies.audit_figures import accuracy_tolerances
+
+    cad = np.tile(np.array([3.0, 3.5, 4.5, np.inf]), (10, 1)) + np.linspace(0, 1, 10)[:, None]
+    tols = accuracy_tolerances(cad)
+    assert len(tols) == 3 and min(tols) >= 3.0 and max(tols) <= 5.5  # the fixed 0.5-2 m drew nothing
+    fig = plots.plot_certified_accuracy([0.0, 0.25, 0.5, 1.0], cad, tolerances=tols)
+    shares = [np.asarray(ln.get_ydata()) for ln in fig.axes[0].get_lines()]
+    assert any(s.max() > 0 for s in shares)  # a curve that is not flat at 0

@@ -144,8 +144,8 @@ def test_gate_table_and_tables(parts, rendered):
     assert len(rows) == 2
     cells = [[("".join(td.itertext()), td.get("class")) for td in row] for row in rows]
     assert cells[0][0][0] == "certified_ade_at_rho_0.5"
-    assert cells[0][1] == ("measured 1.25, required <= 2: PASS", "pass")
-    assert cells[1][1] == ("measured 0.4, required <= 0.1: FAIL", "fail")
+    assert cells[0][1] == ("measured 1.25, allowed <= 2: PASS", "pass")
+    assert cells[1][1] == ("measured 0.4, allowed <= 0.1: FAIL", "fail")
     assert cells[1][2][0] == "share of scenes without a certificate <b>"
     # overall verdict
     verdict = [s for s in tree.iter(f"{NS}span") if "verdict" in (s.get("class") or "")]

@@ -129,7 +129,7 @@ from trajcert.studies.audit_config import load_audit_config
 
 overrides = {"data": {"n_synthetic": 160, "max_scenes": 4 if SMALL else 16},
              "model": {"epochs": 1 if SMALL else 8},
-             "smoothing": {"sigmas": [0.25], "n_eval": 8 if SMALL else 20},
+             "smoothing": {"sigmas": [0.25], "denoisers": ["none"], "n_eval": 8 if SMALL else 20},
              "attack": {"iterations": 3 if SMALL else 20, "eot_draws": 2, "pgd_steps": 2 if SMALL else 8},
              "certificate": {"n": 150 if SMALL else 400}, "report": {"worst_scenes": 1}}
 cfg = load_audit_config(overrides=overrides)

@@ -11,8 +11,12 @@ import argparse
 import contextlib
 import sys
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 from trajcert.cli.argtypes import seed
+
+if TYPE_CHECKING:
+    from trajcert.studies.audit import AuditOutcome
 
 HELP = "audit a model before deployment: attacks, certificates, gate verdicts, HTML report"
 
@@ -126,15 +130,28 @@ def run(args: argparse.Namespace) -> int:
             backend=backend,
             chunks_per_task=per_task(args),
         )
-    from trajcert.report.findings import gate_row_text
+    print_outcome(outcome)
+    return outcome.exit_code
 
+
+def print_outcome(outcome: AuditOutcome) -> None:
+    """The terminal's account of an audit, verdict first: the findings up to the headline (the
+    verdict, the constant-velocity warning where there is one, which setting to deploy and why),
+    then one line per gate threshold (its name, the measured value and the threshold with their
+    units) and where the report is."""
+    from trajcert.report.findings import gate_row_text
+    from trajcert.report.headline import RECOMMEND_PREFIX
+
+    for sentence in outcome.findings:
+        print(sentence)
+        if sentence.startswith(RECOMMEND_PREFIX):
+            break
+    print(f"Deployment gate ({len(outcome.gate)} thresholds):")
     for g in outcome.gate:
         verdict = "PASS" if g["passed"] else "FAIL"
-        print(
-            f"[{verdict}] {g['name']}: {gate_row_text(g['value'], g['comparison'], g['threshold'], g['passed'])}"
-        )
+        text = gate_row_text(g["value"], g["comparison"], g["threshold"], g["passed"], g["unit"])
+        print(f"  [{verdict}] {g['name']}: {text}")
     print(
-        f"report: {outcome.out_dir / 'report.html'} (gate {'PASS' if outcome.passed else 'FAIL'}; "
-        f"{outcome.computed_chunks} chunk(s) computed, {outcome.resumed_chunks} resumed)"
+        f"report: {outcome.out_dir / 'report.html'} ({outcome.computed_chunks} chunk(s) computed, "
+        f"{outcome.resumed_chunks} resumed)"
     )
-    return outcome.exit_code

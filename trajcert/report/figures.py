@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -30,9 +30,29 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
+from trajcert.report.figure_base import (
+    ATTACK_COLOR,
+    BASE_COLOR,
+    OTHER_COLOR,
+    SMOOTH_COLOR,
+    TARGET_COLOR,
+    TRUTH_COLOR,
+    TUBE_COLOR,
+    _new_axes,
+    _np,
+    _shape,
+)
+from trajcert.report.proxy_figures import plot_variance_roc, plot_variance_vs_error, roc_curve
 from trajectories.scene import Scenes
 
 __all__ = [
+    "ATTACK_COLOR",
+    "BASE_COLOR",
+    "OTHER_COLOR",
+    "SMOOTH_COLOR",
+    "TARGET_COLOR",
+    "TRUTH_COLOR",
+    "TUBE_COLOR",
     "plot_ade_vs_dmax",
     "plot_certified_accuracy",
     "plot_certified_ade_curve",
@@ -42,40 +62,9 @@ __all__ = [
     "roc_curve",
 ]
 
-TARGET_COLOR = "tab:blue"
-TRUTH_COLOR = "black"
-BASE_COLOR = "tab:orange"
-SMOOTH_COLOR = "tab:green"
-ATTACK_COLOR = "tab:red"
-TUBE_COLOR = "tab:purple"
-OTHER_COLOR = "0.55"
-
-
 # ---------------------------------------------------------------------------------- helpers
-def _np(x: Any, name: str) -> np.ndarray:
-    """A float numpy copy of a tensor / array / sequence (detached, on the CPU)."""
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    try:
-        return np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"plots: {name}: expected a numeric array or tensor, got {type(x).__name__}"
-        ) from None
-
-
-def _shape(x: np.ndarray, name: str, expected: str, ndim: int, last: int | None = None) -> np.ndarray:
-    if x.ndim != ndim or (last is not None and x.shape[-1] != last):
-        raise ValueError(f"plots: {name}: expected shape {expected}, got {tuple(x.shape)}")
-    return x
-
-
-def _new_axes(ax: Axes | None, figsize: tuple[float, float] = (6.4, 4.8)) -> tuple[Figure, Axes]:
-    if ax is not None:
-        return cast(Figure, ax.figure), ax
-    fig = Figure(figsize=figsize, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig, fig.add_subplot(1, 1, 1)
+#: the certified curve's x-axis runs to this times the largest grid radius
+CURVE_MARGIN = 1.15
 
 
 def _radii_and_values(radii: Any, values: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -188,22 +177,16 @@ def _box(certificate: Any, index: int, radius_index: int, T: int) -> tuple[np.nd
 
 def _draw_others(ax: Axes, past: np.ndarray, future: np.ndarray, tgt: int, names: Sequence[str]) -> None:
     """Every agent but the target: past solid, future dotted, grey, named at its last position."""
-    labelled = False
     for a in range(past.shape[0]):
         if a == tgt:
             continue
+        # every agent carries the label: the legend keeps one visible entry (_legend_of_visible)
         ax.plot(
-            past[a, :, 0],
-            past[a, :, 1],
-            "-",
-            color=OTHER_COLOR,
-            lw=1.5,
-            label=None if labelled else "other agents (past / future)",
+            past[a, :, 0], past[a, :, 1], "-", color=OTHER_COLOR, lw=1.5, label="other agents (past / future)"
         )
         ax.plot(future[a, :, 0], future[a, :, 1], ":", color=OTHER_COLOR, lw=1.0)
         if np.isfinite(past[a, -1]).all():
             ax.annotate(names[a], past[a, -1], fontsize=8, color=OTHER_COLOR)
-        labelled = True
 
 
 def _draw_tube(ax: Axes, certificate: Any, index: int, radius_index: int, T: int) -> list[np.ndarray]:
@@ -361,9 +344,28 @@ def plot_scene(
         sid = int(s.scene_id[0]) if s.scene_id is not None else index
         title = f"scene {sid}"
     ax.set_title(title)
-    ax.legend(fontsize=8, loc="best")
+    _legend_of_visible(ax)
     ax.grid(True, alpha=0.3)
     return fig
+
+
+def _legend_of_visible(ax: Axes) -> None:
+    """A legend of the lines with at least one point inside the view (the view fits the target, so
+    other agents can lie outside it: their entry would name nothing the reader sees)."""
+    ax.apply_aspect()  # the limits an equal aspect gives at drawing time (wider than the data's)
+    (x0, x1), (y0, y1) = sorted(ax.get_xlim()), sorted(ax.get_ylim())
+    keep: list[tuple[Any, str]] = []
+    for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+        if any(label == k for _, k in keep):
+            continue
+        if hasattr(handle, "get_xydata"):
+            xy = np.asarray(handle.get_xydata(), dtype=np.float64).reshape(-1, 2)
+            inside = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+            if not inside.any():
+                continue
+        keep.append((handle, label))
+    if keep:
+        ax.legend(*zip(*keep, strict=True), fontsize=8, loc="best")
 
 
 # ---------------------------------------------------------------------------------- certified curves
@@ -467,33 +469,69 @@ def plot_certified_ade_curve(
             lw=0,
             label=None if n_drawn else "median unbounded (abstentions)",
         )
+    # the x-axis is the certificate's: attacks far beyond the grid would squeeze the curve into a
+    # sliver, so they are drawn at the right edge (marker ">") and counted in their label
+    x_max = CURVE_MARGIN * float(r.max()) if r.size and r.max() > 0 else 1.0
     if attack_points is not None:
         markers = ["x", "+", "^", "s", "v", "D"]
         colors = [ATTACK_COLOR, "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray"]
         for i, (label, rho, ade) in enumerate(_attack_sets(attack_points)):
             ok = np.isfinite(rho) & np.isfinite(ade)
+            far = ok & (rho > x_max)
+            notes = []
             if (~ok).any():
-                label = f"{label} ({int((~ok).sum())} with infinite norm not shown)"
+                notes.append(f"{int((~ok).sum())} with infinite norm not shown")
+            if far.any():
+                notes.append(f"{int(far.sum())} beyond rho = {x_max:.3g} drawn at the edge (>)")
+            if notes:
+                label = f"{label} ({'; '.join(notes)})"
+            color = colors[i % len(colors)]
+            near = ok & ~far
             ax.scatter(
-                rho[ok],
-                ade[ok],
+                rho[near],
+                ade[near],
                 marker=markers[i % len(markers)],
-                color=colors[i % len(colors)],
+                color=color,
                 s=22,
                 label=label,
                 zorder=3,
             )
+            if far.any():
+                ax.scatter(
+                    np.full(int(far.sum()), x_max),
+                    ade[far],
+                    marker=">",
+                    color=color,
+                    s=22,
+                    zorder=3,
+                    clip_on=False,
+                )
     if radii_m is not None:
         _metres_axis(ax, r, radii_m)
     ax.set_xlabel("whitened radius rho")
     ax.set_ylabel("ADE [m]")
-    ax.set_xlim(left=0)
+    ax.set_xlim(0, x_max)
     ax.set_ylim(bottom=0)
     if title:
         ax.set_title(title)
-    ax.legend(fontsize=8, loc="best")
+    _legend_below(ax)
     ax.grid(True, alpha=0.3)
     return fig
+
+
+def _legend_below(ax: Axes, fontsize: int = 8) -> None:
+    """The legend under the axes (never over the data), only the entries drawn in them."""
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        ax.legend(
+            handles,
+            labels,
+            fontsize=fontsize,
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.14),
+            ncol=1,  # one column: as wide as its longest entry, so the axes keep their width
+            frameon=False,
+        )
 
 
 def plot_certified_accuracy(
@@ -651,119 +689,4 @@ def plot_ade_vs_dmax(
     axes[0].set_ylabel(f"{value} [m]")
     if title:
         fig.suptitle(title)
-    return fig
-
-
-# ---------------------------------------------------------------------------------- variance proxy
-def _scores(x: Any, name: str) -> np.ndarray:
-    a = _np(x, name).reshape(-1)
-    if a.size == 0:
-        raise ValueError(f"plots: {name}: expected at least one score")
-    return a
-
-
-def plot_variance_vs_error(
-    u: Any,
-    err: Any,
-    *,
-    attacked_u: Any = None,
-    attacked_err: Any = None,
-    ax: Axes | None = None,
-    title: str | None = "variance proxy versus error",
-) -> Figure:
-    """Scatter of the variance proxy u [B] (DESIGN 7) against the error err [B] (e.g. ADE, metres).
-
-    Clean points, and attacked points when ``attacked_u``/``attacked_err`` are given. Each set's
-    Spearman rank correlation is in its legend entry. An axis is logarithmic when all its finite
-    values are positive and span more than a factor of 20.
-    """
-    sets = [("clean", _scores(u, "u"), _scores(err, "err"), "tab:blue", "o")]
-    if (attacked_u is None) != (attacked_err is None):
-        raise ValueError("plots.plot_variance_vs_error: give both attacked_u and attacked_err, or neither")
-    if attacked_u is not None:
-        sets.append(
-            (
-                "attacked",
-                _scores(attacked_u, "attacked_u"),
-                _scores(attacked_err, "attacked_err"),
-                ATTACK_COLOR,
-                "x",
-            )
-        )
-    from scipy.stats import spearmanr
-
-    fig, ax = _new_axes(ax)
-    all_u, all_e = [], []
-    for name, uu, ee, colour, marker in sets:
-        if uu.shape != ee.shape:
-            raise ValueError(
-                f"plots.plot_variance_vs_error: {name}: u {uu.shape} and err {ee.shape} must have "
-                "one value per scene each"
-            )
-        ok = np.isfinite(uu) & np.isfinite(ee)
-        label = f"{name} (n={int(ok.sum())}"
-        if ok.sum() >= 3 and np.ptp(uu[ok]) > 0 and np.ptp(ee[ok]) > 0:
-            label += f", Spearman {spearmanr(uu[ok], ee[ok]).statistic:.2f}"
-        label += ")"
-        ax.scatter(uu[ok], ee[ok], s=14, marker=marker, color=colour, alpha=0.7, label=label)
-        all_u.append(uu[ok])
-        all_e.append(ee[ok])
-    for values, setter in ((np.concatenate(all_u), ax.set_xscale), (np.concatenate(all_e), ax.set_yscale)):
-        if values.size and (values > 0).all() and values.max() / values.min() > 20:
-            setter("log")
-    ax.set_xlabel("variance proxy u [m^2]")
-    ax.set_ylabel("error [m]")
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8, loc="best")
-    ax.grid(True, alpha=0.3)
-    return fig
-
-
-def roc_curve(scores_negative: Any, scores_positive: Any) -> tuple[np.ndarray, np.ndarray, float]:
-    """ROC of "score >= threshold means positive": (fpr, tpr, auroc) with fpr, tpr from (0,0) to (1,1).
-
-    Thresholds run over the distinct scores from high to low, so tied scores form one diagonal
-    step and the trapezoidal area equals the Mann-Whitney AUROC with ties counted 1/2,
-    P(s+ > s-) + P(s+ = s-) / 2. NaN scores raise ``ValueError``.
-    """
-    neg, pos = _scores(scores_negative, "scores_negative"), _scores(scores_positive, "scores_positive")
-    if np.isnan(neg).any() or np.isnan(pos).any():
-        raise ValueError("plots.roc_curve: scores contain NaN; drop those scenes first")
-    thresholds = np.unique(np.concatenate([neg, pos]))[::-1]  # high -> low
-    # counts of scores >= each threshold (sorted search on the ascending arrays)
-    tp = pos.size - np.searchsorted(np.sort(pos), thresholds, side="left")
-    fp = neg.size - np.searchsorted(np.sort(neg), thresholds, side="left")
-    tpr = np.concatenate([[0.0], tp / pos.size])
-    fpr = np.concatenate([[0.0], fp / neg.size])
-    auroc = float(np.sum(np.diff(fpr) * (tpr[1:] + tpr[:-1]) / 2.0))
-    return fpr, tpr, auroc
-
-
-def plot_variance_roc(
-    u_clean: Any,
-    u_attacked: Any,
-    *,
-    ax: Axes | None = None,
-    title: str | None = "variance proxy: attacked versus clean",
-) -> Figure:
-    """ROC of the variance proxy for detecting attacked inputs (attacked = positive, higher u = attacked).
-
-    ``u_clean`` [B0] and ``u_attacked`` [B1] are the proxies on clean and attacked inputs; the AUROC
-    in the legend is the area under this curve (:func:`roc_curve`), equal to the Mann-Whitney
-    estimate U / (B0 B1).
-    """
-    fpr, tpr, auroc = roc_curve(u_clean, u_attacked)
-    fig, ax = _new_axes(ax, figsize=(4.8, 4.8))
-    ax.plot(fpr, tpr, "-", color=TUBE_COLOR, lw=2, label=f"variance proxy (AUROC {auroc:.3f})")
-    ax.plot([0, 1], [0, 1], ":", color=OTHER_COLOR, lw=1, label="chance (AUROC 0.5)")
-    ax.set_xlabel("false positive rate (clean flagged)")
-    ax.set_ylabel("true positive rate (attacked flagged)")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1.01)
-    ax.set_aspect("equal")
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8, loc="lower right")
-    ax.grid(True, alpha=0.3)
     return fig

@@ -36,6 +36,7 @@ __all__ = [
     "conformal_finding",
     "coverage_word",
     "gate_row_text",
+    "value_text",
     "num",
     "pct",
     "proxy_finding",
@@ -146,12 +147,17 @@ def coverage_word(coverage: float, se: float, level: float) -> str:
 
 
 # ----------------------------------------------------------------------------------- findings
-def verdict_finding(passed: bool, failed: Sequence[str], n_thresholds: int) -> str:
-    """The gate's verdict: "Verdict: PASS (all 5 thresholds ...)" or "Verdict: FAIL (2 of 5 ...: a; b)"."""
+def verdict_finding(
+    passed: bool, failed: Sequence[str], n_thresholds: int, setting: str | None = None
+) -> str:
+    """The gate's verdict: "Verdict: PASS (all 5 thresholds ...)" or "Verdict: FAIL (2 of 5 ...: a; b)",
+    naming the recommended ``setting`` the gate was applied to, where given."""
+    on = f" for the recommended setting {setting}" if setting else ""
     if passed:
-        return f"Verdict: PASS — all {n_thresholds} deployment gate thresholds are met."
+        return f"Verdict: PASS — all {n_thresholds} deployment gate thresholds are met{on}."
     names = "; ".join(failed)
-    return f"Verdict: FAIL — {len(failed)} of {n_thresholds} deployment gate thresholds are not met: {names}."
+    end = "" if names.endswith(".") else "."  # a name may end in an abbreviation ("s.e.")
+    return f"Verdict: FAIL — {len(failed)} of {n_thresholds} deployment gate thresholds are not met{on}: {names}{end}"
 
 
 def certified_finding(
@@ -271,10 +277,14 @@ def smoothing_vs_none_finding(
     n_scenes: int,
     z: float = 2.0,
     n_groups: int | None = None,
+    min_scenes: int = 0,
 ) -> str:
     """Whether smoothing beats no smoothing under the worst attack: per scene the worst ADE over
     ``attacks`` (smoothed) against the unsmoothed model under its own attack at ``d_max`` (m);
-    ``diff`` = mean paired difference (smoothed - none, m) with standard error ``se`` (m)."""
+    ``diff`` = mean paired difference (smoothed - none, m) with standard error ``se`` (m). Where
+    the difference is not distinguishable from 0, the sentence says how much worse smoothing may
+    still be (``diff + z se``), and below ``min_scenes`` scenes that the verdict comes from the
+    large uncertainty of few scenes (fewer scenes make "not worse" easier to reach)."""
     verdict = compare_verdict(diff, se, z)
     words = {
         "worse": "smoothing is worse than no smoothing",
@@ -286,8 +296,21 @@ def smoothing_vs_none_finding(
         f"{num(d_max, 'm')}): mean worst-attack ADE {num(mean_smoothed, 'm')} with smoothing against "
         f"{num(mean_none, 'm')} without; paired difference {_signed(diff, 'm')} (s.e. {num(se, 'm')}, "
         f"{scenes_of(n_scenes, n_groups)}), so {words[verdict]} (difference {'beyond' if verdict != 'not distinguishable' else 'within'} "
-        f"{num(z)} standard errors of 0)."
+        f"{num(z)} standard errors of 0)" + _undecided(verdict, diff, se, z, n_scenes, min_scenes) + "."
     )
+
+
+def _undecided(verdict: str, diff: float, se: float, z: float, n: int, min_scenes: int) -> str:
+    """What "not distinguishable" leaves open: how much worse it may be, and whether few scenes explain it."""
+    if verdict != "not distinguishable" or not (math.isfinite(diff) and math.isfinite(se)):
+        return ""
+    text = f"; this does not show it harmless: smoothing may still be up to {num(diff + z * se, 'm')} worse"
+    if n < min_scenes:
+        text += (
+            f", and with only {n} scenes (fewer than {min_scenes}) the verdict rests on a large standard "
+            "error: fewer scenes make this comparison easier to pass, so audit more scenes"
+        )
+    return text
 
 
 def collision_finding(
@@ -438,6 +461,22 @@ def proxy_finding(
     )
 
 
-def gate_row_text(value: float, comparison: str, threshold: float, passed: bool) -> str:
-    """A gate row in words: ``"measured 3.26, required <= 1: FAIL"``."""
-    return f"measured {num(value)}, required {comparison} {num(threshold)}: {'PASS' if passed else 'FAIL'}"
+def value_text(x: float, unit: str = "") -> str:
+    """A gate value with its unit: shares as percentages, ``"s.e."`` and ``"m"`` after the number,
+    ``"x clean ADE"`` as ``"1.4x clean ADE"``, ``"AUROC"`` before it."""
+    if unit == "share":
+        return pct(x)
+    if unit == "AUROC":
+        return f"AUROC {num(x)}"
+    if unit.startswith("x "):
+        return f"{num(x)}x {unit[2:]}" if math.isfinite(x) else num(x)
+    return num(x, unit) if math.isfinite(x) or unit == "" else num(x)
+
+
+def gate_row_text(value: float, comparison: str, threshold: float, passed: bool, unit: str = "") -> str:
+    """A gate row in words: ``"measured 1.77 s.e., allowed <= 3 s.e.: PASS"`` (``>=``: "required")."""
+    word = "allowed" if comparison == "<=" else "required"
+    return (
+        f"measured {value_text(value, unit)}, {word} {comparison} {value_text(threshold, unit)}: "
+        f"{'PASS' if passed else 'FAIL'}"
+    )

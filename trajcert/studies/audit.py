@@ -44,7 +44,7 @@ tables and figures); this module: the driver (:func:`run_audit`: the run folder,
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +58,7 @@ from trajcert.studies.audit_defaults import derive_audit_defaults
 from trajcert.studies.audit_figures import report_figures
 from trajcert.studies.audit_gate import evaluate_gate
 from trajcert.studies.audit_records import AuditData, GateRow
-from trajcert.studies.audit_setup import load_audit_data, prepare_model
+from trajcert.studies.audit_setup import load_audit_data, prepare_model, prepare_models
 from trajcert.studies.audit_tables import summaries
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
@@ -83,6 +83,7 @@ class AuditOutcome:
     out_dir: Path
     computed_chunks: int
     resumed_chunks: int
+    findings: list[str] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
@@ -138,17 +139,16 @@ def run_audit(
     fp = audit_fingerprint(cfg, model_dir, train, test, calibration, None if loaded is None else loaded[0])
     with RunDir(out, fp, kind="audit", resume=resume, force=force, outputs=AUDIT_OUTPUTS) as run:
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
-        model, model_desc = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
-        model.eval()
-        cfg = {**cfg, "derived": derive_audit_defaults(cfg, train, model)}  # read by the chunks
+        base = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
+        base[0].eval()
+        models, descs = prepare_models(cfg, train, model_dir, base, progress=progress, log=log)
+        cfg = {**cfg, "derived": derive_audit_defaults(cfg, train, models)}  # read by the chunks
         log(_loaded_line(cfg, train, held_out, test))
         done, computed, resumed = _chunks(
-            run, model, test, cfg, progress, stop_after, backend, chunks_per_task
+            run, models, test, cfg, progress, stop_after, backend, chunks_per_task
         )
         used = _configs_used(cfg, model_dir)
-        return _report(
-            run, done, model, model_desc, test, calibration, cfg, used, computed, resumed, progress
-        )
+        return _report(run, done, models, descs, test, calibration, cfg, used, computed, resumed, progress)
 
 
 def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scenes, Scenes | None]:
@@ -276,7 +276,7 @@ def audit_fingerprint(
 
 def _chunks(
     run: RunDir,
-    model: Predictor,
+    models: dict[str, Predictor],
     test: Scenes,
     cfg: dict[str, Any],
     progress: bool,
@@ -304,7 +304,7 @@ def _chunks(
         results = (backend or SerialBackend()).map_tasks(
             audit_chunk_task,
             tasks,
-            shared=AuditShared(model, test, cfg, size),
+            shared=AuditShared(models, test, cfg, size),
             progress=progress,
             desc="audit: attacks + certificates",
             initial=-(-resumed // chunks_per_task),
@@ -340,8 +340,8 @@ def _chunks(
 def _report(
     run: RunDir,
     done: dict[int, dict[str, Any]],
-    model: Predictor,
-    model_desc: str,
+    models: dict[str, Predictor],
+    descs: dict[str, str],
     test: Scenes,
     calibration: Scenes | None,
     cfg: dict[str, Any],
@@ -356,9 +356,13 @@ def _report(
     import io
 
     from trajcert.report.glossary import glossary
+    from trajcert.report.headline import RECOMMEND_PREFIX
     from trajcert.report.html import figure_to_png_bytes, write_report
-    from trajcert.studies.audit_derive import audit_findings, derive, derived_tables, primary_settings
-    from trajcert.studies.audit_threat import threat_findings, threat_rows, threat_summary
+    from trajcert.studies.audit_baseline import cv_comparisons
+    from trajcert.studies.audit_derive import derive, derived_tables
+    from trajcert.studies.audit_findings import audit_findings, describe_setting
+    from trajcert.studies.audit_recommend import recommend
+    from trajcert.studies.audit_threat import threat_rows, threat_statements, threat_summary
 
     out = run.path
     chunks = [done[i] for i in sorted(done)]
@@ -368,19 +372,20 @@ def _report(
 
         data.groups = independent_groups(test)
     with tqdm(total=4, desc="audit: report", disable=not progress) as bar:
-        derived = derive(data, chunks, cfg, model, test, calibration)
+        derived = derive(data, chunks, cfg, models, test, calibration)
         bar.update(1)
-        gate = evaluate_gate(data, cfg, derived)
-        findings = audit_findings(data, derived, cfg, gate, gate_entries(cfg))
+        rec = recommend(data, cfg, derived)
+        gate = evaluate_gate(data, cfg, derived, rec.setting)
+        baseline = cv_comparisons(data, test, data.groups)
+        words = {
+            name: describe_setting(cfg, name, descs[name].split(", cached at")[0]) for name in data.settings
+        }
         threats = {n: s.threat for n, s in data.settings.items()}
         future = test.target_future.detach().double().cpu().numpy()
-        # the threat-set statements right after the verdict (engineer "audit" places the headline)
-        findings[1:1] = threat_findings(threats, future, primary_settings(data, gate_entries(cfg)))
-        if cfg["data"]["split"] == "none":
-            findings.append(
-                "Caution: data.split = 'none' evaluates on the training data; the conformal calibration "
-                "scenes were seen in training, so the coverage statements do not hold."
-            )
+        statements = threat_statements(threats, future)
+        findings = audit_findings(
+            data, derived, cfg, gate, gate_entries(cfg), rec, baseline, words, statements
+        )
         summary, tables = summaries(data, cfg)
         tables.update(derived_tables(derived, cfg, {n: s.certificate for n, s in data.settings.items()}))
         if any(t is not None for t in threats.values()):
@@ -388,7 +393,10 @@ def _report(
                 threats, future
             )
         # the cache path is left out of the report so that reruns and resumed runs match byte for byte
-        summary["model"] = model_desc.split(", cached at")[0]
+        summary["model"] = descs["base"].split(", cached at")[0]
+        for name, desc in descs.items():
+            if desc != descs["base"]:
+                summary[f"model of {name}"] = desc.split(", cached at")[0]
         summary["data"] = (
             f"{cfg['data']['name']} (split {cfg['data']['split']}, {test.B} held-out scenes from "
             f"{data.n_groups()} independent units (tracks, or scenes without tracks), spread over the "
@@ -405,8 +413,9 @@ def _report(
             f"{cfg['certificate']['method']}, n={cfg['certificate']['n']}, "
             f"alpha={cfg['certificate']['alpha']}, band={cfg['certificate']['band']}"
         )
+        summary["recommended setting"] = rec.setting
         summary["gate verdict"] = "PASS" if all(g.passed for g in gate) else "FAIL"
-        figs, caps, worst = report_figures(data, cfg, test, model, derived)
+        figs, caps, worst = report_figures(data, cfg, test, models, derived)
         bar.update(1)
         written = set()
         for name, fig in figs.items():
@@ -423,6 +432,9 @@ def _report(
             dumps(
                 {
                     "findings": findings,
+                    "headline": next((f for f in findings if f.startswith(RECOMMEND_PREFIX)), ""),
+                    "recommendation": rec.summary(),
+                    "baseline": {name: c.summary() for name, c in baseline.items()},
                     "summary": summary,
                     "gate": gate,
                     "tables": tables,
@@ -445,7 +457,7 @@ def _report(
                 worst_scenes=worst,
                 captions=caps,
                 seed=cfg["seed"],
-                date="not recorded (reproducible report)",
+                date="",
                 findings=findings,
                 glossary=glossary(data.settings),
                 extra_configs=extra_configs,
@@ -455,7 +467,12 @@ def _report(
 
     plt.close("all")
     return AuditOutcome(
-        summary=summary, gate=gate, out_dir=out, computed_chunks=computed, resumed_chunks=resumed
+        summary=summary,
+        gate=gate,
+        out_dir=out,
+        computed_chunks=computed,
+        resumed_chunks=resumed,
+        findings=findings,
     )
 
 

@@ -9,7 +9,8 @@ task a backend runs (module level, so that Ray workers import it by name) on :cl
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,7 +23,11 @@ from trajcert.seeds import derive_seed, generator
 from trajcert.store import encode
 from trajcert.studies.audit_config import draws_used, reestimate_draws, settings_of
 from trajcert.studies.audit_derive import finding_radius_index
-from trajcert.studies.audit_setup import conformal_settings, setting_noise_and_denoiser
+from trajcert.studies.audit_setup import (
+    conformal_settings,
+    setting_noise_and_denoiser,
+    setting_noise_and_model,
+)
 from trajcert.studies.audit_threat import threat_chunk_record
 from trajcert.studies.certify_run import draws_setting, make_certificate, scene_seed
 from trajectories.metrics import ade as ade_metric
@@ -89,6 +94,50 @@ def _attack(
         a_max=cfg.get("derived", {}).get("a_max", a.get("a_max")),  # the training split's (audit_defaults)
         seed=seed,
     ).run(chunk)
+
+
+def nested_best(results: Mapping[float, Any]) -> dict[float, Any]:
+    """The attacks of one kind over the budgets, each budget keeping per scene the strongest
+    perturbation found at any budget <= it (``results``: d_max -> :class:`attacks.AttackResult`
+    on the same scenes). "Strongest" is the attack's own measure: ``AttackResult.ade``, the attacked
+    predictor's fresh evaluation after the attack (the surrogate's for a transfer attack, so it
+    never queries the victim). A perturbation within a smaller budget is within every larger one
+    (the per-step displacement bounds are nested), so the attacked ADE of a budget cannot fall
+    below a smaller budget's only because its own optimisation (a barrier method of a few steps)
+    ended in a weaker point. The kept result's feasibility report and loss history stay its own."""
+    import dataclasses
+
+    out: dict[float, Any] = {}
+    best: Any = None
+    for d in sorted(results):
+        res = results[d]
+        if best is not None:
+            mine = torch.nan_to_num(res.ade.detach(), nan=-math.inf)
+            prev = torch.nan_to_num(best.ade.detach(), nan=-math.inf)
+            take = prev > mine  # [B]: the smaller budget's perturbation is stronger
+            if bool(take.any()):
+
+                def pick(a: Any, b: Any, take: torch.Tensor = take) -> Any:
+                    if a is None or b is None:
+                        return a
+                    t = take.reshape(-1, *([1] * (a.dim() - 1)))
+                    return torch.where(t, b.to(a.dtype), a)
+
+                past = pick(res.scenes.target_past, best.scenes.target_past)
+                res = dataclasses.replace(
+                    res,
+                    scenes=res.scenes.with_target_past(past),
+                    delta=pick(res.delta, best.delta),
+                    ade=pick(res.ade, best.ade),
+                    max_displacement=pick(res.max_displacement, best.max_displacement),
+                    control_delta=pick(res.control_delta, best.control_delta),
+                    score=pick(res.score, best.score),
+                    whitened=pick(res.whitened, best.whitened),
+                    projected=pick(res.projected, best.projected),
+                    best_iteration=None,
+                )
+        out[d] = best = res
+    return out
 
 
 def _check_record(check: Any) -> dict[str, Any]:
@@ -258,7 +307,12 @@ def _attack_entry(
     }
 
 
-def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: int) -> dict[str, Any]:
+def process_chunk(
+    models: Mapping[str, Predictor], chunk: Scenes, cfg: dict[str, Any], index: int
+) -> dict[str, Any]:
+    """One chunk's record. ``models``: the unsmoothed model under ``"base"`` and each setting's model
+    under its name (:func:`trajcert.studies.audit_setup.prepare_models`); transfer attacks come from
+    each setting's own unsmoothed model (computed once per distinct model)."""
     from attacks import WhitenedL2PGD
 
     assert chunk.scene_id is not None  # run_audit numbers the scenes
@@ -268,13 +322,29 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
     sm, at, ce = cfg["smoothing"], cfg["attack"], cfg["certificate"]
     k = sm["k"]
     rec: dict[str, Any] = {"chunk": index, "scene_ids": ids, "settings": {}}
-    base_clean, _ = _predict(model, chunk, k, derive_seed(base, "predict", first, "base"))
+    base_model = models["base"]
+    base_clean, _ = _predict(base_model, chunk, k, derive_seed(base, "predict", first, "base"))
     rec["base"] = {"clean_ade": _f(base_clean), "transfer": {}}
-    transfer: dict[float, Any] = {}
-    for d in at["d_max"]:
-        res = _attack(model, d, cfg, derive_seed(base, "transfer", first, d), chunk)
-        transfer[d] = res
-        err, _ = _predict(model, res.scenes, k, derive_seed(base, "predict", first, "base"))
+    transfers: dict[str, dict[float, Any]] = {}  # surrogate -> d_max -> the transfer attack from it
+
+    def transfer_of(name: str | None) -> dict[float, Any]:
+        """The transfer attacks from the unsmoothed base model (``name`` None, or a setting that smooths
+        it), or from a setting's own model behind its denoiser (trained through it)."""
+        own = name is not None and models[name] is not base_model
+        key = f"own:{name}" if own else "base"
+        if key not in transfers:
+            surrogate = setting_noise_and_model(cfg, name, models)[1] if own and name else base_model
+            tag = ("own", name) if own else ()
+            transfers[key] = nested_best(
+                {
+                    d: _attack(surrogate, d, cfg, derive_seed(base, "transfer", first, d, *tag), chunk)
+                    for d in at["d_max"]
+                }
+            )
+        return transfers[key]
+
+    for d, res in transfer_of(None).items():
+        err, _ = _predict(base_model, res.scenes, k, derive_seed(base, "predict", first, "base"))
         rec["base"]["transfer"][str(d)] = {
             "ade": _f(err),
             "max_displacement": _f(res.max_displacement),
@@ -282,6 +352,8 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
             "ran": _ran(res),
         }
     for name in settings_of(cfg):  # noise x sigma x denoiser
+        model = models[name]
+        transfer = transfer_of(name)
         noise, denoiser = setting_noise_and_denoiser(cfg, name)
         smoothed = smoothed_predictor(model, noise, sm["n_eval"], denoiser)
         s_rec: dict[str, Any] = {}
@@ -327,15 +399,17 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
         control: dict[tuple[str, float], Any] = {}  # the control-action attacks, for the threat sets
         d_top = max(at["d_max"])
         adaptive_top: Any = None
+        adaptive = nested_best(
+            {
+                d: _attack(
+                    smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True
+                )
+                for d in at["d_max"]
+            }
+        )
         for d in at["d_max"]:
             for kind in ("transfer", "adaptive"):
-                res = (
-                    transfer[d]
-                    if kind == "transfer"
-                    else _attack(
-                        smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True
-                    )
-                )
+                res = transfer[d] if kind == "transfer" else adaptive[d]
                 if kind == "adaptive" and d == d_top:
                     adaptive_top = res
                 control[(kind, float(d))] = res
@@ -372,10 +446,10 @@ def process_chunk(model: Predictor, chunk: Scenes, cfg: dict[str, Any], index: i
 
 @dataclass(frozen=True)
 class AuditShared:
-    """What every audit task reads: the model, the audited scenes, the validated config and the
+    """What every audit task reads: the models (``"base"`` and one per setting), the audited scenes, the validated config and the
     chunk size (scenes per chunk; ``report.chunk_scenes``)."""
 
-    model: Any
+    models: Any
     scenes: Any
     config: dict[str, Any]
     chunk_scenes: int
@@ -387,6 +461,6 @@ def audit_chunk_task(shared: AuditShared, payload: Sequence[int]) -> list[dict[s
     seeded from the run's seed and the chunk's first scene id (:func:`process_chunk`)."""
     size = shared.chunk_scenes
     return [
-        process_chunk(shared.model, shared.scenes[i * size : (i + 1) * size], shared.config, int(i))
+        process_chunk(shared.models, shared.scenes[i * size : (i + 1) * size], shared.config, int(i))
         for i in payload
     ]

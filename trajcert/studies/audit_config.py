@@ -37,6 +37,9 @@ from trajcert.studies.inputs import data_name_ok
 __all__ = [
     "GATE_METRICS",
     "METRIC_TEXT",
+    "METRIC_UNIT",
+    "RECOMMENDED",
+    "SE_METRICS",
     "SCHEMA",
     "default_audit_config",
     "fingerprint_config",
@@ -47,6 +50,11 @@ __all__ = [
     "to_toml",
     "validate",
 ]
+
+#: the gate entries' setting that stands for the setting the audit recommends (the default gate's):
+#: the audit evaluates such an entry for every smoothing setting and gates the recommended one
+#: (:mod:`trajcert.studies.audit_recommend`)
+RECOMMENDED = "recommended"
 
 GATE_METRICS = (
     "certified_ade_median",
@@ -78,6 +86,23 @@ METRIC_TEXT = {
     "collision_free_rate": "share of scenes certified collision-free against the ego's recorded future at the radius",
     "auroc": "AUROC of the variance proxy for telling adaptively attacked from clean inputs",
 }
+#: the unit of each gate metric's value and threshold, as the gate rows print it ("share": a percentage)
+METRIC_UNIT = {
+    "certified_ade_median": "m",
+    "certified_ade_ratio": "x clean ADE",
+    "abstention_rate": "share",
+    "attacked_ade_mean": "m",
+    "attacked_ade_max": "m",
+    "worst_attack_excess": "m",
+    "inside_rate": "share",
+    "conformal_coverage_shortfall": "s.e.",
+    "robust_coverage_shortfall": "s.e.",
+    "collision_free_rate": "share",
+    "auroc": "AUROC",
+}
+#: metrics that rest on a standard error over the scenes: with fewer scenes the s.e. grows and the
+#: threshold gets easier to meet, so a PASS needs at least ``gate_options.min_scenes`` scenes
+SE_METRICS = ("worst_attack_excess", "conformal_coverage_shortfall", "robust_coverage_shortfall")
 _NEEDS_RADIUS = ("certified_ade_median", "certified_ade_ratio", "abstention_rate", "collision_free_rate")
 _NEEDS_D_MAX = ("attacked_ade_mean", "attacked_ade_max", "worst_attack_excess", "auroc")
 CERTIFICATE_METHODS = ("percentile", "bounded-mean", "alpha-trim")
@@ -148,14 +173,27 @@ def settings_of(cfg: dict[str, Any]) -> dict[str, tuple[str, float, str]]:
 def fingerprint_config(cfg: dict[str, Any]) -> dict[str, Any]:
     """The config as it enters a run's fingerprint and ``config.toml``: the keys added for own data and
     denoisers are left out while they hold their defaults (``smoothing.denoisers = ["none"]``, an empty
-    ``data.loading``), so the fingerprints and files of audits without them are unchanged."""
+    ``data.loading``) and ``model.train_through`` where no setting uses it, so the fingerprints and
+    files of audits without them are unchanged."""
     out = {**cfg, "smoothing": dict(cfg["smoothing"]), "data": dict(cfg["data"])}
     out.pop("derived", None)  # the run's derived defaults (audit_defaults): reported in summary.json
     if out["smoothing"].get("denoisers") == ["none"]:
         del out["smoothing"]["denoisers"]
     if not out["data"].get("loading"):
         out["data"].pop("loading", None)
+    if "model" in out and not _trains_through(cfg):  # unused: no denoiser, or a model not trained
+        out["model"] = {k: v for k, v in cfg["model"].items() if k != "train_through"}
     return out
+
+
+def _trains_through(cfg: dict[str, Any]) -> bool:
+    m = cfg.get("model", {})
+    denoisers = cfg.get("smoothing", {}).get("denoisers", ["none"])
+    return (
+        m.get("name") != "cv"
+        and m.get("train_through", 0) > 0
+        and any(d.strip().lower() != "none" for d in denoisers)
+    )
 
 
 def _positive(default: float, doc: str = "") -> Float:
@@ -166,7 +204,10 @@ _GATE = Table(
     fields={
         "name": Str(),
         "metric": Str(choices=GATE_METRICS),
-        "setting": Str(what="a setting '<noise>-<sigma>' of the run (or 'base' for attacked_* metrics)"),
+        "setting": Str(
+            what="a setting '<noise>-<sigma>[+<denoiser>]' of the run, 'recommended' (the setting the "
+            "audit recommends) or 'base' for attacked_* metrics"
+        ),
         "radius": Float(lo=0.0),
         "d_max": Float(lo=0.0, lo_open=True),
         "attack": Str(choices=("pgd", "statistic-pgd", "transfer", "adaptive", "all")),
@@ -178,49 +219,49 @@ _GATE = Table(
 #: The default deployment gate (each threshold's meaning: docs/audit.md and the default config).
 _DEFAULT_GATE = [
     {
-        "name": "certified ADE bound at rho = 0.5 (0.125 m) at most twice the clean ADE",
+        "name": "certified ADE bound at rho = 0.5 (0.125 m) over the clean ADE",
         "metric": "certified_ade_ratio",
-        "setting": "pos-0.25",
+        "setting": RECOMMENDED,
         "radius": 0.5,
         "max": 2.0,
     },
     {
-        "name": "abstention rate at rho = 0.5",
+        "name": "abstention rate at rho = 0.5 (0.125 m)",
         "metric": "abstention_rate",
-        "setting": "pos-0.25",
+        "setting": RECOMMENDED,
         "radius": 0.5,
         "max": 0.1,
     },
     {
-        "name": "smoothing not worse than no smoothing under the worst attack at d_max = 1 m (paired)",
+        "name": "worst-attack ADE excess of smoothing over no smoothing at d_max = 1 m, paired, minus 2 s.e.",
         "metric": "worst_attack_excess",
-        "setting": "pos-0.25",
+        "setting": RECOMMENDED,
         "d_max": 1.0,
         "max": 0.0,
     },
     {
-        "name": "inside-the-certificate rate (PGD at the certified radius)",
+        "name": "inside-the-certificate rate under PGD at the certified radius",
         "metric": "inside_rate",
-        "setting": "pos-0.25",
+        "setting": RECOMMENDED,
         "attack": "pgd",
         "min": 0.9,
     },
     {
-        "name": "clean conformal coverage >= 1 - alpha - 3 s.e.",
+        "name": "clean conformal coverage shortfall below 1 - alpha",
         "metric": "conformal_coverage_shortfall",
-        "setting": "pos-0.25",
+        "setting": RECOMMENDED,
         "max": 3.0,
     },
     {
-        "name": "robust conformal coverage under attack >= 1 - alpha - 2 alpha_c - 3 s.e.",
+        "name": "robust conformal coverage shortfall below 1 - alpha - 2 alpha_c under attack",
         "metric": "robust_coverage_shortfall",
-        "setting": "pos-0.25",
+        "setting": RECOMMENDED,
         "max": 3.0,
     },
     {
         "name": "certified collision-free rate at rho = 0.5 (0.125 m)",
         "metric": "collision_free_rate",
-        "setting": "pos-0.25",
+        "setting": RECOMMENDED,
         "radius": 0.5,
         "min": 0.8,
     },
@@ -252,14 +293,22 @@ SCHEMA = Table(
                 "batch_size": Int(64, lo=1),
                 "lr": _positive(0.002),
                 "cache_dir": Str(".trajcert-cache", what="a path"),
+                "train_through": Float(
+                    0.25,
+                    lo=0.0,
+                    doc="metres: a model trained on the fly for each setting with a denoiser, through "
+                    "its noise kind at this sigma and its denoiser (docs/results.md: at the smoothing's own "
+                    "sigma the noisy-trained denoised row with the tightest certified bounds); "
+                    "0: every setting smooths the one model (ignored with --model)",
+                ),
             }
         ),
         "smoothing": Table(
             fields={
-                "noises": List(["pos", "ctrl"], item=Str(choices=("pos", "ctrl"))),
-                "sigmas": List([0.25, 0.5], item=_positive(0.25, "metres")),
+                "noises": List(["pos"], item=Str(choices=("pos", "ctrl"))),
+                "sigmas": List([0.25], item=_positive(0.25, "metres")),
                 "denoisers": List(
-                    ["none"],
+                    ["none", "projection:2"],
                     item=Str(what="a denoiser spec: none, projection:1, kalman:cv, savgol:7:2 or a path"),
                     doc="denoisers inside every noise and sigma (setting '<noise>-<sigma>+<denoiser>')",
                 ),
@@ -406,6 +455,12 @@ SCHEMA = Table(
         "gate_options": Table(
             fields={
                 "replace": Bool(False),
+                "min_scenes": Int(
+                    20,
+                    lo=0,
+                    doc="fewest scenes for a PASS of a threshold that rests on a standard error over "
+                    "scenes (worst_attack_excess, the coverage shortfalls): with fewer it gets easier",
+                ),
             }
         ),
         "default_gate": TableList(item=_GATE, default=_DEFAULT_GATE, min_len=0),
@@ -438,10 +493,12 @@ def _check_gate_entry(g: dict[str, Any], where: str, cfg: dict[str, Any], settin
             f"{where}.metric", "the robust tube's level 1 - conformal.alpha - 2 certificate.alpha must be > 0"
         )
     setting = g.get("setting")
-    if setting is None or (setting not in settings and not (setting == "base" and attacked)):
+    known = setting in settings or setting == RECOMMENDED
+    if setting is None or (not known and not (setting == "base" and attacked)):
         raise _fail(
             f"{where}.setting",
-            f"{setting!r}; expected one of {sorted(settings)}" + (" or 'base'" if attacked else ""),
+            f"{setting!r}; expected one of {sorted(settings)}, {RECOMMENDED!r}"
+            + (" or 'base'" if attacked else ""),
         )
     radii = cfg["certificate"]["radii"]
     if metric in _NEEDS_RADIUS and g.get("radius") not in radii:

@@ -26,6 +26,7 @@ certificate's guarantee: the boxes are fixed independently of the audited scenes
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 from trajcert.seeds import derive_seed
@@ -35,7 +36,9 @@ from trajectories.scene import Scenes
 __all__ = ["derive_audit_defaults"]
 
 
-def derive_audit_defaults(cfg: dict[str, Any], train: Scenes, model: Predictor) -> dict[str, Any]:
+def derive_audit_defaults(
+    cfg: dict[str, Any], train: Scenes, models: Mapping[str, Predictor]
+) -> dict[str, Any]:
     """The derived defaults of an audit (module docstring), JSON-ready.
 
     Returns ``{"a_max": m/s^2, "a_max_source": "config" | "training split", "fractions":
@@ -74,6 +77,7 @@ def derive_audit_defaults(cfg: dict[str, Any], train: Scenes, model: Predictor) 
         return out
     for name in settings_of(cfg):
         noise, denoiser = setting_noise_and_denoiser(cfg, name)
+        model = models[name]  # the setting's own model (audit_setup.prepare_models)
         predictor = model if denoiser is None else DenoisedBase(model, denoiser)  # the draws certified
         d = data_defaults(
             train, predictor=predictor, noise=noise, seed=derive_seed(cfg["seed"], "data-defaults", name)

@@ -27,16 +27,16 @@ from trajcert.report import findings as F
 from trajcert.seeds import derive_seed
 from trajcert.studies import audit_guarantees as G
 from trajcert.studies.audit_config import draws_used, reestimate_draws, screen_draws
-from trajcert.studies.audit_records import AuditData, GateRow
+from trajcert.studies.audit_records import AuditData
 from trajectories.scene import Scenes
 
 __all__ = [
     "DERIVED_METRICS",
     "ROBUST_ATTACKS",
     "SettingDerived",
-    "audit_findings",
     "derive",
     "derived_tables",
+    "check_sentence",
     "finding_radius_index",
     "gate_metric",
     "primary_settings",
@@ -90,7 +90,7 @@ def derive(
     data: AuditData,
     chunks: Sequence[Mapping[str, Any]],
     cfg: dict[str, Any],
-    model: Any,
+    models: Mapping[str, Any],
     audited: Scenes,
     calibration: Scenes | None,
     log: Callable[[str], None] = print,
@@ -114,9 +114,7 @@ def derive(
     )
     out: dict[str, SettingDerived] = {}
     for name, s in data.settings.items():
-        noise, setting_model = setting_noise_and_model(
-            cfg, name, model
-        )  # behind the setting's denoiser, if any
+        noise, setting_model = setting_noise_and_model(cfg, name, models)  # behind its denoiser, if any
         notes: list[str] = []
         comparisons = {float(d): G.worst_attack_comparison(data, name, d) for d in cfg["attack"]["d_max"]}
         collision = (
@@ -257,7 +255,7 @@ def finding_radius_index(cfg: dict[str, Any]) -> int:
     return min(int(np.searchsorted(radii, cfg["attack"]["pgd_radius"] - 1e-12)), len(radii) - 1)
 
 
-def _check_sentence(name: str, s: Any, cfg: dict[str, Any]) -> str:
+def check_sentence(name: str, s: Any, cfg: dict[str, Any]) -> str:
     """:func:`trajcert.report.findings.check_finding` over every attack of setting ``name``."""
     checks = [(a.label, a.check) for a in s.attacks.values()]
     rated = [(label, c.inside_rate()) for label, c in checks if c.n_covered]
@@ -280,144 +278,6 @@ def _check_sentence(name: str, s: Any, cfg: dict[str, Any]) -> str:
 
 def _radius_m(cert: Certificate, j: int) -> float | None:
     return None if cert.radii_m is None else float(cert.radii_m[j])
-
-
-def audit_findings(
-    data: AuditData,
-    derived: Mapping[str, SettingDerived],
-    cfg: dict[str, Any],
-    gate: Sequence[GateRow],
-    gate_entries: Sequence[Mapping[str, Any]],
-) -> list[str]:
-    """The report's findings, in this order: the verdict; for every setting the gate names, what was
-    certified, the tightness, smoothing against none under the worst attack, the certified
-    collision-free rate, the conformal coverage clean and under attack, the variance proxy; then for
-    every other setting the comparison with no smoothing."""
-    failed = [g.name for g in gate if not g.passed]
-    out = [F.verdict_finding(not failed, failed, len(gate))]
-    j = finding_radius_index(cfg)
-    radius = float(cfg["certificate"]["radii"][j])
-    d_top = float(max(cfg["attack"]["d_max"]))
-    primary = primary_settings(data, gate_entries)
-    for name in primary:
-        s, d = data.settings[name], derived[name]
-        cert = s.certificate
-        out.append(
-            F.certified_finding(
-                setting=name,
-                method=cert.method,
-                alpha=cert.alpha,
-                radius=radius,
-                radius_m=_radius_m(cert, j),
-                median_bound=float(np.median(s.certified_ade[:, j])),
-                clean_ade=float(np.nanmean(s.clean_ade)),
-                abstain_rate=float(cert.abstain[:, j].mean()),
-                n_scenes=len(data.scene_ids),
-            )
-        )
-        st = d.strongest
-        out.append(
-            F.tightness_finding(
-                setting=name,
-                attack=st.label,
-                median_ratio=st.median_ratio,
-                median_empirical=st.median_empirical,
-                median_certified=st.median_certified,
-                n_covered=st.n_covered,
-                n_scenes=st.n_scenes,
-            )
-        )
-        out.append(_check_sentence(name, s, cfg))
-        out.append(_comparison_sentence(d.comparisons[d_top]))
-        if d.collision:
-            rate = d.collision["rates"][radius]
-            out.append(
-                F.collision_finding(
-                    setting=name,
-                    radius=radius,
-                    radius_m=_radius_m(cert, j),
-                    free_rate=rate["free"],
-                    free_ci=rate.get("free_ci", (math.nan, math.nan)),
-                    colliding_rate=rate["colliding"],
-                    n_scenes=rate["n"],
-                    r_ego=cfg["tubes"]["r_ego"],
-                    r_tar=cfg["tubes"]["r_tar"],
-                    alpha=cert.alpha,
-                    n_groups=data.n_groups(),
-                    footprints=d.collision.get("footprints"),
-                )
-            )
-        if d.conformal is not None and d.calibration is not None:
-            from certify.conformal import min_calibration_scenes
-
-            c, se, n = d.conformal["clean"]
-            needed = min_calibration_scenes(d.calibration.alpha)
-            if n:
-                out.append(
-                    F.conformal_finding(
-                        setting=name,
-                        alpha=d.calibration.alpha,
-                        coverage=c,
-                        se=se,
-                        n_test=n,
-                        n_calibration=d.calibration.m,
-                        mean_radius=d.conformal["clean_mean_radius"],
-                        calibration_from=d.conformal.get("calibration_from", "of other groups"),
-                        needed=None if math.isfinite(d.calibration.tau) else needed,
-                        n_groups=d.conformal.get("groups"),
-                    )
-                )
-            out.append(
-                F.robust_conformal_finding(
-                    setting=name,
-                    alpha=d.calibration.alpha,
-                    alpha_c=d.calibration.alpha_c,
-                    coverage=d.conformal["robust"],
-                    mean_radius=d.conformal["robust_mean_radius"],
-                    clean_mean_radius=d.conformal["clean_mean_radius"],
-                    needed=None if math.isfinite(d.calibration.tau_robust) else needed,
-                    n_calibration=d.calibration.m,
-                )
-            )
-        if d.proxy is not None:
-            a = d.proxy.auroc
-            out.append(
-                F.proxy_finding(
-                    setting=name,
-                    attack=f"adaptive:{d_top:g}",
-                    auroc=a.auroc,
-                    ci_low=a.ci_low,
-                    ci_high=a.ci_high,
-                    n_scenes=a.n_clean,
-                    n_draws=d.proxy.n_draws,
-                    level=a.level,
-                    word=a.word,
-                    pvalue=a.chance_pvalue,
-                    min_pvalue=a.chance_min_pvalue,
-                    n_groups=data.n_groups(),
-                )
-            )
-        out += [f"Not computed ({name}): {note}." for note in d.notes]
-    out += [
-        _comparison_sentence(derived[name].comparisons[d_top])
-        for name in data.settings
-        if name not in primary
-    ]
-    return out
-
-
-def _comparison_sentence(c: G.PairedComparison) -> str:
-    return F.smoothing_vs_none_finding(
-        setting=c.setting,
-        d_max=c.d_max,
-        attacks=list(c.attacks),
-        mean_smoothed=c.mean_smoothed,
-        mean_none=c.mean_none,
-        diff=c.diff,
-        se=c.se,
-        n_scenes=c.n,
-        n_groups=c.groups or None,
-    )
 
 
 # ------------------------------------------------------------------------------------ tables

@@ -4,6 +4,7 @@ scenes, each drawn with its certified tube (:func:`report_figures`)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -26,7 +27,7 @@ def _worst_scenes(
     data: AuditData,
     cfg: dict[str, Any],
     test: Scenes,
-    model: Predictor,
+    models: Mapping[str, Predictor],
     derived: dict[str, Any],
     figs: dict[str, Any],
 ) -> list[dict[str, Any]]:
@@ -50,7 +51,7 @@ def _worst_scenes(
             : cfg["report"]["worst_scenes"]
         ]
         noise, denoiser = setting_noise_and_denoiser(cfg, name)
-        smoothed = smoothed_predictor(model, noise, cfg["smoothing"]["n_eval"], denoiser)
+        smoothed = smoothed_predictor(models[name], noise, cfg["smoothing"]["n_eval"], denoiser)
         records = s.certificate.records()
         status = derived[name].collision.get("status")
         for j in order:
@@ -94,8 +95,24 @@ def _worst_scenes(
     return worst
 
 
+def accuracy_tolerances(certified_ade: np.ndarray) -> tuple[float, ...]:
+    """ADE tolerances (m) for the certified-accuracy figure that its curves can reach: the 25%, 50%
+    and 90% quantiles of the finite bounds over every scene and radius, rounded to 2 significant
+    digits (fixed tolerances of 0.5-2 m left the panel empty where every bound was larger)."""
+    finite = certified_ade[np.isfinite(certified_ade)]
+    if finite.size == 0:
+        return (0.5, 1.0, 2.0)
+    qs = np.quantile(finite, [0.25, 0.5, 0.9])
+    out = sorted({float(f"{max(q, 1e-3):.2g}") for q in qs})
+    return tuple(out)
+
+
 def report_figures(
-    data: AuditData, cfg: dict[str, Any], test: Scenes, model: Predictor, derived: dict[str, Any]
+    data: AuditData,
+    cfg: dict[str, Any],
+    test: Scenes,
+    models: Mapping[str, Predictor],
+    derived: dict[str, Any],
 ) -> tuple[dict, dict, list]:
     """Every setting's figures (certified ADE curve, certified accuracy, variance proxy against the
     error and its ROC), the ADE-versus-d_max lines of all settings, and the worst scenes."""
@@ -127,11 +144,15 @@ def report_figures(
         )
         caps[f"certified_ade_{name}"] = (
             f"Certified ADE bound over the whitened radius ({name}; median and interquartile band over scenes) with "
-            "the empirical ADE of each attack at its whitened norm. Points right of the grid are beyond any "
-            "certified radius."
+            "the empirical ADE of each attack at its whitened norm. The axis is the radius grid's: attacks beyond "
+            "it (no certificate covers them) are drawn at the right edge as '>' and counted in the legend."
         )
         figs[f"certified_accuracy_{name}"] = plots.plot_certified_accuracy(
-            radii, s.certified_ade, abstain=cert.abstain, radii_m=cert.radii_m
+            radii,
+            s.certified_ade,
+            tolerances=accuracy_tolerances(s.certified_ade),
+            abstain=cert.abstain,
+            radii_m=cert.radii_m,
         )
         caps[f"certified_accuracy_{name}"] = (
             f"Share of scenes whose certified ADE bound is below each tolerance ({name})."
@@ -145,11 +166,14 @@ def report_figures(
         )
         caps[f"variance_vs_error_{name}"] = (
             f"Variance proxy u(x) from {draws} draws against the smoothed ADE "
-            f"({name}), clean and adaptive d_max={d_top:g}."
+            f"({name}), clean and adaptive d_max={d_top:g}. The legend's Spearman correlates u with the "
+            f"ADE drawn here (the smoothed predictor of {cfg['smoothing']['n_eval']} draws); the table's "
+            f"'Spearman(u, ADE)' correlates it with the ADE of the mean of the proxy's own {draws} draws, "
+            "so the two can differ."
         )
         figs[f"variance_roc_{name}"] = plots.plot_variance_roc(u_clean, u_adv)
         caps[f"variance_roc_{name}"] = (
             f"ROC of the variance proxy for telling attacked from clean inputs ({name})."
         )
-    worst = _worst_scenes(data, cfg, test, model, derived, figs)
+    worst = _worst_scenes(data, cfg, test, models, derived, figs)
     return figs, caps, worst

@@ -3,15 +3,22 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from trajcert.studies.audit_config import METRIC_TEXT, gate_entries
+from trajcert.studies.audit_config import (
+    METRIC_TEXT,
+    METRIC_UNIT,
+    RECOMMENDED,
+    SE_METRICS,
+    gate_entries,
+)
 from trajcert.studies.audit_derive import DERIVED_METRICS, gate_metric
 from trajcert.studies.audit_records import AuditData, GateRow
 
-__all__ = ["evaluate_gate"]
+__all__ = ["evaluate_gate", "gate_rows"]
 
 
 def _values(values: np.ndarray, metric: str) -> float:
@@ -46,38 +53,22 @@ def _metric(data: AuditData, cfg: dict[str, Any], g: dict[str, Any]) -> float:
 
 
 def evaluate_gate(
-    data: AuditData, cfg: dict[str, Any], derived: dict[str, Any] | None = None
+    data: AuditData,
+    cfg: dict[str, Any],
+    derived: dict[str, Any] | None = None,
+    recommended: str | None = None,
 ) -> list[GateRow]:
     """One :class:`GateRow` per entry of the gate (:func:`trajcert.studies.audit_config.gate_entries`:
-    the default gate and the user's entries; NaN never passes), plus a failing row when an attack ran
-    no optimisation step (``attack.iterations`` or ``attack.pgd_steps`` 0): it measured nothing.
-    ``derived`` (:func:`trajcert.studies.audit_derive.derive`) holds what the conformal, collision and
-    variance-proxy metrics rest on; without it those metrics are NaN (and fail)."""
-    results = []
-    for g in gate_entries(cfg):
-        if g["metric"] in DERIVED_METRICS:
-            value = gate_metric(data, derived, cfg, g)
-        elif g["metric"] == "auroc" and derived is not None and derived[g["setting"]].proxy is not None:
-            value = float(derived[g["setting"]].proxy.auroc.auroc)  # u from proxy.n_draws draws
-        else:
-            value = _metric(data, cfg, g)
-        if "max" in g:
-            comparison, threshold, passed = "<=", float(g["max"]), value <= g["max"]
-        else:
-            comparison, threshold, passed = ">=", float(g["min"]), value >= g["min"]
-        desc = ", ".join(f"{k}={g[k]}" for k in ("setting", "radius", "attack", "d_max") if k in g)
-        results.append(
-            GateRow(
-                name=g["name"],
-                metric=g["metric"],
-                comparison=comparison,
-                threshold=threshold,
-                value=value,
-                passed=bool(passed and not math.isnan(value)),
-                description=f"{METRIC_TEXT[g['metric']]} ({desc})"
-                + (" — not measurable" if math.isnan(value) else ""),
-            )
-        )
+    the default gate and the user's entries; NaN never passes), the entries naming ``"recommended"``
+    evaluated on the setting ``recommended`` (:mod:`trajcert.studies.audit_recommend`; without it,
+    the first setting), plus a failing row when an attack ran no optimisation step
+    (``attack.iterations`` or ``attack.pgd_steps`` 0): it measured nothing. ``derived``
+    (:func:`trajcert.studies.audit_derive.derive`) holds what the conformal, collision and
+    variance-proxy metrics rest on; without it those metrics are NaN (and fail). A threshold of
+    :data:`~trajcert.studies.audit_config.SE_METRICS` fails with fewer than
+    ``gate_options.min_scenes`` audited scenes (its standard error makes it easier, not harder)."""
+    name = recommended if recommended is not None else next(iter(data.settings))
+    results = gate_rows(data, cfg, derived, gate_entries(cfg), name)
     if data.attacks_not_run:  # an attack that ran no step measured nothing: never read it as robustness
         results.append(
             GateRow(
@@ -89,6 +80,56 @@ def evaluate_gate(
                 passed=False,
                 description=f"attacks that ran 0 iterations / steps: {', '.join(data.attacks_not_run)} "
                 "(attack.iterations or attack.pgd_steps is 0)",
+            )
+        )
+    return results
+
+
+def gate_rows(
+    data: AuditData,
+    cfg: dict[str, Any],
+    derived: dict[str, Any] | None,
+    entries: Sequence[dict[str, Any]],
+    recommended: str,
+) -> list[GateRow]:
+    """The rows of gate ``entries``, those naming ``"recommended"`` measured on setting ``recommended``."""
+    results = []
+    n_scenes = len(data.scene_ids)
+    min_scenes = cfg["gate_options"]["min_scenes"]
+    for entry in entries:
+        g = {**entry, "setting": recommended} if entry.get("setting") == RECOMMENDED else entry
+        if g["metric"] in DERIVED_METRICS:
+            value = gate_metric(data, derived, cfg, g)
+        elif g["metric"] == "auroc" and derived is not None and derived[g["setting"]].proxy is not None:
+            value = float(derived[g["setting"]].proxy.auroc.auroc)  # u from proxy.n_draws draws
+        else:
+            value = _metric(data, cfg, g)
+        if "max" in g:
+            comparison, threshold, passed = "<=", float(g["max"]), value <= g["max"]
+        else:
+            comparison, threshold, passed = ">=", float(g["min"]), value >= g["min"]
+        desc = ", ".join(f"{k}={g[k]}" for k in ("setting", "radius", "attack", "d_max") if k in g)
+        if entry.get("setting") == RECOMMENDED:
+            desc += " (the recommended setting)"
+        few = g["metric"] in SE_METRICS and n_scenes < min_scenes
+        results.append(
+            GateRow(
+                name=g["name"],
+                metric=g["metric"],
+                comparison=comparison,
+                threshold=threshold,
+                value=value,
+                passed=bool(passed and not math.isnan(value) and not few),
+                description=f"{METRIC_TEXT[g['metric']]} ({desc})"
+                + (" — not measurable" if math.isnan(value) else "")
+                + (
+                    f" — {n_scenes} scenes: a PASS needs at least {min_scenes} (gate_options.min_scenes), "
+                    "since fewer scenes widen the standard error and make this threshold easier"
+                    if few
+                    else ""
+                ),
+                setting=str(g["setting"]),
+                unit=METRIC_UNIT[g["metric"]],
             )
         )
     return results

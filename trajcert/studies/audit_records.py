@@ -247,7 +247,9 @@ class AuditData:
 class GateRow(Mapping[str, Any]):
     """One verdict of the deployment gate: the entry's ``name`` and ``metric``, the ``comparison``
     (``<=``, ``>=``), ``threshold``, measured ``value``, ``passed`` (NaN never passes) and a
-    ``description``. Reads like the dict it serialises to (``row["passed"]``, ``dict(row)``)."""
+    ``description``, the ``setting`` it was measured on and the ``unit`` of value and threshold
+    (:data:`trajcert.studies.audit_config.METRIC_UNIT`). Reads like the dict it serialises to
+    (``row["passed"]``, ``dict(row)``)."""
 
     name: str
     metric: str
@@ -256,6 +258,8 @@ class GateRow(Mapping[str, Any]):
     value: float
     passed: bool
     description: str
+    setting: str = ""
+    unit: str = ""
 
     def __getitem__(self, key: str) -> Any:
         if key not in self._names():

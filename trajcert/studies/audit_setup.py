@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from trajcert.studies.audit_config import gate_entries, settings_of
+from trajcert.studies.audit_config import RECOMMENDED, gate_entries, settings_of
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
@@ -23,6 +23,8 @@ __all__ = [
     "conformal_settings",
     "make_noise",
     "prepare_model",
+    "prepare_models",
+    "trains_through",
     "setting_noise_and_denoiser",
     "setting_noise_and_model",
 ]
@@ -61,12 +63,16 @@ def setting_noise_and_denoiser(cfg: dict[str, Any], name: str) -> tuple[Any, Any
     return noise, denoiser_from_spec(spec, noise)
 
 
-def setting_noise_and_model(cfg: dict[str, Any], name: str, model: Predictor) -> tuple[Any, Predictor]:
-    """The noise of setting ``name`` and ``model`` behind its denoiser (``model`` itself without one):
-    smoothing that model under the noise is the setting's denoised smoother ``S(f(D(x + eps)))``."""
+def setting_noise_and_model(
+    cfg: dict[str, Any], name: str, models: Mapping[str, Predictor]
+) -> tuple[Any, Predictor]:
+    """The noise of setting ``name`` and its model (``models[name]``, :func:`prepare_models`) behind its
+    denoiser (the model itself without one): smoothing that under the noise is the setting's denoised
+    smoother ``S(f(D(x + eps)))``."""
     from trajcert.studies.inputs import DenoisedBase
 
     noise, denoiser = setting_noise_and_denoiser(cfg, name)
+    model = models[name]
     return noise, (model if denoiser is None else DenoisedBase(model, denoiser))
 
 
@@ -78,8 +84,7 @@ def prepare_model(
     log: Callable[[str], None] = print,
 ) -> tuple[Predictor, str]:
     """Load ``model_dir``, or train ``model.name`` on ``train`` and cache it; (model, description)."""
-    from trajectories.training import build_model, load_checkpoint, save_checkpoint
-    from trajectories.training import train as train_model
+    from trajectories.training import load_checkpoint
 
     if model_dir is not None and Path(model_dir).is_dir():
         model, _ = load_checkpoint(model_dir)
@@ -89,21 +94,79 @@ def prepare_model(
 
         model, _ = load_model(str(model_dir), scenes=train)
         return model.eval(), f"{model_dir} (used as it is)"
-    m = cfg["model"]
-    if m["name"] == "cv":
+    if cfg["model"]["name"] == "cv":
         from trajectories.predictors import ConstantVelocity
 
         return ConstantVelocity().eval(), "constant velocity (no training)"
-    key = json.dumps(
-        {"data": cfg["data"], "model": {k: v for k, v in m.items() if k != "cache_dir"}, "seed": cfg["seed"]},
-        sort_keys=True,
-    )
+    return _trained(cfg, train, None, progress, log)
+
+
+def trains_through(cfg: dict[str, Any], model_dir: str | Path | None) -> bool:
+    """Whether the denoised settings get a model of their own, trained on the fly through their noise
+    and denoiser at ``model.train_through`` (no --model, a trained model, ``train_through > 0``)."""
+    return model_dir is None and cfg["model"]["name"] != "cv" and cfg["model"]["train_through"] > 0
+
+
+def prepare_models(
+    cfg: dict[str, Any],
+    train: Scenes,
+    model_dir: str | Path | None,
+    base: tuple[Predictor, str],
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> tuple[dict[str, Predictor], dict[str, str]]:
+    """The model behind every smoothing setting and its description, keyed by setting name, plus the
+    unsmoothed model under ``"base"`` (``base`` = :func:`prepare_model`'s result). Settings without a
+    denoiser smooth the base model; with :func:`trains_through`, each setting with a denoiser smooths
+    a model trained through it (one per noise kind and denoiser, cached like the base model)."""
+    models, descs = {"base": base[0]}, {"base": base[1]}
+    through = trains_through(cfg, model_dir)
+    own: dict[tuple[str, str], tuple[Predictor, str]] = {}
+    for name, (kind, _sigma, spec) in settings_of(cfg).items():
+        if not through or spec.strip().lower() == "none":
+            models[name], descs[name] = base
+            continue
+        if (kind, spec) not in own:
+            own[kind, spec] = _trained(cfg, train, (kind, spec), progress, log)
+        models[name], descs[name] = own[kind, spec]
+    return models, descs
+
+
+def _trained(
+    cfg: dict[str, Any],
+    train: Scenes,
+    through: tuple[str, str] | None,
+    progress: bool,
+    log: Callable[[str], None],
+) -> tuple[Predictor, str]:
+    """``model.name`` trained on ``train`` (clean, or through ``(noise kind, denoiser spec)`` at
+    ``model.train_through`` m, one fresh noise draw per batch) and cached under ``model.cache_dir``."""
+    from trajectories.training import build_model, load_checkpoint, save_checkpoint
+    from trajectories.training import train as train_model
+
+    m = cfg["model"]
+    spec = {k: v for k, v in m.items() if k not in ("cache_dir", "train_through")}
+    key_fields: dict[str, Any] = {"data": cfg["data"], "model": spec, "seed": cfg["seed"]}
+    what = f"{m['name']} trained on the fly ({m['epochs']} epochs)"
+    noise = None
+    if through is not None:
+        from smoothing import DenoisedNoise, denoiser_from_spec
+
+        kind, denoiser = through
+        key_fields["through"] = {"noise": kind, "sigma": m["train_through"], "denoiser": denoiser}
+        plain = make_noise(kind, m["train_through"])
+        noise = DenoisedNoise(plain, denoiser_from_spec(denoiser, plain))
+        what = (
+            f"{m['name']} trained on the fly through {denoiser} at {kind} noise sigma = "
+            f"{m['train_through']:g} m ({m['epochs']} epochs)"
+        )
+    key = json.dumps(key_fields, sort_keys=True)
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     cache = Path(m["cache_dir"]) / "models" / f"{m['name']}-{digest}"
     if (cache / "model.pt").exists():
         model, _ = load_checkpoint(cache)
-        return model.eval(), f"{m['name']} trained on the fly ({m['epochs']} epochs), cached at {cache}"
-    log(f"training {m['name']} on {train.B} scenes for {m['epochs']} epochs (cached at {cache})")
+        return model.eval(), f"{what}, cached at {cache}"
+    log(f"training {what} on {train.B} scenes (cached at {cache})")
     model = build_model(m["name"], seed=cfg["seed"], scenes=train)  # its horizon: the data's
     train_model(
         model,
@@ -113,15 +176,20 @@ def prepare_model(
         lr=m["lr"],
         seed=cfg["seed"],
         progress=progress,
+        noise=noise,
     )
     save_checkpoint(model, cache, extra={"audit_key": json.loads(key)})
-    return model.eval(), f"{m['name']} trained on the fly ({m['epochs']} epochs), cached at {cache}"
+    return model.eval(), f"{what}, cached at {cache}"
 
 
 def conformal_settings(cfg: dict[str, Any]) -> list[str]:
     """The settings that get conformal regions (robust-tube certificates at the attacked inputs and a
-    calibration): those the gate names, or the first setting when it names none (the others are
-    compared with no smoothing, certified and attacked, but not calibrated, to keep the run short)."""
+    calibration): those the gate can name — every setting when an entry names ``"recommended"``
+    (the default gate: the recommendation is made from the results), else those the entries name,
+    or the first setting when they name none."""
     names = settings_of(cfg)
-    named = [g["setting"] for g in gate_entries(cfg) if g.get("setting") in names]
+    named = [g["setting"] for g in gate_entries(cfg)]
+    if RECOMMENDED in named:
+        return list(names)
+    named = [n for n in named if n in names]
     return list(dict.fromkeys(named)) or [next(iter(names))]

@@ -13,7 +13,7 @@ the re-estimated statistic stays inside.
 From the chunk records (:func:`threat_from_chunks`), the report gets the threat-set statement of
 every setting (:func:`certify.threat_statement.threat_statement`: "for every realistic perturbation
 with d_max <= X m ..., the certified ADE bound is <= Y m on Z% of the scenes"; :func:`threat_summary`
-for ``summary.json``, :func:`threat_findings` for the findings) and a table (:func:`threat_rows`).
+for ``summary.json``, :func:`threat_statements` for the findings: the recommended setting's statement opens the headline) and a table (:func:`threat_rows`).
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from trajcert.store import encode
 __all__ = [
     "ThreatRecord",
     "threat_chunk_record",
-    "threat_findings",
     "threat_from_chunks",
     "threat_list",
     "threat_rows",
+    "threat_statements",
     "threat_summary",
 ]
 
@@ -196,14 +196,13 @@ def threat_summary(threats: Mapping[str, ThreatRecord | None], future: np.ndarra
 _WHY = {"pinned": "moved a pinned point", "d_max": "moved a point by more than d_max"}
 
 
-def threat_findings(
-    threats: Mapping[str, ThreatRecord | None], future: np.ndarray, settings: Sequence[str]
-) -> list[str]:
-    """The threat-set statement of each of ``settings`` (the gate's), plus where found attacks left the
-    set or the box: one sentence each, for the findings."""
-    out = []
-    for name in settings:
-        rec = threats.get(name)
+def threat_statements(
+    threats: Mapping[str, ThreatRecord | None], future: np.ndarray
+) -> dict[str, tuple[str, str]]:
+    """Per setting with threat sets: ``(statement, notes)``: the threat-set statement's sentence and
+    one sentence on the found attacks that left the set or the box ("" where none did)."""
+    out = {}
+    for name, rec in threats.items():
         if rec is None:
             continue
         text = _statement(rec, future, name).text
@@ -218,9 +217,12 @@ def threat_findings(
                 notes.append(
                     f"{c['attack']}: {c['outside_the_box']} of {c['checked']} checked scenes outside the box"
                 )
-        if notes:
-            text += " Found attacks outside the set or the box: " + "; ".join(notes) + "."
-        out.append(text)
+        note = (
+            f"Threat sets ({name}): found attacks outside the set or the box: " + "; ".join(notes) + "."
+            if notes
+            else ""
+        )
+        out[name] = (text, note)
     return out
 
 
