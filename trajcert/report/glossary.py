@@ -24,8 +24,9 @@ GLOSSARY: dict[str, str] = {
     "verdict": "PASS when every deployment gate threshold is met, FAIL otherwise; the audit's exit status is 0 "
     "for PASS and 1 for FAIL.",
     "gate": "the deployment gate: a list of thresholds, each comparing one measured number with a required "
-    "maximum or minimum. A row reads 'measured X, required <= Y: PASS' (or FAIL). A value that could not "
-    "be measured (NaN) never passes.",
+    "maximum or minimum, with its unit. A row reads 'measured 1.77 s.e., allowed <= 3 s.e.: PASS' (a maximum) "
+    "or 'measured 95%, required >= 90%: PASS' (a minimum). A value that could not be measured (NaN) never "
+    "passes. Under the default gate every row is measured on the setting the audit recommends.",
     "finding": "a sentence generated from the audit's numbers; every number it states is in the tables below.",
     "setting": "a smoothing setting, named '<noise>-<sigma>' (for example 'pos-0.25': position noise with "
     "sigma = 0.25 m). 'base' or 'none' is the model without smoothing.",

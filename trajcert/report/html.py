@@ -7,7 +7,7 @@ names, table cells, captions) is HTML-escaped, so a config value such as ``<scri
 text. Sections, each with a stable ``id``:
 
 ``findings``       the verdict and the findings in plain words (first: what a reader needs)
-``gate``           the deployment gate, one row per threshold: "measured 3.26, required <= 1: FAIL"
+``gate``           the deployment gate, one row per threshold: "measured 2.79x clean ADE, allowed <= 2x clean ADE: FAIL"
 ``summary``        the headline numbers (key -> value) and the summary tables
 ``figures``        the figures with captions
 ``worst-scenes``   the worst scenes, each with its details and scene plot
