@@ -87,6 +87,10 @@ def test_bad_configs_name_the_key() -> None:
     "name", ["lgap-threat", "lgap-threat-fixed0", "lgap-threat-start", "dut-threat", "dut-threat-fixed0"]
 )
 def test_builtin_frontier_configs_load(name: str) -> None:
+    # the DUT configs name the DUT tracks by the path a checkout beside ../shared resolves (the
+    # config checks the data path exists): skip them where that folder is absent (a clean clone in CI)
+    if name.startswith("dut") and not Path("../shared/data/dut").exists():
+        pytest.skip(f"{name}: its data.name ../shared/data/dut is absent from {Path.cwd()}")
     cfg = load_frontier_config(name)
     assert cfg["study"] == "frontier" and cfg["name"] == name
     assert cfg["threat"]["d_max"] == [0.25, 0.5, 1.0]
