@@ -205,7 +205,28 @@ def _check_n(n: Any, owner: str) -> int:
     return n
 
 
-class PositionNoise(Noise):
+class PositionCoords:
+    """The coordinates of noise on the target's positions: the positions themselves (``to_coords``
+    and ``from_coords`` the identity, ``apply`` adds, ``coord_delta`` subtracts; [B, H, 2] in and
+    out), shared by :class:`PositionNoise` and :class:`smoothing.shaped.StepPositionNoise`."""
+
+    def to_coords(self, scenes: Scenes, past: Tensor) -> Tensor:
+        return past
+
+    def from_coords(self, scenes: Scenes, u: Tensor) -> Tensor:
+        return u
+
+    def apply(self, scenes: Scenes, past: Tensor, eps: Tensor) -> Tensor:
+        return past + eps
+
+    def coord_delta(self, scenes: Scenes, past: Tensor, perturbed: Tensor) -> Tensor:
+        return perturbed - past
+
+    def tolerance(self, scenes: Scenes, past: Tensor, perturbed: Tensor, eps: float) -> Tensor:
+        return _TOL_ULPS * eps * torch.maximum(past.abs(), perturbed.abs())
+
+
+class PositionNoise(PositionCoords, Noise):
     """i.i.d. N(0, sigma^2) on each of the target's H x 2 observed positions (metres).
 
     ``stds = sigma`` everywhere, ``to_coords`` is the identity, and the whitened norm of a
@@ -223,21 +244,6 @@ class PositionNoise(Noise):
 
     def stds(self, scenes: Scenes) -> Tensor:
         return torch.full((scenes.B, scenes.H, 2), self.sigma, dtype=scenes.past.dtype, device=scenes.device)
-
-    def to_coords(self, scenes: Scenes, past: Tensor) -> Tensor:
-        return past
-
-    def from_coords(self, scenes: Scenes, u: Tensor) -> Tensor:
-        return u
-
-    def apply(self, scenes: Scenes, past: Tensor, eps: Tensor) -> Tensor:
-        return past + eps
-
-    def coord_delta(self, scenes: Scenes, past: Tensor, perturbed: Tensor) -> Tensor:
-        return perturbed - past
-
-    def tolerance(self, scenes: Scenes, past: Tensor, perturbed: Tensor, eps: float) -> Tensor:
-        return _TOL_ULPS * eps * torch.maximum(past.abs(), perturbed.abs())
 
 
 class ControlNoise(Noise):

@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smoothing.noise import _TOL_ULPS, Noise
+from smoothing.noise import _TOL_ULPS, Noise, PositionCoords
 from trajectories.scene import Scenes
 
 __all__ = ["StepPositionNoise", "linear_norm_form", "reduced_whitened_norm", "step_scale"]
@@ -67,7 +67,7 @@ def step_scale(H: int, gamma: float) -> tuple[float, ...]:
     return tuple(float((H / (t + 1)) ** gamma) for t in range(H))
 
 
-class StepPositionNoise(Noise):
+class StepPositionNoise(PositionCoords, Noise):
     """Gaussian noise on the target's positions with a std per observed step (module docstring).
 
     ``sigma`` (metres, > 0) the level; ``fixed`` (int >= 0) leading steps without noise;
@@ -125,21 +125,6 @@ class StepPositionNoise(Noise):
     def stds(self, scenes: Scenes) -> Tensor:
         s = torch.as_tensor(self.step_stds(scenes.H), dtype=scenes.past.dtype, device=scenes.device)
         return s[None, :, None].expand(scenes.B, scenes.H, 2).contiguous()
-
-    def to_coords(self, scenes: Scenes, past: Tensor) -> Tensor:
-        return past
-
-    def from_coords(self, scenes: Scenes, u: Tensor) -> Tensor:
-        return u
-
-    def apply(self, scenes: Scenes, past: Tensor, eps: Tensor) -> Tensor:
-        return past + eps
-
-    def coord_delta(self, scenes: Scenes, past: Tensor, perturbed: Tensor) -> Tensor:
-        return perturbed - past
-
-    def tolerance(self, scenes: Scenes, past: Tensor, perturbed: Tensor, eps: float) -> Tensor:
-        return _TOL_ULPS * eps * torch.maximum(past.abs(), perturbed.abs())
 
     def disc_radius(self, d_max: float, H: int, fixed: int) -> float:
         """``sup ||delta||_w`` over the per-step discs ``||delta_t|| <= d_max`` for t >= ``fixed``
