@@ -9,7 +9,7 @@ from typing import Any
 
 from trajcert import config
 from trajcert.config import Bool, Draws, Float, Int, List, Str, Table, TableList
-from trajcert.studies.inputs import data_name_ok
+from trajcert.studies.inputs import data_name_ok, denoiser_spec_ok
 
 __all__ = ["SCHEMA", "load_denoised_config"]
 
@@ -22,16 +22,6 @@ def _radii(default: list[float], lo_open: bool = False) -> List:
     return List(default, item=Float(lo=0.0, lo_open=lo_open), increasing=True)
 
 
-def _denoiser_spec(v: str) -> bool:
-    from smoothing import denoiser_from_spec
-
-    try:
-        denoiser_from_spec(v, None)
-    except (ValueError, OSError):
-        return False
-    return True
-
-
 _SETTING = Table(
     fields={
         "model": Str("cvae", what="a name from [[model]]"),
@@ -39,7 +29,7 @@ _SETTING = Table(
         "sigma": _positive(0.25),
         "denoiser": Str(
             "none",
-            test=_denoiser_spec,
+            test=denoiser_spec_ok,
             what="a denoiser spec: none, projection:D, kalman:cv|ca[:Q], savgol:W:O",
         ),
         "train_sigma": Float(
@@ -101,7 +91,7 @@ SCHEMA = Table(
                 "enabled": Bool(True),
                 "model": Str("cvae"),
                 "noise": Str("pos", choices=("pos", "ctrl")),
-                "denoiser": Str("projection:1", test=_denoiser_spec, what="a denoiser spec"),
+                "denoiser": Str("projection:1", test=denoiser_spec_ok, what="a denoiser spec"),
                 "sigma": _positive(1.0),
                 "train_sigma": Float(0.0, lo=0.0),
                 "min_speed": Float(0.5, lo=0.0),
@@ -118,7 +108,7 @@ SCHEMA = Table(
                 "noises": List(["pos", "ctrl"], item=Str(choices=("pos", "ctrl"))),
                 "sigmas": _radii([0.1, 0.25, 0.5, 1.0], lo_open=True),
                 "denoisers": List(
-                    ["none", "projection:2"], item=Str(test=_denoiser_spec, what="a denoiser spec")
+                    ["none", "projection:2"], item=Str(test=denoiser_spec_ok, what="a denoiser spec")
                 ),
                 "radii": _radii([0.0, 0.25, 0.5, 1.0, 1.5, 2.0]),
                 "n": Int(1000, lo=1),

@@ -25,6 +25,7 @@ __all__ = [
     "LOADING_KEYS",
     "DenoisedBase",
     "check_denoiser_spec",
+    "denoiser_spec_ok",
     "check_groups",
     "checkpoint_split",
     "data_name_ok",
@@ -189,6 +190,15 @@ def check_denoiser_spec(spec: str, where: str = "denoiser") -> str:
     except (ValueError, OSError) as err:
         raise ValueError(f"{where}: {str(err).replace('denoiser_from_spec: ', '')}") from None
     return spec.strip()
+
+
+def denoiser_spec_ok(spec: str) -> bool:
+    """Whether :func:`check_denoiser_spec` accepts ``spec`` (the ``test`` of a config key)."""
+    try:
+        check_denoiser_spec(spec)
+    except ValueError:
+        return False
+    return True
 
 
 def denoiser_tag(spec: str | None) -> str:

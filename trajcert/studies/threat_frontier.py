@@ -47,19 +47,9 @@ import torch
 from trajcert import config
 from trajcert.config import Float, Int, List, Str, Table, TableList
 from trajcert.seeds import derive_seed, generator
-from trajcert.studies.inputs import data_name_ok
+from trajcert.studies.inputs import data_name_ok, denoiser_spec_ok
 
 __all__ = ["SCHEMA", "FrontierOutcome", "load_frontier_config", "run_frontier_study", "select_settings"]
-
-
-def _denoiser_ok(v: str) -> bool:
-    from smoothing import denoiser_from_spec
-
-    try:
-        denoiser_from_spec(v, None)
-    except (ValueError, OSError):
-        return False
-    return True
 
 
 _SETTING = Table(
@@ -72,7 +62,7 @@ _SETTING = Table(
         ),
         "sigma": Float(0.25, lo=0.0, lo_open=True),
         "denoiser": Str(
-            "none", test=_denoiser_ok, what="a denoiser spec (none, projection:D, anchored:D:S,...)"
+            "none", test=denoiser_spec_ok, what="a denoiser spec (none, projection:D, anchored:D:S,...)"
         ),
         "train_sigma": Float(0.0, lo=0.0, doc="0: the base CVAE; > 0: a CVAE trained through the denoiser"),
         "stability": Float(0.0, lo=0.0, doc="stability weight of the training through the denoiser"),
