@@ -132,6 +132,25 @@ def prepare_models(
     return models, descs
 
 
+def training_digest(train: Scenes) -> str:
+    """A SHA-256 digest of what training reads from ``train``: the positions (past ``[B, A, H, 2]``
+    and future ``[B, A, T, 2]``, NaN padding included), ``dt``, the target and ego indices ``[B]``
+    and the agents' names. Two splits with the same digest train the same model (same seed)."""
+    h = hashlib.sha256()
+    ego = (
+        train.ego
+        if train.ego is None or not isinstance(train.ego, int)
+        else train.target_index * 0 + train.ego
+    )
+    for tensor in (train.past, train.future, train.target_index, ego):
+        if tensor is not None:
+            t = tensor.detach().cpu().contiguous()
+            h.update(f"{t.dtype}{tuple(t.shape)}".encode())
+            h.update(t.numpy().tobytes())
+    h.update(repr((float(train.dt), train.agent_names)).encode())
+    return h.hexdigest()
+
+
 def _trained(
     cfg: dict[str, Any],
     train: Scenes,
@@ -146,7 +165,9 @@ def _trained(
 
     m = cfg["model"]
     spec = {k: v for k, v in m.items() if k not in ("cache_dir", "train_through")}
-    key_fields: dict[str, Any] = {"data": cfg["data"], "model": spec, "seed": cfg["seed"]}
+    # keyed by the training windows themselves, not by the [data] table: keys that only choose the
+    # audited scenes (data.max_scenes, ...) reuse the model; anything that changes training retrains
+    key_fields: dict[str, Any] = {"train": training_digest(train), "model": spec, "seed": cfg["seed"]}
     what = f"{m['name']} trained on the fly ({m['epochs']} epochs)"
     noise = None
     if through is not None:
