@@ -358,7 +358,7 @@ def _report(
     from trajcert.report.glossary import glossary
     from trajcert.report.headline import RECOMMEND_PREFIX
     from trajcert.report.html import figure_to_png_bytes, write_report
-    from trajcert.studies.audit_baseline import cv_comparisons
+    from trajcert.studies.audit_baseline import cv_comparisons, data_scales
     from trajcert.studies.audit_derive import derive, derived_tables
     from trajcert.studies.audit_findings import audit_findings, describe_setting
     from trajcert.studies.audit_recommend import recommend
@@ -371,6 +371,7 @@ def _report(
         from trajcert.studies.audit_guarantees import independent_groups
 
         data.groups = independent_groups(test)
+        data.scale = data_scales(test)
     with tqdm(total=4, desc="audit: report", disable=not progress) as bar:
         derived = derive(data, chunks, cfg, models, test, calibration)
         bar.update(1)

@@ -7,6 +7,10 @@ ADE (``diff = mean(model - cv)`` in metres, larger is worse; s.e. cluster-robust
 independent groups where given, else std / sqrt(n)). The
 verdict words are :func:`trajcert.report.findings.compare_verdict`'s (beyond 2 standard errors).
 When the learned model is worse than constant velocity, the audit says so first.
+
+:func:`data_scales` gives the audited data's length scales that a gate threshold may be relative to
+(``[[gate]] relative_to``, :data:`trajcert.studies.audit_config.GATE_SCALES`): constant velocity's
+mean clean ADE and the targets' median future displacement, both in metres.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from trajcert.studies.audit_records import AuditData
 from trajectories.metrics import ade as ade_metric
 from trajectories.scene import Scenes
 
-__all__ = ["BaselineComparison", "cv_comparisons"]
+__all__ = ["BaselineComparison", "cv_ade", "cv_comparisons", "data_scales"]
 
 
 @dataclass(frozen=True)
@@ -76,16 +80,42 @@ def _compare(
 
 
 @torch.no_grad()
+def cv_ade(audited: Scenes) -> np.ndarray:
+    """Constant velocity's clean ADE per scene [B] (metres, float64)."""
+    from trajectories.predictors import ConstantVelocity
+
+    pred = ConstantVelocity().sample(audited, 1)  # deterministic: one sample is every sample
+    return ade_metric(pred, audited.target_future).double().cpu().numpy()
+
+
+def data_scales(audited: Scenes) -> dict[str, float]:
+    """The audited scenes' length scales (metres) a gate threshold may be relative to:
+    ``"cv_ade"``, constant velocity's mean clean ADE over the scenes (how hard the data are to
+    predict without learning); ``"displacement"``, the median over the scenes of the straight-line
+    distance from the target's last observed position to its last recorded future position (typical
+    speed x horizon). NaN where no scene has a finite value."""
+    cv = cv_ade(audited)
+    fut = audited.target_future.detach().double().cpu().numpy()  # [B, T, 2], NaN where missing
+    last = np.full(fut.shape[0], np.nan)
+    for b in range(fut.shape[0]):
+        ok = np.flatnonzero(np.isfinite(fut[b]).all(axis=-1))
+        if ok.size:
+            p0 = audited.target_past[b, -1].detach().double().cpu().numpy()
+            last[b] = float(np.linalg.norm(fut[b, ok[-1]] - p0))
+    return {
+        "cv_ade": float(np.nanmean(cv)) if np.isfinite(cv).any() else math.nan,
+        "displacement": float(np.nanmedian(last)) if np.isfinite(last).any() else math.nan,
+    }
+
+
+@torch.no_grad()
 def cv_comparisons(
     data: AuditData, audited: Scenes, groups: np.ndarray | None = None
 ) -> dict[str, BaselineComparison]:
     """Constant velocity's clean ADE on ``audited`` (in the order of ``data.scene_ids``) against the
     unsmoothed model (key ``"base"``) and every setting's smoothed model (clean inputs); ``groups``
     [B]: the independent unit of each scene (cluster-robust s.e.; None: scenes independent)."""
-    from trajectories.predictors import ConstantVelocity
-
-    pred = ConstantVelocity().sample(audited, 1)  # deterministic: one sample is every sample
-    cv = ade_metric(pred, audited.target_future).double().cpu().numpy()
+    cv = cv_ade(audited)
     g = None if groups is None else np.asarray(groups)
     out = {"base": _compare("base", data.base_clean, cv, g)}
     for name, s in data.settings.items():

@@ -37,6 +37,7 @@ from trajcert.studies.inputs import data_name_ok
 __all__ = [
     "GATE_METRICS",
     "METRIC_TEXT",
+    "GATE_SCALES",
     "METRIC_UNIT",
     "RECOMMENDED",
     "SE_METRICS",
@@ -103,6 +104,12 @@ METRIC_UNIT = {
 #: metrics that rest on a standard error over the scenes: with fewer scenes the s.e. grows and the
 #: threshold gets easier to meet, so a PASS needs at least ``gate_options.min_scenes`` scenes
 SE_METRICS = ("worst_attack_excess", "conformal_coverage_shortfall", "robust_coverage_shortfall")
+#: the audited data's length scales a metre threshold may be relative to (``[[gate]] relative_to``:
+#: the threshold is max / min x the scale; :func:`trajcert.studies.audit_baseline.data_scales`)
+GATE_SCALES = {
+    "cv_ade": "the audited scenes' constant-velocity mean clean ADE",
+    "displacement": "the audited targets' median future displacement",
+}
 _NEEDS_RADIUS = ("certified_ade_median", "certified_ade_ratio", "abstention_rate", "collision_free_rate")
 _NEEDS_D_MAX = ("attacked_ade_mean", "attacked_ade_max", "worst_attack_excess", "auroc")
 CERTIFICATE_METHODS = ("percentile", "bounded-mean", "alpha-trim")
@@ -213,6 +220,7 @@ _GATE = Table(
         "attack": Str(choices=("pgd", "statistic-pgd", "transfer", "adaptive", "all")),
         "max": Float(),
         "min": Float(),
+        "relative_to": Str(choices=tuple(GATE_SCALES)),
     }
 )
 
@@ -508,6 +516,12 @@ def _check_gate_entry(g: dict[str, Any], where: str, cfg: dict[str, Any], settin
         raise _fail(f"{where}.d_max", f"{g.get('d_max')!r}; expected one of attack.d_max {d_max}")
     if attacked and g.get("attack") not in ("transfer", "adaptive"):
         raise _fail(f"{where}.attack", f"{g.get('attack')!r}; expected 'transfer' or 'adaptive'")
+    if "relative_to" in g and METRIC_UNIT[metric] != "m":
+        raise _fail(
+            f"{where}.relative_to",
+            f"{metric} is measured in {METRIC_UNIT[metric]!r}, not metres; relative_to fits only "
+            f"{[m for m, u in METRIC_UNIT.items() if u == 'm']}",
+        )
     g.setdefault("name", f"{metric} ({setting})")
 
 

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from trajcert.studies.audit_config import (
+    GATE_SCALES,
     METRIC_TEXT,
     METRIC_UNIT,
     RECOMMENDED,
@@ -50,6 +51,18 @@ def _metric(data: AuditData, cfg: dict[str, Any], g: dict[str, Any]) -> float:
 
         return float(auroc_attacked_vs_clean(s.clean_u, s.attack("adaptive", g["d_max"]).u).auroc)
     raise ValueError(f"gate: unknown metric {metric!r}")
+
+
+def _threshold(data: AuditData, g: dict[str, Any], bound: float) -> tuple[float, str]:
+    """An entry's threshold in the metric's unit and, for ``relative_to``, the words saying what it is
+    relative to: ``bound`` x the audited data's scale (:attr:`AuditData.scale`; NaN where not
+    measured, and a NaN threshold never passes)."""
+    rel = g.get("relative_to")
+    if rel is None:
+        return bound, ""
+    scale = (data.scale or {}).get(rel, math.nan)
+    threshold = bound * scale
+    return threshold, f"; threshold {bound:g} x {GATE_SCALES[rel]} ({scale:.3g} m) = {threshold:.3g} m"
 
 
 def evaluate_gate(
@@ -104,10 +117,12 @@ def gate_rows(
             value = float(derived[g["setting"]].proxy.auroc.auroc)  # u from proxy.n_draws draws
         else:
             value = _metric(data, cfg, g)
+        bound = float(g["max"] if "max" in g else g["min"])
+        threshold, relative = _threshold(data, g, bound)
         if "max" in g:
-            comparison, threshold, passed = "<=", float(g["max"]), value <= g["max"]
+            comparison, passed = "<=", value <= threshold
         else:
-            comparison, threshold, passed = ">=", float(g["min"]), value >= g["min"]
+            comparison, passed = ">=", value >= threshold
         desc = ", ".join(f"{k}={g[k]}" for k in ("setting", "radius", "attack", "d_max") if k in g)
         if entry.get("setting") == RECOMMENDED:
             desc += " (the recommended setting)"
@@ -121,7 +136,8 @@ def gate_rows(
                 value=value,
                 passed=bool(passed and not math.isnan(value) and not few),
                 description=f"{METRIC_TEXT[g['metric']]} ({desc})"
-                + (" — not measurable" if math.isnan(value) else "")
+                + relative
+                + (" — not measurable" if math.isnan(value) or math.isnan(threshold) else "")
                 + (
                     f" — {n_scenes} scenes: a PASS needs at least {min_scenes} (gate_options.min_scenes), "
                     "since fewer scenes widen the standard error and make this threshold easier"

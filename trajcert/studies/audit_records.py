@@ -178,7 +178,10 @@ class AuditData:
     its ADE under each transferred attack ``base_transfer[d_max]`` [B], the feasibility violations,
     the attacks that ran no step (labels) and one :class:`SettingRecord` per setting. ``groups`` [B]:
     the independent unit of each audited scene (its group or track; set by the audit from the
-    scenes, :func:`trajcert.studies.audit_guarantees.independent_groups`), None: every scene its own."""
+    scenes, :func:`trajcert.studies.audit_guarantees.independent_groups`), None: every scene its own.
+    ``scale``: the audited scenes' length scales in metres that a gate threshold may be relative to
+    (:func:`trajcert.studies.audit_baseline.data_scales`), None: not measured (relative thresholds
+    are then not measurable and fail)."""
 
     scene_ids: list[int]
     base_clean: np.ndarray
@@ -187,6 +190,7 @@ class AuditData:
     attacks_not_run: list[str]
     settings: dict[str, SettingRecord]
     groups: np.ndarray | None = None
+    scale: dict[str, float] | None = None
 
     def n_groups(self, mask: np.ndarray | None = None) -> int:
         """Independent groups among the audited scenes (those of ``mask`` [B] if given)."""
