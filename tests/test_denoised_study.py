@@ -104,6 +104,12 @@ def test_study_runs_resumes_to_the_same_bytes_and_the_denoiser_tightens(
     assert m["covered"] <= m["scenes"] and m["median_norm"] > 0
     table = (out / "table.md").read_bytes()
     assert b"Constant velocity (no learning) on the same scenes: clean ADE " in table  # issue 20 item 8
+    # issue 20 items 2 and 5: the clean ADE's clustered s.e., the units and the stationary share
+    assert all(
+        r["centre_ade_se"] > 0 and r["units"] == outcome.results["units"]["independent_units"] for r in rows
+    )
+    assert f"{rows[0]['centre_ade']:.3f} ± {rows[0]['centre_ade_se']:.3f}".encode() in table
+    assert b"evaluated scenes come " in table and b"stationary targets (< 0.5 m/s" in table
     results = json.loads((out / "results.json").read_text())
     assert results["scene_ids"] == outcome.results["scene_ids"]
     # resume: nothing recomputed, the same bytes; a different setting is refused naming the key

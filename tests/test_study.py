@@ -155,6 +155,12 @@ def test_study_writes_every_stage_and_table(tiny: dict) -> None:
         r"^Constant velocity \(no learning\) on the same scenes: clean ADE ([0-9.]+) m \(s\.e\. ", table, re.M
     )
     assert cv is not None and 0 < float(cv.group(1)) < 50
+    # issue 20 items 2 and 5: the independent units, the stationary share, the medians' s.e.
+    assert "evaluated scenes come each its own independent unit" in table
+    assert "stationary targets (< 0.5 m/s over the observed past): " in table
+    assert "±: standard error of the median, a bootstrap over the scenes' independent units" in table
+    assert results["units"]["scenes"] == 4 and results["units"]["independent_units"] == 4
+    assert set(results["certified_ade_median_se"]) == set(certified.METHODS)
 
 
 def test_rerun_refuses_resume_continues_and_force_replaces(

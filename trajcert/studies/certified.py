@@ -534,6 +534,9 @@ def run_certified_study(
     )
     calibration = _calibrate(cfg, s)
     v_max, eps_y, inside = calibration
+    from trajcert.studies.study_units import study_units
+
+    log(study_units(s.scenes).sentence())
     log(
         f"{s.scenes.B} held-out scenes; v_max={v_max:g} m/s; eps_y={np.round(eps_y, 2).tolist()} "
         f"(calibration in-box share {inside:.4f})"
@@ -575,9 +578,20 @@ def run_certified_study(
         results["work"] = counts
         run.write_text("checks.csv", checks_csv(checks))
         from trajcert.studies.grid_tables import cv_baseline
+        from trajcert.studies.study_units import median_se, study_units
 
-        baseline = cv_baseline(s.scenes)  # the constant-velocity baseline on the same scenes
-        run.write_text("table.md", render_tables(cfg, certs, cert_ade, checks, baseline))
+        units = study_units(s.scenes)  # the independent units, stationary share, CV baseline
+        baseline = f"{units.sentence()}\n\n{cv_baseline(s.scenes)}"
+        se = {
+            m: [
+                median_se(cert_ade[m][:, j], s.scenes, seed=derive_seed(cfg["seed"], "median-se", m, j))
+                for j in range(len(cfg["certificate"]["radii"]))
+            ]
+            for m in METHODS
+        }
+        results["units"] = units.summary()
+        results["certified_ade_median_se"] = se
+        run.write_text("table.md", render_tables(cfg, certs, cert_ade, checks, baseline, se))
         run.write_text("results.json", dumps(results, indent=2) + "\n")
         desc = f"{cfg['data']['name']} held-out subjects, {s.spec.get('name', 'model')}"
         if Path(out_dir).resolve() in target.resolve().parents:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,15 +31,23 @@ def median_with_abstentions(v: np.ndarray) -> float:
     return float(np.median(np.where(np.isfinite(v), v, np.inf)))
 
 
+def _pm(se: Mapping[str, Sequence[float]] | None, method: str, j: int) -> str:
+    v = None if se is None else se[method][j]
+    return f" ± {v:.3f}" if v is not None and math.isfinite(v) else ""
+
+
 def render_tables(
     cfg: Mapping[str, Any],
     certs: Mapping[str, Any],
     cert_ade: Mapping[str, np.ndarray],
     checks: list[CheckRecord],
     baseline: str | None = None,
+    median_se: Mapping[str, Sequence[float]] | None = None,
 ) -> str:
     """The two Markdown tables of docs/results.md: median certified ADE per radius (abstentions in
-    brackets), and every attack against every certificate; ``baseline`` (a sentence,
+    brackets; ``median_se[method][j]``, where given, its standard error after "±":
+    :func:`trajcert.studies.study_units.median_se`), and every attack against every certificate;
+    ``baseline`` (sentences: the scenes' independent units and stationary share,
     :func:`trajcert.studies.grid_tables.cv_baseline`) between them."""
     radii, sigma = cfg["certificate"]["radii"], cfg["noise"]["sigma"]
     lines = [
@@ -50,8 +58,8 @@ def render_tables(
     ]
     for j, r in enumerate(radii):
         cells = [
-            f"{_fmt(median_with_abstentions(cert_ade[m][:, j]))} [{int(certs[m].abstain[:, j].sum())}/"
-            f"{cert_ade[m].shape[0]}]"
+            f"{_fmt(median_with_abstentions(cert_ade[m][:, j]))}{_pm(median_se, m, j)} "
+            f"[{int(certs[m].abstain[:, j].sum())}/{cert_ade[m].shape[0]}]"
             for m in METHODS
         ]
         lines.append(f"| {r:g} | {r * sigma:.3g} | " + " | ".join(cells) + " |")
@@ -82,6 +90,12 @@ def render_tables(
                 f"({lo:.2f}–{hi:.2f}) | {inside} | {_fmt(s['empirical_ade_median'])} | "
                 f"{_fmt(s['certified_ade_median_covered'])} |"
             )
+    if median_se is not None:
+        lines.append("")
+        lines.append(
+            "±: standard error of the median, a bootstrap over the scenes' independent units (tracks "
+            "where the data name them); none where the median abstains in some resample."
+        )
     between = f"\n{baseline}\n\n" if baseline else "\n"
     return "\n".join(lines) + "\n" + between + "\n".join(rows) + "\n"
 

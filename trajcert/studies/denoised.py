@@ -252,6 +252,14 @@ def _base_ade(model: Any, scenes: Any, k: int, seed: int) -> float:
 
 
 # ------------------------------------------------------------------------------------------ stages
+def _centre_se(centre: np.ndarray, scenes: Any) -> dict[str, Any]:
+    """The clean ADE's CR1 standard error over the scenes' independent units (None with one unit)."""
+    from trajcert.studies.study_units import mean_se
+
+    c = mean_se(centre, scenes)
+    return {"centre_ade_se": float(c.se) if np.isfinite(c.se) else None, "units": int(c.groups)}
+
+
 def _tradeoff(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], None]) -> list[dict[str, Any]]:
     from smoothing import denoiser_from_spec, noise_from_name
 
@@ -281,6 +289,7 @@ def _tradeoff(cfg: Mapping[str, Any], d: _Data, run: Any, log: Callable[[str], N
             "median_bound": _median(bound),
             "abstain_rate": [float(v) for v in cert.abstain.mean(axis=0)],
             "centre_ade": float(centre.mean()),
+            **_centre_se(centre, d.scenes),
             "base_ade": base_ade[s["model"]],
             "ratio": float(centre.mean() / base_ade[s["model"]]),
             **_draws(cert),
@@ -538,6 +547,10 @@ def run_denoised_study(
         "scenes": scenes_hash(d.scenes),
         "train": scenes_hash(d.train),
     }
+    from trajcert.studies.study_units import study_units
+
+    units = study_units(d.scenes)
+    log(units.sentence())
     with RunDir(
         out, fp, kind="study-denoised", resume=resume, force=force, outputs=["results.json", "table.md"]
     ) as run:
@@ -558,6 +571,7 @@ def run_denoised_study(
             "moving": moving,
             "tightness": tight,
             "sweep": sweep,
+            "units": units.summary(),
             "total_s": round(time.time() - t0, 1),
         }
         run.write_text(
@@ -565,6 +579,6 @@ def run_denoised_study(
         )
         from trajcert.studies.grid_tables import cv_baseline
 
-        baseline = cv_baseline(d.scenes)  # the constant-velocity baseline on the same scenes
+        baseline = f"{units.sentence()}\n\n{cv_baseline(d.scenes)}"  # units, stationary share, CV
         run.write_text("table.md", tables(cfg, int(d.scenes.B), rows, moving, sweep, tight, baseline))
     return DenoisedOutcome(Path(out), results, figure)

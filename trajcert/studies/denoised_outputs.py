@@ -16,6 +16,10 @@ def _fmt(x: float, digits: int = 2) -> str:
     return "inf" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
+def _pm(se: float | None) -> str:
+    return f" ± {se:.3f}" if se is not None and math.isfinite(se) else ""
+
+
 def tables(
     cfg: Mapping[str, Any],
     n_scenes: int,
@@ -50,9 +54,14 @@ def tables(
         lines.append(
             f"| {r['model']} | {r['noise']} | {r['sigma']:g} | {r['denoiser']} | {tr} | "
             + " | ".join(_fmt(b) for b in r["median_bound"])
-            + f" | {r['centre_ade']:.3f} | {r['ratio']:.2f} |"
+            + f" | {r['centre_ade']:.3f}{_pm(r.get('centre_ade_se'))} | {r['ratio']:.2f} |"
             + (f" {r['draws_median']:g} ({r['draws_mean']:.0f}) |" if auto else "")
         )
+    if any(r.get("centre_ade_se") is not None for r in rows):
+        lines += [
+            "",
+            "±: standard error of the mean clean ADE, cluster-robust over the scenes' independent units.",
+        ]
     if baseline:
         lines += ["", baseline]
     if moving:

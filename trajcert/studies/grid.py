@@ -98,6 +98,7 @@ from trajcert.studies.grid_tables import (
     results_csv,
     row_key,
 )
+from trajcert.studies.study_units import study_units
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -211,7 +212,7 @@ class Experiment(GridComputation):
         self.rows = [dict(r) for r in self.results.records]
         self.log(
             f"data {self.config['data']['name']} split={self.config['data']['split']}: "
-            f"{train.B} training scenes, {test.B} evaluation scenes"
+            f"{train.B} training scenes, {test.B} evaluation scenes. {study_units(test).sentence()}"
         )
 
     def close(self) -> None:
@@ -361,7 +362,8 @@ class Experiment(GridComputation):
         """(Re)write ``results.csv`` and ``table_{protocol}.{md,tex}`` (atomically) from the rows so far."""
         n = self._data[1].B if self._data is not None else (self.rows[0]["n_scenes"] if self.rows else None)
         if self._baseline is None and self._data is not None:
-            self._baseline = cv_baseline(self._data[1])  # the constant-velocity baseline on the same scenes
+            test = self._data[1]  # its independent units, stationary share and constant-velocity baseline
+            self._baseline = f"{study_units(test).sentence()} {cv_baseline(test)}"
         self.run_dir.write_text("results.csv", results_csv(self.rows))
         for protocol in self.config["grid"]["protocols"]:
             for fmt in ("md", "tex"):

@@ -29,6 +29,7 @@ from trajcert.store import encode
 from trajcert.studies.grid_cells import Cell, Setting
 from trajcert.studies.grid_config import ExperimentError
 from trajcert.studies.grid_tables import CellResult
+from trajcert.studies.study_units import mean_se
 
 __all__ = [
     "GridComputation",
@@ -388,8 +389,11 @@ class GridComputation:
                 n_infeasible=0,
             )
         m = self.scene_metrics(cell)
+        se = mean_se(m["ade"].double().numpy(), scenes)  # CR1 over the scenes' tracks (else scenes)
         row.update(
             ade=_nanmean([m["ade"]]),
+            ade_se=float(se.se) if np.isfinite(se.se) else None,
+            n_groups=se.groups,
             min_ade_6=_nanmean([m["min_ade_6"]]),
             fde=_nanmean([m["fde"]]),
             n_scenes=scenes.B,

@@ -36,7 +36,10 @@ class CellResult:
     own achieved ADE on the model it attacked (None at d_max = 0), the per-step displacement of the
     perturbation (mean and max over scenes, m) and the counts of scenes whose perturbation was
     repaired (``n_violated``), reset (``n_reset``) or is infeasible (``n_infeasible``); the number of
-    scenes, the K samples per scene and the cell's wall time (s).
+    scenes, the K samples per scene and the cell's wall time (s); ``ade_se``, the ADE's standard error
+    (m, CR1 cluster-robust over the ``n_groups`` independent units of the scenes, the targets' tracks
+    where the loader names them: :func:`trajcert.studies.study_units.mean_se`; in ``results.jsonl``
+    only, None in runs recorded before it, so ``results.csv`` keeps its columns).
     """
 
     protocol: str
@@ -57,14 +60,20 @@ class CellResult:
     n_scenes: int
     eval_k: int
     seconds: float
+    ade_se: float | None = None
+    n_groups: int | None = None
     denoiser: str = "none"
 
     def as_row(self) -> dict[str, Any]:
-        """The record as a dict with the keys :data:`RESULT_FIELDS` (in that order), and ``denoiser``
-        last for a denoised row (absent otherwise: the rows of runs without a denoiser are unchanged)."""
+        """The record as a dict with the keys :data:`RESULT_FIELDS` (in that order), ``ade_se`` and
+        ``n_groups`` where measured, and ``denoiser`` last for a denoised row (absent otherwise: the
+        rows of runs without a denoiser are unchanged)."""
         row = asdict(self)
         if row["denoiser"] == "none":
             del row["denoiser"]
+        for key in ("ade_se", "n_groups"):  # absent where not measured (rows read from results.csv)
+            if row[key] is None:
+                del row[key]
         return row
 
     @classmethod
@@ -75,7 +84,8 @@ class CellResult:
 
 #: the fields of a result row, in file order (:class:`CellResult`); a run with a denoiser axis adds
 #: the column ``denoiser`` (:data:`DENOISED_FIELDS`)
-RESULT_FIELDS = [f.name for f in fields(CellResult) if f.name != "denoiser"]
+_JSONL_ONLY = ("denoiser", "ade_se", "n_groups")
+RESULT_FIELDS = [f.name for f in fields(CellResult) if f.name not in _JSONL_ONLY]
 DENOISED_FIELDS = [*RESULT_FIELDS, "denoiser"]
 _FLOAT_FIELDS = {
     "sigma",
@@ -176,17 +186,30 @@ def cv_baseline(test: Any) -> str:
     :func:`certify.clustered.cluster_mean` over
     :func:`trajcert.studies.audit_guarantees.independent_groups`). A learned model whose clean ADE
     is above it does worse than extrapolating the last velocity."""
-    from certify.clustered import cluster_mean
-    from trajcert.studies.audit_guarantees import independent_groups
+    from trajcert.studies.study_units import mean_se, study_units
     from trajectories.metrics import ade
     from trajectories.predictors import ConstantVelocity
 
     pred = ConstantVelocity(horizon=test.T).sample(test, 1)
-    c = cluster_mean(ade(pred, test.target_future).double().cpu().numpy(), independent_groups(test))
-    units = f"{c.groups} tracks" if c.groups != c.n else f"{c.n} scenes"
+    c = mean_se(ade(pred, test.target_future).double().cpu().numpy(), test)
+    units = study_units(test).units_text()
     return (
         f"Constant velocity (no learning) on the same scenes: clean ADE {c.mean:.3f} m "
         f"(s.e. {c.se:.3f} m over {units})."
+    )
+
+
+def _se_range(rows: list[dict]) -> str:
+    """The caption's sentence on the entries' standard errors (``ade_se``, cluster-robust over the
+    ``n_groups`` units), "" where no row has one (runs recorded before it)."""
+    se = [float(r["ade_se"]) for r in rows if r.get("ade_se") is not None and math.isfinite(r["ade_se"])]
+    if not se:
+        return ""
+    groups = sorted({int(r["n_groups"]) for r in rows if r.get("n_groups") is not None})
+    units = "/".join(str(g) for g in groups)
+    return (
+        f" Standard error of an entry {min(se):.3f} to {max(se):.3f} m (cluster-robust over the {units} "
+        "independent units of the scenes; results.jsonl ade_se)."
     )
 
 
@@ -245,6 +268,7 @@ def render_table(
         f"of {data['name']} {split}) under the control-action attack with budget d_max (m); "
         f"{what}. d_max = 0 is the clean ADE. Smoothing with n={config['smoothing']['n']} draws "
         f"({config['smoothing']['aggregate']}). Bold: lowest per column."
+        + _se_range(list(rows_by_key.values()))
         + (f" {baseline}" if baseline else "")
     )
     denoised = any(s.denoised for s in table_rows)  # a denoiser column only where the grid has one

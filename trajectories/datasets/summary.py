@@ -23,7 +23,7 @@ import torch
 
 from trajectories.scene import Scenes
 
-__all__ = ["SPEED_QUANTILES", "WindowSummary", "active_summary", "inspect_path"]
+__all__ = ["SPEED_QUANTILES", "WindowSummary", "active_summary", "inspect_path", "target_speed"]
 
 #: Percentiles of the target speeds reported.
 SPEED_QUANTILES = (0, 5, 25, 50, 75, 95, 100)
@@ -34,6 +34,19 @@ _ACTIVE: ContextVar[WindowSummary | None] = ContextVar("trajcert_window_summary"
 def active_summary() -> WindowSummary | None:
     """The summary collecting the windows being loaded (inside :func:`inspect_path`), else None."""
     return _ACTIVE.get()
+
+
+def target_speed(scenes: Scenes) -> np.ndarray:
+    """[B] the target's speed over the observed past (m/s, float64): ``info["target_speed"]`` where
+    the loader set it (the recorded speed or its own estimate), else the net displacement over the
+    observed past divided by its duration ((H - 1) dt; 0 for H = 1)."""
+    info = scenes.info or {}
+    if "target_speed" in info:
+        return info["target_speed"].detach().double().cpu().numpy()
+    tp = scenes.target_past.detach().double().cpu()
+    if scenes.H < 2:
+        return np.zeros(scenes.B)
+    return ((tp[:, -1] - tp[:, 0]).norm(dim=-1) / ((scenes.H - 1) * scenes.dt)).numpy()
 
 
 class WindowSummary:
@@ -89,11 +102,7 @@ class WindowSummary:
         the net displacement over the observed past over its duration)."""
         info = scenes.info or {}
         out = cls()
-        if "target_speed" in info:
-            speed = info["target_speed"].double().numpy()
-        else:
-            tp = scenes.target_past.detach().double()
-            speed = ((tp[:, -1] - tp[:, 0]).norm(dim=-1) / ((scenes.H - 1) * scenes.dt)).numpy()
+        speed = target_speed(scenes)
         at = info.get("agent_type")
         agent_type = at.numpy() if at is not None else np.full((scenes.B, scenes.A), -1, np.int64)
         present = torch.isfinite(scenes.past[:, :, -1, 0]).numpy()
