@@ -149,21 +149,41 @@ class Projection(LinearDenoiser):
     """Least-squares polynomial fit of degree ``degree`` (1, 2 or 3) in time, per coordinate:
     ``M = V (V^T V)^-1 V^T``, V the H x (d + 1) Vandermonde matrix (an orthogonal projection of
     rank d + 1; needs H >= d + 1). Computed as ``Q Q^T`` of a QR factorisation on times scaled to
-    [-1, 1] (the same projection, better conditioned); independent of dt."""
+    [-1, 1] (the same projection, better conditioned); independent of dt.
+
+    ``halflife`` (observed steps, > 0; None: equal weights) makes it the *weighted* fit that keeps
+    the latest motion: step t of H weighs ``w_t = 2^(-(H - 1 - t) / halflife)`` (the last step 1,
+    one half-life earlier 1/2), ``M = V (V^T W V)^-1 V^T W`` with W = diag(w). Still linear of rank
+    d + 1 and exact on polynomials of degree <= d (so with degree 2 the fit keeps a constant
+    deceleration: the last velocity is not lagged), but an oblique projection (not symmetric):
+    every certificate of ``f o D`` also holds in the norm ``||P delta|| / sigma`` with P the
+    orthogonal projector on M's row space, span(W V) (:func:`row_space_projector`)."""
 
     name = "projection"
 
-    def __init__(self, degree: int = 1) -> None:
+    def __init__(self, degree: int = 1, halflife: float | None = None) -> None:
         super().__init__()
         if isinstance(degree, bool) or degree not in (1, 2, 3):
             raise ValueError(f"Projection: expected degree 1, 2 or 3, got {degree!r}")
+        if halflife is not None:
+            if isinstance(halflife, bool) or not isinstance(halflife, (int, float)):
+                raise ValueError(f"Projection: halflife must be a number of steps or None, got {halflife!r}")
+            if not (math.isfinite(halflife) and halflife > 0):
+                raise ValueError(
+                    f"Projection: halflife must be > 0 observed steps (finite), got {halflife!r}"
+                )
         self.degree = int(degree)
+        self.halflife = None if halflife is None else float(halflife)
 
     def __repr__(self) -> str:
-        return f"Projection(degree={self.degree})"
+        extra = "" if self.halflife is None else f", halflife={self.halflife:g}"
+        return f"Projection(degree={self.degree}{extra})"
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.name, "degree": self.degree}
+        out: dict[str, Any] = {"name": self.name, "degree": self.degree}
+        if self.halflife is not None:  # absent = equal weights (descriptions from before the option)
+            out["halflife"] = self.halflife
+        return out
 
     def _matrix64(self, H: int, dt: float) -> np.ndarray:
         if self.degree + 1 > H:
@@ -171,8 +191,13 @@ class Projection(LinearDenoiser):
                 f"Projection(degree={self.degree}): needs H >= {self.degree + 1} observed steps, got H={H}"
             )
         t = np.linspace(-1.0, 1.0, H) if H > 1 else np.zeros(1)
-        q, _ = np.linalg.qr(np.vander(t, self.degree + 1, increasing=True))
-        return q @ q.T
+        V = np.vander(t, self.degree + 1, increasing=True)
+        if self.halflife is None:
+            q, _ = np.linalg.qr(V)
+            return q @ q.T
+        r = np.sqrt(0.5 ** ((H - 1 - np.arange(H)) / self.halflife))  # sqrt of the weights
+        q, R = np.linalg.qr(r[:, None] * V)  # sqrt(W) V = Q R: M = V R^-1 Q^T sqrt(W)
+        return (V @ np.linalg.solve(R, q.T)) * r[None, :]
 
 
 def _kalman_model(model: str, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
@@ -553,7 +578,7 @@ def denoiser_from_config(config: dict[str, Any] | None, noise: Any = None) -> nn
     cfg = dict(config)
     name = cfg.pop("name", None)
     if name == "projection":
-        return Projection(cfg["degree"])
+        return Projection(cfg["degree"], cfg.get("halflife"))
     if name == "kalman":
         return bind_denoiser(
             KalmanSmoother(cfg.get("model", "cv"), cfg.get("sigma"), cfg.get("q", 1.0)), noise
@@ -574,7 +599,8 @@ def denoiser_from_config(config: dict[str, Any] | None, noise: Any = None) -> nn
 
 
 _SPEC_HELP = (
-    "expected none, projection:D (D = 1, 2, 3), kalman:cv|ca[:Q], savgol:WINDOW:ORDER, "
+    "expected none, projection:D[:HALFLIFE] (D = 1, 2, 3; HALFLIFE > 0 steps), kalman:cv|ca[:Q], "
+    "savgol:WINDOW:ORDER, "
     "anchored:D:STEP,STEP,... (e.g. anchored:2:0,1,-1) or a checkpoint path"
 )
 
@@ -588,7 +614,7 @@ def _spec_ints(parts: list[str], spec: str) -> list[int]:
 
 def denoiser_from_spec(spec: str | None, noise: Any = None) -> nn.Module | None:
     """The command-line form ``--denoiser NAME[:ARGS]``: ``none`` (None), ``projection:1`` (degree
-    1, 2 or 3), ``kalman:cv`` / ``kalman:ca`` (optionally ``kalman:cv:Q`` with the spectral density
+    1, 2 or 3; ``projection:2:6`` the fit weighted with a half-life of 6 steps), ``kalman:cv`` / ``kalman:ca`` (optionally ``kalman:cv:Q`` with the spectral density
     Q), ``savgol:7:2`` (window, order), ``anchored:2:0,1,-1`` (degree, the steps it reads:
     :class:`smoothing.anchored.AnchoredFit`) or a path to a saved learned denoiser. ``noise`` sets the
     Kalman smoother's measurement std (its sigma). A bad spec is a ValueError saying what is
@@ -602,9 +628,15 @@ def denoiser_from_spec(spec: str | None, noise: Any = None) -> nn.Module | None:
     name = name.lower()
     if name == "none" and not args:
         return None
-    if name == "projection" and len(args) == 1:
-        (degree,) = _spec_ints(args, spec)
-        return Projection(degree)
+    if name == "projection" and len(args) in (1, 2):
+        (degree,) = _spec_ints(args[:1], spec)
+        if len(args) == 1:
+            return Projection(degree)
+        try:
+            halflife = float(args[1])
+        except ValueError:
+            raise ValueError(f"denoiser_from_spec: bad denoiser {spec!r}: {_SPEC_HELP}") from None
+        return Projection(degree, halflife)
     if name == "kalman" and len(args) in (1, 2) and args[0] in ("cv", "ca"):
         q = 1.0
         if len(args) == 2:

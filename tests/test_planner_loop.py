@@ -242,6 +242,29 @@ def test_conflict_smoke_screens_then_drives_every_variant(tmp_path):
     assert m["episodes"] == 1 and m["screen"]["counts"]["all"]["kept"] == 1 and m["incomplete_kept"] == []
     assert {r["label"] for r in m["rows"]} == set(rows)
     assert main(["plan", "--merge", str(tmp_path / "nothing"), "--out", str(merged)]) == 2
+    # --reuse: another denoiser runs only the certified and robust cells; the rest is copied
+    again = tmp_path / "again"
+    args = ["plan", "--smoke", "--conflict", "--no-progress", "--denoiser", "projection:2:6"]
+    assert main([*args, "--out", str(again), "--reuse", str(out)]) == 0
+    new = [json.loads(line) for line in (again / "episodes.jsonl").read_text().splitlines()[1:]]
+    assert len(new) == len(rec)
+    copied = [r for r in new if "reused_from" in r]
+    assert {r["variant"] for r in copied} == {
+        "oracle",
+        "blind",
+        "plain-clean",
+        "plain-attacked",
+        "reach",
+        "reach-cr",
+    }
+    assert {r["variant"] for r in new if "reused_from" not in r} == {"certified", "robust"}
+    old = {(r["variant"], r["attack"]): r for r in rec}
+    for r in copied:  # the same closed loops; rho is the new denoiser's
+        assert r["progress"] == old[(r["variant"], r["attack"])]["progress"]
+        if r["d_max"] is not None:
+            assert r["rho"] != old[(r["variant"], r["attack"])]["rho"]
+    # a run with other non-smoothing settings is refused, naming what differs
+    assert main([*args, "--out", str(tmp_path / "x"), "--reuse", str(out), "--seed", "1"]) == 2
 
 
 def test_true_future_continues_the_recording_at_its_last_velocity():

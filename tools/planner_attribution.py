@@ -5,7 +5,8 @@ loop on the smoothed model's median box at the *clean* input (radius 0: the mode
 with its sampling band) and on the certified box at the clean input (each radius rho(d) at which it
 collided). If the radius-0 box collides too, the collision comes from the smoothed model, not from
 the attack: the certificate is a statement about the smoothed model's prediction, not about what the
-road user does. One JSON line per loop on stdout::
+road user does. The smoothing settings (sigma, denoiser, n, alpha) are the runs' own. One JSON
+line per loop on stdout::
 
     .venv-planner/bin/python tools/planner_attribution.py runs/conflict-A runs/conflict-B
 """
@@ -36,11 +37,18 @@ def main(folders: list[str]) -> None:
     warnings.filterwarnings("ignore")
     want: dict[str, set[float]] = {}
     settings = []
+    sets: dict[str, object] = {}
     for folder in folders:
         header, recs, _ = read_run(f"{folder}/episodes.jsonl")
         conflict = dict((header or {})["fingerprint"]["conflict"])
         conflict.pop("follow")
         settings.append(conflict)
+        run_sets = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in header["fingerprint"]["sets"].items()
+        }
+        if sets and run_sets != sets:
+            raise SystemExit(f"planner_attribution: {folder} used other set settings than the runs before it")
+        sets = run_sets
         for r in recs:
             if r.get("variant") == "certified" and r.get("ego_caused"):
                 want.setdefault(r["episode"], set()).add(float(r["d_max"]))
@@ -48,7 +56,7 @@ def main(folders: list[str]) -> None:
     for conflict in settings:
         cfg = StudyConfig(conflict=replace(ConflictSettings(), **conflict))
         eps.update({e.name: e for e in conflict_episodes(cfg) if e.name in want})
-    s, loop = SetSettings(), LoopSettings()
+    s, loop = replace(SetSettings(), **sets), LoopSettings()  # the runs' smoothing settings
     for name in sorted(want):
         ep = eps[name]
         steps = list(range(ep.start, ep.start + ep.steps, loop.replan))

@@ -125,6 +125,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--resume", action="store_true", help="continue the run in --out (same settings only)"
     )
     parser.add_argument("--force", action="store_true", help="replace the run in --out")
+    parser.add_argument(
+        "--reuse",
+        nargs="+",
+        default=[],
+        metavar="RUN",
+        help="copy from these finished runs the cells that do not depend on the smoothing settings "
+        "(--sigma, --denoiser, --n: oracle, blind, plain, reach) instead of running them again; "
+        "refused unless the runs match every other setting",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -179,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
             conflict = replace(conflict, **dict(zip(keys, args.candidates, strict=True)))
     if args.smoke:
         cfg = replace(smoke_conflict_config() if args.conflict else smoke_config(), seed=args.seed)
+        cfg = replace(cfg, sets=replace(cfg.sets, sigma=args.sigma, denoiser=args.denoiser))
     else:
         for name in ("lgap", "dut"):
             if getattr(args, name) < 0:
@@ -199,7 +209,9 @@ def run(args: argparse.Namespace) -> int:
             data_root=args.data_root,
             conflict=conflict,
         )
-    summary = run_study(cfg, args.out, resume=args.resume, force=args.force, progress=not args.no_progress)
+    summary = run_study(
+        cfg, args.out, resume=args.resume, force=args.force, progress=not args.no_progress, reuse=args.reuse
+    )
     print(summary_markdown(summary))
     print(
         f"trajcert plan: wrote {args.out}/episodes.jsonl, summary.json, summary.md ({summary['wall_seconds_this_run']} s)"

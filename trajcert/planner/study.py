@@ -14,7 +14,8 @@ every variant under each named attack instead. Each cell is one closed loop (:fu
 
 Output folder (the run store, :class:`trajcert.store.RunDir`): ``episodes.jsonl`` (one sealed
 line per cell, appended as it finishes; ``--resume`` skips the cells it holds and refuses other
-settings), ``summary.json`` and ``summary.md`` (:func:`trajcert.planner.summary.summarise`).
+settings; ``reuse`` copies from finished runs the cells that do not depend on the smoothing
+settings, :func:`reusable_records`), ``summary.json`` and ``summary.md`` (:func:`trajcert.planner.summary.summarise`).
 The robust conformal tube is calibrated per data source on windows that no episode uses
 (L-GAP: the other scenes; DUT: clips without an episode; CommonRoad: the files' other
 obstacles), the same windows on every run (seeded).
@@ -65,6 +66,7 @@ __all__ = [
     "calibrations",
     "cells",
     "run_cells",
+    "reusable_records",
     "run_study",
     "smoke_config",
     "smoke_conflict_config",
@@ -370,6 +372,45 @@ def run_cells(
             }
 
 
+#: variants whose closed loops do not depend on the smoothing settings (:data:`SMOOTHING_KEYS`):
+#: the target's truth, nothing, the base model's prediction (clean or under the transferred
+#: attacks, computed on the base model) and the two reachable sets
+REUSABLE = ("oracle", "blind", "plain-clean", "plain-attacked", "reach", "reach-cr", "screen-error")
+#: the set settings that only the certified and robust variants (and the adaptive attacks on the
+#: smoothed model) read
+SMOOTHING_KEYS = ("sigma", "denoiser", "n", "alpha", "band", "conformal_alpha", "alpha_c", "eot_draws")
+
+
+def _without_smoothing(fp: dict[str, Any]) -> dict[str, Any]:
+    out = dict(fp)
+    out["sets"] = {k: v for k, v in dict(fp["sets"]).items() if k not in SMOOTHING_KEYS}
+    return out
+
+
+def reusable_records(fingerprint: dict[str, Any], folder: str | os.PathLike) -> list[dict[str, Any]]:
+    """The records of the :data:`REUSABLE` variants in the finished run ``folder`` (its
+    ``episodes.jsonl``), each marked ``reused_from``; refused (:class:`UsageError`) unless that run's
+    fingerprint equals ``fingerprint`` once the :data:`SMOOTHING_KEYS` are left out of both (same
+    episodes, budgets, attacks, planner and attack settings, seed)."""
+    from trajcert.store.runfile import read_run
+
+    path = Path(folder) / "episodes.jsonl"
+    if not path.is_file():
+        raise UsageError(f"trajcert plan --reuse: {path} does not exist")
+    header, records, _ = read_run(path)
+    theirs = (header or {}).get("fingerprint")
+    if not isinstance(theirs, dict) or "sets" not in theirs:
+        raise UsageError(f"trajcert plan --reuse: {path} has no planner study fingerprint")
+    a, b = _without_smoothing(fingerprint), _without_smoothing(theirs)
+    if a != b:
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise UsageError(
+            f"trajcert plan --reuse: {folder} ran other settings than this run besides the smoothing ones "
+            f"({', '.join(SMOOTHING_KEYS)}): they differ in {diff}"
+        )
+    return [{**r, "reused_from": str(folder)} for r in records if r.get("variant") in REUSABLE]
+
+
 def run_study(
     cfg: StudyConfig,
     out: str | os.PathLike,
@@ -378,8 +419,11 @@ def run_study(
     force: bool = False,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    reuse: Sequence[str | os.PathLike] = (),
 ) -> dict[str, Any]:
-    """Run every cell not yet in ``out/episodes.jsonl``; write the summary; return it."""
+    """Run every cell not yet in ``out/episodes.jsonl``; write the summary; return it. ``reuse``:
+    finished runs of the same study with other smoothing settings whose :data:`REUSABLE` cells are
+    copied in first (their ``rho`` recomputed for this run's settings) instead of run again."""
     from tqdm import tqdm
 
     from trajcert.planner.summary import summarise, summary_markdown
@@ -405,6 +449,17 @@ def run_study(
     ) as run:
         store = run.jsonl("episodes.jsonl", kind="plan-episodes")
         done = {_key(r) for r in store.records}
+        for folder in reuse:
+            copied = 0
+            for rec in reusable_records(fp, folder):
+                if rec["episode"] in by_name and _key(rec) not in done:
+                    if rec.get("d_max") is not None:
+                        rho = threat_radius(float(rec["d_max"]), cfg.sets, float(rec["dt"]))
+                        rec = {**rec, "rho": rho[0], "rho_source": rho[1]}
+                    store.append(rec)
+                    done.add(_key(rec))
+                    copied += 1
+            log(f"trajcert plan: reused {copied} cells of {folder}")
         screen: dict[str, Any] | None = None
         if cfg.conflict is not None:  # (a) told the truth clear, (b) blind collides or comes near
             checks = [(e.name, v, None, None) for e in episodes for v in ("oracle", "blind")]
