@@ -1,15 +1,13 @@
 """The audit report a safety engineer can act on (issue 12, item 4): verdict and findings first, the
 findings match the tables, the default gate adds to / is replaced by the user's, the loaded model's
-own configuration at the end, stale figures of the run removed (only manifest files), and the report
-as a real browser shows it."""
+own configuration at the end, stale figures of the run removed (only manifest files). The report as a
+real browser shows it: tests/test_report_browser.py."""
 
 from __future__ import annotations
 
 import json
 import math
 import re
-import shutil
-import subprocess
 from pathlib import Path
 
 import html5lib
@@ -289,43 +287,3 @@ def test_loaded_model_config_is_shown_and_stale_figures_removed(tmp_path: Path) 
         out / "notes.txt"
     ).read_text() == "mine"
     assert (out / "ade_vs_dmax.png").exists()
-
-
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
-
-
-@pytest.mark.skipif(CHROMIUM is None, reason="no headless Chromium installed (apt-get install -y chromium)")
-def test_report_in_a_real_browser_shows_the_verdict_before_the_configuration(
-    default_gate_run, tmp_path
-) -> None:
-    """Headless Chromium renders the report: the verdict badge (PASS green / FAIL red) is on the first
-    screen, the configuration's grey block is not (a report that opens with its configuration has
-    rows of more than 90% grey there)."""
-    from matplotlib.image import imread
-
-    _, out = default_gate_run
-    shot = tmp_path / "first_screen.png"
-    cmd = [
-        CHROMIUM,
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--hide-scrollbars",
-        "--window-size=1200,900",
-        f"--screenshot={shot}",
-        (out / "report.html").as_uri(),
-    ]
-    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
-    img = imread(shot)[..., :3]  # [900, 1200, 3] in [0, 1]
-    assert img.shape[:2] == (900, 1200)
-
-    def share(rgb: tuple[int, int, int], region: np.ndarray) -> float:
-        return float((np.abs(region * 255 - np.asarray(rgb)) <= 3).all(axis=-1).mean())
-
-    top = img[:300]
-    badge = max(share((0xD8, 0xF5, 0xD8), top), share((0xFB, 0xDA, 0xDA), top))  # .pass / .fail backgrounds
-    assert badge > 1e-4, "no verdict badge on the first screen"
-    grey = (np.abs(img * 255 - 0xF5) <= 3).all(axis=-1)  # the configuration's <pre> background
-    assert grey.mean(axis=1).max() < 0.5, "the configuration block is on the first screen"
-    text = (img.mean(axis=-1) < 0.5).mean()  # dark pixels: text of the findings
-    assert text > 0.01

@@ -159,7 +159,7 @@ def test_gate_table_and_tables(parts, rendered):
     head = ["".join(th.itertext()) for th in tables[1].findall(f".//{NS}thead//{NS}th")]
     assert head == ["attack", "ade", "rate", "extra"]
     body = [["".join(td.itertext()) for td in tr] for tr in tables[1].findall(f".//{NS}tbody/{NS}tr")]
-    assert body == [["transfer", "1.5", "0.97", ""], ["adaptive", "inf", "", "<i>x</i>"]]
+    assert body == [["transfer", "1.5", "0.97", ""], ["adaptive", "\u221e", "", "<i>x</i>"]]
     assert [h.text for h in summary.findall(f"{NS}h3")] == ["attacks <table>"]
 
     captions = [c.text for c in tree.find(f".//{NS}section[@id='figures']").iter(f"{NS}figcaption")]
@@ -236,3 +236,17 @@ def test_verdict_and_findings_come_first_configuration_last(rendered):
     config = tree.find(f".//{NS}section[@id='configuration']")
     assert [h.text for h in config.iter(f"{NS}h3")] == ["model <training> config"]
     assert [pre.text for pre in config.iter(f"{NS}pre")][1] == '{"epochs": 8}'
+
+
+def test_cells_without_a_value_show_a_dash_never_nan_or_none():
+    """Issue 23 item 10: a table cell holding NaN or None shows the glossary's dash (no value), an
+    infinity shows as ∞; the summary's key-value table likewise."""
+    page = report.render_report(
+        {"bound": float("nan"), "seed": None},
+        {},
+        tables={"t": [{"rate": float("nan"), "s.e.": None, "bound": float("-inf"), "n": 0}]},
+    )
+    tree = html5lib.HTMLParser(strict=True, namespaceHTMLElements=True).parse(page)
+    cells = ["".join(td.itertext()) for td in tree.iter("{http://www.w3.org/1999/xhtml}td")]
+    assert cells[:6] == [report.NO_VALUE, report.NO_VALUE, report.NO_VALUE, report.NO_VALUE, "-\u221e", "0"]
+    assert not re.search(r"\b(nan|None)\b", " ".join(cells[:6]))

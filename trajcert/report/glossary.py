@@ -119,6 +119,9 @@ GLOSSARY: dict[str, str] = {
     "that tests a bound.",
     "percentile certificate": "the certificate of the smoothed median (Chiang et al. 2020): boxes that contain "
     "the smoothed median at every input within rho.",
+    "\u2014 and \u221e in a table": "\u2014: no value, because there is nothing to measure there (for example "
+    "the inside-the-certificate rate of an attack with no scene inside the radius grid, or a coverage over 0 "
+    "scenes); it is not zero. \u221e: infinite (for example a certified bound where the certificate abstains).",
 }
 
 

@@ -39,6 +39,7 @@ from trajcert.report.findings import gate_row_text
 
 __all__ = [
     "GATE_KEYS",
+    "NO_VALUE",
     "SOFTWARE",
     "figure_to_png_bytes",
     "render_report",
@@ -164,16 +165,24 @@ def _plain(value: Any) -> Any:
     return value
 
 
+#: a table cell without a value (NaN or None: nothing to measure there, e.g. no attacked scene inside the
+#: radius grid); the glossary's entry of the same name says so
+NO_VALUE = "\u2014"
+
+
 def _fmt(value: Any) -> str:
-    """A cell's text: floats to 4 significant digits, containers as compact JSON."""
+    """A cell's text: floats to 4 significant digits, NaN / None as :data:`NO_VALUE` (a reader never
+    sees Python's ``nan`` / ``None``), infinities as ``∞`` / ``-∞``, containers as compact JSON."""
     value = _plain(value)
-    if isinstance(value, bool) or value is None:
+    if value is None:
+        return NO_VALUE
+    if isinstance(value, bool):
         return str(value)
     if isinstance(value, float):
         if math.isnan(value):
-            return "nan"
+            return NO_VALUE
         if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
+            return "\u221e" if value > 0 else "-\u221e"
         return f"{value:.4g}"
     if isinstance(value, (list, tuple, dict)):
         try:
