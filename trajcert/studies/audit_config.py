@@ -536,13 +536,11 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
         check_denoiser_spec(spec, f"config key 'smoothing.denoisers[{i}]'")
     if len({denoiser_tag(d) for d in denoisers}) != len(denoisers):
         raise _fail("smoothing.denoisers", f"a denoiser is listed twice ({denoisers})")
-    from trajcert.studies.inputs import LOADING_KEYS
+    from trajcert.studies.inputs import unknown_loading_key
 
-    unknown = sorted(set(out["data"]["loading"]) - set(LOADING_KEYS))
+    unknown = unknown_loading_key(out["data"]["loading"])
     if unknown:
-        raise ConfigError(
-            f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}"
-        )
+        raise ConfigError(unknown)
     settings = set(settings_of(out))
     replace = out["gate_options"]["replace"]
     for key in ("gate",) if replace else ("default_gate", "gate"):

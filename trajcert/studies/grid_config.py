@@ -14,13 +14,11 @@ from typing import Any
 
 from trajcert import config
 from trajcert.config import Bool, ConfigError, Float, FreeTable, Int, List, OneOf, Str, Table
-from trajcert.studies.inputs import LOADING_KEYS as _LOADING_KEYS
-from trajcert.studies.inputs import data_name_ok
+from trajcert.studies.inputs import data_name_ok, unknown_loading_key
 
 __all__ = [
     "AGGREGATES",
     "APPLIED",
-    "LOADING_KEYS",
     "PROTOCOLS",
     "SCHEMA",
     "SMOOTHINGS",
@@ -42,10 +40,6 @@ SMOOTHINGS = ("none", "pos", "ctrl")
 APPLIED = ("eval", "train_eval")
 PROTOCOLS = ("transfer", "adaptive")
 AGGREGATES = ("index_mean", "pool", "mean", "median", "trimmed")
-
-
-#: keys of ``data.loading`` (the options of :func:`trajectories.datasets.load_path`)
-LOADING_KEYS = _LOADING_KEYS
 
 
 def _count(default: int, lo: int = 0) -> Int:
@@ -220,11 +214,9 @@ def resolve_config(raw: dict) -> dict:
         raise ExperimentError(
             f"config key 'grid.denoiser': a denoiser is listed twice ({out['grid']['denoiser']})"
         )
-    unknown = sorted(set(out["data"]["loading"]) - set(LOADING_KEYS))
+    unknown = unknown_loading_key(out["data"]["loading"])
     if unknown:
-        raise ExperimentError(
-            f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}"
-        )
+        raise ExperimentError(unknown)
     from attacks import ControlActionAttack
 
     _check_kwargs(

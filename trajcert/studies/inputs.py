@@ -33,6 +33,7 @@ __all__ = [
     "is_builtin_data",
     "load_data_source",
     "model_identity",
+    "unknown_loading_key",
 ]
 
 
@@ -54,6 +55,15 @@ LOADING_KEYS = (
     "anchor",  # Argoverse 2: one window per target at the last observed step (true) or every window
     "ego",  # generic tables: the ego's track id
 )
+
+
+def unknown_loading_key(loading: Mapping[str, Any]) -> str | None:
+    """The message for the first key of a config's ``data.loading`` that is not one of
+    :data:`LOADING_KEYS` (sorted), None when every key is known."""
+    unknown = sorted(set(loading) - set(LOADING_KEYS))
+    if not unknown:
+        return None
+    return f"unknown config key 'data.loading.{unknown[0]}'; expected one of {list(LOADING_KEYS)}"
 
 
 def is_builtin_data(name: str) -> bool:
