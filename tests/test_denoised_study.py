@@ -109,7 +109,7 @@ def test_study_runs_resumes_to_the_same_bytes_and_the_denoiser_tightens(
         r["centre_ade_se"] > 0 and r["units"] == outcome.results["units"]["independent_units"] for r in rows
     )
     assert f"{rows[0]['centre_ade']:.3f} ± {rows[0]['centre_ade_se']:.3f}".encode() in table
-    assert b"evaluated scenes come " in table and b"stationary targets (< 0.5 m/s" in table
+    assert b"evaluated scenes " in table and b"stationary targets (< 0.5 m/s" in table
     results = json.loads((out / "results.json").read_text())
     assert results["scene_ids"] == outcome.results["scene_ids"]
     # resume: nothing recomputed, the same bytes; a different setting is refused naming the key

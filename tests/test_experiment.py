@@ -427,7 +427,7 @@ def test_the_tables_state_the_constant_velocity_baseline_on_the_same_scenes(smok
     )  # synthetic: independent
     # issue 20 items 2 and 5: the units, the stationary share and each entry's clustered s.e.
     text = (smoke["out"] / "table_transfer.md").read_text()
-    assert f"The {test.B} evaluated scenes come each its own independent unit" in text
+    assert f"The {test.B} evaluated scenes are independent units (no tracks named)" in text
     assert "stationary targets (< 0.5 m/s over the observed past): " in text
     assert "Standard error of an entry " in text
     assert '"ade_se"' in (smoke["out"] / "results.jsonl").read_text()

@@ -156,7 +156,7 @@ def test_study_writes_every_stage_and_table(tiny: dict) -> None:
     )
     assert cv is not None and 0 < float(cv.group(1)) < 50
     # issue 20 items 2 and 5: the independent units, the stationary share, the medians' s.e.
-    assert "evaluated scenes come each its own independent unit" in table
+    assert "evaluated scenes are independent units (no tracks named)" in table
     assert "stationary targets (< 0.5 m/s over the observed past): " in table
     assert "±: standard error of the median, a bootstrap over the scenes' independent units" in table
     assert results["units"]["scenes"] == 4 and results["units"]["independent_units"] == 4

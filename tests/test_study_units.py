@@ -60,7 +60,7 @@ def test_scenes_without_tracks_are_their_own_units() -> None:
     s = _with_parked()
     s.info.pop("track")
     u = study_units(s)
-    assert not u.tracks and u.units == s.B and "each its own independent unit" in u.sentence()
+    assert not u.tracks and u.units == s.B and "are independent units (no tracks named)" in u.sentence()
 
 
 def test_the_standard_errors_cluster_over_tracks() -> None:

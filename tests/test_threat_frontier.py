@@ -51,9 +51,15 @@ def test_the_study_certifies_every_setting_on_both_splits_and_resumes(tmp_path: 
     assert any(p.name.startswith("cvae-steps0.25") for p in (tmp_path / "run" / "models").iterdir())
     table = (tmp_path / "run" / "table.md").read_text()
     assert "Validation (6 scenes" in table and "Test (6 scenes" in table
+    # issue 20 items 2 and 5: each split's independent units and stationary share, in the table and results
+    assert (
+        table.count("The 6 evaluated scenes are independent units") == 2
+        and "stationary targets (< 0.5 m/s" in table
+    )
     assert (tmp_path / "run" / "frontier.png").stat().st_size > 0
     results = json.loads((tmp_path / "run" / "results.json").read_text())
     assert [c["d_max"] for c in results["chosen"]] == [0.25, 0.5]
+    assert results["units"]["test"]["scenes"] == 6 and "stationary_share" in results["units"]["val"]
     again = run_frontier_study(cfg, tmp_path / "run", resume=True, log=lambda _: None)
     assert again.results["rows"] == out.results["rows"]  # every record read back, nothing recomputed
 

@@ -46,12 +46,12 @@ class StudyUnits:
         stationary share."""
         share = self.stationary / self.scenes if self.scenes else 0.0
         source = (
-            f"from {self.units} independent tracks (standard errors are cluster-robust over them)"
+            f"come from {self.units} independent tracks (standard errors are cluster-robust over them)"
             if self.tracks
-            else "each its own independent unit (no tracks named)"
+            else "are independent units (no tracks named)"
         )
         return (
-            f"The {self.scenes} evaluated scenes come {source}; stationary targets (< {self.speed:g} m/s "
+            f"The {self.scenes} evaluated scenes {source}; stationary targets (< {self.speed:g} m/s "
             f"over the observed past): {self.stationary} ({share:.0%})."
         )
 

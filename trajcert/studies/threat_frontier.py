@@ -393,8 +393,11 @@ def tables(
     rows: dict[str, list[dict[str, Any]]],
     chosen: list[dict[str, Any]],
     n: dict[str, int],
+    units: Mapping[str, str] | None = None,
 ) -> str:
-    """``table.md``: per split the frontier (every setting), the chosen settings marked with *."""
+    """``table.md``: per split the frontier (every setting), the chosen settings marked with *;
+    ``units[split]``: the sentence on its scenes' independent units and stationary share
+    (:meth:`trajcert.studies.study_units.StudyUnits.sentence`) under the split's heading."""
     cc, dm = cfg["certificate"], cfg["threat"]["d_max"]
     head = " | ".join(f"d={d:g}: bound (finite) | radius" for d in dm)
     marks = {(c["index"], j) for j, c in enumerate(chosen) if c["index"] is not None}
@@ -413,6 +416,7 @@ def tables(
             f"{rows[split][0]['base_ade']:.3f} m):"
             if rows[split]
             else f"{split}: no rows",
+            *(["", units[split]] if units and split in units else []),
             "",
             f"| setting | {head} | clean ADE | x base |",
             "|---|" + "---:|---:|" * len(dm) + "---:|---:|",
@@ -490,6 +494,11 @@ def run_frontier_study(
     ckpts = sorted({c for c in [cfg["base"]["checkpoint"], *(s["checkpoint"] for s in cfg["setting"])] if c})
     if ckpts:
         fp["checkpoints"] = {c: file_hash(c) for c in ckpts}
+    from trajcert.studies.study_units import study_units
+
+    units = {split: study_units(sc) for split, sc in (("val", d.val), ("test", d.test))}
+    for split, u in units.items():
+        log(f"{split}: {u.sentence()}")
     with RunDir(
         out, fp, kind="study-frontier", resume=resume, force=force, outputs=["results.json", "table.md"]
     ) as run:
@@ -551,10 +560,14 @@ def run_frontier_study(
             "rows": {
                 k: [{kk: vv for kk, vv in r.items() if kk != "bound"} for r in v] for k, v in rows.items()
             },
+            "units": {split: u.summary() for split, u in units.items()},
             "timings": {"total_s": round(time.time() - t0, 1)},
         }
         run.write_text(
             "results.json", json.dumps(json.loads(dumps(results)), indent=1, sort_keys=True) + "\n"
         )
-        run.write_text("table.md", tables(cfg, rows, chosen, {"val": int(d.val.B), "test": int(d.test.B)}))
+        sentences = {split: u.sentence() for split, u in units.items()}
+        run.write_text(
+            "table.md", tables(cfg, rows, chosen, {"val": int(d.val.B), "test": int(d.test.B)}, sentences)
+        )
     return FrontierOutcome(Path(out), results)
