@@ -47,6 +47,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
@@ -59,7 +60,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    p.add_argument("part", choices=["bounds", "study", "threat", "batches", "device", "audit"])
+    p.add_argument("part", choices=["bounds", "study", "oracle", "threat", "batches", "device", "audit"])
     p.add_argument("--base", default=str(ROOT / "runs" / "lgap-cvae"), help="the base CVAE (its data split)")
     p.add_argument(
         "--model",
@@ -93,6 +94,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--audit-config", default=None, help="audit: a config every run starts from (default: none)"
     )
     p.add_argument("--audit-max-scenes", type=int, default=0, help="audit: --max-scenes (0: the config's)")
+    p.add_argument(
+        "--audit-baseline-tree",
+        default=None,
+        help="audit: a source tree (e.g. `git archive <commit>` unpacked) whose code runs the default config "
+        "first as 'baseline' (PYTHONPATH): every run is compared with it, the default's files byte for byte",
+    )
     p.add_argument("--work", default=None, help="audit: folder for the runs (default: a temporary one)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
@@ -267,6 +274,68 @@ def study(args: argparse.Namespace) -> None:
                 label += "" if plan.width is None else f" width={plan.width:g}"
                 label += "" if plan.budget is None else f" budget={plan.budget}"
                 report(label, cert, ref, time.time() - t0)
+
+
+def _best_median(small: Any, large: Any, m: int) -> tuple[float, float]:
+    """The smallest median of ``v_i`` (``small[i]`` for at least ``m`` scenes, ``large[i]`` for the
+    rest) over every such choice: (a lower bound, the median of an allocation that attains the
+    smallest upper middle value). np.median of an even count averages the two middle values, each
+    bounded below by the smallest value it can take on its own."""
+    import numpy as np
+
+    B = small.size
+
+    def count(c: float) -> tuple[int, np.ndarray]:
+        a, both_big = small <= c, (small > c) & (large > c)
+        only_large = (large <= c) & ~a
+        given = int(a.sum() + both_big.sum())  # these go to the small-n side at no loss
+        lose = max(0, m - given)
+        chosen = a | both_big
+        chosen[np.flatnonzero(only_large)[:lose]] = True
+        return int(a.sum() + only_large.sum() - lose), chosen
+
+    values = np.unique(np.concatenate([small, large]))
+    lo_k, hi_k = (B - 1) // 2 + 1, B // 2 + 1  # 1-indexed middle order statistics
+    best = {k: next(float(c) for c in values if count(c)[0] >= k) for k in {lo_k, hi_k}}
+    chosen = count(best[hi_k])[1]
+    return (best[lo_k] + best[hi_k]) / 2, float(np.median(np.where(chosen, small, large)))
+
+
+def oracle(args: argparse.Namespace) -> None:
+    """Can ANY stopping rule with a median of ``--n-small`` draws per scene keep the median certified
+    ADE bound within 5% of fixed ``--n``? An idealised rule that knows every scene's fixed-n bound at
+    both sizes, pays no price for looking more than once (a time-uniform bound is wider than a
+    fixed-n one at the same n) and may give the small n to any ceil((B + 1) / 2) scenes: its best
+    median bound over the fixed-``--n`` median. A ratio above 1.05 here rules out every real rule
+    under the premise that a scene's bound from at most n_small draws is no tighter than its fixed
+    n_small bound (and from more draws no tighter than the fixed n one)."""
+    import numpy as np
+
+    from certify.percentile import percentile_certificate
+
+    model, scenes, noise, den, seed = _study_inputs(args)
+    y = scenes.target_future
+    kw = {"summary": "sample", "k": 1, "denoiser": den, "band": "binomial", "alpha": 0.05}
+    m = scenes.B // 2 + 1  # np.median of the per-scene n is <= n_small
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        large = percentile_certificate(model, scenes, noise, args.radii, n=args.n, seed=seed, **kw)
+        b_large = large.certified_ade(y)  # [B, R]
+        ref = np.median(b_large, axis=0)
+        print(f"{scenes.B} scenes, radii {args.radii}; fixed n={args.n} median ADE bound {np.round(ref, 3)}")
+        for rep in range(3):
+            small = percentile_certificate(
+                model, scenes, noise, args.radii, n=args.n_small, seed=seed + 1 + rep, **kw
+            )
+            b_small = small.certified_ade(y)
+            row = []
+            for r in range(len(args.radii)):
+                lo, got = _best_median(b_small[:, r], b_large[:, r], m)
+                row.append(
+                    f"rho {args.radii[r]:g}: fixed {args.n_small} {np.median(b_small[:, r]) / ref[r]:.3f}, "
+                    f"best rule >= {lo / ref[r]:.3f} (attained {got / ref[r]:.3f})"
+                )
+            print(f"seed {seed + 1 + rep}: " + "; ".join(row), flush=True)
 
 
 def threat(args: argparse.Namespace) -> None:
@@ -453,6 +522,8 @@ def device(args: argparse.Namespace) -> None:
 
 
 AUDIT_VARIANTS = {
+    # the certificate-aimed attack's kept iterate chosen among its final iterates only (fixed n)
+    "select0": "[attack]\nstatistic_pgd_select_every = 0\n",
     # the sequential certificates (n_max = the default's n) and the anytime-valid re-estimate: looks
     # of n / 4, n / 2, ... up to the same 10 x n draws as the default's two-stage check (n, then 10 n)
     "auto": '[certificate]\nn = "auto"\nn_max = {n}\nsequential_check = true\ncheck_first = {first}\n',
@@ -473,7 +544,6 @@ WARMUP = (
 def audit(args: argparse.Namespace) -> None:
     import json
     import os
-    import re
     import resource
     import subprocess
     import tempfile
@@ -492,13 +562,17 @@ def audit(args: argparse.Namespace) -> None:
         )
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     extra = ["--max-scenes", str(args.audit_max_scenes)] if args.audit_max_scenes else []
+    tree = Path(args.audit_baseline_tree).resolve() if args.audit_baseline_tree else None
+    if tree is not None:
+        configs = {"baseline": configs["default"], **configs}
 
     def audit_run(name: str, config: Path, *more: str) -> tuple[int, float, float]:
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         cmd = [sys.executable, "-m", "trajcert", "audit", "--out", str(work / name), "--quiet", "--force"]
         cmd += ["--config", str(config), *more]
-        done = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True)
+        child = {**env, "PYTHONPATH": str(tree)} if name == "baseline" and tree is not None else env
+        done = subprocess.run(cmd, cwd=work, env=child, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -527,35 +601,47 @@ def audit(args: argparse.Namespace) -> None:
             flush=True,
         )
 
+    ref = "baseline" if tree is not None else "default"
+    if tree is not None:  # the same config on both trees: the same bytes expected
+        for f in ("summary.json", "certificates.jsonl", "report.html", "work/chunks.jsonl"):
+            a, b = work / "baseline" / f, work / "default" / f
+            same = a.exists() and b.exists() and a.read_bytes() == b.read_bytes()
+            print(f"default against the baseline tree: {f} {'identical' if same else 'DIFFERENT'}")
+    for name in [n for n in configs if n != ref]:
+        _compare_audits(ref, runs[ref], name, runs[name])
+
+
+def _compare_audits(ref: str, r0: tuple, name: str, r1: tuple) -> None:
+    """Print run ``name`` (exit code, wall, CPU, summary) against run ``ref``: the time ratios, the
+    verdict, the gate rows and values, and the findings (numbers masked, then as written)."""
+    import re
+
     def gate_rows(summary: dict) -> list[tuple[str, bool]]:
         return [(g.get("name", str(i)), bool(g.get("passed"))) for i, g in enumerate(summary["gate"])]
 
     mask = re.compile(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?")
-    c0, w0, u0, s0 = runs["default"]
-    for name in args.audit_variants:
-        c1, w1, u1, s1 = runs[name]
-        print(
-            f"\n== {name} against the default: time {w0 / w1:.2f}x wall, {u0 / u1:.2f}x CPU; "
-            f"verdict (exit status {c0} / {c1}) {'same' if c0 == c1 else 'DIFFERENT'}"
-        )
-        if s0 is None or s1 is None:
-            continue
-        g0, g1 = gate_rows(s0), gate_rows(s1)
-        print("gate rows:", "same" if g0 == g1 else f"DIFFERENT: {[a for a, b in zip(g0, g1) if a != b]}")
-        for a, b in zip(s0["gate"], s1["gate"]):
-            print(f"  {a['name'][:70]:70s} {a['value']:.4g} / {b['value']:.4g}")
-        f0 = [mask.sub("#", f) for f in s0["findings"]]
-        f1 = [mask.sub("#", f) for f in s1["findings"]]
-        same = f0 == f1
-        print(
-            f"findings: {len(f0)} vs {len(f1)}; with numbers masked " + ("the same" if same else "different:")
-        )
-        for a, b in zip(f0, f1):
-            if a != b:
-                print(f"  default: {a[:300]}\n  {name}: {b[:300]}")
-        for a, b in zip(s0["findings"], s1["findings"]):
-            if a != b:
-                print(f"  numbers: {a[:240]}\n       vs: {b[:240]}")
+    c0, w0, u0, s0 = r0
+    c1, w1, u1, s1 = r1
+    print(
+        f"\n== {name} against the {ref}: time {w0 / w1:.2f}x wall, {u0 / u1:.2f}x CPU; "
+        f"verdict (exit status {c0} / {c1}) {'same' if c0 == c1 else 'DIFFERENT'}"
+    )
+    if s0 is None or s1 is None:
+        return
+    g0, g1 = gate_rows(s0), gate_rows(s1)
+    print("gate rows:", "same" if g0 == g1 else f"DIFFERENT: {[a for a, b in zip(g0, g1) if a != b]}")
+    for a, b in zip(s0["gate"], s1["gate"]):
+        print(f"  {a['name'][:70]:70s} {a['value']:.4g} / {b['value']:.4g}")
+    f0 = [mask.sub("#", f) for f in s0["findings"]]
+    f1 = [mask.sub("#", f) for f in s1["findings"]]
+    same = f0 == f1
+    print(f"findings: {len(f0)} vs {len(f1)}; with numbers masked " + ("the same" if same else "different:"))
+    for a, b in zip(f0, f1):
+        if a != b:
+            print(f"  {ref}: {a[:300]}\n  {name}: {b[:300]}")
+    for a, b in zip(s0["findings"], s1["findings"]):
+        if a != b:
+            print(f"  numbers: {a[:240]}\n       vs: {b[:240]}")
 
 
 def _merge_toml(base: str, extra: str) -> str:
@@ -575,6 +661,7 @@ def main(argv: list[str] | None = None) -> None:
     parts = {
         "bounds": bounds,
         "study": study,
+        "oracle": oracle,
         "threat": threat,
         "batches": batches,
         "device": device,

@@ -66,7 +66,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -421,6 +421,7 @@ def compare_attack(
     denoiser: Any = None,
     screen_draws: int | None = None,
     sequential: bool = False,
+    on_first_draws: Callable[[Tensor], None] | None = None,
 ) -> EmpiricalCheck:
     """Check one attack against a certificate computed on ``clean`` with the same noise model.
 
@@ -447,6 +448,9 @@ def compare_attack(
     rule): instead of the two stages, looks of ``screen_draws``, twice that, ... up to
     ``n_reestimate`` draws with time-uniform intervals, each scene stopped at the first look that
     puts its interval inside or outside the box (:mod:`certify.sequential_check`).
+    ``on_first_draws`` (not with ``sequential``): called once with the first stage's fresh draws
+    [B, n1, T, 2] at the attacked input (every scene, from the stream ``seed``), e.g. to certify
+    that input on the same draws (:func:`certify.percentile.percentile_certificate` ``summaries``).
     """
     _check_inputs(certificate, clean, attacked_past, rule, ci_alpha, mean_interval)
     _check_noise(certificate, noise)
@@ -511,6 +515,8 @@ def compare_attack(
         )
     else:
         z = draws(None, n1, seed)
+        if on_first_draws is not None and summaries is None:
+            on_first_draws(z)
         stat = statistic_of(certificate, z)  # [B, T, 2]
         n_draws = np.full(clean.B, n1, dtype=np.int64)
         low = high = None

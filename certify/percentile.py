@@ -196,6 +196,7 @@ def percentile_certificate(
     chunk_size: int | None = None,
     k: int | None = None,
     denoiser: object = None,
+    summaries: torch.Tensor | None = None,
 ) -> Certificate:
     """Percentile-smoothing boxes for every scene and every whitened radius in ``radii``.
 
@@ -221,6 +222,14 @@ def percentile_certificate(
     is issued. ``center`` is the sample p-quantile (order statistic ``ceil(p n)``). An n whose
     draws cannot fit in memory is refused before drawing (:meth:`DrawSpec.check_memory`).
 
+    ``summaries`` [B, n, T, 2]: the n draws' summaries made beforehand, used instead of drawing
+    them here. The guarantee above holds as long as they are what this call would draw with some
+    seed (the same noise, denoiser, k, summary), and that seed was chosen before and apart from
+    anything that picked ``scenes``: e.g. the first stage of
+    :func:`certify.empirical.compare_attack` at an attacked input (``on_first_draws``), which draws
+    with :func:`certify.certificate.sample_summaries` exactly as this function does, so that the
+    certificate equals the one computed here with ``seed`` = that stage's seed.
+
     Returns a :class:`~certify.certificate.Certificate` with boxes [B, R, T, 2].
     """
     where = "percentile_certificate"
@@ -232,7 +241,12 @@ def percentile_certificate(
         raise ValueError(f"{where}: band must be 'binomial' or 'dkw', got {band!r}")
     radii_arr = check_radii(radii, where)
     spec.check_memory(scenes.B, predictor.horizon_for(scenes), "percentile")
-    z = spec.draw(predictor, scenes, torch.Generator().manual_seed(int(seed)))  # [B, n, T, 2]
+    if summaries is None:
+        z = spec.draw(predictor, scenes, torch.Generator().manual_seed(int(seed)))  # [B, n, T, 2]
+    else:
+        z = torch.as_tensor(summaries).detach()
+        if z.dim() != 4 or z.shape[0] != scenes.B or z.shape[1] != n or z.shape[-1] != 2:
+            raise ValueError(f"{where}: expected summaries [B={scenes.B}, n={n}, T, 2], got {tuple(z.shape)}")
     B, _, T, _ = z.shape
     q, R = 2 * T, radii_arr.shape[0]
     a = _per_bound_level(alpha, q, R, band)

@@ -23,7 +23,16 @@ from certify.threat_certificate import threat_column
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
 
-__all__ = ["threat_check"]
+__all__ = ["threat_check", "threat_membership"]
+
+
+def threat_membership(
+    view: Certificate, j: int, clean: Scenes, attacked_past: Tensor, *, atol: float = DEFAULT_ATOL
+) -> tuple[RealisticThreat, Any]:
+    """Threat ``j`` of ``view`` and its :class:`certify.threat.Membership` of the attacked pasts
+    ``[B, H, 2]`` of ``clean`` (within ``atol``): the part of :func:`threat_check` that draws nothing."""
+    threat = RealisticThreat.from_config(view.params["threats"][j])
+    return threat, threat.membership(clean, attacked_past, atol=atol)
 
 
 def threat_check(
@@ -48,8 +57,7 @@ def threat_check(
     index -> why the attack is not in the set), ``outside_kinds`` (constraint -> count, e.g.
     ``{"d_max": 12}``), ``kind`` [B] (each scene's violated constraint, "" inside) and ``max_step`` [B] (each attack's largest per-step displacement, metres).
     """
-    threat = RealisticThreat.from_config(view.params["threats"][j])
-    member = threat.membership(clean, attacked_past, atol=atol)
+    threat, member = threat_membership(view, j, clean, attacked_past, atol=atol)
     check = compare_attack(
         threat_column(view, j), predictor, noise, clean, attacked_past, label=label, **compare_kwargs
     )

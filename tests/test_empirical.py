@@ -537,3 +537,35 @@ def test_the_reestimate_goes_through_the_certificates_denoiser() -> None:
     assert check.covered.all()
     with pytest.raises(ValueError, match="denoiser"):
         compare_attack(cert, CV, NOISE, scenes, past.float(), n_reestimate=300, denoiser=Projection(2))
+
+
+def test_the_first_stage_draws_certify_the_attacked_input_as_a_fresh_certificate_would() -> None:
+    """compare_attack's first-stage draws (on_first_draws) are what percentile_certificate draws with
+    the same seed at the attacked input: a certificate on them equals the fresh one, and the
+    callback leaves the check as it was (the audit's robust-tube boxes reuse them)."""
+    from smoothing import Projection
+
+    scenes = _scenes(6)
+    attacked = _worst_attack(scenes, 0.3).float()
+    kw = {"alpha": 0.1, "k": 1, "band": "dkw", "chunk_size": CHUNK}
+    cert = percentile_certificate(CV, scenes, NOISE, [0.0, 0.5], n=200, denoiser=Projection(1), **kw)
+    got: list[torch.Tensor] = []
+    check = dict(n_reestimate=2000, seed=11, chunk_size=CHUNK)
+    with_callback = compare_attack(cert, CV, NOISE, scenes, attacked, on_first_draws=got.append, **check)
+    without = compare_attack(cert, CV, NOISE, scenes, attacked, **check)
+    np.testing.assert_array_equal(with_callback.empirical_ade, without.empirical_ade)
+    np.testing.assert_array_equal(with_callback.inside, without.inside)
+    (z,) = got
+    assert tuple(z.shape) == (6, 200, T, 2)
+    at = scenes.with_target_past(attacked)
+    radii = [0.0, 0.5, 1.0]
+    fresh = percentile_certificate(CV, at, NOISE, radii, n=200, seed=11, denoiser=Projection(1), **kw)
+    reused = percentile_certificate(
+        CV, at, NOISE, radii, n=200, seed=11, denoiser=Projection(1), summaries=z, **kw
+    )
+    for name in ("lower", "upper", "center"):
+        np.testing.assert_array_equal(getattr(reused, name), getattr(fresh, name))
+    other = percentile_certificate(CV, at, NOISE, radii, n=200, seed=12, denoiser=Projection(1), **kw)
+    assert not np.array_equal(other.center, fresh.center)  # the seed matters: the equality is not vacuous
+    with pytest.raises(ValueError, match=r"summaries \[B=6, n=200, T, 2\]"):
+        percentile_certificate(CV, at, NOISE, radii, n=200, summaries=z[:, :100], **kw)

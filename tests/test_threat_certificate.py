@@ -21,7 +21,7 @@ from certify import alpha_trimming_certificate, bounded_mean_certificate, percen
 from certify.conformal import RobustConformal
 from certify.threat import RealisticThreat, parse_threats
 from certify.threat_certificate import threat_grid, threat_tube, threat_view
-from certify.threat_check import threat_check
+from certify.threat_check import threat_check, threat_membership
 from certify.threat_radius import threat_radius
 from certify.tubes import collision_status
 from smoothing import PositionNoise, Projection, SmoothedPredictor
@@ -269,3 +269,36 @@ def test_an_alpha_trimming_scene_without_the_threat_radius_is_not_checked() -> N
     assert (NOISE.whitened_norm(sc, past).numpy() < 0.35).all()
     check = threat_check(view, 0, CV, NOISE, sc, past, chunk_size=CHUNK)
     assert check.covered.tolist() == [False] * 3 + [True] * 3
+
+
+def test_a_threat_where_every_scene_abstains_covers_none_and_its_membership_needs_no_draws() -> None:
+    """The audit skips the re-estimate of a threat at which every scene abstains
+    (trajcert.studies.audit_threat): threat_check covers no scene there, and the membership fields
+    it reports are threat_membership's (which draws nothing)."""
+    sc = _scenes(4, seed=3)
+    r = threat_radius(RealisticThreat(D), NOISE, sc)
+    cert = percentile_certificate(
+        CV, sc, NOISE, threat_grid([0.0], [r]), n=4, alpha=ALPHA, k=1, chunk_size=CHUNK
+    )
+    view = threat_view(cert, [r])
+    assert view.abstain[:, 0].all()  # n = 4 draws cannot bound the percentiles at rho_T = 0.4
+    delta = _random_in_set(4, D, seed=4)
+    delta[1, 4] = torch.tensor([D * 1.5, 0.0])  # one attacked past outside the set
+    past = sc.target_past + delta
+    check = threat_check(view, 0, CV, NOISE, sc, past, n_reestimate=400, chunk_size=CHUNK)
+    assert not check.covered.any() and not check.inside.any()
+    threat, member = threat_membership(view, 0, sc, past)
+    assert threat.describe() == check.extra["threat"]
+    assert (
+        np.asarray(member.inside).tolist()
+        == np.asarray(check.extra["in_threat_set"]).tolist()
+        == [
+            True,
+            False,
+            True,
+            True,
+        ]
+    )
+    assert list(member.kind) == check.extra["kind"] and np.array_equal(
+        member.max_step, check.extra["max_step"]
+    )

@@ -418,9 +418,14 @@ def _report(
         summary["gate verdict"] = "PASS" if all(g.passed for g in gate) else "FAIL"
         figs, caps, worst = report_figures(data, cfg, test, models, derived)
         bar.update(1)
+        # each figure rendered once: the same PNG bytes go to its file and into the report (the
+        # report's own rendering of a Figure is the same call at the same dpi)
+        pngs = {name: figure_to_png_bytes(fig, dpi=110) for name, fig in figs.items()}
+        by_figure = {id(figs[name]): png for name, png in pngs.items()}
+        worst = [{**w, "figure": by_figure.get(id(w["figure"]), w["figure"])} for w in worst]
         written = set()
-        for name, fig in figs.items():
-            run.write_bytes(f"{name}.png", figure_to_png_bytes(fig, dpi=110))
+        for name, png in pngs.items():
+            run.write_bytes(f"{name}.png", png)
             written.add(f"{name}.png")
         _remove_stale_figures(run, written)
         bar.update(1)
@@ -450,7 +455,7 @@ def _report(
             write_report(
                 tmp,
                 summary,
-                {k: v for k, v in figs.items() if not k.startswith("scene_")},
+                {k: v for k, v in pngs.items() if not k.startswith("scene_")},
                 title="trajcert audit report",
                 config_text=config_text,
                 gate_results=gate,

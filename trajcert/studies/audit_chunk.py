@@ -192,16 +192,27 @@ def _robust_records(
     first: int,
     results: dict[str, Any],
     denoiser: Any = None,
+    reuse: Mapping[str, tuple[int, torch.Tensor]] | None = None,
 ) -> dict[str, list[dict[str, Any]]]:
     """Percentile certificates (the audit's n, alpha, band, k; all scenes of the chunk at once) at the
     attacked inputs of ``results`` (label -> AttackResult), keyed ``transfer:<d>``, ``adaptive:<d>``,
     ``pgd`` and ``statistic-pgd``: the boxes B(x', rho) of the robust conformal tube. Their draws are seeded apart from
-    the attacks' and the clean certificates'."""
+    the attacks' and the clean certificates'.
+
+    ``reuse`` (label -> (seed, summaries [B, n, T, 2]); ``certificate.robust_from_check``): the
+    re-estimate's first-stage draws at the same attacked input (:func:`_attack_entry`), which are
+    exactly what the box's own draws would be with that seed (the same sampler, noise, denoiser, k
+    and summary: :func:`certify.percentile.percentile_certificate` ``summaries``). The box keeps its
+    guarantee: the seed was fixed apart from the attack, which chose x' before any of these draws.
+    The check of the clean certificate at x' reads the same draws, so the two statements are no
+    longer independent; neither speaks of the other, and the robust tube's coverage (1 - alpha -
+    2 alpha_c) is a union bound over failure events, which needs each event's probability only."""
     ce = cfg["certificate"]
     d_top = max(cfg["attack"]["d_max"])
     out = {}
     for kind, res in results.items():
         label = kind if kind in ("pgd", STATISTIC_PGD) else f"{kind}:{d_top:g}"
+        seed, given = (reuse or {}).get(label, (derive_seed(cfg["seed"], "robust", first, name, label), None))
         cert = make_certificate(
             "percentile",
             model,
@@ -210,17 +221,31 @@ def _robust_records(
             radii=ce["radii"],
             n=draws_setting(ce)[0],
             alpha=ce["alpha"],
-            seed=derive_seed(cfg["seed"], "robust", first, name, label),
+            seed=seed,
             options={
                 "k": ce["k"],
                 "band": ce["band"],
                 **({"denoiser": denoiser} if denoiser is not None else {}),
                 **({"sequential": draws_setting(ce)[1]} if ce["n"] == "auto" else {}),
+                **({"summaries": given} if given is not None else {}),
             },
         )
         cert.seed = cfg["seed"]
         out[label] = cert.records()
     return out
+
+
+def _reuse_check_draws(ce: Mapping[str, Any], ctx: _AttackCheck) -> bool:
+    """Whether the robust boxes take the checks' first-stage draws (``certificate.robust_from_check``):
+    only where those are n draws of the boxes' own kind (a fixed-n percentile certificate, the
+    two-stage check screening on the certificate's n)."""
+    return bool(
+        ce.get("robust_from_check", False)
+        and ce["method"] == "percentile"
+        and ce["n"] != "auto"
+        and not ctx.sequential
+        and ctx.n_reestimate > int(ce["n"])
+    )
 
 
 #: the certificate-aimed attack's kind (:class:`attacks.StatisticPGD`) in the records and the report
@@ -277,13 +302,26 @@ class _AttackCheck:
 
 
 def _attack_entry(
-    ctx: _AttackCheck, res: Any, kind: str, d_max: float | None, label: str, keep_past: bool = False
+    ctx: _AttackCheck,
+    res: Any,
+    kind: str,
+    d_max: float | None,
+    label: str,
+    keep_past: bool = False,
+    keep_draws: dict[str, tuple[int, torch.Tensor]] | None = None,
+    key: str = "",
 ) -> dict[str, Any]:
     """The chunk record of one attack result ``res``: the smoothed ADE and variance proxy at the
     attacked inputs, its check against the certificate (:func:`certify.empirical.compare_attack`),
-    the attacked pasts [B, H, 2] when ``keep_past`` and whether it ran an optimisation step."""
+    the attacked pasts [B, H, 2] when ``keep_past`` and whether it ran an optimisation step.
+    ``keep_draws``: gains ``key -> (seed, the check's first-stage draws)`` (:func:`_robust_records`)."""
     err, u = _predict(ctx.smoothed, res.scenes, ctx.k, ctx.predict_seed)
     past = res.scenes.target_past
+
+    def keep(z: torch.Tensor) -> None:
+        if keep_draws is not None:
+            keep_draws[key] = (ctx.check_seed, z)
+
     check = compare_attack(
         ctx.cert,
         ctx.model,
@@ -295,6 +333,7 @@ def _attack_entry(
         seed=ctx.check_seed,
         sequential=ctx.sequential,
         screen_draws=(ctx.first_look or max(1, ctx.n_reestimate // 8)) if ctx.sequential else None,
+        on_first_draws=keep if keep_draws is not None else None,
     )
     return {
         "kind": kind,
@@ -398,6 +437,10 @@ def process_chunk(
         attacks: dict[str, Any] = {}
         control: dict[tuple[str, float], Any] = {}  # the control-action attacks, for the threat sets
         d_top = max(at["d_max"])
+        robust = name in conformal_settings(cfg)
+        reuse: dict[str, tuple[int, torch.Tensor]] | None = (
+            {} if robust and _reuse_check_draws(ce, ctx) else None
+        )
         adaptive_top: Any = None
         adaptive = nested_best(
             {
@@ -414,7 +457,14 @@ def process_chunk(
                     adaptive_top = res
                 control[(kind, float(d))] = res
                 attacks[f"{kind}:{d:g}"] = _attack_entry(
-                    ctx, res, kind, d, f"{kind} d_max={d:g}", keep_past=kind == "adaptive"
+                    ctx,
+                    res,
+                    kind,
+                    d,
+                    f"{kind} d_max={d:g}",
+                    keep_past=kind == "adaptive",
+                    keep_draws=reuse if d == d_top else None,
+                    key=f"{kind}:{d_top:g}",
                 )
         pgd = WhitenedL2PGD(
             smoothed,
@@ -425,12 +475,16 @@ def process_chunk(
             seed=derive_seed(base, "pgd", first, name),
             k=k,
         ).run(chunk)
-        attacks["pgd"] = _attack_entry(ctx, pgd, "pgd", None, f"pgd rho={at['pgd_radius']:g}")
+        attacks["pgd"] = _attack_entry(
+            ctx, pgd, "pgd", None, f"pgd rho={at['pgd_radius']:g}", keep_draws=reuse, key="pgd"
+        )
         robust_inputs = {"transfer": transfer[d_top], "adaptive": adaptive_top, "pgd": pgd}
         aimed = _statistic_attack(smoothed, cert, cfg, derive_seed(base, "statistic-pgd", first, name), chunk)
         if aimed is not None:
             label = f"statistic-pgd rho={statistic_radius(cfg):g}"
-            attacks[STATISTIC_PGD] = _attack_entry(ctx, aimed, STATISTIC_PGD, None, label)
+            attacks[STATISTIC_PGD] = _attack_entry(
+                ctx, aimed, STATISTIC_PGD, None, label, keep_draws=reuse, key=STATISTIC_PGD
+            )
             robust_inputs[STATISTIC_PGD] = aimed
         s_rec["attacks"] = attacks
         threat = threat_chunk_record(
@@ -438,8 +492,10 @@ def process_chunk(
         )
         if threat is not None:
             s_rec["threat"] = threat
-        if name in conformal_settings(cfg):  # the robust tube's boxes: only for the settings the gate names
-            s_rec["robust"] = _robust_records(model, chunk, noise, cfg, name, first, robust_inputs, denoiser)
+        if robust:  # the robust tube's boxes: only for the settings the gate names
+            s_rec["robust"] = _robust_records(
+                model, chunk, noise, cfg, name, first, robust_inputs, denoiser, reuse
+            )
         rec["settings"][name] = s_rec
     return rec
 

@@ -370,6 +370,11 @@ SCHEMA = Table(
                     "re-estimate each attacked input in looks of n_check/8, n_check/4, ... with time-uniform "
                     "intervals, stopping at the first look that decides it (certify.sequential_check)",
                 ),
+                "robust_from_check": Bool(
+                    doc="(default false) percentile, fixed n: the robust tube's boxes at each attacked input "
+                    "are certified on the first n re-estimation draws the check made there, not on n "
+                    "draws of their own (the same guarantee: trajcert.studies.audit_chunk._robust_records)",
+                ),
                 "check_first": Int(
                     lo=1,
                     doc="sequential_check: draws of the first look (default n_check / 8; the looks double "

@@ -69,7 +69,7 @@ def threat_chunk_record(
         return None
     from certify.certificate import Certificate
     from certify.threat_certificate import record_threats, threat_grid, threat_view
-    from certify.threat_check import threat_check
+    from certify.threat_check import threat_check, threat_membership
     from certify.threat_radius import threat_radius
     from trajcert.studies.certify_run import draws_setting, make_certificate, scene_seed
 
@@ -102,26 +102,37 @@ def threat_chunk_record(
             res = attacks.get((kind, float(t.d_max)))
             if res is None:
                 continue
-            c = threat_check(
-                view,
-                j,
-                model,
-                noise,
-                chunk,
-                res.scenes.target_past,
-                label=f"{kind} d_max={t.d_max:g}",
-                n_reestimate=n_reestimate,
-                seed=derive_seed(cfg["seed"], "threat-reestimate", first, name, kind, t.d_max),
-            )
+            past = res.scenes.target_past
+            if bool(np.asarray(view.abstain[:, j]).all()):
+                # every scene abstains at this threat: threat_check would cover none (covered needs a
+                # finite box), so the record is the membership alone and no re-estimate is drawn (its
+                # draws decide nothing the record keeps; the other checks' seeds are their own)
+                member = threat_membership(view, j, chunk, past)[1]
+                in_set, kinds, steps = member.inside, member.kind, member.max_step
+                covered = inside = np.zeros(chunk.B, dtype=bool)
+            else:
+                c = threat_check(
+                    view,
+                    j,
+                    model,
+                    noise,
+                    chunk,
+                    past,
+                    label=f"{kind} d_max={t.d_max:g}",
+                    n_reestimate=n_reestimate,
+                    seed=derive_seed(cfg["seed"], "threat-reestimate", first, name, kind, t.d_max),
+                )
+                in_set, kinds, steps = c.extra["in_threat_set"], c.extra["kind"], c.extra["max_step"]
+                covered, inside = c.covered, c.inside
             checks.append(
                 {
                     "kind": kind,
                     "d_max": float(t.d_max),
-                    "in_threat_set": encode(c.extra["in_threat_set"].tolist()),
-                    "outside_kind": list(c.extra["kind"]),
-                    "max_step": encode(np.asarray(c.extra["max_step"], dtype=np.float64)),
-                    "covered": encode(c.covered.tolist()),
-                    "inside": encode(c.inside.tolist()),
+                    "in_threat_set": encode(in_set.tolist()),
+                    "outside_kind": list(kinds),
+                    "max_step": encode(np.asarray(steps, dtype=np.float64)),
+                    "covered": encode(covered.tolist()),
+                    "inside": encode(inside.tolist()),
                 }
             )
     return {"certificate": cert.records(), "checks": checks}
