@@ -524,6 +524,8 @@ def device(args: argparse.Namespace) -> None:
 AUDIT_VARIANTS = {
     # the certificate-aimed attack's kept iterate chosen among its final iterates only (fixed n)
     "select0": "[attack]\nstatistic_pgd_select_every = 0\n",
+    # ... and the robust tube's boxes on the checks' first-stage draws (fixed n)
+    "robust+select0": "[attack]\nstatistic_pgd_select_every = 0\n[certificate]\nrobust_from_check = true\n",
     # the sequential certificates (n_max = the default's n) and the anytime-valid re-estimate: looks
     # of n / 4, n / 2, ... up to the same 10 x n draws as the default's two-stage check (n, then 10 n)
     "auto": '[certificate]\nn = "auto"\nn_max = {n}\nsequential_check = true\ncheck_first = {first}\n',
