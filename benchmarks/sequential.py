@@ -331,9 +331,11 @@ def oracle(args: argparse.Namespace) -> None:
             row = []
             for r in range(len(args.radii)):
                 lo, got = _best_median(b_small[:, r], b_large[:, r], m)
+                close = int((b_small[:, r] <= 1.05 * b_large[:, r]).sum())
                 row.append(
                     f"rho {args.radii[r]:g}: fixed {args.n_small} {np.median(b_small[:, r]) / ref[r]:.3f}, "
-                    f"best rule >= {lo / ref[r]:.3f} (attained {got / ref[r]:.3f})"
+                    f"best rule >= {lo / ref[r]:.3f} (attained {got / ref[r]:.3f}), scenes whose own "
+                    f"bound is within 5% at {args.n_small}: {close} of {scenes.B}"
                 )
             print(f"seed {seed + 1 + rep}: " + "; ".join(row), flush=True)
 
