@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -103,6 +104,10 @@ def test_gate_passes_and_report_is_complete(tmp_path: Path, capsys: pytest.Captu
     assert "http://" not in text and "https://" not in text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["summary"]["gate verdict"] == "PASS"
+    stationary = summary["summary"][
+        "stationary targets of the audited scenes (< 0.5 m/s over the observed past)"
+    ]
+    assert re.fullmatch(r"\d+ of \d+ \(\d+%\)", stationary)  # issue 20 item 5: every command reports it
     assert len(summary["gate"]) == 2 and all(g["passed"] for g in summary["gate"])
     # one certificate line per audited scene and setting
     assert len((out / "certificates.jsonl").read_text().splitlines()) == 6

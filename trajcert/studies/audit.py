@@ -363,6 +363,7 @@ def _report(
     from trajcert.studies.audit_findings import audit_findings, describe_setting
     from trajcert.studies.audit_recommend import recommend
     from trajcert.studies.audit_threat import threat_rows, threat_statements, threat_summary
+    from trajcert.studies.study_units import study_units
 
     out = run.path
     chunks = [done[i] for i in sorted(done)]
@@ -408,6 +409,10 @@ def _report(
             )
         )
         summary["independent units of the audited scenes (tracks)"] = data.n_groups()
+        units = study_units(test)  # issue 20 item 5: every command reports the stationary share
+        summary["stationary targets of the audited scenes (< 0.5 m/s over the observed past)"] = (
+            f"{units.stationary} of {units.scenes} ({units.stationary / max(units.scenes, 1):.0%})"
+        )
         summary["collision footprints"] = _footprints_summary(test, cfg)
         summary["conformal calibration scenes"] = 0 if calibration is None else calibration.B
         summary["certificate"] = (
