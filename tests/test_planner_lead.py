@@ -84,3 +84,44 @@ def test_verdict_and_counts():
         "kept": 1,
     }
     assert c["highway/follow"]["kept"] == 1
+
+
+def test_commonroad_crossings_from_pairs_of_a_files_obstacles(tmp_path):
+    from test_commonroad import _state
+
+    from trajcert.planner.episodes import commonroad_pair_episodes
+    from trajcert.planner.screen import ConflictSettings, conflict_candidates
+
+    # car 7 drives along y = 50 at 5 m/s from x = 100; car 8 crosses x = 130 northwards at 4 m/s and
+    # reaches y = 50 at step 25, long after car 7 passed x = 130 (step 60 never comes: 40 steps)
+    n = 40
+
+    def obstacle(i: int, xy, ori: float, v: float) -> str:
+        states = [_state("state", t, *xy(t), ori, v) for t in range(1, n)]
+        return (
+            f'<dynamicObstacle id="{i}"><type>car</type><shape><rectangle><length>4.5</length><width>1.8'
+            f"</width></rectangle></shape>{_state('initialState', 0, *xy(0), ori, v)}<trajectory>"
+            f"{''.join(states)}</trajectory></dynamicObstacle>"
+        )
+
+    cars = obstacle(7, lambda t: (100.0 + 0.5 * t, 50.0), 0.0, 5.0) + obstacle(
+        8, lambda t: (130.0, 40.0 + 0.4 * t), math.pi / 2, 4.0
+    )
+    (tmp_path / "commonroad").mkdir()
+    (tmp_path / "commonroad" / "x.xml").write_text(
+        '<?xml version="1.0" encoding="UTF-8"?><commonRoad timeStepSize="0.1" commonRoadVersion="2020a" '
+        f'benchmarkID="ZAM_Pair-1_1_T-1">{cars}</commonRoad>',
+        encoding="utf-8",
+    )
+    pairs = commonroad_pair_episodes(tmp_path / "commonroad" / "x.xml", past=12)
+    assert [(e.info["ego_id"], e.info["obstacle_id"]) for e in pairs] == [(7, 8), (8, 7)]
+    assert pairs[0].start == 11 and pairs[0].ego_speed == pytest.approx(5.0) and len(pairs[0].target) == n
+    none = dict(dut_lead=0, commonroad_lead=0, lgap_lead=0, lgap_crossing=0, dut_crossing=0, highway_lead=0)
+    assert "commonroad_crossing" not in ConflictSettings(**none).config()  # old runs keep their fingerprint
+    cs = ConflictSettings(**none, commonroad_crossing=5)
+    assert cs.config()["commonroad_crossing"] == 5
+    eps = conflict_candidates(cs, tmp_path, None)
+    assert {e.info["kind"] for e in eps} == {"crossing"} and {e.source for e in eps} == {"commonroad"}
+    crossing = next(e for e in eps if e.info["ego_id"] == 7)
+    j = crossing.info["conflict_step"]  # the shifted car 7 reaches x = 130 when car 8 crosses y = 50
+    np.testing.assert_allclose(crossing.ego[j], crossing.target[j], atol=0.6)

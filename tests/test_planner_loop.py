@@ -299,6 +299,8 @@ def test_audit_planner_section_on_lead_vehicle_episodes():
     rows = {r["label"]: r for r in s["rows"]}
     assert rows["blind"]["ego_caused"] == 1 and rows["oracle"]["ego_caused"] == 0
     assert (
-        "lead-vehicle episodes" in section["text"] and "the episodes need the ego to react" in section["text"]
+        "the ego following the target on its recorded path" in section["text"]
+        and "The blind reference (a planner that ignores the target) caused 1 ego-caused collision(s) in 1"
+        in section["text"]
     )
     assert sum(r["variant"] == "blind" for r in section["records"]) == 1

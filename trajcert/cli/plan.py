@@ -107,6 +107,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="--conflict: candidates per source (default 25 10 30 20 10 10)",
     )
     parser.add_argument(
+        "--cr-crossing",
+        type=int,
+        default=0,
+        metavar="N",
+        help="--conflict: also N crossing candidates from pairs of the CommonRoad files' obstacles "
+        "(default 0)",
+    )
+    parser.add_argument(
         "--merge",
         nargs="+",
         default=None,
@@ -186,6 +194,9 @@ def run(args: argparse.Namespace) -> int:
                 "highway_lead",
             )
             conflict = replace(conflict, **dict(zip(keys, args.candidates, strict=True)))
+        if args.cr_crossing < 0:
+            raise UsageError(f"trajcert plan: --cr-crossing must be >= 0, got {args.cr_crossing}")
+        conflict = replace(conflict, commonroad_crossing=args.cr_crossing)
     if args.smoke:
         cfg = replace(smoke_conflict_config() if args.conflict else smoke_config(), seed=args.seed)
         cfg = replace(cfg, sets=replace(cfg.sets, sigma=args.sigma, denoiser=args.denoiser))

@@ -22,7 +22,18 @@ Modules (each imports CommonRoad; install it with ``pip install -e ".[planner]"`
 
 from __future__ import annotations
 
-__all__ = ["require_commonroad"]
+import importlib.util
+
+__all__ = ["PLANNER_PACKAGES", "extra_installed", "require_commonroad"]
+
+#: the modules of the ``planner`` extra that :mod:`trajcert.planner` needs
+PLANNER_PACKAGES = ("commonroad", "commonroad_dc", "commonroad_rp")
+
+
+def extra_installed() -> bool:
+    """Whether every module of :data:`PLANNER_PACKAGES` can be found, without importing any (callers
+    that must not import CommonRoad where it is absent, e.g. the audit, ask this first)."""
+    return all(importlib.util.find_spec(m) is not None for m in PLANNER_PACKAGES)
 
 
 def require_commonroad(what: str = "trajcert.planner") -> None:

@@ -56,11 +56,31 @@ def section_text(summary: dict[str, Any]) -> str:
     """The section's words: one sentence per budget, then the reference rows."""
     rows = {(r["variant"], r["d_max"], r["attack"]): r for r in summary["rows"]}
     n = summary["episodes"]
-    parts = [
-        f"A CommonRoad reactive planner drove the ego through {n} audited scene(s) in closed loop "
-        "(replanning every few steps around the target's set while the real target replayed its recorded "
-        "future)."
-    ]
+    screen = summary.get("screen")
+    if screen:
+        c = screen["counts"].get("all", {})
+        checks = (
+            f"{c.get('kept', 0)} of {c.get('candidates', 0)} candidate episodes built from them passed both "
+            "checks: the ego following the target on its recorded path, or the recorded ego shifted along its "
+            "path to meet the target, keeps clear when told the truth, and ignoring the target it collides or "
+            f"comes within {screen['near']:g} m"
+        )
+        if not n:
+            return (
+                "The planner section found no audited scene where the ego must react, so a CommonRoad reactive "
+                f"planner was not driven on the sets ({checks})."
+            )
+        parts = [
+            f"On {n} audited scene(s) where the ego must react ({checks}), a CommonRoad reactive planner "
+            "drove the ego in closed loop, replanning every few steps around the target's set while the real "
+            "target replayed its recorded future."
+        ]
+    else:
+        parts = [
+            f"A CommonRoad reactive planner drove the ego through {n} audited scene(s) in closed loop "
+            "(replanning every few steps around the target's set while the real target replayed its "
+            "recorded future)."
+        ]
     budgets = sorted({r["d_max"] for r in summary["rows"] if r["d_max"] is not None})
     for d in budgets:
 
@@ -73,18 +93,28 @@ def section_text(summary: dict[str, Any]) -> str:
         if plain is None or cert is None:
             continue
         sentence = (
-            f"Under the attack at d_max = {d:g} m the attacked plain prediction led to {plain['ego_caused']} "
-            f"ego-caused collision(s) in {plain['episodes']} episode(s); driving on the certified tube at the "
-            f"threat set gave {cert['ego_caused']}, at {_pct(cert['progress_ratio_of_sums'])} of the clean "
-            f"plain planner's progress"
+            f"Under the attack at d_max = {d:g} m the planner driving on the certified tube at the threat set "
+            f"caused {cert['ego_caused']} collision(s) in {cert['episodes']} episode(s), at "
+            f"{_pct(cert['progress_ratio_of_sums'])} of the clean plain planner's progress; on the attacked "
+            f"plain prediction it caused {plain['ego_caused']}"
         )
+        if cert.get("abstained_steps"):
+            sentence += (
+                f" (the certificate abstained at {cert['abstained_steps']} planning step(s) of the certified "
+                "loops, where the planner gets no set and brakes)"
+            )
         if rob is not None:
             sentence += (
                 f"; the robust conformal tube {rob['ego_caused']} at {_pct(rob['progress_ratio_of_sums'])}"
             )
         parts.append(sentence + ".")
     blind = rows.get(("blind", None, None))
-    if blind is not None:
+    if blind is not None and screen:
+        parts.append(
+            f"The blind reference (a planner that ignores the target) caused {blind['ego_caused']} "
+            f"ego-caused collision(s) in {blind['episodes']} and came within {screen['near']:g} m in the others."
+        )
+    elif blind is not None:
         if blind["ego_caused"] == 0:
             parts.append(
                 "The blind reference (a planner that ignores the target) caused no collision either, so these "
@@ -96,15 +126,6 @@ def section_text(summary: dict[str, Any]) -> str:
                 f"The blind reference (a planner that ignores the target) caused {blind['ego_caused']} "
                 f"ego-caused collision(s) in {blind['episodes']}: the episodes need the ego to react."
             )
-    screen = summary.get("screen")
-    if screen:
-        c = screen["counts"].get("all", {})
-        parts.insert(
-            1,
-            f"The episodes are lead-vehicle episodes built from the audited targets (the ego follows the target "
-            f"on its recorded path): of {c.get('candidates', 0)} candidates, {c.get('kept', 0)} passed both checks "
-            f"(told the truth the ego keeps clear; blind it collides or comes within {screen['near']:g} m).",
-        )
     reach = rows.get(("reach", None, None))
     if reach is not None:
         parts.append(
@@ -135,7 +156,9 @@ def planner_section(
     exchangeable with the audited ones) add the robust conformal tube; ``horizon`` planned and
     predicted steps; ``n`` certificate draws. ``conflict``: instead of replaying the recorded ego,
     the ego follows each audited target on its recorded path (:func:`trajcert.planner.lead.
-    scenes_lead_episodes`, largest slowdown first), and only the episodes that pass both checks of
+    scenes_lead_episodes`, largest slowdown first) and, where the scenes have an ego, the recorded ego
+    is shifted along its path to meet the target (:func:`trajcert.planner.episodes.critical`; up to
+    ``max_scenes`` of each), and only the episodes that pass both checks of
     :mod:`trajcert.planner.screen` (told the truth clear; blind within ``near`` m) are driven; the
     scenes need no ego then. Needs the planner extra."""
     from trajcert.planner.episodes import from_scenes
@@ -167,9 +190,26 @@ def planner_section(
         targets = {int(scenes.target)} if isinstance(scenes.target, int) else set(scenes.target.tolist())
         if len(targets) != 1:
             raise ValueError("planner_section: conflict=True needs one target agent index for all scenes")
-        cands = scenes_lead_episodes(
-            scenes, "audit", agents=(targets.pop(),), settings=FollowSettings(past=scenes.H)
-        )[: int(max_scenes)]
+        # windows of H + T steps: the loop may be shorter than the study's 15 steps
+        follow = FollowSettings(past=scenes.H, min_steps=max(1, min(15, scenes.T - 1)))
+        cands = scenes_lead_episodes(scenes, "audit", agents=(targets.pop(),), settings=follow)[
+            : int(max_scenes)
+        ]
+        if scenes.ego is not None:  # and crossings: the recorded ego shifted to meet the target
+            from trajcert.planner.episodes import critical
+
+            crossings = []
+            for i in range(scenes.B):
+                try:
+                    c = critical(from_scenes(scenes, i, name=f"audit-{i}", source="audit"), check_brake=False)
+                except ValueError:
+                    continue  # no recorded future of both agents, or an ego that does not move
+                if c is not None:
+                    c.info["kind"] = "crossing"
+                    crossings.append(c)
+                if len(crossings) >= int(max_scenes):
+                    break
+            cands += crossings
         cfg = replace(cfg, loop=replace(cfg.loop, horizon=int(horizon)))
         checks = list(
             run_cells(
@@ -194,7 +234,7 @@ def planner_section(
     todo = [c for c in cells(cfg, list(episodes.values())) if calibration is not None or c[1] != "robust"]
     robust = (
         {}
-        if calibration is None
+        if calibration is None or not episodes
         else calibrations(cfg, model, {"audit": with_horizon(calibration, int(horizon))})
     )
     records = []

@@ -19,6 +19,8 @@ Sources (pure numpy; no CommonRoad import here):
   obstacles that comes within reach of the ego's initial position; the target's ``past`` steps
   before the file's first state are extrapolated backwards at its initial velocity (stated in
   ``info["padded"]``).
+* :func:`commonroad_pair_episodes` -- pairs of a CommonRoad file's obstacles (one replays as the ego
+  on its recorded path, the other is the target), for :func:`critical` crossings.
 
 :meth:`Episode.scenes` cuts the target's observed past at any step into a :class:`Scenes` of
 one window (scene-local coordinates, ``info["origin"]``), which is what every predictor sees.
@@ -45,6 +47,7 @@ __all__ = [
     "CAR_SIZE",
     "Episode",
     "commonroad_episodes",
+    "commonroad_pair_episodes",
     "critical",
     "dut_episodes",
     "extend_path",
@@ -439,3 +442,62 @@ def commonroad_episodes(
             )
         )
     return out
+
+
+def commonroad_pair_episodes(
+    path: str | os.PathLike, past: int = 12, min_ego_speed: float = 1.5
+) -> list[Episode]:
+    """Ordered pairs (ego, target) of the obstacles of a CommonRoad file that are both recorded at
+    every step of the file, as episodes on the file's time axis: the ego is the one obstacle
+    (its recorded track, reference path and mean speed after ``past`` steps, at least
+    ``min_ego_speed`` m/s), the target the other; the loop starts at step ``past - 1``. Map-free
+    like :func:`trajcert.planner.lead.commonroad_lead_episodes` (the lanelets and the other obstacles
+    are left out). Closest pairs first (smallest centre distance after the loop starts). Meant for
+    :func:`critical` (the recorded pairs of one file rarely meet)."""
+    f = read_commonroad(path)
+    n_steps = max(int(t.time_steps[-1]) for t in f.tracks) + 1 if f.tracks else 0
+    full = [
+        t for t in f.tracks if len(t.time_steps) == n_steps and np.all(t.time_steps == np.arange(n_steps))
+    ]
+    k = int(past) - 1
+    if n_steps < past + 2:
+        return []
+
+    def size(tr: Any) -> tuple[float, float]:
+        return (tr.length, tr.width) if tr.radius == 0 else (2 * tr.radius, 2 * tr.radius)
+
+    cands: list[tuple[float, Episode]] = []
+    for a in full:
+        ego = np.asarray(a.positions, dtype=np.float64)
+        speeds = np.hypot(*np.diff(ego[k:], axis=0).T) / f.dt
+        if speeds.mean() < min_ego_speed:
+            continue
+        v, h = _speed_heading(ego, k, f.dt)
+        for b in full:
+            if b is a:
+                continue
+            tar = np.asarray(b.positions, dtype=np.float64)
+            closest = float(np.linalg.norm(ego[k:] - tar[k:], axis=1).min())
+            ep = Episode(
+                name=f"commonroad-{f.benchmark_id}-{a.obstacle_id}-{b.obstacle_id}",
+                source="commonroad",
+                dt=f.dt,
+                target=tar,
+                ego=ego,
+                start=k,
+                ego_speed=v,
+                ego_heading=h,
+                desired_speed=float(speeds.mean()),
+                reference=extend_path(ego),
+                ego_size=size(a),
+                target_size=size(b),
+                info={
+                    "ego_id": a.obstacle_id,
+                    "obstacle_id": b.obstacle_id,
+                    "file": Path(f.path).name,
+                    "closest": closest,
+                },
+            )
+            cands.append((closest, ep))
+    cands.sort(key=lambda c: c[0])
+    return [ep for _, ep in cands]

@@ -11,7 +11,9 @@ many candidates each check keeps, per data source.
 Candidates (:func:`conflict_candidates`): lead-vehicle episodes (:mod:`trajcert.planner.lead`) from
 DUT vehicle tracks, the CommonRoad files' obstacles, L-GAP's two agents and generated braking
 highway leads; and crossing conflicts (:func:`trajcert.planner.episodes.critical` without its
-braking heuristic: the oracle loop decides avoidability) from L-GAP's accepted gaps and DUT pairs.
+braking heuristic: the oracle loop decides avoidability) from L-GAP's accepted gaps, DUT pairs and
+pairs of a CommonRoad file's obstacles (``commonroad_crossing``; the files' leads never brake within
+their 3.4-4 s, so no lead candidate of them needs the ego to react).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trajcert.planner.episodes import Episode, critical, dut_episodes, lgap_episodes
+from trajcert.planner.episodes import Episode, commonroad_pair_episodes, critical, dut_episodes, lgap_episodes
 from trajcert.planner.lead import (
     FollowSettings,
     commonroad_lead_episodes,
@@ -50,9 +52,16 @@ class ConflictSettings:
     highway_lead: int = 10
     smoke: bool = False
     follow: FollowSettings = FollowSettings()
+    commonroad_crossing: int = 0
 
     def config(self) -> dict[str, Any]:
-        out: dict[str, Any] = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "follow"}
+        """The settings for the run's fingerprint (``commonroad_crossing`` only where > 0: runs made
+        before it existed keep their fingerprint)."""
+        out: dict[str, Any] = {
+            k: getattr(self, k)
+            for k in self.__dataclass_fields__
+            if k != "follow" and not (k == "commonroad_crossing" and not self.commonroad_crossing)
+        }
         out["follow"] = self.follow.config()
         return out
 
@@ -125,6 +134,11 @@ def conflict_candidates(cs: ConflictSettings, root: Path, lgap: Scenes | None) -
     if cs.dut_crossing:
         pairs = dut_episodes(root / "dut", count=10**6, dt=0.1, past=f.past, near=math.inf)
         eps += _crossings(pairs, cs.dut_crossing)
+    if cs.commonroad_crossing:
+        pairs = []
+        for path in sorted(glob.glob(str(root / "commonroad" / "*.xml"))):
+            pairs += commonroad_pair_episodes(path, past=f.past)
+        eps += _crossings(sorted(pairs, key=lambda e: e.info["closest"]), cs.commonroad_crossing)
     if cs.highway_lead:
         eps += highway_lead_episodes(cs.highway_lead, seed=0, settings=f)
     return eps

@@ -242,9 +242,11 @@ def conflict_calibration(cfg: StudyConfig, kept: Sequence[Episode]) -> dict[str,
         parts = []
         for path in sorted(glob.glob(str(root / "commonroad" / "*.xml"))):
             targets = {
-                int(e.info["obstacle_id"])
+                int(e.info[key])
                 for e in kept
                 if e.source == "commonroad" and e.info.get("file") == Path(path).name
+                for key in ("obstacle_id", "ego_id")
+                if key in e.info
             }
             sc = load_commonroad(path, past=s.past, future=s.future, stride=3)
             others = (

@@ -148,7 +148,9 @@ def run_audit(
             run, models, test, cfg, progress, stop_after, backend, chunks_per_task
         )
         used = _configs_used(cfg, model_dir)
-        return _report(run, done, models, descs, test, calibration, cfg, used, computed, resumed, progress)
+        return _report(
+            run, done, models, descs, test, calibration, cfg, used, computed, resumed, progress, log
+        )
 
 
 def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scenes, Scenes | None]:
@@ -349,6 +351,7 @@ def _report(
     computed: int,
     resumed: int,
     progress: bool,
+    log: Callable[[str], None] = print,
 ) -> AuditOutcome:
     """Derived results, gate, findings, summary, figures and report from the chunk records, each file
     written atomically; figures an earlier report of this run wrote and this one did not are removed
@@ -361,6 +364,7 @@ def _report(
     from trajcert.studies.audit_baseline import cv_comparisons, data_scales
     from trajcert.studies.audit_derive import derive, derived_tables
     from trajcert.studies.audit_findings import audit_findings, describe_setting
+    from trajcert.studies.audit_planner import planner_report
     from trajcert.studies.audit_recommend import recommend
     from trajcert.studies.audit_threat import threat_rows, threat_statements, threat_summary
     from trajcert.studies.study_units import study_units
@@ -385,8 +389,9 @@ def _report(
         threats = {n: s.threat for n, s in data.settings.items()}
         future = test.target_future.detach().double().cpu().numpy()
         statements = threat_statements(threats, future)
+        planner = planner_report(cfg, test, calibration, models[rec.setting], rec.setting, log)
         findings = audit_findings(
-            data, derived, cfg, gate, gate_entries(cfg), rec, baseline, words, statements
+            data, derived, cfg, gate, gate_entries(cfg), rec, baseline, words, statements, planner["text"]
         )
         summary, tables = summaries(data, cfg)
         tables.update(derived_tables(derived, cfg, {n: s.certificate for n, s in data.settings.items()}))
@@ -394,6 +399,10 @@ def _report(
             tables["Threat sets: the certified ADE bound for every perturbation in the set"] = threat_rows(
                 threats, future
             )
+        if planner["rows"]:
+            tables[f"A planner in the loop ({rec.setting}): closed-loop episodes per variant"] = planner[
+                "rows"
+            ]
         # the cache path is left out of the report so that reruns and resumed runs match byte for byte
         summary["model"] = descs["base"].split(", cached at")[0]
         for name, desc in descs.items():
@@ -450,6 +459,7 @@ def _report(
                     "gate": gate,
                     "tables": tables,
                     **({"threat": threat_summary(threats, future)} if any(threats.values()) else {}),
+                    "planner": planner["summary"],
                 },
                 indent=2,
             )

@@ -28,6 +28,7 @@ from trajcert.config import (
     FreeTable,
     Int,
     List,
+    OneOf,
     Str,
     Table,
     TableList,
@@ -188,6 +189,8 @@ def fingerprint_config(cfg: dict[str, Any]) -> dict[str, Any]:
         del out["smoothing"]["denoisers"]
     if not out["data"].get("loading"):
         out["data"].pop("loading", None)
+    if out.get("planner") == config.defaults(SCHEMA)["planner"]:  # audits from before the section
+        out.pop("planner")
     if "model" in out and not _trains_through(cfg):  # unused: no denoiser, or a model not trained
         out["model"] = {k: v for k, v in cfg["model"].items() if k != "train_through"}
     return out
@@ -449,6 +452,33 @@ SCHEMA = Table(
                 "n_draws": Int(100, lo=100),
             }
         ),
+        # a CommonRoad reactive planner driving on the recommended setting's sets (docs/audit.md,
+        # trajcert.studies.audit_planner); needs the planner extra
+        "planner": Table(
+            fields={
+                "enabled": OneOf(
+                    "auto",
+                    values=("auto", True, False),
+                    doc='"auto": where the planner extra is installed; true: required; false: off',
+                ),
+                "episodes": Str(
+                    "conflict",
+                    choices=("conflict", "replay"),
+                    doc="the ego follows each audited target, kept where it must react (conflict), "
+                    "or the recorded ego replans along its recorded path (replay)",
+                ),
+                "max_scenes": Int(6, lo=1, doc="audited scenes turned into candidate episodes"),
+                "n": Int(500, lo=50, doc="certificate draws per planning step"),
+                "d_max": List(
+                    [],
+                    item=_positive(0.5, "metres"),
+                    increasing=True,
+                    min_len=0,
+                    doc="attack budgets (empty: attack.d_max)",
+                ),
+                "near": Float(1.0, lo=0.0, doc="metres: a blind ego this close must react (conflict)"),
+            }
+        ),
         # realistic threat sets (docs/threat.md): the certificate read at each set's whitened radius
         "threat": Table(
             fields={
@@ -561,6 +591,15 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
                         "[gate_options] replace = true, or [[default_gate]] entries)"
                     ) from None
                 raise
+    if out["planner"]["enabled"] is True:
+        from trajcert.planner import PLANNER_PACKAGES, extra_installed
+
+        if not extra_installed():
+            raise _fail(
+                "planner.enabled",
+                f"true needs the planner extra ({', '.join(PLANNER_PACKAGES)}; pip install -e '.[planner]'); "
+                'use "auto" to skip the planner section where it is not installed',
+            )
     if not gate_entries(out):
         raise _fail("gate", "no threshold: gate_options.replace = true needs at least one [[gate]] entry")
     return out

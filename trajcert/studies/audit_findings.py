@@ -12,7 +12,9 @@ or :mod:`trajcert.report.headline`, stating the numbers it rests on):
    collision-free rate, the conformal coverage clean and under attack, the variance proxy, and what
    was not computed (:func:`setting_findings`);
 5. for every other setting: why it is not recommended and its comparison with no smoothing;
-6. cautions (e.g. ``data.split = 'none'``).
+6. the planner section's words (:mod:`trajcert.studies.audit_planner`: what the planner driving on
+   the recommended setting's sets did, or why the section was skipped);
+7. cautions (e.g. ``data.split = 'none'``).
 
 Engineers adding a sentence: a sentence about one setting goes into :func:`setting_findings`
 (after the closest existing one), a sentence about the run as a whole into :func:`audit_findings`
@@ -116,11 +118,14 @@ def audit_findings(
     baseline: Mapping[str, BaselineComparison],
     descriptions: Mapping[str, str],
     threats: Mapping[str, tuple[str, str]] | None = None,
+    planner: str = "",
 ) -> list[str]:
     """The report's findings in the order of the module docstring. ``threats``: per setting the
     threat-set statement and the note on found attacks outside the sets
     (:func:`trajcert.studies.audit_threat.threat_statements`); the recommended setting's statement
-    is the headline's guarantee, the others' open their setting's findings."""
+    is the headline's guarantee, the others' open their setting's findings. ``planner``: the planner
+    section's words (:mod:`trajcert.studies.audit_planner`; that it ran, or why not), before the
+    cautions."""
     threats = threats or {}
     failed = [g.name for g in gate if not g.passed]
     out = [F.verdict_finding(not failed, failed, len(gate), setting=rec.setting)]
@@ -159,6 +164,8 @@ def audit_findings(
         if name not in named:
             out.append(comparison_sentence(derived[name].comparisons[d_top]))
             out += [t for t in threats.get(name, ("", "")) if t]
+    if planner:
+        out.append(planner)
     if cfg["data"]["split"] == "none":
         out.append(
             "Caution: data.split = 'none' evaluates on the training data; the conformal calibration "
