@@ -236,6 +236,10 @@ def test_verdict_and_findings_come_first_configuration_last(rendered):
     config = tree.find(f".//{NS}section[@id='configuration']")
     assert [h.text for h in config.iter(f"{NS}h3")] == ["model <training> config"]
     assert [pre.text for pre in config.iter(f"{NS}pre")][1] == '{"epochs": 8}'
+    # reference material: each text folded (one click opens it), its lines counted
+    folds = list(config.iter(f"{NS}details"))
+    assert len(folds) == 2 and all(d.get("open") is None for d in folds)
+    assert [d.find(f"{NS}summary").text for d in folds][1] == "model <training> config (1 lines)"
 
 
 def test_cells_without_a_value_show_a_dash_never_nan_or_none():

@@ -152,14 +152,20 @@ def certified_curve_problems(img: np.ndarray) -> list[str]:
 def accuracy_problems(img: np.ndarray) -> list[str]:
     """The certified-accuracy panel is not empty: some tolerance's line runs above share 0.1 over at
     least a fifth of the plot's width (coloured pixels above the bottom tenth of the frame in >= 20%
-    of its columns; the legend's short line samples inside the frame cover far fewer)."""
+    of its columns); and no legend inside the frame covers the lines (no text ink there)."""
     top, bottom, left, right = axes_frame(img)
     inner = img[top + 3 : bottom - 2, left + 3 : right - 2]
     coloured = (inner.max(axis=-1) - inner.min(axis=-1)) > 0.35  # saturated: the curves, not grey/black
     above = coloured[: int(0.9 * inner.shape[0])].any(axis=0).mean()
+    problems = []
     if above < 0.2:
-        return [f"the certified-accuracy panel is empty: lines above share 0.1 in {above:.0%} of its width"]
-    return []
+        problems.append(
+            f"the certified-accuracy panel is empty: lines above share 0.1 in {above:.0%} of its width"
+        )
+    ink = int((inner.max(axis=-1) < 0.25).sum())
+    if ink > 30:
+        problems.append(f"{ink} pixels of text inside the plotting area (a legend over the lines?)")
+    return problems
 
 
 # ---------------------------------------------------------------------------------- page checks
@@ -281,7 +287,15 @@ def test_certified_accuracy_panels_are_not_empty(report) -> None:
     # mutation: the tolerances issue 23 saw (0.5-2 m, every bound larger): an empty panel
     empty = plot_certified_accuracy(np.array([0.0, 0.25, 0.5]), np.full((4, 3), 5.0), tolerances=(0.5, 1.0))
     fid = "figure-certified_accuracy_pos-0-25"
-    assert accuracy_problems(figure_png(_swap_figure(html, fid, empty), fid)) != []
+    assert any("empty" in p for p in accuracy_problems(figure_png(_swap_figure(html, fid, empty), fid)))
+    # mutation: the legend inside the axes, where issue 23 saw it ('best' placed it over the lines)
+    inside = plot_certified_accuracy(
+        np.array([0.0, 0.25, 0.5]), np.array([[0.3, 0.6, 0.9]] * 4), tolerances=(0.5, 1.0)
+    )
+    inside.axes[0].legend(loc="best", fontsize=8)
+    assert any(
+        "text inside" in p for p in accuracy_problems(figure_png(_swap_figure(html, fid, inside), fid))
+    )
 
 
 def test_no_table_shows_nan_or_none_and_the_footer_names_the_version(report, tmp_path) -> None:
@@ -349,7 +363,8 @@ def test_the_first_screen_shows_the_verdict_not_the_configuration(report, tmp_pa
     findings = re.search(r'<section id="findings">.*?</section>', html, re.S)
     assert config and findings
     broken = tmp_path / "config_first.html"
-    broken.write_text(html.replace(findings.group(0), config.group(0), 1), encoding="utf-8")
+    opened = config.group(0).replace("<details>", "<details open>")  # unfolded, as it was before
+    broken.write_text(html.replace(findings.group(0), opened, 1), encoding="utf-8")
     assert {"no verdict badge on the first screen", "the configuration block is on the first screen"} <= set(
         problems(broken)
     )

@@ -579,7 +579,7 @@ def plot_certified_accuracy(
     ax.set_xlim(left=0)
     if title:
         ax.set_title(title)
-    ax.legend(fontsize=8, loc="best")
+    _legend_below(ax)  # a legend inside would cover the lines at share 0 or 1
     ax.grid(True, alpha=0.3)
     return fig
 

@@ -12,7 +12,7 @@ text. Sections, each with a stable ``id``:
 ``figures``        the figures with captions
 ``worst-scenes``   the worst scenes, each with its details and scene plot
 ``glossary``       every term the report uses, explained
-``configuration``  the configuration actually used, verbatim (at the end: it is reference material)
+``configuration``  the configuration actually used, verbatim (at the end and folded: it is reference material)
 ``versions``       the software versions (:func:`software_versions`)
 
 and a footer with the date and the seed (pass ``date`` explicitly for a byte-identical report).
@@ -61,7 +61,8 @@ body { font-family: system-ui, -apple-system, "Segoe UI", Helvetica, Arial, sans
        max-width: 1100px; padding: 0 1em; color: #222; line-height: 1.4; }
 h1 { border-bottom: 2px solid #444; padding-bottom: .2em; }
 h2 { border-bottom: 1px solid #bbb; padding-bottom: .15em; margin-top: 2em; }
-nav a { margin-right: 1em; }
+nav a { margin-right: 1em; white-space: nowrap; }
+details > summary { cursor: pointer; color: #0645ad; margin: .4em 0; }
 pre.config { background: #f5f5f5; border: 1px solid #ddd; padding: .8em; overflow-x: auto; font-size: 90%; }
 table { border-collapse: collapse; margin: .6em 0 1.2em 0; font-size: 90%; }
 th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: left; vertical-align: top; }
@@ -312,14 +313,21 @@ def _glossary_section(glossary: Mapping[str, str] | None) -> list[str]:
 
 
 def _config_section(config_text: str, extra_configs: Mapping[str, str] | None) -> list[str]:
+    """Reference material, so each text is folded (``<details>``, one click opens it; its lines counted)."""
+
+    def folded(what: str, text: str) -> str:
+        n = text.count("\n") + 1 if text else 0
+        body = _e(text) if text else "(none given)"
+        return f'<details><summary>{_e(what)} ({n} lines)</summary><pre class="config">{body}</pre></details>'
+
     out = [
         '<section id="configuration">',
         "<h2>Configuration</h2>",
         "<p>The exact configuration of this run:</p>",
-        f'<pre class="config">{_e(config_text) if config_text else "(none given)"}</pre>',
+        folded("the configuration", config_text),
     ]
     for name, text in (extra_configs or {}).items():
-        out += [f"<h3>{_e(name)}</h3>", f'<pre class="config">{_e(text)}</pre>']
+        out += [f"<h3>{_e(name)}</h3>", folded(name, text)]
     return [*out, "</section>"]
 
 
