@@ -23,18 +23,22 @@ n = 100
 """
 
 
-def _audit(tmp_path: Path, extra: str) -> dict:
+def _audit(tmp_path: Path, extra: str, resume: bool = False) -> dict:
     cfg = tmp_path / "audit.toml"
     cfg.write_text(TINY_AUDIT + PLANNER + extra)
     out = tmp_path / "report"
     assert main(["audit", "--config", str(cfg), "--out", str(out), "--quiet"]) == 0
+    if resume:  # the report stage again, closed loops included: the same files
+        first = (out / "summary.json").read_bytes()
+        assert main(["audit", "--config", str(cfg), "--out", str(out), "--quiet", "--resume"]) == 0
+        assert (out / "summary.json").read_bytes() == first
     summary = json.loads((out / "summary.json").read_text())
     summary["html"] = (out / "report.html").read_text()
     return summary
 
 
 def test_the_audit_drives_the_planner_on_the_recorded_ego(tmp_path: Path) -> None:
-    s = _audit(tmp_path, 'episodes = "replay"\n')
+    s = _audit(tmp_path, 'episodes = "replay"\n', resume=True)
     p = s["planner"]
     assert p["status"] == "ran" and p["episodes"] == 1 and p["setting"] == "pos-0.25" and p["d_max"] == [0.5]
     assert p["text"].startswith("A CommonRoad reactive planner drove the ego through 1 audited scene(s)")

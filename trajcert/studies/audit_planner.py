@@ -123,7 +123,8 @@ def planner_report(
         conflict=conflict,
         near=float(p["near"]),
     )
-    cpu = time.process_time() - t0
+    cpu = time.process_time() - t0  # logged, not stored: a resumed audit writes the same files
+    log(f"audit: planner section: {sec['summary']['episodes']} episode(s) driven, {cpu:.1f} s CPU")
     s = sec["summary"]
     rows = [{col: _finite(r.get(key)) for key, col in _COLUMNS.items()} for r in s["rows"]]
     summary = {
@@ -134,7 +135,6 @@ def planner_report(
         "episodes": s["episodes"],
         "d_max": d_max,
         "n": int(p["n"]),
-        "cpu_seconds": round(cpu, 1),
         "rows": [{k: _finite(v) for k, v in r.items() if not isinstance(v, dict)} for r in s["rows"]],
         **({"screen": s["screen"]} if "screen" in s else {}),
     }
