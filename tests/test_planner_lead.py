@@ -125,3 +125,23 @@ def test_commonroad_crossings_from_pairs_of_a_files_obstacles(tmp_path):
     crossing = next(e for e in eps if e.info["ego_id"] == 7)
     j = crossing.info["conflict_step"]  # the shifted car 7 reaches x = 130 when car 8 crosses y = 50
     np.testing.assert_allclose(crossing.ego[j], crossing.target[j], atol=0.6)
+
+
+def test_scenes_leads_follow_each_windows_own_target():
+    import torch
+
+    from trajcert.planner.lead import scenes_lead_episodes
+    from trajectories.scene import Scenes
+
+    braking = torch.tensor(_braking_track(n=30), dtype=torch.float32)
+    standing = torch.zeros_like(braking)
+    past = torch.stack([torch.stack([braking, standing]), torch.stack([standing, braking])])  # [2, 2, 30, 2]
+    scenes = Scenes(past=past[:, :, :12], future=past[:, :, 12:], dt=0.1, target=torch.tensor([0, 1]))
+    eps = scenes_lead_episodes(scenes, "t", agents=None, settings=FollowSettings(past=12, min_steps=10))
+    assert sorted((e.info["scene"], e.info["lead"]) for e in eps) == [(0, "0"), (1, "1")]
+    assert (
+        scenes_lead_episodes(scenes, "t", agents=(0,), settings=FollowSettings(past=12, min_steps=10))[
+            0
+        ].info["scene"]
+        == 0
+    )

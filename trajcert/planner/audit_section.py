@@ -187,14 +187,9 @@ def planner_section(
         from trajcert.planner.lead import FollowSettings, scenes_lead_episodes
         from trajcert.planner.screen import screen_counts, verdict
 
-        targets = {int(scenes.target)} if isinstance(scenes.target, int) else set(scenes.target.tolist())
-        if len(targets) != 1:
-            raise ValueError("planner_section: conflict=True needs one target agent index for all scenes")
         # windows of H + T steps: the loop may be shorter than the study's 15 steps
         follow = FollowSettings(past=scenes.H, min_steps=max(1, min(15, scenes.T - 1)))
-        cands = scenes_lead_episodes(scenes, "audit", agents=(targets.pop(),), settings=follow)[
-            : int(max_scenes)
-        ]
+        cands = scenes_lead_episodes(scenes, "audit", agents=None, settings=follow)[: int(max_scenes)]
         if scenes.ego is not None:  # and crossings: the recorded ego shifted to meet the target
             from trajcert.planner.episodes import critical
 

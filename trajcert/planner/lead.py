@@ -237,35 +237,44 @@ def commonroad_lead_episodes(
 def scenes_lead_episodes(
     scenes: Scenes,
     source: str,
-    agents: tuple[int, ...] = (0, 1),
+    agents: tuple[int, ...] | None = (0, 1),
     settings: FollowSettings | None = None,
     min_drop: float = 0.5,
     min_speed: float = 1.5,
 ) -> list[Episode]:
-    """Either agent of each window (past and future concatenated up to the first missing step) as a
-    lead; largest drop first. ``settings.past`` must not exceed the windows' ``H``."""
+    """The ``agents`` of each window (past and future concatenated up to the first missing step) as
+    leads; ``agents=None``: each window's target (``Scenes.target``, an index per window or one for
+    all); largest drop first. ``settings.past`` must not exceed the windows' ``H``."""
     s = settings or FollowSettings()
     if s.past > scenes.H:
         raise ValueError(f"scenes_lead_episodes: settings.past {s.past} > the windows' H = {scenes.H}")
     out: list[tuple[float, Episode]] = []
     for i in range(scenes.B):
-        for a in agents:
+        if agents is None:
+            t = scenes.target
+            agents_i: tuple[int, ...] = (int(t) if isinstance(t, int) else int(t[i]),)
+        else:
+            agents_i = agents
+        for a in agents_i:
             track = np.vstack([scenes.past[i, a].double().numpy(), scenes.future[i, a].double().numpy()])
             ok = np.isfinite(track).all(axis=1)
             if not ok[: scenes.H].all():
                 continue
             n = int(np.argmin(ok)) if not ok.all() else len(ok)
             track = track[scenes.H - s.past : n]
-            name = scenes.agent_names[a] if scenes.agent_names else str(a)
-            c = _candidate(
-                track,
-                scenes.dt,
-                f"{source}-lead-{i}-{name}",
-                source,
-                s,
-                min_drop,
-                info={"scene": i, "lead": name},
-            )
+            name = scenes.agent_names[a] if scenes.agent_names and a < len(scenes.agent_names) else str(a)
+            try:
+                c = _candidate(
+                    track,
+                    scenes.dt,
+                    f"{source}-lead-{i}-{name}",
+                    source,
+                    s,
+                    min_drop,
+                    info={"scene": i, "lead": name},
+                )
+            except ValueError:  # a jittering track that does not move: no lead to follow
+                continue
             if c is not None and c[1].ego_speed >= min_speed:
                 out.append(c)
     out.sort(key=lambda c: -c[0])
