@@ -48,6 +48,8 @@ def test_the_audit_drives_the_planner_on_the_recorded_ego(tmp_path: Path) -> Non
     assert {"plain-clean", "blind", "reach", "plain-attacked", "certified", "robust"} <= variants
     cert = next(r for r in p["rows"] if r["variant"] == "certified")
     assert cert["episodes"] == 1 and cert["ego_caused"] in (0, 1)
+    # sigma = 0.25 m: the threat set of 0.5 m is far beyond what 100 draws certify, and the words say so
+    assert cert["abstained_steps"] > 0 and "the certificate abstained at" in p["text"]
     table = next(k for k in s["tables"] if k.startswith("A planner in the loop (pos-0.25)"))
     assert len(s["tables"][table]) == len(p["rows"]) and table in s["html"]
 

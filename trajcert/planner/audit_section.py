@@ -92,17 +92,18 @@ def section_text(summary: dict[str, Any]) -> str:
         plain, cert, rob = pick("plain-attacked"), pick("certified"), pick("robust")
         if plain is None or cert is None:
             continue
+        abstained = (
+            f" (the certificate abstained at {cert['abstained_steps']} planning step(s), where the planner gets "
+            "no set and brakes)"
+            if cert.get("abstained_steps")
+            else ""
+        )
         sentence = (
             f"Under the attack at d_max = {d:g} m the planner driving on the certified tube at the threat set "
             f"caused {cert['ego_caused']} collision(s) in {cert['episodes']} episode(s), at "
-            f"{_pct(cert['progress_ratio_of_sums'])} of the clean plain planner's progress; on the attacked "
-            f"plain prediction it caused {plain['ego_caused']}"
+            f"{_pct(cert['progress_ratio_of_sums'])} of the clean plain planner's progress{abstained}; on the "
+            f"attacked plain prediction it caused {plain['ego_caused']}"
         )
-        if cert.get("abstained_steps"):
-            sentence += (
-                f" (the certificate abstained at {cert['abstained_steps']} planning step(s) of the certified "
-                "loops, where the planner gets no set and brakes)"
-            )
         if rob is not None:
             sentence += (
                 f"; the robust conformal tube {rob['ego_caused']} at {_pct(rob['progress_ratio_of_sums'])}"
