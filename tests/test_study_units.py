@@ -77,6 +77,7 @@ def test_the_standard_errors_cluster_over_tracks() -> None:
     # a median that abstains in some resample has no finite standard error
     half = np.where(np.isin(track, np.unique(track)[:3]), np.inf, err)
     assert math.isnan(median_se(half, s, seed=0))
+    assert math.isnan(median_se(np.full(err.size, np.inf), s, seed=0))  # every scene abstains: no s.e.
 
 
 def test_the_grid_caption_states_the_entries_clustered_standard_errors() -> None:

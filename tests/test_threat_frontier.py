@@ -60,6 +60,12 @@ def test_the_study_certifies_every_setting_on_both_splits_and_resumes(tmp_path: 
     results = json.loads((tmp_path / "run" / "results.json").read_text())
     assert [c["d_max"] for c in results["chosen"]] == [0.25, 0.5]
     assert results["units"]["test"]["scenes"] == 6 and "stationary_share" in results["units"]["val"]
+    # each median bound's standard error over the scenes' units: in results.json and after "±" in the table
+    se = results["median_bound_se"]
+    assert [len(se[s]) for s in ("val", "test")] == [3, 3] and all(len(x) == 2 for x in se["test"])
+    finite = [v for row in se["test"] for v in row if v is not None and math.isfinite(v)]
+    assert finite and all(v >= 0 for v in finite) and " ± " in table
+    assert "abstains ± " not in table  # a median that abstains has no standard error
     again = run_frontier_study(cfg, tmp_path / "run", resume=True, log=lambda _: None)
     assert again.results["rows"] == out.results["rows"]  # every record read back, nothing recomputed
 

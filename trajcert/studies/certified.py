@@ -578,7 +578,7 @@ def run_certified_study(
         results["work"] = counts
         run.write_text("checks.csv", checks_csv(checks))
         from trajcert.studies.grid_tables import cv_baseline
-        from trajcert.studies.study_units import median_se, study_units
+        from trajcert.studies.study_units import finite_or_none, median_se, study_units
 
         units = study_units(s.scenes)  # the independent units, stationary share, CV baseline
         baseline = f"{units.sentence()}\n\n{cv_baseline(s.scenes)}"
@@ -590,7 +590,7 @@ def run_certified_study(
             for m in METHODS
         }
         results["units"] = units.summary()
-        results["certified_ade_median_se"] = se
+        results["certified_ade_median_se"] = {m: finite_or_none(v) for m, v in se.items()}
         run.write_text("table.md", render_tables(cfg, certs, cert_ade, checks, baseline, se))
         run.write_text("results.json", dumps(results, indent=2) + "\n")
         desc = f"{cfg['data']['name']} held-out subjects, {s.spec.get('name', 'model')}"

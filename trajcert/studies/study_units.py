@@ -23,7 +23,7 @@ from certify.clustered import ClusterMean, cluster_mean
 from trajectories.datasets.windows import STATIONARY_SPEED
 from trajectories.scene import Scenes
 
-__all__ = ["StudyUnits", "mean_se", "median_se", "study_units"]
+__all__ = ["StudyUnits", "finite_or_none", "mean_se", "median_se", "study_units"]
 
 
 @dataclass(frozen=True)
@@ -98,8 +98,9 @@ _ABSTAIN = 1e12
 def median_se(values: Any, scenes: Scenes, draws: int = 2000, seed: int = 0) -> float:
     """Standard error of the median over ``scenes`` of per-scene ``values`` [B] (+inf: abstained,
     counted as the largest), by a bootstrap over the scenes' independent units
-    (:func:`certify.clustered.cluster_bootstrap_se`, seeded): NaN with fewer than 2 units or where
-    the median abstains in some resample (then it has no finite standard error)."""
+    (:func:`certify.clustered.cluster_bootstrap_se`, seeded): NaN with fewer than 2 units, where
+    the median itself abstains, or where it abstains in some resample (then it has no finite
+    standard error)."""
     import math
 
     from certify.clustered import cluster_bootstrap_se
@@ -107,5 +108,17 @@ def median_se(values: Any, scenes: Scenes, draws: int = 2000, seed: int = 0) -> 
 
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     v = np.where(np.isnan(v), np.nan, np.minimum(v, _ABSTAIN))
+    kept = v[np.isfinite(v)]
+    if kept.size == 0 or float(np.median(kept)) >= _ABSTAIN:  # the median itself abstains
+        return math.nan
     se = cluster_bootstrap_se(v, independent_groups(scenes), statistic=np.median, draws=draws, seed=seed)
     return se if math.isfinite(se) and se < 1e-3 * _ABSTAIN else math.nan
+
+
+def finite_or_none(x: Any) -> Any:
+    """``x`` (a number or nested lists of them) with NaN / inf replaced by None, for JSON records."""
+    import math
+
+    if isinstance(x, (list, tuple)):
+        return [finite_or_none(v) for v in x]
+    return float(x) if math.isfinite(x) else None

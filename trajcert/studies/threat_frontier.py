@@ -394,10 +394,13 @@ def tables(
     chosen: list[dict[str, Any]],
     n: dict[str, int],
     units: Mapping[str, str] | None = None,
+    median_se: Mapping[str, list[list[float]]] | None = None,
 ) -> str:
     """``table.md``: per split the frontier (every setting), the chosen settings marked with *;
     ``units[split]``: the sentence on its scenes' independent units and stationary share
-    (:meth:`trajcert.studies.study_units.StudyUnits.sentence`) under the split's heading."""
+    (:meth:`trajcert.studies.study_units.StudyUnits.sentence`) under the split's heading;
+    ``median_se[split][row][j]``: the median bound's standard error after "±"
+    (:func:`trajcert.studies.study_units.median_se`), where given and finite."""
     cc, dm = cfg["certificate"], cfg["threat"]["d_max"]
     head = " | ".join(f"d={d:g}: bound (finite) | radius" for d in dm)
     marks = {(c["index"], j) for j, c in enumerate(chosen) if c["index"] is not None}
@@ -407,7 +410,13 @@ def tables(
         f"percentile certificate, n = {cc['n']}, alpha = {cc['alpha']}, {cc['band']} band. Median certified ADE "
         "bound (m) over the whole set, share of scenes with a finite bound, the set's whitened radius "
         "(median upper bound); clean ADE of the certified statistic and its ratio to the base CVAE's. "
-        f"* = chosen on validation (ratio <= {cfg['select']['max_ratio']:g} if any setting has it).",
+        f"* = chosen on validation (ratio <= {cfg['select']['max_ratio']:g} if any setting has it)."
+        + (
+            " ±: standard error of the median bound, a bootstrap over the scenes' independent units "
+            "(tracks where the data name them)."
+            if median_se
+            else ""
+        ),
     ]
     for split in ("val", "test"):
         lines += [
@@ -421,12 +430,15 @@ def tables(
             f"| setting | {head} | clean ADE | x base |",
             "|---|" + "---:|---:|" * len(dm) + "---:|---:|",
         ]
-        for r in rows[split]:
+        for i, r in enumerate(rows[split]):
             cells = []
             for j in range(len(dm)):
                 star = "*" if (r["index"], j) in marks else ""
+                se = median_se[split][i][j] if median_se and split in median_se else math.nan
+                pm = f" ± {se:.2f}" if math.isfinite(se) else ""
                 cells.append(
-                    f"{star}{_fmt(r['median_bound'][j])} ({r['finite_share'][j]:.0%}) | {r['radius_upper'][j]:.3g}"
+                    f"{star}{_fmt(r['median_bound'][j])}{pm} ({r['finite_share'][j]:.0%}) | "
+                    f"{r['radius_upper'][j]:.3g}"
                 )
             lines.append(
                 f"| {r['name']} | " + " | ".join(cells) + f" | {r['centre_ade']:.3f} | {r['ratio']:.2f} |"
@@ -549,6 +561,22 @@ def run_frontier_study(
             }
             for j, c in enumerate(chosen)
         ]
+        from trajcert.studies.study_units import finite_or_none, median_se
+
+        se = {  # the median bounds' standard errors over the scenes' independent units
+            split: [
+                [
+                    median_se(
+                        np.asarray(r["bound"][j], dtype=np.float64),
+                        sc,
+                        seed=derive_seed(cfg["seed"], "median-se", split, r["index"], j),
+                    )
+                    for j in range(len(cfg["threat"]["d_max"]))
+                ]
+                for r in rows[split]
+            ]
+            for split, sc in (("val", d.val), ("test", d.test))
+        }
         fig = frontier_figure(cfg, rows)
         with run.staged("frontier.png") as tmp:
             fig.savefig(tmp, dpi=120, format="png")
@@ -561,6 +589,7 @@ def run_frontier_study(
                 k: [{kk: vv for kk, vv in r.items() if kk != "bound"} for r in v] for k, v in rows.items()
             },
             "units": {split: u.summary() for split, u in units.items()},
+            "median_bound_se": {split: finite_or_none(v) for split, v in se.items()},
             "timings": {"total_s": round(time.time() - t0, 1)},
         }
         run.write_text(
@@ -568,6 +597,7 @@ def run_frontier_study(
         )
         sentences = {split: u.sentence() for split, u in units.items()}
         run.write_text(
-            "table.md", tables(cfg, rows, chosen, {"val": int(d.val.B), "test": int(d.test.B)}, sentences)
+            "table.md",
+            tables(cfg, rows, chosen, {"val": int(d.val.B), "test": int(d.test.B)}, sentences, se),
         )
     return FrontierOutcome(Path(out), results)
