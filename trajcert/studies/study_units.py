@@ -3,13 +3,15 @@ scenes, the share of stationary targets, and means with standard errors clustere
 
 Windows cut from one track 0.1 s apart share almost all of their positions, so a study's mean over
 its scenes is no more certain than the number of *tracks* they come from allows. Every study (grid,
-certified, denoised) states, in its tables and on stderr, how many independent units its scenes
-come from (:func:`trajcert.studies.audit_guarantees.independent_groups`: the targets' tracks where
-the loader names them, else every scene on its own) and how many of its targets are stationary
+certified, denoised, frontier; the audit's summary too) states, in its tables and on stderr, how
+many independent units its scenes come from
+(:func:`trajcert.studies.audit_guarantees.independent_groups`: the targets' tracks where the
+loader names them, else every scene on its own) and how many of its targets are stationary
 (slower than 0.5 m/s over the observed past, :func:`trajectories.datasets.summary.target_speed`:
 a parked or waiting road user is easy to predict and pulls every mean down). Its headline means
 carry the CR1 cluster-robust standard error over those units (:func:`mean_se`, the audit's
-:func:`certify.clustered.cluster_mean`).
+:func:`certify.clustered.cluster_mean`), its headline medians a bootstrap over the units
+(:func:`median_se`).
 """
 
 from __future__ import annotations
