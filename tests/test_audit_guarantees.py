@@ -201,3 +201,74 @@ def test_conformal_split_by_scene_mixes_groups_and_the_findings_say_which() -> N
     assert G.calibration_description(rest_g, cal_g) == "of other groups"
     with pytest.raises(ValueError, match="by='group' or 'scene'"):
         G.conformal_split(test, seed=0, by="subject")
+
+
+def test_the_default_calibration_is_exchangeable_with_the_audited_scenes() -> None:
+    # issue 19: calibrated on one held-out subject of the synthetic data (a quarter of 4), the clean
+    # region covered 54% of 24 audited scenes against a stated 90%: the subjects differ (per-subject
+    # stop point, decision threshold and acceleration), so one subject's quantile is no quantile of
+    # the others'. The default conformal.split = "scene" calibrates on a random half of the held-out
+    # tracks (here the scenes): exchangeable. Monte Carlo over the split's seed, scores with strong
+    # per-group effects: the mean coverage lies in split conformal's [1 - alpha, 1 - alpha + 1/(m+1)]
+    # up to 3 s.e.; the group split's coverage is far more spread (one group's quantile).
+    from trajcert.studies.audit_config import default_audit_config
+    from trajectories.datasets import default_data
+
+    assert default_audit_config()["conformal"]["split"] == "scene"
+    import dataclasses
+
+    _, test = default_data("synthetic", seed=0, n_synthetic=600, split="group")
+    test = dataclasses.replace(test, scene_id=torch.arange(test.B))  # positions in ``score``
+    group = test.group_id.numpy()
+    rng = np.random.default_rng(0)
+    effect = {g: rng.normal(0.0, 0.8) for g in np.unique(group)}
+    alpha, runs = 0.1, 300
+    cover: dict[str, list[float]] = {"scene": [], "group": []}
+    for r in range(runs):
+        score = np.exp(np.array([effect[g] for g in group]) + rng.normal(0.0, 0.5, group.size))
+        for by in cover:
+            cal, rest = G.conformal_split(test, seed=r, by=by)
+            sc = np.sort(score[cal.scene_id.numpy()])
+            tau = sc[math.ceil((sc.size + 1) * (1 - alpha)) - 1]
+            cover[by].append(float(np.mean(score[rest.scene_id.numpy()] <= tau)))
+    mean, sd = np.mean(cover["scene"]), np.std(cover["scene"])
+    m = test.B // 2
+    assert 1 - alpha - 3 * sd / math.sqrt(runs) <= mean <= 1 - alpha + 1 / (m + 1) + 3 * sd / math.sqrt(runs)
+    assert np.std(cover["group"]) > 2 * sd
+
+
+def test_a_group_calibration_clusters_the_coverage_on_the_groups() -> None:
+    # calibrated on other groups, the audited scenes of one group are covered or missed together
+    # (one quantile meets that group's own distribution): the coverage's s.e. counts the groups
+    from trajectories.datasets import default_data
+
+    _, test = default_data("synthetic", seed=0, n_synthetic=200, split="group")
+    cal_g, rest_g = G.conformal_split(test, seed=0, by="group")
+    units = np.arange(rest_g.B)
+    groups = G.coverage_groups(rest_g, units, G.calibration_description(rest_g, cal_g))
+    assert groups is not None and np.array_equal(groups, rest_g.group_id.numpy())
+    assert G.coverage_se(0.9, rest_g.B, groups) > G.coverage_se(0.9, rest_g.B, units)
+    cal, rest = G.conformal_split(test, seed=0, by="scene")
+    assert G.coverage_groups(rest, units, G.calibration_description(rest, cal)) is units
+
+
+def test_the_recommendation_is_chosen_on_scenes_neither_audited_nor_calibrated_on() -> None:
+    import dataclasses
+
+    from trajcert.studies.audit import audit_split
+    from trajcert.studies.audit_config import load_audit_config
+    from trajectories.datasets import default_data
+
+    _, held = default_data("synthetic", seed=0, n_synthetic=600, split="group")
+    held = dataclasses.replace(held, scene_id=torch.arange(held.B))
+    cfg = load_audit_config(None, {})
+    audited, calibration, selection = audit_split(held, cfg)
+    assert calibration is not None and selection is not None
+    assert (audited.B, selection.B) == (24, cfg["gate_options"]["selection_scenes"]) == (24, 6)
+    ids = [set(s.scene_id.tolist()) for s in (audited, calibration, selection)]
+    assert not ids[0] & ids[1] and not ids[0] & ids[2] and not ids[1] & ids[2]
+    assert len(set(selection.group_id.tolist())) > 1  # spread over the held-out groups
+    none = load_audit_config(None, {"gate_options": {"selection_scenes": 0}})
+    assert audit_split(held, none)[2] is None
+    one = load_audit_config(None, {"smoothing": {"denoisers": ["none"]}})
+    assert audit_split(held, one)[2] is None  # one setting: nothing to choose

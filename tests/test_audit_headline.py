@@ -12,6 +12,7 @@ import textwrap
 from pathlib import Path
 
 import html5lib
+import numpy as np
 import pytest
 
 from trajcert.cli import main
@@ -90,10 +91,13 @@ def test_verdict_then_headline_read_back_from_the_report(run: tuple[int, Path, s
     findings, rec = summary["findings"], summary["recommendation"]
     name = rec["setting"]
     assert name in ("pos-0.25", "pos-0.25+projection2")
-    # the ranking: fewest failed thresholds, then the smallest median certified ADE bound
+    # the ranking, on the selection scenes (neither audited nor calibrated on): fewest failed
+    # thresholds there, then the smallest median certified ADE bound there
+    chosen = rec["chosen_on"]
+    assert chosen["setting"] == name and chosen["selection_scenes"] == 6
     ranked = sorted(
-        rec["settings"],
-        key=lambda n: (len(rec["settings"][n]["failed"]), rec["settings"][n]["median_certified_ade_m"]),
+        chosen["settings"],
+        key=lambda n: (len(chosen["settings"][n]["failed"]), chosen["settings"][n]["median_certified_ade_m"]),
     )
     assert ranked[0] == name
     # the gate is the recommended setting's, and it decides the exit code
@@ -104,7 +108,13 @@ def test_verdict_then_headline_read_back_from_the_report(run: tuple[int, Path, s
     assert findings[0].startswith(f"Verdict: {'PASS' if code == 0 else 'FAIL'}")
     assert f"for the recommended setting {name}" in findings[0]
 
-    head = findings[1]  # constant velocity is the model here: never worse than itself
+    # constant velocity is the model here: never worse than itself unsmoothed, but smoothed (noise on
+    # its input) it is, and the warning then names the recommended setting
+    cv_first = summary["baseline"][name]["verdict"] == "worse"
+    assert cv_first == findings[1].startswith("Constant velocity beats the learned model")
+    if cv_first:
+        assert f"for the recommended setting {name}" in findings[1] and "without smoothing" not in findings[1]
+    head = findings[1 + cv_first]
     assert head == summary["headline"] and head.startswith(f"{RECOMMEND_PREFIX}{name} (")
     # the guarantee clause is the threat-set statement of the recommended setting where it certifies
     # a set; else the whitened ball's bound, and the statement (why no set is) follows
@@ -132,7 +142,8 @@ def test_verdict_then_headline_read_back_from_the_report(run: tuple[int, Path, s
     base = summary["baseline"][name]
     assert f"against {num(base['cv_clean_ade_m'])} m" in head
     assert ("meets all" in head) == rec["passes"]
-    assert "among 2 settings" in head and "somewhat optimistic" in head
+    assert "among 2 settings" in head and "neither audited nor calibrated on" in head
+    assert "somewhat optimistic" not in head  # the audited numbers carry no selection
     other = next(n for n in rec["settings"] if n != name)
     assert any(f.startswith(f"Not recommended: {other} ") for f in findings)
 
@@ -140,14 +151,15 @@ def test_verdict_then_headline_read_back_from_the_report(run: tuple[int, Path, s
         (out / "report.html").read_text()
     )
     items = ["".join(li.itertext()) for li in tree.find(f".//{NS}section[@id='findings']").iter(f"{NS}li")]
-    assert items[:2] == findings[:2]  # the report reads: verdict, then the headline
+    assert items[: 2 + cv_first] == findings[: 2 + cv_first]  # verdict, [CV warning], the headline
 
 
 def test_the_terminal_leads_with_the_verdict_and_units(run: tuple[int, Path, str]) -> None:
     _, out, printed = run
     summary = json.loads((out / "summary.json").read_text())
     lines = printed.splitlines()
-    assert lines[0] == summary["findings"][0] and lines[1] == summary["headline"]
+    i = summary["findings"].index(summary["headline"])
+    assert lines[: i + 1] == summary["findings"][: i + 1] and i in (1, 2)  # [the CV warning] between
     rows = [x.strip() for x in lines if x.strip().startswith(("[PASS]", "[FAIL]"))]
     assert len(rows) == len(summary["gate"])
     units = {
@@ -226,10 +238,81 @@ def test_a_model_worse_than_constant_velocity_is_said_first(tmp_path: Path) -> N
     base = summary["baseline"]["base"]
     assert base["verdict"] == "worse" and f"{num(base['cv_clean_ade_m'])} m" in findings[1]
     assert findings[2].startswith(RECOMMEND_PREFIX)
+    # the recommended setting smooths the same model: worse than constant velocity too, and said
+    name = summary["recommendation"]["setting"]
+    mine = summary["baseline"][name]
+    assert mine["verdict"] == "worse"
+    assert f"{num(mine['clean_ade_m'])} m for the recommended setting {name}" in findings[1]
+    assert f"over {mine['n_scenes']} independent scenes" in findings[1]
     assert code in (0, 1)
 
 
+def test_the_warning_fires_for_a_recommended_setting_worse_than_constant_velocity() -> None:
+    # vehicles (BOARD 19:31): no warning appeared when the recommended setting, not the base model,
+    # was worse than constant velocity; and the s.e. did not say how many independent units it rests on
+    from trajcert.report.headline import baseline_warning, headline_finding
+
+    text = baseline_warning(
+        model_ade=0.12,
+        cv_ade=0.14,
+        diff=-0.02,
+        se=0.03,
+        n=24,
+        groups=7,
+        base_worse=False,
+        recommended=("pos-0.25+projection2", 0.2, 0.06, 0.02, 24, 7),
+    )
+    assert text.startswith(
+        "Constant velocity beats the learned model on the audited data: its clean ADE is 0.14 m"
+    )
+    assert "0.2 m for the recommended setting pos-0.25+projection2" in text
+    assert "s.e. 0.02 m over 7 tracks (the independent units) of 24 scenes" in text
+    assert "without smoothing" not in text and "the recommended setting is not worth deploying" in text
+    both = baseline_warning(
+        model_ade=0.2, cv_ade=0.14, diff=0.06, se=0.01, n=24, recommended=("s", 0.3, 0.16, 0.02, 24, 24)
+    )
+    assert "0.2 m for the model without smoothing" in both and "over 24 independent scenes" in both
+    assert "0.3 m for the recommended setting s" in both and "the learned model is not worth" in both
+    head = headline_finding(
+        setting="s", description="d", guarantee=None, radius=0.5, radius_m=0.125, bound=0.3, share=0.5,
+        n_scenes=24, alpha=0.05, d_max=1.0, diff=0.0, se=0.1, n_paired=24, cv_model=0.2,
+        cv_baseline=0.14, cv_diff=0.06, cv_se=0.0377, passes=True, failed=[], n_thresholds=7,
+        others=[], cv_n=24, cv_groups=7,
+    )  # fmt: skip
+    assert "s.e. 0.0377 m over 7 tracks (the independent units) of 24 scenes)" in head
+
+
 # ----------------------------------------------------------------------------- the default attack
+def test_the_nested_choice_uses_the_reported_evaluation_and_the_clean_input() -> None:
+    # issue 19: the reported attacked ADE (the audited predictor's evaluation at the prediction seed)
+    # dipped ~1% from d_max = 0.25 to 0.5 m because the nested choice used the attack's own
+    # evaluation. Chosen by the reported one (common random numbers: a scene's draws do not depend on
+    # its past), with the clean input as the budget-0 candidate, it is a maximum over nested sets.
+    from attacks import ControlActionAttack
+    from smoothing import noise_from_name
+    from trajcert.studies.audit_chunk import _evaluation, _predict, nested_best, smoothed_predictor
+    from trajectories.datasets import default_data
+    from trajectories.predictors import ConstantVelocity
+
+    _, test = default_data("synthetic", n_synthetic=80)
+    scenes = test[:6]
+    smoothed = smoothed_predictor(ConstantVelocity(), noise_from_name("pos", 0.25), 4)
+    runs = {
+        d: ControlActionAttack(ConstantVelocity(), d, iterations=2, k=1, seed=i).run(scenes)
+        for i, d in enumerate((0.25, 0.5, 1.0))
+    }
+    measure = _evaluation(smoothed, 2, 11)
+    kept = nested_best(runs, measure, scenes)
+    clean, _ = _predict(smoothed, scenes, 2, 11)
+    reported = [_predict(smoothed, kept[d].scenes, 2, 11)[0] for d in (0.25, 0.5, 1.0)]
+    raw = [measure(runs[d]) for d in (0.25, 0.5, 1.0)]
+    for j, d in enumerate((0.25, 0.5, 1.0)):
+        best = np.maximum.reduce([clean, *raw[: j + 1]])  # the max over every budget <= d and d = 0
+        np.testing.assert_allclose(reported[j], best, rtol=0, atol=1e-12)
+        assert bool((kept[d].max_displacement <= d + 1e-6).all())
+    assert np.all(np.diff(np.stack([clean, *reported]), axis=0) >= 0)
+
+
 def test_a_larger_budget_keeps_the_stronger_perturbation_of_a_smaller_one() -> None:
     import dataclasses
 
@@ -257,6 +340,62 @@ def test_a_larger_budget_keeps_the_stronger_perturbation_of_a_smaller_one() -> N
         assert float(kept[0.5].ade[b]) == float(source.ade[b])
     assert bool((kept[0.5].ade >= kept[0.25].ade).all())
     assert bool((kept[0.5].max_displacement <= 0.5 + 1e-6).all())
+
+
+@pytest.mark.slow
+def test_the_default_attack_does_not_weaken_as_d_max_grows(tmp_path: Path) -> None:
+    # issue 19: at 30 iterations the unsmoothed CVAE's attacked ADE was lower at d_max = 0.5 m than at
+    # 0.25 m (0.61 against 0.67 m), and after nesting by the attack's own evaluation plain smoothing
+    # still dipped ~1%. The default audit's attacks (its [attack] section, its settings, its CVAEs
+    # trained on the fly), on 12 scenes with the certificate side kept small: the reported attacked
+    # ADE is non-decreasing in d_max from the clean ADE on, for every setting and both attacks, per
+    # scene (the chunk records) and so in the table's means
+    cfg = tmp_path / "audit.toml"
+    cfg.write_text(
+        textwrap.dedent(
+            f"""\
+            [data]
+            max_scenes = 12
+            [model]
+            cache_dir = "{tmp_path / "cache"}"
+            [certificate]
+            n = 100
+            [attack]
+            statistic_pgd_steps = 0
+            [threat]
+            enabled = false
+            [gate_options]
+            min_scenes = 0
+            selection_scenes = 0
+            """
+        )
+    )
+    out = tmp_path / "report"
+    assert main(["audit", "--config", str(cfg), "--out", str(out), "--quiet"]) in (0, 1)
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary["tables"]["ADE (mean over samples) versus d_max"]
+    settings = {r["setting"] for r in rows}
+    assert settings == {"none", "pos-0.25", "pos-0.25+projection2"}
+    for name in settings:
+        mine = sorted((r for r in rows if r["setting"] == name), key=lambda r: r["d_max"])
+        assert [r["d_max"] for r in mine] == [0.0, 0.25, 0.5, 1.0]
+        for key in ("transfer ADE", "adaptive ADE"):
+            values = [r[key] for r in mine]
+            assert all(b >= a for a, b in zip(values, values[1:], strict=False)), (name, key, values)
+    for line in (out / "work" / "chunks.jsonl").read_text().splitlines()[1:]:
+        chunk = json.loads(line)
+        if "settings" not in chunk:
+            continue
+        base = [np.array(chunk["base"]["clean_ade"], dtype=float)]
+        base += [np.array(chunk["base"]["transfer"][d]["ade"], dtype=float) for d in ("0.25", "0.5", "1.0")]
+        assert np.all(np.diff(np.stack(base), axis=0) >= 0), chunk["chunk"]
+        for name, rec in chunk["settings"].items():
+            for kind in ("transfer", "adaptive"):
+                per = [np.array(rec["clean"]["ade"], dtype=float)]
+                per += [
+                    np.array(rec["attacks"][f"{kind}:{d:g}"]["ade"], dtype=float) for d in (0.25, 0.5, 1.0)
+                ]
+                assert np.all(np.diff(np.stack(per), axis=0) >= 0), (chunk["chunk"], name, kind)
 
 
 def test_the_report_names_its_version_and_links_every_figure(run: tuple[int, Path, str]) -> None:

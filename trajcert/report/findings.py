@@ -86,13 +86,22 @@ def _signed(x: float, unit: str) -> str:
     return ("+" if x > 0 else "") + num(x, unit) if math.isfinite(x) else num(x, unit)
 
 
-def scenes_of(n: int, groups: int | None) -> str:
+def scenes_of(n: int, groups: int | None, unit: str = "track") -> str:
     """``"24 scenes"``, or ``"24 scenes from 4 tracks (the independent units)"`` where several
-    windows come from one track (a verdict rests on the tracks, not on the overlapping windows)."""
+    windows come from one track (a verdict rests on the tracks, not on the overlapping windows);
+    ``unit``: what the independent units are ("track", or "group" where a share is clustered by group)."""
     text = f"{n} scene{'s' if n != 1 else ''}"
     if groups is not None and groups != n:
-        text += f" from {groups} track{'s' if groups != 1 else ''} (the independent units)"
+        text += f" from {groups} {unit}{'s' if groups != 1 else ''} (the independent units)"
     return text
+
+
+def se_units(n: int, groups: int | None) -> str:
+    """What a standard error rests on: ``"over 24 independent scenes"``, or ``"over 7 tracks (the
+    independent units) of 24 scenes"``."""
+    if not groups or groups == n:
+        return f"over {n} independent scene{'s' if n != 1 else ''}"
+    return f"over {groups} track{'s' if groups != 1 else ''} (the independent units) of {n} scenes"
 
 
 def _radius(radius: float, radius_m: float | None) -> str:
@@ -357,6 +366,7 @@ def conformal_finding(
     calibration_from: str = "of other groups",
     needed: int | None = None,
     n_groups: int | None = None,
+    unit: str = "track",
 ) -> str:
     """Clean split-conformal coverage of the real road user's future (calibration scenes held out
     from training, ``calibration_from`` says how they relate to the test scenes): the measured share
@@ -372,7 +382,7 @@ def conformal_finding(
     word = coverage_word(coverage, se, 1 - alpha)
     return (
         f"Conformal region for the real road user ({setting}, clean inputs): calibrated on {n_calibration} held-out "
-        f"scenes {calibration_from}, the region covers the true future on {pct(coverage)} of {scenes_of(n_test, n_groups)} "
+        f"scenes {calibration_from}, the region covers the true future on {pct(coverage)} of {scenes_of(n_test, n_groups, unit)} "
         f"(s.e. {pct(se)}), {word} the stated {pct(1 - alpha)} (alpha = {num(alpha)}); mean region radius "
         f"{num(mean_radius, 'm')}."
     )

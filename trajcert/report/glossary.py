@@ -87,8 +87,8 @@ GLOSSARY: dict[str, str] = {
     "observed step; split conformal prediction promises at least 1 - alpha for scenes like "
     "the calibration scenes.",
     "split conformal region": "a disc of radius tau * w_t around the smoothed median at each future step t, with "
-    "tau calibrated on held-out scenes (of other groups than the test scenes, or a random half of the held-out "
-    "scenes with conformal.split = scene).",
+    "tau calibrated on held-out scenes (a random half of the held-out tracks, exchangeable with the test "
+    "scenes, by default; of other groups than the test scenes with conformal.split = group).",
     "robust conformal tube": "each certified box at radius rho dilated by a disc of radius tau * w_t; it covers "
     "the true future with probability >= 1 - alpha - 2 alpha_c for each perturbation within rho that is chosen "
     "independently of the tube's noise draws (a statement about the real road user under attack; not uniform "

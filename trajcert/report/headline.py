@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from trajcert.report.findings import _radius, _signed, compare_verdict, num, pct
+from trajcert.report.findings import _radius, _signed, compare_verdict, num, pct, se_units
 
 __all__ = ["RECOMMEND_PREFIX", "headline_finding", "not_recommended_finding", "baseline_warning"]
 
@@ -50,14 +50,19 @@ def headline_finding(
     failed: Sequence[str],
     n_thresholds: int,
     others: Sequence[str],
+    cv_n: int = 0,
+    cv_groups: int = 0,
+    selection: str | None = None,
 ) -> str:
     """The headline (see the module docstring). ``guarantee``: the threat-set statement's sentence,
     used as it is where given; else the clause is built from ``bound`` (m), the certified ADE bound
     that ``share`` of the ``n_scenes`` scenes stay within at whitened ``radius`` (``radius_m`` m).
     ``diff``/``se`` (m): the worst-attack paired difference at ``d_max`` (smoothed - none) over
     ``n_paired`` scenes; ``cv_*`` (m): the clean ADE of the setting and of constant velocity, their
-    paired difference and its s.e.; ``failed``: the thresholds it misses of ``n_thresholds``;
-    ``others``: the other settings compared."""
+    paired difference and its s.e. over ``cv_n`` scenes of ``cv_groups`` independent units (tracks;
+    0: the scenes are); ``failed``: the thresholds it misses of ``n_thresholds``; ``others``: the
+    other settings compared; ``selection``: how the choice was made, where not on the audited scenes
+    (a sentence; None: on the audited scenes, said with its caveat)."""
     if guarantee:
         clause = guarantee.rstrip(". ")
         clause = clause[:1].lower() + clause[1:]
@@ -87,18 +92,22 @@ def headline_finding(
             f"({'; '.join(failed)})"
         )
     compared = f" (compared: {', '.join(others)} and no smoothing)" if others else ""
-    selection = (
-        f" The choice was made on these audited scenes among {len(others) + 1} settings (the most "
-        "thresholds met, then the smallest median certified ADE bound), so the chosen setting's numbers "
-        "carry a selection over the settings and are somewhat optimistic."
-        if others
-        else ""
-    )
+    if not others:
+        chosen = ""
+    elif selection:
+        chosen = f" {selection}"
+    else:
+        chosen = (
+            f" The choice was made on these audited scenes among {len(others) + 1} settings (the most "
+            "thresholds met, then the smallest median certified ADE bound), so the chosen setting's numbers "
+            "carry a selection over the settings and are somewhat optimistic."
+        )
+    cv_units = f" {se_units(cv_n, cv_groups)}" if cv_n else ""
     return (
         f"{RECOMMEND_PREFIX}{setting} ({description}){compared}: {clause}; under the worst attack at d_max = "
         f"{num(d_max, 'm')} {attack} (paired difference {_signed(diff, 'm')}, s.e. {num(se, 'm')}, "
         f"{n_paired} scenes); {cv} (clean ADE {num(cv_model, 'm')} against {num(cv_baseline, 'm')}, "
-        f"paired difference {_signed(cv_diff, 'm')}, s.e. {num(cv_se, 'm')}). {gate}.{selection}"
+        f"paired difference {_signed(cv_diff, 'm')}, s.e. {num(cv_se, 'm')}{cv_units}). {gate}.{chosen}"
     )
 
 
@@ -116,11 +125,36 @@ def not_recommended_finding(
     )
 
 
-def baseline_warning(*, model_ade: float, cv_ade: float, diff: float, se: float, n: int) -> str:
-    """Said first where the learned model (unsmoothed, clean inputs) is worse than constant velocity."""
+def baseline_warning(
+    *,
+    model_ade: float,
+    cv_ade: float,
+    diff: float,
+    se: float,
+    n: int,
+    groups: int = 0,
+    base_worse: bool = True,
+    recommended: tuple[str, float, float, float, int, int] | None = None,
+) -> str:
+    """Said first where the learned model is worse than constant velocity on clean inputs: unsmoothed
+    (``model_ade``, ``diff``, ``se`` over ``n`` scenes of ``groups`` independent units, where
+    ``base_worse``) and/or as the recommended setting smooths it (``recommended = (setting, its clean
+    ADE, paired difference, s.e., n, groups)``, where that one is worse)."""
+    parts = []
+    if base_worse:
+        parts.append(
+            f"{num(model_ade, 'm')} for the model without smoothing (paired difference {_signed(diff, 'm')}, "
+            f"s.e. {num(se, 'm')} {se_units(n, groups)})"
+        )
+    if recommended is not None:
+        name, ade_r, diff_r, se_r, n_r, g_r = recommended
+        parts.append(
+            f"{num(ade_r, 'm')} for the recommended setting {name} (the smoothed model; paired difference "
+            f"{_signed(diff_r, 'm')}, s.e. {num(se_r, 'm')} {se_units(n_r, g_r)})"
+        )
+    who = "the learned model" if base_worse else "the recommended setting"
     return (
         f"Constant velocity beats the learned model on the audited data: its clean ADE is {num(cv_ade, 'm')} "
-        f"against {num(model_ade, 'm')} for the model without smoothing (paired difference "
-        f"{_signed(diff, 'm')}, s.e. {num(se, 'm')}, {n} scenes); whatever the certificates say, "
-        f"the learned model is not worth deploying on data like this until it beats that baseline."
+        f"against {' and '.join(parts)}; whatever the certificates say, {who} is not worth deploying on data "
+        "like this until it beats that baseline."
     )

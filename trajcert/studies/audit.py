@@ -69,6 +69,7 @@ __all__ = [
     "AuditOutcome",
     "GateRow",
     "audit_fingerprint",
+    "audit_split",
     "audited_and_calibration",
     "run_audit",
 ]
@@ -130,13 +131,15 @@ def run_audit(
         import dataclasses
 
         held_out = dataclasses.replace(held_out, scene_id=torch.arange(held_out.B))
-    test, calibration = audited_and_calibration(held_out, cfg)
+    test, calibration, selection = audit_split(held_out, cfg)
     loaded = None if model_dir is None else prepare_model(cfg, train, model_dir, progress=progress, log=log)
     if loaded is not None:  # refused before the run folder is touched: never truncated
         from trajectories.predictors import check_horizon
 
         check_horizon(loaded[0], test, f"--model {model_dir}")
-    fp = audit_fingerprint(cfg, model_dir, train, test, calibration, None if loaded is None else loaded[0])
+    fp = audit_fingerprint(
+        cfg, model_dir, train, test, calibration, None if loaded is None else loaded[0], selection
+    )
     with RunDir(out, fp, kind="audit", resume=resume, force=force, outputs=AUDIT_OUTPUTS) as run:
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
         base = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
@@ -147,10 +150,52 @@ def run_audit(
         done, computed, resumed = _chunks(
             run, models, test, cfg, progress, stop_after, backend, chunks_per_task
         )
+        choice = None
+        if selection is not None:  # the recommendation's own scenes (audit_select)
+            from trajcert.studies.audit_select import choose, selection_config
+
+            sel_cfg = selection_config(cfg)
+            picked, _, _ = _chunks(
+                run, models, selection, sel_cfg, progress, None, backend, chunks_per_task, SELECTION_FILE
+            )
+            choice = choose([picked[i] for i in sorted(picked)], sel_cfg, models, selection)
+            log(f"audit: recommended setting chosen on {selection.B} selection scenes: {choice.setting}")
         used = _configs_used(cfg, model_dir)
         return _report(
-            run, done, models, descs, test, calibration, cfg, used, computed, resumed, progress, log
+            run, done, models, descs, test, calibration, cfg, used, computed, resumed, progress, log, choice
         )
+
+
+def audit_split(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scenes, Scenes | None, Scenes | None]:
+    """``(audited, calibration, selection)``: :func:`audited_and_calibration`, and
+    ``gate_options.selection_scenes`` of the remaining held-out scenes (neither audited nor
+    calibrated on; spread over groups and tracks, windows of an audited track left out) that the
+    recommended setting is chosen on (:mod:`trajcert.studies.audit_select`); selection is None with
+    one setting, ``selection_scenes = 0``, or fewer than 2 such scenes (the choice is then made on
+    the audited scenes, and the headline says so)."""
+    import numpy as np
+
+    from trajcert.studies.audit_config import settings_of
+    from trajcert.studies.audit_guarantees import spread_selection, track_keys
+
+    audited, calibration = audited_and_calibration(held_out, cfg)
+    k = cfg["gate_options"].get("selection_scenes", 0)
+    if k <= 0 or len(settings_of(cfg)) < 2 or held_out.scene_id is None or audited.scene_id is None:
+        return audited, calibration, None
+    used = [audited.scene_id.cpu().numpy()]
+    if calibration is not None and calibration.scene_id is not None:
+        used.append(calibration.scene_id.cpu().numpy())
+    free = ~np.isin(held_out.scene_id.cpu().numpy(), np.concatenate(used))
+    keys = track_keys(held_out)
+    if keys is not None:  # a window next to an audited or calibration one is no independent choice
+        parts = [p for p in (audited, calibration) if p is not None]
+        taken = [k for k in (track_keys(p) for p in parts) if k is not None]
+        if taken:
+            free &= ~np.isin(keys, np.concatenate(taken))
+    if int(free.sum()) < 2:
+        return audited, calibration, None
+    rest = held_out[torch.as_tensor(np.flatnonzero(free))]
+    return audited, calibration, spread_selection(rest, k, derive_seed(cfg["seed"], "selection-scenes"))
 
 
 def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scenes, Scenes | None]:
@@ -235,8 +280,11 @@ AUDIT_OUTPUTS = (
     "certificates.jsonl",
     "config.toml",
     "work/chunks.jsonl",
+    "work/selection.jsonl",
     "work/config.toml",
 )
+#: the selection scenes' chunk records (the recommendation's own scenes, audit_select)
+SELECTION_FILE = "work/selection.jsonl"
 
 
 def audit_fingerprint(
@@ -246,10 +294,12 @@ def audit_fingerprint(
     test: Scenes,
     calibration: Scenes | None = None,
     model_obj: Any = None,
+    selection: Scenes | None = None,
 ) -> dict[str, Any]:
     """The audit's run fingerprint: the whole validated config (but the model cache folder), the
     model (its checkpoint files' SHA-256, or "trained on the fly" from the config) and the data
-    (name, split, hashes of the training, the audited and the conformal calibration scenes)."""
+    (name, split, hashes of the training, the audited, the conformal calibration and the
+    recommendation's selection scenes)."""
     from trajectories.training import CONFIG_FILE, MODEL_FILE
 
     config = {**fingerprint_config(cfg), "model": {k: v for k, v in cfg["model"].items() if k != "cache_dir"}}
@@ -272,6 +322,8 @@ def audit_fingerprint(
     }
     if calibration is not None:
         data["calibration_sha256"] = scenes_hash(calibration)
+    if selection is not None:
+        data["selection_sha256"] = scenes_hash(selection)
     check = {"n_reestimate": reestimate_draws(cfg), "screen_draws": cfg["certificate"]["n"]}
     return fingerprint({"command": "audit", "config": config, "check": check, "model": model, "data": data})
 
@@ -285,8 +337,10 @@ def _chunks(
     stop_after: int | None,
     backend: Any = None,
     chunks_per_task: int = 1,
+    file: str = "work/chunks.jsonl",
 ) -> tuple[dict[int, dict[str, Any]], int, int]:
-    """Compute the chunks missing from ``work/chunks.jsonl`` on ``backend`` (default serial), in tasks
+    """Compute the chunks missing from ``file`` (the audited scenes' ``work/chunks.jsonl``, or the
+    selection scenes' :data:`SELECTION_FILE`) on ``backend`` (default serial), in tasks
     of ``chunks_per_task`` chunks; (chunk index -> record, computed, resumed). Records are appended
     as tasks finish and the file is put in chunk order at the end; failed tasks are reported (naming
     their chunks) after the others are written."""
@@ -298,7 +352,7 @@ def _chunks(
     size = cfg["report"]["chunk_scenes"]
     starts = list(range(0, test.B, size))
     computed = 0
-    with run.jsonl("work/chunks.jsonl", kind="audit-chunks") as chunks:
+    with run.jsonl(file, kind="audit-chunks") as chunks:
         done: dict[int, dict[str, Any]] = {int(r["chunk"]): r for r in chunks.records}
         resumed = len(done)
         tasks = split_tasks([i for i in range(len(starts)) if i not in done], chunks_per_task)
@@ -308,7 +362,7 @@ def _chunks(
             tasks,
             shared=AuditShared(models, test, cfg, size),
             progress=progress,
-            desc="audit: attacks + certificates",
+            desc="audit: attacks + certificates" if file != SELECTION_FILE else "audit: selection scenes",
             initial=-(-resumed // chunks_per_task),
         )
         try:
@@ -352,6 +406,7 @@ def _report(
     resumed: int,
     progress: bool,
     log: Callable[[str], None] = print,
+    choice: Any = None,
 ) -> AuditOutcome:
     """Derived results, gate, findings, summary, figures and report from the chunk records, each file
     written atomically; figures an earlier report of this run wrote and this one did not are removed
@@ -380,7 +435,7 @@ def _report(
     with tqdm(total=4, desc="audit: report", disable=not progress) as bar:
         derived = derive(data, chunks, cfg, models, test, calibration)
         bar.update(1)
-        rec = recommend(data, cfg, derived)
+        rec = recommend(data, cfg, derived, None if choice is None else choice.setting)
         gate = evaluate_gate(data, cfg, derived, rec.setting)
         baseline = cv_comparisons(data, test, data.groups)
         words = {
@@ -391,7 +446,17 @@ def _report(
         statements = threat_statements(threats, future)
         planner = planner_report(cfg, test, calibration, models[rec.setting], rec.setting, log)
         findings = audit_findings(
-            data, derived, cfg, gate, gate_entries(cfg), rec, baseline, words, statements, planner["text"]
+            data,
+            derived,
+            cfg,
+            gate,
+            gate_entries(cfg),
+            rec,
+            baseline,
+            words,
+            statements,
+            planner=planner["text"],
+            choice=choice,
         )
         summary, tables = summaries(data, cfg)
         tables.update(derived_tables(derived, cfg, {n: s.certificate for n, s in data.settings.items()}))
@@ -453,7 +518,10 @@ def _report(
                 {
                     "findings": findings,
                     "headline": next((f for f in findings if f.startswith(RECOMMEND_PREFIX)), ""),
-                    "recommendation": rec.summary(),
+                    "recommendation": {
+                        **rec.summary(),
+                        "chosen_on": "the audited scenes" if choice is None else choice.summary(),
+                    },
                     "baseline": {name: c.summary() for name, c in baseline.items()},
                     "summary": summary,
                     "gate": gate,

@@ -10,7 +10,7 @@ task a backend runs (module level, so that Ray workers import it by name) on :cl
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,6 +69,12 @@ def _predict(predictor: Any, scenes: Scenes, k: int, seed: int) -> tuple[np.ndar
     return err, (None if u is None else np.asarray(u, dtype=np.float64))
 
 
+def _evaluation(predictor: Any, k: int, seed: int) -> Callable[[Any], np.ndarray]:
+    """The ADE [B] the chunk record reports for an attack result (:func:`_predict` at ``seed``: the
+    same draws for every perturbation of a scene), the measure :func:`nested_best` keeps by."""
+    return lambda res: _predict(predictor, res.scenes, k, seed)[0]
+
+
 def _f(x: Any) -> Any:
     """JSON-ready nested list of floats (the run store's encoder: +-inf "inf"/"-inf", NaN "nan")."""
     return encode(np.asarray(x, dtype=np.float64))
@@ -96,25 +102,41 @@ def _attack(
     ).run(chunk)
 
 
-def nested_best(results: Mapping[float, Any]) -> dict[float, Any]:
+def nested_best(
+    results: Mapping[float, Any],
+    measure: Callable[[Any], Any] | None = None,
+    clean: Scenes | None = None,
+) -> dict[float, Any]:
     """The attacks of one kind over the budgets, each budget keeping per scene the strongest
     perturbation found at any budget <= it (``results``: d_max -> :class:`attacks.AttackResult`
-    on the same scenes). "Strongest" is the attack's own measure: ``AttackResult.ade``, the attacked
-    predictor's fresh evaluation after the attack (the surrogate's for a transfer attack, so it
-    never queries the victim). A perturbation within a smaller budget is within every larger one
-    (the per-step displacement bounds are nested), so the attacked ADE of a budget cannot fall
-    below a smaller budget's only because its own optimisation (a barrier method of a few steps)
+    on the same scenes). "Strongest" is ``measure(result)`` [B] (larger = stronger): the audit passes
+    the very evaluation it reports (the audited predictor's ADE at the setting's prediction seed,
+    common random numbers: scene b gets the same draws whatever its past), so that the reported
+    attacked ADE of a budget is the maximum over nested sets of perturbations and cannot fall as the
+    budget grows. Without ``measure``: ``AttackResult.ade``, the attack's own fresh evaluation.
+    ``clean`` (the unperturbed scenes): the zero perturbation competes too, as the budget-0
+    candidate (within every budget), so the reported attacked ADE is never below the clean one.
+    A perturbation within a smaller budget is within every larger one (the per-step displacement
+    bounds are nested), so this only undoes an optimisation (a barrier method of a few steps) that
     ended in a weaker point. The kept result's feasibility report and loss history stay its own."""
     import dataclasses
 
+    def strength(res: Any) -> torch.Tensor:
+        value = res.ade if measure is None else measure(res)
+        return torch.nan_to_num(torch.as_tensor(value, dtype=torch.float64).detach(), nan=-math.inf)
+
     out: dict[float, Any] = {}
     best: Any = None
+    best_strength: torch.Tensor | None = None
+    if clean is not None and results:
+        first = results[min(results)]
+        zero = _zero_perturbation(first, clean)
+        best, best_strength = zero, strength(zero)
     for d in sorted(results):
         res = results[d]
-        if best is not None:
-            mine = torch.nan_to_num(res.ade.detach(), nan=-math.inf)
-            prev = torch.nan_to_num(best.ade.detach(), nan=-math.inf)
-            take = prev > mine  # [B]: the smaller budget's perturbation is stronger
+        mine = strength(res)
+        if best is not None and best_strength is not None:
+            take = best_strength > mine  # [B]: a smaller budget's perturbation is stronger
             if bool(take.any()):
 
                 def pick(a: Any, b: Any, take: torch.Tensor = take) -> Any:
@@ -136,8 +158,33 @@ def nested_best(results: Mapping[float, Any]) -> dict[float, Any]:
                     projected=pick(res.projected, best.projected),
                     best_iteration=None,
                 )
+                mine = torch.where(take, best_strength, mine)
         out[d] = best = res
+        best_strength = mine
     return out
+
+
+def _zero_perturbation(like: Any, clean: Scenes) -> Any:
+    """An :class:`attacks.AttackResult` shaped like ``like`` whose perturbation is zero: the clean
+    scenes, zero displacements and norms, the clean ADE as its ADE (the budget-0 candidate of
+    :func:`nested_best`)."""
+    import dataclasses
+
+    def zero(a: Any) -> Any:
+        return None if a is None else torch.zeros_like(a)
+
+    return dataclasses.replace(
+        like,
+        scenes=clean,
+        delta=torch.zeros_like(like.delta),
+        ade=like.clean_ade,
+        max_displacement=torch.zeros_like(like.max_displacement),
+        control_delta=zero(like.control_delta),
+        score=None if like.score is None else torch.full_like(like.score, -math.inf),
+        whitened=zero(like.whitened),
+        projected=zero(like.projected),
+        best_iteration=None,
+    )
 
 
 def _check_record(check: Any) -> dict[str, Any]:
@@ -374,16 +421,15 @@ def process_chunk(
         if key not in transfers:
             surrogate = setting_noise_and_model(cfg, name, models)[1] if own and name else base_model
             tag = ("own", name) if own else ()
-            transfers[key] = nested_best(
-                {
-                    d: _attack(surrogate, d, cfg, derive_seed(base, "transfer", first, d, *tag), chunk)
-                    for d in at["d_max"]
-                }
-            )
+            transfers[key] = {
+                d: _attack(surrogate, d, cfg, derive_seed(base, "transfer", first, d, *tag), chunk)
+                for d in at["d_max"]
+            }
         return transfers[key]
 
-    for d, res in transfer_of(None).items():
-        err, _ = _predict(base_model, res.scenes, k, derive_seed(base, "predict", first, "base"))
+    base_seed = derive_seed(base, "predict", first, "base")
+    for d, res in nested_best(transfer_of(None), _evaluation(base_model, k, base_seed), chunk).items():
+        err, _ = _predict(base_model, res.scenes, k, base_seed)
         rec["base"]["transfer"][str(d)] = {
             "ade": _f(err),
             "max_displacement": _f(res.max_displacement),
@@ -392,11 +438,12 @@ def process_chunk(
         }
     for name in settings_of(cfg):  # noise x sigma x denoiser
         model = models[name]
-        transfer = transfer_of(name)
         noise, denoiser = setting_noise_and_denoiser(cfg, name)
         smoothed = smoothed_predictor(model, noise, sm["n_eval"], denoiser)
         s_rec: dict[str, Any] = {}
         predict_seed = derive_seed(base, "predict", first, name)  # common random numbers per setting
+        reported = _evaluation(smoothed, k, predict_seed)  # what the record reports: nested by it
+        transfer = nested_best(transfer_of(name), reported, chunk)
         check_seed = derive_seed(base, "reestimate", first, name)
         clean_err, clean_u = _predict(smoothed, chunk, k, predict_seed)
         s_rec["clean"] = {"ade": _f(clean_err), "u": _f(clean_u)}
@@ -437,7 +484,8 @@ def process_chunk(
         attacks: dict[str, Any] = {}
         control: dict[tuple[str, float], Any] = {}  # the control-action attacks, for the threat sets
         d_top = max(at["d_max"])
-        robust = name in conformal_settings(cfg)
+        # the robust tube's boxes: only for the settings the gate names (none on selection scenes)
+        robust = name in conformal_settings(cfg) and not cfg.get("selection")
         reuse: dict[str, tuple[int, torch.Tensor]] | None = (
             {} if robust and _reuse_check_draws(ce, ctx) else None
         )
@@ -448,7 +496,9 @@ def process_chunk(
                     smoothed, d, cfg, derive_seed(base, "adaptive", first, name, d), chunk, adaptive=True
                 )
                 for d in at["d_max"]
-            }
+            },
+            reported,
+            chunk,
         )
         for d in at["d_max"]:
             for kind in ("transfer", "adaptive"):

@@ -440,10 +440,11 @@ SCHEMA = Table(
                 "alpha": Float(0.1, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
                 "calibration_scenes": Int(48, lo=2),
                 "split": Str(
-                    "group",
+                    "scene",
                     choices=("group", "scene"),
-                    doc="calibration scenes from other held-out groups than the audited ones, or a "
-                    "random half of the held-out tracks (all windows of a track on one side)",
+                    doc="calibration scenes: a random half of the held-out tracks (all windows of a "
+                    "track on one side; exchangeable with the audited ones), or other held-out groups "
+                    "than the audited ones (coverage s.e. clustered by group)",
                 ),
             }
         ),
@@ -503,6 +504,13 @@ SCHEMA = Table(
                     lo=0,
                     doc="fewest scenes for a PASS of a threshold that rests on a standard error over "
                     "scenes (worst_attack_excess, the coverage shortfalls): with fewer it gets easier",
+                ),
+                "selection_scenes": Int(
+                    6,
+                    lo=0,
+                    doc="held-out scenes, neither audited nor calibrated on, the recommended setting is "
+                    "chosen on (certificates and the attacks at the largest d_max; 0: chosen on the "
+                    "audited scenes, whose numbers then carry the selection)",
                 ),
             }
         ),

@@ -147,10 +147,16 @@ def derive(
                 label: (cert, s.attack(*_key(label)).check.radius_index) for label, cert in robust.items()
             }
             clean = s.certificate if ce["method"] == "percentile" else None
+            calibration_from = G.calibration_description(audited, calibration)
             conformal = G.conformal_summary(
-                cal, clean if clean is not None else robust[next(iter(robust))], future, attacked, data.groups
+                cal,
+                clean if clean is not None else robust[next(iter(robust))],
+                future,
+                attacked,
+                G.coverage_groups(audited, data.groups, calibration_from),
             )
-            conformal["calibration_from"] = G.calibration_description(audited, calibration)
+            conformal["calibration_from"] = calibration_from
+            conformal["unit"] = "group" if calibration_from == "of other groups" else "track"
             if clean is None:
                 conformal["clean"] = (math.nan, math.nan, 0)
                 notes.append(

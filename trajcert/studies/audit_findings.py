@@ -41,6 +41,7 @@ from trajcert.studies.audit_derive import (
 )
 from trajcert.studies.audit_recommend import Recommendation
 from trajcert.studies.audit_records import AuditData, GateRow
+from trajcert.studies.audit_select import selection_sentence
 
 __all__ = ["THREAT_CERTIFIED", "audit_findings", "describe_setting", "headline", "setting_findings"]
 
@@ -71,9 +72,12 @@ def headline(
     baseline: Mapping[str, BaselineComparison],
     descriptions: Mapping[str, str],
     guarantee: str | None = None,
+    choice: Any = None,
 ) -> str:
     """The headline sentence (:func:`trajcert.report.headline.headline_finding`) for ``rec.setting``.
-    ``guarantee``: the recommended setting's threat-set statement where the audit has one."""
+    ``guarantee``: the recommended setting's threat-set statement where the audit has one;
+    ``choice``: the :class:`trajcert.studies.audit_select.Selection` it was chosen by (None: chosen
+    on the audited scenes)."""
     name = rec.setting
     s = data.settings[name]
     j = finding_radius_index(cfg)
@@ -101,10 +105,13 @@ def headline(
         cv_baseline=cv.mean_cv,
         cv_diff=cv.diff,
         cv_se=cv.se,
+        cv_n=cv.n,
+        cv_groups=cv.groups,
         passes=rec.passes,
         failed=[r.name for r in rec.failed(name)],
         n_thresholds=len(rec.rows[name]),
         others=[n for n in data.settings if n != name],
+        selection=None if choice is None else selection_sentence(choice),
     )
 
 
@@ -119,6 +126,7 @@ def audit_findings(
     descriptions: Mapping[str, str],
     threats: Mapping[str, tuple[str, str]] | None = None,
     planner: str = "",
+    choice: Any = None,
 ) -> list[str]:
     """The report's findings in the order of the module docstring. ``threats``: per setting the
     threat-set statement and the note on found attacks outside the sets
@@ -129,18 +137,29 @@ def audit_findings(
     threats = threats or {}
     failed = [g.name for g in gate if not g.passed]
     out = [F.verdict_finding(not failed, failed, len(gate), setting=rec.setting)]
-    base = baseline["base"]
-    if base.verdict == "worse":
+    base, mine = baseline["base"], baseline[rec.setting]
+    if base.verdict == "worse" or mine.verdict == "worse":
         out.append(
             H.baseline_warning(
-                model_ade=base.mean_model, cv_ade=base.mean_cv, diff=base.diff, se=base.se, n=base.n
+                model_ade=base.mean_model,
+                cv_ade=base.mean_cv if base.verdict == "worse" else mine.mean_cv,
+                diff=base.diff,
+                se=base.se,
+                n=base.n,
+                groups=base.groups,
+                base_worse=base.verdict == "worse",
+                recommended=(
+                    (rec.setting, mine.mean_model, mine.diff, mine.se, mine.n, mine.groups)
+                    if mine.verdict == "worse"
+                    else None
+                ),
             )
         )
     # the threat-set statement is the headline's guarantee where it certifies a set (else the
     # whitened ball's bound leads, and the statement saying why no set is certified follows)
     own = threats.get(rec.setting, ("", ""))[0]
     guarantee = own if own.startswith(THREAT_CERTIFIED) else None
-    out.append(headline(data, derived, cfg, rec, baseline, descriptions, guarantee))
+    out.append(headline(data, derived, cfg, rec, baseline, descriptions, guarantee, choice))
     named = [n for n in primary_settings(data, gate_entries) if n != rec.setting]
     for name in [rec.setting, *named]:
         statement, note = threats.get(name, ("", ""))
@@ -247,6 +266,7 @@ def setting_findings(
                     calibration_from=d.conformal.get("calibration_from", "of other groups"),
                     needed=None if math.isfinite(d.calibration.tau) else needed,
                     n_groups=d.conformal.get("groups"),
+                    unit=d.conformal.get("unit", "track"),
                 )
             )
         out.append(

@@ -46,6 +46,7 @@ __all__ = [
     "calibrate_conformal",
     "collision_summary",
     "conformal_split",
+    "coverage_groups",
     "conformal_summary",
     "coverage_se",
     "independent_groups",
@@ -339,6 +340,17 @@ def independent_groups(scenes: Scenes) -> np.ndarray:
     the synthetic scenes are independent samples)."""
     keys = track_keys(scenes)
     return keys if keys is not None else np.arange(scenes.B)
+
+
+def coverage_groups(audited: Scenes, units: np.ndarray | None, calibration_from: str) -> np.ndarray | None:
+    """[B] the units a coverage share's standard error clusters on: the audited scenes' groups
+    (``group_id``) where the calibration came from other groups (:func:`calibration_description`:
+    ``"of other groups"``; one fitted quantile then meets each test group's own distribution, so the
+    scenes of a group are covered or missed together, and the independent units are the groups),
+    else ``units`` (the tracks, :func:`independent_groups`)."""
+    if calibration_from == "of other groups" and audited.group_id is not None:
+        return audited.group_id.cpu().numpy().astype(np.int64)
+    return units
 
 
 def spread_selection(scenes: Scenes, k: int, seed: int) -> Scenes:

@@ -73,8 +73,12 @@ class Recommendation:
         }
 
 
-def recommend(data: AuditData, cfg: dict[str, Any], derived: Mapping[str, Any]) -> Recommendation:
-    """Rank every smoothing setting (see the module docstring) and return the recommendation."""
+def recommend(
+    data: AuditData, cfg: dict[str, Any], derived: Mapping[str, Any], chosen: str | None = None
+) -> Recommendation:
+    """Rank every smoothing setting (see the module docstring) and return the recommendation;
+    ``chosen``: the setting chosen elsewhere (on the selection scenes, :mod:`trajcert.studies.audit_select`),
+    recommended as it is, with its rows and bound measured on ``data``."""
     from trajcert.studies.audit_derive import finding_radius_index
     from trajcert.studies.audit_gate import gate_rows
 
@@ -97,7 +101,7 @@ def recommend(data: AuditData, cfg: dict[str, Any], derived: Mapping[str, Any]) 
         b = bound[name]
         return (sum(not r.passed for r in rows[name]), b if math.isfinite(b) else math.inf, i)
 
-    best = min(enumerate(data.settings), key=rank)[1]
+    best = chosen if chosen in data.settings else min(enumerate(data.settings), key=rank)[1]
     radius = float(cfg["certificate"]["radii"][j])
     return Recommendation(best, rows, bound, radius, radius_m, gated)
 
