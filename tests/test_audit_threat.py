@@ -34,8 +34,10 @@ def test_the_statement_leads_and_reads_back_from_the_report(tmp_path: Path) -> N
         and "setting pos-0.25" in statement
     )
     assert entry["threat_d_max"] == 0.02 and [t["threat"]["d_max"] for t in entry["threats"]] == [0.02, 0.5]
-    # right after the verdict, as the headline's guarantee (the recommended setting's statement)
-    head = summary["findings"][1]
+    # right after the verdict (and the constant-velocity warning, where the smoothed model is worse
+    # than constant velocity), as the headline's guarantee (the recommended setting's statement)
+    findings = summary["findings"]
+    head = findings[2] if findings[1].startswith("Constant velocity beats") else findings[1]
     assert head.startswith("Recommended: deploy pos-0.25 (") and summary["headline"] == head
     assert f": {statement[0].lower()}{statement[1:].rstrip('.')}; under the worst attack" in head
     report = (out / "report.html").read_text()
