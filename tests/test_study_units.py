@@ -101,3 +101,18 @@ def test_the_grid_caption_states_the_entries_clustered_standard_errors() -> None
     assert "Standard error of an entry 0.125 to 0.125 m (cluster-robust over the 7 independent units" in text
     old = {k: v for k, v in row.items() if k not in ("ade_se", "n_groups")}  # a run recorded before it
     assert "Standard error" not in render_table([old], cfg, "transfer")
+
+
+def test_every_command_on_built_in_data_prints_the_stationary_share(capsys: pytest.CaptureFixture) -> None:
+    """train / certify / attack on a built-in data set (scenes_from_args) print the share too (main:
+    only track tables said it)."""
+    import argparse
+
+    from trajcert.cli.data_args import scenes_from_args
+    from trajectories.datasets.summary import target_speed
+
+    train, test = scenes_from_args(argparse.Namespace(data="synthetic", split="group", seed=0))
+    err = capsys.readouterr().err
+    still = int((np.concatenate([target_speed(train), target_speed(test)]) < 0.5).sum())
+    assert f"data: synthetic: {train.B} training and {test.B} held-out scenes" in err
+    assert f"stationary targets (< 0.5 m/s over the observed past): {still} (" in err

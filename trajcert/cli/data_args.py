@@ -35,6 +35,7 @@ __all__ = [
     "loading_options",
     "parse_columns",
     "parse_types",
+    "describe_builtin",
     "scenes_from_args",
 ]
 
@@ -249,6 +250,29 @@ def describe_loaded(scenes: Scenes) -> str:
     return text
 
 
+def describe_builtin(train: Scenes, test: Scenes) -> str:
+    """One line on a built-in data set's split: its training and held-out scenes and the share of
+    stationary targets over both (speed over the observed past,
+    :func:`trajectories.datasets.summary.target_speed`; every command prints it, issue 20 item 5)."""
+    import numpy as np
+
+    from trajectories.datasets.summary import target_speed
+    from trajectories.datasets.windows import STATIONARY_SPEED
+
+    if train is test:  # split "none": one set
+        speed = target_speed(train)
+        text = f"{train.B} scenes (dt {train.dt:g} s, no held-out split)"
+    else:
+        speed = np.concatenate([target_speed(train), target_speed(test)])
+        text = f"{train.B} training and {test.B} held-out scenes (dt {train.dt:g} s)"
+    still = int(np.count_nonzero(speed < STATIONARY_SPEED))
+    share = still / speed.size if speed.size else 0.0
+    return (
+        text
+        + f"; stationary targets (< {STATIONARY_SPEED:g} m/s over the observed past): {still} ({share:.0%})"
+    )
+
+
 def scenes_from_args(
     args: argparse.Namespace, *, seed: int | None = None, n_test: int | None = None
 ) -> tuple[Scenes, Scenes]:
@@ -276,7 +300,9 @@ def scenes_from_args(
                 f"--data {data}: the loading options (--dt, --past, ...) apply to files, not to "
                 "built-in data sets"
             )
-        return default_data(str(data), seed=seed, split=split)
+        train, test = default_data(str(data), seed=seed, split=split)
+        print(f"data: {data}: {describe_builtin(train, test)}", file=sys.stderr)
+        return train, test
     scenes = load_from_args(args)
     print(f"data: {data}: {describe_loaded(scenes)}", file=sys.stderr)
     if split == "none":
