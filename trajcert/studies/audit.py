@@ -222,16 +222,16 @@ def audited_and_calibration(held_out: Scenes, cfg: dict[str, Any]) -> tuple[Scen
 
 def _loaded_line(cfg: dict[str, Any], train: Scenes, held_out: Scenes, audited: Scenes) -> str:
     """What the audit runs on, for stderr (every command says it): the windows, the share of
-    stationary targets (< 0.5 m/s over the observed past, where the loader measured it) and the
+    stationary targets (< 0.5 m/s over the observed past: the loader's speed, else the past's net
+    displacement over its duration, :func:`trajectories.datasets.summary.target_speed`) and the
     attack's a_max with its source, the number ``trajcert attack`` derives on the same split."""
     import numpy as np
 
+    from trajectories.datasets.summary import target_speed
+
     text = f"audit: {train.B} training and {held_out.B} held-out windows, {audited.B} audited"
-    speeds = [
-        s.info["target_speed"].cpu().numpy() for s in (train, held_out) if s.info and "target_speed" in s.info
-    ]
-    if len(speeds) == 2:
-        v = np.concatenate(speeds)
+    v = np.concatenate([target_speed(train), target_speed(held_out)])
+    if v.size:
         text += f"; stationary targets (< 0.5 m/s over the observed past): {int((v < 0.5).sum())} ({np.mean(v < 0.5):.0%})"
     d = cfg["derived"]
     source = "attack.a_max" if d["a_max_source"] == "config" else f"the training split's {train.B} windows"
