@@ -33,6 +33,7 @@ from test_audit_report import TINY
 from trajcert.cli import main
 from trajcert.report.figure_base import TUBE_COLOR
 from trajcert.report.figures import plot_certified_accuracy, plot_certified_ade_curve
+from trajcert.report.tubes import EGO_COLOR, plot_tube
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 pytestmark = pytest.mark.skipif(
@@ -166,6 +167,36 @@ def accuracy_problems(img: np.ndarray) -> list[str]:
     if ink > 30:
         problems.append(f"{ink} pixels of text inside the plotting area (a legend over the lines?)")
     return problems
+
+
+def scene_problems(img: np.ndarray) -> list[str]:
+    """A worst scene shows its target, not a map: the largest connected drawing inside the frame
+    other than the ego's (the target's tube, even faintly tinted, its past and the predictions
+    through the tube; a legend's samples are small separate pieces) spans >= 30% of the frame's
+    width or height (issue 23 saw the ego's 40 m path squeeze the target into a few pixels)."""
+    from scipy import ndimage
+
+    top, bottom, left, right = axes_frame(img)
+    inner = img[top + 3 : bottom - 2, left + 3 : right - 2]
+    r, g, b = inner[..., 0], inner[..., 1], inner[..., 2]
+    saturated = (inner.max(axis=-1) - inner.min(axis=-1)) > 0.35
+    tinted = (b - g > 0.02) & (r - g > 0.01)  # the tube's translucent purple boxes
+    drawing = (saturated | tinted) & ~colour_mask(inner, EGO_COLOR, 0.2)
+    labels, n = ndimage.label(ndimage.binary_dilation(drawing, iterations=4))
+    if not n:
+        return ["the scene shows no target"]
+    biggest = labels == 1 + int(np.argmax(ndimage.sum(drawing, labels, index=np.arange(1, n + 1))))
+    ys, xs = np.nonzero(biggest)
+    share = max((xs.max() - xs.min()) / inner.shape[1], (ys.max() - ys.min()) / inner.shape[0])
+    return [] if share >= 0.3 else [f"the target's drawing spans {share:.0%} of the scene's frame (< 30%)"]
+
+
+def scene_pngs(html: str) -> list[np.ndarray]:
+    """The worst scenes' embedded PNGs."""
+    section = re.search(r'<section id="worst-scenes">.*?</section>', html, re.S)
+    assert section
+    found = re.findall(r'<img src="data:image/png;base64,([^"]+)"', section.group(0))
+    return [imread(io.BytesIO(base64.b64decode(b)), format="png")[..., :3] for b in found]
 
 
 # ---------------------------------------------------------------------------------- page checks
@@ -372,3 +403,32 @@ def test_the_first_screen_shows_the_verdict_not_the_configuration(report, tmp_pa
 
 def _share(rgb: tuple[int, int, int], region: np.ndarray) -> float:
     return float((np.abs(region * 255 - np.asarray(rgb)) <= 3).all(axis=-1).mean())
+
+
+def test_the_worst_scenes_show_their_target_not_the_egos_whole_path(report, tmp_path) -> None:
+    html, _, _ = report
+    scenes = scene_pngs(html)
+    assert scenes and all(scene_problems(img) == [] for img in scenes)
+    # mutation: a scene drawn at the whole ego path's scale (the view before the fix): a 1 m target
+    # near the origin, an ego 40 m away
+    from test_tubes import _cert
+
+    from trajectories.scene import Scenes
+
+    past = np.zeros((1, 2, 4, 2))
+    past[0, 1, :, 0] = np.linspace(0, 1, 4)
+    future = np.zeros((1, 2, 3, 2))
+    future[0, 1, :, 0] = 1 + np.linspace(0.3, 1, 3)
+    sc = Scenes(past=past, future=future, dt=0.1, target=1, ego=0, scene_id=np.arange(1))
+    centre = future[:, 1]
+    cert = _cert((centre - 0.3)[:, None], (centre + 0.3)[:, None], radii=[0.5])
+    ego = np.stack([np.linspace(-40, -30, 3), np.full(3, -2.0)], -1)[None]
+    fig = plot_tube(sc, 0, cert, ego_future=ego, r_ego=1.0)
+    assert scene_problems(_rgb(fig)) == []  # the view the report draws
+    fig.axes[0].update_datalim(ego[0])  # the whole ego path in view, as before the fix
+    fig.axes[0].autoscale_view()
+    assert any("spans" in p for p in scene_problems(_rgb(fig)))
+
+
+def _rgb(fig: Figure) -> np.ndarray:
+    return imread(io.BytesIO(base64.b64decode(_png(fig))), format="png")[..., :3]

@@ -321,6 +321,27 @@ def test_plot_tube_draws_boxes_robust_region_and_ego() -> None:
     with pytest.raises(ValueError, match="index"):
         plot_tube(scenes, 5, cert)
 
+    # an ego far away (issue 23 item 10: the worst scenes showed the ego's whole path, the target a few
+    # pixels): the view keeps the target and the ego's closest point; the legend states the gap
+    far = np.stack([np.stack([-50.0 * np.arange(T), np.full(T, -3.0)], -1)] * B)  # x 0, -50, -100 at y -3
+    ax = plot_tube(scenes, 1, cert, ego_future=far, r_ego=1.0).axes[0]
+    x0, x1 = sorted(ax.get_xlim())
+    assert -50 < x0 <= 0 and H + T - 1 <= x1 < 20
+    # the closest step is the first: the ego at (0, -3), the largest box there [H - 0.5, H + 0.5] x [-0.5, 0.5]
+    gap = np.hypot(H - 0.5, 2.5)
+    assert any(f"ego future (closest {gap:.3g} m to the tube, step 1)" == lab for lab in _labels(ax))
+    # an ego that never comes within the target's extent: the view stays the target's; the legend says
+    # where the ego was and lists no footprint it cannot show
+    away = np.stack([np.stack([np.full(T, -100.0), np.full(T, -3.0)], -1)] * B)
+    ax = plot_tube(scenes, 1, cert, ego_future=away, r_ego=1.0).axes[0]
+    assert sorted(ax.get_xlim())[0] > -50
+    assert any(lab.startswith("ego future (off view; closest ") for lab in _labels(ax))
+    assert not any("ego footprint" in lab for lab in _labels(ax))
+
+
+def _labels(ax) -> list[str]:
+    return [t.get_text() for t in ax.get_legend().get_texts()]
+
 
 # ------------------------------------------------------------------------- between the sampled steps
 def test_an_ego_crossing_a_box_between_two_steps_is_not_free() -> None:

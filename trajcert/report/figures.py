@@ -519,8 +519,9 @@ def plot_certified_ade_curve(
     return fig
 
 
-def _legend_below(ax: Axes, fontsize: int = 8) -> None:
-    """The legend under the axes (never over the data), only the entries drawn in them."""
+def _legend_below(ax: Axes, fontsize: int = 8, ncol: int = 1) -> None:
+    """The legend under the axes (never over the data), only the entries drawn in them; one column
+    by default (as wide as its longest entry, so the axes keep their width)."""
     handles, labels = ax.get_legend_handles_labels()
     if handles:
         ax.legend(
@@ -529,7 +530,7 @@ def _legend_below(ax: Axes, fontsize: int = 8) -> None:
             fontsize=fontsize,
             loc="upper center",
             bbox_to_anchor=(0.5, -0.14),
-            ncol=1,  # one column: as wide as its longest entry, so the axes keep their width
+            ncol=ncol,
             frameon=False,
         )
 

@@ -390,7 +390,7 @@ def worst_scene_figure(
     with the ego's future and footprint, the attacked past, and the smoothed prediction's samples at
     the clean (``clean_pred`` [K, T, 2]) and at the attacked input (``attacked_pred`` [K, T, 2])."""
     from trajcert.report.figures import ATTACK_COLOR, SMOOTH_COLOR
-    from trajcert.report.tubes import plot_tube
+    from trajcert.report.tubes import plot_tube, scene_legend
 
     fig = plot_tube(
         scene,
@@ -419,5 +419,5 @@ def worst_scene_figure(
                 alpha=0.8,
                 label=label if i == 0 else None,
             )
-    ax.legend(fontsize=7, loc="best")
+    scene_legend(ax)
     return fig
