@@ -8,10 +8,13 @@ leads are all in the test set, so validation has L-GAP crossings, a DUT crossing
 highway leads of another seed (7; the robust calibration uses seed 1). They are screened like the
 study's (told the truth the ego keeps clear; blind it collides or comes within 1 m), then every
 candidate setting (sigma, denoiser) drives the ``certified`` variant under its aimed attacks
-(adaptive, adaptive-hide) at each d_max. One JSON line per closed loop, appended to
-``OUT/validation.jsonl`` (resumable: done loops are skipped); ``--report`` prints the table::
+(adaptive, adaptive-hide) at each d_max, and ``reference`` drives the clean plain planner (the
+progress reference). One JSON line per closed loop, appended to ``OUT/validation.jsonl``
+(resumable: done loops are skipped); ``report`` prints each setting's collisions and progress
+(docs/results.md, "A planner in the loop", third round)::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv-planner/bin/python tools/planner_validation.py screen OUT
+    OMP_NUM_THREADS=1 nice -n 10 .venv-planner/bin/python tools/planner_validation.py reference OUT
     OMP_NUM_THREADS=1 nice -n 10 .venv-planner/bin/python tools/planner_validation.py run OUT \
         --setting 1.0:projection:1 --setting 1.0:projection:2:4 --d-max 0.25 0.5
     .venv-planner/bin/python tools/planner_validation.py report OUT
@@ -35,7 +38,7 @@ from trajcert.planner.study import StudyConfig, run_cells
 from trajectories.datasets.lgap import default_data_root, load_lgap
 from trajectories.predictors.constant_velocity import ConstantVelocity
 
-COUNTS = {"dut_lead": 8, "lgap_lead": 10, "lgap_crossing": 12, "dut_crossing": 8, "highway_lead": 20}
+COUNTS = {"dut_lead": 8, "lgap_lead": 10, "lgap_crossing": 12, "dut_crossing": 8, "highway_lead": 10}
 
 
 def candidates() -> list[Episode]:
