@@ -184,12 +184,17 @@ def test_gates_resting_on_a_standard_error_need_enough_scenes(run: tuple[int, Pa
     # issue 23 item 6: "smoothing not worse than no smoothing" passed an 8-scene audit only because
     # its uncertainty was large. With fewer than gate_options.min_scenes scenes such a threshold
     # never passes, and the gate row and the finding say why.
-    _, out, _ = run
+    _, out, printed = run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["gate"] and default_audit_config()["gate_options"]["min_scenes"] == 20
+    rows = {
+        x.strip().split(": measured ")[0][7:]: x for x in printed.splitlines() if x.strip().startswith("[")
+    }
     for g in summary["gate"]:
         if g["metric"] in SE_METRICS:
             assert not g["passed"] and "4 scenes: a PASS needs at least 20" in g["description"], g
+            if g["value"] <= g["threshold"]:  # met, failed for the scene count: the row says so
+                assert rows[g["name"]].endswith("(met, but too few scenes for a PASS): FAIL"), rows[g["name"]]
     name = summary["recommendation"]["setting"]
     sentence = next(f for f in summary["findings"] if f.startswith(f"Smoothing against no smoothing ({name}"))
     if "not distinguishable" in sentence or "within 2 standard errors" in sentence:

@@ -61,6 +61,10 @@ def test_num_and_pct_special_values() -> None:
 def test_gate_row_text_states_measured_required_and_verdict() -> None:
     assert F.gate_row_text(3.2614, "<=", 1.0, False) == "measured 3.26, allowed <= 1: FAIL"
     assert F.gate_row_text(0.97, ">=", 0.9, True) == "measured 0.97, required >= 0.9: PASS"
+    # met and still failed (below gate_options.min_scenes): said, not a bare contradiction (issue 23.10)
+    assert F.gate_row_text(1.0, "<=", 3.0, False, "s.e.") == (
+        "measured 1 s.e., allowed <= 3 s.e. (met, but too few scenes for a PASS): FAIL"
+    )
     assert F.gate_row_text(math.nan, ">=", 0.9, False) == "measured not measurable, required >= 0.9: FAIL"
     # issue 23 item 9: units on every value, the name of a shortfall matching its number
     assert F.gate_row_text(1.77, "<=", 3.0, True, "s.e.") == "measured 1.77 s.e., allowed <= 3 s.e.: PASS"

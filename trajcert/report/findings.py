@@ -484,9 +484,17 @@ def value_text(x: float, unit: str = "") -> str:
 
 
 def gate_row_text(value: float, comparison: str, threshold: float, passed: bool, unit: str = "") -> str:
-    """A gate row in words: ``"measured 1.77 s.e., allowed <= 3 s.e.: PASS"`` (``>=``: "required")."""
+    """A gate row in words: ``"measured 1.77 s.e., allowed <= 3 s.e.: PASS"`` (``>=``: "required").
+
+    A row whose value meets its threshold and still fails (the gate does that to a standard-error
+    threshold below ``gate_options.min_scenes`` audited scenes) says so before its FAIL, so that
+    "measured 1 s.e., allowed <= 3 s.e." is not read as a contradiction."""
     word = "allowed" if comparison == "<=" else "required"
+    met = (
+        (value <= threshold) if comparison == "<=" else (value >= threshold) if comparison == ">=" else False
+    )
+    note = " (met, but too few scenes for a PASS)" if met and not passed else ""
     return (
-        f"measured {value_text(value, unit)}, {word} {comparison} {value_text(threshold, unit)}: "
+        f"measured {value_text(value, unit)}, {word} {comparison} {value_text(threshold, unit)}{note}: "
         f"{'PASS' if passed else 'FAIL'}"
     )
