@@ -526,6 +526,9 @@ def device(args: argparse.Namespace) -> None:
 AUDIT_VARIANTS = {
     # the certificate-aimed attack's kept iterate chosen among its final iterates only (fixed n)
     "select0": "[attack]\nstatistic_pgd_select_every = 0\n",
+    # ... and the re-estimate check in looks of n / 4, n / 2, ... up to 10 n (fixed-n certificates)
+    "check+select0": "[attack]\nstatistic_pgd_select_every = 0\n[certificate]\nsequential_check = true\n"
+    "check_first = {first}\n",
     # ... and the robust tube's boxes on the checks' first-stage draws (fixed n)
     "robust+select0": "[attack]\nstatistic_pgd_select_every = 0\n[certificate]\nrobust_from_check = true\n",
     # the sequential certificates (n_max = the default's n) and the anytime-valid re-estimate: looks
