@@ -345,6 +345,11 @@ def test_every_link_jumps_to_its_target_and_each_setting_is_one_click_away(repor
     html, probe, _ = report
     assert len(probe["links"]) >= 8 + len(SETTINGS) * 4  # the sections' and every figure's links
     assert navigation_problems(probe, SETTINGS) == []
+    scene_links = [link for link in probe["links"] if link["id"].startswith("scene-")]
+    assert len(scene_links) == len(scene_pngs(html)) == len(SETTINGS)  # worst_scenes = 1 per setting
+    assert {
+        s for s in SETTINGS if any(link["text"].startswith(f"{s}: scene") for link in scene_links)
+    } == set(SETTINGS)
     # mutation: the second setting's certified-ADE figure loses its id (its link goes nowhere)
     broken = html.replace('<figure id="figure-certified_ade_pos-0-5">', "<figure>", 1)
     assert any("pos-0.5" in p for p in navigation_problems(browse(broken, tmp_path, "nav"), SETTINGS))

@@ -10,7 +10,7 @@ text. Sections, each with a stable ``id``:
 ``gate``           the deployment gate, one row per threshold: "measured 2.79x clean ADE, allowed <= 2x clean ADE: FAIL"
 ``summary``        the headline numbers (key -> value) and the summary tables
 ``figures``        the figures with captions
-``worst-scenes``   the worst scenes, each with its details and scene plot
+``worst-scenes``   the worst scenes, each with its details and scene plot (one link per scene)
 ``glossary``       every term the report uses, explained
 ``configuration``  the configuration actually used, verbatim (at the end and folded: it is reference material)
 ``versions``       the software versions (:func:`software_versions`)
@@ -452,8 +452,16 @@ def render_report(
                 f"report: worst_scenes[{i}]: expected a dict with 'title', 'figure', 'details', "
                 f"got {type(scene).__name__}"
             )
-        heading = scene.get("title", f"scene {i}")
-        add('<div class="scene">')
+    headings = [str(scene.get("title", f"scene {i}")) for i, scene in enumerate(worst_scenes)]
+    if len(headings) > 1:  # one link per scene, like the figures'
+        add(
+            '<nav class="scenes">'
+            + "".join(f'<a href="#scene-{i}-{_slug(h)}">{_e(h)}</a>' for i, h in enumerate(headings))
+            + "</nav>"
+        )
+    for i, scene in enumerate(worst_scenes):
+        heading = headings[i]
+        add(f'<div class="scene" id="scene-{i}-{_slug(heading)}">')
         add(f"<h3>{_e(heading)}</h3>")
         if scene.get("details"):
             add(_kv_table(scene["details"]))
