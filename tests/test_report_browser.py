@@ -130,9 +130,10 @@ def colour_mask(img: np.ndarray, colour: str, tol: float = 0.12) -> np.ndarray:
 
 
 def certified_curve_problems(img: np.ndarray) -> list[str]:
-    """The certified-ADE figure as a reader needs it: the median curve (TUBE_COLOR, opaque) spans
-    most of the plot's width (>= 60%: the curve runs from rho = 0 to the largest grid radius, drawn at
-    1/1.15 of the axis), and the plotting area holds no text (legend under the axes, not over the
+    """The certified-ADE figure as a reader needs it: the plot is >= 300 px tall (its legend under
+    it does not squeeze it), the median curve (TUBE_COLOR, opaque) spans most of the plot's width
+    (>= 60%: the curve runs from rho = 0 to the largest grid radius, drawn at 1/1.15 of the axis),
+    and the plotting area holds no text (legend under the axes, not over the
     attack scatter: legend text is the only dark ink a frame encloses, the data are coloured)."""
     top, bottom, left, right = axes_frame(img)
     problems = []
@@ -140,6 +141,8 @@ def certified_curve_problems(img: np.ndarray) -> list[str]:
         problems.append(f"no plot frame found (rows {top}-{bottom}, columns {left}-{right})")
         return problems
     inner = img[top + 3 : bottom - 2, left + 3 : right - 2]
+    if bottom - top < 300:  # at the report's 110 dpi: ~2.7 inches on screen
+        problems.append(f"the plot is {bottom - top} px tall (< 300: squeezed by its legend?)")
     cols = np.flatnonzero(colour_mask(inner, TUBE_COLOR).any(axis=0))
     span = (cols.max() - cols.min()) / inner.shape[1] if cols.size else 0.0
     if span < 0.6:
@@ -308,6 +311,11 @@ def test_the_certified_ade_curve_spans_its_axis_and_no_legend_covers_the_attacks
         "text inside" in p
         for p in certified_curve_problems(figure_png(_swap_figure(html, fid, legend_over), fid))
     )
+    squeezed, _ = _broken_curves()
+    squeezed.axes[0].set_xlim(0, 0.55)  # a good axis, but a figure too short for its legend
+    squeezed.set_size_inches(6.4, 4.0)
+    problems = certified_curve_problems(figure_png(_swap_figure(html, fid, squeezed), fid))
+    assert problems and all("px tall" in p for p in problems), problems
 
 
 def test_certified_accuracy_panels_are_not_empty(report) -> None:

@@ -431,7 +431,10 @@ def plot_certified_ade_curve(
     are shaded grey.
     """
     r, v = _radii_and_values(radii, certified_ade, "certified_ade")
-    fig, ax = _new_axes(ax)
+    sets = _attack_sets(attack_points) if attack_points is not None else []
+    # the legend sits under the axes, one line per entry: the figure grows with it, so that the
+    # plot keeps >= ~3 inches of height however many attacks are listed
+    fig, ax = _new_axes(ax, figsize=(6.4, 4.0 + 0.22 * (3 + len(sets))))
     q25, q50, q75 = _quantiles_with_inf(v, (0.25, 0.5, 0.75))
 
     def drawable(x):
@@ -472,10 +475,10 @@ def plot_certified_ade_curve(
     # the x-axis is the certificate's: attacks far beyond the grid would squeeze the curve into a
     # sliver, so they are drawn at the right edge (marker ">") and counted in their label
     x_max = CURVE_MARGIN * float(r.max()) if r.size and r.max() > 0 else 1.0
-    if attack_points is not None:
+    if sets:
         markers = ["x", "+", "^", "s", "v", "D"]
         colors = [ATTACK_COLOR, "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray"]
-        for i, (label, rho, ade) in enumerate(_attack_sets(attack_points)):
+        for i, (label, rho, ade) in enumerate(sets):
             ok = np.isfinite(rho) & np.isfinite(ade)
             far = ok & (rho > x_max)
             notes = []
