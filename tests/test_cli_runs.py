@@ -275,8 +275,11 @@ def test_exit_code_130_on_keyboard_interrupt(
     monkeypatch.setattr(runner, "make_certificate", interrupted)
     out = tmp_path / "c.jsonl"
     assert _certify(out) == 130
-    err = _err(capsys).strip()
-    assert err.count("\n") == 0 and "interrupted" in err and "--resume" in err
+    # the data line every command prints first (issue 20: split and stationary share), then one line
+    lines = [x for x in _err(capsys).splitlines() if x.strip()]
+    assert lines[0].startswith("data: synthetic: ") and len(lines) == 2
+    err = lines[1]
+    assert "interrupted" in err and "--resume" in err
     assert len(out.read_text().splitlines()) == 2  # the header and the finished scene are kept
     assert not Path(f"{out}.lock").exists()
 

@@ -484,7 +484,8 @@ def test_cli_train_refuses_a_bad_model_config_key(tmp_path, capsys):
         capsys,
     )
     assert rc == 2 and "Traceback" not in err
-    (line,) = [x for x in err.splitlines() if x.strip()]  # one line
+    # one line of error after the data line every command prints first (split, stationary share)
+    (line,) = [x for x in err.splitlines() if x.strip() and not x.startswith("data: synthetic: ")]
     assert "--model-config: unknown key wings for the 'cvae' model; it takes horizon, hidden" in line
 
 
