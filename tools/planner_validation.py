@@ -31,6 +31,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from trajcert.planner.episodes import Episode, dut_episodes, lgap_episodes
 from trajcert.planner.lead import dut_lead_episodes, highway_lead_episodes, scenes_lead_episodes
 from trajcert.planner.screen import ConflictSettings, _crossings, verdict
@@ -38,7 +40,14 @@ from trajcert.planner.study import StudyConfig, run_cells
 from trajectories.datasets.lgap import default_data_root, load_lgap
 from trajectories.predictors.constant_velocity import ConstantVelocity
 
-COUNTS = {"dut_lead": 8, "lgap_lead": 10, "lgap_crossing": 12, "dut_crossing": 8, "highway_lead": 10}
+COUNTS = {
+    "dut_lead": 8,
+    "lgap_lead": 10,
+    "lgap_crossing": 12,
+    "dut_crossing": 8,
+    "highway_lead": 10,
+    "dut_slow_lead": 12,
+}
 
 
 def candidates() -> list[Episode]:
@@ -55,10 +64,42 @@ def candidates() -> list[Episode]:
     ]
     pairs = dut_episodes(root / "dut", count=10**6, dt=0.1, past=f.past, near=math.inf)
     eps += _crossings(pairs, cs.dut_crossing + COUNTS["dut_crossing"])[cs.dut_crossing :]
+    eps += dut_slow_leads(COUNTS["dut_slow_lead"])
     hw = highway_lead_episodes(COUNTS["highway_lead"], seed=7, settings=f)
     for e in hw:
         e.name = e.name.replace("highway-lead-", "highway-val-")
     return eps + hw
+
+
+def dut_slow_leads(count: int) -> list[Episode]:
+    """DUT vehicle tracks that slow down by 0.2-0.5 m/s (the test set takes every track slowing by
+    >= 0.5 m/s, so these are other tracks), as lead episodes; tracks that do not move are skipped."""
+    import pandas as pd
+
+    from trajcert.planner.lead import _candidate, _resample
+    from trajectories.datasets.dut import DUT_FRAME_RATE, dut_files
+
+    s, dt, out = ConflictSettings().follow, 0.1, []
+    for file in dut_files(default_data_root() / "dut"):
+        if not file.name.endswith("_traj_veh_filtered.csv"):
+            continue
+        df = pd.read_csv(file)
+        clip = file.name.replace("_traj_veh_filtered.csv", "")
+        for vid, g in df.groupby("id"):
+            g = g.sort_values("frame")
+            frames = g["frame"].to_numpy(float)
+            times = np.arange(frames[0], frames[-1], DUT_FRAME_RATE * dt) / DUT_FRAME_RATE
+            if len(times) < s.past + s.min_steps:
+                continue
+            track = _resample(frames, g[["x_est", "y_est"]].to_numpy(float), times, DUT_FRAME_RATE)
+            try:
+                c = _candidate(track, dt, f"dut-val-{clip}-{int(vid)}", "dut", s, 0.2, info={"clip": clip})
+            except ValueError:
+                continue
+            if c is not None and c[1].ego_speed >= 1.5 and c[0] < 0.5:
+                out.append(c)
+    out.sort(key=lambda c: -c[0])
+    return [ep for _, ep in out][:count]
 
 
 def _done(out: Path) -> dict[tuple, dict[str, Any]]:
@@ -106,9 +147,18 @@ def kept(out: Path) -> list[str]:
     ]
 
 
-def run(out: Path, settings: list[str], d_max: list[float], part: tuple[int, int] = (0, 1)) -> None:
-    """Episode by episode (``part`` = (i, k): every k-th kept episode from the i-th), every setting."""
-    names = kept(out)[part[0] :: part[1]]
+def _screened(out: Path, prefix: str) -> list[str]:
+    done = _done(out)
+    return list(dict.fromkeys(k[0] for k in done if k[1] == "-" and k[0].startswith(prefix)))
+
+
+def run(
+    out: Path, settings: list[str], d_max: list[float], part: tuple[int, int] = (0, 1), include: str = ""
+) -> None:
+    """Episode by episode (``part`` = (i, k): every k-th kept episode from the i-th), every setting;
+    ``include``: also the screened episodes whose name starts with it, kept or not (progress only)."""
+    names = kept(out) if not include else [n for n in _screened(out, include) if n not in kept(out)]
+    names = names[part[0] :: part[1]]
     by = {e.name: e for e in candidates() if e.name in names}
     print(f"validation: {len(names)} kept episodes: {names}", file=sys.stderr, flush=True)
     for name in names:
@@ -128,9 +178,9 @@ def run(out: Path, settings: list[str], d_max: list[float], part: tuple[int, int
             print(f"{spec} {name} done", file=sys.stderr, flush=True)
 
 
-def reference(out: Path) -> None:
-    """The clean plain planner on every kept episode: the reference for progress."""
-    names = kept(out)
+def reference(out: Path, include: str = "") -> None:
+    """The clean plain planner on every kept episode (and the ``include`` ones): the progress reference."""
+    names = kept(out) + ([n for n in _screened(out, include) if n not in kept(out)] if include else [])
     by = {e.name: e for e in candidates() if e.name in names}
     cfg = StudyConfig(conflict=ConflictSettings())
     done = _done(out)
@@ -139,18 +189,23 @@ def reference(out: Path) -> None:
         _append(out, {**rec, "setting": "-"})
 
 
-def report(out: Path) -> None:
+def report(out: Path, include: str = "") -> None:
+    """Per setting and budget: ego-caused collisions and progress on the kept episodes, or with
+    ``include`` on the screened episodes of that prefix that were not kept (they need no reaction:
+    progress only)."""
     done = _done(out)
-    names = kept(out)
+    names = kept(out) if not include else [n for n in _screened(out, include) if n not in kept(out)]
     clean = {n: done.get((n, "-", "plain-clean", None, None)) for n in names}
     ref = {n: done[(n, "-", "oracle", None, None)] for n in names}
     hits = sorted(n for n, r in clean.items() if r is not None and r["ego_caused"])
     print(f"plain-clean: ego-caused {len(hits)} of {sum(r is not None for r in clean.values())} {hits}")
     specs = sorted({k[1] for k in done if k[1] != "-"})
-    print(f"{len(names)} kept validation episodes")
+    print(f"{len(names)} {'kept' if not include else 'not kept (' + include + '*)'} validation episodes")
     for spec in specs:
         for d in sorted({k[3] for k in done if k[1] == spec}):
             rows = [r for k, r in done.items() if k[1] == spec and k[3] == d and k[0] in ref]
+            if not rows:
+                continue
             eps = {r["episode"] for r in rows}
             worst: dict[str, bool] = {}
             for r in rows:
@@ -177,17 +232,18 @@ def main() -> None:
     p.add_argument(
         "--part", nargs=2, type=int, default=[0, 1], metavar=("I", "K"), help="every K-th episode from I"
     )
+    p.add_argument("--include", default="", help="episodes named PREFIX* that were not kept (progress only)")
     a = p.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     if a.what == "screen":
         screen(out)
     elif a.what == "reference":
-        reference(out)
+        reference(out, a.include)
     elif a.what == "run":
-        run(out, a.setting, a.d_max, (a.part[0], a.part[1]))
+        run(out, a.setting, a.d_max, (a.part[0], a.part[1]), a.include)
     else:
-        report(out)
+        report(out, a.include)
 
 
 if __name__ == "__main__":
