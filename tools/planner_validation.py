@@ -4,8 +4,10 @@ The test episodes of ``trajcert plan --conflict`` are the first ``n`` candidates
 (ConflictSettings' counts: DUT leads 25, L-GAP leads 30, L-GAP crossings 20, DUT crossings 10,
 generated highway leads 10 of seed 0). The validation candidates here are the next ones of each
 source (DUT leads 25.., L-GAP leads 30.., L-GAP crossings 20.., DUT crossings 10..: the DUT and L-GAP
-leads are all in the test set, so validation has L-GAP crossings, a DUT crossing and highway leads) and generated
-highway leads of another seed (7; the robust calibration uses seed 1). They are screened like the
+leads are all in the test set, so validation has L-GAP crossings, a DUT crossing and highway leads),
+generated highway leads of another seed (7; the robust calibration uses seed 1) and DUT tracks that
+slow down by 0.2-0.5 m/s (other tracks than the test set's; none passes the screening, so they serve
+``--include dut-val`` runs: progress only). They are screened like the
 study's (told the truth the ego keeps clear; blind it collides or comes within 1 m), then every
 candidate setting (sigma, denoiser) drives the ``certified`` variant under its aimed attacks
 (adaptive, adaptive-hide) at each d_max, and ``reference`` drives the clean plain planner (the
