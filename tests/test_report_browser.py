@@ -33,7 +33,7 @@ from test_audit_report import TINY
 from trajcert.cli import main
 from trajcert.report.figure_base import TUBE_COLOR
 from trajcert.report.figures import plot_certified_accuracy, plot_certified_ade_curve
-from trajcert.report.tubes import EGO_COLOR, plot_tube
+from trajcert.report.tubes import plot_tube
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 pytestmark = pytest.mark.skipif(
@@ -52,7 +52,8 @@ PROBE = """
 window.addEventListener('load', () => {
   const root = document.documentElement;
   const out = {height: root.scrollHeight, vw: innerWidth, vh: innerHeight,
-               max_scroll: root.scrollHeight - innerHeight, footer: '', cells: [], images: [], links: []};
+               width: root.scrollWidth, max_scroll: root.scrollHeight - innerHeight, footer: '',
+               cells: [], images: [], links: []};
   const footer = document.querySelector('footer');
   if (footer) out.footer = footer.innerText;
   for (const cell of document.querySelectorAll('td, th')) out.cells.push(cell.innerText);
@@ -172,26 +173,41 @@ def accuracy_problems(img: np.ndarray) -> list[str]:
     return problems
 
 
-def scene_problems(img: np.ndarray) -> list[str]:
-    """A worst scene shows its target, not a map: the largest connected drawing inside the frame
-    other than the ego's (the target's tube, even faintly tinted, its past and the predictions
-    through the tube; a legend's samples are small separate pieces) spans >= 30% of the frame's
-    width or height (issue 23 saw the ego's 40 m path squeeze the target into a few pixels)."""
-    from scipy import ndimage
+def legend_box_inside(inner: np.ndarray) -> bool:
+    """Whether a framed legend lies inside the plotting area ``inner`` [h, w, 3]: matplotlib's legend
+    edge (grey 0.8 at alpha 0.8: 0.87 on white) as a horizontal run >= 100 px (grid lines, 0.91, differ)."""
+    edge = (np.abs(inner - 0.87) <= 0.015).all(axis=-1)
+    run = np.zeros(edge.shape[0], dtype=int)
+    best = 0
+    for j in range(edge.shape[1]):
+        run = np.where(edge[:, j], run + 1, 0)
+        best = max(best, int(run.max()))
+    return best >= 100
 
+
+def scene_problems(img: np.ndarray) -> list[str]:
+    """A worst scene shows its target, not a map: no legend box inside the plot, and the coloured
+    drawing other than the ego's (the target's tube, even faintly tinted, its past, the attack and
+    the predictions) spans >= 30% of the plot's width or height (issue 23 saw the ego's 40 m path
+    squeeze the target into a few pixels, under a legend inside the axes)."""
     top, bottom, left, right = axes_frame(img)
     inner = img[top + 3 : bottom - 2, left + 3 : right - 2]
+    problems = []
+    if legend_box_inside(inner):
+        problems.append("a legend box inside the scene's plot")
     r, g, b = inner[..., 0], inner[..., 1], inner[..., 2]
     saturated = (inner.max(axis=-1) - inner.min(axis=-1)) > 0.35
     tinted = (b - g > 0.02) & (r - g > 0.01)  # the tube's translucent purple boxes
-    drawing = (saturated | tinted) & ~colour_mask(inner, EGO_COLOR, 0.2)
-    labels, n = ndimage.label(ndimage.binary_dilation(drawing, iterations=4))
-    if not n:
-        return ["the scene shows no target"]
-    biggest = labels == 1 + int(np.argmax(ndimage.sum(drawing, labels, index=np.arange(1, n + 1))))
-    ys, xs = np.nonzero(biggest)
+    olive = (np.abs(r - g) < 0.08) & (
+        b < r - 0.2
+    )  # the ego (tubes.EGO_COLOR, tab:olive) and its antialiased edges
+    ys, xs = np.nonzero((saturated | tinted) & ~olive)
+    if not xs.size:
+        return [*problems, "the scene shows no target"]
     share = max((xs.max() - xs.min()) / inner.shape[1], (ys.max() - ys.min()) / inner.shape[0])
-    return [] if share >= 0.3 else [f"the target's drawing spans {share:.0%} of the scene's frame (< 30%)"]
+    if share < 0.3:
+        problems.append(f"the target's drawing spans {share:.0%} of the scene's frame (< 30%)")
+    return problems
 
 
 def scene_pngs(html: str) -> list[np.ndarray]:
@@ -237,7 +253,8 @@ def navigation_problems(probe: dict[str, Any], settings: tuple[str, ...]) -> lis
 
 def layout_problems(probe: dict[str, Any], n_settings: int) -> list[str]:
     """Every image fits one screen (width and height), no figure is squeezed below 90% of its
-    natural width, and the page is at most 9 screens per audited setting plus 9 for the rest."""
+    natural width, the page never scrolls sideways (a row of links that cannot wrap did), and it is
+    at most 9 screens per audited setting plus 9 for the rest."""
     problems = []
     for im in probe["images"]:
         if im["w"] > probe["vw"] or im["h"] > probe["vh"]:
@@ -246,6 +263,8 @@ def layout_problems(probe: dict[str, Any], n_settings: int) -> list[str]:
             )
         if im["nw"] and im["w"] < 0.9 * im["nw"]:
             problems.append(f"image {im['id']} shown at {im['w']:.0f} of its {im['nw']} px")
+    if probe["width"] > probe["vw"]:
+        problems.append(f"the page is {probe['width']} px wide: it scrolls sideways (> {probe['vw']})")
     screens = probe["height"] / probe["vh"]
     if screens > 9 * (n_settings + 1):
         problems.append(f"the page is {screens:.1f} screens long (> 9 per setting + 9)")
@@ -370,6 +389,9 @@ def test_every_figure_fits_one_screen_and_the_page_length_is_bounded(report, tmp
     broken = html.replace("</style>", "figure img { width: 2400px; max-width: none; }\n</style>", 1)
     problems = layout_problems(browse(broken, tmp_path, "wide"), len(SETTINGS))
     assert any("larger than the screen" in p for p in problems)
+    # mutation: the links joined without spaces, as they were (nowrap links that cannot wrap)
+    problems = layout_problems(browse(html.replace("</a> <a", "</a><a"), tmp_path, "nowrap"), len(SETTINGS))
+    assert any("sideways" in p for p in problems), problems
     # mutation 2: the figures section repeated (the page grows by as many screens)
     figures = re.search(r'<section id="figures">.*?</section>', html, re.S)
     assert figures
@@ -441,6 +463,10 @@ def test_the_worst_scenes_show_their_target_not_the_egos_whole_path(report, tmp_
     fig.axes[0].update_datalim(ego[0])  # the whole ego path in view, as before the fix
     fig.axes[0].autoscale_view()
     assert any("spans" in p for p in scene_problems(_rgb(fig)))
+    # mutation: the legend inside the axes, as the worst scenes had it ('best' placed it over the data)
+    fig = plot_tube(sc, 0, cert, ego_future=ego, r_ego=1.0)
+    fig.axes[0].legend(fontsize=7, loc="best")
+    assert "a legend box inside the scene's plot" in scene_problems(_rgb(fig))
 
 
 def _rgb(fig: Figure) -> np.ndarray:

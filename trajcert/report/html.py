@@ -77,6 +77,8 @@ figcaption { font-size: 90%; color: #444; margin-top: .3em; }
 ul.findings li { margin-bottom: .4em; }
 dl.glossary dt { font-weight: bold; margin-top: .4em; }
 dl.glossary dd { margin-left: 1.5em; }
+.scene-body { display: flex; flex-wrap: wrap; gap: 0 1em; align-items: flex-start; }
+.scene-body figure { margin-top: .6em; flex: 1 1 600px; min-width: 0; }
 footer { margin-top: 3em; border-top: 1px solid #bbb; padding-top: .5em; font-size: 85%; color: #555; }
 """.strip()
 
@@ -411,7 +413,7 @@ def render_report(
         ("configuration", "Configuration"),
         ("versions", "Software versions"),
     ]
-    add("<nav>" + "".join(f'<a href="#{sid}">{_e(name)}</a>' for sid, name in sections) + "</nav>")
+    add("<nav>" + " ".join(f'<a href="#{sid}">{_e(name)}</a>' for sid, name in sections) + "</nav>")
 
     parts += _findings_section(gates, findings)
     parts += _gate_section(gates)
@@ -431,7 +433,7 @@ def render_report(
     else:  # a long page: one link per figure, so that a reader jumps to a setting's figures
         add(
             '<nav class="figures">'
-            + "".join(f'<a href="#figure-{_slug(name)}">{_e(name)}</a>' for name in figures)
+            + " ".join(f'<a href="#figure-{_slug(name)}">{_e(name)}</a>' for name in figures)
             + "</nav>"
         )
     for name, item in figures.items():
@@ -456,13 +458,14 @@ def render_report(
     if len(headings) > 1:  # one link per scene, like the figures'
         add(
             '<nav class="scenes">'
-            + "".join(f'<a href="#scene-{i}-{_slug(h)}">{_e(h)}</a>' for i, h in enumerate(headings))
+            + " ".join(f'<a href="#scene-{i}-{_slug(h)}">{_e(h)}</a>' for i, h in enumerate(headings))
             + "</nav>"
         )
     for i, scene in enumerate(worst_scenes):
         heading = headings[i]
         add(f'<div class="scene" id="scene-{i}-{_slug(heading)}">')
         add(f"<h3>{_e(heading)}</h3>")
+        add('<div class="scene-body">')  # the details beside the picture (stacked on a narrow screen)
         if scene.get("details"):
             add(_kv_table(scene["details"]))
         if scene.get("figure") is not None:
@@ -470,6 +473,7 @@ def render_report(
             add(_img(scene["figure"], str(heading), f"worst_scenes[{i}].figure", png_cache))
             add(f"<figcaption>{_e(heading)}</figcaption>")
             add("</figure>")
+        add("</div>")
         add("</div>")
     add("</section>")
 
