@@ -33,8 +33,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from trajcert.planner.episodes import Episode, dut_episodes, lgap_episodes
 from trajcert.planner.lead import dut_lead_episodes, highway_lead_episodes, scenes_lead_episodes
 from trajcert.planner.screen import ConflictSettings, _crossings, verdict
@@ -76,30 +74,16 @@ def candidates() -> list[Episode]:
 def dut_slow_leads(count: int) -> list[Episode]:
     """DUT vehicle tracks that slow down by 0.2-0.5 m/s (the test set takes every track slowing by
     >= 0.5 m/s, so these are other tracks), as lead episodes; tracks that do not move are skipped."""
-    import pandas as pd
-
-    from trajcert.planner.lead import _candidate, _resample
-    from trajectories.datasets.dut import DUT_FRAME_RATE, dut_files
+    from trajcert.planner.lead import _candidate, dut_vehicle_tracks
 
     s, dt, out = ConflictSettings().follow, 0.1, []
-    for file in dut_files(default_data_root() / "dut"):
-        if not file.name.endswith("_traj_veh_filtered.csv"):
+    for clip, vid, track in dut_vehicle_tracks(default_data_root() / "dut", dt, s.past + s.min_steps):
+        try:
+            c = _candidate(track, dt, f"dut-val-{clip}-{vid}", "dut", s, 0.2, info={"clip": clip})
+        except ValueError:
             continue
-        df = pd.read_csv(file)
-        clip = file.name.replace("_traj_veh_filtered.csv", "")
-        for vid, g in df.groupby("id"):
-            g = g.sort_values("frame")
-            frames = g["frame"].to_numpy(float)
-            times = np.arange(frames[0], frames[-1], DUT_FRAME_RATE * dt) / DUT_FRAME_RATE
-            if len(times) < s.past + s.min_steps:
-                continue
-            track = _resample(frames, g[["x_est", "y_est"]].to_numpy(float), times, DUT_FRAME_RATE)
-            try:
-                c = _candidate(track, dt, f"dut-val-{clip}-{int(vid)}", "dut", s, 0.2, info={"clip": clip})
-            except ValueError:
-                continue
-            if c is not None and c[1].ego_speed >= 1.5 and c[0] < 0.5:
-                out.append(c)
+        if c is not None and c[1].ego_speed >= 1.5 and c[0] < 0.5:
+            out.append(c)
     out.sort(key=lambda c: -c[0])
     return [ep for _, ep in out][:count]
 

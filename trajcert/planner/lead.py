@@ -33,6 +33,7 @@ is decided by closed loops: :mod:`trajcert.planner.screen`.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -181,6 +182,19 @@ def dut_lead_episodes(
     lead-vehicle episode; largest drop first."""
     s = settings or FollowSettings()
     out: list[tuple[float, Episode]] = []
+    for clip, vid, track in dut_vehicle_tracks(directory, dt, s.past + s.min_steps):
+        c = _candidate(track, dt, f"dut-lead-{clip}-{vid}", "dut", s, min_drop, info={"clip": clip})
+        if c is not None and c[1].ego_speed >= min_speed:
+            out.append(c)
+    out.sort(key=lambda c: -c[0])
+    return [ep for _, ep in out]
+
+
+def dut_vehicle_tracks(
+    directory: str | os.PathLike | None, dt: float, min_steps: int
+) -> Iterator[tuple[str, int, np.ndarray]]:
+    """``(clip, vehicle id, track [T, 2])`` for every DUT vehicle track (``*_traj_veh_filtered.csv``)
+    resampled to ``dt`` seconds with at least ``min_steps`` steps, in file and id order."""
     for file in dut_files(directory):
         if not file.name.endswith("_traj_veh_filtered.csv"):
             continue
@@ -190,14 +204,13 @@ def dut_lead_episodes(
             g = g.sort_values("frame")
             frames = g["frame"].to_numpy(float)
             times = np.arange(frames[0], frames[-1], DUT_FRAME_RATE * dt) / DUT_FRAME_RATE
-            if len(times) < s.past + s.min_steps:
+            if len(times) < min_steps:
                 continue
-            track = _resample(frames, g[["x_est", "y_est"]].to_numpy(float), times, DUT_FRAME_RATE)
-            c = _candidate(track, dt, f"dut-lead-{clip}-{int(vid)}", "dut", s, min_drop, info={"clip": clip})
-            if c is not None and c[1].ego_speed >= min_speed:
-                out.append(c)
-    out.sort(key=lambda c: -c[0])
-    return [ep for _, ep in out]
+            yield (
+                clip,
+                int(vid),
+                _resample(frames, g[["x_est", "y_est"]].to_numpy(float), times, DUT_FRAME_RATE),
+            )
 
 
 def commonroad_lead_episodes(
