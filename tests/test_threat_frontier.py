@@ -96,7 +96,15 @@ def test_bad_configs_name_the_key() -> None:
 
 
 @pytest.mark.parametrize(
-    "name", ["lgap-threat", "lgap-threat-fixed0", "lgap-threat-start", "dut-threat", "dut-threat-fixed0"]
+    "name",
+    [
+        "lgap-threat",
+        "lgap-threat-fixed0",
+        "lgap-threat-small",
+        "lgap-threat-start",
+        "dut-threat",
+        "dut-threat-fixed0",
+    ],
 )
 def test_builtin_frontier_configs_load(name: str) -> None:
     # the DUT configs name the DUT tracks by the path a checkout beside ../shared resolves (the
@@ -115,6 +123,10 @@ def test_the_fixed0_frontier_uses_the_same_split_and_models_as_lgap_threat() -> 
     # every model is one lgap-threat trains (its models/ folder), certified as it is
     assert all(s["checkpoint"].startswith("runs/lgap-threat/models/") for s in free["setting"])
     assert free["base"]["checkpoint"] == "runs/lgap-threat/models/cvae-base"
+    small = load_frontier_config("lgap-threat-small")  # the same split and base, sequential settings only
+    assert small["data"] == main["data"] and small["threat"] == main["threat"]
+    assert small["base"]["checkpoint"] == free["base"]["checkpoint"]
+    assert all(s["n"] == "auto" and s["n_max"] == 30000 for s in small["setting"])
 
 
 def test_a_missing_checkpoint_is_refused_naming_its_key(tmp_path: Path) -> None:
@@ -124,3 +136,52 @@ def test_a_missing_checkpoint_is_refused_naming_its_key(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"setting\[1\]\.checkpoint.*holds no model.pt"):
         run_frontier_study(cfg, tmp_path / "run", log=lambda _: None)
     assert not (tmp_path / "run").exists()  # refused before anything was written
+
+
+def test_a_sequential_setting_certifies_with_anytime_valid_boxes_and_records_its_draws() -> None:
+    import torch
+
+    from certify import SequentialPlan, sequential_percentile_certificate
+    from smoothing import StepPositionNoise, denoiser_from_spec
+    from trajcert.studies.threat_frontier import evaluate_setting, setting_name
+    from trajectories.predictors import ConstantVelocity
+    from trajectories.scene import Scenes
+
+    g = torch.Generator().manual_seed(0)
+    B, H, T, dt = 5, 12, 6, 0.1
+    vel = torch.randn(B, 1, 1, 2, generator=g, dtype=torch.float64)
+    past = vel * torch.arange(H, dtype=torch.float64)[None, None, :, None] * dt
+    fut = past[:, :, -1:] + vel * torch.arange(1, T + 1, dtype=torch.float64)[None, None, :, None] * dt
+    scenes = Scenes(past=past, future=fut, dt=dt, target=0, scene_id=torch.arange(B))
+    cfg = load_frontier_config(
+        {
+            "threat": {"d_max": [0.05, 0.1]},
+            "certificate": {"summary": "sample", "k": 1},
+            "setting": [{"sigma": 0.1, "denoiser": "anchored:2:0,1,-1", "n": "auto", "n_max": 1600}],
+        }
+    )
+    s = cfg["setting"][0]
+    assert setting_name(s).endswith(" n auto<=1600")
+    rec = evaluate_setting(ConstantVelocity(), scenes, s, cfg, seed=3)
+    assert rec["n_draws"] == "auto" and rec["max_draws"] <= 1600
+    assert 100 <= rec["mean_draws"] <= rec["max_draws"]
+    assert sum(rec["stopped_by"].values()) == B and rec["cpu_s"] >= 0
+    assert rec["radius_upper"] == pytest.approx([0.5, 1.0], rel=1e-6)  # d / sigma: one free step read
+    # the record's bounds are those of the sequential certificate itself, at the grid of the radii
+    noise = StepPositionNoise(0.1, fixed=2)
+    cert = sequential_percentile_certificate(
+        ConstantVelocity(),
+        scenes,
+        noise,
+        rec["grid"],
+        alpha=cfg["certificate"]["alpha"],
+        plan=SequentialPlan(n_max=1600, tolerance=0.05),
+        summary="sample",
+        k=1,
+        seed=3,
+        denoiser=denoiser_from_spec("anchored:2:0,1,-1", noise),
+    )
+    assert rec["mean_draws"] == pytest.approx(float(np.mean(cert.per_scene["n"])))
+    assert all(math.isfinite(b) for b in rec["median_bound"])
+    with pytest.raises(ConfigError, match="setting\\[0\\].n"):
+        load_frontier_config({"setting": [{"n": "many"}]})

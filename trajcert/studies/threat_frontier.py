@@ -18,7 +18,11 @@ at most d_max, the first ``threat.fixed`` points kept), on the moving targets (s
    bound, the share of scenes with a finite bound, and the clean ADE of the certified statistic
    (the certificate's ``center``) over the base CVAE's ADE (mean over ``base.k`` samples) on the
    same scenes (``ratio``); a setting's ``n`` (default ``certificate.n``) buys larger radii with more
-   draws (``n_draws`` in its record);
+   draws (``n_draws`` in its record); ``n = "auto"`` certifies with the sequential (anytime-valid)
+   percentile certificate (:func:`certify.sequential_percentile_certificate`, looks 100, 200, 400, ...
+   up to the setting's ``n_max``, stopping rule ``tolerance``): the same guarantee at each scene's
+   stopping time, the draws each scene used in ``mean_draws`` / ``max_draws`` / ``stopped_by``; every
+   record also gives its wall (``time_s``) and process CPU time (``cpu_s``);
 3. **selection on validation scenes only**: the same on the moving targets of validation groups
    carved from the training split (``data.val_fraction``; the base model and every trained model
    learn from the rest of the training split only). Per threat the chosen setting is the one with
@@ -45,7 +49,7 @@ import numpy as np
 import torch
 
 from trajcert import config
-from trajcert.config import Float, Int, List, Str, Table, TableList
+from trajcert.config import Draws, Float, Int, List, Str, Table, TableList
 from trajcert.seeds import derive_seed, generator
 from trajcert.studies.inputs import data_name_ok, denoiser_spec_ok
 
@@ -67,7 +71,16 @@ _SETTING = Table(
         "train_sigma": Float(0.0, lo=0.0, doc="0: the base CVAE; > 0: a CVAE trained through the denoiser"),
         "stability": Float(0.0, lo=0.0, doc="stability weight of the training through the denoiser"),
         "summary": Str("", choices=("", "sample", "mean"), empty=True, doc="'' = certificate.summary"),
-        "n": Int(0, lo=0, doc="draws per scene; 0 = certificate.n (a larger n where the radius needs it)"),
+        "n": Draws(
+            0,
+            lo=0,
+            doc='draws per scene; 0 = certificate.n (a larger n where the radius needs it); "auto": '
+            "sequential (anytime-valid) certificates, each scene drawing until its boxes settle or n_max",
+        ),
+        "n_max": Int(100_000, lo=1, doc='n = "auto": the most draws per scene'),
+        "tolerance": Float(
+            0.05, lo=0.0, hi=1.0, hi_open=True, doc='n = "auto": the stopping tolerance (SequentialPlan)'
+        ),
         "k": Int(0, lo=0, doc="model samples averaged per draw (summary 'mean'); 0 = certificate.k"),
         "checkpoint": Str(
             "",
@@ -163,6 +176,8 @@ def setting_name(s: Mapping[str, Any]) -> str:
     summ = f" {s['summary']}" if s["summary"] else ""
     summ += f" k{s['k']}" if s["k"] else ""
     draws = f" n{s['n']}" if s["n"] else ""
+    if s["n"] == "auto":
+        draws = f" n auto<={s['n_max']:g}" + (f" tol{s['tolerance']:g}" if s["tolerance"] != 0.05 else "")
     return f"{s['noise']}{s['sigma']:g} {s['denoiser']} {trained}{summ}{draws}"
 
 
@@ -299,7 +314,7 @@ def evaluate_setting(
 ) -> dict[str, Any]:
     """Threat radii, one percentile certificate over their grid, and per threat the certified bounds
     (module docstring, stage 1-2) for setting ``s`` on ``scenes``."""
-    from certify import percentile_certificate
+    from certify import SequentialPlan, percentile_certificate, sequential_percentile_certificate
     from certify.threat import RealisticThreat
     from certify.threat_certificate import threat_grid, threat_view
     from certify.threat_radius import threat_radius
@@ -313,25 +328,42 @@ def evaluate_setting(
     summary = s["summary"] or cc["summary"]
     k = 1 if summary == "sample" else s["k"] or cc["k"]
     n = s["n"] or cc["n"]
-    t0 = time.time()
+    t0, cpu0 = time.time(), time.process_time()
     radii = [
         threat_radius(RealisticThreat(dm, fixed=tc["fixed"]), noise, scenes, denoiser=den)
         for dm in tc["d_max"]
     ]
     grid = threat_grid([], radii)
-    cert = percentile_certificate(
-        model,
-        scenes,
-        noise,
-        grid,
-        n=n,
-        alpha=cc["alpha"],
-        band=cc["band"],
-        summary=summary,
-        k=k,
-        seed=seed,
-        denoiser=den,
-    )
+    if n == "auto":  # anytime-valid: each scene draws until its boxes settle (docs/sequential.md)
+        cert = sequential_percentile_certificate(
+            model,
+            scenes,
+            noise,
+            grid,
+            alpha=cc["alpha"],
+            plan=SequentialPlan(n_max=s["n_max"], tolerance=s["tolerance"]),
+            summary=summary,
+            k=k,
+            seed=seed,
+            denoiser=den,
+        )
+        used = np.asarray(cert.per_scene["n"], dtype=np.float64)
+        stopped = [str(v) for v in cert.per_scene["stopped_by"]]
+    else:
+        cert = percentile_certificate(
+            model,
+            scenes,
+            noise,
+            grid,
+            n=n,
+            alpha=cc["alpha"],
+            band=cc["band"],
+            summary=summary,
+            k=k,
+            seed=seed,
+            denoiser=den,
+        )
+        used, stopped = np.full(scenes.B, float(n)), []
     view = threat_view(cert, radii)
     bound = view.certified_ade(scenes.target_future)  # [B, J]
     fde = view.certified_fde(scenes.target_future)
@@ -355,7 +387,11 @@ def evaluate_setting(
         "median_fbd": [_finite_median(fbd[:, j]) for j in range(len(radii))],
         "bound": [[float(v) for v in bound[:, j]] for j in range(len(radii))],
         "centre_ade": float(centre_ade.mean()),
+        "mean_draws": float(used.mean()),
+        "max_draws": int(used.max()),
+        "stopped_by": {why: stopped.count(why) for why in sorted(set(stopped))},
         "time_s": round(time.time() - t0, 1),
+        "cpu_s": round(time.process_time() - cpu0, 1),
     }
 
 
@@ -388,6 +424,19 @@ def _fmt(x: float) -> str:
     return "abstains" if not math.isfinite(x) else f"{x:.2f}"
 
 
+def _draws(r: Mapping[str, Any]) -> str:
+    """A row's draws per scene: the fixed n, or the sequential mean (and the most any scene drew)."""
+    if "mean_draws" not in r:  # a record written before draws were recorded
+        return str(r["n_draws"])
+    if r["n_draws"] != "auto":
+        return f"{r['n_draws']}"
+    return f"{r['mean_draws']:.0f} (max {r['max_draws']})"
+
+
+def _cpu(r: Mapping[str, Any]) -> str:
+    return f"{r['cpu_s']:.0f}" if "cpu_s" in r else "-"
+
+
 def tables(
     cfg: Mapping[str, Any],
     rows: dict[str, list[dict[str, Any]]],
@@ -407,7 +456,9 @@ def tables(
     lines = [
         f"Threat-set frontier on {cfg['data']['name']}: moving targets (>= {cfg['data']['min_speed']:g} m/s), "
         f"realistic threat sets (every free point moved by <= d_max m, the first {cfg['threat']['fixed']} kept); "
-        f"percentile certificate, n = {cc['n']}, alpha = {cc['alpha']}, {cc['band']} band. Median certified ADE "
+        f"percentile certificate, n = {cc['n']} unless a setting names its own (n auto: sequential, "
+        f"anytime-valid binomial order statistics, docs/sequential.md), alpha = {cc['alpha']}, {cc['band']} band. "
+        "Median certified ADE "
         "bound (m) over the whole set, share of scenes with a finite bound, the set's whitened radius "
         "(median upper bound); clean ADE of the certified statistic and its ratio to the base CVAE's. "
         f"* = chosen on validation (ratio <= {cfg['select']['max_ratio']:g} if any setting has it)."
@@ -427,8 +478,8 @@ def tables(
             else f"{split}: no rows",
             *(["", units[split]] if units and split in units else []),
             "",
-            f"| setting | {head} | clean ADE | x base |",
-            "|---|" + "---:|---:|" * len(dm) + "---:|---:|",
+            f"| setting | {head} | clean ADE | x base | draws per scene (mean) | CPU s |",
+            "|---|" + "---:|---:|" * len(dm) + "---:|---:|---:|---:|",
         ]
         for i, r in enumerate(rows[split]):
             cells = []
@@ -441,7 +492,9 @@ def tables(
                     f"{r['radius_upper'][j]:.3g}"
                 )
             lines.append(
-                f"| {r['name']} | " + " | ".join(cells) + f" | {r['centre_ade']:.3f} | {r['ratio']:.2f} |"
+                f"| {r['name']} | "
+                + " | ".join(cells)
+                + f" | {r['centre_ade']:.3f} | {r['ratio']:.2f} | {_draws(r)} | {_cpu(r)} |"
             )
     return "\n".join(lines) + "\n"
 
