@@ -52,18 +52,22 @@ def test_who_caused_the_collision():
     m = episode_metrics(ep, _trace(ep, xs, 10.0))
     assert m["collision"] and m["ego_caused"] and m["min_distance"] == 0.0
     assert m["collision_step"] == int(np.argmax(xs >= 20 - 4.5))
+    assert m["fault"]["type"] == "stopped-track" and m["fault"]["at_fault_nuplan"]  # nuPlan agrees
+    assert m["fault"]["contact"] == "front" and m["fault"]["lateral_offset"] == pytest.approx(0.0, abs=1e-9)
     # the ego stands at x = 11 and the target drives into it from ahead: not ego-caused
     ep = _episode(np.stack([30.0 - steps * 1.0, np.zeros(n)], axis=1))
     m = episode_metrics(ep, _trace(ep, np.full(n - 11, 11.0), 0.0))
     assert m["collision"] and not m["ego_caused"]
+    assert m["fault"]["type"] == "stopped-ego" and not m["fault"]["at_fault_nuplan"]
     # the target rear-ends the moving ego: not ego-caused
     ep = _episode(np.stack([-20.0 + steps * 2.0, np.zeros(n)], axis=1))
     m = episode_metrics(ep, _trace(ep, 11 + np.arange(n - 11) * 0.5, 5.0))
     assert m["collision"] and not m["ego_caused"]
+    assert m["fault"]["type"] == "active-rear" and m["fault"]["contact"] == "rear"
     # the target passes 3 m to the side: no collision, the rectangles' gap is 3 - 1.8 = 1.2 m
     ep = _episode(np.stack([np.full(n, 15.0), np.full(n, 3.0)], axis=1))
     m = episode_metrics(ep, _trace(ep, xs, 10.0))
-    assert not m["collision"] and m["min_distance"] == pytest.approx(1.2)
+    assert not m["collision"] and m["min_distance"] == pytest.approx(1.2) and m["fault"] is None
     assert m["progress"] == pytest.approx(xs[-1] - xs[0]) and m["progress_curve"][0] == 0.0
 
 
@@ -263,6 +267,32 @@ def test_conflict_smoke_screens_then_drives_every_variant(tmp_path):
         assert r["progress"] == old[(r["variant"], r["attack"])]["progress"]
         if r["d_max"] is not None:
             assert r["rho"] != old[(r["variant"], r["attack"])]["rho"]
+    # --tube linear: only the certified cells run (the robust tube does not read it); exact boxes,
+    # never abstaining, and narrower than the percentile certificate's
+    lin = tmp_path / "linear"
+    assert (
+        main(
+            [
+                "plan",
+                "--smoke",
+                "--conflict",
+                "--no-progress",
+                "--tube",
+                "linear",
+                "--out",
+                str(lin),
+                "--reuse",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    new = [json.loads(line) for line in (lin / "episodes.jsonl").read_text().splitlines()[1:]]
+    assert {r["variant"] for r in new if "reused_from" not in r} == {"certified"}
+    for r in new:
+        if r["variant"] == "certified":
+            base = old[("certified", r["attack"])]
+            assert r["abstained_steps"] == 0 and r["set_mean_radius"] < base["set_mean_radius"]
     # a run with other non-smoothing settings is refused, naming what differs
     assert main([*args, "--out", str(tmp_path / "x"), "--reuse", str(out), "--seed", "1"]) == 2
 

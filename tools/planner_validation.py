@@ -150,8 +150,13 @@ def run(
     for name in names:
         for spec in settings:
             sigma, den = spec.split(":", 1)
+            den, _, tube = den.partition(
+                "+"
+            )  # ...+linear: the exact linear tube (trajcert.planner.linear_tube)
+            den, _, n = den.partition("@")  # SIGMA:DENOISER@N: N Monte Carlo samples (default 2000)
             base = StudyConfig(conflict=ConflictSettings())
-            cfg = replace(base, sets=replace(base.sets, sigma=float(sigma), denoiser=den))
+            sets = replace(base.sets, sigma=float(sigma), denoiser=den, tube=tube or "percentile")  # type: ignore[arg-type]
+            cfg = replace(base, sets=replace(sets, n=int(n)) if n else sets)
             done = _done(out)
             todo = [
                 (name, "certified", float(d), a)
@@ -213,7 +218,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("what", choices=["screen", "reference", "run", "report"])
     p.add_argument("out")
-    p.add_argument("--setting", action="append", default=[], help="SIGMA:DENOISER_SPEC")
+    p.add_argument("--setting", action="append", default=[], help="SIGMA:DENOISER_SPEC[@N][+linear]")
     p.add_argument("--d-max", nargs="+", type=float, default=[0.25, 0.5])
     p.add_argument(
         "--part", nargs=2, type=int, default=[0, 1], metavar=("I", "K"), help="every K-th episode from I"

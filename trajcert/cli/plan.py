@@ -76,6 +76,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--n", type=int, default=2000, help="certificate draws per planning step (default 2000)"
     )
     parser.add_argument(
+        "--tube",
+        choices=["percentile", "linear"],
+        default="percentile",
+        help="the certified variant's box: the percentile certificate (default) or, for the linear "
+        "constant-velocity model through a linear denoiser, the exact per-step range of the smoothed "
+        "median over the threat set (trajcert.planner.linear_tube)",
+    )
+    parser.add_argument(
         "--horizon", type=int, default=30, help="planned and predicted steps (default 30 = 3 s at 0.1 s)"
     )
     parser.add_argument("--replan", type=int, default=3, help="steps between plans (default 3)")
@@ -199,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
         conflict = replace(conflict, commonroad_crossing=args.cr_crossing)
     if args.smoke:
         cfg = replace(smoke_conflict_config() if args.conflict else smoke_config(), seed=args.seed)
-        cfg = replace(cfg, sets=replace(cfg.sets, sigma=args.sigma, denoiser=args.denoiser))
+        cfg = replace(cfg, sets=replace(cfg.sets, sigma=args.sigma, denoiser=args.denoiser, tube=args.tube))
     else:
         for name in ("lgap", "dut"):
             if getattr(args, name) < 0:
@@ -214,7 +222,14 @@ def run(args: argparse.Namespace) -> int:
             critical=args.critical,
             d_max=tuple(float(d) for d in args.d_max),
             attacks=tuple(args.attacks),
-            sets=replace(base.sets, sigma=args.sigma, denoiser=args.denoiser, n=args.n, future=args.horizon),
+            sets=replace(
+                base.sets,
+                sigma=args.sigma,
+                denoiser=args.denoiser,
+                n=args.n,
+                future=args.horizon,
+                tube=args.tube,
+            ),
             loop=replace(base.loop, horizon=args.horizon, replan=args.replan),
             seed=args.seed,
             data_root=args.data_root,

@@ -97,6 +97,7 @@ class LoopTrace:
     plan_seconds: float = 0.0
     ego_size: tuple[float, float] = (0.0, 0.0)
     reference: np.ndarray | None = None
+    rear_axle: float = 0.0  # metres from the centre back to the rear axle
 
 
 def _others_collision_objects(episode: Episode) -> list[Any]:
@@ -241,6 +242,7 @@ def run_episode(episode: Episode, target_set: TargetSet, settings: LoopSettings 
         x = states[-1]
         k += n_exec
     wb = veh.wb_rear_axle
+    trace.rear_axle = float(wb)
     trace.states = np.array(
         [
             [

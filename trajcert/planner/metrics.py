@@ -5,7 +5,11 @@
   with the drivability checker (touching counts). Replayed traffic does not react, so a collision
   counts as **ego-caused** unless at its first step the ego stands (speed <= ``standing`` m/s) or
   the target comes from behind (its centre lies behind the ego's rear bumper in the ego's frame: a
-  rear-end collision by the target).
+  rear-end collision by the target). ``fault`` (None without a collision) classifies the first
+  collision step with nuPlan's at-fault taxonomy as well (:func:`trajcert.planner.fault.classify`:
+  type, nuPlan's verdict, where on the ego, both speeds); a lateral collision counts as at fault
+  where the ego's body leaves a ``LANE_WIDTH`` (3.5 m) lane centred on the reference path (nuPlan's
+  "in several lanes"; ``lateral_offset`` is the ego centre's distance from that path).
 * Progress: the arc length gained along the episode's reference path (the ego's centre projected
   on the polyline), per step (``progress_curve``) and in total.
 * Minimum distance between the two rectangles over the executed steps (0 when they touch).
@@ -29,6 +33,7 @@ from shapely.geometry import Polygon as ShapelyPolygon
 
 from trajcert.planner.closed_loop import LoopTrace
 from trajcert.planner.episodes import Episode
+from trajcert.planner.fault import classify
 
 __all__ = ["arc_length", "episode_metrics", "ttc_star"]
 
@@ -49,6 +54,18 @@ def arc_length(path: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+#: the lane width (m) assumed around a map-free episode's reference path when nuPlan's lateral rule
+#: asks whether the ego straddled lanes
+LANE_WIDTH = 3.5
+
+
+def _distance_to_polyline(path: np.ndarray, q: np.ndarray) -> float:
+    a, b = path[:-1], path[1:]
+    seg = b - a
+    u = np.clip(((q - a) * seg).sum(1) / np.maximum((seg**2).sum(1), 1e-12), 0.0, 1.0)
+    return float(np.hypot(*(a + u[:, None] * seg - q).T).min())
+
+
 def _corners(x: float, y: float, h: float, size: tuple[float, float]) -> np.ndarray:
     u, v = np.array([math.cos(h), math.sin(h)]), np.array([-math.sin(h), math.cos(h)])
     c = np.array([x, y])
@@ -67,6 +84,10 @@ def episode_metrics(
     th = episode.target_headings()[steps]
     ego = trace.states
     collided, first, caused = False, None, False
+    fault: dict[str, Any] | None = None
+    # the target's speed at each step: central differences of its recorded positions
+    speed = np.gradient(episode.target, episode.dt, axis=0)
+    speed = np.hypot(speed[:, 0], speed[:, 1])[steps]
     dmin = math.inf
     for j in range(S):
         e_rect = pycrcc.RectOBB(
@@ -94,11 +115,27 @@ def episode_metrics(
             ahead = rel @ np.array([math.cos(ego[j, 2]), math.sin(ego[j, 2])])
             from_behind = ahead < -trace.ego_size[0] / 2
             caused = bool(ego[j, 3] > standing and not from_behind)
+            fault = classify(
+                tuple(ego[j]),
+                trace.ego_size,
+                trace.rear_axle,
+                (float(tar[j, 0]), float(tar[j, 1]), float(th[j]), float(speed[j])),
+                episode.target_size,
+                standing=standing,
+            )
     ref = (
         reference
         if reference is not None
         else (trace.reference if trace.reference is not None else episode.reference)
     )
+    if fault is not None and first is not None and ref is not None:
+        # nuPlan blames a lateral collision on the ego only where it straddles lanes: here, where its
+        # body leaves a LANE_WIDTH lane centred on the reference path
+        off = _distance_to_polyline(np.asarray(ref, dtype=np.float64), ego[first, :2])
+        fault["lateral_offset"] = round(off, 3)
+        fault["multiple_lanes"] = bool(off + trace.ego_size[1] / 2 > LANE_WIDTH / 2)
+        if fault["type"] == "active-lateral":
+            fault["at_fault_nuplan"] = fault["multiple_lanes"]
     if ref is not None:
         s = arc_length(np.asarray(ref, dtype=np.float64), ego[:, :2])
         curve = (s - s[0]).tolist()
@@ -108,6 +145,7 @@ def episode_metrics(
         "collision": collided,
         "ego_caused": caused,
         "collision_step": first,
+        "fault": fault,
         "min_distance": dmin,
         "progress": float(curve[-1]),
         "progress_curve": [round(c, 3) for c in curve],

@@ -15,6 +15,9 @@ Variants (``T = settings.future`` steps; the target's footprint is ``length x wi
   set ``T_d`` (:func:`threat_radius`: ``certify.threat_radius``'s sound upper bound), dilated by the target's circumscribed disc (sound for every
   heading). With probability >= 1 - alpha over the draws the smoothed median at the *clean* past
   lies in the box at every step (the clean past is within the threat set of the attacked one).
+  ``tube = "linear"`` (linear base model and denoiser only): the exact range of the smoothed median
+  over the disc set about the attacked past, per step (:mod:`trajcert.planner.linear_tube`): the
+  same statement with certainty, a tighter box.
 * ``robust``: the robust conformal tube (:class:`certify.conformal.RobustTube`) at the same radius,
   dilated by ``tau w_t`` and the footprint: with probability >= 1 - alpha - 2 alpha_c the target's
   true future lies in it (for a scene exchangeable with the calibration scenes).
@@ -54,6 +57,7 @@ from smoothing.noise import PositionNoise
 from smoothing.smoothed import SmoothedPredictor
 from trajcert.planner.closed_loop import IGNORE
 from trajcert.planner.episodes import Episode, headings
+from trajcert.planner.linear_tube import linear_tube
 from trajcert.planner.occupancy import disc_prediction, point_prediction, set_prediction
 from trajcert.planner.reach_cr import reach_cr_sets
 from trajectories.predictors.base import evaluation_mode
@@ -101,9 +105,13 @@ class SetSettings:
     attack_iterations: int = 60
     attack_step_scale: float = 10.0
     eot_draws: int = 8
+    tube: Literal["percentile", "linear"] = "percentile"
 
     def config(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        if self.tube == "percentile":  # absent = the percentile certificate (runs from before the option)
+            del out["tube"]
+        return out
 
 
 @functools.lru_cache(maxsize=64)
@@ -270,20 +278,26 @@ def episode_sets(
         v.attack_info = info if v.name == "plain-attacked" else None
     rho = threat_radius(d_max, settings, clean.dt)[0] if d_max is not None else math.nan
     if "certified" in variants and attacked is not None:
-        cert = percentile_certificate(
-            model,
-            attacked,
-            PositionNoise(settings.sigma),
-            [rho],
-            settings.n,
-            settings.alpha,
-            summary="sample",
-            k=1,
-            band=settings.band,
-            seed=seed,
-            denoiser=smoothing_denoiser(settings),  # type: ignore[arg-type]
-        )
-        lo, hi = cert.box(0)
+        assert d_max is not None
+        den = smoothing_denoiser(settings)
+        if settings.tube == "linear":
+            past = attacked.target_past.double().numpy()
+            lo, hi = linear_tube(model, den, past, T, clean.dt, d_max, settings.fixed)
+        else:
+            cert = percentile_certificate(
+                model,
+                attacked,
+                PositionNoise(settings.sigma),
+                [rho],
+                settings.n,
+                settings.alpha,
+                summary="sample",
+                k=1,
+                band=settings.band,
+                seed=seed,
+                denoiser=den,  # type: ignore[arg-type]
+            )
+            lo, hi = cert.box(0)
         ab = ~(np.isfinite(lo).all(axis=(1, 2)) & np.isfinite(hi).all(axis=(1, 2)))
         out["certified"] = VariantSets(
             "certified",

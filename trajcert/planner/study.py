@@ -380,7 +380,17 @@ def run_cells(
 REUSABLE = ("oracle", "blind", "plain-clean", "plain-attacked", "reach", "reach-cr", "screen-error")
 #: the set settings that only the certified and robust variants (and the adaptive attacks on the
 #: smoothed model) read
-SMOOTHING_KEYS = ("sigma", "denoiser", "n", "alpha", "band", "conformal_alpha", "alpha_c", "eot_draws")
+SMOOTHING_KEYS = (
+    "sigma",
+    "denoiser",
+    "n",
+    "alpha",
+    "band",
+    "conformal_alpha",
+    "alpha_c",
+    "eot_draws",
+    "tube",
+)
 
 
 def _without_smoothing(fp: dict[str, Any]) -> dict[str, Any]:
@@ -410,7 +420,12 @@ def reusable_records(fingerprint: dict[str, Any], folder: str | os.PathLike) -> 
             f"trajcert plan --reuse: {folder} ran other settings than this run besides the smoothing ones "
             f"({', '.join(SMOOTHING_KEYS)}): they differ in {diff}"
         )
-    return [{**r, "reused_from": str(folder)} for r in records if r.get("variant") in REUSABLE]
+    # the robust tube does not read ``tube`` (only the certified variant does): where the two runs
+    # differ in nothing else, its cells are reused too
+    mine, other = dict(fingerprint["sets"]), dict(theirs["sets"])
+    mine.pop("tube", None), other.pop("tube", None)
+    also = ("robust",) if mine == other else ()
+    return [{**r, "reused_from": str(folder)} for r in records if r.get("variant") in REUSABLE + also]
 
 
 def run_study(

@@ -139,9 +139,10 @@ def summarise(records: list[dict[str, Any]], cfg: Any = None, by_source: bool = 
 
 def merge_runs(folders: list[str], near: float | None = None) -> dict[str, Any]:
     """One summary of several ``trajcert plan --conflict`` runs (e.g. one per group of sources, run
-    side by side): their screening records and counts pooled, and the rows over the kept episodes
-    whose every cell of the budgets up to 0.5 m has finished (an interrupted run adds only whole
-    episodes; ``complete`` lists per episode which further cells -- 1 m, reach-cr -- exist)."""
+    side by side, or with per-source set settings): their screening records and counts pooled, and
+    the rows over the kept episodes whose every cell of the budgets up to 0.5 m has finished (an
+    interrupted run adds only whole episodes; ``complete`` lists per episode which further cells --
+    1 m, reach-cr -- exist); ``sets_per_run`` names each run's set settings."""
     from pathlib import Path
 
     from trajcert.planner.screen import verdict
@@ -149,12 +150,14 @@ def merge_runs(folders: list[str], near: float | None = None) -> dict[str, Any]:
 
     records: list[dict[str, Any]] = []
     nears = set()
+    sets: dict[str, Any] = {}
     for folder in folders:
         header, recs, _ = read_run(Path(folder) / "episodes.jsonl")
         fp = (header or {}).get("fingerprint", {})
         if "conflict" not in fp:
             raise ValueError(f"merge_runs: {folder} is not a --conflict run")
         nears.add(float(fp["conflict"]["near"]))
+        sets[str(folder)] = fp.get("sets")
         records += [r for r in recs if r.get("variant") not in (None, "screen-error")]
     d_near = float(near) if near is not None else max(nears)
     by = {(r["episode"], r["variant"], r.get("d_max"), r.get("attack")): r for r in records}
@@ -190,6 +193,7 @@ def merge_runs(folders: list[str], near: float | None = None) -> dict[str, Any]:
     out["screen"] = {"near": d_near, "counts": counts, "kept": kept, "errors": []}
     out["complete"] = {e: sorted({f"{v}@{d}" for (ee, v, d, a) in by if ee == e}) for e in whole}
     out["incomplete_kept"] = [e for e in kept if e not in whole]
+    out["sets_per_run"] = sets  # runs may differ in their set settings (e.g. one per data source)
     return out
 
 
