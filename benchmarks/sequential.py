@@ -60,7 +60,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    p.add_argument("part", choices=["bounds", "study", "oracle", "threat", "batches", "device", "audit"])
+    p.add_argument(
+        "part", choices=["bounds", "study", "oracle", "threat", "allocation", "batches", "device", "audit"]
+    )
     p.add_argument("--base", default=str(ROOT / "runs" / "lgap-cvae"), help="the base CVAE (its data split)")
     p.add_argument(
         "--model",
@@ -340,14 +342,12 @@ def oracle(args: argparse.Namespace) -> None:
             print(f"seed {seed + 1 + rep}: " + "; ".join(row), flush=True)
 
 
-def threat(args: argparse.Namespace) -> None:
+def _threat_inputs(args: argparse.Namespace):
+    """The moving-target threat sets: (model, scenes, noise, denoiser, sorted threat radii, seed)."""
     import numpy as np
     import torch
 
     from certify import RealisticThreat
-    from certify.percentile import percentile_certificate
-    from certify.sequential import SequentialPlan
-    from certify.sequential_certificates import sequential_percentile_certificate
     from certify.threat_radius import threat_radius
     from smoothing import denoiser_from_spec, noise_from_name
     from trajcert.seeds import derive_seed
@@ -370,9 +370,19 @@ def threat(args: argparse.Namespace) -> None:
             f"d_max {d:g} m: threat radius ({r.method}, {r.norm} norm) upper {np.max(r.upper):.4f} "
             f"lower {np.min(r.lower):.4f} over {scenes.B} scenes"
         )
-    radii = sorted(set(rho))
+    return model, scenes, noise, den, sorted(set(rho)), derive_seed(0, "moving")
+
+
+def threat(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from certify.percentile import percentile_certificate
+    from certify.sequential import SequentialPlan
+    from certify.sequential_certificates import sequential_percentile_certificate
+
+    model, scenes, noise, den, radii, seed = _threat_inputs(args)
     y = scenes.target_future
-    kw = {"summary": "sample", "k": 1, "seed": derive_seed(0, "moving"), "denoiser": den}
+    kw = {"summary": "sample", "k": 1, "seed": seed, "denoiser": den}
     print(
         f"{Path(args.moving_model).name}, sigma 1 m through projection:1, radii {np.round(radii, 4).tolist()}"
     )
@@ -416,6 +426,81 @@ def threat(args: argparse.Namespace) -> None:
                 t0 = time.time()
                 cert = sequential_percentile_certificate(model, scenes, noise, grid, 0.05, plan, **kw)
                 report(f"sequential n_max={plan.n_max} tol={plan.tolerance:g}", cert, ref, time.time() - t0)
+
+
+def allocation(args: argparse.Namespace) -> None:
+    """The cross-scene allocation (``SequentialPlan(allocation="median")``) against fixed n and the
+    per-scene rule, on the study's 60 scenes (``--radii``) and on the threat sets (all threats on
+    one grid, then each threat on its own): median certified ADE bound per radius, its ratio to
+    fixed ``--n``, draws per scene (median, mean), in one run; then ``allocation="threshold"`` at
+    1.05x and 0.95x fixed n's median (the audit gate's question: is the median at most that?)."""
+    import numpy as np
+
+    from certify.percentile import percentile_certificate
+    from certify.sequential import SequentialPlan
+    from certify.sequential_certificates import sequential_percentile_certificate
+
+    def side_by_side(
+        title: str, model: Any, scenes: Any, noise: Any, den: Any, seed: int, grid: list
+    ) -> None:
+        y = scenes.target_future
+        kw = {"summary": "sample", "k": 1, "seed": seed, "denoiser": den}
+        print(f"\n{title}: {scenes.B} scenes, radii {np.round(grid, 4).tolist()}", flush=True)
+
+        def run(label: str, how: Any, ref: Any = None, thr: Any = None) -> Any:
+            t0 = time.time()
+            if isinstance(how, int):
+                cert = percentile_certificate(
+                    model, scenes, noise, grid, n=how, alpha=0.05, band="binomial", **kw
+                )
+            else:
+                cert = sequential_percentile_certificate(model, scenes, noise, grid, 0.05, how, **kw)
+            med = np.median(cert.certified_ade(y), axis=0)
+            ref = med if ref is None else ref
+            n = cert.per_scene.get("n", np.full(cert.B, cert.n))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ratio = " ".join(f"{v:.3f}" for v in med / ref)
+            side = (
+                "" if thr is None else "; median <= threshold: " + " ".join(str(bool(v)) for v in med <= thr)
+            )
+            print(
+                f"  {label:32s} median ADE bound {' '.join(f'{v:.3f}' for v in med)}  ratio {ratio}  "
+                f"draws median {np.median(n):.0f} mean {np.mean(n):.0f} (x{np.mean(n) / args.n:.3f} of "
+                f"fixed)  {time.time() - t0:.0f} s{side}",
+                flush=True,
+            )
+            return med
+
+        ref = run(f"fixed n={args.n}", args.n)
+        run(f"fixed n={args.n_small}", args.n_small, ref)
+        tol0 = args.tolerances[0]
+        run(
+            f"scene n_max={args.n_max[0]} tol={tol0:g}",
+            SequentialPlan(n_max=args.n_max[0], tolerance=tol0),
+            ref,
+        )
+        for m in args.n_max:
+            for tol in args.tolerances:
+                plan = SequentialPlan(n_max=m, tolerance=tol, allocation="median")
+                run(f"median n_max={m} tol={tol:g}", plan, ref)
+        if not np.isfinite(ref).all():
+            return
+        for m in args.n_max:
+            for f in (1.05, 0.95):
+                thr = tuple(float(v) for v in f * ref)
+                plan = SequentialPlan(n_max=m, tolerance=tol0, allocation="threshold", threshold=thr)
+                run(f"threshold {f:g}x fixed, n_max={m}", plan, ref, np.asarray(thr))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model, scenes, noise, den, seed = _study_inputs(args)
+        title = "L-GAP denoised study, best setting (projection:2, sigma 0.25 m)"
+        side_by_side(title, model, scenes, noise, den, seed, args.radii)
+        model, scenes, noise, den, radii, seed = _threat_inputs(args)
+        for grid in [radii] + [[r] for r in radii if r < 2.5]:
+            side_by_side(
+                "moving-target threat sets (sigma 1 m, projection:1)", model, scenes, noise, den, seed, grid
+            )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -670,6 +755,7 @@ def main(argv: list[str] | None = None) -> None:
         "study": study,
         "oracle": oracle,
         "threat": threat,
+        "allocation": allocation,
         "batches": batches,
         "device": device,
         "audit": audit,

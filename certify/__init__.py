@@ -49,6 +49,7 @@ _EXPORTS: dict[str, str] = {
     # anytime-valid (sequential) certificates (6.9)
     "LookSchedule": "certify.sequential_bounds",
     "SequentialPlan": "certify.sequential",
+    "CrossSceneAllocation": "certify.sequential_allocation",
     "sequential_percentile_certificate": "certify.sequential_certificates",
     "sequential_bounded_mean_certificate": "certify.sequential_certificates",
     "sequential_alpha_trimming_certificate": "certify.sequential_certificates",

@@ -42,6 +42,7 @@ __all__ = [
     "noise_description",
     "read_jsonl",
     "sample_summaries",
+    "worst_distance",
 ]
 
 Summary = Literal["mean", "sample"]
@@ -375,6 +376,23 @@ _HEADER = (
 )
 
 
+def worst_distance(lower: np.ndarray, upper: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Largest mean distance [B, R] of any trajectory inside the boxes ``[lower, upper]`` [B, R, T, 2]
+    from ``points`` [B, T, 2] (NaN = a missing step, left out of the mean):
+    ``(1/T_obs) sum_t ||max(|lo_t - y_t|, |hi_t - y_t|)||_2`` over the observed steps. inf where a
+    box is infinite, NaN without observed steps (:meth:`Certificate.certified_ade`)."""
+    mask = np.asarray(np.isfinite(points).all(axis=-1))  # [B, T]
+    ys = np.where(mask[..., None], points, 0.0)[:, None]  # [B, 1, T, 2]
+    with np.errstate(invalid="ignore"):
+        worst = np.maximum(np.abs(lower - ys), np.abs(upper - ys))  # [B, R, T, 2]
+        dist = np.sqrt((worst**2).sum(axis=-1))  # [B, R, T]
+    dist = np.where(mask[:, None], dist, 0.0)
+    count = mask.sum(axis=-1)[:, None]  # [B, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = dist.sum(axis=-1) / count
+    return np.where(count > 0, out, np.nan)
+
+
 @dataclass
 class Certificate:
     """Per-scene certified boxes over a grid of whitened radii (DESIGN.md 6).
@@ -508,16 +526,7 @@ class Certificate:
         y = np.asarray(points.detach().cpu() if isinstance(points, Tensor) else points, dtype=np.float64)
         if y.shape != (self.B, self.T, 2):
             raise ValueError(f"Certificate.{name}: expected shape [B={self.B}, T={self.T}, 2], got {y.shape}")
-        mask = np.asarray(np.isfinite(y).all(axis=-1))  # [B, T]
-        ys = np.where(mask[..., None], y, 0.0)[:, None]  # [B, 1, T, 2]
-        with np.errstate(invalid="ignore"):
-            worst = np.maximum(np.abs(self.lower - ys), np.abs(self.upper - ys))  # [B, R, T, 2]
-            dist = np.sqrt((worst**2).sum(axis=-1))  # [B, R, T]
-        dist = np.where(mask[:, None], dist, 0.0)
-        count = mask.sum(axis=-1)[:, None]  # [B, 1]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out = dist.sum(axis=-1) / count
-        return np.where(count > 0, out, np.nan)
+        return worst_distance(self.lower, self.upper, y)
 
     def certified_ade(self, future: np.ndarray | Tensor) -> np.ndarray:
         """Certified ADE bound [B, R] against the ground truth ``future`` [B, T, 2] (NaN = missing).

@@ -33,6 +33,7 @@ import torch
 
 from certify.bounds import check_count
 from certify.certificate import DrawSpec
+from certify.sequential_allocation import ALLOCATIONS, CrossSceneAllocation
 from certify.sequential_bounds import LookSchedule, Method, Spending
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
@@ -54,6 +55,10 @@ class SequentialPlan:
     pay for all, :func:`run_looks`; None: no budget), ``n_max``. ``rule``: replaces
     the stopping rule by ``rule(j, index, result) -> stop [A] bool`` (any function of what has
     been drawn, or of anything else: the bounds stay valid; the tests use an adversary).
+    ``allocation``: ``"scene"`` (each scene on its own rule), ``"median"`` or ``"threshold"`` (with
+    ``threshold``, metres, one or one per radius): a scene also stops once its further draws cannot change the median
+    certified ADE bound over the call's scenes, or which side of ``threshold`` that median lies
+    on (:mod:`certify.sequential_allocation`; percentile certificates).
     """
 
     n_max: int = 10_000
@@ -65,6 +70,8 @@ class SequentialPlan:
     tolerance: float = 0.05
     budget: int | None = None
     rule: Callable[[int, np.ndarray, LookResult], np.ndarray] | None = field(default=None, compare=False)
+    allocation: str = "scene"
+    threshold: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         where = "SequentialPlan: "
@@ -80,6 +87,24 @@ class SequentialPlan:
             object.__setattr__(self, "budget", check_count(self.budget, "budget", where=where))
         if self.method not in ("exact", "union"):
             raise ValueError(f"{where}method: expected 'exact' or 'union', got {self.method!r}")
+        if self.allocation not in ALLOCATIONS:
+            raise ValueError(
+                f"{where}allocation: expected one of {list(ALLOCATIONS)}, got {self.allocation!r}"
+            )
+        if (self.allocation == "threshold") != (self.threshold is not None):
+            raise ValueError(
+                f"{where}threshold: expected a bound in metres with allocation 'threshold' and none otherwise, "
+                f"got allocation {self.allocation!r}, threshold {self.threshold!r}"
+            )
+        if self.threshold is not None:
+            thr = np.atleast_1d(np.asarray(self.threshold, dtype=np.float64))
+            if thr.ndim != 1 or not (np.isfinite(thr).all() and (thr >= 0).all()):
+                raise ValueError(
+                    f"{where}threshold: expected finite bounds >= 0 in metres (one, or one per radius), "
+                    f"got {self.threshold!r}"
+                )
+            value = float(thr[0]) if np.ndim(self.threshold) == 0 else tuple(float(v) for v in thr)
+            object.__setattr__(self, "threshold", value)
         self.schedule()  # validates growth and spending
 
     def schedule(self) -> LookSchedule:
@@ -98,7 +123,9 @@ class SequentialPlan:
             "budget": self.budget,
             "looks": list(self.schedule().looks),
             "rule": None if self.rule is None else getattr(self.rule, "__name__", "custom"),
-        }
+        } | (
+            {} if self.allocation == "scene" else {"allocation": self.allocation, "threshold": self.threshold}
+        )
 
 
 def box_size(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -126,7 +153,9 @@ class LookResult:
     ``size_final`` predicted at the next doubling and at ``n_max`` (the draws seen so far taken
     as the distribution), and ``reachable``: an abstaining radius expected to get a finite box by
     ``n_max``; ``lower`` / ``upper`` [A, R, T, 2]: the boxes so far; ``stat``: a method's own
-    running statistic, if any (alpha-trimming: the lower bound on p_A [A])."""
+    running statistic, if any (alpha-trimming: the lower bound on p_A [A]); ``inner_lower`` /
+    ``inner_upper`` [A, R, T, 2]: time-uniform bounds from the inside on the ideal box's edges (an
+    upper bound on its lower edge, a lower bound on its upper edge), for a cross-scene allocation."""
 
     size: np.ndarray
     size_next: np.ndarray
@@ -135,6 +164,8 @@ class LookResult:
     lower: np.ndarray
     upper: np.ndarray
     stat: np.ndarray | None = None
+    inner_lower: np.ndarray | None = None
+    inner_upper: np.ndarray | None = None
 
 
 class SequentialMethod(Protocol):
@@ -189,13 +220,17 @@ def run_looks(
     plan: SequentialPlan,
     method: SequentialMethod,
     generator: torch.Generator,
+    allocation: CrossSceneAllocation | None = None,
 ) -> tuple[list[np.ndarray], Stops]:
     """Draw look by look until every scene has stopped; returns the draws per scene (each
     ``[n_b, T, 2]`` float64, in the order drawn) and the :class:`Stops`.
 
     At look j every running scene gets ``looks[j] - looks[j - 1]`` new draws (one batched
     ``spec.draw`` call for all of them: the base model's calls stay at their chunked size),
-    then ``method.update(j, index, z)`` sees the draws of the running scenes ``index``.
+    then ``method.update(j, index, z)`` sees the draws of the running scenes ``index``. With an
+    ``allocation`` (:class:`certify.sequential_allocation.CrossSceneAllocation`), a radius is also
+    decided where the scene's further draws cannot change the cross-scene decision (its stopping
+    reason is then the allocation's name).
     """
     schedule = plan.schedule()
     B = scenes.B
@@ -225,6 +260,16 @@ def run_looks(
         result = method.update(j, active, [z[b] for b in active])
         priority[active] = np.where(np.isfinite(result.size_final), result.size_final, np.inf).max(axis=1)
         done, why = decided(result, plan, method.radii)
+        if allocation is not None:
+            if result.inner_lower is None or result.inner_upper is None:
+                raise ValueError(
+                    f"run_looks: allocation {allocation.allocation!r} needs the method's inside bounds"
+                )
+            away = allocation.update(
+                active, result.lower, result.upper, result.inner_lower, result.inner_upper
+            )
+            why = np.where(done.all(axis=1), why, allocation.allocation)
+            done = done | away
         if plan.rule is None:
             stop = np.asarray(done.all(axis=1), dtype=bool)
         else:

@@ -31,10 +31,13 @@ from certify.bounds import check_probability
 from certify.certificate import Certificate, CertificateWarning, DrawSpec, check_radii, make_certificate
 from certify.percentile import minimum_draws, shifted_levels
 from certify.sequential import LookResult, SequentialPlan, Stops, box_size, next_doubling, run_looks
+from certify.sequential_allocation import CrossSceneAllocation
 from certify.sequential_bounds import (
     LookSchedule,
+    Method,
     betting_bounds,
     sequential_order_statistic_indices,
+    sequential_upper_counts,
     union_clopper_pearson_lower,
     union_mean_halfwidths,
 )
@@ -66,21 +69,70 @@ def _seq_params(plan: SequentialPlan, scheme: str) -> dict[str, object]:
     return {"sequential": scheme, "plan": plan.describe()}
 
 
+def _allocation(plan: SequentialPlan, scenes: Scenes, R: int) -> CrossSceneAllocation | None:
+    """The plan's cross-scene allocation against the scenes' ground truth (None: per scene)."""
+    if plan.allocation == "scene":
+        return None
+    future = scenes.target_future.detach().double().cpu().numpy()
+    return CrossSceneAllocation(plan.allocation, future, R, plan.threshold)  # type: ignore[arg-type]
+
+
+def _per_scene_only(plan: SequentialPlan, where: str) -> None:
+    if plan.allocation != "scene":
+        raise ValueError(
+            f"{where}: plan.allocation {plan.allocation!r} needs the percentile certificate's inside bounds; "
+            "use allocation 'scene' here"
+        )
+
+
 # ---------------------------------------------------------------------------------------------
 # percentile
+
+
+def final_levels(
+    schedule: LookSchedule, radii: np.ndarray, p: float, k_l: np.ndarray, k_u: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Quantile levels ``(q-, q+)`` [R] that the last look's order statistics ``k_l[-1] / n_max``,
+    ``k_u[-1] / n_max`` estimate: the box a scene's bound tends to at ``n_max`` draws is
+    ``[h_{q-}, h_{q+}]`` (wider than the ideal ``[h_{p-}, h_{p+}]`` by the statistical slack left at
+    n_max). Where the last look cannot bound a radius, the ideal levels."""
+    p_minus, p_plus = shifted_levels(radii, p)
+    n = schedule.n_max
+    q_minus = np.where(k_l[-1] >= 1, k_l[-1] / n, p_minus)
+    q_plus = np.where(k_u[-1] <= n, k_u[-1] / n, p_plus)
+    return np.minimum(q_minus, p_minus), np.maximum(q_plus, p_plus)
 
 
 class _PercentileLooks:
     """Order-statistic boxes at every look (intersected over the looks), per scene."""
 
     def __init__(
-        self, schedule: LookSchedule, radii: np.ndarray, a: float, p: float, method: str, B: int, T: int
+        self,
+        schedule: LookSchedule,
+        radii: np.ndarray,
+        a: float,
+        p: float,
+        method: Method,
+        B: int,
+        T: int,
+        inner: float | None = None,
     ):
         self.schedule, self.radii, self.p, self.T = schedule, radii, p, T
-        self.k_l, self.k_u = sequential_order_statistic_indices(schedule, radii, a, p, method)  # type: ignore[arg-type]
+        self.k_l, self.k_u = sequential_order_statistic_indices(schedule, radii, a, p, method)
         R = radii.shape[0]
         self.lower = np.full((B, R, T, 2), -np.inf)
         self.upper = np.full((B, R, T, 2), np.inf)
+        self.inner: tuple[np.ndarray, np.ndarray] | None = None
+        if inner is not None:  # allocation only: inside bounds, at level `inner` each, on the box the
+            # last look's order statistics estimate (they steer the draws; the boxes do not use them)
+            p_minus, p_plus = final_levels(schedule, radii, p, self.k_l, self.k_u)
+            t = np.asarray(schedule.looks, dtype=np.int64)[:, None]
+            i_lo = sequential_upper_counts(schedule, p_minus, inner, method).T  # [K, R]: >= h_{p-}
+            u_hi = sequential_upper_counts(schedule, 1.0 - p_plus, inner, method).T
+            i_hi = np.where(u_hi > t, 0, t + 1 - u_hi)  # <= h_{p+}
+            self.inner = (np.minimum(i_lo, t + 1), i_hi)
+            self.inner_lower = np.full((B, R, T, 2), np.inf)
+            self.inner_upper = np.full((B, R, T, 2), -np.inf)
         self.center = np.zeros((B, T, 2))
         looks = np.asarray(schedule.looks)[:, None]
         self.finite = (self.k_l >= 1) & (self.k_u <= looks)  # [K, R]: the look gives a finite box
@@ -100,6 +152,15 @@ class _PercentileLooks:
         self.lower[index] = np.maximum(self.lower[index], lo)
         self.upper[index] = np.minimum(self.upper[index], hi)
         self.center[index] = padded[:, max(1, math.ceil(self.p * t))].reshape(A, self.T, 2)
+        inner_lo = inner_hi = None
+        if self.inner is not None:
+            self.inner_lower[index] = np.minimum(
+                self.inner_lower[index], self._pick(padded, self.inner[0][j])
+            )
+            self.inner_upper[index] = np.maximum(
+                self.inner_upper[index], self._pick(padded, self.inner[1][j])
+            )
+            inner_lo, inner_hi = self.inner_lower[index], self.inner_upper[index]
         size = box_size(self.lower[index], self.upper[index])
         size_next = self._predicted(padded, index, t, next_doubling(self.schedule, j))
         size_final = self._predicted(padded, index, t, self.schedule.K - 1)
@@ -109,7 +170,14 @@ class _PercentileLooks:
             else (np.zeros(size.shape, dtype=bool))
         )
         return LookResult(
-            size, size_next, size_final, np.asarray(reachable), self.lower[index], self.upper[index]
+            size,
+            size_next,
+            size_final,
+            np.asarray(reachable),
+            self.lower[index],
+            self.upper[index],
+            inner_lower=inner_lo,
+            inner_upper=inner_hi,
         )
 
     def _predicted(self, padded: np.ndarray, index: np.ndarray, t: int, j2: int) -> np.ndarray:
@@ -159,6 +227,13 @@ def sequential_percentile_certificate(
     bound holds at all looks at once: ``P(exists j: z^(t_j)_(k_upper) < h_{p+}) <= a`` and
     likewise below, and a union bound over the 2 q R bounds.
 
+    ``plan.allocation = "median"`` / ``"threshold"`` stops scenes by a rule that also looks at the
+    other scenes' boxes (:mod:`certify.sequential_allocation`; the ground truth is
+    ``scenes.target_future``): each scene's stopping look is then a stopping time of the filtration
+    of every scene's draws, and the guarantee above holds at it unchanged (the bounds hold at every
+    look of the pre-declared schedule at once). Its inside bounds (at level ``alpha`` each) only
+    steer the draws.
+
     A radius no look up to ``n_max`` can bound abstains (infinite box, reason, ``n_needed``: at
     least the fixed-n minimum :func:`certify.percentile.minimum_draws` at level a, a lower bound
     for any scheme; a radius a later look would bound gives that look's n). ``center``: the
@@ -175,8 +250,10 @@ def sequential_percentile_certificate(
     B, R, q = scenes.B, radii_arr.shape[0], 2 * T
     a = alpha / (2 * q * R)
     schedule = plan.schedule()
-    looks = _PercentileLooks(schedule, radii_arr, a, p, plan.method, B, T)
-    _, stops = run_looks(predictor, scenes, spec, plan, looks, torch.Generator().manual_seed(int(seed)))
+    cross = _allocation(plan, scenes, R)
+    looks = _PercentileLooks(schedule, radii_arr, a, p, plan.method, B, T, None if cross is None else alpha)
+    generator = torch.Generator().manual_seed(int(seed))
+    _, stops = run_looks(predictor, scenes, spec, plan, looks, generator, cross)
 
     abstain = ~(np.isfinite(looks.lower).all(axis=(2, 3)) & np.isfinite(looks.upper).all(axis=(2, 3)))
     n_needed = np.full((B, R), np.nan)
@@ -337,6 +414,7 @@ def sequential_bounded_mean_certificate(
     """
     where = "sequential_bounded_mean_certificate"
     plan = SequentialPlan() if plan is None else plan
+    _per_scene_only(plan, where)
     if confidence not in ("betting", "hoeffding", "bernstein"):
         raise ValueError(
             f"{where}: confidence must be 'betting', 'hoeffding' or 'bernstein', got {confidence!r}"
@@ -492,6 +570,7 @@ def sequential_alpha_trimming_certificate(
     """
     where = "sequential_alpha_trimming_certificate"
     plan = SequentialPlan() if plan is None else plan
+    _per_scene_only(plan, where)
     if confidence not in ("clopper-pearson", "betting"):
         raise ValueError(f"{where}: confidence must be 'clopper-pearson' or 'betting', got {confidence!r}")
     selection = DrawSpec.for_certificate(noise, n0, summary, k, chunk_size, denoiser, where, n_name="n0")

@@ -94,6 +94,39 @@ def test_denoised_study_certificate_and_table_with_auto() -> None:
     assert re.search(r"\| 1\.50 \| \d+ \(\d+\) \|", text)
 
 
+def test_denoised_study_allocation_reaches_the_plan_and_is_checked() -> None:
+    """``[certificate] allocation`` reaches the denoised study's plan; absent, the plan (and so the
+    records) has no allocation key; it needs n = "auto", and "threshold" its bound."""
+    from trajcert.studies.denoised import _certificate
+    from trajcert.studies.denoised_config import load_denoised_config
+
+    def load(**certificate: object) -> dict:
+        return load_denoised_config(
+            {
+                "model": [{"name": "cvae", "checkpoint": "unused"}],
+                "certificate": {"radii": [0.0, 0.5, 1.0], "summary": "sample", "k": 1, **certificate},
+                "setting": [{"model": "cvae", "denoiser": "none"}],
+                "sweep": {"enabled": False},
+            }
+        )
+
+    args = (ConstantVelocity(), straight_line_scenes(3), PositionNoise(0.25), None, [0.0, 0.5], "auto")
+    for extra, want in [({"allocation": "median"}, "median"), ({}, None)]:
+        cc = load(n="auto", n_max=400, **extra)["certificate"]
+        cert = _certificate(*args, cc, 0)
+        assert cert.params["plan"].get("allocation") == want and cert.per_scene["n"].max() <= 400
+    cc = load(n="auto", n_max=400, allocation="threshold", allocation_threshold=1.0)["certificate"]
+    assert draws_setting(cc)[1] == {"allocation": "threshold", "threshold": 1.0}
+    assert _certificate(*args, cc, 0).params["plan"]["threshold"] == 1.0
+    with pytest.raises(config.ConfigError, match="certificate.allocation"):
+        load(n=100, allocation="median")
+    with pytest.raises(config.ConfigError, match="certificate.allocation_threshold"):
+        load(n="auto", allocation="threshold")
+    with pytest.raises(config.ConfigError, match="certificate.allocation_threshold"):
+        load(n="auto", allocation="median", allocation_threshold=1.0)
+    assert "allocation" not in load()["certificate"]
+
+
 def test_audit_options_and_the_robust_calibration_with_auto() -> None:
     from trajcert.studies.audit_chunk import _certificate_options
     from trajcert.studies.audit_config import draws_used, load_audit_config, reestimate_draws, screen_draws

@@ -81,12 +81,16 @@ AUTO_N_MAX = 10_000
 
 def draws_setting(table: Mapping[str, Any]) -> tuple[int, dict[str, Any] | None]:
     """``(n, sequential)`` of a config table whose ``n`` is a count or ``"auto"`` (keys ``n_max``,
-    ``tolerance``, ``width``, all optional): the count and None, or ``n_max`` (default
-    :data:`AUTO_N_MAX`) and the plan settings for ``options["sequential"]`` of
-    :func:`make_certificate`."""
+    ``tolerance``, ``width``, ``allocation``, ``allocation_threshold``, all optional): the count
+    and None, or ``n_max`` (default :data:`AUTO_N_MAX`) and the plan settings for
+    ``options["sequential"]`` of :func:`make_certificate` (``allocation_threshold`` becomes the
+    plan's ``threshold``; keys absent from the table stay absent, so that the plan and the
+    records of a config without them do not change)."""
     if table["n"] != "auto":
         return int(table["n"]), None
-    settings = {k: table[k] for k in ("tolerance", "width") if k in table}
+    settings = {k: table[k] for k in ("tolerance", "width", "allocation") if k in table}
+    if "allocation_threshold" in table:
+        settings["threshold"] = table["allocation_threshold"]
     return int(table.get("n_max", AUTO_N_MAX)), settings
 
 

@@ -77,6 +77,15 @@ SCHEMA = Table(
                 "width": Float(
                     lo=0.0, lo_open=True, doc='n = "auto": a target box size in metres (default: none)'
                 ),
+                "allocation": Str(
+                    choices=("scene", "median", "threshold"),
+                    doc='n = "auto": (default "scene") "median": a scene also stops once its further draws '
+                    'cannot change the median certified ADE bound over the setting\'s scenes; "threshold": '
+                    "nor which side of allocation_threshold it lies on (certify.sequential_allocation)",
+                ),
+                "allocation_threshold": Float(
+                    lo=0.0, doc='allocation = "threshold": the bound in metres (required there)'
+                ),
                 "alpha": Float(0.05, lo=0.0, hi=1.0, lo_open=True, hi_open=True),
                 "radii": _radii([0.0, 0.5, 1.0, 2.0]),
                 "band": Str("binomial", choices=("binomial", "dkw")),
@@ -154,4 +163,19 @@ def load_denoised_config(
             )
     if cfg["certificate"]["summary"] == "sample" and cfg["certificate"]["k"] != 1:
         raise config.ConfigError("config key 'certificate.k': summary = 'sample' uses k = 1")
+    _check_allocation(cfg["certificate"])
     return cfg
+
+
+def _check_allocation(ce: Mapping[str, Any]) -> None:
+    """``allocation`` needs ``n = "auto"``; ``"threshold"`` needs ``allocation_threshold`` (and only it)."""
+    alloc = ce.get("allocation", "scene")
+    if alloc != "scene" and ce["n"] != "auto":
+        raise config.ConfigError(
+            f"config key 'certificate.allocation': {alloc!r} needs certificate.n = \"auto\" (sequential draws)"
+        )
+    if (alloc == "threshold") != ("allocation_threshold" in ce):
+        raise config.ConfigError(
+            "config key 'certificate.allocation_threshold': expected a bound in metres exactly when "
+            f'allocation = "threshold" (allocation is {alloc!r})'
+        )
