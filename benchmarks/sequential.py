@@ -102,6 +102,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="audit: a source tree (e.g. `git archive <commit>` unpacked) whose code runs the default config "
         "first as 'baseline' (PYTHONPATH): every run is compared with it, the default's files byte for byte",
     )
+    p.add_argument(
+        "--audit-as-readme",
+        action="store_true",
+        help="audit: every run as README command 1 runs on a fresh clone: its own empty model cache (the "
+        "on-the-fly trainings are timed) and the environment's thread settings (no OMP_NUM_THREADS = 1); "
+        "no warm-up",
+    )
     p.add_argument("--work", default=None, help="audit: folder for the runs (default: a temporary one)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
@@ -609,6 +616,11 @@ def device(args: argparse.Namespace) -> None:
 
 
 AUDIT_VARIANTS = {
+    # the default in this process only (no worker processes): what the workers bring
+    "workers1": "[run]\nworkers = 1\n",
+    # the certificate-aimed attack's kept iterate chosen among every iterate (the default before
+    # select_every = 0 became it)
+    "select1": "[attack]\nstatistic_pgd_select_every = 1\n",
     # the certificate-aimed attack's kept iterate chosen among its final iterates only (fixed n)
     "select0": "[attack]\nstatistic_pgd_select_every = 0\n",
     # ... and the re-estimate check in looks of n / 4, n / 2, ... up to 10 n (fixed-n certificates)
@@ -637,6 +649,7 @@ def audit(args: argparse.Namespace) -> None:
     import json
     import os
     import resource
+    import shutil
     import subprocess
     import tempfile
 
@@ -652,11 +665,19 @@ def audit(args: argparse.Namespace) -> None:
                 base_cfg, AUDIT_VARIANTS[name].format(n=args.audit_n_max, first=max(1, args.audit_n_max // 4))
             )
         )
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    env = dict(os.environ)
+    if not args.audit_as_readme:
+        env["OMP_NUM_THREADS"] = os.environ.get("OMP_NUM_THREADS", "1")
     extra = ["--max-scenes", str(args.audit_max_scenes)] if args.audit_max_scenes else []
     tree = Path(args.audit_baseline_tree).resolve() if args.audit_baseline_tree else None
     if tree is not None:
-        configs = {"baseline": configs["default"], **configs}
+        configs = {"baseline": work / "baseline.toml", **configs}
+        configs["baseline"].write_text(base_cfg)
+    if args.audit_as_readme:  # each run trains its own models, as on a fresh clone
+        for name, config in configs.items():
+            cache = work / f"cache-{name}"
+            shutil.rmtree(cache, ignore_errors=True)
+            config.write_text(_merge_toml(config.read_text(), f'[model]\ncache_dir = "{cache}"\n'))
 
     def audit_run(name: str, config: Path, *more: str) -> tuple[int, float, float]:
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -676,8 +697,11 @@ def audit(args: argparse.Namespace) -> None:
     # makes everything else small, so that no measured run trains the model
     warm = work / "warmup.toml"
     warm.write_text(_merge_toml(base_cfg, WARMUP))
-    print(f"work folder {work}; warm-up (trains and caches the default model) ...", flush=True)
-    audit_run("warmup", warm, *extra)
+    if args.audit_as_readme:
+        print(f"work folder {work}; every run trains its own models (no warm-up)", flush=True)
+    else:
+        print(f"work folder {work}; warm-up (trains and caches the default model) ...", flush=True)
+        audit_run("warmup", warm, *extra)
     runs = {}
     for name, config in configs.items():
         code, wall, cpu = audit_run(name, config, *extra)

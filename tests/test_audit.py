@@ -42,6 +42,9 @@ radii = [0.0, 0.25, 0.5]
 [report]
 chunk_scenes = 2
 worst_scenes = 1
+[run]
+workers = 1  # in this process: a worker's start costs more than these audits compute (see
+             # test_worker_processes_give_the_same_files_and_resume_across_worker_counts)
 """
 
 PASSING_GATE = """
@@ -175,6 +178,29 @@ def test_ctrl_c_then_resume_gives_the_same_report(tmp_path: Path, monkeypatch: p
     assert len(log) == 1 + 3 and log[:2] == (fresh / "work" / "chunks.jsonl").read_text().splitlines()[:2]
     assert (interrupted / "report.html").read_bytes() == (fresh / "report.html").read_bytes()
     assert (interrupted / "certificates.jsonl").read_bytes() == (fresh / "certificates.jsonl").read_bytes()
+
+
+def test_worker_processes_give_the_same_files_and_resume_across_worker_counts(tmp_path: Path) -> None:
+    """Two settings (a selection chunk and two calibrations beside the chunks): 2 worker processes,
+    interrupted after one chunk and resumed, write the same files byte for byte as 1 (in process)."""
+    from trajcert.backends import ProcessBackend
+    from trajcert.studies.audit import run_audit
+
+    path = tmp_path / "two.toml"
+    path.write_text(TINY.replace('denoisers = ["none"]', 'denoisers = ["none", "projection:2"]'))
+    cfg = load_audit_config(str(path))
+    quiet = {"progress": False, "log": lambda _m: None}
+    ref = run_audit(cfg, tmp_path / "one", backend=ProcessBackend(workers=1), **quiet)
+    assert ref.computed_chunks == 3 and (tmp_path / "one" / "work" / "selection.jsonl").exists()
+    with ProcessBackend(workers=2) as backend:
+        with pytest.raises(KeyboardInterrupt):
+            run_audit(cfg, tmp_path / "two", backend=backend, stop_after=1, **quiet)
+        again = run_audit(cfg, tmp_path / "two", backend=backend, resume=True, **quiet)
+    assert again.resumed_chunks >= 1 and again.resumed_chunks + again.computed_chunks == 3
+    files = ["summary.json", "certificates.jsonl", "report.html", "work/chunks.jsonl", "work/selection.jsonl"]
+    files += sorted(p.name for p in (tmp_path / "one").glob("*.png"))
+    for name in files:
+        assert (tmp_path / "two" / name).read_bytes() == (tmp_path / "one" / name).read_bytes(), name
 
 
 # ------------------------------------------------------------------------------ config-time probes

@@ -47,6 +47,8 @@ calibration_scenes = 12
 [report]
 chunk_scenes = 2
 worst_scenes = 1
+[run]
+workers = 1  # in this process (tests/test_audit.py checks the worker processes)
 """
 
 USER_GATE = """

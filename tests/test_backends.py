@@ -103,7 +103,7 @@ def test_serial_backend_reports_failures_with_their_items_and_runs_the_rest() ->
 
 def test_make_backend_names_and_errors(monkeypatch: pytest.MonkeyPatch) -> None:
     assert isinstance(make_backend("serial"), SerialBackend)
-    with pytest.raises(UsageError, match="expected one of serial, ray"):
+    with pytest.raises(UsageError, match="expected one of serial, processes, ray"):
         make_backend("dask")
     with pytest.raises(UsageError, match="--address.*--backend ray"):
         make_backend("serial", address="10.0.0.1:6379")

@@ -70,9 +70,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="replace the audit in --out (deletes only the files that audit wrote)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    from trajcert.backends.cli_args import add_backend_arguments
+    from trajcert.backends.cli_args import add_backend_arguments, add_workers_argument
 
     add_backend_arguments(parser, "chunks")
+    for action in parser._actions:
+        if action.dest == "backend":
+            action.help = (action.help or "").replace("(default serial)", "(default processes)")
+    add_workers_argument(parser, "the config's run.workers: auto")
 
 
 @contextlib.contextmanager
@@ -115,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_audit_config(args.config, overrides)  # ValueError naming the key: exit status 2
     from trajcert.backends.cli_args import backend_from_args, per_task
 
-    backend = backend_from_args(args)  # --backend ray without Ray: exit status 2
+    # default: local worker processes (run.workers, --workers); --backend ray without Ray: exit status 2
+    backend = backend_from_args(args, {"workers": cfg["run"]["workers"]}, default="processes")
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     # Ctrl-C: exit status 130 (trajcert.cli.main); finished chunks stay in OUT/work for --resume
     with backend, _as_data_errors(args.data):  # a Ray started for the audit is stopped after it

@@ -58,7 +58,7 @@ from trajcert.studies.audit_defaults import derive_audit_defaults
 from trajcert.studies.audit_figures import report_figures
 from trajcert.studies.audit_gate import evaluate_gate
 from trajcert.studies.audit_records import AuditData, GateRow
-from trajcert.studies.audit_setup import load_audit_data, prepare_model, prepare_models
+from trajcert.studies.audit_setup import load_audit_data, prepare_model, prepare_models, train_missing
 from trajcert.studies.audit_tables import summaries
 from trajectories.predictors.base import Predictor
 from trajectories.scene import Scenes
@@ -126,6 +126,8 @@ def run_audit(
     """
     out = Path(out_dir)
     config_text = to_toml(fingerprint_config(cfg))
+    if hasattr(backend, "start"):  # local workers: started now, importing while the data loads
+        backend.start(["trajcert.studies.audit_chunk", "trajcert.studies.audit_setup"])
     train, held_out = load_audit_data(cfg)
     if held_out.scene_id is None:
         import dataclasses
@@ -142,27 +144,52 @@ def run_audit(
     )
     with RunDir(out, fp, kind="audit", resume=resume, force=force, outputs=AUDIT_OUTPUTS) as run:
         run.write_text("config.toml", config_text)  # only now: the run in OUT (if any) is this one
+        if loaded is None:  # the on-the-fly models side by side (a no-op when cached)
+            train_missing(cfg, train, model_dir, backend, progress=progress, log=log)
         base = loaded or prepare_model(cfg, train, model_dir, progress=progress, log=log)
         base[0].eval()
         models, descs = prepare_models(cfg, train, model_dir, base, progress=progress, log=log)
         cfg = {**cfg, "derived": derive_audit_defaults(cfg, train, models)}  # read by the chunks
         log(_loaded_line(cfg, train, held_out, test))
-        done, computed, resumed = _chunks(
-            run, models, test, cfg, progress, stop_after, backend, chunks_per_task
-        )
-        choice = None
+        sel_cfg = None
         if selection is not None:  # the recommendation's own scenes (audit_select)
-            from trajcert.studies.audit_select import choose, selection_config
+            from trajcert.studies.audit_select import selection_config
 
             sel_cfg = selection_config(cfg)
-            picked, _, _ = _chunks(
-                run, models, selection, sel_cfg, progress, None, backend, chunks_per_task, SELECTION_FILE
-            )
+        done, picked, calibrations, computed, resumed = _chunks(
+            run,
+            models,
+            test,
+            cfg,
+            progress,
+            stop_after,
+            backend,
+            chunks_per_task,
+            selection=(selection, sel_cfg) if selection is not None and sel_cfg is not None else None,
+            calibration=calibration,
+        )
+        choice = None
+        if selection is not None and sel_cfg is not None and picked is not None:
+            from trajcert.studies.audit_select import choose
+
             choice = choose([picked[i] for i in sorted(picked)], sel_cfg, models, selection)
             log(f"audit: recommended setting chosen on {selection.B} selection scenes: {choice.setting}")
         used = _configs_used(cfg, model_dir)
         return _report(
-            run, done, models, descs, test, calibration, cfg, used, computed, resumed, progress, log, choice
+            run,
+            done,
+            models,
+            descs,
+            test,
+            calibration,
+            cfg,
+            used,
+            computed,
+            resumed,
+            progress,
+            log,
+            choice,
+            calibrations,
         )
 
 
@@ -337,60 +364,103 @@ def _chunks(
     stop_after: int | None,
     backend: Any = None,
     chunks_per_task: int = 1,
-    file: str = "work/chunks.jsonl",
-) -> tuple[dict[int, dict[str, Any]], int, int]:
-    """Compute the chunks missing from ``file`` (the audited scenes' ``work/chunks.jsonl``, or the
-    selection scenes' :data:`SELECTION_FILE`) on ``backend`` (default serial), in tasks
-    of ``chunks_per_task`` chunks; (chunk index -> record, computed, resumed). Records are appended
-    as tasks finish and the file is put in chunk order at the end; failed tasks are reported (naming
-    their chunks) after the others are written."""
+    selection: tuple[Scenes, dict[str, Any]] | None = None,
+    calibration: Scenes | None = None,
+) -> tuple[dict[int, dict[str, Any]], dict[int, dict[str, Any]] | None, dict[str, Any], int, int]:
+    """Compute, on ``backend`` (default serial) and in one map so that its workers share them out,
+    the chunks missing from ``work/chunks.jsonl`` (tasks of ``chunks_per_task`` chunks), those of
+    the selection scenes missing from :data:`SELECTION_FILE` (``selection``: the scenes and their
+    config) and each conformal setting's calibration on ``calibration`` (kept in memory: the report
+    reads it; recomputed on resume). Returns (chunk index -> record, the selection's (None without
+    it), setting -> calibration, computed, resumed): computed and resumed count the audited chunks.
+    Records are appended as tasks finish and each file is put in chunk order at the end; failed
+    tasks are reported (naming their chunks) after the others are written."""
+    import contextlib
     import dataclasses
 
-    from trajcert.backends import SerialBackend, TaskFailure, raise_failures, split_tasks
-    from trajcert.studies.audit_chunk import AuditShared, audit_chunk_task
+    from trajcert.backends import SerialBackend, Task, TaskFailure, raise_failures, split_tasks
+    from trajcert.studies.audit_chunk import CALIBRATION_TASK, SELECTION_TASK, AuditShared, audit_chunk_task
+    from trajcert.studies.audit_setup import conformal_settings
 
     size = cfg["report"]["chunk_scenes"]
     starts = list(range(0, test.B, size))
+    sel_starts = [] if selection is None else list(range(0, selection[0].B, size))
     computed = 0
-    with run.jsonl(file, kind="audit-chunks") as chunks:
+    with contextlib.ExitStack() as stack:
+        chunks = stack.enter_context(run.jsonl("work/chunks.jsonl", kind="audit-chunks"))
+        sel = (
+            None if selection is None else stack.enter_context(run.jsonl(SELECTION_FILE, kind="audit-chunks"))
+        )
         done: dict[int, dict[str, Any]] = {int(r["chunk"]): r for r in chunks.records}
+        sel_done: dict[int, dict[str, Any]] = {} if sel is None else {int(r["chunk"]): r for r in sel.records}
         resumed = len(done)
         tasks = split_tasks([i for i in range(len(starts)) if i not in done], chunks_per_task)
+        what: dict[Any, str] = {t.task_id: "chunks" for t in tasks}
+        for t in split_tasks([i for i in range(len(sel_starts)) if i not in sel_done], chunks_per_task):
+            tasks.append(Task(("selection", t.task_id), t.items, (SELECTION_TASK, t.payload)))
+            what[tasks[-1].task_id] = "selection"
+        if calibration is not None and calibration.B >= 2:
+            for name in conformal_settings(cfg):
+                tasks.append(Task(("calibration", name), (name,), (CALIBRATION_TASK, name)))
+                what[tasks[-1].task_id] = "calibration"
         failures: list[TaskFailure] = []
+        calibrations: dict[str, Any] = {}
+        shared = AuditShared(
+            models,
+            test,
+            cfg,
+            size,
+            None if selection is None else selection[0],
+            None if selection is None else selection[1],
+            calibration,
+        )
         results = (backend or SerialBackend()).map_tasks(
             audit_chunk_task,
             tasks,
-            shared=AuditShared(models, test, cfg, size),
+            shared=shared,
             progress=progress,
-            desc="audit: attacks + certificates" if file != SELECTION_FILE else "audit: selection scenes",
+            desc="audit: attacks + certificates",
             initial=-(-resumed // chunks_per_task),
         )
         try:
-            for _, result in results:
+            for task_id, result in results:
+                kind = what[task_id]
                 if isinstance(result, TaskFailure):
+                    if kind != "chunks":  # the selection's chunks, a setting's calibration
+                        result = dataclasses.replace(result, items=tuple(f"{kind} {i}" for i in result.items))
                     failures.append(result)
                     continue
+                if kind == "calibration":
+                    calibrations[str(task_id[1])] = result  # type: ignore[index]
+                    continue
+                target, store = (chunks, done) if kind == "chunks" else (sel, sel_done)
+                assert target is not None
                 for record in result:
-                    chunks.append(record)
-                    done[int(record["chunk"])] = chunks.records[
+                    target.append(record)
+                    store[int(record["chunk"])] = target.records[
                         -1
                     ]  # as read back on resume: one representation
-                    computed += 1
+                    computed += kind == "chunks"
                 if stop_after is not None and computed >= stop_after:
                     raise KeyboardInterrupt(f"stop_after={stop_after} chunks (test hook)")
         finally:
             results.close()  # a Ctrl-C: the progress bar closes and unfinished tasks are cancelled
         chunks.reorder(lambda r: int(r["chunk"]), list(range(len(starts))))
+        if sel is not None:
+            sel.reorder(lambda r: int(r["chunk"]), list(range(len(sel_starts))))
         raise_failures(
             [
-                dataclasses.replace(
+                f
+                if not isinstance(f.task_id, int)
+                else dataclasses.replace(
                     f, items=tuple(f"chunk {i} (scenes from row {starts[i]})" for i in f.items)
                 )
                 for f in failures
             ],
             f"audit {run.path}",
         )
-    return {i: done[i] for i in range(len(starts))}, computed, resumed
+    picked = None if selection is None else {i: sel_done[i] for i in range(len(sel_starts))}
+    return {i: done[i] for i in range(len(starts))}, picked, calibrations, computed, resumed
 
 
 def _report(
@@ -407,6 +477,7 @@ def _report(
     progress: bool,
     log: Callable[[str], None] = print,
     choice: Any = None,
+    calibrations: dict[str, Any] | None = None,
 ) -> AuditOutcome:
     """Derived results, gate, findings, summary, figures and report from the chunk records, each file
     written atomically; figures an earlier report of this run wrote and this one did not are removed
@@ -433,7 +504,7 @@ def _report(
         data.groups = independent_groups(test)
         data.scale = data_scales(test)
     with tqdm(total=4, desc="audit: report", disable=not progress) as bar:
-        derived = derive(data, chunks, cfg, models, test, calibration)
+        derived = derive(data, chunks, cfg, models, test, calibration, calibrations=calibrations)
         bar.update(1)
         rec = recommend(data, cfg, derived, None if choice is None else choice.setting)
         gate = evaluate_gate(data, cfg, derived, rec.setting)

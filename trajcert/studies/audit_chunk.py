@@ -10,7 +10,7 @@ task a backend runs (module level, so that Ray workers import it by name) on :cl
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +39,7 @@ __all__ = [
     "STATISTIC_PGD",
     "AuditShared",
     "audit_chunk_task",
+    "chunk_certificates",
     "process_chunk",
     "smoothed_predictor",
     "statistic_radius",
@@ -324,7 +325,7 @@ def _statistic_attack(smoothed: Any, cert: Certificate, cfg: dict[str, Any], see
         steps=at["statistic_pgd_steps"],
         eot_draws=at["statistic_pgd_draws"],
         select_draws=at["statistic_pgd_select_draws"],
-        select_every=at.get("statistic_pgd_select_every", 1),
+        select_every=at.get("statistic_pgd_select_every", 0),
         seed=seed % (2**31),
     ).run(chunk)
 
@@ -393,6 +394,35 @@ def _attack_entry(
     }
 
 
+def chunk_certificates(
+    cfg: dict[str, Any], name: str, model: Predictor, chunk: Scenes, noise: Any, denoiser: Any = None
+) -> tuple[Certificate, dict[str, Any]]:
+    """Setting ``name``'s certificates of the chunk's scenes (one per scene, seeded by its scene id:
+    :func:`trajcert.studies.certify_run.scene_seed`) joined into one, and the method options used."""
+    assert chunk.scene_id is not None
+    ce = cfg["certificate"]
+    certs = []
+    opts: dict[str, Any] = {}
+    for b, scene_id in enumerate(chunk.scene_id.tolist()):
+        opts = _certificate_options(cfg, name)
+        if denoiser is not None:
+            opts["denoiser"] = denoiser
+        cert = make_certificate(
+            ce["method"],
+            model,
+            chunk[b],
+            noise,
+            radii=ce["radii"],
+            n=draws_setting(ce)[0],
+            alpha=ce["alpha"],
+            seed=scene_seed(cfg["seed"], scene_id),
+            options=opts,
+        )
+        cert.seed = cfg["seed"]
+        certs.append(cert)
+    return Certificate.cat(certs), opts
+
+
 def process_chunk(
     models: Mapping[str, Predictor], chunk: Scenes, cfg: dict[str, Any], index: int
 ) -> dict[str, Any]:
@@ -447,25 +477,7 @@ def process_chunk(
         check_seed = derive_seed(base, "reestimate", first, name)
         clean_err, clean_u = _predict(smoothed, chunk, k, predict_seed)
         s_rec["clean"] = {"ade": _f(clean_err), "u": _f(clean_u)}
-        certs = []
-        for b in range(chunk.B):
-            opts = _certificate_options(cfg, name)
-            if denoiser is not None:
-                opts["denoiser"] = denoiser
-            cert = make_certificate(
-                ce["method"],
-                model,
-                chunk[b],
-                noise,
-                radii=ce["radii"],
-                n=draws_setting(ce)[0],
-                alpha=ce["alpha"],
-                seed=scene_seed(cfg["seed"], ids[b]),
-                options=opts,
-            )
-            cert.seed = cfg["seed"]
-            certs.append(cert)
-        cert = Certificate.cat(certs)
+        cert, opts = chunk_certificates(cfg, name, model, chunk, noise, denoiser)
         s_rec["certificate"] = cert.records()
         s_rec["certified_ade"] = _f(cert.certified_ade(chunk.target_future.double().numpy()))
         ctx = _AttackCheck(
@@ -552,21 +564,38 @@ def process_chunk(
 
 @dataclass(frozen=True)
 class AuditShared:
-    """What every audit task reads: the models (``"base"`` and one per setting), the audited scenes, the validated config and the
-    chunk size (scenes per chunk; ``report.chunk_scenes``)."""
+    """What every audit task reads: the models (``"base"`` and one per setting), the audited scenes,
+    the validated config and the chunk size (scenes per chunk; ``report.chunk_scenes``); the
+    recommendation's selection scenes and their config (:mod:`trajcert.studies.audit_select`) and
+    the conformal calibration scenes, where the run has them."""
 
     models: Any
     scenes: Any
     config: dict[str, Any]
     chunk_scenes: int
+    selection: Any = None
+    selection_config: dict[str, Any] | None = None
+    calibration: Any = None
 
 
-def audit_chunk_task(shared: AuditShared, payload: Sequence[int]) -> list[dict[str, Any]]:
-    """The chunk records of the audit chunks ``payload`` (chunk indices), in order: attacks and
-    certificates of scenes ``[i * chunk_scenes, (i + 1) * chunk_scenes)``, every random stream
-    seeded from the run's seed and the chunk's first scene id (:func:`process_chunk`)."""
+#: task payload tags: the selection scenes' chunks, a setting's conformal calibration
+SELECTION_TASK, CALIBRATION_TASK = "selection", "calibration"
+
+
+def audit_chunk_task(shared: AuditShared, payload: Any) -> Any:
+    """One audit task. ``payload`` a sequence of chunk indices: the chunk records of those audited
+    chunks, in order: attacks and certificates of scenes ``[i * chunk_scenes, (i + 1) * chunk_scenes)``,
+    every random stream seeded from the run's seed and the chunk's first scene id
+    (:func:`process_chunk`). ``("selection", indices)``: the same on the selection scenes with their
+    config. ``("calibration", setting)``: that setting's conformal calibration on the calibration
+    scenes (:func:`trajcert.studies.audit_derive.conformal_calibration`; independent of the chunks)."""
     size = shared.chunk_scenes
-    return [
-        process_chunk(shared.models, shared.scenes[i * size : (i + 1) * size], shared.config, int(i))
-        for i in payload
-    ]
+    if isinstance(payload, tuple) and payload and payload[0] == CALIBRATION_TASK:
+        from trajcert.studies.audit_derive import conformal_calibration
+
+        return conformal_calibration(shared.config, shared.models, shared.calibration, payload[1])
+    scenes, cfg = shared.scenes, shared.config
+    if isinstance(payload, tuple) and payload and payload[0] == SELECTION_TASK:
+        assert shared.selection_config is not None  # the driver sends selection tasks only with it
+        scenes, cfg, payload = shared.selection, shared.selection_config, payload[1]
+    return [process_chunk(shared.models, scenes[i * size : (i + 1) * size], cfg, int(i)) for i in payload]

@@ -182,9 +182,10 @@ def fingerprint_config(cfg: dict[str, Any]) -> dict[str, Any]:
     """The config as it enters a run's fingerprint and ``config.toml``: the keys added for own data and
     denoisers are left out while they hold their defaults (``smoothing.denoisers = ["none"]``, an empty
     ``data.loading``) and ``model.train_through`` where no setting uses it, so the fingerprints and
-    files of audits without them are unchanged."""
+    files of audits without them are unchanged; ``[run]`` (the worker count) never enters them."""
     out = {**cfg, "smoothing": dict(cfg["smoothing"]), "data": dict(cfg["data"])}
     out.pop("derived", None)  # the run's derived defaults (audit_defaults): reported in summary.json
+    out.pop("run", None)  # where the work runs (worker count): never changes a result
     if out["smoothing"].get("denoisers") == ["none"]:
         del out["smoothing"]["denoisers"]
     if not out["data"].get("loading"):
@@ -351,9 +352,11 @@ SCHEMA = Table(
                     256, lo=1, doc="draws re-estimating the statistic that select the kept iterate"
                 ),
                 "statistic_pgd_select_every": Int(
+                    0,
                     lo=0,
-                    doc="(default 1) the kept iterate is selected among every s-th statistic-PGD "
-                    "iterate and the last; 0: the last only (attacks.pgd.pgd score_every)",
+                    doc="the kept iterate is selected among every s-th statistic-PGD iterate and the "
+                    "last; 0: the last only (attacks.pgd.pgd score_every; docs/results.md: not measurably "
+                    "weaker on the default and L-GAP audits, 2-2.5x less attack time)",
                 ),
             }
         ),
@@ -451,6 +454,18 @@ SCHEMA = Table(
         "proxy": Table(
             fields={
                 "n_draws": Int(100, lo=100),
+            }
+        ),
+        # how the work is spread over this machine's cores: never enters the fingerprint (the
+        # results are the same, byte for byte, whatever the worker count)
+        "run": Table(
+            fields={
+                "workers": Draws(
+                    "auto",
+                    lo=1,
+                    doc='worker processes computing the chunks and trainings at 1 torch thread each; "auto": '
+                    "one per available core (trajcert.backends.ProcessBackend); --workers overrides it",
+                ),
             }
         ),
         # a CommonRoad reactive planner driving on the recommended setting's sets (docs/audit.md,

@@ -94,14 +94,15 @@ def derive(
     audited: Scenes,
     calibration: Scenes | None,
     log: Callable[[str], None] = print,
+    calibrations: Mapping[str, Any] | None = None,
 ) -> dict[str, SettingDerived]:
     """One :class:`SettingDerived` per setting (see the module docstring).
 
     ``audited``: the audited scenes in the order of ``data.scene_ids``; ``calibration``: held-out
-    scenes of other groups (None: no conformal results)."""
+    scenes of other groups (None: no conformal results); ``calibrations``: setting -> its
+    :func:`conformal_calibration`, where it was computed already (alongside the chunks)."""
     from smoothing import SmoothedPredictor
     from trajcert.studies.audit_setup import conformal_settings, setting_noise_and_model
-    from trajcert.studies.certify_run import draws_setting
 
     ce, tubes = cfg["certificate"], cfg["tubes"]
     d_top = max(cfg["attack"]["d_max"])
@@ -130,18 +131,7 @@ def derive(
         elif calibration is None or calibration.B < 2:
             notes.append("too few held-out calibration scenes of other groups: no conformal regions")
         else:
-            cal = G.calibrate_conformal(
-                setting_model,
-                noise,
-                calibration,
-                alpha=cfg["conformal"]["alpha"],
-                alpha_c=ce["alpha"],
-                n=draws_setting(ce)[0],
-                k=ce["k"],
-                band=ce["band"],
-                seed=derive_seed(cfg["seed"], "conformal", name),
-                sequential=draws_setting(ce)[1],
-            )
+            cal = (calibrations or {}).get(name) or conformal_calibration(cfg, models, calibration, name)
             robust = _robust_certificates(chunks, name)
             attacked = {
                 label: (cert, s.attack(*_key(label)).check.radius_index) for label, cert in robust.items()
@@ -183,6 +173,31 @@ def derive(
             name, comparisons, G.strongest_attack(s), collision, cal, conformal, proxy, notes
         )
     return out
+
+
+def conformal_calibration(
+    cfg: dict[str, Any], models: Mapping[str, Any], calibration: Scenes, name: str
+) -> Any:
+    """Setting ``name``'s split-conformal and robust-tube calibration on the ``calibration`` scenes
+    (:func:`trajcert.studies.audit_guarantees.calibrate_conformal`; the audit's n, k, band, alpha and
+    its own seed): it reads neither the audited scenes nor the chunks."""
+    from trajcert.studies.audit_setup import setting_noise_and_model
+    from trajcert.studies.certify_run import draws_setting
+
+    ce = cfg["certificate"]
+    noise, setting_model = setting_noise_and_model(cfg, name, models)
+    return G.calibrate_conformal(
+        setting_model,
+        noise,
+        calibration,
+        alpha=cfg["conformal"]["alpha"],
+        alpha_c=ce["alpha"],
+        n=draws_setting(ce)[0],
+        k=ce["k"],
+        band=ce["band"],
+        seed=derive_seed(cfg["seed"], "conformal", name),
+        sequential=draws_setting(ce)[1],
+    )
 
 
 def _key(label: str) -> tuple[str, float | None]:

@@ -24,6 +24,8 @@ __all__ = [
     "make_noise",
     "prepare_model",
     "prepare_models",
+    "train_missing",
+    "train_task",
     "trains_through",
     "setting_noise_and_denoiser",
     "setting_noise_and_model",
@@ -151,23 +153,26 @@ def training_digest(train: Scenes) -> str:
     return h.hexdigest()
 
 
-def _trained(
-    cfg: dict[str, Any],
-    train: Scenes,
-    through: tuple[str, str] | None,
-    progress: bool,
-    log: Callable[[str], None],
-) -> tuple[Predictor, str]:
-    """``model.name`` trained on ``train`` (clean, or through ``(noise kind, denoiser spec)`` at
-    ``model.train_through`` m, one fresh noise draw per batch) and cached under ``model.cache_dir``."""
-    from trajectories.training import build_model, load_checkpoint, save_checkpoint
-    from trajectories.training import train as train_model
+#: torch threads every on-the-fly training computes with (in this process or a worker): the trained
+#: weights depend on the thread count (float reductions), so it is fixed and part of the cache key
+TRAIN_THREADS = 1
 
+
+def _cache_entry(
+    cfg: dict[str, Any], train: Scenes, through: tuple[str, str] | None
+) -> tuple[Path, str, str, Any]:
+    """``(cache folder, description, key JSON, training noise or None)`` of ``model.name`` trained on
+    ``train`` (clean, or through ``(noise kind, denoiser spec)`` at ``model.train_through`` m)."""
     m = cfg["model"]
     spec = {k: v for k, v in m.items() if k not in ("cache_dir", "train_through")}
     # keyed by the training windows themselves, not by the [data] table: keys that only choose the
     # audited scenes (data.max_scenes, ...) reuse the model; anything that changes training retrains
-    key_fields: dict[str, Any] = {"train": training_digest(train), "model": spec, "seed": cfg["seed"]}
+    key_fields: dict[str, Any] = {
+        "train": training_digest(train),
+        "model": spec,
+        "seed": cfg["seed"],
+        "torch_threads": TRAIN_THREADS,
+    }
     what = f"{m['name']} trained on the fly ({m['epochs']} epochs)"
     noise = None
     if through is not None:
@@ -183,24 +188,102 @@ def _trained(
         )
     key = json.dumps(key_fields, sort_keys=True)
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    cache = Path(m["cache_dir"]) / "models" / f"{m['name']}-{digest}"
+    return Path(m["cache_dir"]) / "models" / f"{m['name']}-{digest}", what, key, noise
+
+
+def _fit(cfg: dict[str, Any], train: Scenes, noise: Any, progress: bool) -> Predictor:
+    """A fresh ``model.name`` (seeded) trained on ``train`` at :data:`TRAIN_THREADS` torch threads."""
+    from trajcert.backends.processes import fixed_threads
+    from trajectories.training import build_model
+    from trajectories.training import train as train_model
+
+    m = cfg["model"]
+    with fixed_threads(TRAIN_THREADS):
+        model = build_model(m["name"], seed=cfg["seed"], scenes=train)  # its horizon: the data's
+        train_model(
+            model,
+            train,
+            epochs=m["epochs"],
+            batch_size=m["batch_size"],
+            lr=m["lr"],
+            seed=cfg["seed"],
+            progress=progress,
+            noise=noise,
+        )
+    return model.eval()
+
+
+def _trained(
+    cfg: dict[str, Any],
+    train: Scenes,
+    through: tuple[str, str] | None,
+    progress: bool,
+    log: Callable[[str], None],
+) -> tuple[Predictor, str]:
+    """``model.name`` trained on ``train`` (clean, or through ``(noise kind, denoiser spec)`` at
+    ``model.train_through`` m, one fresh noise draw per batch) and cached under ``model.cache_dir``."""
+    from trajectories.training import load_checkpoint, save_checkpoint
+
+    cache, what, key, noise = _cache_entry(cfg, train, through)
     if (cache / "model.pt").exists():
         model, _ = load_checkpoint(cache)
         return model.eval(), f"{what}, cached at {cache}"
     log(f"training {what} on {train.B} scenes (cached at {cache})")
-    model = build_model(m["name"], seed=cfg["seed"], scenes=train)  # its horizon: the data's
-    train_model(
-        model,
-        train,
-        epochs=m["epochs"],
-        batch_size=m["batch_size"],
-        lr=m["lr"],
-        seed=cfg["seed"],
-        progress=progress,
-        noise=noise,
-    )
+    model = _fit(cfg, train, noise, progress)
     save_checkpoint(model, cache, extra={"audit_key": json.loads(key)})
-    return model.eval(), f"{what}, cached at {cache}"
+    return model, f"{what}, cached at {cache}"
+
+
+def train_task(shared: tuple[dict[str, Any], Scenes], payload: tuple[str, str] | None) -> Predictor:
+    """A backend task (module level): the model :func:`_trained` would train for ``payload`` (None:
+    the base model; else (noise kind, denoiser spec)), trained and returned, not saved."""
+    cfg, train = shared
+    return _fit(cfg, train, _cache_entry(cfg, train, payload)[3], progress=False)
+
+
+def train_missing(
+    cfg: dict[str, Any],
+    train: Scenes,
+    model_dir: str | Path | None,
+    backend: Any,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> int:
+    """Train the on-the-fly models that are not cached yet (the base model without ``model_dir``, and
+    one per noise kind and denoiser with :func:`trains_through`) side by side on ``backend``, and
+    cache them: :func:`prepare_model` / :func:`prepare_models` then load them. Each is the model
+    :func:`_trained` would train in this process (same seed, :data:`TRAIN_THREADS` threads). Fewer
+    than two missing: nothing is done here (they train where they are needed). Returns how many
+    were trained."""
+    from trajcert.backends import Task, TaskFailure, raise_failures
+    from trajectories.training import save_checkpoint
+
+    if cfg["model"]["name"] == "cv" or (model_dir is not None and not trains_through(cfg, model_dir)):
+        return 0
+    wanted: list[tuple[str, str] | None] = [] if model_dir is not None else [None]
+    if trains_through(cfg, model_dir):
+        for kind, _sigma, spec in settings_of(cfg).values():
+            if spec.strip().lower() != "none" and (kind, spec) not in wanted:
+                wanted.append((kind, spec))
+    missing = [w for w in wanted if not (_cache_entry(cfg, train, w)[0] / "model.pt").exists()]
+    if len(missing) < 2 or backend is None:
+        return 0
+    tasks = [Task(task_id=i, items=(str(w or "base"),), payload=w) for i, w in enumerate(missing)]
+    for w in missing:
+        cache, what, _, _ = _cache_entry(cfg, train, w)
+        log(f"training {what} on {train.B} scenes (cached at {cache})")
+    failures = []
+    results = backend.map_tasks(
+        train_task, tasks, shared=(cfg, train), progress=progress, desc="audit: training"
+    )
+    for i, model in results:
+        if isinstance(model, TaskFailure):
+            failures.append(model)
+            continue
+        cache, _, key, _ = _cache_entry(cfg, train, missing[int(i)])
+        save_checkpoint(model, cache, extra={"audit_key": json.loads(key)})
+    raise_failures(failures, "audit: training")
+    return len(missing) - len(failures)
 
 
 def conformal_settings(cfg: dict[str, Any]) -> list[str]:
