@@ -35,26 +35,30 @@ def _with_future(sc: Scenes, future: torch.Tensor, scene_id: torch.Tensor | None
     return Scenes(past=sc.past, future=future, dt=sc.dt, target=0, scene_id=scene_id)
 
 
-def test_the_allocation_keeps_the_guarantee_and_a_fixed_n_bound_does_not(monkeypatch) -> None:
+@pytest.mark.parametrize("allocation", ["median", "threshold"])
+def test_the_allocation_keeps_the_guarantee_and_a_fixed_n_bound_does_not(monkeypatch, allocation) -> None:
     """400 copies of one scene (known percentiles of the constant-velocity prediction under
     position noise), each measured against its own ground truth: the truths lie below-left of the
-    box at distances spread over 0.5 to 2 standard deviations, so the scenes' bounds differ by
+    box at distances spread over 0.75 to 1.5 standard deviations, so the scenes' bounds differ by
     about as much as the boxes' slack, and the median rule stops scenes at different looks by
-    comparing them with the others."""
+    comparing them with the others (the threshold rule: with the threshold at the scenes' median
+    ideal bound, by the side each scene's interval settles on)."""
     reps, alpha, radii = 400, 0.2, np.array([0.5])
     sc = straight_line_scenes(reps)
     lo, hi = _cv_truth(reps, radii)
     centre = torch.as_tensor((lo + hi)[:, 0] / 2, dtype=torch.float32)  # [B, 1, 2]
-    offset = torch.linspace(0.5, 2.0, reps)[:, None, None] * W
+    offset = torch.linspace(0.75, 1.5, reps)[:, None, None] * W
     sc = _with_future(sc, (centre - offset)[:, None])
-    plan = SequentialPlan(n_max=600, n_first=20, growth=1.5, tolerance=0.0, allocation="median")
+    y = sc.target_future.double().numpy()
+    thr = float(np.median(worst_distance(lo, hi, y))) if allocation == "threshold" else None
+    plan = SequentialPlan(
+        n_max=600, n_first=20, growth=1.5, tolerance=0.0, allocation=allocation, threshold=thr
+    )
     args = (ConstantVelocity(), sc, PositionNoise(SIGMA), radii, alpha, plan)
     cert = sequential_percentile_certificate(*args, summary="sample", seed=5)
     assert _fails(cert, lo, hi).mean() <= failure_limit(alpha, reps)
     n, why = cert.per_scene["n"], cert.per_scene["stopped_by"]
-    assert (why == "median").sum() >= reps // 4 and np.unique(
-        n[why == "median"]
-    ).size >= 3  # driven by the others
+    assert (why == allocation).sum() >= reps // 4 and np.unique(n[why == allocation]).size >= 3
     monkeypatch.setattr(seqc, "sequential_order_statistic_indices", _fixed_n_indices)
     naive = sequential_percentile_certificate(*args, summary="sample", seed=5)
     assert _fails(naive, lo, hi).mean() > failure_limit(alpha, reps)
