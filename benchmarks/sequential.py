@@ -111,7 +111,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--work", default=None, help="audit: folder for the runs (default: a temporary one)")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--seed", type=int, default=0, help="the draws' seed (study, threat, allocation: 0 = the study's)"
+    )
+    p.add_argument("--inputs", choices=["both", "study", "threat"], default="both", help="allocation")
     return p.parse_args(argv)
 
 
@@ -210,7 +213,8 @@ def _study_inputs(args: argparse.Namespace):
     scenes = held_out_subset(test, 15, derive_seed(0, "subset"))
     model = load_checkpoint(args.model)[0].eval()
     noise = noise_from_name("pos", 0.25)
-    return model, scenes, noise, denoiser_from_spec("projection:2", noise), derive_seed(0, "tradeoff", 11)
+    den, seed = denoiser_from_spec("projection:2", noise), derive_seed(args.seed, "tradeoff", 11)
+    return model, scenes, noise, den, seed
 
 
 def study(args: argparse.Namespace) -> None:
@@ -377,7 +381,7 @@ def _threat_inputs(args: argparse.Namespace):
             f"d_max {d:g} m: threat radius ({r.method}, {r.norm} norm) upper {np.max(r.upper):.4f} "
             f"lower {np.min(r.lower):.4f} over {scenes.B} scenes"
         )
-    return model, scenes, noise, den, sorted(set(rho)), derive_seed(0, "moving")
+    return model, scenes, noise, den, sorted(set(rho)), derive_seed(args.seed, "moving")
 
 
 def threat(args: argparse.Namespace) -> None:
@@ -500,9 +504,12 @@ def allocation(args: argparse.Namespace) -> None:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        model, scenes, noise, den, seed = _study_inputs(args)
-        title = "L-GAP denoised study, best setting (projection:2, sigma 0.25 m)"
-        side_by_side(title, model, scenes, noise, den, seed, args.radii)
+        if args.inputs != "threat":
+            model, scenes, noise, den, seed = _study_inputs(args)
+            title = "L-GAP denoised study, best setting (projection:2, sigma 0.25 m)"
+            side_by_side(title, model, scenes, noise, den, seed, args.radii)
+        if args.inputs == "study":
+            return
         model, scenes, noise, den, radii, seed = _threat_inputs(args)
         for grid in [radii] + [[r] for r in radii if r < 2.5]:
             side_by_side(
