@@ -5,14 +5,16 @@ colliding cell of the kept episodes is run again with the run's own settings (sa
 loop) and its first collision step classified by :func:`trajcert.planner.fault.classify` (nuPlan's
 at-fault taxonomy beside the study's rule, where on the ego, both speeds). ``same`` says whether the
 rerun collided at the recorded step. For the L-GAP crossings (the recorded ego shifted along its
-path to meet the pedestrian, :func:`trajcert.planner.episodes.critical`) the line also carries the
-recorded timing: when the recorded (unshifted) ego passed the conflict point relative to the
-pedestrian (the gap the pedestrian accepted) and the shift in metres and seconds. One JSON line per
+path to meet the left-turning car, :func:`trajcert.planner.episodes.critical`) the line also
+carries the recorded timing: when the recorded (unshifted) ego passed the conflict point relative to
+the turning car (the gap its human driver accepted) and the shift in metres and seconds. One JSON line per
 loop appended to OUT (resumable)::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv-planner/bin/python tools/planner_collisions.py OUT.jsonl \
         runs/conflict3-A runs/conflict3-B [--part I K] [--variants certified robust ...]
-    .venv-planner/bin/python tools/planner_collisions.py OUT.jsonl --report
+    .venv-planner/bin/python tools/planner_collisions.py OUT.jsonl --report [RUN ...]
+
+(``--report RUN ...`` adds the collisions of runs whose records carry their own ``fault``.)
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def _config(fp: dict[str, Any]) -> StudyConfig:
 
 
 def _recorded_timing(ep: Episode, originals: dict[str, Episode]) -> dict[str, Any]:
-    """The unshifted recorded ego's passage of the conflict point relative to the pedestrian's."""
+    """The unshifted recorded ego's passage of the conflict point relative to the target's."""
     orig = originals.get(ep.name.removesuffix("-critical"))
     j = int(ep.info["conflict_step"])
     if orig is None:
@@ -74,7 +76,7 @@ def _recorded_timing(ep: Episode, originals: dict[str, Episode]) -> dict[str, An
     a = int(np.nanargmin(d))
     speed = float(ep.ego_speed)
     return {
-        "pedestrian_at_conflict_s": round(j * ep.dt, 2),
+        "target_at_conflict_s": round(j * ep.dt, 2),
         "recorded_ego_nearest_s": round(a * ep.dt, 2),
         "recorded_ego_nearest_m": round(float(d[a]), 2),
         "recorded_gap_s": round((a - j) * ep.dt, 2),
@@ -151,28 +153,46 @@ def run(out: Path, folders: list[str], part: tuple[int, int], variants: list[str
             )
 
 
-def report(out: Path) -> None:
-    """Per variant (and source): the collisions by nuPlan type, nuPlan's at-fault count next to the rule's."""
-    lines = [json.loads(s) for s in out.read_text().splitlines()]
-    table: dict[tuple[str, str], Counter] = defaultdict(Counter)
-    for r in lines:
-        f = r["rerun"]["fault"]
-        key = (
-            r["variant"] if r["d_max"] is None else f"{r['variant']} @ {r['d_max']:g} ({r['attack']})",
-            r["source"],
+def _rows(out: Path, folders: list[str]) -> list[dict[str, Any]]:
+    """The classified collisions: OUT's lines, plus the colliding records of ``folders`` that carry
+    their own ``fault`` (runs made after trajcert.planner.fault existed), kept episodes only."""
+    lines = [json.loads(s) for s in out.read_text().splitlines()] if out.exists() else []
+    rows = [{**r, "fault": r["rerun"]["fault"]} for r in lines]
+    for folder in folders:
+        _, recs, _ = read_run(Path(folder) / "episodes.jsonl")
+        kept = {r["episode"] for r in recs if r.get("variant") == "certified"}
+        for r in recs:
+            if r.get("collision") and r["episode"] in kept and r.get("fault") is not None:
+                rows.append(
+                    {**r, "folder": folder, "kind": "follow" if "-lead-" in r["episode"] else "crossing"}
+                )
+    return rows
+
+
+def report(out: Path, folders: list[str]) -> None:
+    """Per row (variant, budget; the two attacks of an attacked variant pooled per episode, as the
+    study's ``worst`` rows) and source: episodes with a collision, those ego-caused by the study's
+    rule and those at fault by nuPlan's, and the collisions (loops) per nuPlan type."""
+    rows = _rows(out, folders)
+    eps: dict[tuple[str, str], dict[str, dict[str, bool]]] = defaultdict(dict)
+    types: dict[tuple[str, str], Counter] = defaultdict(Counter)
+    for r in rows:
+        f = r["fault"]
+        label = r["variant"] if r["d_max"] is None else f"{r['variant']} @ {r['d_max']:g} m"
+        for src in (r["source"], "all"):
+            e = eps[(label, src)].setdefault(r["episode"], {"rule": False, "nuplan": False})
+            e["rule"] |= bool(f["ego_caused_rule"])
+            e["nuplan"] |= bool(f["at_fault_nuplan"])
+            types[(label, src)][f["type"]] += 1
+    same = sum(bool(r.get("same", True)) for r in rows)
+    print(f"{len(rows)} collisions ({same} reran at the recorded step or carry their own classification)")
+    for (label, src), e in sorted(eps.items(), key=lambda kv: (kv[0][1] != "all", kv[0][1], kv[0][0])):
+        t = types[(label, src)]
+        print(
+            f"{src:8s} {label:28s} episodes {len(e):2d}, ego-caused (rule) {sum(v['rule'] for v in e.values()):2d}, "
+            f"at fault (nuPlan) {sum(v['nuplan'] for v in e.values()):2d} | loops: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(t.items()))
         )
-        c = table[key]
-        c["loops"] += 1
-        c["same"] += r["same"]
-        if f is None:
-            c["no collision on rerun"] += 1
-            continue
-        c[f["type"]] += 1
-        c["at fault (nuPlan)"] += bool(f["at_fault_nuplan"])
-        c["ego-caused (rule)"] += bool(f["ego_caused_rule"])
-        c[f"contact {f['contact']}"] += 1
-    for (label, src), c in sorted(table.items()):
-        print(f"{label:40s} {src:8s} " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
 
 
 def main() -> None:
@@ -183,9 +203,9 @@ def main() -> None:
     p.add_argument("--part", nargs=2, type=int, default=[0, 1], metavar=("I", "K"))
     p.add_argument("--variants", nargs="*", default=[])
     p.add_argument("--report", action="store_true")
-    a = p.parse_args()
+    a = p.parse_intermixed_args()  # OUT --report RUN ...: the runs after the flag are positionals too
     if a.report:
-        report(Path(a.out))
+        report(Path(a.out), a.folders)
     else:
         run(Path(a.out), a.folders, (a.part[0], a.part[1]), a.variants)
 
