@@ -104,6 +104,7 @@ def test_bad_configs_name_the_key() -> None:
         "lgap-threat-start",
         "dut-threat",
         "dut-threat-fixed0",
+        "dut-threat-small",
     ],
 )
 def test_builtin_frontier_configs_load(name: str) -> None:
