@@ -355,7 +355,7 @@ SCHEMA = Table(
                     0,
                     lo=0,
                     doc="the kept iterate is selected among every s-th statistic-PGD iterate and the "
-                    "last; 0: the last only (attacks.pgd.pgd score_every; not measurably weaker, 2.4x less "
+                    "last; 0: the last only (attacks.pgd.pgd score_every; not measurably weaker, 2.3-2.4x less "
                     "attack time: docs/results.md, 'The default audit's run time')",
                 ),
             }
