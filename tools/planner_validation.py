@@ -88,6 +88,21 @@ def dut_slow_leads(count: int) -> list[Episode]:
     return [ep for _, ep in out][:count]
 
 
+def config_for(spec: str, base: StudyConfig) -> StudyConfig:
+    """``base`` with the setting ``SIGMA:DENOISER[@N][+linear][/hH]``: position noise SIGMA metres, the
+    denoiser spec, N Monte Carlo samples (default: base's), the exact linear tube
+    (trajcert.planner.linear_tube), the planner's horizon and the sets' length H steps."""
+    sigma, den = spec.split(":", 1)
+    den, _, h = den.partition("/h")
+    den, _, tube = den.partition("+")
+    den, _, n = den.partition("@")
+    sets = replace(base.sets, sigma=float(sigma), denoiser=den, tube=tube or "percentile")  # type: ignore[arg-type]
+    cfg = replace(base, sets=replace(sets, n=int(n)) if n else sets)
+    if h:
+        cfg = replace(cfg, sets=replace(cfg.sets, future=int(h)), loop=replace(cfg.loop, horizon=int(h)))
+    return cfg
+
+
 def _done(out: Path) -> dict[tuple, dict[str, Any]]:
     path = out / "validation.jsonl"
     recs = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
@@ -149,14 +164,7 @@ def run(
     print(f"validation: {len(names)} kept episodes: {names}", file=sys.stderr, flush=True)
     for name in names:
         for spec in settings:
-            sigma, den = spec.split(":", 1)
-            den, _, tube = den.partition(
-                "+"
-            )  # ...+linear: the exact linear tube (trajcert.planner.linear_tube)
-            den, _, n = den.partition("@")  # SIGMA:DENOISER@N: N Monte Carlo samples (default 2000)
-            base = StudyConfig(conflict=ConflictSettings())
-            sets = replace(base.sets, sigma=float(sigma), denoiser=den, tube=tube or "percentile")  # type: ignore[arg-type]
-            cfg = replace(base, sets=replace(sets, n=int(n)) if n else sets)
+            cfg = config_for(spec, StudyConfig(conflict=ConflictSettings()))
             done = _done(out)
             todo = [
                 (name, "certified", float(d), a)
