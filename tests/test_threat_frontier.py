@@ -104,6 +104,7 @@ def test_bad_configs_name_the_key() -> None:
         "lgap-threat-start",
         "dut-threat",
         "dut-threat-fixed0",
+        "dut-threat-mode",
         "dut-threat-small",
     ],
 )
@@ -186,3 +187,46 @@ def test_a_sequential_setting_certifies_with_anytime_valid_boxes_and_records_its
     assert all(math.isfinite(b) for b in rec["median_bound"])
     with pytest.raises(ConfigError, match="setting\\[0\\].n"):
         load_frontier_config({"setting": [{"n": "many"}]})
+
+
+def test_the_mode_setting_certifies_the_models_most_likely_trajectory() -> None:
+    import torch
+
+    from trajcert.studies.threat_frontier import ModeOf, setting_name
+    from trajectories.predictors import ConstantVelocity
+    from trajectories.scene import Scenes
+
+    class _Modal(ConstantVelocity):  # samples spread around the constant-velocity mode
+        def mode(self, scenes: Scenes) -> torch.Tensor:
+            return super().sample(scenes, 1)
+
+        def sample(self, scenes: Scenes, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
+            m = self.mode(scenes)
+            return m + torch.randn(m.shape[0], k, *m.shape[2:], generator=generator, dtype=m.dtype)
+
+    g = torch.Generator().manual_seed(0)
+    past = torch.randn(4, 1, 12, 2, generator=g, dtype=torch.float64).cumsum(2) * 0.1
+    scenes = Scenes(past=past, future=past[:, :, -6:] + 1.0, dt=0.1, target=0, scene_id=torch.arange(4))
+    model = _Modal()
+    draws = ModeOf(model).sample(scenes, 5)
+    assert draws.shape == (4, 5, 6, 2) and torch.equal(draws, model.mode(scenes).expand(-1, 5, -1, -1))
+    with pytest.raises(ValueError, match="has no mode"):
+        ModeOf(ConstantVelocity())
+    cfg = load_frontier_config(
+        {
+            "threat": {"d_max": [0.05]},
+            "certificate": {"summary": "sample", "k": 1, "n": 400},
+            "setting": [
+                {"sigma": 0.1, "denoiser": "anchored:2:0,1,-1"},
+                {"sigma": 0.1, "denoiser": "anchored:2:0,1,-1", "point": "mode"},
+            ],
+        }
+    )
+    assert setting_name(cfg["setting"][1]).endswith(" base mode")
+    from trajcert.studies.threat_frontier import evaluate_setting
+
+    spread, mode = (evaluate_setting(model, scenes, s, cfg, seed=1) for s in cfg["setting"])
+    # the samples' own spread (std 1 m) widens every box; the mode's boxes carry the input noise only
+    assert mode["median_abd"][0] < 0.5 < spread["median_abd"][0]
+    with pytest.raises(ConfigError, match="setting\\[0\\].point"):
+        load_frontier_config({"certificate": {"summary": "mean", "k": 20}, "setting": [{"point": "mode"}]})

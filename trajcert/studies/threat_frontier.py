@@ -22,7 +22,8 @@ at most d_max, the first ``threat.fixed`` points kept), on the moving targets (s
    percentile certificate (:func:`certify.sequential_percentile_certificate`, looks 100, 200, 400, ...
    up to the setting's ``n_max``, stopping rule ``tolerance``): the same guarantee at each scene's
    stopping time, the draws each scene used in ``mean_draws`` / ``max_draws`` / ``stopped_by``; every
-   record also gives its wall (``time_s``) and process CPU time (``cpu_s``);
+   record also gives its wall (``time_s``) and process CPU time (``cpu_s``); ``point = "mode"``
+   certifies the model's most likely trajectory (:class:`ModeOf`) instead of its samples;
 3. **selection on validation scenes only**: the same on the moving targets of validation groups
    carved from the training split (``data.val_fraction``; the base model and every trained model
    learn from the rest of the training split only). Per threat the chosen setting is the one with
@@ -52,8 +53,16 @@ from trajcert import config
 from trajcert.config import Draws, Float, Int, List, Str, Table, TableList
 from trajcert.seeds import derive_seed, generator
 from trajcert.studies.inputs import data_name_ok, denoiser_spec_ok
+from trajectories.predictors.base import Predictor
 
-__all__ = ["SCHEMA", "FrontierOutcome", "load_frontier_config", "run_frontier_study", "select_settings"]
+__all__ = [
+    "SCHEMA",
+    "FrontierOutcome",
+    "ModeOf",
+    "load_frontier_config",
+    "run_frontier_study",
+    "select_settings",
+]
 
 
 _SETTING = Table(
@@ -86,6 +95,12 @@ _SETTING = Table(
             "",
             empty=True,
             doc="a `trajcert train` checkpoint folder to certify instead (train_sigma must be 0)",
+        ),
+        "point": Str(
+            "sample",
+            choices=("sample", "mode"),
+            doc="sample: the model's samples; mode: its most likely trajectory (CVAE.mode), a "
+            "deterministic point prediction without the model's own spread",
         ),
     }
 )
@@ -154,6 +169,10 @@ def load_frontier_config(
     for i, s in enumerate(cfg["setting"]):
         if (s["summary"] or cfg["certificate"]["summary"]) == "sample" and s["k"] > 1:
             raise config.ConfigError(f"config key 'setting[{i}].k': summary = 'sample' uses k = 1")
+        if s["point"] == "mode" and (s["summary"] or cfg["certificate"]["summary"]) != "sample":
+            raise config.ConfigError(
+                f"config key 'setting[{i}].point': the mode is one trajectory, certify it with summary = 'sample'"
+            )
         if s["checkpoint"] and (s["train_sigma"] or s["stability"]):
             raise config.ConfigError(
                 f"config key 'setting[{i}].checkpoint': a checkpoint is certified as it is (train_sigma = stability = 0)"
@@ -175,6 +194,7 @@ def setting_name(s: Mapping[str, Any]) -> str:
         trained += f"+stab{s['stability']:g}"
     summ = f" {s['summary']}" if s["summary"] else ""
     summ += f" k{s['k']}" if s["k"] else ""
+    summ += " mode" if s["point"] == "mode" else ""
     draws = f" n{s['n']}" if s["n"] else ""
     if s["n"] == "auto":
         draws = f" n auto<={s['n_max']:g}" + (f" tol{s['tolerance']:g}" if s["tolerance"] != 0.05 else "")
@@ -297,6 +317,25 @@ def _model_for(
     return _train_model(cfg, d, run, _tag(s, fixed), DenoisedNoise(noise, den), log, s["stability"])
 
 
+class ModeOf(Predictor):
+    """The predictor whose every sample is ``model.mode(scenes)`` (a CVAE's most likely latent's
+    trajectory, ``[B, 1, T, 2]``), returned as ``[B, k, T, 2]``: a deterministic point prediction,
+    so a certificate's draws carry the input noise only, not the model's own spread."""
+
+    name = "mode"
+
+    def __init__(self, model: Any) -> None:
+        super().__init__()
+        if not callable(getattr(model, "mode", None)):
+            raise ValueError(f"setting point = 'mode': {type(model).__name__} has no mode(scenes)")
+        self.model = model
+        self.horizon = getattr(model, "horizon", None)
+
+    def sample(self, scenes: Any, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        out: torch.Tensor = self.model.mode(scenes)
+        return out.expand(-1, k, -1, -1)
+
+
 def _base_ade(model: Any, scenes: Any, k: int, seed: int) -> float:
     from trajectories.metrics import ade
 
@@ -323,6 +362,7 @@ def evaluate_setting(
     from trajectories.metrics import ade
 
     cc, tc = cfg["certificate"], cfg["threat"]
+    model = ModeOf(model) if s["point"] == "mode" else model
     noise = _noise(s, s["sigma"], tc["fixed"])
     den = denoiser_from_spec(s["denoiser"], noise)
     summary = s["summary"] or cc["summary"]
