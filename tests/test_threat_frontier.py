@@ -100,6 +100,7 @@ def test_bad_configs_name_the_key() -> None:
     [
         "lgap-threat",
         "lgap-threat-fixed0",
+        "lgap-threat-mode",
         "lgap-threat-small",
         "lgap-threat-start",
         "dut-threat",
