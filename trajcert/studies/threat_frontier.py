@@ -374,35 +374,14 @@ def evaluate_setting(
         for dm in tc["d_max"]
     ]
     grid = threat_grid([], radii)
+    common = {"alpha": cc["alpha"], "summary": summary, "k": k, "seed": seed, "denoiser": den}
     if n == "auto":  # anytime-valid: each scene draws until its boxes settle (docs/sequential.md)
-        cert = sequential_percentile_certificate(
-            model,
-            scenes,
-            noise,
-            grid,
-            alpha=cc["alpha"],
-            plan=SequentialPlan(n_max=s["n_max"], tolerance=s["tolerance"]),
-            summary=summary,
-            k=k,
-            seed=seed,
-            denoiser=den,
-        )
+        plan = SequentialPlan(n_max=s["n_max"], tolerance=s["tolerance"])
+        cert = sequential_percentile_certificate(model, scenes, noise, grid, plan=plan, **common)
         used = np.asarray(cert.per_scene["n"], dtype=np.float64)
         stopped = [str(v) for v in cert.per_scene["stopped_by"]]
     else:
-        cert = percentile_certificate(
-            model,
-            scenes,
-            noise,
-            grid,
-            n=n,
-            alpha=cc["alpha"],
-            band=cc["band"],
-            summary=summary,
-            k=k,
-            seed=seed,
-            denoiser=den,
-        )
+        cert = percentile_certificate(model, scenes, noise, grid, n=n, band=cc["band"], **common)
         used, stopped = np.full(scenes.B, float(n)), []
     view = threat_view(cert, radii)
     bound = view.certified_ade(scenes.target_future)  # [B, J]
