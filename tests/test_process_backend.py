@@ -26,6 +26,11 @@ def _die_on(shared: int, payload: int) -> int:
     return payload
 
 
+def _call_shared(shared: dict, payload: int) -> tuple[int, int]:
+    """A task applying the shared object's function (a closure in the test below) to the payload."""
+    return shared["f"](payload), os.getpid()
+
+
 def _tasks(n: int) -> list[Task]:
     return split_tasks(list(range(n)), 1, payload=lambda chunk: chunk[0])
 
@@ -110,3 +115,22 @@ def test_workers_from_the_command_line_and_a_config() -> None:
         backend_from_args(parser.parse_args(["--backend", "serial", "--workers", "2"]))
     with pytest.raises(SystemExit):
         parser.parse_args(["--workers", "0"])
+
+
+def test_a_shared_object_that_cannot_be_pickled_runs_in_this_process_with_a_warning() -> None:
+    """A user's model built as a closure (notebook 04's ``make``) cannot reach spawned workers: the
+    map runs in the driver instead, with the same results, and says so (was: the audit's internal
+    error "Can't pickle local object")."""
+    offset = 5
+
+    def shift(x: int) -> int:  # a local function: not picklable
+        return x + offset
+
+    with ProcessBackend(workers=2, threads=1) as backend:
+        with pytest.warns(RuntimeWarning, match="cannot be sent to worker processes"):
+            out = dict(backend.map_tasks(_call_shared, _tasks(4), shared={"f": shift}, ordered=True))
+        assert {i: r[0] for i, r in out.items()} == {i: i + 5 for i in range(4)}
+        assert {r[1] for r in out.values()} == {os.getpid()}
+        # a picklable map on the same backend still goes to the workers
+        again = dict(backend.map_tasks(probe_task, _tasks(2), shared=None))
+        assert os.getpid() not in {r["pid"] for r in again.values()}

@@ -5,7 +5,9 @@
   they serve every map until :meth:`ProcessBackend.close` (a worker's start, importing torch, costs
   seconds). :meth:`ProcessBackend.start` starts them early, importing the named modules, so that
   this overlaps the driver's own work. A map's shared object is pickled **once** in the driver and
-  unpickled once per worker, which keeps it for every task of the map.
+  unpickled once per worker, which keeps it for every task of the map. A shared object that cannot
+  be pickled (e.g. a user's model built as a closure) runs that map in the driver instead, with a
+  ``RuntimeWarning`` saying so: the same results, one core.
 * Every worker computes with ``threads`` torch threads (default 1) and ``OMP_WAIT_POLICY=PASSIVE``
   (inherited from the driver's environment where the CLI set it); the driver computes with the same
   thread count where it runs tasks itself (``workers = 1``: no process is started). Together with
@@ -28,6 +30,7 @@ import contextlib
 import functools
 import os
 import pickle
+import warnings
 from collections.abc import Generator, Hashable, Iterator, Sequence
 from typing import Any
 
@@ -181,7 +184,23 @@ class ProcessBackend:
         tasks = list(tasks)
         if not tasks:
             return
-        if self.workers == 1 or (len(tasks) == 1 and self._executor is None):  # in this process
+        in_process = self.workers == 1 or (len(tasks) == 1 and self._executor is None)
+        blob = b""
+        if not in_process:
+            try:
+                blob = pickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL)  # once per map
+            except (pickle.PicklingError, AttributeError, TypeError) as err:
+                warnings.warn(
+                    f"ProcessBackend ({desc}): the map's shared inputs cannot be sent to worker processes "
+                    f"({type(err).__name__}: {err}); its {len(tasks)} task(s) run in this process instead, "
+                    f"at {self.threads} torch thread(s): the same results, without the second core. A model "
+                    "built inside a function (a closure) cannot be pickled; define its class or function at "
+                    "module level to use the workers",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                in_process = True
+        if in_process:
             from trajcert.backends.serial import SerialBackend
 
             yield from SerialBackend(self.fail_fast).map_tasks(
@@ -195,9 +214,7 @@ class ProcessBackend:
             return
         bar = progress_bar(initial + len(tasks), desc=desc, enabled=progress, initial=initial)
         try:
-            yield from self._pooled(
-                fn, tasks, shared, max_in_flight or 2 * self.workers, retries, ordered, bar
-            )
+            yield from self._pooled(fn, tasks, blob, max_in_flight or 2 * self.workers, retries, ordered, bar)
         finally:
             bar.close()
 
@@ -205,7 +222,7 @@ class ProcessBackend:
         self,
         fn: TaskFn,
         tasks: list[Task],
-        shared: Any,
+        blob: bytes,
         limit: int,
         retries: int,
         ordered: bool,
@@ -214,7 +231,6 @@ class ProcessBackend:
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
-        blob = pickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL)  # once per map
         self._maps += 1
         key = self._maps
         attempts = [0] * len(tasks)
