@@ -17,6 +17,7 @@ from collections.abc import Callable, Generator, Hashable, Sequence
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
 __all__ = [
+    "check_map_args",
     "Backend",
     "Task",
     "TaskFailure",
@@ -127,6 +128,14 @@ def scene_tasks(rows_and_ids: Sequence[tuple[int, int]], scenes_per_task: int) -
         )
         for k, i in enumerate(range(0, len(pairs), scenes_per_task))
     ]
+
+
+def check_map_args(backend: str, retries: int, max_in_flight: int | None) -> None:
+    """ValueError naming ``backend`` unless ``retries >= 0`` and ``max_in_flight`` is None or >= 1."""
+    if retries < 0:
+        raise ValueError(f"{backend}: retries must be >= 0, got {retries!r}")
+    if max_in_flight is not None and max_in_flight < 1:
+        raise ValueError(f"{backend}: max_in_flight must be >= 1, got {max_in_flight!r}")
 
 
 def progress_bar(total: int, *, desc: str, enabled: bool, initial: int = 0) -> Any:

@@ -30,7 +30,7 @@ import socket
 from collections.abc import Generator, Hashable, Sequence
 from typing import Any
 
-from trajcert.backends.base import Task, TaskFailure, TaskFn, progress_bar, show_counts
+from trajcert.backends.base import Task, TaskFailure, TaskFn, check_map_args, progress_bar, show_counts
 
 __all__ = ["RayBackend", "check_address", "task_device"]
 
@@ -196,10 +196,7 @@ class RayBackend:
     ) -> Generator[tuple[Hashable, Any], None, None]:
         """Yield ``(task_id, result | TaskFailure)`` for every task (the :class:`Backend` protocol)."""
         name = _fn_name(fn)
-        if retries < 0:
-            raise ValueError(f"RayBackend: retries must be >= 0, got {retries!r}")
-        if max_in_flight is not None and max_in_flight < 1:
-            raise ValueError(f"RayBackend: max_in_flight must be >= 1, got {max_in_flight!r}")
+        check_map_args("RayBackend", retries, max_in_flight)
         tasks = list(tasks)
         if not tasks:
             return
