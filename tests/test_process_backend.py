@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 
 import pytest
 
@@ -29,6 +30,14 @@ def _die_on(shared: int, payload: int) -> int:
 def _call_shared(shared: dict, payload: int) -> tuple[int, int]:
     """A task applying the shared object's function (a closure in the test below) to the payload."""
     return shared["f"](payload), os.getpid()
+
+
+def _die_or_sleep(shared: int, payload: int) -> int:
+    """Payload == shared kills its worker at once; the others take 0.5 s (so they are in flight then)."""
+    if payload == shared:
+        os._exit(7)
+    time.sleep(0.5)
+    return payload
 
 
 def _tasks(n: int) -> list[Task]:
@@ -134,3 +143,13 @@ def test_a_shared_object_that_cannot_be_pickled_runs_in_this_process_with_a_warn
         # a picklable map on the same backend still goes to the workers
         again = dict(backend.map_tasks(probe_task, _tasks(2), shared=None))
         assert os.getpid() not in {r["pid"] for r in again.values()}
+
+
+def test_a_task_in_flight_when_another_kills_the_pool_is_not_charged_for_it() -> None:
+    """Task 1 kills its worker on every attempt while task 0 is still running beside it: only task 1
+    fails (was: both were charged an attempt at every break, so task 0 failed too with retries=1)."""
+    out = dict(
+        ProcessBackend(workers=2).map_tasks(_die_or_sleep, _tasks(4), shared=1, retries=1, max_in_flight=2)
+    )
+    assert isinstance(out[1], TaskFailure) and out[1].attempts == 2
+    assert {i: out[i] for i in (0, 2, 3)} == {0: 0, 2: 2, 3: 3}

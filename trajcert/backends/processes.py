@@ -16,7 +16,9 @@
 * Workers ignore SIGINT: a Ctrl-C reaches the driver, which stops (unfinished tasks are cancelled
   and the workers ended); what it already wrote is kept.
 * A task whose worker died (killed, out of memory) is resubmitted on a fresh pool up to ``retries``
-  times, then reported as a :class:`TaskFailure` naming its items; an exception raised by the task
+  times, then reported as a :class:`TaskFailure` naming its items. Where several tasks were in
+  flight when the pool broke, none is charged an attempt: they go again one at a time until each has
+  finished or died alone, so a task is never failed for another task's death; an exception raised by the task
   itself is deterministic (same seeds, same inputs) and is reported at once. The other tasks'
   results are kept.
 
@@ -34,7 +36,7 @@ import warnings
 from collections.abc import Generator, Hashable, Iterator, Sequence
 from typing import Any
 
-from trajcert.backends.base import Task, TaskFailure, TaskFn, progress_bar, show_counts
+from trajcert.backends.base import Task, TaskFailure, TaskFn, check_map_args, progress_bar, show_counts
 
 __all__ = ["ProcessBackend", "available_cores", "fixed_threads", "resolve_workers"]
 
@@ -177,10 +179,7 @@ class ProcessBackend:
     ) -> Generator[tuple[Hashable, Any], None, None]:
         """Yield ``(task_id, result | TaskFailure)`` for every task (the :class:`Backend` protocol)."""
         _check_fn(fn)
-        if retries < 0:
-            raise ValueError(f"ProcessBackend: retries must be >= 0, got {retries!r}")
-        if max_in_flight is not None and max_in_flight < 1:
-            raise ValueError(f"ProcessBackend: max_in_flight must be >= 1, got {max_in_flight!r}")
+        check_map_args("ProcessBackend", retries, max_in_flight)
         tasks = list(tasks)
         if not tasks:
             return
@@ -234,6 +233,7 @@ class ProcessBackend:
         self._maps += 1
         key = self._maps
         attempts = [0] * len(tasks)
+        suspects: set[int] = set()  # in flight when a pool broke among several: not yet charged
         queue = list(range(len(tasks)))  # indices still to submit, in task order
         pending: dict[Any, int] = {}
         buffer: dict[int, Any] = {}
@@ -242,7 +242,10 @@ class ProcessBackend:
         try:
             while finished < len(tasks):
                 pool = self._pool()
-                while queue and len(pending) < limit and (not ordered or queue[0] < oldest + limit):
+                # after a pool broke with several tasks in flight, the suspects run one at a time, so
+                # that the next death is charged to the task that caused it and no other
+                cap = 1 if suspects else limit
+                while queue and len(pending) < cap and (not ordered or queue[0] < oldest + limit):
                     index = queue.pop(0)
                     attempts[index] += 1
                     pending[pool.submit(_run_task, fn, key, blob, tasks[index].payload)] = index
@@ -266,22 +269,30 @@ class ProcessBackend:
                         results.append((index, failure))
                     else:
                         results.append((index, future.result()))
-                if broken:  # a worker died: which task killed it is unknown, so every unfinished task
-                    # of the pool counts an attempt and goes again on a fresh pool, up to ``retries``
+                if broken:  # a worker died; with one task in flight it is that task's attempt, with
+                    # several the culprit is unknown: none is charged, all go again one at a time
                     self._abort()
-                    for index in sorted(pending.values()):
-                        if attempts[index] <= retries:
-                            queue.append(index)
-                            continue
+                    inflight = sorted(pending.values())
+                    pending.clear()
+                    if len(inflight) > 1:
+                        for index in inflight:
+                            attempts[index] -= 1
+                        suspects.update(inflight)
+                        queue.extend(inflight)
+                    elif attempts[inflight[0]] <= retries:
+                        queue.append(inflight[0])
+                    else:
+                        index = inflight[0]
+                        suspects.discard(index)
                         task = tasks[index]
                         message = f"a worker process died; gave up after {attempts[index]} attempt(s)"
                         failure = TaskFailure(
                             task.task_id, task.items, "BrokenProcessPool", message, attempts[index], None
                         )
                         results.append((index, failure))
-                    pending.clear()
                     queue.sort()
                 for index, result in sorted(results, key=lambda r: r[0]):
+                    suspects.discard(index)
                     failed += isinstance(result, TaskFailure)
                     finished += 1
                     bar.update(1)
